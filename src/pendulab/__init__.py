@@ -1,0 +1,51 @@
+"""pendulab: RL controllers for the Quanser IP02 inverted pendulum, and why model fidelity
+decides whether they survive the real rig.
+
+Precision policy: importing pendulab enables JAX's float64 (``jax_enable_x64``), because
+the physics checks, linearization, sensitivities and LQR need it. Code that wants speed
+(batch simulation, training) passes float32 arrays explicitly; JAX keeps float32 when all
+inputs are float32. The tests show where float32 gives the same answers.
+"""
+
+from __future__ import annotations
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from pendulab.controllers import Policy, constant, linear, load_controller, mlp, zero  # noqa: E402
+from pendulab.errors import PendulabError  # noqa: E402
+from pendulab.integrators import rk4, semi_implicit_euler, solve_reference  # noqa: E402
+from pendulab.models import (  # noqa: E402
+    MODELS,
+    Model,
+    get_model,
+    lab,
+    lab_as_printed,
+    linearize,
+    lti,
+    lti_matrices,
+    register_model,
+    simplified,
+)
+from pendulab.params import PARAMETERS, Params  # noqa: E402
+from pendulab.simulate import Trajectory, control_step, simulate  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "MODELS", "PARAMETERS", "Model", "Params", "PendulabError", "Policy", "Trajectory",
+    "__version__", "constant", "control_step", "get_model", "lab", "lab_as_printed",
+    "linear", "linearize", "load_controller", "lti", "lti_matrices", "mlp",
+    "register_model", "rk4", "semi_implicit_euler", "simplified", "simulate",
+    "solve_reference", "zero",
+]
+
+
+def _register_envs() -> None:
+    from pendulab.envs import register_envs
+
+    register_envs()
+
+
+_register_envs()

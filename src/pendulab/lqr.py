@@ -1,0 +1,52 @@
+"""LQR baseline on a model's linearization at the upright equilibrium.
+
+``K = lqr(A, B, Q, R)`` minimises ``int z'Qz + R V^2 dt`` for ``z' = A z + B V`` with
+``V = -K z`` (python-control's convention), through SciPy's continuous algebraic Riccati
+solver. :func:`design` linearizes a pendulab model first and returns a :class:`Policy`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from pendulab.controllers import Policy, linear
+from pendulab.errors import PendulabError
+from pendulab.models import Model, get_model, linearize
+from pendulab.params import Params
+
+#: Quanser-style weights in pendulab's state order (x, x_dot, alpha, alpha_dot).
+DEFAULT_Q: tuple[float, float, float, float] = (35.0, 0.1, 350.0, 0.1)
+DEFAULT_R: float = 0.02
+
+
+def lqr(A: Any, B: Any, Q: Any, R: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous-time LQR: returns (K, S, E), gain, Riccati solution, closed-loop poles."""
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    n = A.shape[0]
+    Q = np.diag(np.asarray(Q, dtype=float)) if np.ndim(Q) == 1 else np.asarray(Q, float)
+    R = np.atleast_2d(np.asarray(R, dtype=float))
+    if Q.shape != (n, n):
+        raise PendulabError(f"Q must be {n} weights or an {n}x{n} matrix, got shape {Q.shape}")
+    if R.shape != (B.shape[1], B.shape[1]) or np.any(np.linalg.eigvalsh(R) <= 0):
+        raise PendulabError(f"R must be positive definite of size {B.shape[1]}, got {R}")
+    if np.any(np.linalg.eigvalsh((Q + Q.T) / 2) < 0) or not np.all(np.isfinite(Q)):
+        raise PendulabError("Q must be finite and positive semi-definite")
+    S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    K = np.linalg.solve(R, B.T @ S)
+    E = np.linalg.eigvals(A - B @ K)
+    return K, S, E
+
+
+def design(model: str | Model = "lab", params: Params | None = None,
+           Q: Any = DEFAULT_Q, R: Any = DEFAULT_R, *, voltage_limit: float = 10.0) -> Policy:
+    """LQR policy ``V = -K z`` for ``model`` linearized at the upright equilibrium."""
+    f = get_model(model)
+    A, B = linearize(f, 0.0, 0.0, params)
+    K, _, E = lqr(np.asarray(A), np.asarray(B), Q, R)
+    meta = {"kind": "lqr", "model": f.name, "Q": np.asarray(Q, float).tolist(),
+            "R": np.asarray(R, float).tolist(), "K": K.ravel().tolist(),
+            "closed_loop_poles": [str(complex(e)) for e in E]}
+    return linear(K, voltage_limit=voltage_limit, metadata=meta)

@@ -1,0 +1,250 @@
+r"""Models of the rig: ``lab``, ``lab-as-printed``, ``simplified`` and ``lti``.
+
+State ``z = (x, x_dot, alpha, alpha_dot)`` in SI units; ``alpha = 0`` is upright and
+counter-clockwise is positive (the pendulum's centre of mass sits at
+``(x - l_p sin alpha, l_p cos alpha)``); ``V`` is the motor voltage in volts.
+
+Every model is mechanical, ``x'' = a_x(z, V)``, ``alpha'' = a_alpha(z, V)``, so a model is
+defined by its *accelerations*. They are written once, against an array namespace ``xp``
+(``jax.numpy`` for compiled and differentiated code, :mod:`math` for the fast scalar path
+of the single Gymnasium environment), on the four state components separately
+(structure of arrays: batched code passes four arrays of N, which vectorizes better than
+an N x 4 array). Only ``+ - * /`` and ``xp.sin``/``xp.cos`` are used, so every model is
+holomorphic and works with complex inputs (complex-step sensitivities).
+
+All models share the DC-motor force on the cart (paper, section 2.1)
+
+.. math:: F_c = \frac{K_g K_t}{R_m r_{mp}}\Big(V_m - \frac{K_g K_m}{r_{mp}}\dot x\Big).
+
+The lab model is the paper's eq. ``Sys2ndOrder`` with the two errata of
+``shared/reference/ERRATA.md`` fixed (denominator ``D`` and the power of ``r_mp`` in the
+voltage term of ``alpha''``); ``lab-as-printed`` keeps the printed errors, only to show
+their effect. ``docs/models.md`` has the equations in full.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from pendulab.errors import PendulabError
+from pendulab.params import Params
+
+#: (x, x_dot, alpha, alpha_dot, V, params, xp) -> (x_ddot, alpha_ddot)
+Accelerations = Callable[..., tuple[Any, Any]]
+
+STATE_NAMES: tuple[str, ...] = ("x", "x_dot", "alpha", "alpha_dot")
+STATE_UNITS: tuple[str, ...] = ("m", "m/s", "rad", "rad/s")
+
+
+def motor_force(x_dot: Any, V: Any, p: Params) -> Any:
+    """F_c = K_g K_t / (R_m r_mp) * (V - K_g K_m x_dot / r_mp), in newtons."""
+    return p.K_g * p.K_t / (p.R_m * p.r_mp) * (V - p.K_g * p.K_m * x_dot / p.r_mp)
+
+
+def _sys2ndorder(x, x_dot, alpha, alpha_dot, V, p: Params, xp, *, as_printed: bool):
+    r"""The paper's eq. ``Sys2ndOrder``; ``as_printed`` keeps its two printed errors.
+
+    .. math::
+        D\,\ddot x = -\tfrac{3 r^2 B_p \cos\alpha\,\dot\alpha}{l_p}
+                     - 4 m_p l_p r^2 \sin\alpha\,\dot\alpha^2
+                     - \tfrac{4 (R_m r^2 B_c + K_g^2 K_t K_m)}{R_m}\dot x
+                     + 3 m_p r^2 g \cos\alpha \sin\alpha
+                     + \tfrac{4 r K_g K_t}{R_m} V
+
+        D\,\ddot\alpha = -\tfrac{3 M_r B_p}{m_p l_p^2}\dot\alpha
+                     - 3 m_p r^2 \cos\alpha\sin\alpha\,\dot\alpha^2
+                     - \tfrac{3 (R_m r^2 B_c + K_g^2 K_t K_m)\cos\alpha}{R_m l_p}\dot x
+                     + \tfrac{3 M_r g \sin\alpha}{l_p}
+                     + \tfrac{3 r^{k} \cos\alpha\, K_g K_t}{R_m l_p} V
+
+    with ``r = r_mp`` and ``M_r = (m_c + m_p) r^2 + J_m K_g^2``. Lagrangian-consistent:
+    ``D = (4 m_c + m_p) r^2 + 4 J_m K_g^2 + 3 m_p r^2 sin^2(alpha)`` and ``k = 1``.
+    As printed: ``D = 4 (m_c + m_p) r^2 + 4 J_m K_g^2 + 3 m_p r^2 sin^2(alpha)`` and ``k = 2``.
+    """
+    s, c = xp.sin(alpha), xp.cos(alpha)
+    r, r2 = p.r_mp, p.r_mp * p.r_mp
+    M_r = (p.m_c + p.m_p) * r2 + p.J_m * p.K_g * p.K_g
+    damping = p.R_m * r2 * p.B_c + p.K_g * p.K_g * p.K_t * p.K_m
+    gain = p.K_g * p.K_t / p.R_m
+    if as_printed:
+        D = 4.0 * (p.m_c + p.m_p) * r2 + 4.0 * p.J_m * p.K_g**2 + 3.0 * p.m_p * r2 * s * s
+        volt_alpha = 3.0 * r2 * c * gain * V / p.l_p
+    else:
+        D = (4.0 * p.m_c + p.m_p) * r2 + 4.0 * p.J_m * p.K_g**2 + 3.0 * p.m_p * r2 * s * s
+        volt_alpha = 3.0 * r * c * gain * V / p.l_p
+    x_ddot = (
+        -3.0 * r2 * p.B_p * c * alpha_dot / p.l_p
+        - 4.0 * p.m_p * p.l_p * r2 * s * alpha_dot * alpha_dot
+        - 4.0 * damping * x_dot / p.R_m
+        + 3.0 * p.m_p * r2 * p.g * c * s
+        + 4.0 * r * gain * V
+    ) / D
+    alpha_ddot = (
+        -3.0 * M_r * p.B_p * alpha_dot / (p.m_p * p.l_p * p.l_p)
+        - 3.0 * p.m_p * r2 * c * s * alpha_dot * alpha_dot
+        - 3.0 * damping * c * x_dot / (p.R_m * p.l_p)
+        + 3.0 * M_r * p.g * s / p.l_p
+        + volt_alpha
+    ) / D
+    return x_ddot, alpha_ddot
+
+
+def lab_accelerations(x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
+    """The Lagrangian-consistent lab model (eq. ``Sys2ndOrder`` with the errata fixed)."""
+    return _sys2ndorder(x, x_dot, alpha, alpha_dot, V, p, xp, as_printed=False)
+
+
+def lab_as_printed_accelerations(x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
+    """Eq. ``Sys2ndOrder`` exactly as printed, errors included. Do not train on it."""
+    return _sys2ndorder(x, x_dot, alpha, alpha_dot, V, p, xp, as_printed=True)
+
+
+def simplified_accelerations(x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
+    r"""The simplified nonlinear model, eq. ``eq:SimplePhysics``.
+
+    No damping (B_p = B_c = 0), no motor inertia (J_m = 0), point-mass pendulum:
+
+    .. math::
+        \begin{bmatrix} m_c + m_p & -m_p l_p \cos\alpha \\ -\cos\alpha & l_p \end{bmatrix}
+        \begin{bmatrix} \ddot x \\ \ddot\alpha \end{bmatrix} =
+        \begin{bmatrix} F_c - m_p l_p \sin\alpha\,\dot\alpha^2 \\ g \sin\alpha \end{bmatrix}
+
+    solved in closed form (determinant ``l_p (m_c + m_p sin^2 alpha)``).
+    """
+    s, c = xp.sin(alpha), xp.cos(alpha)
+    f1 = motor_force(x_dot, V, p) - p.m_p * p.l_p * s * alpha_dot * alpha_dot
+    den = p.m_c + p.m_p * s * s
+    x_ddot = (f1 + p.m_p * p.g * c * s) / den
+    alpha_ddot = (c * f1 + (p.m_c + p.m_p) * p.g * s) / (p.l_p * den)
+    return x_ddot, alpha_ddot
+
+
+def lti_coefficients(p: Params) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """Non-trivial entries (a22, a23, a42, a43, b2, b4) of eq. ``eq:LTI_with_Control``."""
+    emf = p.K_g**2 * p.K_t * p.K_m / (p.R_m * p.r_mp**2 * p.m_c)
+    b = p.K_g * p.K_t / (p.R_m * p.r_mp * p.m_c)
+    return (-emf, p.m_p * p.g / p.m_c, -emf / p.l_p, (p.m_c + p.m_p) * p.g / (p.m_c * p.l_p),
+            b, b / p.l_p)
+
+
+def lti_matrices(p: Params) -> tuple[jax.Array, jax.Array]:
+    """The printed matrices (A, B) of eq. ``eq:LTI_with_Control``; B has shape (4, 1)."""
+    a22, a23, a42, a43, b2, b4 = lti_coefficients(p)
+    zero, one = jnp.zeros_like(jnp.asarray(a22)), jnp.ones_like(jnp.asarray(a22))
+    A = jnp.stack([jnp.stack([zero, one, zero, zero]),
+                   jnp.stack([zero, a22, a23, zero]),
+                   jnp.stack([zero, zero, zero, one]),
+                   jnp.stack([zero, a42, a43, zero])])
+    B = jnp.stack([zero, b2 * one, zero, b4 * one])[:, None]
+    return A, B
+
+
+def lti_accelerations(x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
+    """The paper's linear model, eq. ``eq:LTI_with_Control``."""
+    a22, a23, a42, a43, b2, b4 = lti_coefficients(p)
+    return (a22 * x_dot + a23 * alpha + b2 * V, a42 * x_dot + a43 * alpha + b4 * V)
+
+
+@dataclass(frozen=True)
+class Model:
+    """A named plant. Calling it is the right-hand side ``f(z, V, params) -> dz/dt``."""
+
+    name: str
+    accelerations: Accelerations
+    summary: str
+
+    def fields(self, x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
+        """dz/dt on separate components: (x_dot, x_ddot, alpha_dot, alpha_ddot)."""
+        x_ddot, alpha_ddot = self.accelerations(x, x_dot, alpha, alpha_dot, V, p, xp)
+        return x_dot, x_ddot, alpha_dot, alpha_ddot
+
+    def __call__(self, z: Any, V: Any, params: Params | None = None) -> jax.Array:
+        """f(z, V, params) -> dz/dt with z of shape (..., 4), V broadcastable to (...)."""
+        p = Params() if params is None else params
+        z = jnp.asarray(z)
+        return jnp.stack(self.fields(z[..., 0], z[..., 1], z[..., 2], z[..., 3],
+                                     jnp.asarray(V), p, jnp), axis=-1)
+
+    def scalar_fields(self, z: tuple[float, float, float, float], V: float, p: Params):
+        """dz/dt on Python floats via :mod:`math` (no JAX dispatch; ~1 us)."""
+        return self.fields(*z, V, p, math)
+
+
+MODELS: dict[str, Model] = {}
+
+
+def register_model(model: Model, *, overwrite: bool = False) -> Model:
+    """Add a model to the registry so every tool (CLI, envs, analyses) can use it by name."""
+    if model.name in MODELS and not overwrite:
+        raise PendulabError(f"model {model.name!r} is already registered")
+    MODELS[model.name] = model
+    return model
+
+
+def get_model(model: str | Model) -> Model:
+    """Look a model up by name (or pass a :class:`Model` through)."""
+    if isinstance(model, Model):
+        return model
+    try:
+        return MODELS[model]
+    except (KeyError, TypeError):
+        raise PendulabError(f"unknown model {model!r}: choose one of "
+                            f"{', '.join(sorted(MODELS))}") from None
+
+
+lab = register_model(Model(
+    "lab", lab_accelerations,
+    "detailed nonlinear lab model, Lagrangian-consistent (paper eq. Sys2ndOrder, errata fixed)"))
+lab_as_printed = register_model(Model(
+    "lab-as-printed", lab_as_printed_accelerations,
+    "paper eq. Sys2ndOrder verbatim, with its two printed errors (for comparison only)"))
+simplified = register_model(Model(
+    "simplified", simplified_accelerations,
+    "simplified nonlinear model (eq. SimplePhysics): no damping, no J_m, point mass"))
+lti = register_model(Model(
+    "lti", lti_accelerations,
+    "linear model (eq. LTI_with_Control): the simplified model linearized at upright"))
+
+
+def linearize(model: str | Model, z_eq: Any = 0.0, V_eq: Any = 0.0,
+              params: Params | None = None) -> tuple[jax.Array, jax.Array]:
+    """Jacobians (A, B) of ``f`` at ``(z_eq, V_eq)`` by forward-mode AD.
+
+    ``A = df/dz`` has shape (4, 4) and ``B = df/dV`` shape (4, 1), as in python-control.
+    """
+    f = get_model(model)
+    p = Params() if params is None else params
+    z_eq = jnp.broadcast_to(jnp.asarray(z_eq, dtype=float), (4,))
+    V_eq = jnp.asarray(V_eq, dtype=float)
+    A = jax.jacfwd(lambda z: f(z, V_eq, p))(z_eq)
+    B = jax.jacfwd(lambda v: f(z_eq, v, p))(V_eq)
+    return A, B[:, None]
+
+
+def lagrangian_energy(model: str | Model, z: Any, params: Params | None = None) -> jax.Array:
+    """Mechanical energy T + U of the Lagrangian behind ``lab`` or ``simplified`` (J).
+
+    Lab: ``T = 1/2 (M x_dot^2 - 2 m_p l_p cos(alpha) x_dot alpha_dot + 4/3 m_p l_p^2
+    alpha_dot^2)`` with ``M = m_c + m_p + J_m K_g^2 / r_mp^2``; simplified: point mass
+    (``m_p l_p^2`` instead of ``4/3 m_p l_p^2``, no J_m). ``U = m_p g l_p cos(alpha)``.
+    """
+    name = get_model(model).name
+    p = Params() if params is None else params
+    z = jnp.asarray(z)
+    x_dot, alpha, alpha_dot = z[..., 1], z[..., 2], z[..., 3]
+    if name == "lab":
+        M, J = p.m_c + p.m_p + p.J_m * p.K_g**2 / p.r_mp**2, 4.0 / 3.0 * p.m_p * p.l_p**2
+    elif name == "simplified":
+        M, J = p.m_c + p.m_p, p.m_p * p.l_p**2
+    else:
+        raise PendulabError(f"lagrangian_energy: defined for 'lab' and 'simplified', "
+                            f"not {name!r}")
+    T = 0.5 * (M * x_dot**2 - 2.0 * p.m_p * p.l_p * jnp.cos(alpha) * x_dot * alpha_dot
+               + J * alpha_dot**2)
+    return T + p.m_p * p.g * p.l_p * jnp.cos(alpha)

@@ -1,0 +1,240 @@
+"""The rig's physical parameters (the paper's Table ``TableOfParam``).
+
+Twelve free parameters, named as in the paper, in SI units. The pendulum's inertia about
+the pivot, ``J_p = (4/3) m_p l_p^2``, is *derived* (the table's 3.344e-2 kg m^2 is exactly
+that; see ``shared/reference/ERRATA.md``), so it is a property, not a field.
+
+Validation policy (one place, :data:`PARAMETERS`):
+
+* every value must be finite;
+* masses, lengths, resistance, gear ratio and the motor constants must be > 0
+  (a zero there divides by zero or removes the actuator);
+* ``g``, ``B_p``, ``B_c``, ``J_m`` and ``K_m`` may be 0: ``B_p = B_c = J_m = 0`` are the
+  simplifications the paper makes for its reduced models, ``g = 0`` is a meaningful
+  "no gravity" experiment, and ``K_m = 0`` removes the back-EMF (a current-driven or
+  open-circuit motor), which makes the undamped models conservative at ``V = 0``.
+
+:class:`Params` is an immutable JAX pytree. Its leaves may be Python floats (the fast
+scalar path of the single Gymnasium env), arrays of any shape (a batch of parameter sets,
+for ``vmap`` or broadcasting), or complex values (complex-step sensitivities). Validation
+runs when a user constructs or loads a set; JAX transformations rebuild instances without
+re-validating, because inside ``jit`` the values are abstract.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from pendulab.errors import PendulabError
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One row of the parameter table."""
+
+    name: str
+    default: float
+    unit: str
+    description: str
+    allow_zero: bool = False
+
+    @property
+    def allowed(self) -> str:
+        return "[0, inf)" if self.allow_zero else "(0, inf)"
+
+
+#: The paper's Table ``TableOfParam``, in the paper's order and notation.
+#: B_c multiplies the cart velocity in the cart's force balance, so its SI unit is N s/m
+#: (the paper's table prints N-m-s/rad; Quanser calls the same 5.4 "B_eq", N s/m).
+PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("m_c", 0.94, "kg", "mass of the cart (with the extra weight)"),
+    ParamSpec("m_p", 0.23, "kg", "mass of the pendulum"),
+    ParamSpec("l_p", 0.3302, "m", "pivot to pendulum centre of mass (half length)"),
+    ParamSpec("g", 9.8, "m/s^2", "gravitational acceleration", allow_zero=True),
+    ParamSpec("r_mp", 6.35e-3, "m", "radius of the motor pinion"),
+    ParamSpec("R_m", 2.6, "ohm", "motor armature resistance"),
+    ParamSpec("B_p", 0.0024, "N m s/rad", "viscous damping at the pendulum hinge",
+              allow_zero=True),
+    ParamSpec("B_c", 5.4, "N s/m", "equivalent viscous damping of the cart", allow_zero=True),
+    ParamSpec("K_g", 3.71, "1", "gearbox ratio"),
+    ParamSpec("K_m", 7.67e-3, "V s/rad", "back-EMF constant", allow_zero=True),
+    ParamSpec("K_t", 7.67e-3, "N m/A", "motor torque constant"),
+    ParamSpec("J_m", 3.90e-7, "kg m^2", "moment of inertia of the motor's output shaft",
+              allow_zero=True),
+)
+
+NAMES: tuple[str, ...] = tuple(s.name for s in PARAMETERS)
+SPECS: dict[str, ParamSpec] = {s.name: s for s in PARAMETERS}
+DEFAULTS: dict[str, float] = {s.name: s.default for s in PARAMETERS}
+
+
+def _is_abstract(value: Any) -> bool:
+    return isinstance(value, jax.core.Tracer)
+
+
+def _check(name: str, value: Any) -> Any:
+    """Validate one value; return it as a float (scalar) or unchanged (array)."""
+    spec = SPECS[name]
+    if isinstance(value, bool) or isinstance(value, str):
+        raise PendulabError(f"parameter {name}: expected a number in {spec.allowed}, "
+                            f"got {value!r}")
+    if _is_abstract(value):
+        return value
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # e.g. ragged lists
+        raise PendulabError(f"parameter {name}: not a number or array ({exc})") from None
+    if arr.dtype.kind not in "iufc":
+        raise PendulabError(f"parameter {name}: expected a number in {spec.allowed}, "
+                            f"got {value!r}")
+    if not np.all(np.isfinite(arr)):
+        raise PendulabError(f"parameter {name}: must be finite, in {spec.allowed}; "
+                            f"got {value!r}")
+    real = arr.real
+    bad = real < 0 if spec.allow_zero else real <= 0
+    if np.any(bad):
+        shown = real[bad].flat[0]
+        raise PendulabError(f"parameter {name} = {shown:g} {spec.unit} is out of range: "
+                            f"allowed {spec.allowed}")
+    if arr.ndim == 0 and arr.dtype.kind in "iuf":
+        return float(arr)  # plain floats keep the scalar (math) path fast
+    return value
+
+
+@jax.tree_util.register_pytree_node_class
+class Params:
+    """An immutable, validated set of the 12 free parameters.
+
+    ``Params()`` is the paper's table; ``Params(B_c=0.0)`` overrides fields. Unknown
+    names, non-finite or out-of-range values raise :class:`PendulabError`.
+    """
+
+    __slots__ = NAMES
+
+    def __init__(self, **values: Any) -> None:
+        unknown = sorted(set(values) - set(NAMES))
+        if unknown:
+            raise PendulabError(f"unknown parameter {unknown[0]!r}: allowed names are "
+                                f"{', '.join(NAMES)}")
+        for name in NAMES:
+            object.__setattr__(self, name, _check(name, values.get(name, DEFAULTS[name])))
+
+    # -- pytree protocol: flatten in table order; rebuild without validation --------
+    def tree_flatten(self) -> tuple[tuple[Any, ...], None]:
+        return tuple(getattr(self, n) for n in NAMES), None
+
+    @classmethod
+    def tree_unflatten(cls, aux: None, leaves: Iterable[Any]) -> Params:
+        obj = object.__new__(cls)
+        for name, leaf in zip(NAMES, leaves, strict=True):
+            object.__setattr__(obj, name, leaf)
+        return obj
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("Params is immutable; use .replace(...)")
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{n}={getattr(self, n)!r}" for n in NAMES)
+        return f"Params({inner})"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Params):
+            return NotImplemented
+        return all(np.array_equal(np.asarray(getattr(self, n)), np.asarray(getattr(other, n)))
+                   for n in NAMES)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    # -- derived quantities ----------------------------------------------------------
+    @property
+    def J_p(self) -> Any:
+        """Pendulum inertia about the pivot, (4/3) m_p l_p^2 (kg m^2); derived."""
+        return 4.0 / 3.0 * self.m_p * self.l_p**2
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """Broadcast shape of the leaves: () for a single set."""
+        return np.broadcast_shapes(*(np.shape(getattr(self, n)) for n in NAMES))
+
+    # -- construction helpers --------------------------------------------------------
+    def replace(self, **changes: Any) -> Params:
+        """A validated copy with some fields changed."""
+        return Params(**{**self.as_dict(), **changes})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {n: getattr(self, n) for n in NAMES}
+
+    def as_array(self) -> np.ndarray:
+        """The values in table order, shape ``batch_shape + (12,)``."""
+        return np.stack(np.broadcast_arrays(*(np.asarray(getattr(self, n)) for n in NAMES)),
+                        axis=-1)
+
+    @classmethod
+    def from_array(cls, values: Any) -> Params:
+        """Inverse of :meth:`as_array`; validated. Last axis = the 12 parameters."""
+        arr = np.asarray(values)
+        if arr.shape[-1:] != (len(NAMES),):
+            raise PendulabError(f"parameter array: last axis must have {len(NAMES)} entries "
+                                f"({', '.join(NAMES)}), got shape {arr.shape}")
+        return cls(**{n: arr[..., i] for i, n in enumerate(NAMES)})
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str = "parameters") -> Params:
+        """Build from a mapping, accepting either flat ``{name: value}`` or a
+        ``[params]`` table (the TOML layout written by :meth:`to_toml`)."""
+        if "params" in data and isinstance(data["params"], Mapping):
+            data = data["params"]
+        try:
+            return cls(**dict(data))
+        except PendulabError as err:
+            raise PendulabError(f"{source}: {err}") from None
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Params:
+        """Load from a TOML file (``[params]`` table or top-level keys)."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise PendulabError(f"parameter file {path}: not found") from None
+        except tomllib.TOMLDecodeError as err:
+            raise PendulabError(f"parameter file {path}: invalid TOML ({err})") from None
+        return cls.from_mapping(data, source=f"parameter file {path}")
+
+    def to_toml(self, path: str | Path) -> None:
+        """Write atomically as a ``[params]`` table (scalar sets only)."""
+        import tomli_w
+
+        from pendulab.io import atomic_write_text
+
+        if self.batch_shape != ():
+            raise PendulabError("to_toml: only a single parameter set can be saved, "
+                                f"this one has batch shape {self.batch_shape}")
+        body = {"params": {n: float(np.real(getattr(self, n))) for n in NAMES}}
+        units = "\n".join(f"# {s.name:5s} [{s.unit}] {s.description}" for s in PARAMETERS)
+        atomic_write_text(path, f"# pendulab parameter set (SI units)\n{units}\n\n"
+                          + tomli_w.dumps(body))
+
+
+def stack(sets: Sequence[Params]) -> Params:
+    """Stack parameter sets into one batched set with leading axis ``len(sets)``."""
+    if not sets:
+        raise PendulabError("stack: need at least one parameter set")
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *sets)
+
+
+def table_rows(p: Params) -> list[tuple[str, str, str, str]]:
+    """(symbol, value, unit, description) rows, plus the derived J_p, for display."""
+    rows = [(s.name, f"{float(np.real(getattr(p, s.name))):.6g}", s.unit, s.description)
+            for s in PARAMETERS]
+    rows.append(("J_p", f"{float(np.real(p.J_p)):.6g}", "kg m^2",
+                 "pendulum inertia about the pivot, (4/3) m_p l_p^2 (derived)"))
+    return rows
+
