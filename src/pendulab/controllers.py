@@ -20,6 +20,7 @@ The file format is JSON, documented in ``docs/policy-format.md``.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -236,7 +237,7 @@ def mlp(weights: Sequence[Any], biases: Sequence[Any], *, output_scale: float = 
 def random_mlp(key: Any, sizes: Sequence[int] = (4, 36, 10, 1), **kwargs: Any) -> Policy:
     """A network with PyTorch ``nn.Linear`` default init, U(-1/sqrt(in), 1/sqrt(in))."""
     weights, biases = [], []
-    for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=True):
+    for n_in, n_out in itertools.pairwise(sizes):
         key, kw, kb = jax.random.split(key, 3)
         bound = 1.0 / math.sqrt(n_in)
         weights.append(np.asarray(jax.random.uniform(kw, (n_out, n_in), minval=-bound,
