@@ -5,9 +5,10 @@ components and accept an array namespace ``xp`` so the same code runs compiled (
 batched (arrays of N) and on plain floats (the single Gymnasium environment). The voltage
 is held constant over the step (zero-order hold).
 
-* ``semi-implicit-euler`` (the paper's "semi-Euler", symplectic Euler): velocities first,
-  then positions with the *new* velocities; first order, energy error bounded for
-  conservative systems.
+* ``semi-implicit-euler`` (the paper's "semi-Euler"): velocities first, then positions
+  with the *new* velocities; first order. It is symplectic (bounded energy error) only
+  where the mass matrix is constant; the cart-pole's depends on alpha, so here it is
+  simply a first-order method whose energy error shrinks like h (the tests check it).
 
   .. math:: v_{n+1} = v_n + h\,a(q_n, v_n, V),\qquad q_{n+1} = q_n + h\,v_{n+1}
 
@@ -69,7 +70,7 @@ ORDER: dict[str, int] = {"semi-implicit-euler": 1, "rk4": 4}
 def get_integrator(name: str) -> Integrator:
     try:
         return INTEGRATORS[name]
-    except KeyError:
+    except (KeyError, TypeError):
         raise PendulabError(f"unknown integrator {name!r}: choose one of "
                             f"{', '.join(INTEGRATORS)}") from None
 

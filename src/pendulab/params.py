@@ -137,6 +137,9 @@ class Params:
             object.__setattr__(obj, name, leaf)
         return obj
 
+    def __reduce__(self):  # pickle/copy: rebuild from the (already valid) leaves
+        return (Params.tree_unflatten, (None, self.tree_flatten()[0]))
+
     def __setattr__(self, name: str, value: Any) -> None:
         raise AttributeError("Params is immutable; use .replace(...)")
 
@@ -167,6 +170,16 @@ class Params:
     def replace(self, **changes: Any) -> Params:
         """A validated copy with some fields changed."""
         return Params(**{**self.as_dict(), **changes})
+
+    def unchecked_replace(self, **changes: Any) -> Params:
+        """A copy with fields changed and *no* validation: for transformed values
+        (complex-step perturbations, tracers) that validation cannot or should not see."""
+        unknown = sorted(set(changes) - set(NAMES))
+        if unknown:
+            raise PendulabError(f"unknown parameter {unknown[0]!r}: allowed names are "
+                                f"{', '.join(NAMES)}")
+        values = {**self.as_dict(), **changes}
+        return Params.tree_unflatten(None, [values[n] for n in NAMES])
 
     def as_dict(self) -> dict[str, Any]:
         return {n: getattr(self, n) for n in NAMES}
