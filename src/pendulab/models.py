@@ -168,8 +168,8 @@ class Model:
         """f(z, V, params) -> dz/dt with z of shape (..., 4), V broadcastable to (...)."""
         p = Params() if params is None else params
         z = jnp.asarray(z)
-        return jnp.stack(self.fields(z[..., 0], z[..., 1], z[..., 2], z[..., 3],
-                                     jnp.asarray(V), p, jnp), axis=-1)
+        dz = self.fields(z[..., 0], z[..., 1], z[..., 2], z[..., 3], jnp.asarray(V), p, jnp)
+        return jnp.stack(jnp.broadcast_arrays(*dz), axis=-1)
 
     def scalar_fields(self, z: tuple[float, float, float, float], V: float, p: Params):
         """dz/dt on Python floats via :mod:`math` (no JAX dispatch; ~1 us)."""

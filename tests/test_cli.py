@@ -1,0 +1,96 @@
+"""The command line: outputs, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pendulab.cli import main
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_params_show_and_write(capsys, tmp_path):
+    code, out, _ = run(capsys, "params", "show")
+    assert code == 0 and "m_c" in out and "0.94" in out and "N s/m" in out and "J_p" in out
+    path = tmp_path / "rig.toml"
+    assert run(capsys, "params", "write", str(path))[0] == 0
+    path.write_text(path.read_text().replace("m_c = 0.94", "m_c = 0.57"))
+    code, out, _ = run(capsys, "params", "show", "--file", str(path))
+    assert code == 0 and "0.57" in out
+
+
+def test_simulate_writes_csv_and_plot(capsys, tmp_path):
+    csv, png = tmp_path / "t.csv", tmp_path / "t.png"
+    code, out, err = run(capsys, "simulate", "--model", "lab", "--controller", "zero",
+                         "--x0", "0,0,0.1,0", "--duration", "2", "--out", str(csv),
+                         "--plot", str(png))
+    assert code == 0, err
+    data = np.loadtxt(csv, delimiter=",", skiprows=1)
+    assert data.shape == (201, 6)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_lqr_then_simulate_with_policy_file(capsys, tmp_path):
+    pol = tmp_path / "lqr.json"
+    code, out, _ = run(capsys, "lqr", "--model", "lti", "--out", str(pol))
+    assert code == 0 and "K = [" in out
+    assert json.loads(pol.read_text())["format"] == "pendulab.policy/1"
+    code, _, err = run(capsys, "simulate", "--controller", str(pol), "--duration", "5",
+                       "--out", str(tmp_path / "t.csv"))
+    assert code == 0, err
+    final = np.loadtxt(tmp_path / "t.csv", delimiter=",", skiprows=1)[-1]
+    assert np.max(np.abs(final[1:5])) < 0.05
+
+
+def test_linearize_and_models(capsys):
+    code, out, _ = run(capsys, "linearize", "--model", "lti")
+    assert code == 0 and "eigenvalues" in out
+    code, out, _ = run(capsys, "models")
+    assert code == 0 and "lab-as-printed" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "--x0", "0,0,0.1"], "--x0: expected 4 comma-separated numbers"),
+    (["simulate", "--x0", "0,0,a,0"], "--x0: expected comma-separated numbers"),
+    (["simulate", "--model", "cartpole"], "unknown model 'cartpole'"),
+    (["simulate", "--duration", "-3"], "duration must be a finite number > 0"),
+    (["simulate", "--duration", "abc"], "Invalid value for '--duration'"),
+    (["simulate", "--controller", "missing.json"], "policy file missing.json: not found"),
+    (["simulate", "--control-period", "0.015"], "integer multiple of h"),
+    (["simulate", "--nope"], "No such option"),
+    (["lqr", "--R", "0"], "R must be positive definite"),
+    (["lqr", "--Q", "1,2"], "--Q: expected 4"),
+    (["params", "show", "--file", "nothere.toml"], "nothere.toml: not found"),
+])
+def test_bad_arguments_give_one_line_and_exit_2(capsys, tmp_path, monkeypatch, argv, message):
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(capsys, *argv)
+    assert code == 2
+    assert err.startswith("pendulab: error: ") and message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_malformed_policy_file(capsys, tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "pendulab.policy/1", "layers": [{"weight": [[1, 2]], '
+                   '"bias": [0], "activation": "relu"}]}')
+    code, _, err = run(capsys, "simulate", "--controller", str(bad),
+                       "--out", str(tmp_path / "t.csv"))
+    assert code == 2 and "weight must have shape (out, 4)" in err
+
+
+def test_console_script_exit_code():
+    proc = subprocess.run([sys.executable, "-m", "pendulab.cli", "simulate", "--model", "x"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith("pendulab: error: unknown model 'x'")
+    assert len(proc.stderr.strip().splitlines()) == 1

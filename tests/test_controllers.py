@@ -1,0 +1,125 @@
+"""Controllers and the pendulab.policy/1 file format."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pendulab as pl
+from pendulab.controllers import Policy, load_controller, random_mlp, relu, saturate
+
+
+def paper_net(seed=0):
+    return random_mlp(jax.random.PRNGKey(seed), (4, 36, 10, 1))
+
+
+def test_mlp_matches_eq_control_implemented():
+    """V = 10 (b_m + W_m relu(b_2 + W_2 relu(b_1 + W_1 z))), clipped to +/-10 V."""
+    pol = paper_net()
+    (W1, W2, Wm), (b1, b2, bm) = pol.weights, pol.biases
+    rng = np.random.default_rng(0)
+    for z in rng.uniform(-1, 1, (50, 4)):
+        v = 10 * (bm + Wm @ np.maximum(0, b2 + W2 @ np.maximum(0, b1 + W1 @ z)))[0]
+        assert pol.scalar(z) == pytest.approx(np.clip(v, -10, 10), rel=1e-12, abs=1e-12)
+        assert float(pol(jnp.asarray(z))) == pytest.approx(np.clip(v, -10, 10), rel=1e-12)
+
+
+def test_pytorch_default_init_bounds():
+    pol = paper_net(3)
+    for W, b in zip(pol.weights, pol.biases, strict=True):
+        bound = 1 / np.sqrt(W.shape[1])
+        assert np.abs(W).max() <= bound and np.abs(b).max() <= bound
+        assert np.abs(W).max() > 0.8 * bound  # actually uses the range
+    assert pol.layer_sizes == (4, 36, 10, 1)
+
+
+def test_linear_zero_constant():
+    K = np.array([-40.0, -45.0, 180.0, 25.0])
+    z = np.array([0.01, -0.02, 0.03, 0.1])
+    assert pl.linear(K).scalar(z) == pytest.approx(float(np.clip(-K @ z, -10, 10)))
+    assert pl.zero().scalar(z) == 0.0
+    assert pl.constant(3.5).scalar(z) == 3.5
+    assert pl.constant(50.0).scalar(z) == 10.0  # clipped at the policy's limit
+
+
+def test_batched_controllers_broadcast():
+    pols = [paper_net(s) for s in range(3)]
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *pols)
+    z = jnp.array([[0.01, 0.0, 0.05, 0.0]] * 3)
+    np.testing.assert_allclose(batch(z), [p(z[0]) for p in pols], rtol=1e-12)
+
+
+def test_relu_and_saturation_are_exact_under_complex_step():
+    h = 1e-30
+    for v in (-0.3, 0.4):
+        d = jnp.imag(relu(jnp.asarray(v) + 1j * h)) / h
+        assert float(d) == (1.0 if v > 0 else 0.0)
+    for v, expected in ((12.0, 0.0), (-12.0, 0.0), (3.0, 1.0)):
+        d = jnp.imag(saturate(jnp.asarray(v) + 1j * h, 10.0)) / h
+        assert float(d) == expected
+        assert float(jnp.real(saturate(jnp.asarray(v) + 0j, 10.0))) == float(np.clip(v, -10, 10))
+
+
+def test_policy_file_roundtrip(tmp_path):
+    pol = paper_net()
+    pol.metadata["note"] = "test"
+    path = tmp_path / "p.json"
+    pol.save(path)
+    data = json.loads(path.read_text())
+    assert data["format"] == "pendulab.policy/1"
+    assert data["state_order"] == ["x", "x_dot", "alpha", "alpha_dot"]
+    assert [layer["activation"] for layer in data["layers"]] == ["relu", "relu", "none"]
+    back = Policy.load(path)
+    z = np.array([0.02, 0.1, -0.05, 0.3])
+    assert back.scalar(z) == pol.scalar(z)
+    assert back.metadata["note"] == "test"
+    assert load_controller(path).scalar(z) == pol.scalar(z)
+
+
+def good_dict():
+    return pl.linear([1.0, 2.0, 3.0, 4.0]).to_dict()
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda d: d.update(format="other/1"), "field 'format' must be"),
+    (lambda d: d.update(layers=[]), "'layers' must be a non-empty list"),
+    (lambda d: d["layers"][0].update(weight=[[1.0, 2.0]]), r"weight must have shape \(out, 4\)"),
+    (lambda d: d["layers"][0].update(bias=[1.0, 2.0]), r"bias must have shape \(1,\)"),
+    (lambda d: d["layers"][0].update(activation="tanh"), "activation must be one of"),
+    (lambda d: d["layers"][0].update(weight=[[1.0, float("nan"), 0.0, 0.0]]), "NaN or inf"),
+    (lambda d: d["layers"][0].pop("bias"), "missing field 'bias'"),
+    (lambda d: d.update(output_scale=-1), "'output_scale' must be a finite number > 0"),
+    (lambda d: d.update(voltage_limit="10"), "'voltage_limit' must be a finite number > 0"),
+    (lambda d: d.update(state_order=["alpha", "x", "x_dot", "alpha_dot"]), "state_order"),
+    (lambda d: d["layers"][0].update(weight=[[1.0] * 4] * 2, bias=[0.0, 0.0]),
+     "last layer must have 1 output"),
+])
+def test_malformed_policy_files_give_one_line_errors(tmp_path, mutate, message):
+    d = good_dict()
+    mutate(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(pl.PendulabError, match=message) as info:
+        Policy.load(path)
+    assert "\n" not in str(info.value) and "bad.json" in str(info.value)
+
+
+def test_unreadable_policy_files(tmp_path):
+    with pytest.raises(pl.PendulabError, match="not found"):
+        Policy.load(tmp_path / "none.json")
+    (tmp_path / "x.json").write_text("{not json")
+    with pytest.raises(pl.PendulabError, match="invalid JSON"):
+        Policy.load(tmp_path / "x.json")
+    with pytest.raises(pl.PendulabError, match="constant:<volts>"):
+        load_controller("constant:abc")
+
+
+def test_diverged_policy_is_never_written(tmp_path):
+    pol = pl.linear([1.0, float("nan"), 0.0, 0.0])
+    with pytest.raises(pl.PendulabError, match="NaN or inf; not written"):
+        pol.save(tmp_path / "p.json")
+    assert not (tmp_path / "p.json").exists()
