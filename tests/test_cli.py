@@ -30,7 +30,7 @@ def test_params_show_and_write(capsys, tmp_path):
 
 def test_simulate_writes_csv_and_plot(capsys, tmp_path):
     csv, png = tmp_path / "t.csv", tmp_path / "t.png"
-    code, out, err = run(capsys, "simulate", "--model", "lab", "--controller", "zero",
+    code, _out, err = run(capsys, "simulate", "--model", "lab", "--controller", "zero",
                          "--x0", "0,0,0.1,0", "--duration", "2", "--out", str(csv),
                          "--plot", str(png))
     assert code == 0, err

@@ -41,12 +41,12 @@ def test_range_policy(name):
     if zero_ok:
         assert getattr(Params(**{name: 0.0}), name) == 0.0
     else:
-        with pytest.raises(pl.PendulabError, match=rf"allowed \(0, inf\)"):
+        with pytest.raises(pl.PendulabError, match=r"allowed \(0, inf\)"):
             Params(**{name: 0.0})
 
 
 def test_unknown_names_and_non_numbers():
-    with pytest.raises(pl.PendulabError, match="unknown parameter 'mc'.*allowed names"):
+    with pytest.raises(pl.PendulabError, match=r"unknown parameter 'mc'.*allowed names"):
         Params(mc=1.0)
     with pytest.raises(pl.PendulabError, match="parameter m_c: expected a number"):
         Params(m_c="heavy")

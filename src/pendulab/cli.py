@@ -175,8 +175,10 @@ def linearize_cmd(
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, turning user errors into one line and exit code 2."""
+    from pendulab.batch import configure_cpu_devices
     from pendulab.errors import PendulabError
 
+    configure_cpu_devices()  # one CPU device per core, before JAX's backend starts
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv:
         argv = ["--help"]
