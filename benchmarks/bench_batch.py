@@ -120,27 +120,13 @@ class GymnaxPeer:
 
 # -- the network ------------------------------------------------------------------------
 def lqr_network(seed: int = 0):
-    """A 4-36-10-1 ReLU net equal to LQR state feedback plus small random units.
-
-    Units 0/1 of both hidden layers carry relu(-Kz/10) and relu(Kz/10); the output layer
-    takes their difference, so 10 * net(z) = -K z, plus 1e-3-weighted random units.
-    """
-    import numpy as np
-
+    """A 4-36-10-1 ReLU net equal to LQR state feedback plus small random units
+    (:func:`pendulab.controllers.linear_as_mlp`): the arithmetic of any net of the
+    paper's shape, but one that stabilises (random weights make every loop diverge)."""
     from pendulab import lqr
-    from pendulab.controllers import mlp
+    from pendulab.controllers import linear_as_mlp
 
-    K = np.asarray(lqr.design("lab").weights[0]).reshape(4) * -1.0  # design gives -K
-    rng = np.random.default_rng(seed)
-    W1 = rng.uniform(-0.5, 0.5, (36, 4))
-    b1 = rng.uniform(-0.5, 0.5, 36)
-    W1[0], W1[1], b1[:2] = -K / 10, K / 10, 0.0
-    W2 = rng.uniform(-1 / 6, 1 / 6, (10, 36))
-    b2 = rng.uniform(-1 / 6, 1 / 6, 10)
-    W2[:2], b2[:2] = 0.0, 0.0
-    W2[0, 0] = W2[1, 1] = 1.0
-    W3 = np.concatenate([[1.0, -1.0], 1e-3 * rng.uniform(-1, 1, 8)])[None, :]
-    return mlp([W1, W2, W3], [b1, b2, np.zeros(1)], metadata={"kind": "lqr-in-mlp"})
+    return linear_as_mlp(lqr.design("lab").metadata["K"], seed=seed)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,7 +23,7 @@ import pytest
 import pendulab  # noqa: F401  (enables float64)
 from pendulab import batch, lqr
 from pendulab.batch import FunctionReducer, ROACriteria, roa_labels, rollout
-from pendulab.controllers import Policy, linear, mlp
+from pendulab.controllers import Policy, linear, linear_as_mlp, mlp
 from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.simulate import simulate
@@ -35,20 +35,9 @@ BOX_NEAR = np.array([0.2, 1.0, 0.2, 1.0])
 
 
 def lqr_network(seed: int = 0) -> Policy:
-    """A 4-36-10-1 ReLU net (the paper's shape) equal to the lab LQR plus small random
-    units: a seeded network that really stabilises (random weights stabilise nothing).
-    Same construction as benchmarks/bench_batch.py."""
-    K = -np.asarray(lqr.design("lab").weights[0]).reshape(4)
-    rng = np.random.default_rng(seed)
-    W1 = rng.uniform(-0.5, 0.5, (36, 4))
-    b1 = rng.uniform(-0.5, 0.5, 36)
-    W1[0], W1[1], b1[:2] = -K / 10, K / 10, 0.0
-    W2 = rng.uniform(-1 / 6, 1 / 6, (10, 36))
-    b2 = rng.uniform(-1 / 6, 1 / 6, 10)
-    W2[:2], b2[:2] = 0.0, 0.0
-    W2[0, 0] = W2[1, 1] = 1.0
-    W3 = np.concatenate([[1.0, -1.0], 1e-3 * rng.uniform(-1, 1, 8)])[None, :]
-    return mlp([W1, W2, W3], [b1, b2, np.zeros(1)])
+    """The paper's 4-36-10-1 ReLU shape computing the lab LQR, plus small random units:
+    a seeded network that really stabilises (random weights stabilise nothing)."""
+    return linear_as_mlp(lqr.design("lab").metadata["K"], seed=seed)
 
 
 @pytest.fixture(scope="module")

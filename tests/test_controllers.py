@@ -123,3 +123,20 @@ def test_diverged_policy_is_never_written(tmp_path):
     with pytest.raises(pl.PendulabError, match="NaN or inf; not written"):
         pol.save(tmp_path / "p.json")
     assert not (tmp_path / "p.json").exists()
+
+
+def test_linear_as_mlp_computes_the_linear_law():
+    from pendulab.controllers import linear_as_mlp
+
+    K = np.array([-41.8, -42.7, 174.8, 20.7])
+    net = linear_as_mlp(K, seed=1, noise=0.0)
+    assert net.layer_sizes == (4, 36, 10, 1)
+    rng = np.random.default_rng(0)
+    for z in rng.uniform(-0.05, 0.05, (20, 4)):
+        assert net.scalar(z) == pytest.approx(float(np.clip(-K @ z, -10, 10)), abs=1e-12)
+    noisy = linear_as_mlp(K, seed=1)
+    z = np.array([0.01, 0.0, 0.02, 0.0])
+    assert noisy.scalar(z) != net.scalar(z)
+    assert noisy.scalar(z) == pytest.approx(net.scalar(z), abs=0.05)
+    with pytest.raises(pl.PendulabError, match=">= 2 units"):
+        linear_as_mlp(K, hidden=(36, 1))

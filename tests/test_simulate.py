@@ -86,7 +86,7 @@ def test_batched_simulation_equals_single_runs():
     ({"duration": float("nan")}, "duration must be"),
     ({"h": 0.0}, "h must be a finite number > 0"),
     ({"control_period": 0.015}, "integer multiple of h"),
-    ({"duration": 0.005}, "positive multiple of the control period"),
+    ({"duration": 0.005}, "positive integer multiple of the control period"),
     ({"integrator": "euler"}, "unknown integrator 'euler'"),
     ({"voltage_limit": -1.0}, "voltage_limit must be"),
 ])

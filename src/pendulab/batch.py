@@ -119,7 +119,7 @@ from pendulab.errors import PendulabError
 from pendulab.integrators import State, get_integrator
 from pendulab.models import Model, get_model
 from pendulab.params import NAMES, Params
-from pendulab.simulate import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT
+from pendulab.simulate import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, positive_seconds, whole_steps
 
 __all__ = [
     "FunctionReducer",
@@ -323,18 +323,10 @@ class ROACriteria:
                      final_window: float = 1.0, x_limit: float = 0.2,
                      alpha_limit: float = 0.05) -> ROACriteria:
         """Criteria for a run of ``duration`` seconds with plant step ``h``."""
-        for name, v in (("duration", duration), ("h", h), ("final_window", final_window)):
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise PendulabError(f"ROACriteria: {name} must be a finite number > 0 "
-                                    f"(seconds), got {v!r}")
-        n = round(duration / h)
-        if n < 1 or abs(n * h - duration) > 1e-9 * max(duration, 1.0):
-            raise PendulabError(f"ROACriteria: duration ({duration:g} s) must be a multiple "
-                                f"of h ({h:g} s)")
-        w = round(final_window / h)
-        if abs(w * h - final_window) > 1e-9 * max(final_window, 1.0):
-            raise PendulabError(f"ROACriteria: final_window ({final_window:g} s) must be a "
-                                f"multiple of h ({h:g} s)")
+        n = whole_steps("ROACriteria: duration", positive_seconds("duration", duration),
+                        positive_seconds("h", h))
+        w = whole_steps("ROACriteria: final_window",
+                        positive_seconds("final_window", final_window), h)
         return cls(n_plant_steps=n, window_steps=w, x_limit=float(x_limit),
                    alpha_limit=float(alpha_limit))
 

@@ -247,6 +247,42 @@ def random_mlp(key: Any, sizes: Sequence[int] = (4, 36, 10, 1), **kwargs: Any) -
     return mlp(weights, biases, **kwargs)
 
 
+def linear_as_mlp(K: Any, hidden: Sequence[int] = (36, 10), *, seed: int = 0,
+                  noise: float = 1e-3, output_scale: float = 10.0,
+                  voltage_limit: float = 10.0) -> Policy:
+    """A ReLU network of the paper's shape that computes ``V = -K z`` plus small noise.
+
+    Units 0 and 1 of every hidden layer carry ``relu(-K z / s)`` and ``relu(K z / s)``
+    (``s = output_scale``); the output takes their difference, so ``s * net(z) = -K z``,
+    plus ``noise``-weighted contributions of the other, random units (PyTorch-style
+    init, seeded). A stabilising, deterministic network with the arithmetic of a trained
+    one: for tests and benchmarks that must not depend on training.
+    """
+    K = np.asarray(K, dtype=float).reshape(4)
+    if len(hidden) < 1 or min(hidden) < 2:
+        raise PendulabError(f"linear_as_mlp: every hidden layer needs >= 2 units, "
+                            f"got {tuple(hidden)}")
+    rng = np.random.default_rng(seed)
+    weights, biases, n_in = [], [], 4
+    for layer, n_out in enumerate(hidden):
+        bound = 1.0 / math.sqrt(n_in)
+        W = rng.uniform(-bound, bound, (n_out, n_in))
+        b = rng.uniform(-bound, bound, n_out)
+        W[:2], b[:2] = 0.0, 0.0
+        if layer == 0:
+            W[0], W[1] = -K / output_scale, K / output_scale
+        else:
+            W[0, 0] = W[1, 1] = 1.0
+        weights.append(W)
+        biases.append(b)
+        n_in = n_out
+    weights.append(np.concatenate([[1.0, -1.0], noise * rng.uniform(-1, 1, n_in - 2)])[None])
+    biases.append(np.zeros(1))
+    return mlp(weights, biases, output_scale=output_scale, voltage_limit=voltage_limit,
+               metadata={"kind": "linear_as_mlp", "K": K.tolist(), "seed": seed,
+                         "noise": noise})
+
+
 def load_controller(spec: str | Path) -> Policy:
     """``"zero"``, ``"constant:V"`` or the path of a policy file."""
     text = str(spec)

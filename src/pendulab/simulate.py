@@ -53,23 +53,31 @@ def control_step(model: Model, controller: Callable[[Any], Any], params: Params,
     return z, V, states
 
 
+def positive_seconds(name: str, value: Any) -> float:
+    """``value`` as a float, or a PendulabError unless it is a finite number > 0."""
+    if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value)
+                                       and value > 0):
+        raise PendulabError(f"{name} must be a finite number > 0 (seconds), got {value!r}")
+    return float(value)
+
+
+def whole_steps(name: str, span: float, step: float, step_name: str = "h") -> int:
+    """``span / step`` as an integer >= 1, or a PendulabError naming ``name``."""
+    n = round(span / step)
+    if n < 1 or abs(n * step - span) > 1e-9 * max(span, 1.0):
+        raise PendulabError(f"{name} ({span:g} s) must be a positive integer multiple of "
+                            f"{step_name} ({step:g} s)")
+    return n
+
+
 def check_timing(duration: float, h: float, control_period: float | None) -> tuple[int, int]:
     """Validate (duration, h, control_period); return (control steps, plant substeps)."""
-    for name, value in (("duration", duration), ("h", h)):
-        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise PendulabError(f"{name} must be a finite number > 0 (seconds), got {value!r}")
-    period = h if control_period is None else control_period
-    if not (isinstance(period, int | float) and math.isfinite(period) and period > 0):
-        raise PendulabError(f"control_period must be a finite number > 0 (seconds), "
-                            f"got {period!r}")
-    substeps = round(period / h)
-    if substeps < 1 or abs(substeps * h - period) > 1e-9 * period:
-        raise PendulabError(f"control_period ({period:g} s) must be an integer multiple "
-                            f"of h ({h:g} s)")
-    n = round(duration / period)
-    if n < 1 or abs(n * period - duration) > 1e-9 * max(duration, 1.0):
-        raise PendulabError(f"duration ({duration:g} s) must be a positive multiple of the "
-                            f"control period ({period:g} s)")
+    positive_seconds("duration", duration)
+    positive_seconds("h", h)
+    period = h if control_period is None else positive_seconds("control_period",
+                                                               control_period)
+    substeps = whole_steps("control_period", period, h)
+    n = whole_steps("duration", duration, period, "the control period")
     return n, substeps
 
 
