@@ -337,6 +337,9 @@ def test_bad_reset_options_and_actions():
                     {"state": [0] * 4, "init_low": 0}, {"init_low": 1, "init_high": 0}):
         with pytest.raises(PendulabError):
             env.reset(options=options)
+    # A fresh env: Gymnasium 1.4's PassiveEnvChecker breaks (TypeError in its data-reuse
+    # check) when the very first reset raised, as the ones above do on purpose.
+    env = gym.make(LAB)
     env.reset(seed=0)
     for action in (np.zeros(2), "ten"):
         with pytest.raises(PendulabError, match="action"):

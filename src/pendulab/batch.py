@@ -157,13 +157,14 @@ def _backends_started() -> bool:
         return True
 
 
-def configure_cpu_devices(n: int | None = None) -> int:
+def configure_cpu_devices(n: int | None = None, *, quiet: bool = False) -> int:
     """Ask JAX for ``n`` CPU devices (default: the cores this process may use).
 
     Must run before the first JAX operation of the process, because XLA creates its CPU
     devices once, when the backend starts. Returns the number of CPU devices JAX will
     have. If the backend has already started with a different count, warns and returns
-    the count it has (nothing can change it then).
+    the count it has (nothing can change it then); ``quiet=True`` skips the warning
+    (the CLI, whose ``main`` may run inside a process that already uses JAX).
     """
     if n is None:
         n = _usable_cores()
@@ -174,7 +175,7 @@ def configure_cpu_devices(n: int | None = None) -> int:
             have = len(jax.devices("cpu"))
         except RuntimeError:
             have = 0
-        if have != n:
+        if have != n and not quiet:
             warnings.warn(f"pendulab.batch.configure_cpu_devices({n}): JAX's backend has "
                           f"already started with {have} CPU device(s); call it right after "
                           f"'import pendulab', before any JAX operation, or set XLA_FLAGS="

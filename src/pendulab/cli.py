@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     from pendulab.batch import configure_cpu_devices
     from pendulab.errors import PendulabError
 
-    configure_cpu_devices()  # one CPU device per core, before JAX's backend starts
+    configure_cpu_devices(quiet=True)  # one CPU device per core, before JAX starts
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv:
         argv = ["--help"]
