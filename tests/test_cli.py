@@ -94,3 +94,17 @@ def test_console_script_exit_code():
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("pendulab: error: unknown model 'x'")
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_outputs_get_normal_permissions(tmp_path):
+    import os
+    import stat
+
+    from pendulab.io import atomic_write_text
+
+    path = tmp_path / "f.txt"
+    atomic_write_text(path, "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+    assert not list(tmp_path.glob(".f.txt.*.tmp"))
