@@ -173,6 +173,17 @@ def linearize_cmd(
     typer.echo(f"eigenvalues: {np.linalg.eigvals(np.asarray(A))}")
 
 
+def _register_commands() -> None:
+    # Each concept's command lives beside it; heavy imports wait until a command runs.
+    from pendulab.cli_export import export_cmd, import_torch_cmd
+
+    app.command("export")(export_cmd)
+    app.command("import-torch")(import_torch_cmd)
+
+
+_register_commands()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, turning user errors into one line and exit code 2."""
     from pendulab.batch import configure_cpu_devices
