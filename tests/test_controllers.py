@@ -140,3 +140,22 @@ def test_linear_as_mlp_computes_the_linear_law():
     assert noisy.scalar(z) == pytest.approx(net.scalar(z), abs=0.05)
     with pytest.raises(pl.PendulabError, match=">= 2 units"):
         linear_as_mlp(K, hidden=(36, 1))
+
+
+def test_metadata_does_not_split_the_compilation_cache():
+    import jax
+
+    calls = []
+
+    @jax.jit
+    def f(pol, z):
+        calls.append(1)  # runs only when tracing
+        return pol(z)
+
+    a, b = pl.linear([1.0, 2.0, 3.0, 4.0]), pl.linear([1.0, 2.0, 3.0, 4.0])
+    b.metadata["name"] = "other"
+    f(a, jnp.zeros(4))
+    f(b, jnp.zeros(4))
+    assert len(calls) == 1
+    out = jax.tree.map(lambda x: x, b)  # metadata survives transformations
+    assert out.metadata["name"] == "other"

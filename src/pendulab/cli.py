@@ -175,7 +175,10 @@ def linearize_cmd(
 
 def _register_commands() -> None:
     # Each concept's command lives beside it; heavy imports wait until a command runs.
+    from pendulab.cli_evaluate import evaluate_cmd
     from pendulab.cli_export import export_cmd, import_torch_cmd
+
+    app.command("evaluate")(evaluate_cmd)
 
     app.command("export")(export_cmd)
     app.command("import-torch")(import_torch_cmd)

@@ -50,6 +50,23 @@ def saturate(V: Any, limit: float, xp=jnp) -> Any:
     return xp.where(re > limit, limit + 0.0 * V, xp.where(re < -limit, -limit + 0.0 * V, V))
 
 
+class _Metadata:
+    """Free-form metadata carried through JAX transformations but kept out of the
+    compilation cache key: all instances compare equal, so two policies with the same
+    architecture and different labels share one compiled kernel."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: dict[str, Any]) -> None:
+        self.value = value
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _Metadata)
+
+    def __hash__(self) -> int:
+        return 0
+
+
 @jax.tree_util.register_pytree_node_class
 class Policy:
     """A deterministic feed-forward controller, V = clip(scale * net(z), -lim, lim)."""
@@ -68,7 +85,7 @@ class Policy:
     # -- pytree ------------------------------------------------------------------
     def tree_flatten(self):
         aux = (self.activations, self.output_scale, self.voltage_limit,
-               json.dumps(self.metadata, sort_keys=True, default=str))
+               _Metadata(self.metadata))
         return (self.weights, self.biases), aux
 
     @classmethod
@@ -77,7 +94,7 @@ class Policy:
         obj = object.__new__(cls)
         obj.weights, obj.biases = tuple(children[0]), tuple(children[1])
         obj.activations, obj.output_scale, obj.voltage_limit = activations, scale, limit
-        obj.metadata = json.loads(meta)
+        obj.metadata = dict(meta.value)
         return obj
 
     # -- evaluation --------------------------------------------------------------
