@@ -574,60 +574,27 @@ def _exit_time(tr: Trajectory, x_bound: float, alpha_bound: float) -> float | No
     return None if inside.all() else float(tr.t[int(np.argmin(inside))])
 
 
-def _ylim(ax, data: Sequence[np.ndarray], bound: float) -> None:
-    """Show the bounds with room around them; a run that blows up leaves the axes
-    (the view stops at 4x the bound) instead of squashing every other curve flat."""
-    finite = [np.abs(d[np.isfinite(d)]) for d in data]
-    peak = max((float(f.max()) for f in finite if f.size), default=0.0)
-    lim = min(max(1.15 * peak, 1.5 * bound), 4.0 * bound)
-    ax.set_ylim(-lim, lim)
-
-
-def _bounds(ax, bound: float) -> None:
-    for sign in (-1, 1):
-        ax.axhline(sign * bound, color="tab:red", lw=0.9, ls="--", alpha=0.75)
-
-
 def _plot_controller(name: str, trajs: Sequence[tuple[str, Trajectory]], s: EvalSettings,
                      x0: Sequence[float], path: Path) -> None:
-    from pendulab.plotting import _pyplot, save_figure
+    from pendulab.plotting import plot_trajectories
 
-    plt = _pyplot()
-    fig, axes = plt.subplots(3, 1, figsize=(8.5, 7.5), sharex=True,
-                             gridspec_kw={"hspace": 0.12, "height_ratios": (1, 1, 0.7)})
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    styles = ("-", "--", "-.", ":")
-    for i, (model, tr) in enumerate(trajs):
+    labels = []
+    for model, tr in trajs:
         t_out = _exit_time(tr, s.x_bound, s.alpha_bound)
         note = "stays within bounds" if t_out is None else f"leaves bounds at {t_out:.2f} s"
-        kw = dict(color=colors[i % len(colors)], ls=styles[i % len(styles)], lw=1.5)
-        axes[0].plot(tr.t, tr.z[:, 0], label=f"{model} model ({note})", **kw)
-        axes[1].plot(tr.t, tr.z[:, 2], **kw)
-        axes[2].step(tr.t, tr.V, where="post", alpha=0.85, **{**kw, "lw": 1.0})
-    _bounds(axes[0], s.x_bound)
-    _bounds(axes[1], s.alpha_bound)
-    _ylim(axes[0], [tr.z[:, 0] for _, tr in trajs], s.x_bound)
-    _ylim(axes[1], [tr.z[:, 2] for _, tr in trajs], s.alpha_bound)
-    axes[2].set_ylim(-1.1 * s.voltage_limit, 1.1 * s.voltage_limit)
-    axes[0].set_ylabel("cart position x [m]")
-    axes[1].set_ylabel("pendulum angle α [rad]")
-    axes[2].set_ylabel("voltage V [V]")
-    axes[2].set_xlabel("time t [s]")
-    for ax in axes:
-        ax.grid(True, lw=0.4, alpha=0.6)
-        ax.margins(x=0)
-    axes[0].legend(loc="upper right", fontsize=9, framealpha=0.85)
+        labels.append(f"{model} model ({note})")
     x0s = ", ".join(f"{v:g}" for v in x0)
-    axes[0].set_title(f"controller {name} simulated on each model, z0 = ({x0s}); "
-                      f"dashed: training bounds ±{s.x_bound:g} m, ±{s.alpha_bound:g} rad",
-                      fontsize=10)
-    save_figure(fig, path)
-    plt.close(fig)
+    plot_trajectories([tr for _, tr in trajs], labels, path,
+                      title=f"controller {name} simulated on each model, z0 = ({x0s}); "
+                            f"dashed: training bounds ±{s.x_bound:g} m, "
+                            f"±{s.alpha_bound:g} rad",
+                      x_bound=s.x_bound, alpha_bound=s.alpha_bound, angle_unit="rad",
+                      voltage_limit=s.voltage_limit)
 
 
 def _plot_grid(results: Sequence[PairMetrics], trajs: dict[tuple[str, str], Trajectory],
                s: EvalSettings, x0: Sequence[float], path: Path) -> None:
-    from pendulab.plotting import _pyplot, save_figure
+    from pendulab.plotting import _pyplot, bounded_ylim, draw_bounds, save_figure
 
     plt = _pyplot()
     ctrls = list(dict.fromkeys(r.controller for r in results))
@@ -644,10 +611,10 @@ def _plot_grid(results: Sequence[PairMetrics], trajs: dict[tuple[str, str], Traj
             ax, tr, r = axes[i, j], trajs[(c, m)], by_pair[(c, m)]
             ax.plot(tr.t, tr.z[:, 0], color="tab:blue", lw=1.3, label="x [m]")
             ax.plot(tr.t, tr.z[:, 2], color="tab:orange", lw=1.3, label="α [rad]")
-            _ylim(ax, [tr.z[:, 0], tr.z[:, 2]], bound)
-            _bounds(ax, s.x_bound)
+            bounded_ylim(ax, [tr.z[:, 0], tr.z[:, 2]], bound)
+            draw_bounds(ax, s.x_bound)
             if s.alpha_bound != s.x_bound:
-                _bounds(ax, s.alpha_bound)
+                draw_bounds(ax, s.alpha_bound)
             t_out = _exit_time(tr, s.x_bound, s.alpha_bound)
             if t_out is not None:
                 ax.axvline(t_out, color="0.3", lw=0.8, ls=":")
