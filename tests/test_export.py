@@ -21,9 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import typer
 
-from pendulab.cli_export import export_cmd, import_torch_cmd
 from pendulab.controllers import Policy, constant, linear, linear_as_mlp
 from pendulab.errors import PendulabError
 from pendulab.export import (
@@ -459,21 +457,11 @@ def test_import_errors(tmp_path):
 
 
 # -- files and CLI --------------------------------------------------------------------
-def cli_app() -> typer.Typer:
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    app.command("export")(export_cmd)
-    app.command("import-torch")(import_torch_cmd)
-    return app
-
-
 def run_cli(capsys, *argv) -> tuple[int, str, str]:
-    """Like pendulab.cli.main: PendulabError -> one line on stderr and exit code 2."""
-    try:
-        cli_app()(args=list(argv), standalone_mode=False, prog_name="pendulab")
-        code = 0
-    except PendulabError as err:
-        print(f"pendulab: error: {err}", file=sys.stderr)
-        code = 2
+    """Run the real command line in-process: one-line errors, exit code 2."""
+    from pendulab.cli import main
+
+    code = main(list(argv))
     out = capsys.readouterr()
     return code, out.out, out.err
 

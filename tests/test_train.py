@@ -22,8 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import typer
-from typer.exceptions import TyperException
 
 import pendulab
 from pendulab import reinforce as R
@@ -335,21 +333,10 @@ def test_options_beyond_the_paper(tmp_path):
 
 # -- command line ---------------------------------------------------------------------------
 def _cli(capsys, *argv: str) -> tuple[int, str, str]:
-    """Run train_cmd in a throwaway app, with pendulab.cli.main's error handling."""
-    from pendulab.cli_train import train_cmd
+    """Run the real command line in-process: one-line errors, exit code 2."""
+    from pendulab.cli import main
 
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    app.command("train")(train_cmd)
-    app.command("other")(lambda: None)
-    try:
-        app(args=list(argv), standalone_mode=False, prog_name="pendulab")
-        code = 0
-    except PendulabError as e:
-        print(f"pendulab: error: {e}", file=sys.stderr)
-        code = 2
-    except TyperException as e:
-        print(f"pendulab: error: {' '.join(e.format_message().split())}", file=sys.stderr)
-        code = 2
+    code = main(list(argv))
     out = capsys.readouterr()
     return code, out.out, out.err
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+import tomllib
 from pathlib import Path
+from typing import Any
 
 
 def _umask() -> int:
@@ -35,3 +37,16 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def read_toml(path: str | Path, label: str, *, missing_hint: str = "") -> dict[str, Any]:
+    """Parse a TOML file; a missing or malformed file is a one-line PendulabError that
+    starts with ``label`` (e.g. "parameter file rig.toml")."""
+    from pendulab.errors import PendulabError
+
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise PendulabError(f"{label}: not found{missing_hint}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise PendulabError(f"{label}: invalid TOML ({err})") from None

@@ -23,7 +23,6 @@ re-validating, because inside ``jit`` the values are abstract.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -212,13 +211,9 @@ class Params:
     @classmethod
     def from_toml(cls, path: str | Path) -> Params:
         """Load from a TOML file (``[params]`` table or top-level keys)."""
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise PendulabError(f"parameter file {path}: not found") from None
-        except tomllib.TOMLDecodeError as err:
-            raise PendulabError(f"parameter file {path}: invalid TOML ({err})") from None
+        from pendulab.io import read_toml
+
+        data = read_toml(path, f"parameter file {path}")
         return cls.from_mapping(data, source=f"parameter file {path}")
 
     def to_toml(self, path: str | Path) -> None:

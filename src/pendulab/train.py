@@ -44,7 +44,6 @@ import io
 import json
 import math
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
@@ -57,7 +56,7 @@ import numpy as np
 from pendulab import reinforce as R
 from pendulab.errors import PendulabError
 from pendulab.integrators import INTEGRATORS
-from pendulab.io import atomic_write_bytes, atomic_write_text
+from pendulab.io import atomic_write_bytes, atomic_write_text, read_toml
 from pendulab.models import get_model
 from pendulab.params import Params
 
@@ -591,12 +590,7 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = False,
 
 def load_config(out_dir: str | Path) -> TrainConfig:
     path = Path(out_dir) / "config.toml"
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise PendulabError(f"{path}: not found (not a training run folder)") from None
-    except tomllib.TOMLDecodeError as err:
-        raise PendulabError(f"{path}: invalid TOML ({err})") from None
+    data = read_toml(path, str(path), missing_hint=" (not a training run folder)")
     if not isinstance(data.get("train"), dict):
         raise PendulabError(f"{path}: missing the [train] table")
     return TrainConfig.from_mapping(data["train"], source=str(path)).resolved()
