@@ -191,3 +191,22 @@ def test_rk4_with_control_period(lab_lqr):
     assert c.errors[("complex-step", "forward")] < 1e-10
     traj = simulate("lab", lab_lqr, Z0, 1.0, **kw)
     np.testing.assert_allclose(c.results["forward"].z, traj.z, atol=1e-12)
+
+
+def test_cli_sensitivity_local(tmp_path, capsys):
+    from pendulab.cli import main
+
+    out = tmp_path / "sens"
+    assert main(["sensitivity", "local", "--horizon", "0.5", "--out", str(out)]) == 0
+    data = np.load(out / "sensitivity.npz")
+    assert data["S"].shape == (51, 4, 12)
+    assert list(data["param_names"]) == list(NAMES)
+    assert (out / "sensitivity-K_t.png").read_bytes()[:4] == b"\x89PNG"
+    assert "complex-step" in (out / "methods.md").read_text()
+    capsys.readouterr()
+    for argv, message in ((["--method", "foo"], "unknown method 'foo'"),
+                          (["--horizon", "-1"], "horizon must be"),
+                          (["--param", "Kt"], "unknown parameter 'Kt'")):
+        assert main(["sensitivity", "local", "--out", str(out), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("pendulab: error: ") and message in err

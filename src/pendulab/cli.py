@@ -177,6 +177,7 @@ def _register_commands() -> None:
     # Each concept's command lives beside it; heavy imports wait until a command runs.
     from pendulab.cli_evaluate import evaluate_cmd
     from pendulab.cli_export import export_cmd, import_torch_cmd
+    from pendulab.cli_sensitivity import sensitivity_app
     from pendulab.cli_train import train_cmd
 
     app.command("train")(train_cmd)
@@ -184,6 +185,7 @@ def _register_commands() -> None:
 
     app.command("export")(export_cmd)
     app.command("import-torch")(import_torch_cmd)
+    app.add_typer(sensitivity_app, name="sensitivity")
 
 
 _register_commands()
