@@ -74,9 +74,8 @@ from pendulab.params import NAMES, Params
 from pendulab.simulate import (
     DEFAULT_H,
     DEFAULT_VOLTAGE_LIMIT,
+    check_timing,
     control_step,
-    positive_seconds,
-    whole_steps,
 )
 
 METHODS: tuple[str, ...] = ("forward", "reverse", "complex-step", "complex-step-naive")
@@ -191,12 +190,7 @@ def _prepare(model, controller, z0, horizon, params, method, h, integrator, step
                             f" controllers.linear(K), an MLP), got {type(controller).__name__}")
     if any(np.ndim(W) != 2 for W in controller.weights):
         raise PendulabError("controller: one policy at a time (got a batch of policies)")
-    positive_seconds("horizon", horizon)
-    positive_seconds("h", h)
-    period = h if control_period is None else positive_seconds("control_period",
-                                                               control_period)
-    substeps = whole_steps("control_period", period, h)
-    n = whole_steps("horizon", horizon, period, "the control period")
+    n, substeps = check_timing(horizon, h, control_period, name="horizon")
     if not (isinstance(step, int | float) and math.isfinite(step) and 0 < step <= 1e-6):
         raise PendulabError(f"complex step must be a number in (0, 1e-6], got {step!r}")
     if not (isinstance(voltage_limit, int | float) and math.isfinite(voltage_limit)

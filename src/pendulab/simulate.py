@@ -70,14 +70,16 @@ def whole_steps(name: str, span: float, step: float, step_name: str = "h") -> in
     return n
 
 
-def check_timing(duration: float, h: float, control_period: float | None) -> tuple[int, int]:
-    """Validate (duration, h, control_period); return (control steps, plant substeps)."""
-    positive_seconds("duration", duration)
+def check_timing(duration: float, h: float, control_period: float | None, *,
+                 name: str = "duration") -> tuple[int, int]:
+    """Validate (duration, h, control_period); return (control steps, plant substeps).
+    ``name`` is what the caller calls the duration in its error messages."""
+    positive_seconds(name, duration)
     positive_seconds("h", h)
     period = h if control_period is None else positive_seconds("control_period",
                                                                control_period)
     substeps = whole_steps("control_period", period, h)
-    n = whole_steps("duration", duration, period, "the control period")
+    n = whole_steps(name, duration, period, "the control period")
     return n, substeps
 
 
