@@ -3,7 +3,8 @@
 The issue's targets, on the 40 s horizon, 12 parameters, one trajectory: forward mode at
 least 5x faster than the complex step (all 12 perturbations in one batched complex run)
 and at least 20x faster than reverse mode (``jax.jacrev``, the paper's JAX comparison).
-Every method runs the same compiled simulation (:func:`pendulab.sensitivity.local_sensitivity`:
+Every method runs the same compiled simulation
+(:func:`pendulab.sensitivity.local.local_sensitivity`:
 same ``control_step``, semi-implicit Euler, h = 0.01 s), compile time excluded (one
 warm-up call), repeats interleaved across methods, medians reported. The agreement of the
 methods (relative mean square error) is printed next to the times.
@@ -26,7 +27,7 @@ import jax
 
 import pendulab  # noqa: F401  (float64)
 from pendulab import controllers, lqr
-from pendulab import sensitivity as sens
+from pendulab.sensitivity import local as sens
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import interleaved, load_note

@@ -1,4 +1,4 @@
-"""REINFORCE training speed: pendulab.train against eager PyTorch, and time to threshold.
+"""REINFORCE training speed: pendulab.train.run against eager PyTorch, and time to threshold.
 
 1. **Time per training episode, like for like** (rollout + gradient + optimiser step,
    fixed-length 2000-step episodes). The peer is a faithful eager PyTorch REINFORCE,
@@ -47,11 +47,11 @@ import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import load_note  # noqa: E402
-from pendulab import reinforce as R  # noqa: E402
-from pendulab import train as T  # noqa: E402
 from pendulab.controllers import linear_as_mlp  # noqa: E402
 from pendulab.lqr import design  # noqa: E402
 from pendulab.params import Params  # noqa: E402
+from pendulab.train import reinforce as R  # noqa: E402
+from pendulab.train import run as T  # noqa: E402
 
 ENV_ID = "pendulab/LabCartPole-v0"
 STD = 0.02          # exploration std of the timing network (0.2 V)
@@ -137,7 +137,7 @@ class TorchReinforce:
 
 # -- pendulab's kernel from a given network ----------------------------------------------------
 class Kernel:
-    """pendulab.train's compiled chunk (the very function train() calls), started from a
+    """pendulab.train.run's compiled chunk (the very function train() calls), started from a
     given network, for timing: each call runs ``updates`` episodes per seed."""
 
     def __init__(self, layers, n_seeds: int, n_dev: int, updates: int = 10):

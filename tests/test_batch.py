@@ -1,6 +1,6 @@
 """pendulab.batch: the batched closed-loop simulator and its reducers.
 
-What is checked: agreement with pendulab.simulate (float64, to 1e-12) for batched
+What is checked: agreement with pendulab.simulation (float64, to 1e-12) for batched
 parameters and batched controllers; the reducer's view of every plant step; the paper's
 region-of-attraction criteria against a recorded trajectory; independence of chunk size
 and device count (bitwise); float32 vs float64 ROA labels on the paper's box; the
@@ -22,11 +22,12 @@ import pytest
 
 import pendulab  # noqa: F401  (enables float64)
 from pendulab import batch, lqr
+from pendulab._internal.vecmath import sincos as sincos_fn
 from pendulab.batch import FunctionReducer, ROACriteria, roa_labels, rollout
 from pendulab.controllers import Policy, linear, linear_as_mlp, mlp
 from pendulab.errors import PendulabError
 from pendulab.params import Params
-from pendulab.simulate import simulate
+from pendulab.simulation import simulate
 
 #: The paper's sampling box D for the region of attraction (section 4).
 BOX_D = np.array([0.2, 10.0, 0.2, 10.0])
@@ -59,7 +60,7 @@ def random_params(n: int, seed: int) -> Params:
 
 # -- vectorizable sin/cos ------------------------------------------------------------------
 def test_vector_trig_matches_libm():
-    sincos = jax.jit(batch._sincos)
+    sincos = jax.jit(sincos_fn)
     rng = np.random.default_rng(0)
     x = np.concatenate([np.linspace(-1e5, 1e5, 200_001), rng.uniform(-20, 20, 50_000),
                         np.arange(-64, 65) * np.pi / 4])
@@ -79,7 +80,7 @@ def test_vector_trig_matches_libm():
     assert batch.vector_math.sqrt is jnp.sqrt  # everything else is jax.numpy
 
 
-# -- agreement with pendulab.simulate ------------------------------------------------------
+# -- agreement with pendulab.simulation ------------------------------------------------------
 @pytest.mark.parametrize("integrator,substeps,vector_trig", [
     ("semi-implicit-euler", 1, True),
     ("rk4", 2, True),

@@ -89,7 +89,7 @@ def test_malformed_policy_file(capsys, tmp_path):
 
 
 def test_console_script_exit_code():
-    proc = subprocess.run([sys.executable, "-m", "pendulab.cli", "simulate", "--model", "x"],
+    proc = subprocess.run([sys.executable, "-m", "pendulab", "simulate", "--model", "x"],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("pendulab: error: unknown model 'x'")
@@ -100,7 +100,7 @@ def test_outputs_get_normal_permissions(tmp_path):
     import os
     import stat
 
-    from pendulab.io import atomic_write_text
+    from pendulab._internal.io import atomic_write_text
 
     path = tmp_path / "f.txt"
     atomic_write_text(path, "x")

@@ -1,4 +1,4 @@
-"""DGSM (pendulab.dgsm): the estimator on functions with known indices, the closed-loop
+"""DGSM (pendulab.sensitivity.dgsm): the estimator on functions with known indices, the closed-loop
 derivatives against finite differences, SALib as the second method, rankings and ties,
 the box and the CLI."""
 
@@ -12,10 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pendulab import controllers, dgsm, lqr
+from pendulab import controllers, lqr
 from pendulab.cli import main
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
+from pendulab.sensitivity import dgsm
 
 ISHIGAMI_A, ISHIGAMI_B = 7.0, 0.1
 
@@ -100,7 +101,7 @@ def test_closed_loop_gradients_match_central_differences(lqr_policy):
         fd = (sys.evaluate((p0 + dp)[None]) - sys.evaluate((p0 - dp)[None]))[0] / (2 * dp[k])
         np.testing.assert_allclose(G[0, :, k], fd, rtol=1e-5, atol=1e-9)
     # Y is the l2 norm of the simulated trajectory (trapezoid on the plant steps)
-    from pendulab.simulate import simulate
+    from pendulab.simulation import simulate
     z = np.asarray(simulate("lab", lqr_policy, [0, 0, 0.1, 0], 1.0).z)
     np.testing.assert_allclose(Y[0], np.sqrt(np.trapezoid(z**2, dx=0.01, axis=0)), rtol=1e-12)
 

@@ -1,7 +1,7 @@
-"""pendulab.evaluate and the `evaluate` command: cross-evaluation of controllers x models.
+"""pendulab.evaluate.core and the `evaluate` command: cross-evaluation of controllers x models.
 
 What is checked: every per-run metric against a direct NumPy computation on recorded
-`pendulab.simulate` trajectories (success, steps survived, max |x|, RMS voltage, total
+`pendulab.simulation` trajectories (success, steps survived, max |x|, RMS voltage, total
 variation, settling time); the aggregation (median over settled runs only, diverged runs
 explicit); an LQR designed on the lab model succeeds on the whole training box on the lab
 model; a zero and a destabilising controller fail, with intervals excluding 0.5; the
@@ -26,21 +26,20 @@ from typer.testing import CliRunner
 
 import pendulab  # noqa: F401  (enables float64)
 from pendulab import lqr
-from pendulab.cli_evaluate import evaluate_cmd
+from pendulab.cli.evaluate import evaluate_cmd
 from pendulab.controllers import Policy, linear, linear_as_mlp, zero
 from pendulab.errors import PendulabError
-from pendulab.evaluate import (
+from pendulab.evaluate.core import (
     CSV_COLUMNS,
     DEFAULT_BOX,
-    clopper_pearson,
     eval_settings,
     evaluate,
     initial_states,
     pair_metrics,
-    parse_box,
     write_report,
 )
-from pendulab.simulate import simulate
+from pendulab.simulation import parse_box, simulate
+from pendulab.stats import clopper_pearson
 
 DURATION = 20.0
 H = 0.01

@@ -24,7 +24,7 @@ import pytest
 
 from pendulab.controllers import Policy, constant, linear, linear_as_mlp
 from pendulab.errors import PendulabError
-from pendulab.export import (
+from pendulab.export.core import (
     FORMATS,
     c_source,
     check_exportable,
@@ -532,7 +532,7 @@ def test_export_file_api(tmp_path):
 
 
 def test_unwritable_out_dir_is_pendulab_error(tmp_path, monkeypatch):
-    import pendulab.export as ex
+    import pendulab.export.core as ex
 
     def deny(path, data):
         raise PermissionError(13, "Permission denied", str(path))

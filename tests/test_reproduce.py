@@ -10,10 +10,13 @@ import re
 
 import pytest
 
-from pendulab import reproduce
+from pendulab._internal.imports import closure
 from pendulab.cli import main
 from pendulab.errors import PendulabError
-from pendulab.report import SECTIONS, claims, lookup
+from pendulab.study import config as reproduce
+from pendulab.study import stage as stage_mod
+from pendulab.study.pipeline import run_study
+from pendulab.study.report import SECTIONS, claims, lookup
 
 pytestmark = pytest.mark.slow
 
@@ -24,7 +27,7 @@ STAGES = ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "report")
 def study(tmp_path_factory):
     run = tmp_path_factory.mktemp("study")
     lines: list[str] = []
-    results = reproduce.run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
+    results = run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
     return run, results, lines
 
 
@@ -87,13 +90,13 @@ def test_environment_is_recorded(study):
 def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     run, results, _ = study
     lines: list[str] = []
-    again = reproduce.run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
+    again = run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
     assert all("reused" in line for line in lines), lines
     assert again["roa"] == results["roa"]
     # a lost result (an interrupted stage) is recomputed, identically
     (run / "roa" / "result.json").unlink()
     lines.clear()
-    redone = reproduce.run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
+    redone = run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
     # (its key is unchanged, so the stages after it are still valid and reused)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
         "[5/7] region of attraction"]
@@ -101,7 +104,7 @@ def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     # a changed size: only the stages that depend on it
     lines.clear()
     cfg = reproduce.PRESETS["smoke"].replace(lab_runs=2)
-    reproduce.run_study(run, cfg, log=lines.append)
+    run_study(run, cfg, log=lines.append)
     redone_stages = [ln for ln in lines if "done in" in ln]
     assert len(redone_stages) == 2 and "virtual lab" in redone_stages[0]
     assert json.loads((run / "lab" / "result.json").read_text())["runs"] == 2
@@ -127,7 +130,7 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
 
 def test_report_tables_are_rendered_from_the_results(study):
     """Mutate one number per section and check that the markdown shows it."""
-    from pendulab.report import environment, markdown
+    from pendulab.study.report import environment, markdown
 
     run, _, _ = study
     stage = _stage_results(run)
@@ -153,10 +156,14 @@ def test_report_tables_are_rendered_from_the_results(study):
 def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):
     run, _, _ = study
     cfg = reproduce.PRESETS["smoke"].replace(lab_runs=2)   # as the test before left it
-    real = reproduce._source_digest
-    monkeypatch.setattr(reproduce, "_source_digest", lambda mods: real(mods) + (
-        "-edited" if "pendulab.dgsm" in mods else ""))
+    real = stage_mod.code_digest
+
+    def edited_dgsm(mods, root, graph):  # as if pendulab/sensitivity/dgsm.py had changed
+        return real(mods, root, graph) + (
+            "-edited" if "pendulab.sensitivity.dgsm" in closure(graph, mods) else "")
+
+    monkeypatch.setattr(stage_mod, "code_digest", edited_dgsm)
     lines: list[str] = []
-    reproduce.run_study(run, cfg, log=lines.append)
+    run_study(run, cfg, log=lines.append)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
         "[4/7] DGSM rankings", "[7/7] report"]

@@ -1,4 +1,4 @@
-"""pendulab.roa: region-of-attraction estimates, intervals, chunks, resume, CLI.
+"""pendulab.roa.core: region-of-attraction estimates, intervals, chunks, resume, CLI.
 
 What is checked: Wilson and Clopper-Pearson against published values and their exact
 coverage; Newcombe's paired interval against a published value and its coverage; the
@@ -21,12 +21,13 @@ from scipy.special import gammaln
 from scipy.stats import binom, qmc
 
 import pendulab  # noqa: F401  (enables float64)
-from pendulab import lqr, roa
+from pendulab import lqr, stats
 from pendulab.cli import main
 from pendulab.controllers import linear_as_mlp, zero
 from pendulab.errors import PendulabError
-from pendulab.evaluate import clopper_pearson
-from pendulab.simulate import simulate
+from pendulab.roa import core as roa
+from pendulab.simulation import simulate
+from pendulab.stats import clopper_pearson
 
 #: A neighbourhood of the origin where the lab LQR network succeeds about half the time.
 BOX_NEAR = ((-0.2, -1.0, -0.2, -1.0), (0.2, 1.0, 0.2, 1.0))
@@ -61,8 +62,8 @@ PUBLISHED = [((81, 263), (0.2553, 0.3662), (0.2527, 0.3676)),
 
 @pytest.mark.parametrize(("kn", "wilson", "exact"), PUBLISHED)
 def test_intervals_match_published_values(kn, wilson, exact):
-    np.testing.assert_allclose(roa.interval(*kn, "wilson"), wilson, atol=5e-5)
-    np.testing.assert_allclose(roa.interval(*kn, "clopper-pearson"), exact, atol=5e-5)
+    np.testing.assert_allclose(stats.interval(*kn, "wilson"), wilson, atol=5e-5)
+    np.testing.assert_allclose(stats.interval(*kn, "clopper-pearson"), exact, atol=5e-5)
 
 
 def test_wilson_formula_matches_scipy():
@@ -72,9 +73,9 @@ def test_wilson_formula_matches_scipy():
         for k in sorted({0, 1, n // 3, n - 1, n}):
             for conf in (0.9, 0.95, 0.99):
                 ref = binomtest(k, n).proportion_ci(confidence_level=conf, method="wilson")
-                np.testing.assert_allclose(roa.wilson(k, n, conf), (ref.low, ref.high),
+                np.testing.assert_allclose(stats.wilson(k, n, conf), (ref.low, ref.high),
                                            atol=1e-12)
-    assert roa.wilson(0, 10)[0] == 0.0 and roa.wilson(10, 10)[1] == 1.0
+    assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
 
 
 @pytest.mark.parametrize("n", [20, 100])
@@ -85,7 +86,7 @@ def test_interval_coverage(n):
     pmf = binom.pmf(np.arange(n + 1)[:, None], n, ps[None, :])
     for method, check in (("clopper-pearson", lambda c: c.min() >= 0.95),
                           ("wilson", lambda c: abs(c.mean() - 0.95) < 0.01 and c.min() > 0.8)):
-        ci = np.array([roa.interval(k, n, method) for k in range(n + 1)])
+        ci = np.array([stats.interval(k, n, method) for k in range(n + 1)])
         covered = (ci[:, :1] <= ps[None, :]) & (ps[None, :] <= ci[:, 1:])
         coverage = (pmf * covered).sum(axis=0)
         assert check(coverage), (method, coverage.min(), coverage.mean())
@@ -94,10 +95,10 @@ def test_interval_coverage(n):
 def test_newcombe_paired_published_values():
     # Fagerland, Lydersen & Laake, ch. 8 (Cavo et al. 2012), as tested by the R package
     # contingencytables: estimate -0.0621, 95 % CI -0.1186 to -0.0046.
-    d, lo, hi = roa.newcombe_paired(59, 6, 16, 80)
+    d, lo, hi = stats.newcombe_paired(59, 6, 16, 80)
     assert (round(d, 4), round(lo, 4), round(hi, 4)) == (-0.0621, -0.1186, -0.0046)
     # the same labels in the wrong order give the mirrored interval
-    d2, lo2, hi2 = roa.newcombe_paired(59, 16, 6, 80)
+    d2, lo2, hi2 = stats.newcombe_paired(59, 16, 6, 80)
     np.testing.assert_allclose((d2, lo2, hi2), (-d, -hi, -lo), atol=1e-15)
 
 
@@ -116,7 +117,7 @@ def test_newcombe_paired_coverage(probs):
             cells = np.stack([np.full_like(c, a), np.full_like(c, b), c, d])
             logp = (gammaln(n + 1) - gammaln(cells + 1).sum(axis=0)
                     + (cells * np.log(probs)[:, None]).sum(axis=0))
-            intervals = (roa.newcombe_paired(a, b, int(ci), int(di))
+            intervals = (stats.newcombe_paired(a, b, int(ci), int(di))
                          for ci, di in zip(c, d, strict=True))
             inside = [lo <= diff <= hi for _, lo, hi in intervals]
             hit += float(np.exp(logp) @ np.asarray(inside, float))
@@ -132,8 +133,8 @@ def test_paired_difference_uses_the_pairing():
     assert d.difference == pytest.approx(x.mean() - y.mean())
     assert d.larger == "x" and 0 < d.ci_low < d.difference < d.ci_high
     # far narrower than the difference of two independent Wilson intervals
-    lx, hx = roa.wilson(int(x.sum()), 2000)
-    ly, hy = roa.wilson(int(y.sum()), 2000)
+    lx, hx = stats.wilson(int(x.sum()), 2000)
+    ly, hy = stats.wilson(int(y.sum()), 2000)
     assert d.ci_high - d.ci_low < 0.5 * math.hypot(hx - lx, hy - ly)
     same = roa.paired_difference(x, x, names=("x", "x2"))
     assert same.difference == 0 and same.larger is None

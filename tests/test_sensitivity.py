@@ -9,7 +9,7 @@ import pytest
 from pendulab import controllers, lqr
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
-from pendulab.sensitivity import (
+from pendulab.sensitivity.local import (
     METHODS,
     compare_methods,
     local_sensitivity,
@@ -18,7 +18,7 @@ from pendulab.sensitivity import (
     plot_sensitivity,
     relative_mse,
 )
-from pendulab.simulate import simulate
+from pendulab.simulation import simulate
 
 Z0 = [0.05, 0.0, 0.1, 0.0]
 EXACT = ("forward", "reverse", "complex-step")

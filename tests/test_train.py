@@ -1,4 +1,4 @@
-"""REINFORCE training (pendulab.train, pendulab.reinforce, pendulab.cli_train).
+"""REINFORCE training (pendulab.train.run, pendulab.train.reinforce, pendulab.cli.train).
 
 Most tests share one small configuration (horizon 200, threshold 120 over 20 episodes),
 so the kernel compiles once; seed 0 converges in it, seed 2 does not within 600 episodes.
@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 
 import pendulab
-from pendulab import reinforce as R
-from pendulab import train as T
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.models import MODELS, Model, lab_accelerations, register_model
 from pendulab.params import Params
+from pendulab.train import reinforce as R
+from pendulab.train import run as T
 
 SMALL = T.TrainConfig(model="lab", seeds=(0, 2), horizon=200, window=20, threshold=120.0,
                       max_episodes=600, lr=5e-3, checkpoint_every=100)
@@ -273,7 +273,7 @@ def test_kill9_and_resume_is_identical(ref, tmp_path):
     run = tmp_path / "run"
     script = textwrap.dedent(f"""
         import time, pendulab
-        from pendulab import train as T
+        from pendulab.train import run as T
         cfg = T.TrainConfig(**{SMALL.__dict__!r})
         T.train(cfg, {str(run)!r}, callback=lambda info: time.sleep(0.05))
     """)

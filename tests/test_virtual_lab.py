@@ -1,6 +1,6 @@
-"""The virtual lab (pendulab.virtual_lab*, `pendulab lab`).
+"""The virtual lab (pendulab.virtual_lab.lab*, `pendulab lab`).
 
-What is checked: the ideal preset reproduces pendulab.simulate (trajectory and voltage) and
+What is checked: the ideal preset reproduces pendulab.simulation (trajectory and voltage) and
 an LQR that balances in simulate balances there; the quantizer (error <= q/2, multiples of
 q, in the lab's recorded measurements too); the velocity filter's frequency response
 against its discrete transfer function and the analytic H(jw), its low-frequency delay
@@ -33,16 +33,8 @@ from pendulab.errors import PendulabError
 from pendulab.integrators import semi_implicit_euler
 from pendulab.models import lab, motor_force
 from pendulab.params import Params
-from pendulab.simulate import simulate
-from pendulab.virtual_lab import (
-    initial_states,
-    run_lab,
-    run_protocol,
-    sweep,
-    tap_velocities,
-    true_params,
-)
-from pendulab.virtual_lab_config import (
+from pendulab.simulation import simulate
+from pendulab.virtual_lab.config import (
     PENDULUM_COUNT,
     LabConfig,
     Tap,
@@ -50,8 +42,16 @@ from pendulab.virtual_lab_config import (
     parse_taps,
     preset,
 )
-from pendulab.virtual_lab_report import RUN_COLUMNS, write_report, write_sweep
-from pendulab.virtual_lab_sensors import (
+from pendulab.virtual_lab.lab import (
+    initial_states,
+    run_lab,
+    run_protocol,
+    sweep,
+    tap_velocities,
+    true_params,
+)
+from pendulab.virtual_lab.report import RUN_COLUMNS, write_report, write_sweep
+from pendulab.virtual_lab.sensors import (
     analytic_response,
     filter_rest_state,
     filter_step,

@@ -13,6 +13,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from pendulab._internal.version import VERSION  # noqa: E402
 from pendulab.controllers import Policy, constant, linear, load_controller, mlp, zero  # noqa: E402
 from pendulab.errors import PendulabError  # noqa: E402
 from pendulab.integrators import rk4, semi_implicit_euler, solve_reference  # noqa: E402
@@ -29,9 +30,9 @@ from pendulab.models import (  # noqa: E402
     simplified,
 )
 from pendulab.params import PARAMETERS, Params  # noqa: E402
-from pendulab.simulate import Trajectory, control_step, simulate  # noqa: E402
+from pendulab.simulation import Trajectory, control_step, simulate  # noqa: E402
 
-__version__ = "0.1.0"
+__version__ = VERSION
 
 __all__ = [
     "MODELS", "PARAMETERS", "Model", "Params", "PendulabError", "Policy", "Trajectory",

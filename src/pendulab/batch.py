@@ -2,9 +2,9 @@
 
 :func:`rollout` runs N closed loops (controller sampled every control period, voltage
 saturated, zero-order hold, ``substeps`` plant steps, exactly as
-:func:`pendulab.simulate.control_step`) and returns the final states plus whatever a
+:func:`pendulab.simulation.control_step`) and returns the final states plus whatever a
 *reducer* accumulated on the way. Memory is O(N), not O(N x T) as in
-:func:`pendulab.simulate.simulate`, so the region-of-attraction estimate (81,000 initial
+:func:`pendulab.simulation.simulate`, so the region-of-attraction estimate (81,000 initial
 conditions x 4,000 steps), sensitivity sweeps and domain randomization can use it.
 The physics is the core's: every plant step calls the registered integrator, which
 calls ``model.accelerations``; nothing is re-derived here.
@@ -101,8 +101,6 @@ steps/s. Accelerator backends take the same code path but are untested.
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -114,14 +112,16 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
-from pendulab.checks import count as _check_count
-from pendulab.checks import positive as _check_positive
+from pendulab._internal.devices import configure_cpu_devices
+from pendulab._internal.validate import count as _check_count
+from pendulab._internal.validate import positive as _check_positive
+from pendulab._internal.vecmath import vector_math
 from pendulab.controllers import Policy, relu, saturate
 from pendulab.errors import PendulabError
 from pendulab.integrators import State, get_integrator
 from pendulab.models import Model, get_model
 from pendulab.params import NAMES, Params
-from pendulab.simulate import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, positive_seconds, whole_steps
+from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, positive_seconds, whole_steps
 
 __all__ = [
     "FunctionReducer",
@@ -140,121 +140,6 @@ MAX_CHUNK = 32_768
 _ALIGN = 128
 #: Compiler options of the kernel (per computation, not process-wide).
 _COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
-
-
-# -- devices -----------------------------------------------------------------------------
-def _usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # not Linux
-        return os.cpu_count() or 1
-
-
-def _backends_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # private API moved: assume the worst
-        return True
-
-
-def configure_cpu_devices(n: int | None = None, *, quiet: bool = False) -> int:
-    """Ask JAX for ``n`` CPU devices (default: the cores this process may use).
-
-    Must run before the first JAX operation of the process, because XLA creates its CPU
-    devices once, when the backend starts. Returns the number of CPU devices JAX will
-    have. If the backend has already started with a different count, warns and returns
-    the count it has (nothing can change it then); ``quiet=True`` skips the warning
-    (the CLI, whose ``main`` may run inside a process that already uses JAX).
-    """
-    if n is None:
-        n = _usable_cores()
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise PendulabError(f"configure_cpu_devices: n must be an integer >= 1, got {n!r}")
-    if _backends_started():
-        try:
-            have = len(jax.devices("cpu"))
-        except RuntimeError:
-            have = 0
-        if have != n and not quiet:
-            warnings.warn(f"pendulab.batch.configure_cpu_devices({n}): JAX's backend has "
-                          f"already started with {have} CPU device(s); call it right after "
-                          f"'import pendulab', before any JAX operation, or set XLA_FLAGS="
-                          f"--xla_force_host_platform_device_count={n}", stacklevel=2)
-        return have
-    jax.config.update("jax_num_cpu_devices", n)
-    return n
-
-
-# -- vectorizable sin/cos ---------------------------------------------------------------
-# Cephes (S. Moshier) sin.c / sinf.c: minimax polynomials on [-pi/4, pi/4]; the pi/2 of
-# the Cody-Waite reduction is split in three parts (Cephes' DP1..3 for pi/4, doubled:
-# exact), so k * part is exact for the k that occur.
-_PIO2_64 = (1.57079625129699707031, 7.54978941586159635335e-8, 5.39030285815811905290e-15)
-_SIN_64 = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
-           -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
-_COS_64 = (-1.13585365213876817300e-11, 2.08757008419747316778e-9,
-           -2.75573141792967388112e-7, 2.48015872888517045348e-5,
-           -1.38888888888730564116e-3, 4.16666666666665929218e-2)
-_PIO2_32 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
-_SIN_32 = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
-_COS_32 = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
-
-
-def _horner(coefs: Sequence[float], u: Any) -> Any:
-    acc = coefs[0]
-    for c in coefs[1:]:
-        acc = acc * u + c
-    return acc
-
-
-def _sincos(x: Any) -> tuple[Any, Any]:
-    """(sin x, cos x) by plain arithmetic: reduce by pi/2, two polynomials, quadrant."""
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        return jnp.sin(x), jnp.cos(x)  # complex (complex step) or integer: the exact path
-    single = x.dtype == jnp.float32
-    pio2, sin_c, cos_c = (_PIO2_32, _SIN_32, _COS_32) if single else (
-        _PIO2_64, _SIN_64, _COS_64)
-    k = jnp.round(x * (2.0 / math.pi))
-    r = ((x - k * pio2[0]) - k * pio2[1]) - k * pio2[2]
-    rr = r * r
-    s = r + r * rr * _horner(sin_c, rr)
-    c = 1.0 - 0.5 * rr + rr * rr * _horner(cos_c, rr)
-    q = k - 4.0 * jnp.floor(0.25 * k)  # quadrant 0..3
-    odd = (q == 1.0) | (q == 3.0)
-    sin_x = jnp.where(odd, c, s)
-    cos_x = jnp.where(odd, s, c)
-    sin_x = jnp.where(q >= 2.0, -sin_x, sin_x)
-    cos_x = jnp.where((q == 1.0) | (q == 2.0), -cos_x, cos_x)
-    return sin_x, cos_x
-
-
-class _VectorMath:
-    """``jax.numpy`` with :func:`sin`/:func:`cos` replaced by vectorizable polynomials.
-
-    Passed as the ``xp`` namespace of the core's model and integrator functions, so the
-    physics code is the same; only how sin and cos are evaluated changes.
-    """
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(jnp, name)
-
-    @staticmethod
-    def sin(x: Any) -> Any:
-        return _sincos(x)[0]
-
-    @staticmethod
-    def cos(x: Any) -> Any:
-        return _sincos(x)[1]
-
-    def __repr__(self) -> str:
-        return "pendulab.batch.vector_math"
-
-
-#: The array namespace the kernel uses with ``vector_trig=True``.
-vector_math = _VectorMath()
 
 
 # -- reducers ---------------------------------------------------------------------------
@@ -509,7 +394,7 @@ def _prepare_params(params: Params | None, n: int, dtype: Any) -> tuple[dict, di
         leaf = np.asarray(getattr(p, name))
         if leaf.dtype.kind == "c":
             raise PendulabError(f"parameter {name}: rollout simulates real values; complex "
-                                "(complex-step) parameters need pendulab.simulate")
+                                "(complex-step) parameters need pendulab.simulation")
         if leaf.ndim == 0 or leaf.shape == (1,):
             scalars[name] = leaf.reshape(()).astype(dtype)
         elif leaf.shape == (n,):

@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
-from pendulab.io import atomic_write_text
 from pendulab.models import STATE_NAMES
 
 FORMAT = "pendulab.policy/1"

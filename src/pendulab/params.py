@@ -211,7 +211,7 @@ class Params:
     @classmethod
     def from_toml(cls, path: str | Path) -> Params:
         """Load from a TOML file (``[params]`` table or top-level keys)."""
-        from pendulab.io import read_toml
+        from pendulab._internal.io import read_toml
 
         data = read_toml(path, f"parameter file {path}")
         return cls.from_mapping(data, source=f"parameter file {path}")
@@ -220,7 +220,7 @@ class Params:
         """Write atomically as a ``[params]`` table (scalar sets only)."""
         import tomli_w
 
-        from pendulab.io import atomic_write_text
+        from pendulab._internal.io import atomic_write_text
 
         if self.batch_shape != ():
             raise PendulabError("to_toml: only a single parameter set can be saved, "

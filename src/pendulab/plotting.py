@@ -1,45 +1,18 @@
-"""Figures. Each function draws one figure and writes it as a PNG, atomically."""
+"""The trajectory figure (x, alpha and V against time), drawn by ``pendulab simulate
+--plot`` and the cross-evaluation. Figure setup helpers live in
+:mod:`pendulab._internal.figures`."""
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from pendulab.io import atomic_write_bytes
-from pendulab.simulate import Trajectory
+from pendulab._internal.figures import bounded_ylim, draw_bounds, pyplot, save_figure
+from pendulab.simulation import Trajectory
 
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig, path: str | Path, dpi: int = 150) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def draw_bounds(ax, bound: float) -> None:
-    """Dashed red lines at +/- bound (the paper's safe region)."""
-    for sign in (-1, 1):
-        ax.axhline(sign * bound, color="tab:red", lw=0.9, ls="--", alpha=0.75)
-
-
-def bounded_ylim(ax, data: Sequence[np.ndarray], bound: float) -> None:
-    """Show the bounds with room around them; a run that blows up leaves the axes
-    (the view stops at 4x the bound) instead of squashing every other curve flat."""
-    finite = [np.abs(d[np.isfinite(d)]) for d in data]
-    peak = max((float(f.max()) for f in finite if f.size), default=0.0)
-    lim = min(max(1.15 * peak, 1.5 * bound), 4.0 * bound)
-    ax.set_ylim(-lim, lim)
+__all__ = ["plot_trajectories"]
 
 
 def plot_trajectories(trajectories: Sequence[Trajectory], labels: Sequence[str],
@@ -50,7 +23,7 @@ def plot_trajectories(trajectories: Sequence[Trajectory], labels: Sequence[str],
     per run. Dashed red lines bound the paper's safe region (|x| <= 0.2 m,
     |alpha| <= 0.2 rad); the y-ranges stop at 4x the bounds, so a diverging run leaves
     the frame instead of flattening the others."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8.5, 7.5), sharex=True,
                              gridspec_kw={"hspace": 0.12, "height_ratios": (1, 1, 0.7)})
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]

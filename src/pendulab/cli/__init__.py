@@ -1,0 +1,94 @@
+"""The ``pendulab`` command line.
+
+Every user error ends in one line on stderr (``pendulab: error: ...``) and exit code 2,
+never a traceback: :func:`main` runs the Typer app in non-standalone mode and turns
+:class:`~pendulab.errors.PendulabError` and Typer's usage errors into that line.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Annotated
+
+import typer
+from typer.exceptions import TyperException
+
+from pendulab._internal.version import VERSION
+from pendulab.cli.evaluate import evaluate_cmd
+from pendulab.cli.export import export_cmd, import_torch_cmd
+from pendulab.cli.lab import lab_cmd
+from pendulab.cli.params import models_list, params_app
+from pendulab.cli.reproduce import reproduce_cmd
+from pendulab.cli.roa import roa_cmd
+from pendulab.cli.sensitivity import sensitivity_app
+from pendulab.cli.simulate import linearize_cmd, lqr_cmd, simulate_cmd
+from pendulab.cli.train import train_cmd
+from pendulab.errors import PendulabError
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  rich_markup_mode=None,
+                  help="Inverted pendulum on a cart (Quanser IP02): models, simulation, "
+                       "controllers.")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"pendulab {VERSION}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: Annotated[bool, typer.Option(
+        "--version", callback=_version, is_eager=True,
+        help="Print the version and exit.")] = False) -> None:
+    """Inverted pendulum on a cart (Quanser IP02): models, simulation, controllers."""
+
+
+# One module per command (heavy imports wait inside the command functions).
+app.add_typer(params_app, name="params")
+app.command("models")(models_list)
+app.command("simulate")(simulate_cmd)
+app.command("lqr")(lqr_cmd)
+app.command("linearize")(linearize_cmd)
+app.command("train")(train_cmd)
+app.command("evaluate")(evaluate_cmd)
+app.command("lab")(lab_cmd)
+app.command("roa")(roa_cmd)
+app.command("reproduce")(reproduce_cmd)
+app.command("export")(export_cmd)
+app.command("import-torch")(import_torch_cmd)
+app.add_typer(sensitivity_app, name="sensitivity")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the app, turning user errors into one line and exit code 2."""
+    from pendulab._internal.devices import configure_cpu_devices
+
+    configure_cpu_devices(quiet=True)  # one CPU device per core, before JAX starts
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:
+        argv = ["--help"]
+    try:
+        result = app(args=argv, standalone_mode=False, prog_name="pendulab")
+    except PendulabError as err:
+        print(f"pendulab: error: {err}", file=sys.stderr)
+        return 2
+    except TyperException as err:  # usage errors: unknown option, bad type, missing value
+        print(f"pendulab: error: {' '.join(err.format_message().split())}", file=sys.stderr)
+        return 2
+    except OSError as err:  # unwritable output folder, disk full, ...
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"pendulab: error: {where}{err.strerror or err}", file=sys.stderr)
+        return 2
+    except typer.Abort:
+        print("pendulab: aborted", file=sys.stderr)
+        return 130
+    except typer.Exit as ex:
+        return ex.exit_code
+    return result if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""What the commands share: reading ``--params``, ``--controller`` and number lists.
+
+Every function raises :class:`~pendulab.errors.PendulabError` on bad input; the entry
+point (:func:`pendulab.cli`) prints it as one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from pendulab._internal.validate import parse_floats
+
+__all__ = ["ParamsOption", "load_params", "parse_floats", "resolve_controller"]
+
+ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
+                                                    "(default: the paper's table).")]
+
+
+def load_params(path: Path | None):
+    """The parameter file's values, or the paper's table when ``path`` is None."""
+    from pendulab.params import Params
+
+    return Params() if path is None else Params.from_toml(path)
+
+
+def resolve_controller(spec: str, model: Any, p: Any):
+    """``--controller``: ``lqr`` (designed on ``model`` with parameters ``p``), ``zero``,
+    ``constant:VOLTS`` or a policy file."""
+    from pendulab import lqr
+    from pendulab.controllers import load_controller
+
+    if spec == "lqr":
+        return lqr.design(model, p)
+    return load_controller(spec)

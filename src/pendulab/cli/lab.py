@@ -1,0 +1,161 @@
+"""``pendulab lab``: the virtual lab from the command line (``docs/virtual-lab.md``).
+
+:func:`lab_cmd` is registered on the main app in :mod:`pendulab.cli`. It parses options,
+loads the preset and the controllers, and calls :func:`pendulab.virtual_lab.lab.run_protocol`
+and :func:`pendulab.virtual_lab.report.write_report` (or, with ``--sweep``,
+:func:`pendulab.virtual_lab.lab.sweep` and :func:`~pendulab.virtual_lab.report.write_sweep`),
+so the API and the command give the same numbers. Every bad option raises one
+:class:`~pendulab.errors.PendulabError` line (exit code 2).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from pendulab.errors import PendulabError
+
+_POLICY_HELP = ("Controller: a policy file (pendulab.policy/1), lqr (designed on the lab "
+                "model with the nominal parameters), zero or constant:VOLTS; repeat for "
+                "several.")
+_SWEEP_HELP = ("KNOB=V1,V2,...: instead of the protocol report, survival against one "
+               "imperfection (delay [samples], cutoff [Hz], friction [N], rate [Hz], "
+               "x_noise [m], alpha_noise [rad], or a parameter name such as B_c: relative "
+               "error of the true value); repeat for several sweeps.")
+
+
+def _controllers(specs: list[str], params) -> dict[str, object]:
+    """name -> Policy; names are file stems (the spec itself where stems collide)."""
+    from pendulab import lqr
+    from pendulab.controllers import load_controller
+
+    if len(set(specs)) != len(specs):
+        dup = next(s for s in specs if specs.count(s) > 1)
+        raise PendulabError(f"--policy {dup}: given twice; give each controller once")
+    stems = [Path(s).stem if s.endswith(".json") else s for s in specs]
+    out = {}
+    for spec, stem in zip(specs, stems, strict=True):
+        name = stem if stems.count(stem) == 1 else spec
+        out[name] = lqr.design("lab", params) if spec == "lqr" else load_controller(spec)
+    return out
+
+
+def parse_sweep(text: str) -> tuple[str, list[float]]:
+    """``KNOB=V1,V2,...`` -> (knob, values); values finite numbers."""
+    from pendulab.virtual_lab.lab import knob_label
+
+    knob, sep, rest = text.partition("=")
+    knob = knob.strip()
+    if not sep or not knob:
+        raise PendulabError(f"--sweep {text!r}: expected KNOB=V1,V2,... (e.g. delay=0,1,2,4)")
+    knob_label(knob)
+    try:
+        values = [float(v) for v in rest.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise PendulabError(f"--sweep {text!r}: values must be comma-separated numbers"
+                            ) from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise PendulabError(f"--sweep {text!r}: give one or more finite values")
+    return knob, values
+
+
+def lab_cmd(
+    policy: Annotated[list[str] | None, typer.Option("--policy", help=_POLICY_HELP)] = None,
+    preset: Annotated[str, typer.Option(
+        help="ideal | quanser-ip02 | a TOML file with the same schema.")] = "quanser-ip02",
+    runs: Annotated[int | None, typer.Option(help="Runs per controller (preset: 5).")] = None,
+    duration: Annotated[float | None, typer.Option(
+        help="Seconds per run after engagement (preset: 40).")] = None,
+    seed: Annotated[int | None, typer.Option(
+        help="Seed of the runs' initial states, parameters and noise (preset: 0).")] = None,
+    taps: Annotated[str | None, typer.Option(
+        help="Taps TIME:ANGLE<deg|rad>, comma-separated, e.g. 10:+14deg,20:-14deg "
+             "(+: counter-clockwise).")] = None,
+    tap_calibration: Annotated[str | None, typer.Option(
+        help="energy (the same push for every controller) | closed-loop (the push that "
+             "deflects this controller's pendulum by the angle in the training "
+             "simulation); preset: energy.")] = None,
+    rate: Annotated[float | None, typer.Option(
+        help="Controller rate [Hz] (preset: 500; 100 as in training).")] = None,
+    delay: Annotated[int | None, typer.Option(
+        help="Loop delay in controller samples (preset: 1).")] = None,
+    params: Annotated[Path | None, typer.Option(
+        "--params", help="Nominal parameters, TOML (default: the paper's table).")] = None,
+    sweep: Annotated[list[str] | None, typer.Option("--sweep", help=_SWEEP_HELP)] = None,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("lab"),
+    plots: Annotated[bool, typer.Option(help="Draw the figures.")] = True,
+) -> None:
+    """Run controllers through the virtual lab: the paper's protocol on a realistic rig.
+
+    Writes a CSV per run, summary.csv, summary.md and figures (x and alpha per run, as in
+    the paper's appendix) into --out; with --sweep, survival against one imperfection.
+    """
+    from pendulab.params import Params
+    from pendulab.virtual_lab.config import load_config, parse_taps
+    from pendulab.virtual_lab.lab import run_protocol
+    from pendulab.virtual_lab.lab import sweep as run_sweep
+    from pendulab.virtual_lab.report import write_report, write_sweep
+
+    if not policy:
+        raise PendulabError("--policy: give at least one controller (e.g. --policy lqr "
+                            "--policy lab.json)")
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    cfg = load_config(preset)
+    changes: dict[str, dict] = {"protocol": {}, "loop": {}}
+    for key, value in (("runs", runs), ("duration", duration), ("seed", seed),
+                       ("tap_calibration", tap_calibration)):
+        if value is not None:
+            changes["protocol"][key] = value
+    if taps is not None:
+        changes["protocol"]["taps"] = parse_taps(taps)
+    for key, value in (("rate", rate), ("delay", delay)):
+        if value is not None:
+            changes["loop"][key] = value
+    cfg = _with_option_names(cfg, changes)
+    sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
+    p = None if params is None else Params.from_toml(params)
+    controllers = _controllers(list(policy), p)
+    if sweeps:
+        written = []
+        for knob, values in sweeps:
+            res = run_sweep(controllers, cfg, knob, values, p)
+            for name in res.survived:
+                pairs = ", ".join(f"{v:g}: {k}/{res.runs}"
+                                  for v, k in zip(res.values, res.survived[name], strict=True))
+                typer.echo(f"{name:16s} {knob} -> survived {pairs}")
+            written += write_sweep(res, out, plots=plots)
+        cfg.to_toml(out / "config.toml")
+        typer.echo(f"wrote {', '.join(str(w) for w in [*written, out / 'config.toml'])}")
+        return
+    results = run_protocol(controllers, cfg, p)
+    written = write_report(results, out, plots=plots)
+    for name, res in results.items():
+        fails = ", ".join(f"#{m.run} {m.reason} at {m.fail_time:.2f} s" for m in res.metrics
+                          if not m.survived) or "no failures"
+        tv = sorted(m.voltage_tv_per_s for m in res.metrics)[len(res.metrics) // 2]
+        typer.echo(f"{name:16s} survived {res.survived}/{len(res.metrics)} ({fails}); "
+                   f"median V TV {tv:.1f} V/s")
+    typer.echo(f"wrote {len(written)} files into {out} (summary.md, summary.csv, ...)")
+
+
+#: LabConfig field -> the option that sets it, for error messages.
+_OPTIONS = {"[protocol] runs": "--runs", "[protocol] duration": "--duration",
+            "[protocol] seed": "--seed", "[protocol] tap_calibration": "--tap-calibration",
+            "[protocol] taps": "--taps", "[loop] rate": "--rate", "[loop] delay": "--delay"}
+
+
+def _with_option_names(cfg, changes):
+    """Apply the option overrides, naming the option (not the TOML key) in any error."""
+    try:
+        return cfg.replace("options", **changes)
+    except PendulabError as err:
+        text = str(err)
+        for key, option in _OPTIONS.items():
+            prefix = f"options: {key}"
+            if text.startswith(prefix):
+                raise PendulabError(option + text[len(prefix):]) from None
+        raise

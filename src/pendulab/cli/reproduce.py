@@ -1,0 +1,76 @@
+"""``pendulab reproduce``: the whole study in one command (:mod:`pendulab.study.pipeline`).
+
+Rerunning with the same ``--out`` reuses the finished stages and resumes an interrupted
+one; changing a size redoes the stages that depend on it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def reproduce_cmd(
+    out: Annotated[Path, typer.Option(help="Run directory (created; rerun to resume).")
+                   ] = Path("pendulab-study"),
+    preset: Annotated[str, typer.Option(
+        help="quick (few seeds and samples, minutes) | full (the paper's sizes, 8 seeds) | "
+             "smoke (CI's end-to-end check).")] = "quick",
+    full: Annotated[bool, typer.Option("--full", help="Same as --preset full.")] = False,
+    quick: Annotated[bool, typer.Option("--quick", help="Same as --preset quick.")] = False,
+    seeds: Annotated[str | None, typer.Option(
+        help="Training seeds per model, e.g. 0-7 or 0,2,5.")] = None,
+    max_episodes: Annotated[int | None, typer.Option(
+        help="Training episodes per seed at most.")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(
+        help="Cross-evaluation starts per controller and model.")] = None,
+    dgsm_samples: Annotated[int | None, typer.Option(help="DGSM Sobol points.")] = None,
+    sobol_samples: Annotated[int | None, typer.Option(
+        help="SALib base sample for the total indices (power of 2; 0 = skip).")] = None,
+    roa_samples: Annotated[int | None, typer.Option(
+        help="Uniform region-of-attraction samples per seed.")] = None,
+    roa_adaptive_samples: Annotated[int | None, typer.Option(
+        help="Adaptive (the paper's scheme) samples per seed; 0 = skip.")] = None,
+    lab_runs: Annotated[int | None, typer.Option(help="Virtual lab runs per controller.")
+                        ] = None,
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="Any study setting as KEY=VALUE (e.g. roa_duration=20, "
+                      "lab_taps=10:+10deg, gif=false); see docs/reproduce.md.")] = None,
+    only: Annotated[list[str] | None, typer.Option(
+        "--only", help="Run up to this stage (train, evaluate, sensitivity, dgsm, roa, "
+                       "lab, report).")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress",
+                                           help="Progress bars while training.")] = True,
+) -> None:
+    """Reproduce the paper's study: train, cross-evaluate, sensitivity, DGSM, region of
+    attraction, virtual lab, and a report (report.html, report.md) beside the paper's
+    numbers."""
+    from pendulab.errors import PendulabError
+    from pendulab.study.config import PRESETS, parse_setting
+    from pendulab.study.pipeline import run_study
+    from pendulab.train.run import parse_seeds
+
+    if full and quick:
+        raise PendulabError("--full and --quick: choose one")
+    name = "full" if full else "quick" if quick else preset
+    if name not in PRESETS:
+        raise PendulabError(f"--preset: unknown preset {name!r}; allowed "
+                            f"{', '.join(PRESETS)}")
+    changes = {k: v for k, v in dict(
+        max_episodes=max_episodes, eval_episodes=eval_episodes, dgsm_samples=dgsm_samples,
+        sobol_samples=sobol_samples, roa_samples=roa_samples,
+        roa_adaptive_samples=roa_adaptive_samples, lab_runs=lab_runs).items()
+        if v is not None}
+    if seeds is not None:
+        changes["seeds"] = parse_seeds(seeds)
+    for item in set_ or []:
+        key, value = parse_setting(item)
+        changes[key] = value
+    cfg = PRESETS[name].replace(**changes)
+    results = run_study(out, cfg, only=only, progress=progress, log=typer.echo)
+    if "report" in results:
+        verdicts = results["report"]["claims"]
+        typer.echo("\n".join(f"  {k}: {v}" for k, v in verdicts.items()))
+        typer.echo(f"wrote {out / 'report.html'} and {out / 'report.md'}")

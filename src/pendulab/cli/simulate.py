@@ -1,0 +1,89 @@
+"""``pendulab simulate``, ``pendulab lqr`` and ``pendulab linearize``: one closed-loop
+run, an LQR design, a model's linearization."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from pendulab.cli.common import ParamsOption, load_params, parse_floats, resolve_controller
+
+__all__ = ["linearize_cmd", "lqr_cmd", "simulate_cmd"]
+
+
+def simulate_cmd(
+    model: Annotated[str, typer.Option(help="Plant model (see `pendulab models`).")] = "lab",
+    controller: Annotated[str, typer.Option(
+        help="zero | constant:VOLTS | lqr (designed on --model) | a policy JSON file."
+    )] = "lqr",
+    x0: Annotated[str, typer.Option(help="Initial state x,x_dot,alpha,alpha_dot (SI).")
+                  ] = "0,0,0.1,0",
+    duration: Annotated[float, typer.Option(help="Seconds to simulate.")] = 10.0,
+    h: Annotated[float, typer.Option(help="Plant integration step [s].")] = 0.01,
+    control_period: Annotated[float | None, typer.Option(
+        help="Controller sampling period [s], a multiple of h (default h).")] = None,
+    integrator: Annotated[str, typer.Option(help="semi-implicit-euler | rk4.")
+                          ] = "semi-implicit-euler",
+    params: ParamsOption = None,
+    out: Annotated[Path, typer.Option(help="CSV to write (t,x,x_dot,alpha,alpha_dot,V).")
+                   ] = Path("trajectory.csv"),
+    plot: Annotated[Path | None, typer.Option(help="Also draw x, alpha and V to this PNG.")
+                    ] = None,
+) -> None:
+    """Simulate one closed-loop run and write its trajectory."""
+    from pendulab.models import get_model
+    from pendulab.plotting import plot_trajectories
+    from pendulab.simulation import simulate
+
+    f = get_model(model)
+    p = load_params(params)
+    z0 = parse_floats(x0, "--x0", (4,))
+    ctrl = resolve_controller(controller, f, p)
+    traj = simulate(f, ctrl, z0, duration, p, h=h, control_period=control_period,
+                    integrator=integrator)
+    traj.to_csv(str(out))
+    typer.echo(f"wrote {out} ({len(traj.t)} rows; final x = {traj.z[-1, 0]:+.4f} m, "
+               f"alpha = {traj.z[-1, 2]:+.4f} rad)")
+    if plot is not None:
+        plot_trajectories([traj], [f"{controller} on {f.name}"], plot,
+                          title=f"{f.name} model, controller {controller}, x0 = ({x0})")
+        typer.echo(f"wrote {plot}")
+
+
+def lqr_cmd(
+    model: Annotated[str, typer.Option(help="Model to linearize at upright.")] = "lab",
+    Q: Annotated[str, typer.Option("--Q", help="State weights x,x_dot,alpha,alpha_dot.")
+                 ] = "35,0.1,350,0.1",
+    R: Annotated[float, typer.Option("--R", help="Voltage weight (> 0).")] = 0.02,
+    params: ParamsOption = None,
+    out: Annotated[Path, typer.Option(help="Policy file to write (pendulab.policy/1).")
+                   ] = Path("lqr.json"),
+) -> None:
+    """Design an LQR gain on a model's linearization and write it as a policy file."""
+    import numpy as np
+
+    from pendulab import lqr
+
+    policy = lqr.design(model, load_params(params), parse_floats(Q, "--Q", (4,)), R)
+    policy.save(out)
+    K = np.asarray(policy.metadata["K"])
+    typer.echo(f"K = [{', '.join(f'{k:.5g}' for k in K)}]  (V = -K z); wrote {out}")
+
+
+def linearize_cmd(
+    model: Annotated[str, typer.Option(help="Model to linearize.")] = "lab",
+    x0: Annotated[str, typer.Option(help="Equilibrium state.")] = "0,0,0,0",
+    V: Annotated[float, typer.Option("--V", help="Equilibrium voltage.")] = 0.0,
+    params: ParamsOption = None,
+) -> None:
+    """Print A, B and the open-loop eigenvalues of a model's linearization."""
+    import numpy as np
+
+    from pendulab.models import linearize
+
+    A, B = linearize(model, parse_floats(x0, "--x0", (4,)), V, load_params(params))
+    np.set_printoptions(precision=5, suppress=False, linewidth=120)
+    typer.echo(f"A =\n{np.asarray(A)}\nB =\n{np.asarray(B)}")
+    typer.echo(f"eigenvalues: {np.linalg.eigvals(np.asarray(A))}")

@@ -1,0 +1,146 @@
+"""``pendulab train``: REINFORCE controllers from the command line.
+
+:func:`train_cmd` is a Typer command function; ``pendulab.cli`` registers it as
+``train``. Options left out take the preset's values (``--preset paper``: the paper's
+algorithm, see :class:`pendulab.train.run.TrainConfig`). Every bad option ends in one
+:class:`~pendulab.errors.PendulabError` line naming it.
+"""
+
+from __future__ import annotations
+
+import time
+from functools import partial
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+#: Options that --resume accepts besides the folder (all others come from config.toml).
+RESUME_OPTIONS = ("--episodes", "--progress/--no-progress", "--devices")
+
+
+def train_cmd(
+    model: Annotated[str | None, typer.Option(
+        help="Plant model to train on (see `pendulab models`); preset: lab.")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="Seeds, one controller each: 0-7, 0,3,5 or 0-3,8; preset: 0.")] = None,
+    episodes: Annotated[int | None, typer.Option(
+        help="Episode limit per seed (not converged after it); preset: 20000.")] = None,
+    lr: Annotated[float | None, typer.Option(
+        help="NAdam learning rate; preset: per model (lab 5e-4, lti 5e-4).")] = None,
+    gamma: Annotated[float | None, typer.Option(help="Discount in [0, 1]; preset: 0.99.")
+                     ] = None,
+    threshold: Annotated[float | None, typer.Option(
+        help="Mean return of the last --window episodes that completes a seed; "
+             "preset: 1950.")] = None,
+    window: Annotated[int | None, typer.Option(
+        help="Episodes in that running mean; preset: 100.")] = None,
+    preset: Annotated[str, typer.Option(help="Base configuration: paper.")] = "paper",
+    params: Annotated[Path | None, typer.Option(
+        "--params", help="TOML parameter file of the rig (default: the paper's table).")
+                      ] = None,
+    episodes_per_update: Annotated[int | None, typer.Option(
+        help="Beyond the paper: episodes averaged per NAdam step; preset: 1.")] = None,
+    normalize_returns: Annotated[bool | None, typer.Option(
+        "--normalize-returns/--no-normalize-returns",
+        help="Beyond the paper: standardise G_t per update; preset: off.")] = None,
+    entropy_coef: Annotated[float | None, typer.Option(
+        help="Beyond the paper: entropy bonus weight; preset: 0.")] = None,
+    out: Annotated[Path | None, typer.Option(
+        help="New run folder (default: runs/train-MODEL-DATE-TIME).")] = None,
+    resume: Annotated[Path | None, typer.Option(
+        help="Continue the run in this folder from its last checkpoint.")] = None,
+    checkpoint_every: Annotated[int | None, typer.Option(
+        help="Episodes between checkpoints; preset: 500.")] = None,
+    devices: Annotated[int | None, typer.Option(
+        help="CPU devices to split the seeds over (default: all, one per seed at most).")
+                       ] = None,
+    progress: Annotated[bool, typer.Option(
+        "--progress/--no-progress", help="Show a live progress bar per seed.")] = True,
+) -> None:
+    """Train controllers with REINFORCE (paper Algorithm 1) and export them as policy files."""
+    from pendulab.errors import PendulabError
+    from pendulab.params import Params
+    from pendulab.train import run as T
+
+    if resume is not None:
+        given = {"--model": model, "--seeds": seeds, "--lr": lr, "--gamma": gamma,
+                 "--threshold": threshold, "--window": window, "--params": params,
+                 "--episodes-per-update": episodes_per_update,
+                 "--normalize-returns": normalize_returns, "--entropy-coef": entropy_coef,
+                 "--out": out, "--checkpoint-every": checkpoint_every}
+        clash = [name for name, value in given.items() if value is not None]
+        if preset != "paper":
+            clash.insert(0, "--preset")
+        if clash:
+            raise PendulabError(f"{clash[0]}: --resume continues the run as configured in "
+                                f"{resume / 'config.toml'}; with --resume only "
+                                f"{', '.join(RESUME_OPTIONS)} are allowed")
+        folder = resume
+        run = partial(T.resume, resume, max_episodes=episodes)
+    else:
+        cfg = T.preset(preset)
+        changes = {"model": model, "lr": lr, "gamma": gamma, "threshold": threshold,
+                   "window": window, "max_episodes": episodes,
+                   "episodes_per_update": episodes_per_update,
+                   "normalize_returns": normalize_returns, "entropy_coef": entropy_coef,
+                   "checkpoint_every": checkpoint_every}
+        cfg = cfg.replace(**{k: v for k, v in changes.items() if v is not None})
+        if seeds is not None:
+            cfg = cfg.replace(seeds=T.parse_seeds(seeds))
+        if params is not None:
+            cfg = cfg.replace(params=Params.from_toml(params).as_dict())
+        cfg = _with_option_names(cfg)
+        if out is None:
+            out = Path("runs") / f"train-{cfg.model}-{time.strftime('%Y%m%d-%H%M%S')}"
+        folder, run = out, partial(T.train, cfg, out)
+    try:
+        result = run(progress=progress, devices=devices)
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted; the last checkpoint is in {folder}: continue with "
+                   f"pendulab train --resume {folder}", err=True)
+        raise typer.Exit(130) from None
+    _report(result)
+
+
+#: TrainConfig field -> the CLI option that sets it (for error messages).
+_OPTION_NAMES = {"max_episodes": "--episodes", "lr": "--lr", "gamma": "--gamma",
+                 "threshold": "--threshold", "window": "--window",
+                 "episodes_per_update": "--episodes-per-update",
+                 "entropy_coef": "--entropy-coef", "checkpoint_every": "--checkpoint-every"}
+
+
+def _with_option_names(cfg):
+    """Validate, rephrasing 'config: lr must be ...' as '--lr must be ...'."""
+    from pendulab.errors import PendulabError
+    from pendulab.train.run import validate
+
+    try:
+        validate(cfg)
+    except PendulabError as err:
+        text = str(err).removeprefix("config: ")
+        for field, option in _OPTION_NAMES.items():
+            if text.startswith(field + " "):
+                text = option + text[len(field):]
+                break
+        raise PendulabError(text) from None
+    return cfg
+
+
+def _report(result) -> None:
+    cfg = result.config
+    for s in result.seeds:
+        if s.converged:
+            when = "" if s.wall_time_s is None else f" ({s.wall_time_s:.1f} s)"
+            line = f"seed {s.seed}: converged after {s.converged_at} episodes{when}; {s.policy}"
+            if s.balance_fraction is not None:
+                line += (f" balances {cfg.model} for {cfg.horizon * cfg.h:g} s from "
+                         f"{100 * s.balance_fraction:.1f} % of 200 random starts")
+        else:
+            mean = "n/a" if s.running_mean is None else f"{s.running_mean:.0f}"
+            line = (f"seed {s.seed}: not converged after {s.episodes} episodes (mean return "
+                    f"of the last {cfg.window}: {mean})")
+        typer.echo(line)
+    state = "" if result.status == "complete" else f" ({result.status}; --resume to continue)"
+    typer.echo(f"{len(result.converged)}/{len(result.seeds)} seeds converged in "
+               f"{result.wall_time_s:.1f} s{state}; run folder {result.out_dir}")

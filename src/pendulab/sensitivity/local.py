@@ -1,0 +1,374 @@
+"""Local sensitivity trajectories of the closed loop to the 12 model parameters.
+
+The paper (section 4, eq. ``sensitivity_matrix``) defines the scaled sensitivity of state
+``z_j`` to parameter ``p_k`` at the nominal parameters ``p*`` as
+
+    S[t, j, k] = dz_j(t)/dp_k (p*) * p*_k,
+
+i.e. the change of ``z_j`` per *relative* change of ``p_k``. Scaling by the nominal value
+makes parameters of very different magnitude (``J_m = 3.9e-7``, ``g = 9.8``) comparable;
+a parameter whose nominal value is 0 (allowed for ``B_p``, ``B_c``, ``J_m``, ``K_m``,
+``g``) therefore has sensitivity 0 by definition.
+
+We differentiate with respect to the relative perturbation ``u`` in
+``p = p* (1 + u)`` at ``u = 0``, so that ``dz/du_k = p*_k dz/dp_k = S[., ., k]``
+directly. The trajectory is the *same* discrete simulation as :func:`pendulab.simulation`
+(the same :func:`~pendulab.simulation.control_step`, integrator and step, in a
+``lax.scan``), so the sensitivities are those of the simulated trajectory, not of a
+re-derived continuous model. Four methods:
+
+``forward``
+    forward-mode AD, ``jax.jacfwd`` (12 tangents pushed through one scan);
+``reverse``
+    reverse-mode AD, ``jax.jacrev`` (the paper's JAX comparison). It stores the scan and
+    needs one backward pass per *output*, 4 (T+1) of them, against 12 inputs, so it is
+    the slowest by far on long horizons (about 6 s for 40 s on 2 CPU cores, against
+    ~30 ms for the others): the right tool for a scalar cost, not for trajectories;
+``complex-step``
+    eq. ``complex_diff``: ``dz/du_k ~ Im z(p* (1 + i s e_k)) / s`` with ``s = step``
+    (1e-30). All twelve perturbations run as ONE batched complex simulation: every
+    parameter leaf is a complex array of shape (12,) whose k-th entry carries the
+    perturbation of parameter k. Since every model is holomorphic and pendulab's ReLU
+    and saturation branch on the real part, this is exact to rounding (no subtractive
+    cancellation, so ``s`` can be tiny);
+``complex-step-naive``
+    the paper's failure mode: the same complex step, but the controller's ReLU and
+    voltage clip are evaluated the way a naive port to complex numbers does it, on the
+    real and imaginary parts separately (the "CReLU" of complex-valued networks,
+    ``max(Re h, 0) + i max(Im h, 0)``, and ``clip(Re V) + i clip(Im V)``). They are exact
+    on reals, but the imaginary part carries the derivative, so a ReLU passes only
+    positive derivatives, whichever side of the kink the unit is on, and the clip passes
+    the derivative of a *saturated* voltage, whose true derivative is 0. The paper does
+    not print its implementation; this variant reproduces what its ``K_t`` figure shows:
+    in the controlled linear system the complex-step curves of the cart and pendulum
+    velocities leave the AD ones at the beginning of the trajectory, while the voltage
+    saturates, and rejoin them afterwards (for ``controllers.linear_as_mlp`` the paired
+    ReLU units cancel CReLU's error, so the clip alone breaks it; a trained network is
+    wrong throughout). The uncontrolled system (``controllers.zero()``, V = 0 with no
+    dependence on the state) has no ReLU in the loop and stays exact.
+
+:func:`compare_methods` reports the relative mean square error between methods and their
+wall time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pendulab.controllers import Policy
+from pendulab.errors import PendulabError
+from pendulab.integrators import get_integrator
+from pendulab.models import Model, get_model
+from pendulab.params import NAMES, Params
+from pendulab.simulation import (
+    DEFAULT_H,
+    DEFAULT_VOLTAGE_LIMIT,
+    check_timing,
+    control_step,
+)
+
+METHODS: tuple[str, ...] = ("forward", "reverse", "complex-step", "complex-step-naive")
+
+
+@dataclass(frozen=True)
+class LocalSensitivity:
+    """Sensitivity trajectories: ``S[k, j, i] = p*_i dz_j/dp_i`` at time ``t[k]``.
+
+    ``t`` (T+1,), ``z`` (T+1, 4) the nominal trajectory, ``S`` (T+1, 4, 12) with the
+    parameter axis in :data:`pendulab.params.NAMES` order.
+    """
+
+    t: np.ndarray
+    z: np.ndarray
+    S: np.ndarray
+    method: str
+
+    def column(self, param: str) -> np.ndarray:
+        """``S[:, :, k]`` for parameter ``param``: shape (T+1, 4)."""
+        return self.S[:, :, _param_index(param)]
+
+
+def _param_index(param: str) -> int:
+    if param not in NAMES:
+        raise PendulabError(f"unknown parameter {param!r}: allowed names are "
+                            f"{', '.join(NAMES)}")
+    return NAMES.index(param)
+
+
+# -- the naive complex evaluation of the controller --------------------------------
+def naive_relu(h: Any) -> Any:
+    """``max(Re h, 0) + i max(Im h, 0)``: max(h, 0) on reals; in a complex step the
+    derivative is 1 for a positive perturbation on both sides of the kink (true: 0 or 1)."""
+    h = jnp.asarray(h)
+    if not jnp.iscomplexobj(h):
+        return jnp.maximum(h, 0)
+    return jnp.maximum(h.real, 0) + 1j * jnp.maximum(h.imag, 0)
+
+
+def naive_clip(V: Any, limit: float) -> Any:
+    """``clip(Re V) + i clip(Im V)``: clip(V, -L, L) on reals; in a complex step the
+    tiny imaginary part passes unclipped, so a saturated voltage keeps derivative 1
+    (true: 0)."""
+    V = jnp.asarray(V)
+    if not jnp.iscomplexobj(V):
+        return jnp.clip(V, -limit, limit)
+    return jnp.clip(V.real, -limit, limit) + 1j * jnp.clip(V.imag, -limit, limit)
+
+
+def _naive_controller(policy: Policy):
+    """The policy's network evaluated with :func:`naive_relu` and :func:`naive_clip`."""
+    def call(z):
+        h = z
+        for W, b, act in zip(policy.weights, policy.biases, policy.activations,
+                             strict=True):
+            h = h @ jnp.swapaxes(jnp.asarray(W), 0, 1) + b
+            if act == "relu":
+                h = naive_relu(h)
+        return naive_clip(policy.output_scale * h[..., 0], policy.voltage_limit)
+    return call
+
+
+# -- the simulation, as a function of the relative parameter perturbation ----------
+def _rollout(model, controller, p_leaves, z0, *, n, substeps, h, integrator, limit):
+    """States at every plant step, (n*substeps + 1, *batch, 4)."""
+    params = Params.tree_unflatten(None, p_leaves)
+    dtype = jnp.result_type(*p_leaves, z0)
+    batch = jnp.broadcast_shapes(*(jnp.shape(x) for x in p_leaves))
+    zc = tuple(jnp.broadcast_to(z0[i].astype(dtype), batch) for i in range(4))
+
+    def period(z, _):
+        z_next, _, states = control_step(model, controller, params, z, h=h,
+                                         substeps=substeps, integrator=integrator,
+                                         voltage_limit=limit)
+        return z_next, jnp.stack([jnp.stack(s, axis=-1) for s in states])
+
+    _, zs = jax.lax.scan(period, zc, None, length=n)
+    zs = zs.reshape((n * substeps, *batch, 4))
+    return jnp.concatenate([jnp.stack(zc, -1)[None], zs], axis=0)
+
+
+@lru_cache(maxsize=64)
+def _kernel(method, model, n, substeps, h, integrator, limit, step):
+    """A jitted ``(z0, p_star (12,), policy) -> (z (T+1, 4), S (T+1, 4, 12))``."""
+    kw = dict(n=n, substeps=substeps, h=h, integrator=integrator, limit=limit)
+
+    if method in ("forward", "reverse"):
+        jac = jax.jacfwd if method == "forward" else jax.jacrev
+
+        def run(z0, p_star, policy):
+            def traj(u):
+                leaves = tuple(p_star * (1.0 + u))
+                return _rollout(model, policy, leaves, z0, **kw)
+            u0 = jnp.zeros(len(NAMES))
+            return traj(u0), jac(traj)(u0)
+    else:
+        naive = method == "complex-step-naive"
+
+        def run(z0, p_star, policy):
+            ctrl = _naive_controller(policy) if naive else policy
+            # leaf k: shape (12,), entry i = p*_k (1 + i step delta_ik)
+            pert = p_star[:, None] * (1.0 + 1j * step * jnp.eye(len(NAMES)))
+            zs = _rollout(model, ctrl, tuple(pert), z0, **kw)  # (T+1, 12, 4)
+            return jnp.real(zs[:, 0, :]), jnp.swapaxes(jnp.imag(zs), 1, 2) / step
+
+    return jax.jit(run)
+
+
+def _prepare(model, controller, z0, horizon, params, method, h, integrator, step,
+             control_period, voltage_limit):
+    if method not in METHODS:
+        raise PendulabError(f"unknown sensitivity method {method!r}: choose one of "
+                            f"{', '.join(METHODS)}")
+    f = get_model(model)
+    get_integrator(integrator)
+    if not isinstance(controller, Policy):
+        raise PendulabError("controller must be a pendulab Policy (e.g. controllers.zero(),"
+                            f" controllers.linear(K), an MLP), got {type(controller).__name__}")
+    if any(np.ndim(W) != 2 for W in controller.weights):
+        raise PendulabError("controller: one policy at a time (got a batch of policies)")
+    n, substeps = check_timing(horizon, h, control_period, name="horizon")
+    if not (isinstance(step, int | float) and math.isfinite(step) and 0 < step <= 1e-6):
+        raise PendulabError(f"complex step must be a number in (0, 1e-6], got {step!r}")
+    if not (isinstance(voltage_limit, int | float) and math.isfinite(voltage_limit)
+            and voltage_limit > 0):
+        raise PendulabError(f"voltage_limit must be a finite number > 0 (volts), "
+                            f"got {voltage_limit!r}")
+    try:
+        z0 = np.asarray(z0, dtype=float)
+    except (TypeError, ValueError):
+        raise PendulabError("initial state must be 4 numbers (x, x_dot, alpha, "
+                            "alpha_dot)") from None
+    if z0.shape != (4,):
+        raise PendulabError(f"initial state must have shape (4,) (x, x_dot, alpha, "
+                            f"alpha_dot), got shape {z0.shape}")
+    if not np.all(np.isfinite(z0)):
+        raise PendulabError("initial state must be finite")
+    p = Params() if params is None else params
+    if not isinstance(p, Params) or p.batch_shape != ():
+        raise PendulabError("params must be one pendulab Params set (no batch)")
+    p_star = np.asarray(p.as_array(), dtype=float)
+    kernel = _kernel(method, f, n, substeps, float(h), integrator, float(voltage_limit),
+                     float(step))
+    t = np.arange(n * substeps + 1) * float(h)
+    return kernel, (jnp.asarray(z0), jnp.asarray(p_star), controller), t
+
+
+def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: float,
+                      params: Params | None = None, *, method: str = "forward",
+                      h: float = DEFAULT_H, integrator: str = "semi-implicit-euler",
+                      step: float = 1e-30, control_period: float | None = None,
+                      voltage_limit: float = DEFAULT_VOLTAGE_LIMIT) -> LocalSensitivity:
+    """Scaled sensitivity trajectories ``S[t, j, k] = p*_k dz_j(t)/dp_k`` (eq.
+    ``sensitivity_matrix``) of the closed loop ``model`` + ``controller`` from ``z0``
+    over ``horizon`` seconds, simulated exactly as :func:`pendulab.simulation.simulate`
+    (plant step ``h``, controller every ``control_period``, default ``h``).
+
+    ``method`` is one of :data:`METHODS` (see the module docstring); ``step`` is the
+    complex step. Raises :class:`PendulabError` for bad input or a diverged run.
+    """
+    kernel, args, t = _prepare(model, controller, z0, horizon, params, method, h,
+                               integrator, step, control_period, voltage_limit)
+    z, S = kernel(*args)
+    z, S = np.asarray(z), np.asarray(S)
+    # the naive complex step may overflow its (wrong) sensitivities; that is its
+    # failure to report, so only its nominal trajectory must stay finite
+    ok = np.all(np.isfinite(z), axis=1)
+    if method != "complex-step-naive":
+        ok &= np.all(np.isfinite(S), axis=(1, 2))
+    if not np.all(ok):
+        k = int(np.argmax(~ok))
+        raise PendulabError(f"sensitivity simulation diverged: non-finite value at "
+                            f"t = {t[k]:g} s")
+    return LocalSensitivity(t=t, z=z, S=S, method=method)
+
+
+def relative_mse(S_a: np.ndarray, S_b: np.ndarray) -> float:
+    """``sum_{t,j,k} (S_a - S_b)^2 / sum_{t,j,k} S_b^2``: the squared error of ``S_a``
+    relative to the energy of the reference ``S_b`` over the whole trajectory."""
+    S_a, S_b = np.asarray(S_a), np.asarray(S_b)
+    if not (np.all(np.isfinite(S_a)) and np.all(np.isfinite(S_b))):
+        return math.inf
+    denom = float(np.sum(S_b**2))
+    num = float(np.sum((S_a - S_b) ** 2))
+    return num / denom if denom > 0 else (0.0 if num == 0 else math.inf)
+
+
+@dataclass(frozen=True)
+class MethodComparison:
+    """``errors[(a, b)]`` = :func:`relative_mse` of method ``a`` against reference ``b``
+    (every ordered pair); ``seconds[m]`` = median wall time of one run of method ``m``
+    after compilation; ``results[m]`` the sensitivities."""
+
+    errors: dict[tuple[str, str], float]
+    seconds: dict[str, float]
+    results: dict[str, LocalSensitivity]
+
+
+def compare_methods(model: str | Model, controller: Policy, z0: Any, horizon: float,
+                    params: Params | None = None, *,
+                    methods: Sequence[str] = ("forward", "reverse", "complex-step"),
+                    repeats: int = 3, **kwargs: Any) -> MethodComparison:
+    """Run each method, time it (compile excluded: one warm-up call, then the median
+    of ``repeats`` timed calls) and compute the relative MSE of every ordered pair,
+    ``sum (S_a - S_b)^2 / sum S_b^2`` over t, j and k (:func:`relative_mse`)."""
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise PendulabError(f"repeats must be an integer >= 1, got {repeats!r}")
+    if not methods:
+        raise PendulabError("methods: need at least one method")
+    results, seconds = {}, {}
+    for m in methods:
+        results[m] = local_sensitivity(model, controller, z0, horizon, params, method=m,
+                                       **kwargs)
+        kernel, args, _ = _prepare(model, controller, z0, horizon, params, m,
+                                   kwargs.get("h", DEFAULT_H),
+                                   kwargs.get("integrator", "semi-implicit-euler"),
+                                   kwargs.get("step", 1e-30),
+                                   kwargs.get("control_period"),
+                                   kwargs.get("voltage_limit", DEFAULT_VOLTAGE_LIMIT))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(kernel(*args))
+            times.append(time.perf_counter() - t0)
+        seconds[m] = float(np.median(times))
+    errors = {(a, b): relative_mse(results[a].S, results[b].S)
+              for a in methods for b in methods if a != b}
+    return MethodComparison(errors=errors, seconds=seconds, results=results)
+
+
+def plot_sensitivity(results: Sequence[LocalSensitivity], param: str,
+                     path: str | Path, *, title: str | None = None) -> None:
+    """Every state's scaled sensitivity to ``param`` over time, one panel per state,
+    the methods overlaid (solid first, dashed after), like the paper's ``K_t`` figure."""
+    from pendulab._internal.figures import pyplot, save_figure
+    from pendulab.models import STATE_NAMES
+
+    if isinstance(results, LocalSensitivity):
+        results = [results]
+    if not results:
+        raise PendulabError("plot_sensitivity: need at least one result")
+    k = _param_index(param)
+    plt = pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
+    styles = ["-", "--", ":", "-."]
+    for i, r in enumerate(results):
+        for j, ax in enumerate(axes.flat):
+            ax.plot(r.t, r.S[:, j, k], ls=styles[i % len(styles)], lw=1.4,
+                    label=r.method)
+    for j, ax in enumerate(axes.flat):
+        ax.set_title(f"{param} * d{STATE_NAMES[j]}/d{param}")
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("t [s]")
+    axes.flat[0].legend()
+    fig.suptitle(f"Scaled local sensitivity to {param}" + (f": {title}" if title else ""))
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def plot_sensitivity_grid(results: Sequence[LocalSensitivity], path: str | Path) -> None:
+    """All 12 parameters at once: one row per state, one column per parameter, the
+    y-axis shared along each row so that the columns compare the parameters directly;
+    several methods are overlaid (solid first, dashed after)."""
+    from pendulab._internal.figures import pyplot, save_figure
+    from pendulab.models import STATE_NAMES, STATE_UNITS
+
+    if isinstance(results, LocalSensitivity):
+        results = [results]
+    if not results:
+        raise PendulabError("plot_sensitivity_grid: need at least one result")
+    plt = pyplot()
+    fig, axes = plt.subplots(4, len(NAMES), figsize=(2.1 * len(NAMES), 8.5), sharex=True,
+                             sharey="row")
+    styles = ["-", "--", ":", "-."]
+    for i, r in enumerate(results):
+        for j in range(4):
+            for k in range(len(NAMES)):
+                axes[j, k].plot(r.t, r.S[:, j, k], ls=styles[i % len(styles)], lw=1.2,
+                                label=r.method)
+    for k, name in enumerate(NAMES):
+        axes[0, k].set_title(name)
+        axes[-1, k].set_xlabel("t [s]")
+    for j in range(4):
+        axes[j, 0].set_ylabel(f"{STATE_NAMES[j]} [{STATE_UNITS[j]}]")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=7)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Scaled local sensitivities S = p* dz/dp of every state (rows) to every "
+                 "parameter (columns)")
+    fig.supylabel("p* dz/dp")
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)

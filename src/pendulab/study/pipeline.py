@@ -1,0 +1,109 @@
+"""``pendulab reproduce``: the paper's whole study as stages in one run directory.
+
+Stages, in order (each reads the outputs of the stages before it):
+
+=============  ==========================================================================
+``train``      REINFORCE on the LTI and the lab model, one controller per seed
+``evaluate``   every trained controller on both models (cross-evaluation)
+``sensitivity`` local sensitivity: complex step vs forward/reverse AD, the K_t figure
+``dgsm``       DGSM bounds and rankings: uncontrolled, LTI-trained, lab-trained (lab model)
+``roa``        region of attraction of the paper's three systems and an LQR reference
+``lab``        the virtual lab protocol (5 runs per controller, taps) on the rig preset
+``report``     report.html / report.md beside the paper's numbers (:mod:`pendulab.study.report`)
+=============  ==========================================================================
+
+Each stage writes into ``RUN/<stage>/`` and records ``stage.json`` (its key, status and
+wall time) and ``result.json`` (every number the report uses). A stage's key is a hash of
+the part of the configuration it depends on and of the keys of the stages it reads, so a
+rerun reuses a finished stage whose inputs did not change and redoes it (and every stage
+after it) when they did. An interrupted stage resumes: training from its checkpoints, the
+region of attraction from its finished chunks; the other stages are short and rerun.
+
+Statistics over seeds: the paper trained one controller per model. Here every seed gives
+one LTI-trained and one lab-trained controller; the systems that need both pair them by
+seed. Every claim is reported over the seeds as the median and the 2.5-97.5 % range.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from pendulab._internal.io import atomic_write_text
+from pendulab.errors import PendulabError
+from pendulab.study.config import FORMAT, PRESETS, StudyConfig
+from pendulab.study.stage import (
+    Stage,
+    StageContext,
+    check_finite,
+    json_default,
+    read_json,
+    stage_keys,
+)
+from pendulab.study.stages import dgsm, evaluate, lab, report, roa, sensitivity, train
+
+__all__ = ["STAGES", "run_study"]
+
+#: The stages in the order they run (each reads the results of the ones before it).
+STAGES: tuple[Stage, ...] = (train.STAGE, evaluate.STAGE, sensitivity.STAGE, dgsm.STAGE,
+                             roa.STAGE, lab.STAGE, report.STAGE)
+
+
+def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,
+              only: Sequence[str] | None = None, progress: bool = False,
+              log: Callable[[str], None] = print) -> dict[str, dict[str, Any]]:
+    """Run (or resume) every stage into ``run_dir``; return each stage's result.
+
+    ``only``: stop after the last of these stages (the ones before run as needed).
+    """
+    cfg = (config or PRESETS["quick"]).validate()
+    run = Path(run_dir)
+    if run.exists() and not run.is_dir():
+        raise PendulabError(f"run directory {run} exists and is not a folder")
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run / "study.json", json.dumps(
+        {"format": FORMAT, "config": cfg.as_dict()}, indent=1) + "\n")
+    names = [s.name for s in STAGES]
+    last = len(STAGES) - 1
+    if only:
+        bad = [n for n in only if n not in names]
+        if bad:
+            raise PendulabError(f"unknown stage(s) {', '.join(bad)}; allowed "
+                                f"{', '.join(names)}")
+        last = max(names.index(n) for n in only)
+    keys = stage_keys(cfg, STAGES[:last + 1])
+    results: dict[str, dict[str, Any]] = {}
+    for i, stage in enumerate(STAGES[:last + 1]):
+        key = keys[stage.name]
+        d = run / stage.name
+        meta = read_json(d / "stage.json") or {}
+        done = read_json(d / "result.json")
+        head = f"[{i + 1}/{last + 1}] {stage.title}"
+        if meta.get("key") == key and meta.get("status") == "done" and done is not None:
+            results[stage.name] = done
+            log(f"{head}: reused (finished earlier, {meta.get('wall_s', 0):.1f} s)")
+            continue
+        if meta.get("key") not in (None, key) and d.exists():
+            shutil.rmtree(d)  # inputs changed: nothing in it is valid any more
+        d.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(d / "stage.json", json.dumps(
+            {"key": key, "status": "running", "started": time.time()}) + "\n")
+        log(f"{head} ...")
+        t0 = time.perf_counter()
+        ctx = StageContext(dir=d, run_dir=run, config=cfg, results=results,
+                           progress=progress, log=log)
+        result = stage.run(ctx)
+        wall = time.perf_counter() - t0
+        result = json.loads(json.dumps(result, default=json_default))
+        check_finite(result, stage.name)
+        result["wall_s"] = wall
+        atomic_write_text(d / "result.json", json.dumps(result, indent=1) + "\n")
+        atomic_write_text(d / "stage.json", json.dumps(
+            {"key": key, "status": "done", "wall_s": wall}) + "\n")
+        results[stage.name] = result
+        log(f"{head}: done in {wall:.1f} s")
+    return results

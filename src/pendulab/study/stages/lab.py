@@ -1,0 +1,99 @@
+"""Stage ``lab``: the paper's lab protocol (balancing runs, tapped runs) on the virtual
+rig, and the GIFs of the first seed."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from pendulab import lqr
+from pendulab.stats import over_seeds
+from pendulab.study.report import lab_animation
+from pendulab.study.stage import Stage, StageContext, finite_or_none
+from pendulab.study.stages.common import need_pairs, policy
+from pendulab.virtual_lab import config as VC
+from pendulab.virtual_lab import lab as VL
+from pendulab.virtual_lab import report as VR
+
+if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
+    from pendulab.study.config import StudyConfig
+
+__all__ = ["PAPER_LAB", "STAGE", "run_lab"]
+
+PAPER_LAB = {"lti_failures": 3, "lab_failures": 0, "runs": 5, "tap_deg": 14}
+
+
+def _lab_inputs(c: StudyConfig) -> dict[str, Any]:
+    # the preset's content, not its name: an edited TOML file redoes the stage
+    return {"runs": c.lab_runs, "preset": VC.load_config(c.lab_preset).to_dict(),
+            "taps": c.lab_taps, "gif": c.gif}
+
+
+def _lab_entry(res: Any) -> dict[str, Any]:
+    ms = res.metrics
+    return {"survived": int(res.survived), "runs": len(ms),
+            "reasons": [m.reason for m in ms],
+            "fail_times": [finite_or_none(m.fail_time) for m in ms],
+            "voltage_tv_per_s": [finite_or_none(m.voltage_tv_per_s) for m in ms],
+            "rms_x": [finite_or_none(m.rms_x) for m in ms],
+            "tap_peaks_deg": [[finite_or_none(math.degrees(p)) for p in m.tap_peaks]
+                              for m in ms],
+            "tap_recoveries": [[finite_or_none(r) for r in m.tap_recoveries] for m in ms]}
+
+
+def _median_or_none(values: list[float | None]) -> float | None:
+    xs = [v for v in values if v is not None]
+    return float(np.median(xs)) if xs else None
+
+
+def run_lab(ctx: StageContext) -> dict[str, Any]:
+    """The paper's two lab experiments on the virtual rig: balancing runs without taps
+    (where its LTI-trained controller failed 3 of 5 times) and runs with taps (which its
+    lab-trained controller rejected)."""
+    c = ctx.config
+    seeds = need_pairs(ctx)
+    base = VC.load_config(c.lab_preset)
+    protocols = {
+        "balance": base.replace("reproduce", protocol={"runs": c.lab_runs, "taps": ()}),
+        "taps": base.replace("reproduce", protocol={"runs": c.lab_runs,
+                                                    "taps": VC.parse_taps(c.lab_taps)})}
+    out: dict[str, Any] = {"preset": c.lab_preset, "runs": c.lab_runs, "taps": c.lab_taps,
+                           "paper": PAPER_LAB, "per_seed": {}, "figures": [], "gifs": {}}
+    lqr_pol = lqr.design("lab")
+    for seed in seeds:
+        ctrls = {"LTI-trained": policy(ctx, "lti", seed),
+                 "lab-trained": policy(ctx, "lab", seed)}
+        if seed == seeds[0]:
+            ctrls["LQR (lab model)"] = lqr_pol
+        entry: dict[str, Any] = {}
+        for proto, cfg in protocols.items():
+            results = VL.run_protocol(ctrls, cfg)
+            d = ctx.dir / f"seed{seed}-{proto}"
+            written = VR.write_report(results, d, plots=(seed == seeds[0]))
+            entry[proto] = {name: _lab_entry(res) for name, res in results.items()}
+            ctx.log(f"    seed {seed}, {proto}: " + ", ".join(
+                f"{name} {res.survived}/{len(res.metrics)}" for name, res in results.items()))
+            if seed == seeds[0]:
+                out["figures"] += [ctx.rel(p) for p in written
+                                   if str(p).endswith("runs.png")]
+                out[f"summary_md_{proto}"] = ctx.rel(d / "summary.md")
+                if c.gif and proto == "taps":
+                    for name, res in results.items():
+                        path = ctx.dir / f"{VR.slug(name)}.gif"
+                        lab_animation(res, 0, path, seconds=30.0)
+                        out["gifs"][name] = ctx.rel(path)
+        out["per_seed"][str(seed)] = entry
+    out["summary"] = {
+        proto: {name: {
+            "survived": over_seeds([out["per_seed"][str(s)][proto][name]["survived"]
+                                    for s in seeds]),
+            "chatter_tv_per_s": over_seeds([_median_or_none(
+                out["per_seed"][str(s)][proto][name]["voltage_tv_per_s"]) for s in seeds])}
+            for name in ("LTI-trained", "lab-trained")}
+        for proto in protocols}
+    return out
+
+
+STAGE = Stage("lab", "virtual lab protocol", run_lab, _lab_inputs, ("train",))

@@ -1,0 +1,25 @@
+"""Stage ``report``: report.html / report.md / report.json beside the paper's numbers
+(:mod:`pendulab.study.report`)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from pendulab.study.report import write_report
+from pendulab.study.stage import Stage, StageContext
+
+if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
+    from pendulab.study.config import StudyConfig
+
+__all__ = ["STAGE", "run_report"]
+
+def run_report(ctx: StageContext) -> dict[str, Any]:
+    return write_report(ctx)
+
+
+def _report_inputs(c: StudyConfig) -> dict[str, Any]:
+    return {"format": 1}
+
+
+STAGE = Stage("report", "report", run_report, _report_inputs,
+              ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab"))

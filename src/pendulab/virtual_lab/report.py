@@ -1,0 +1,347 @@
+"""Virtual-lab outputs: per-run CSVs, the summary table, the appendix-style figures, sweeps.
+
+:func:`write_report` writes, for results of :func:`pendulab.virtual_lab.lab.run_protocol`::
+
+    OUT/config.toml                 the configuration that ran (reload it with --preset)
+    OUT/summary.csv, summary.md     one row per controller and run; per-controller totals
+    OUT/<controller>/run-<i>.csv    t, true state, V, measured and estimated signals
+    OUT/<controller>/runs.png       x and alpha against time, one row per run
+    OUT/<controller>/overlay.png    all runs overlaid (the paper's appendix figures)
+
+:func:`write_sweep` writes ``sweep-<knob>.csv`` and ``sweep-<knob>.png`` (survival rate
+against the swept value, one line per controller, 95 % Clopper-Pearson bars). Every file
+is written atomically (:mod:`pendulab._internal.io`). NaN in a table means "does not apply" (for
+instance the recovery time of a tap the pendulum did not recover from) and is spelled out
+in the markdown.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from pendulab._internal.io import atomic_write_text
+from pendulab.errors import PendulabError
+from pendulab.virtual_lab.lab import REASONS, LabRun, SweepResult, knob_label
+
+#: Columns of a run CSV, in order (SI units; angles in rad; V in volts).
+RUN_COLUMNS: tuple[str, ...] = (
+    "t", "x", "x_dot", "alpha", "alpha_dot", "V", "x_meas", "alpha_meas", "x_dot_est",
+    "alpha_dot_est", "V_cmd",
+)
+
+
+def slug(name: str) -> str:
+    """A file-name-safe version of a controller name."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "controller"
+
+
+def run_csv(res: LabRun, i: int) -> str:
+    """Run ``i`` as CSV, rows up to and including the sample where it stopped. ``V`` is the
+    applied voltage, ``V_cmd`` the controller's output at that sample (before the delay)."""
+    k = res.rows(i)
+    table = np.column_stack([res.t[:k], res.z[i, :k], res.V[i, :k], res.y[i, :k, 0],
+                             res.y[i, :k, 1], res.v[i, :k, 0], res.v[i, :k, 1],
+                             res.V_cmd[i, :k]])
+    lines = [",".join(RUN_COLUMNS)]
+    lines += [",".join(f"{v:.10g}" for v in row) for row in table]
+    return "\n".join(lines) + "\n"
+
+
+def summary_columns(n_taps: int) -> list[str]:
+    cols = ["controller", "run", "survived", "fail_time", "reason", "rms_x", "max_abs_x",
+            "max_abs_alpha", "rms_voltage", "voltage_tv_per_s", "saturated_fraction"]
+    for j in range(1, n_taps + 1):
+        cols += [f"tap{j}_kick", f"tap{j}_peak", f"tap{j}_recovery"]
+    return cols
+
+
+def summary_csv(results: Mapping[str, LabRun]) -> str:
+    """One row per controller and run; tap columns: alpha_dot jump (rad/s), peak signed
+    deflection (rad) and recovery time (s) of each tap."""
+    n_taps = len(next(iter(results.values())).config.protocol.taps)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(summary_columns(n_taps))
+    for name, res in results.items():
+        for m in res.metrics:
+            row = [name, m.run, int(m.survived), f"{m.fail_time:.6g}", m.reason,
+                   *(f"{v:.6g}" for v in (m.rms_x, m.max_abs_x, m.max_abs_alpha,
+                                          m.rms_voltage, m.voltage_tv_per_s,
+                                          m.saturated_fraction))]
+            for kick, peak, rec in zip(res.kicks, m.tap_peaks, m.tap_recoveries, strict=True):
+                row += [f"{kick:.6g}", f"{peak:.6g}", f"{rec:.6g}"]
+            w.writerow(row)
+    return buf.getvalue()
+
+
+def _fmt(v: float, spec: str = ".3g", missing: str = "n/a") -> str:
+    return missing if not math.isfinite(v) else format(v, spec)
+
+
+def _median(values: Sequence[float]) -> float:
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.median(finite)) if finite else math.nan
+
+
+def _mean_recovery(times: list[float]) -> str:
+    if not times:
+        return "no taps"
+    ok = [r for r in times if math.isfinite(r)]
+    got = f"{np.mean(ok):.2f}" if ok else "n/a"
+    return f"{got} ({len(ok)}/{len(times)} recovered)"
+
+
+def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ()) -> str:
+    """Per-controller totals, then every run, then the figures."""
+    first = next(iter(results.values()))
+    cfg = first.config
+    pr = cfg.protocol
+    taps = ", ".join(t.label() for t in pr.taps) or "none"
+    lines = [
+        f"# Virtual lab: preset {cfg.name}", "",
+        f"{cfg.description}. {pr.runs} runs of {pr.duration:g} s per controller "
+        f"(seed {pr.seed}, start {pr.start}); controller at {cfg.loop.rate:g} Hz, delay "
+        f"{cfg.loop.delay} sample(s), velocities: {cfg.sensors.velocity}; watchdog "
+        f"{'on' if cfg.safety.watchdog else 'off'} (|x| > {cfg.safety.x_limit:g} m, "
+        f"|alpha| > {math.degrees(cfg.safety.alpha_limit):g} deg); taps: {taps} "
+        f"({pr.tap_calibration} calibration).", "",
+        "| controller | survived | failures (time, reason) | median RMS x [m] | "
+        "median V TV [V/s] | mean recovery, ccw (+) taps [s] | "
+        "mean recovery, cw (-) taps [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, res in results.items():
+        ms = res.metrics
+        fails = "; ".join(f"run {m.run}: {m.fail_time:.2f} s, {m.reason}" for m in ms
+                          if not m.survived) or "none"
+        rec = {+1: [], -1: []}
+        for m in ms:
+            for tap, r in zip(pr.taps, m.tap_recoveries, strict=True):
+                rec[1 if tap.angle > 0 else -1].append(r)
+        lines.append(f"| {name} | {res.survived}/{len(ms)} | {fails} | "
+                     f"{_fmt(_median([m.rms_x for m in ms]), '.4f')} | "
+                     f"{_fmt(_median([m.voltage_tv_per_s for m in ms]), '.1f')} | "
+                     f"{_mean_recovery(rec[1])} | {_mean_recovery(rec[-1])} |")
+    lines += ["", "## Runs", "",
+              "| controller | run | outcome | RMS x [m] | max abs x [m] | max abs alpha [deg] "
+              "| RMS V [V] | V TV [V/s] | saturated | taps: peak [deg] / recovery [s] |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, res in results.items():
+        for m in res.metrics:
+            outcome = "survived" if m.survived else f"{m.reason} at {m.fail_time:.2f} s"
+            tap_txt = ", ".join(
+                f"{t.label()}: {_fmt(math.degrees(p), '+.1f')} / "
+                f"{_fmt(r, '.2f', 'not recovered' if math.isfinite(p) else 'after failure')}"
+                for t, p, r in zip(pr.taps, m.tap_peaks, m.tap_recoveries, strict=True)
+            ) or "-"
+            lines.append(f"| {name} | {m.run} | {outcome} | {_fmt(m.rms_x, '.4f')} | "
+                         f"{_fmt(m.max_abs_x, '.3f')} | "
+                         f"{_fmt(math.degrees(m.max_abs_alpha), '.2f')} | "
+                         f"{_fmt(m.rms_voltage, '.2f')} | {_fmt(m.voltage_tv_per_s, '.1f')} | "
+                         f"{_fmt(100 * m.saturated_fraction, '.1f')} % | {tap_txt} |")
+    lines += [
+        "", "Metrics over the samples before the run stopped, on the true state: RMS x = "
+        "sqrt(mean x^2); V TV = total variation of the applied voltage per second "
+        "(chattering); saturated = share of samples at the voltage limit. A tap's peak is "
+        "its signed deflection (positive: in the tap's direction); recovery = time from the "
+        f"tap until |alpha| <= {math.degrees(pr.recovery_band):.2f} deg holds for "
+        f"{pr.recovery_hold:g} s (n/a: not within the window before the next tap, or the "
+        "run had stopped). Failure reasons: "
+        + ", ".join(v for v in REASONS.values() if v) + ".",
+    ]
+    if figures:
+        lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
+    return "\n".join(lines) + "\n"
+
+
+# -- figures ----------------------------------------------------------------------------------
+def _decorate(ax_x, ax_a, res: LabRun, i: int | None) -> None:
+    """Watchdog limits (dashed red), track ends (grey band), tap times (dotted, signed)."""
+    cfg = res.config
+    sa = cfg.safety
+    if sa.watchdog:
+        for s in (-1, 1):
+            ax_x.axhline(s * sa.x_limit, color="tab:red", ls="--", lw=0.9)
+            ax_a.axhline(s * math.degrees(sa.alpha_limit), color="tab:red", ls="--", lw=0.9)
+    lim = max(sa.track_limit, sa.x_limit) * 1.08
+    for s in (-1, 1):
+        ax_x.axhspan(s * sa.track_limit, s * lim, color="0.8", lw=0)
+    ax_x.set_ylim(-lim, lim)
+    a_lim = math.degrees(sa.alpha_limit) * 1.3
+    ax_a.set_ylim(-a_lim, a_lim)
+    for tap in cfg.protocol.taps:
+        for ax in (ax_x, ax_a):
+            ax.axvline(tap.time, color="tab:green", ls=":", lw=1.0)
+        label = f"{math.degrees(tap.angle):+.0f}°".replace("-", "\u2212")
+        ax_a.annotate(label, (tap.time, 0.98), xytext=(2, 0), textcoords="offset points",
+                      fontsize=7, xycoords=("data", "axes fraction"), ha="left", va="top",
+                      color="tab:green")
+    if i is not None and not res.metrics[i].survived:
+        m = res.metrics[i]
+        for ax in (ax_x, ax_a):
+            ax.axvline(m.fail_time, color="k", lw=0.9)
+        late = m.fail_time > 0.7 * cfg.protocol.duration
+        ax_a.annotate(f"stop: {m.reason}\nat {m.fail_time:.2f} s", (m.fail_time, 0.5),
+                      xytext=(-3 if late else 3, 0), textcoords="offset points", fontsize=7,
+                      xycoords=("data", "axes fraction"), ha="right" if late else "left",
+                      va="center")
+    for ax in (ax_x, ax_a):
+        ax.grid(True, lw=0.4, alpha=0.6)
+        ax.set_xlim(0, cfg.protocol.duration)
+
+
+def plot_runs(res: LabRun, path: str | Path) -> None:
+    """One row per run: cart position (left) and pendulum angle (right) against time."""
+    from pendulab._internal.figures import pyplot, save_figure
+
+    plt = pyplot()
+    n = len(res.metrics)
+    fig, axes = plt.subplots(n, 2, figsize=(11, 1.9 * n + 0.9), sharex=True, squeeze=False,
+                             layout="constrained")
+    for i, m in enumerate(res.metrics):
+        k = res.rows(i)
+        ax_x, ax_a = axes[i]
+        ax_x.plot(res.t[:k], res.z[i, :k, 0], color="tab:blue", lw=0.9)
+        ax_a.plot(res.t[:k], np.degrees(res.z[i, :k, 2]), color="tab:orange", lw=0.9)
+        _decorate(ax_x, ax_a, res, i)
+        state = "survived" if m.survived else "failed"
+        ax_x.set_ylabel(f"run #{m.run}: {state}\nx [m]", fontsize=8)
+        ax_a.set_ylabel("α [deg]", fontsize=8)
+    axes[-1, 0].set_xlabel("time t [s]")
+    axes[-1, 1].set_xlabel("time t [s]")
+    axes[0, 0].set_title("cart position", fontsize=9)
+    axes[0, 1].set_title("pendulum angle (counter-clockwise +)", fontsize=9)
+    fig.suptitle(_title(res), fontsize=10)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def plot_overlay(res: LabRun, path: str | Path) -> None:
+    """All runs overlaid: cart position (top) and pendulum angle (bottom)."""
+    from pendulab._internal.figures import pyplot, save_figure
+
+    plt = pyplot()
+    fig, (ax_x, ax_a) = plt.subplots(2, 1, figsize=(9, 5.8), sharex=True, layout="constrained")
+    for i, m in enumerate(res.metrics):
+        k = res.rows(i)
+        label = f"run #{m.run}" + ("" if m.survived else f" ({m.reason} at {m.fail_time:.1f} s)")
+        ax_x.plot(res.t[:k], res.z[i, :k, 0], lw=0.9, label=label)
+        ax_a.plot(res.t[:k], np.degrees(res.z[i, :k, 2]), lw=0.9)
+        if not m.survived:
+            ax_x.plot(res.t[k - 1], res.z[i, k - 1, 0], "kx", ms=6)
+            ax_a.plot(res.t[k - 1], np.degrees(res.z[i, k - 1, 2]), "kx", ms=6)
+    _decorate(ax_x, ax_a, res, None)
+    ax_x.set_ylabel("cart position x [m]")
+    ax_a.set_ylabel("pendulum angle α [deg]")
+    ax_a.set_xlabel("time t [s]")
+    ax_x.legend(loc="upper right", fontsize=7, ncol=2, framealpha=0.85)
+    fig.suptitle(_title(res), fontsize=10)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def _title(res: LabRun) -> str:
+    cfg = res.config
+    return (f"{res.name} in the virtual lab ({cfg.name}): {res.survived}/{len(res.metrics)} "
+            f"runs survived {cfg.protocol.duration:g} s\ndashed red: watchdog, grey: track "
+            "ends, dotted green: taps, black: stop")
+
+
+def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
+                 plots: bool = True) -> list[Path]:
+    """Write every output listed in the module docstring; return the paths written."""
+    if not results:
+        raise PendulabError("virtual lab report: no results")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    written: list[Path] = []
+    figures: list[str] = []
+    used: set[str] = set()
+    for name, res in results.items():
+        s, k = slug(name), 2
+        while s in used:
+            s, k = f"{slug(name)}_{k}", k + 1
+        used.add(s)
+        for i in range(len(res.metrics)):
+            p = out / s / f"run-{i + 1}.csv"
+            atomic_write_text(p, run_csv(res, i))
+            written.append(p)
+        if plots:
+            for fig_name, fn in (("runs.png", plot_runs), ("overlay.png", plot_overlay)):
+                p = out / s / fig_name
+                fn(res, p)
+                written.append(p)
+                figures.append(f"{s}/{fig_name}")
+    first = next(iter(results.values()))
+    first.config.to_toml(out / "config.toml")
+    atomic_write_text(out / "summary.csv", summary_csv(results))
+    atomic_write_text(out / "summary.md", summary_markdown(results, figures))
+    return [out / "config.toml", out / "summary.csv", out / "summary.md", *written]
+
+
+# -- sweeps ------------------------------------------------------------------------------
+def sweep_csv(res: SweepResult) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["controller", res.knob, "runs", "survived", "survival_rate", "ci_low",
+                "ci_high"])
+    for name in res.survived:
+        ci = res.interval(name)
+        for j, v in enumerate(res.values):
+            w.writerow([name, f"{v:g}", res.runs, res.survived[name][j],
+                        f"{res.rate(name)[j]:.6g}", f"{ci[j, 0]:.6g}", f"{ci[j, 1]:.6g}"])
+    return buf.getvalue()
+
+
+def plot_sweep(res: SweepResult, path: str | Path) -> None:
+    """Survival rate against the swept value, one line per controller (distinct markers
+    and dashes, so coinciding lines stay visible), 95 % intervals as shaded bands."""
+    from pendulab._internal.figures import pyplot, save_figure
+
+    plt = pyplot()
+    what, unit = knob_label(res.knob)
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
+    xs = np.asarray(res.values)
+    markers, dashes = ("o", "s", "^", "D", "v", "P"), ("-", "--", "-.", ":")
+    for j, name in enumerate(res.survived):
+        rate, ci = 100 * res.rate(name), 100 * res.interval(name)
+        line, = ax.plot(xs, rate, marker=markers[j % 6], ms=9 - 1.5 * (j % 4), lw=1.5,
+                        ls=dashes[j % 4], label=name, mfc="none" if j % 2 else None)
+        ax.fill_between(xs, ci[:, 0], ci[:, 1], color=line.get_color(), alpha=0.08, lw=0)
+    if xs.min() > 0 and xs.max() / xs.min() >= 20:
+        ax.set_xscale("log")
+    ax.set_xticks(xs, [f"{v:g}" for v in xs])
+    ax.minorticks_off()
+    ax.set_ylim(-5, 105)
+    ax.set_xlabel(f"{what} [{unit}]")
+    ax.set_ylabel(f"runs survived [%] (of {res.runs})")
+    ax.grid(True, lw=0.4, alpha=0.6)
+    ax.legend(fontsize=8, framealpha=0.85)
+    ax.set_title(f"Survival against {what} ({res.config.name} otherwise, "
+                 f"{res.config.protocol.duration:g} s runs)\nshaded: 95 % Clopper-Pearson "
+                 "interval", fontsize=9)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+def write_sweep(res: SweepResult, out_dir: str | Path, *, plots: bool = True) -> list[Path]:
+    """``sweep-<knob>.csv`` and ``sweep-<knob>.png`` in ``out_dir``."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    p_csv = out / f"sweep-{slug(res.knob)}.csv"
+    atomic_write_text(p_csv, sweep_csv(res))
+    written = [p_csv]
+    if plots:
+        p_png = out / f"sweep-{slug(res.knob)}.png"
+        plot_sweep(res, p_png)
+        written.append(p_png)
+    return written
