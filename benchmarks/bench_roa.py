@@ -1,4 +1,4 @@
-"""Region of attraction at the paper's size: pendulab.roa.core against plain NumPy, one run.
+"""Region of attraction at the paper's size: pendulab.roa against plain NumPy, one run.
 
 The study of the paper's section 4.3: 80,979 initial conditions, uniform in
 D = [-0.2, 0.2] x [-10, 10] x [-0.2, 0.2] x [-10, 10], 40 s each (4,000 steps of
@@ -16,7 +16,7 @@ arithmetic per step, other fractions).
 
 Cases, all in this run:
 
-* ``pendulab cold``: :func:`pendulab.roa.core.run_study` the first time in the process
+* ``pendulab cold``: :func:`pendulab.roa.run_study` the first time in the process
   (compilation included), float32, on all CPU devices (one per core), early exit on;
 * ``pendulab warm``: the same again (median of ``--repeats``);
 * ``pendulab, no early exit``: ``segment=None``, every trajectory runs the full 40 s
@@ -127,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import numpy as np
 
+    from pendulab import roa
     from pendulab.models import get_model
-    from pendulab.roa import core as roa
 
     lti, lab = controllers(args.lti_policy, args.lab_policy)
     systems = (roa.System("(a) LTI ctrl on LTI", "lti", lti),

@@ -56,8 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         for horizon in horizons:
             kernels, results = {}, {}
             for m in METHODS:
-                kernel, kargs, _ = sens._prepare("lab", ctrl, Z0, horizon, None, m, 0.01,
-                                                 "semi-implicit-euler", 1e-30, None, 10.0)
+                kernel, kargs, _ = sens.prepare("lab", ctrl, Z0, horizon, method=m)
                 jax.block_until_ready(kernel(*kargs))  # compile
                 kernels[m] = lambda k=kernel, a=kargs: jax.block_until_ready(k(*a))
                 results[m] = sens.local_sensitivity("lab", ctrl, Z0, horizon, method=m)

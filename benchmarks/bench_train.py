@@ -1,4 +1,4 @@
-"""REINFORCE training speed: pendulab.train.run against eager PyTorch, and time to threshold.
+"""REINFORCE training speed: pendulab.train against eager PyTorch, and time to threshold.
 
 1. **Time per training episode, like for like** (rollout + gradient + optimiser step,
    fixed-length 2000-step episodes). The peer is a faithful eager PyTorch REINFORCE,
@@ -46,12 +46,13 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
+import pendulab.train as T  # noqa: E402
 from _common import load_note  # noqa: E402
 from pendulab.controllers import linear_as_mlp  # noqa: E402
 from pendulab.lqr import design  # noqa: E402
 from pendulab.params import Params  # noqa: E402
+from pendulab.train import chunks as C  # noqa: E402
 from pendulab.train import reinforce as R  # noqa: E402
-from pendulab.train import run as T  # noqa: E402
 
 ENV_ID = "pendulab/LabCartPole-v0"
 STD = 0.02          # exploration std of the timing network (0.2 V)
@@ -137,26 +138,26 @@ class TorchReinforce:
 
 # -- pendulab's kernel from a given network ----------------------------------------------------
 class Kernel:
-    """pendulab.train.run's compiled chunk (the very function train() calls), started from a
+    """pendulab.train.chunks' compiled chunk (the very function train() calls), started from a
     given network, for timing: each call runs ``updates`` episodes per seed."""
 
     def __init__(self, layers, n_seeds: int, n_dev: int, updates: int = 10):
         cfg = T.preset("paper").replace(seeds=tuple(range(n_seeds)), lr=TIMING_LR,
                                         updates_per_call=updates, threshold=1e9).resolved()
         self.cfg, self.n_dev = cfg, n_dev
-        self.spec, self.hp = T.kernel_spec(cfg), T.hyper(cfg)
+        self.spec, self.hp = C.kernel_spec(cfg), C.hyper(cfg)
         self.physics = R.physics_leaves(Params(), np.float32)
         state = R.init_state(self.spec, np.asarray(cfg.seeds))
         params = tuple((np.repeat(W[None], n_seeds, 0), np.repeat(b[None], n_seeds, 0))
                        for W, b in layers)
         state = state._replace(params=params)
         pad = n_dev * self.spec.lanes * -(-n_seeds // (n_dev * self.spec.lanes))
-        self.state, self.seeds = T._pad(state, np.asarray(cfg.seeds), pad, cfg.max_episodes)
+        self.state, self.seeds = C.pad_seeds(state, np.asarray(cfg.seeds), pad, cfg.max_episodes)
         self.n = n_seeds
         self.steps = 0
 
     def run(self) -> None:
-        self.state, m = T._call(self.spec, self.hp, self.physics, self.seeds, self.state,
+        self.state, m = C.call_chunk(self.spec, self.hp, self.physics, self.seeds, self.state,
                                 self.n_dev)
         self.steps = int(np.asarray(m["length"])[:, :self.n].sum())
         self.episodes = int(np.asarray(m["trained"])[:, :self.n].sum())
@@ -165,13 +166,13 @@ class Kernel:
 def check_peer_gradient(layers) -> float:
     """Max relative difference between the peer's and pendulab's gradient on one episode."""
     cfg = T.preset("paper").replace(seeds=(0,)).resolved()
-    spec, hp = T.kernel_spec(cfg), T.hyper(cfg)
+    spec, hp = C.kernel_spec(cfg), C.hyper(cfg)
     physics = R.physics_leaves(Params(), np.float32)
     state = R.init_state(spec, np.array([0]))
     params = tuple((jnp.asarray(W[None]), jnp.asarray(b[None])) for W, b in layers)
-    z0, noise = R._episode_noise(spec, hp, jnp.array([0]), state.episode)
-    s, a, ret, _, _ = R._rollout(spec, hp, params, physics, z0, noise, jnp.ones(1, bool))
-    g = R._gradient(spec, hp, params, s, a, ret, jnp.ones(1, bool))
+    z0, noise = R.episode_noise(spec, hp, jnp.array([0]), state.episode)
+    s, a, ret, _, _ = R.rollout(spec, hp, params, physics, z0, noise, jnp.ones(1, bool))
+    g = R.reinforce_gradient(spec, hp, params, s, a, ret, jnp.ones(1, bool))
     n = int(ret[0, 0]) + (0 if int(ret[0, 0]) == cfg.horizon else 1)
     peer = TorchReinforce(layers, lr=1e-3)
     rewards = [1.0] * int(ret[0, 0]) + [0.0] * (n - int(ret[0, 0]))
@@ -226,13 +227,13 @@ def to_threshold(model: str, args) -> dict[str, float]:
     paper = T.preset("paper").replace(model=model)
     n = args.seeds
     with tempfile.TemporaryDirectory() as d:
-        T._EXECUTABLES.clear()  # every run below compiles, as a fresh process would
+        C.clear_executables()  # every run below compiles, as a fresh process would
         t0 = time.perf_counter()
         par = T.train(paper.replace(seeds=tuple(range(n))), Path(d) / "par")
         wall_par = time.perf_counter() - t0
         singles = []
         for s in range(args.single):
-            T._EXECUTABLES.clear()
+            C.clear_executables()
             t0 = time.perf_counter()
             r = T.train(paper.replace(seeds=(s,)), Path(d) / f"one{s}", devices=1)
             singles.append((time.perf_counter() - t0, r.seeds[0]))

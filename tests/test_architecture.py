@@ -110,8 +110,10 @@ def test_every_module_declares_all(name):
     if name.endswith("__main__"):
         return
     tree = ast.parse(MODULES[name].read_text())
-    declared = [n for n in tree.body if isinstance(n, ast.Assign)
-                and any(isinstance(t, ast.Name) and t.id == "__all__" for t in n.targets)]
+    declared = [n for n in tree.body if (
+        isinstance(n, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__"
+                                          for t in n.targets)) or (
+        isinstance(n, ast.AnnAssign) and getattr(n.target, "id", None) == "__all__")]
     assert declared, f"{name} has no __all__"
     module = importlib.import_module(name)
     missing = [n for n in module.__all__ if not hasattr(module, n)]

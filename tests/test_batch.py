@@ -1,10 +1,9 @@
 """pendulab.batch: the batched closed-loop simulator and its reducers.
 
 What is checked: agreement with pendulab.simulation (float64, to 1e-12) for batched
-parameters and batched controllers; the reducer's view of every plant step; the paper's
-region-of-attraction criteria against a recorded trajectory; independence of chunk size
-and device count (bitwise); float32 vs float64 ROA labels on the paper's box; the
-vectorizable sin/cos; input errors.
+parameters and batched controllers; the reducer's view of every plant step; independence
+of chunk size and device count (bitwise); the vectorizable sin/cos; input errors. (The
+paper's region-of-attraction criteria, a reducer, are checked in tests/test_roa.py.)
 """
 
 from __future__ import annotations
@@ -23,14 +22,13 @@ import pytest
 import pendulab  # noqa: F401  (enables float64)
 from pendulab import batch, lqr
 from pendulab._internal.vecmath import sincos as sincos_fn
-from pendulab.batch import FunctionReducer, ROACriteria, roa_labels, rollout
+from pendulab.batch import FunctionReducer, rollout
 from pendulab.controllers import Policy, linear, linear_as_mlp, mlp
 from pendulab.errors import PendulabError
 from pendulab.params import Params
+from pendulab.roa.criteria import ROACriteria
 from pendulab.simulation import simulate
 
-#: The paper's sampling box D for the region of attraction (section 4).
-BOX_D = np.array([0.2, 10.0, 0.2, 10.0])
 #: A neighbourhood of the origin where the LQR net succeeds about half the time.
 BOX_NEAR = np.array([0.2, 1.0, 0.2, 1.0])
 
@@ -181,33 +179,6 @@ def test_reducer_sees_every_plant_step(net):
                                rtol=1e-10, atol=1e-10)
 
 
-def test_roa_criteria_match_recorded_trajectories(net):
-    n, duration = 300, 3.0
-    z0 = uniform_box(n, BOX_NEAR, seed=7)
-    crit = ROACriteria.for_duration(duration, final_window=1.0)
-    assert (crit.n_plant_steps, crit.window_steps, crit.window_start) == (300, 100, 200)
-    res = rollout("lab", net, z0, 300, reducer=crit, dtype=jnp.float64)
-    tr = simulate("lab", net, z0, duration)
-    cart_ok = np.all(np.abs(tr.z[:, :, 0]) <= 0.2, axis=1)
-    angle_ok = np.all(np.abs(tr.z[:, tr.t >= duration - 1.0 - 1e-9, 2]) < 0.05, axis=1)
-    np.testing.assert_array_equal(res.reduced["cart_ok"], cart_ok)
-    np.testing.assert_array_equal(res.reduced["angle_ok"], angle_ok)
-    np.testing.assert_array_equal(res.reduced["success"], cart_ok & angle_ok)
-    assert 0.1 < cart_ok.mean() < 0.9 and 0.1 < angle_ok.mean() < 0.95  # both outcomes occur
-
-
-def test_roa_criteria_fail_diverged_states():
-    crit = ROACriteria(10, 5)
-    z = tuple(jnp.array([0.0, np.nan, 0.3, 0.0]) for _ in range(4))
-    carry = crit.init(tuple(jnp.zeros(4) for _ in range(4)))
-    out = crit.finalize(crit.update(carry, 7, z, jnp.zeros(4)))
-    np.testing.assert_array_equal(out["success"], [True, False, False, True])
-    # before the final window the angle does not count, the cart always does
-    out = crit.finalize(crit.update(carry, 4, z, jnp.zeros(4)))
-    np.testing.assert_array_equal(out["angle_ok"], [True, True, True, True])
-    np.testing.assert_array_equal(out["cart_ok"], [True, False, False, True])
-
-
 # -- chunks and devices ---------------------------------------------------------------------
 _DEVICE_SCRIPT = textwrap.dedent("""
     import json, sys
@@ -220,6 +191,7 @@ _DEVICE_SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 2
     from pendulab.controllers import Policy
     from pendulab.params import Params
+    from pendulab.roa.criteria import ROACriteria
     d = np.load(sys.argv[1])
     pol = Policy.load(sys.argv[2])
     p = Params(**{k[2:]: d[k] for k in d.files if k.startswith("p_")})
@@ -227,7 +199,7 @@ _DEVICE_SCRIPT = textwrap.dedent("""
     for dt in ("float32", "float64"):
         for cs in (None,):
             r = batch.rollout("lab", pol, d["z0"], int(d["n_steps"]), p, dtype=dt,
-                              chunk_size=cs, reducer=batch.ROACriteria(int(d["n_steps"]), 50))
+                              chunk_size=cs, reducer=ROACriteria(int(d["n_steps"]), 50))
             out[f"{dt}_{cs}_z"] = r.z
             out[f"{dt}_{cs}_ok"] = r.reduced["success"]
     np.savez(sys.argv[3], **out)
@@ -267,22 +239,6 @@ def test_result_independent_of_chunks_and_devices(net, tmp_path):
         np.testing.assert_array_equal(out[f"{dt}_None_ok"], ref[dt].reduced["success"])
 
 
-# -- float32 is allowed for the region of attraction ---------------------------------------
-@pytest.mark.parametrize("box,share", [(BOX_D, (0.02, 0.2)), (BOX_NEAR, (0.2, 0.8))],
-                         ids=["paper-box-D", "near-origin"])
-def test_float32_gives_float64_roa_labels(net, box, share):
-    """The paper's criteria, 40 s, 4,000 initial conditions: float32 and float64 labels
-    agree on >= 99.9 % (in practice on all). In D most initial velocities (up to 10 m/s)
-    carry the cart past 0.2 m at once, so only ~4 % succeed; the second box has a
-    balanced split, so the boundary between the classes is well populated."""
-    z0 = uniform_box(4000, box, seed=10)
-    lab32 = roa_labels("lab", net, z0, duration=40.0, dtype=jnp.float32)
-    lab64 = roa_labels("lab", net, z0, duration=40.0, dtype=jnp.float64)
-    assert lab32.dtype == bool and lab32.shape == (4000,)
-    assert share[0] < lab64.mean() < share[1], lab64.mean()
-    assert np.mean(lab32 == lab64) >= 0.999, int(np.sum(lab32 != lab64))
-
-
 # -- configuration and errors ---------------------------------------------------------------
 def test_configure_cpu_devices_after_start():
     jnp.zeros(1).block_until_ready()  # the backend is running now
@@ -296,29 +252,53 @@ def test_configure_cpu_devices_after_start():
         batch.configure_cpu_devices(0)
 
 
+class _Unhashable:
+    """A controller and a reducer, but not hashable (so not a static kernel argument)."""
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __call__(self, z):
+        return z[:, 0]
+
+    def init(self, z0):
+        return ()
+
+    def update(self, carry, step, z, V):
+        return carry
+
+    def finalize(self, carry):
+        return carry
+
+
 @pytest.mark.parametrize("kwargs,match", [
     ({"z0": np.zeros((5, 3))}, "shape"),
     ({"z0": np.full((2, 4), np.nan)}, "finite"),
-    ({"n_steps": 0}, "n_steps"),
-    ({"h": -0.01}, "h must be"),
-    ({"substeps": 1.5}, "substeps"),
-    ({"voltage_limit": float("inf")}, "voltage_limit"),
-    ({"dtype": np.int32}, "dtype"),
-    ({"chunk_size": 0}, "chunk_size"),
+    ({"n_steps": 0}, "rollout: n_steps = 0 is out of range: allowed an integer >= 1"),
+    ({"h": -0.01}, r"rollout: h = -0.01 is out of range: allowed \(0, inf\) s"),
+    ({"substeps": 1.5}, "rollout: substeps = 1.5 is out of range"),
+    ({"voltage_limit": float("inf")}, "rollout: voltage_limit = inf is out of range"),
+    ({"dtype": np.int32}, "rollout: dtype = int32 is out of range: allowed one of float32"),
+    ({"dtype": "nonsense"}, "rollout: dtype = 'nonsense' is out of range"),
+    ({"chunk_size": 0}, "rollout: chunk_size = 0 is out of range: allowed an integer >= 1"),
     ({"params": Params(m_c=np.ones(7))}, "z0 has 4 rows"),
-    ({"params": Params(m_c=np.ones((4, 2)))}, "parameter m_c: shape"),
+    ({"params": Params(m_c=np.ones((4, 2)))},
+     r"rollout: params.m_c shape = \(4, 2\) is out of range: allowed \(\) or \(4,\)"),
+    ({"params": {"m_c": 1.0}}, "rollout: params = <class 'dict'> is out of range"),
     ({"params": Params(m_c=1 + 1e-3j)}, "complex"),
     ({"integrator": "euler"}, "unknown integrator"),
     ({"model": "nope"}, "unknown model"),
     ({"reducer": ROACriteria(99, 10)}, "expects 99 plant steps"),
     ({"reducer": object()}, "init, update and finalize"),
-    ({"controller": 3.0}, "controller must be"),
+    ({"reducer": _Unhashable()}, "reducer must be hashable"),
+    ({"controller": 3.0}, "rollout: controller = <class 'float'> is out of range"),
+    ({"controller": _Unhashable()}, "a callable controller must be hashable"),
     ({"controller": Policy([np.ones((5, 1, 4))], [np.zeros((5, 1))], ["none"])},
      "z0 has 4 rows"),
     ({"controller": Policy([np.ones((1, 4))], [np.zeros((4, 3))], ["none"])},
      "controller layer 0"),
-    ({"devices": 99}, "devices must be between"),
-    ({"vector_trig": 1}, "vector_trig"),
+    ({"devices": 99}, r"rollout: devices = 99 is out of range: allowed an integer in \[1, "),
+    ({"devices": 0.5}, "rollout: devices = 0.5 is out of range"),
+    ({"vector_trig": 1}, "rollout: vector_trig = 1 is out of range: allowed true or false"),
 ])
 def test_rollout_rejects_bad_input(kwargs, match):
     args = {"model": "lab", "controller": linear([1.0, 1.0, -10.0, -1.0]),
@@ -327,15 +307,3 @@ def test_rollout_rejects_bad_input(kwargs, match):
     with pytest.raises(PendulabError, match=match):
         rollout(args.pop("model"), args.pop("controller"), args.pop("z0"),
                 args.pop("n_steps"), **args)
-
-
-def test_roa_criteria_validation():
-    with pytest.raises(PendulabError, match="multiple of h"):
-        ROACriteria.for_duration(1.005, 0.01)
-    with pytest.raises(PendulabError, match="longer than the run"):
-        ROACriteria(10, 20)
-    with pytest.raises(PendulabError, match="x_limit"):
-        ROACriteria(10, 5, x_limit=-1.0)
-    with pytest.raises(PendulabError, match="control period"):
-        roa_labels("lab", linear([1.0, 1.0, -10.0, -1.0]), np.zeros((2, 4)), duration=0.05,
-                   final_window=0.01, substeps=2)

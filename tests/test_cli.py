@@ -59,16 +59,20 @@ def test_linearize_and_models(capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["simulate", "--x0", "0,0,0.1"], "--x0: expected 4 comma-separated numbers"),
-    (["simulate", "--x0", "0,0,a,0"], "--x0: expected comma-separated numbers"),
+    (["simulate", "--x0", "0,0,0.1"], "--x0 = '0,0,0.1' is out of range: allowed 4 comma-separated "
+                                       "finite numbers"),
+    (["simulate", "--x0", "0,0,a,0"], "--x0 = '0,0,a,0' is out of range"),
     (["simulate", "--model", "cartpole"], "unknown model 'cartpole'"),
-    (["simulate", "--duration", "-3"], "duration must be a finite number > 0"),
+    (["simulate", "--duration", "-3"], "simulate: duration = -3 is out of range: "
+                                        "allowed (0, inf) s"),
     (["simulate", "--duration", "abc"], "Invalid value for '--duration'"),
     (["simulate", "--controller", "missing.json"], "policy file missing.json: not found"),
-    (["simulate", "--control-period", "0.015"], "integer multiple of h"),
+    (["simulate", "--control-period", "0.015"], "control_period = 0.015 is out of range: "
+                                                 "allowed a positive integer multiple of h"),
     (["simulate", "--nope"], "No such option"),
-    (["lqr", "--R", "0"], "R must be positive definite"),
-    (["lqr", "--Q", "1,2"], "--Q: expected 4"),
+    (["lqr", "--R", "0"], "lqr: R = [[0.0]] is out of range: allowed a "
+                              "positive definite"),
+    (["lqr", "--Q", "1,2"], "--Q = '1,2' is out of range: allowed 4 comma-separated"),
     (["params", "show", "--file", "nothere.toml"], "nothere.toml: not found"),
 ])
 def test_bad_arguments_give_one_line_and_exit_2(capsys, tmp_path, monkeypatch, argv, message):

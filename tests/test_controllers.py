@@ -92,8 +92,10 @@ def good_dict():
     (lambda d: d["layers"][0].update(activation="tanh"), "activation must be one of"),
     (lambda d: d["layers"][0].update(weight=[[1.0, float("nan"), 0.0, 0.0]]), "NaN or inf"),
     (lambda d: d["layers"][0].pop("bias"), "missing field 'bias'"),
-    (lambda d: d.update(output_scale=-1), "'output_scale' must be a finite number > 0"),
-    (lambda d: d.update(voltage_limit="10"), "'voltage_limit' must be a finite number > 0"),
+    (lambda d: d.update(output_scale=-1), r"bad.json: output_scale = -1 is out of range: "
+                                           r"allowed \(0, inf\)"),
+    (lambda d: d.update(voltage_limit="10"), r"voltage_limit = '10' is out of range: "
+                                              r"allowed \(0, inf\) V"),
     (lambda d: d.update(state_order=["alpha", "x", "x_dot", "alpha_dot"]), "state_order"),
     (lambda d: d["layers"][0].update(weight=[[1.0] * 4] * 2, bias=[0.0, 0.0]),
      "last layer must have 1 output"),
@@ -114,7 +116,8 @@ def test_unreadable_policy_files(tmp_path):
     (tmp_path / "x.json").write_text("{not json")
     with pytest.raises(pl.PendulabError, match="invalid JSON"):
         Policy.load(tmp_path / "x.json")
-    with pytest.raises(pl.PendulabError, match="constant:<volts>"):
+    with pytest.raises(pl.PendulabError, match=r"controller 'constant:abc': constant:<volts> = "
+                                               r"'abc' is out of range: allowed 1 "):
         load_controller("constant:abc")
 
 

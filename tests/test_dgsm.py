@@ -151,27 +151,112 @@ def test_box_validation_and_overrides():
     assert d["g"] == pytest.approx([9.8 * 0.9, 9.8 * 1.1])
     assert dgsm.parse_box_overrides(["B_c=0.2", "m_c=0.5:1.5"]) == {"B_c": 0.2,
                                                                     "m_c": (0.5, 1.5)}
-    with pytest.raises(PendulabError, match="unknown parameter 'mass'"):
-        dgsm.ParameterBox.around(overrides={"mass": 0.1})
-    with pytest.raises(PendulabError, match=r"box for m_c: lower bound -0\.1 kg is outside"):
-        dgsm.ParameterBox.around(overrides={"m_c": (-0.1, 1.0)})
-    with pytest.raises(PendulabError, match="box for l_p: lower bound 0 m"):
-        dgsm.ParameterBox.around(overrides={"l_p": (0.0, 1.0)})
-    with pytest.raises(PendulabError, match="empty range"):
-        dgsm.ParameterBox.around(overrides={"B_c": (6.0, 4.0)})
-    with pytest.raises(PendulabError, match=r"must be a number in \[0, 1\)"):
-        dgsm.ParameterBox.around(relative=1.0)
     P = box.sample(64, seed=0)
     assert P.shape == (64, 12)
     assert np.all(P >= np.asarray(box.low)) and np.all(P <= np.asarray(box.high))
     np.testing.assert_array_equal(P, box.sample(64, seed=0))
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(overrides={"mass": 0.1}), "ParameterBox.around: unknown key mass: allowed m_c, m_p"),
+    (dict(overrides={"m_c": (-0.1, 1.0)}), r"ParameterBox.around: low of m_c = -0\.1 is out "
+                                           r"of range: allowed \(0, inf\) kg"),
+    (dict(overrides={"l_p": (0.0, 1.0)}), r"low of l_p = 0 is out of range: allowed \(0, inf\) m"),
+    (dict(overrides={"B_c": (6.0, 4.0)}), r"high of B_c = 4 is out of range: allowed \[6, "
+                                          r"inf\) N s/m"),
+    (dict(overrides={"B_c": (4.0, 5.0, 6.0)}), r"B_c = \[4\.0, 5\.0, 6\.0\] is out of range: "
+                                               r"allowed \(low, high\)"),
+    (dict(overrides={"B_c": (4.0, float("inf"))}), "high of B_c = inf is out of range"),
+    (dict(overrides={"B_c": 1.5}), r"relative half-width of B_c = 1\.5 is out of range: "
+                                   r"allowed \[0, 1\)"),
+    (dict(relative=1.0), r"ParameterBox.around: relative = 1 is out of range: allowed \[0, 1\)"),
+    (dict(relative=True), "relative = True is out of range"),
+    (dict(params=Params(m_c=np.array([1.0, 2.0]))), "params: expected one pendulab Params set"),
+    (dict(relative=0.1, where="--box", overrides={"g": (-1, 1)}), "--box: low of g = -1"),
+])
+def test_box_bad_input(kwargs, match):
+    with pytest.raises(PendulabError, match=match) as info:
+        dgsm.ParameterBox.around(**kwargs)
+    assert "\n" not in str(info.value)
+
+
+def test_box_constructor_and_sample_errors():
+    with pytest.raises(PendulabError, match="ParameterBox: need 12 lower and upper bounds"):
+        dgsm.ParameterBox((0.0,), (1.0,))
+    box = dgsm.ParameterBox.around()
+    with pytest.raises(PendulabError, match="ParameterBox: low of m_c = 0 is out of range"):
+        dgsm.ParameterBox((0.0, *box.low[1:]), box.high)
+    with pytest.raises(PendulabError, match=r"ParameterBox\.sample: n = 0 is out of range"):
+        box.sample(0)
+    with pytest.raises(PendulabError, match=r"ParameterBox\.sample: seed = -1 is out of range"):
+        box.sample(8, seed=-1)
+
+
+@pytest.mark.parametrize("item, match", [
+    ("B_c", "--box = 'B_c' is out of range: allowed NAME=R or NAME=LOW:HIGH"),
+    ("B_c=", "--box = 'B_c=' is out of range"),
+    ("B_c=a:b", "--box = 'B_c=a:b' is out of range"),
+    ("B_c=1:2:3", "--box = 'B_c=1:2:3' is out of range"),
+    ("foo=0.1", "--box: unknown key foo: allowed m_c"),
+])
+def test_parse_box_overrides_bad_input(item, match):
+    with pytest.raises(PendulabError, match=match):
+        dgsm.parse_box_overrides([item])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(n_bootstrap=0), "dgsm: n_bootstrap = 0 is out of range: allowed an integer >= 1"),
+    (dict(confidence=1.0), r"dgsm: confidence = 1 is out of range: allowed \(0, 1\)"),
+    (dict(seed=-2), "dgsm: seed = -2 is out of range: allowed an integer >= 0"),
+    (dict(values=np.zeros((1, 1)), grads=np.zeros((1, 1, 2))),
+     "dgsm: samples = 1 is out of range: allowed an integer >= 2"),
+    (dict(grads=np.zeros((5, 1, 3))), r"dgsm: values must be \(N, m\) and grads \(N, m, d\)"),
+    (dict(values=np.full((5, 1), np.nan)), "dgsm: non-finite values or derivatives"),
+])
+def test_estimator_bad_input(kwargs, match):
+    args = {"values": np.zeros((5, 1)), "grads": np.zeros((5, 1, 2)), "width": [1.0, 1.0],
+            **kwargs}
+    with pytest.raises(PendulabError, match=match):
+        dgsm.dgsm(args.pop("values"), args.pop("grads"), args.pop("width"), **args)
+
+
+def test_global_sobol_rank_and_output_errors(lqr_result, tmp_path):
+    sys = dgsm.closed_loop("lab", controllers.zero(), (0, 0, 0.1, 0), 0.1)
+    with pytest.raises(PendulabError, match="global_sensitivity: samples = 1 is out of range"):
+        dgsm.global_sensitivity(sys, samples=1)
+    with pytest.raises(PendulabError, match="global_sensitivity: n_bootstrap = 0 is out of"):
+        dgsm.global_sensitivity(sys, samples=4, n_bootstrap=0)
+    with pytest.raises(PendulabError, match="sobol_total_indices: n_base = 100 is out of "
+                                            "range: allowed a power of 2 >= 2"):
+        dgsm.sobol_total(sys, dgsm.ParameterBox.around(), 100)
+    with pytest.raises(PendulabError, match="rank: by = 'theta' is out of range: allowed one "
+                                            "of mean, x, x_dot, alpha, alpha_dot"):
+        dgsm.rank(lqr_result, "theta")
+    with pytest.raises(PendulabError, match="write_outputs: systems need distinct labels"):
+        dgsm.write_outputs(tmp_path, [lqr_result, lqr_result])
+    with pytest.raises(PendulabError, match="plot_bounds: need at least one result"):
+        dgsm.plot_bounds([], tmp_path / "x.png")
+    with pytest.raises(PendulabError, match=r"ClosedLoop.evaluate: P must be \(N, 12\)"):
+        sys.evaluate(np.zeros((3, 11)))
+    with pytest.raises(PendulabError, match=r"ClosedLoop\.evaluate: chunk = 0 is out of range"):
+        sys.evaluate(np.zeros((3, 12)), chunk=0)
+
+
 def test_horizon_and_divergence_errors():
-    with pytest.raises(PendulabError, match="horizon"):
+    with pytest.raises(PendulabError, match=r"closed_loop: horizon = 0 is out of range: "
+                                            r"allowed \(0, inf\) s"):
         dgsm.closed_loop("lab", controllers.zero(), (0, 0, 0.1, 0), 0.0)
-    with pytest.raises(PendulabError, match="initial state"):
+    with pytest.raises(PendulabError, match=r"closed_loop: z0 = \(0, 0, 0\.1\) is out of "
+                                            r"range: allowed 4 finite numbers"):
         dgsm.closed_loop("lab", controllers.zero(), (0, 0, 0.1), 1.0)
+    with pytest.raises(PendulabError, match="closed_loop: controller: expected a pendulab "
+                                            "Policy"):
+        dgsm.closed_loop("lab", lambda z: 0.0, (0, 0, 0.1, 0), 1.0)
+    with pytest.raises(PendulabError, match=r"closed_loop: voltage_limit = -1 is out of "
+                                            r"range: allowed \(0, inf\) V"):
+        dgsm.closed_loop("lab", controllers.zero(), (0, 0, 0.1, 0), 1.0, voltage_limit=-1)
+    with pytest.raises(PendulabError, match=r"closed_loop: h = 0 is out of range"):
+        dgsm.closed_loop("lab", controllers.zero(), (0, 0, 0.1, 0), 1.0, h=0.0)
     sys = dgsm.closed_loop("lab", controllers.constant(10.0), (0, 0, 0.1, 0), 1.0)
     P = np.asarray(Params().as_array(), float)[None].copy()
     P[0, NAMES.index("g")] = 1e308     # the pendulum accelerations overflow to inf
@@ -201,11 +286,22 @@ def test_cli_global_writes_measures_ranking_and_figure(tmp_path, lqr_policy, cap
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--box", "m_c=-1:2"], "box for m_c: lower bound -1 kg"),
-    (["--box", "foo=0.1"], "unknown parameter 'foo'"),
-    (["--horizon", "0"], "horizon"),
-    (["--sobol-samples", "100"], "power of 2"),
+    (["--box", "m_c=-1:2"], "--box: low of m_c = -1 is out of range: allowed (0, inf) kg"),
+    (["--box", "foo=0.1"], "--box: unknown key foo"),
+    (["--box", "B_c"], "--box = 'B_c' is out of range: allowed NAME=R or NAME=LOW:HIGH"),
+    (["--horizon", "0"], "closed_loop: horizon = 0 is out of range"),
+    (["--sobol-samples", "100"], "--sobol-samples = 100 is out of range: allowed 0 (skip) or "
+                                 "a power of 2"),
+    (["--sobol-samples", "1"], "--sobol-samples = 1 is out of range"),
+    (["--sobol-samples", "-4"], "--sobol-samples = -4 is out of range"),
+    (["--samples", "1"], "--samples = 1 is out of range: allowed an integer >= 2"),
+    (["--bootstrap", "0"], "--bootstrap = 0 is out of range: allowed an integer >= 1"),
+    (["--relative", "1.5"], "--relative = 1.5 is out of range: allowed [0, 1)"),
+    (["--seed", "-1"], "--seed = -1 is out of range: allowed an integer >= 0"),
+    (["--rank-by", "theta"], "--rank-by = 'theta' is out of range: allowed one of mean, x"),
+    (["--x0", "0,0,1"], "--x0 = '0,0,1' is out of range"),
     (["--model", "lab", "--model", "lti"], "--model: give one model or one per"),
+    (["--label", "a", "--label", "b"], "--label: give one per --controller"),
 ])
 def test_cli_global_bad_input_is_one_line(tmp_path, capsys, args, message):
     rc = main(["sensitivity", "global", "--no-progress", "--samples", "8",

@@ -16,12 +16,14 @@ from gymnasium.utils.env_checker import check_env
 
 import pendulab
 from pendulab import Params, PendulabError
+from pendulab.controllers import constant
 from pendulab.envs import ENV_IDS, register_envs
 from pendulab.envs.cartpole import PendulabCartPoleEnv
 from pendulab.envs.functional import CartPoleFunctional, EnvParams
 from pendulab.envs.render import ROD
 from pendulab.envs.vector import PendulabCartPoleVectorEnv
 from pendulab.params import stack
+from pendulab.simulation import control_step
 
 IDS = list(ENV_IDS)
 LAB = "pendulab/LabCartPole-v0"
@@ -323,12 +325,26 @@ def test_bad_options_raise_one_line_pendulab_error(options, field):
 
 
 def test_range_messages_name_the_allowed_range():
-    with pytest.raises(PendulabError, match=r"x_threshold .*\(0, inf\) m"):
+    with pytest.raises(PendulabError, match=r"^environment: x_threshold = -1 is out of range: "
+                       r"allowed \(0, inf\) m$"):
         gym.make(LAB, x_threshold=-1)
-    with pytest.raises(PendulabError, match=r"substeps .*integer >= 1"):
+    with pytest.raises(PendulabError, match=r"^environment: substeps = 0 is out of range: "
+                       r"allowed an integer >= 1$"):
         gym.make(LAB, substeps=0)
-    with pytest.raises(PendulabError, match=r"rk4"):
+    with pytest.raises(PendulabError, match=r"^environment: integrator = 'rk2' is out of "
+                       r"range: allowed one of semi-implicit-euler, rk4$"):
         gym.make(LAB, integrator="rk2")
+    with pytest.raises(PendulabError, match=r"^environment: render_width = 10 is out of "
+                       r"range: allowed an integer in \[32, 4096\]$"):
+        gym.make(LAB, render_width=10)
+    with pytest.raises(PendulabError, match=r"^environment: init_low\[0\] = 0.1 is out of "
+                       r"range: allowed <= init_high\[0\] = -0.1"):
+        gym.make(LAB, init_low=0.1, init_high=-0.1)
+    with pytest.raises(PendulabError, match=r"^environment: unknown key x_treshold: allowed "
+                       r"model, params, x_threshold"):
+        gym.make(LAB, x_treshold=0.3)
+    with pytest.raises(PendulabError, match=r"unknown key max_episode_steps.*TimeLimit"):
+        PendulabCartPoleEnv(max_episode_steps=10)
 
 
 def test_bad_reset_options_and_actions():
@@ -337,6 +353,12 @@ def test_bad_reset_options_and_actions():
                     {"state": [0] * 4, "init_low": 0}, {"init_low": 1, "init_high": 0}):
         with pytest.raises(PendulabError):
             env.reset(options=options)
+    with pytest.raises(PendulabError, match=r"^reset options: unknown key start: allowed "
+                       r"state, init_low, init_high$"):
+        env.reset(options={"start": 0})
+    with pytest.raises(PendulabError, match=r"^reset options: state = \[0, 0, 0\] is out of "
+                       r"range: allowed 4 finite numbers"):
+        env.reset(options={"state": [0, 0, 0]})
     # A fresh env: Gymnasium 1.4's PassiveEnvChecker breaks (TypeError in its data-reuse
     # check) when the very first reset raised, as the ones above do on purpose.
     env = gym.make(LAB)
@@ -352,8 +374,10 @@ def test_bad_reset_options_and_actions():
 
 
 def test_vector_options_validated():
-    for kwargs, field in [({"num_envs": 0}, "num_envs"), ({"max_episode_steps": 0},
-                          "max_episode_steps"), ({"h": -1.0}, "h"),
+    for kwargs, field in [({"num_envs": 0}, "^environment: num_envs = 0 is out of range"),
+                          ({"num_envs": 2.0}, "num_envs = 2.0 is out of range"),
+                          ({"max_episode_steps": 0}, "max_episode_steps = 0 is out of range"),
+                          ({"h": -1.0}, "h = -1 is out of range"),
                           ({"num_envs": 3, "params": stack([Params(), Params()])}, "params")]:
         kwargs = {"num_envs": 2, **kwargs}
         with pytest.raises(PendulabError, match=field) as err:
@@ -386,6 +410,24 @@ def test_native_and_functional_envs_agree(env_id, integrator, substeps):
         assert r == float(reward(state, action, new_state))
         assert terminated == bool(terminal(new_state))
         state = new_state
+
+
+@pytest.mark.parametrize(("integrator", "substeps"), [("semi-implicit-euler", 1), ("rk4", 3)])
+def test_native_env_step_is_the_control_step_of_simulation(integrator, substeps):
+    # The native env integrates Python floats (xp = math, no JAX dispatch per step); it must
+    # compute what pendulab.simulation.control_step computes with the voltage held.
+    h = 0.01 / substeps
+    env = gym.make(LAB, integrator=integrator, substeps=substeps, h=h)
+    z0 = (0.03, -0.05, 0.06, 0.1)
+    reset_at(env, z0)
+    z = tuple(jax.numpy.asarray(v) for v in z0)
+    for v in (2.0, -14.0, 7.5):
+        obs, _, _, _, info = env.step(volts(v))
+        z, V, _ = control_step(pendulab.lab, constant(v), Params(), z, h=h, substeps=substeps,
+                               integrator=integrator)
+        assert info["voltage"] == float(V) == max(-10.0, min(10.0, v))
+        np.testing.assert_allclose(obs, np.asarray(jax.numpy.stack(z)), rtol=1e-12,
+                                   atol=1e-15)
 
 
 def test_functional_env_with_gymnasium_wrappers():

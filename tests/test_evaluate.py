@@ -1,4 +1,4 @@
-"""pendulab.evaluate.core and the `evaluate` command: cross-evaluation of controllers x models.
+"""pendulab.evaluate and the `evaluate` command: cross-evaluation of controllers x models.
 
 What is checked: every per-run metric against a direct NumPy computation on recorded
 `pendulab.simulation` trajectories (success, steps survived, max |x|, RMS voltage, total
@@ -29,7 +29,7 @@ from pendulab import lqr
 from pendulab.cli.evaluate import evaluate_cmd
 from pendulab.controllers import Policy, linear, linear_as_mlp, zero
 from pendulab.errors import PendulabError
-from pendulab.evaluate.core import (
+from pendulab.evaluate import (
     CSV_COLUMNS,
     DEFAULT_BOX,
     eval_settings,
@@ -281,17 +281,28 @@ def good_policy(tmp_path):
     (("--policy", "{tmp}/wrong.json"), "field 'format'"),
     (("--policy", "{tmp}/p.json", "--policy", "{tmp}/p.json"), "given twice"),
     (("--policy", "{tmp}/p.json", "--model", "nope"), "unknown model 'nope'"),
-    (("--policy", "{tmp}/p.json", "--episodes", 0), "episodes must be an integer >= 1"),
-    (("--policy", "{tmp}/p.json", "--duration", 0.015), "duration (0.015 s) must be a "
-                                                        "positive integer multiple of h"),
-    (("--policy", "{tmp}/p.json", "--duration", -1), "duration must be a finite number"),
+    (("--policy", "{tmp}/p.json", "--episodes", 0), "evaluate: episodes = 0 is out of range: "
+                                                     "allowed an integer >= 1"),
+    (("--policy", "{tmp}/p.json", "--duration", 0.015), "duration = 0.015 is out of range: "
+                                                        "allowed a positive integer multiple "
+                                                        "of h (0.01 s)"),
+    (("--policy", "{tmp}/p.json", "--duration", -1), "evaluate: duration = -1 is out of "
+                                                     "range: allowed (0, inf) s"),
     (("--policy", "{tmp}/p.json", "--box", "0.1,-0.1"), "is inverted"),
     (("--policy", "{tmp}/p.json", "--box", "0.1,0.1"), "is empty"),
-    (("--policy", "{tmp}/p.json", "--box", "1,2,3"), "--box: expected 2 or 8"),
-    (("--policy", "{tmp}/p.json", "--x0", "0,0,a,0"), "--x0: expected comma-separated"),
-    (("--policy", "{tmp}/p.json", "--seed", -1), "seed must be an integer >= 0"),
-    (("--policy", "{tmp}/p.json", "--settle-hold", 30), "settle_hold must be"),
-    (("--policy", "{tmp}/p.json", "--plot-duration", 0.015), "--plot-duration"),
+    (("--policy", "{tmp}/p.json", "--box", "1,2,3"), "--box = '1,2,3' is out of range: "
+                                                     "allowed 2 or 8"),
+    (("--policy", "{tmp}/p.json", "--x0", "0,0,a,0"), "--x0 = '0,0,a,0' is out of range: "
+                                                      "allowed 4 comma"),
+    (("--policy", "{tmp}/p.json", "--seed", -1), "evaluate: seed = -1 is out of range: "
+                                                 "allowed an integer >= 0"),
+    (("--policy", "{tmp}/p.json", "--settle-hold", 30), "settle_hold = 30 is out of range: "
+                                                       "allowed [0, 20] s"),
+    (("--policy", "{tmp}/p.json", "--plot-duration", 0.015), "--plot-duration = 0.015 is out "
+                                                            "of range: allowed a positive "
+                                                            "integer multiple of h"),
+    (("--policy", "{tmp}/p.json", "--plot-duration", -2), "--plot-duration = -2 is out of "
+                                                          "range: allowed (0, inf) s"),
     (("--policy", "{tmp}/p.json", "--out", "{tmp}/p.json"), "is not a folder"),
 ])
 def test_command_errors(app, tmp_path, args, needle):
@@ -306,23 +317,32 @@ def test_command_errors(app, tmp_path, args, needle):
 
 @pytest.mark.parametrize(("kwargs", "needle"), [
     ({"controllers": {}}, "give at least one controller"),
-    ({"controllers": {"": zero()}}, "non-empty strings"),
+    ({"controllers": {"": zero()}}, "controller name = '' is out of range: allowed a "
+                                     "non-empty string"),
     ({"controllers": {"a": 3}}, "expected a pendulab Policy"),
     ({"models": []}, "at least one model"),
     ({"models": ["lab", "lab"]}, "given twice"),
     ({"models": ["lab", "LTI"]}, "unknown model 'LTI'"),
-    ({"episodes": 0}, "episodes must be an integer >= 1"),
-    ({"episodes": 2.5}, "episodes must be an integer >= 1"),
-    ({"duration": 0.0}, "duration must be a finite number > 0"),
+    ({"episodes": 0}, "evaluate: episodes = 0 is out of range: allowed an integer >= 1"),
+    ({"episodes": 2.5}, "evaluate: episodes = 2.5 is out of range: allowed an integer >= 1"),
+    ({"episodes": True}, "evaluate: episodes = True is out of range"),
+    ({"duration": 0.0}, "evaluate: duration = 0 is out of range: allowed (0, inf) s"),
+    ({"h": -0.01}, "evaluate: h = -0.01 is out of range: allowed (0, inf) s"),
     ({"duration": 20.005}, "multiple of h"),
     ({"box": (0.08, -0.08)}, "x interval (0.08, -0.08) is inverted"),
     ({"box": [[0, 0, 0, 0], [1, 1, 0, 1]]}, "alpha interval (0, 0) is empty"),
     ({"box": (0, 1, 2)}, "got shape (3,)"),
     ({"box": (0, math.inf)}, "must be finite"),
-    ({"seed": -3}, "seed must be an integer >= 0"),
-    ({"params": {"m_c": 1.0}}, "params must be a pendulab Params"),
-    ({"settle_alpha": 0.0}, "settle_alpha must be a finite number > 0"),
-    ({"x_bound": -1.0}, "x_bound must be a finite number > 0"),
+    ({"seed": -3}, "evaluate: seed = -3 is out of range: allowed an integer >= 0"),
+    ({"params": {"m_c": 1.0}}, "evaluate: params: expected a pendulab Params or None"),
+    ({"settle_alpha": 0.0}, "evaluate: settle_alpha = 0 is out of range: allowed (0, inf) rad"),
+    ({"settle_hold": -1.0}, "evaluate: settle_hold = -1 is out of range: allowed [0, 20] s"),
+    ({"settle_hold": 0.015}, "settle_hold = 0.015 is out of range: allowed a positive "
+                             "integer multiple of h"),
+    ({"x_bound": -1.0}, "evaluate: x_bound = -1 is out of range: allowed (0, inf) m"),
+    ({"alpha_bound": "0.2"}, "evaluate: alpha_bound = '0.2' is out of range: allowed (0, "
+                             "inf) rad"),
+    ({"voltage_limit": 0}, "evaluate: voltage_limit = 0 is out of range: allowed (0, inf) V"),
 ])
 def test_api_errors(kwargs, needle):
     args = {"controllers": {"zero": zero()}, "models": ["lab"], **kwargs}
@@ -331,11 +351,24 @@ def test_api_errors(kwargs, needle):
     assert needle in str(info.value) and "\n" not in str(info.value)
 
 
+def test_pair_and_state_errors(controllers):
+    with pytest.raises(PendulabError, match="pair_metrics: settings: expected an EvalSettings"):
+        pair_metrics("lab", controllers["zero"], STATES, {"duration": 20.0})
+    with pytest.raises(PendulabError, match="initial_states: episodes = -1 is out of range"):
+        initial_states(-1)
+    with pytest.raises(PendulabError, match=r"initial_states: seed = 0\.5 is out of range"):
+        initial_states(3, seed=0.5)
+
+
 def test_report_errors(results, tmp_path):
     with pytest.raises(PendulabError, match="non-empty list of PairMetrics"):
         write_report([], tmp_path)
-    with pytest.raises(PendulabError, match="x0: expected 4 finite numbers"):
+    with pytest.raises(PendulabError, match=r"write_report: x0 = \(0, 0, 0.1\) is out of "
+                                             r"range: allowed 4 finite numbers"):
         write_report(results, tmp_path, x0=(0, 0, 0.1))
+    with pytest.raises(PendulabError, match=r"write_report: plot_duration = 0.015 is out of "
+                                             "range: allowed a positive integer multiple"):
+        write_report(results, tmp_path, plot_duration=0.015)
     (tmp_path / "file").write_text("")
     with pytest.raises(PendulabError, match="is not a folder"):
         write_report(results, tmp_path / "file")

@@ -24,7 +24,7 @@ import pytest
 
 from pendulab.controllers import Policy, constant, linear, linear_as_mlp
 from pendulab.errors import PendulabError
-from pendulab.export.core import (
+from pendulab.export import (
     FORMATS,
     c_source,
     check_exportable,
@@ -116,21 +116,42 @@ def test_batched_and_broken_policies_are_refused():
     with pytest.raises(PendulabError, match="NaN or inf"):
         c_source(nan)
     two_out = Policy([np.zeros((2, 4))], [np.zeros(2)], ["none"])
-    with pytest.raises(PendulabError, match="1 output"):
+    with pytest.raises(PendulabError, match=r"^export: outputs of the last layer = 2 is out "
+                                            r"of range: allowed 1 \(the voltage\)$"):
         matlab_source(two_out)
-    with pytest.raises(PendulabError, match="--name"):
+    with pytest.raises(PendulabError, match=r"^export: --name = '3bad-name' is out of range: "
+                                            r"allowed a letter, then letters"):
         c_source(p, "3bad-name")
-    with pytest.raises(PendulabError, match="--onnx-dtype"):
+    for bad in ("class", "x" * 64, ""):  # a Python keyword, too long for MATLAB, empty
+        with pytest.raises(PendulabError, match="--name = "):
+            matlab_source(p, bad)
+    with pytest.raises(PendulabError, match=r"^export: --onnx-dtype = 'float16' is out of "
+                                            r"range: allowed one of float64, float32$"):
         export_policy(p, "onnx", "unused", onnx_dtype="float16")
+    tanh = Policy(p.weights, p.biases, ["relu", "tanh", "none"])
+    with pytest.raises(PendulabError, match=r"^export: layers\[1\]\.activation = 'tanh' is "
+                                            r"out of range: allowed one of relu, none$"):
+        check_exportable(tanh)
+    for field in ("output_scale", "voltage_limit"):
+        broken = Policy(p.weights, p.biases, p.activations)
+        setattr(broken, field, float("inf") if field == "output_scale" else -1.0)
+        with pytest.raises(PendulabError, match=rf"^export: {field} = (inf|-1) is out of "
+                                                r"range: allowed \(0, inf\)"):
+            check_exportable(broken)
+    with pytest.raises(PendulabError, match="expected a pendulab Policy"):
+        check_exportable("policy.json")
 
 
 def test_parse_formats():
     assert parse_formats("c") == ["c"]
     assert parse_formats(["c,matlab", "c", "NUMPY"]) == ["c", "matlab", "numpy"]
     assert parse_formats("all") == list(FORMATS)
-    with pytest.raises(PendulabError, match=r"--format must be one of c, matlab"):
+    with pytest.raises(PendulabError, match=r"^export: --format = 'fortran' is out of range: "
+                                            r"allowed one of c, matlab, onnx, numpy, torch, "
+                                            r"all, or a comma-separated list of them$"):
         parse_formats("fortran")
-    with pytest.raises(PendulabError, match="at least one"):
+    with pytest.raises(PendulabError, match=r"^export: --format = ',' is out of range: "
+                                            r"allowed at least one of c, matlab"):
         parse_formats([","])
 
 
@@ -375,8 +396,11 @@ def test_import_papers_mean_std_network(states, tmp_path):
         assert policy.metadata["network_outputs"] == 2
         want = _torch_volts(torch, net.double(), states, row=row)
         assert_close(reference(policy, states), want, 1e-12)
-    with pytest.raises(PendulabError, match=r"--mean-output must be in \[0, 1\]"):
-        import_torch(path, mean_output=2)
+    for bad in (2, -1, True, 0.5):
+        with pytest.raises(PendulabError, match=rf"^import-torch: --mean-output = {bad} is "
+                                                r"out of range: allowed an integer in "
+                                                r"\[0, 1\]$"):
+            import_torch(path, mean_output=bad)
 
 
 def test_import_custom_module_with_named_layers_and_heads(states):
@@ -449,11 +473,25 @@ def test_import_errors(tmp_path):
         policy_from_state_dict({"0.weight": torch.zeros(4, 4, 3)})
     with pytest.raises(PendulabError, match="no Linear layers"):
         policy_from_state_dict({"log_std": torch.zeros(1)})
-    with pytest.raises(PendulabError, match="--output-scale"):
+    with pytest.raises(PendulabError, match=r"^import-torch: --output-scale = 0 is out of "
+                                            r"range: allowed \(0, inf\)$"):
         policy_from_state_dict(torch.nn.Sequential(lin(4, 1)).state_dict(), output_scale=0)
-    with pytest.raises(PendulabError, match="--hidden-activation"):
+    with pytest.raises(PendulabError, match=r"^import-torch: --voltage-limit = nan is out of "
+                                            r"range: allowed \(0, inf\) V$"):
+        policy_from_state_dict(torch.nn.Sequential(lin(4, 1)).state_dict(),
+                               voltage_limit=float("nan"))
+    with pytest.raises(PendulabError, match=r"^import-torch: --hidden-activation = 'tanh' is "
+                                            r"out of range: allowed one of relu, none$"):
         policy_from_state_dict(torch.nn.Sequential(lin(4, 1)).state_dict(),
                                hidden_activation="tanh")
+    with pytest.raises(PendulabError, match="expected a state_dict"):
+        policy_from_state_dict([("0.weight", torch.zeros(1, 4))])
+    with pytest.raises(PendulabError, match=r"0\.bias has no 0\.weight"):
+        policy_from_state_dict({"0.bias": torch.zeros(1)})
+    with pytest.raises(PendulabError, match=r"0\.bias has shape \(2,\), expected \(1,\)"):
+        policy_from_state_dict({"0.weight": torch.zeros(1, 4), "0.bias": torch.zeros(2)})
+    with pytest.raises(PendulabError, match="contains NaN or inf"):
+        policy_from_state_dict({"0.weight": torch.full((1, 4), float("nan"))})
 
 
 # -- files and CLI --------------------------------------------------------------------
@@ -532,7 +570,7 @@ def test_export_file_api(tmp_path):
 
 
 def test_unwritable_out_dir_is_pendulab_error(tmp_path, monkeypatch):
-    import pendulab.export.core as ex
+    import pendulab.export.common as ex
 
     def deny(path, data):
         raise PermissionError(13, "Permission denied", str(path))

@@ -28,7 +28,8 @@ def test_defaults_are_the_papers_table():
 @pytest.mark.parametrize("name", NAMES)
 def test_non_finite_values_are_rejected_naming_the_field(name):
     for bad in (float("nan"), float("inf")):
-        with pytest.raises(pl.PendulabError, match=f"parameter {name}"):
+        with pytest.raises(pl.PendulabError, match=rf"Params: {name} = (nan|inf) is out of "
+                                                   r"range: allowed"):
             Params(**{name: bad})
 
 
@@ -46,11 +47,12 @@ def test_range_policy(name):
 
 
 def test_unknown_names_and_non_numbers():
-    with pytest.raises(pl.PendulabError, match=r"unknown parameter 'mc'.*allowed names"):
+    with pytest.raises(pl.PendulabError, match=r"Params: unknown key mc: allowed m_c, m_p"):
         Params(mc=1.0)
-    with pytest.raises(pl.PendulabError, match="parameter m_c: expected a number"):
+    with pytest.raises(pl.PendulabError, match=r"Params: m_c = 'heavy' is out of range: "
+                                               r"allowed \(0, inf\) kg$"):
         Params(m_c="heavy")
-    with pytest.raises(pl.PendulabError, match="parameter m_c: expected a number"):
+    with pytest.raises(pl.PendulabError, match="Params: m_c = True is out of range"):
         Params(m_c=True)
 
 
@@ -82,10 +84,11 @@ def test_toml_roundtrip(tmp_path):
 def test_toml_errors_name_the_file_and_field(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[params]\nm_c = -2\n")
-    with pytest.raises(pl.PendulabError, match=r"bad.toml: parameter m_c = -2"):
+    with pytest.raises(pl.PendulabError, match=r"parameter file .*bad.toml: m_c = -2 is out "
+                                               r"of range: allowed \(0, inf\) kg"):
         Params.from_toml(bad)
     bad.write_text("[params]\nmass = 2\n")
-    with pytest.raises(pl.PendulabError, match="unknown parameter 'mass'"):
+    with pytest.raises(pl.PendulabError, match=r"bad.toml: unknown key mass: allowed m_c"):
         Params.from_toml(bad)
     bad.write_text("m_c = = 2\n")
     with pytest.raises(pl.PendulabError, match="invalid TOML"):
@@ -105,7 +108,8 @@ def test_batched_parameter_sets_vmap_and_broadcast():
     np.testing.assert_allclose(by_vmap, one_by_one, rtol=1e-14)
     np.testing.assert_allclose(by_broadcast, one_by_one, rtol=1e-14)
     np.testing.assert_allclose(Params.from_array(batch.as_array()).as_array(), batch.as_array())
-    with pytest.raises(pl.PendulabError, match="last axis must have 12"):
+    with pytest.raises(pl.PendulabError, match=r"Params.from_array: shape = \(11,\) is out of "
+                                               r"range: allowed \(\.\.\., 12\)"):
         Params.from_array(np.ones(11))
 
 

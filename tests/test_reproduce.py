@@ -16,7 +16,10 @@ from pendulab.errors import PendulabError
 from pendulab.study import config as reproduce
 from pendulab.study import stage as stage_mod
 from pendulab.study.pipeline import run_study
-from pendulab.study.report import SECTIONS, claims, lookup
+from pendulab.study.report.claims import claims
+from pendulab.study.report.render import SECTIONS, markdown
+from pendulab.study.report.values import lookup
+from pendulab.study.report.write import environment
 
 pytestmark = pytest.mark.slow
 
@@ -115,7 +118,9 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
         reproduce.PRESETS["smoke"].replace(roa_duration=0.5).validate()
     with pytest.raises(PendulabError, match="unknown study setting"):
         reproduce.PRESETS["smoke"].replace(roa_sample=3)
-    for argv, message in ((["--preset", "huge"], "unknown preset 'huge'"),
+    for argv, message in ((["--preset", "huge"], "reproduce: --preset = 'huge' is out of range: "
+                                                "allowed one of quick, full, smoke"),
+                          (["--full", "--quick"], "--full and --quick: choose one"),
                           (["--roa-samples", "0"], "roa_samples must be an integer >= 1"),
                           (["--sobol-samples", "48"], "power of 2"),
                           (["--only", "plots"], "unknown stage(s) plots"),
@@ -130,8 +135,6 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
 
 def test_report_tables_are_rendered_from_the_results(study):
     """Mutate one number per section and check that the markdown shows it."""
-    from pendulab.study.report import environment, markdown
-
     run, _, _ = study
     stage = _stage_results(run)
     env = environment()

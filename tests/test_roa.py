@@ -1,12 +1,14 @@
-"""pendulab.roa.core: region-of-attraction estimates, intervals, chunks, resume, CLI.
+"""pendulab.roa: region-of-attraction criteria, estimates, intervals, chunks, resume, CLI.
 
-What is checked: Wilson and Clopper-Pearson against published values and their exact
+What is checked: the paper's success criteria (pendulab.roa.criteria) against recorded
+trajectories; Wilson and Clopper-Pearson against published values and their exact
 coverage; Newcombe's paired interval against a published value and its coverage; the
 estimator recovers known fractions (1, 0, and one derived from the linearity of the LTI
-closed loop); the early exit gives the labels of pendulab.batch.roa_labels; float32 and
-float64 labels agree on the paper's box; chunks are pure functions of (config, seed,
-index); an interrupted run resumes to the uninterrupted result; the adaptive scheme is
-seeded and stays in its neighbourhoods; the command end to end and its errors.
+closed loop); the early exit gives the labels of pendulab.roa.criteria.roa_labels;
+float32 and float64 labels agree on the paper's box; chunks are pure functions of
+(config, seed, index); an interrupted run resumes to the uninterrupted result; the
+adaptive scheme is seeded and stays in its neighbourhoods; the command end to end and
+its errors; every bad input is one line.
 """
 
 from __future__ import annotations
@@ -15,22 +17,32 @@ import json
 import math
 from dataclasses import replace
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.special import gammaln
 from scipy.stats import binom, qmc
 
-import pendulab  # noqa: F401  (enables float64)
-from pendulab import lqr, stats
+import pendulab  # (enables float64)
+from pendulab import lqr, roa, stats
+from pendulab.batch import rollout
 from pendulab.cli import main
-from pendulab.controllers import linear_as_mlp, zero
+from pendulab.controllers import linear, linear_as_mlp, zero
 from pendulab.errors import PendulabError
-from pendulab.roa import core as roa
+from pendulab.roa.criteria import ROACriteria, roa_labels
+from pendulab.roa.sampling import SOBOL_STREAM, seeded_rng
 from pendulab.simulation import simulate
 from pendulab.stats import clopper_pearson
 
 #: A neighbourhood of the origin where the lab LQR network succeeds about half the time.
 BOX_NEAR = ((-0.2, -1.0, -0.2, -1.0), (0.2, 1.0, 0.2, 1.0))
+#: Half-widths of the paper's sampling box D and of BOX_NEAR.
+HALF_D = np.array([0.2, 10.0, 0.2, 10.0])
+HALF_NEAR = np.array([0.2, 1.0, 0.2, 1.0])
+
+
+def uniform_box(n: int, half: np.ndarray, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-half, half, (n, 4))
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +62,72 @@ def small(lqr_lti, net):
     systems = (roa.System("lqr on lti", "lti", lqr_lti, source="lqr"),
                roa.System("net on lab", "lab", net, source="net.json"))
     return roa.ROAConfig(systems, samples=600, box=BOX_NEAR, duration=2.0, chunk_size=128)
+
+
+# -- the success criteria ------------------------------------------------------------------
+def test_roa_criteria_match_recorded_trajectories(net):
+    n, duration = 300, 3.0
+    z0 = uniform_box(n, HALF_NEAR, seed=7)
+    crit = ROACriteria.for_duration(duration, final_window=1.0)
+    assert (crit.n_plant_steps, crit.window_steps, crit.window_start) == (300, 100, 200)
+    res = rollout("lab", net, z0, 300, reducer=crit, dtype=jnp.float64)
+    tr = simulate("lab", net, z0, duration)
+    cart_ok = np.all(np.abs(tr.z[:, :, 0]) <= 0.2, axis=1)
+    angle_ok = np.all(np.abs(tr.z[:, tr.t >= duration - 1.0 - 1e-9, 2]) < 0.05, axis=1)
+    np.testing.assert_array_equal(res.reduced["cart_ok"], cart_ok)
+    np.testing.assert_array_equal(res.reduced["angle_ok"], angle_ok)
+    np.testing.assert_array_equal(res.reduced["success"], cart_ok & angle_ok)
+    assert 0.1 < cart_ok.mean() < 0.9 and 0.1 < angle_ok.mean() < 0.95  # both outcomes occur
+
+
+def test_roa_criteria_fail_diverged_states():
+    crit = ROACriteria(10, 5)
+    z = tuple(jnp.array([0.0, np.nan, 0.3, 0.0]) for _ in range(4))
+    carry = crit.init(tuple(jnp.zeros(4) for _ in range(4)))
+    out = crit.finalize(crit.update(carry, 7, z, jnp.zeros(4)))
+    np.testing.assert_array_equal(out["success"], [True, False, False, True])
+    # before the final window the angle does not count, the cart always does
+    out = crit.finalize(crit.update(carry, 4, z, jnp.zeros(4)))
+    np.testing.assert_array_equal(out["angle_ok"], [True, True, True, True])
+    np.testing.assert_array_equal(out["cart_ok"], [True, False, False, True])
+
+
+@pytest.mark.parametrize("half,share", [(HALF_D, (0.02, 0.2)), (HALF_NEAR, (0.2, 0.8))],
+                         ids=["paper-box-D", "near-origin"])
+def test_float32_gives_float64_roa_labels(net, half, share):
+    """The paper's criteria, 40 s, 4,000 initial conditions: float32 and float64 labels
+    agree on >= 99.9 % (in practice on all). In D most initial velocities (up to 10 m/s)
+    carry the cart past 0.2 m at once, so only ~4 % succeed; the second box has a
+    balanced split, so the boundary between the classes is well populated."""
+    z0 = uniform_box(4000, half, seed=10)
+    lab32 = roa_labels("lab", net, z0, duration=40.0, dtype=jnp.float32)
+    lab64 = roa_labels("lab", net, z0, duration=40.0, dtype=jnp.float64)
+    assert lab32.dtype == bool and lab32.shape == (4000,)
+    assert share[0] < lab64.mean() < share[1], lab64.mean()
+    assert np.mean(lab32 == lab64) >= 0.999, int(np.sum(lab32 != lab64))
+
+
+def test_roa_criteria_validation():
+    with pytest.raises(PendulabError, match=r"ROACriteria.for_duration: duration = 1.005 is "
+                                            r"out of range: allowed a positive integer "
+                                            r"multiple of h"):
+        ROACriteria.for_duration(1.005, 0.01)
+    with pytest.raises(PendulabError, match=r"ROACriteria.for_duration: h = 0 is out of range"):
+        ROACriteria.for_duration(1.0, 0.0)
+    with pytest.raises(PendulabError, match=r"ROACriteria: window_steps = 20 is out of range: "
+                                            r"allowed an integer in \[0, 10\]"):
+        ROACriteria(10, 20)
+    with pytest.raises(PendulabError, match=r"ROACriteria: n_plant_steps = 2.5 is out of"):
+        ROACriteria(2.5, 1)
+    with pytest.raises(PendulabError, match="ROACriteria: x_limit = -1 is out of range"):
+        ROACriteria(10, 5, x_limit=-1.0)
+    with pytest.raises(PendulabError, match=r"roa_labels: duration = 0.05 is out of range: "
+                                            r"allowed a multiple of the control period"):
+        roa_labels("lab", linear([1.0, 1.0, -10.0, -1.0]), np.zeros((2, 4)), duration=0.05,
+                   final_window=0.01, substeps=2)
+    with pytest.raises(PendulabError, match="roa_labels: substeps = 0 is out of range"):
+        roa_labels("lab", linear([1.0, 1.0, -10.0, -1.0]), np.zeros((2, 4)), duration=0.05,
+                   final_window=0.01, substeps=0)
 
 
 # -- intervals ---------------------------------------------------------------------------------
@@ -195,7 +273,7 @@ def labels32(paper_systems, paper_samples):
 
 def test_early_exit_gives_roa_labels(paper_systems, paper_samples, labels32):
     """40 s, the paper's criteria: the segmented run with dropped trajectories gives
-    exactly the labels of pendulab.batch.roa_labels."""
+    exactly the labels of pendulab.roa.criteria.roa_labels."""
     cfg = roa.ROAConfig(paper_systems)
     assert cfg.segments() == [100] * 40
     plain = roa.plain_labels(cfg, paper_samples)
@@ -234,14 +312,15 @@ def test_chunks_are_pure(small):
     assert not np.array_equal(s, roa.chunk_samples(small, 7, 1))
     assert [len(roa.chunk_samples(small, 7, k)) for k in range(5)] == [128] * 4 + [88]
     assert np.all((s >= small.low) & (s <= small.high))
-    with pytest.raises(PendulabError, match=r"chunk_index must be an integer in \[0, 4\]"):
+    with pytest.raises(PendulabError, match=r"chunk_samples: chunk_index = 5 is out of range: "
+                                            r"allowed an integer in \[0, 4\]"):
         roa.run_chunk(small, 7, 5)
 
 
 def test_sobol_chunks_are_one_sequence(small):
     cfg = replace(small, method="sobol", samples=512)
     joined = np.concatenate([roa.chunk_samples(cfg, 3, k) for k in range(4)])
-    ref = qmc.Sobol(4, scramble=True, seed=roa._rng(3, roa._SOBOL_STREAM)).random(512)
+    ref = qmc.Sobol(4, scramble=True, seed=seeded_rng(3, SOBOL_STREAM)).random(512)
     np.testing.assert_array_equal(joined, cfg.low + (cfg.high - cfg.low) * ref)
     with pytest.raises(PendulabError, match="power of 2"):
         replace(cfg, chunk_size=100)
@@ -372,23 +451,38 @@ def test_command_adaptive_reports_the_paper(capsys, tmp_path):
     (("--box", "0.1,0.1"), "--box: x interval (0.1, 0.1) is empty"),
     (("--box", "0.2,-1,0.2,1"), "--box: x_dot interval (1, -1) is inverted"),
     (("--box", "0.2,0,0.2,10"), "--box: x_dot interval (0, 0) is empty"),
-    (("--box", "1,2,3"), "--box: expected 2 or 4 or 8"),
-    (("--duration", 0.5), "--duration (0.5 s) is shorter than the final window (1 s)"),
-    (("--duration", 2, "--final-window", 3), "--duration (2 s) is shorter than the final"),
-    (("--samples", 0), "--samples must be an integer >= 1, got 0"),
-    (("--samples", -5), "--samples must be an integer >= 1, got -5"),
-    (("--method", "grid"), "--method must be one of uniform, sobol, adaptive"),
-    (("--interval", "wald"), "--interval must be one of clopper-pearson, wilson"),
-    (("--confidence", 1.5), "--confidence must be a number in (0, 1)"),
-    (("--seed", -1), "--seed must be an integer >= 0"),
+    (("--box", "1,2,3"), "--box = '1,2,3' is out of range: allowed 2 or 4 or 8"),
+    (("--duration", 0.5), "--duration = 0.5 is out of range: allowed [1, inf) s (at least "
+                          "the final window)"),
+    (("--duration", 2, "--final-window", 3), "--duration = 2 is out of range: allowed [3, "),
+    (("--duration", 40.005), "--duration = 40.005 is out of range: allowed a positive "
+                             "integer multiple of h (0.01 s)"),
+    (("--samples", 0), "--samples = 0 is out of range: allowed an integer >= 1"),
+    (("--samples", -5), "--samples = -5 is out of range: allowed an integer >= 1"),
+    (("--method", "grid"), "--method = 'grid' is out of range: allowed one of uniform, "
+                           "sobol, adaptive"),
+    (("--interval", "wald"), "--interval = 'wald' is out of range: allowed one of "
+                             "clopper-pearson, wilson"),
+    (("--confidence", 1.5), "--confidence = 1.5 is out of range: allowed (0, 1)"),
+    (("--seed", -1), "--seed = -1 is out of range: allowed an integer >= 0"),
+    (("--dtype", "float16"), "--dtype = 'float16' is out of range: allowed one of float32"),
+    (("--h", 0), "--h = 0 is out of range: allowed (0, inf) s"),
+    (("--x-limit", 0), "--x-limit = 0 is out of range: allowed (0, inf) m"),
+    (("--method", "sobol", "--chunk-size", 100), "--chunk-size = 100 is out of range: "
+                                                 "allowed a power of 2 with method sobol"),
+    (("--label", ""), "--label = '' is out of range: allowed a non-empty string"),
     (("--model", "lab", "--model", "lti", "--model", "lab", "--controller", "zero",
       "--controller", "zero"), "--model: give one --model per --controller"),
     (("--label", "a", "--label", "b"), "--label: give one --label per system"),
-    (("--controller", "zero", "--controller", "zero"), "label 'zero on lab' is given twice"),
+    (("--controller", "zero", "--controller", "zero"),
+     "--label: label 'zero on lab' is given twice"),
     (("--controller", "{tmp}/missing.json"), "not found"),
     (("--model", "nope"), "unknown model 'nope'"),
     (("--out", "{tmp}/file.txt"), "is not a folder"),
-    (("--adaptive-growth", 0.5), "--adaptive-growth must be a finite number >= 1"),
+    (("--adaptive-growth", 0.5), "--adaptive-growth = 0.5 is out of range: allowed [1, inf)"),
+    (("--adaptive-initial", 0), "--adaptive-initial = 0 is out of range: allowed an integer"),
+    (("--adaptive-round", 0), "--adaptive-round = 0 is out of range: allowed an integer"),
+    (("--adaptive-radius", 0), "--adaptive-radius = 0 is out of range: allowed (0, inf)"),
 ])
 def test_command_errors_are_one_line(capsys, tmp_path, args, needle):
     (tmp_path / "file.txt").write_text("x")
@@ -407,17 +501,81 @@ def test_command_needs_a_controller(capsys, tmp_path):
 
 
 @pytest.mark.parametrize(("kwargs", "needle"), [
-    ({"systems": ()}, "give at least one"),
-    ({"samples": 2.5}, "samples must be an integer >= 1"),
-    ({"box": ((0, 0, 0, 0), (1, 1, 1, 1, 1))}, "box: expected"),
-    ({"h": 0.0}, "h must be a finite number > 0"),
-    ({"duration": 40.005}, "multiple of h"),
-    ({"dtype": "float16"}, "dtype must be float32 or float64"),
-    ({"segment": -1.0}, "segment must be"),
-    ({"x_limit": 0}, "x_limit must be a finite number > 0"),
+    ({"systems": ()}, "ROAConfig: systems = () is out of range: allowed at least one"),
+    ({"systems": ("not a system",)}, "ROAConfig: systems entry = <class 'str'> is out of range"),
+    ({"samples": 2.5}, "ROAConfig: samples = 2.5 is out of range: allowed an integer >= 1"),
+    ({"box": ((0, 0, 0, 0), (1, 1, 1, 1, 1))}, "(low, high)"),
+    ({"h": 0.0}, "ROAConfig: h = 0 is out of range: allowed (0, inf) s"),
+    ({"duration": 40.005}, "ROAConfig: duration = 40.005 is out of range: allowed a "
+                           "positive integer multiple of h"),
+    ({"final_window": 1.005}, "ROAConfig: final_window = 1.005 is out of range"),
+    ({"substeps": 3}, "ROAConfig: duration = 40 is out of range: allowed a multiple of the "
+                      "control period (0.03 s)"),
+    ({"substeps": 0}, "ROAConfig: substeps = 0 is out of range: allowed an integer >= 1"),
+    ({"dtype": "float16"}, "ROAConfig: dtype = 'float16' is out of range: allowed one of "
+                           "float32, float64"),
+    ({"method": "grid"}, "ROAConfig: method = 'grid' is out of range"),
+    ({"segment": -1.0}, "ROAConfig: segment = -1 is out of range: allowed (0, inf) s"),
+    ({"x_limit": 0}, "ROAConfig: x_limit = 0 is out of range: allowed (0, inf) m"),
+    ({"alpha_limit": -1}, "ROAConfig: alpha_limit = -1 is out of range: allowed (0, inf) rad"),
+    ({"voltage_limit": True}, "ROAConfig: voltage_limit = True is out of range"),
+    ({"kernel_chunk": 0}, "ROAConfig: kernel_chunk = 0 is out of range"),
+    ({"chunk_size": 0}, "ROAConfig: chunk_size = 0 is out of range"),
+    ({"interval": "wald"}, "ROAConfig: interval = 'wald' is out of range"),
+    ({"confidence": 1}, "ROAConfig: confidence = 1 is out of range: allowed (0, 1)"),
+    ({"adaptive": {"initial": 5}}, "ROAConfig: adaptive = <class 'dict'> is out of range"),
+    ({"integrator": "euler"}, "unknown integrator 'euler'"),
 ])
 def test_config_errors(kwargs, needle):
     args = {"systems": (roa.System("z", "lab", zero()),), **kwargs}
     with pytest.raises(PendulabError) as info:
         roa.ROAConfig(**args)
     assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(("kwargs", "needle"), [
+    ({"initial": 0}, "AdaptiveSettings: initial = 0 is out of range: allowed an integer >= 1"),
+    ({"per_round": 1.5}, "AdaptiveSettings: per_round = 1.5 is out of range"),
+    ({"radius0": 0.0}, "AdaptiveSettings: radius0 = 0 is out of range: allowed (0, inf)"),
+    ({"growth": 0.5}, "AdaptiveSettings: growth = 0.5 is out of range: allowed [1, inf)"),
+    ({"growth": float("nan")}, "AdaptiveSettings: growth = nan is out of range"),
+])
+def test_adaptive_settings_errors(kwargs, needle):
+    with pytest.raises(PendulabError) as info:
+        roa.AdaptiveSettings(**kwargs)
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(("kwargs", "needle"), [
+    ({"label": " "}, "System: label = ' ' is out of range: allowed a non-empty string"),
+    ({"model": "nope"}, "unknown model 'nope'"),
+    ({"controller": 3}, "System 'z': controller = <class 'int'> is out of range"),
+    ({"params": {"m_c": 1.0}}, "System 'z': params = <class 'dict'> is out of range"),
+    ({"params": pendulab.Params(m_c=np.ones(3))}, "System 'z': params batch shape = (3,) is "
+                                                  "out of range"),
+])
+def test_system_errors(kwargs, needle):
+    args = {"label": "z", "model": "lab", "controller": zero(), **kwargs}
+    with pytest.raises(PendulabError) as info:
+        roa.System(**args)
+    assert needle in str(info.value) and "\n" not in str(info.value)
+
+
+def test_study_and_sampler_errors(small):
+    for bad in (-1, 1.5, True):
+        with pytest.raises(PendulabError, match=f"run_study: seed = {bad} is out of range"):
+            roa.run_study(small, bad)
+    with pytest.raises(PendulabError, match="run_study: max_chunks = -1 is out of range: "
+                                            "allowed an integer >= 0"):
+        roa.run_study(small, 0, max_chunks=-1)
+    with pytest.raises(PendulabError, match="adaptive rounds depend on earlier rounds"):
+        roa.chunk_samples(replace(small, method="adaptive"), 0, 0)
+    adaptive = replace(small, method="adaptive")  # rounds of 5000 capped at 600: one round
+    with pytest.raises(PendulabError, match="adaptive_round_samples: round_index = 1 is out "
+                                            r"of range: allowed an integer in \[0, 0\]"):
+        roa.adaptive_round_samples(adaptive, 0, 1, np.zeros((0, 4)))
+    with pytest.raises(PendulabError, match=r"evaluate_samples: z0 must be finite initial "
+                                            r"states of shape \(m, 4\), got shape \(3, 2\)"):
+        roa.evaluate_samples(small, np.zeros((3, 2)))
+    with pytest.raises(PendulabError, match="paired_difference: labels must be two non-empty"):
+        roa.paired_difference(np.ones(3, bool), np.ones(4, bool))

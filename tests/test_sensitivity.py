@@ -127,16 +127,30 @@ def test_long_horizon_40s(lab_mlp):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(method="adjoint"), "unknown sensitivity method 'adjoint'"),
-    (dict(horizon=0.0), "horizon must be a finite number > 0"),
-    (dict(horizon=-1.0), "horizon must be a finite number > 0"),
-    (dict(horizon=0.015), r"horizon \(0.015 s\) must be a positive integer multiple"),
-    (dict(z0=[0.0, 0.0, 0.1]), r"initial state must have shape \(4,\)"),
-    (dict(z0=[[0.0] * 4] * 2), r"initial state must have shape \(4,\)"),
-    (dict(z0=[0.0, 0.0, np.nan, 0.0]), "initial state must be finite"),
+    (dict(method="adjoint"), r"local_sensitivity: method = 'adjoint' is out of range: "
+                             r"allowed one of forward, reverse, complex-step"),
+    (dict(horizon=0.0), r"local_sensitivity: horizon = 0 is out of range: allowed \(0, inf\) s"),
+    (dict(horizon=-1.0), r"local_sensitivity: horizon = -1 is out of range"),
+    (dict(horizon=0.015), r"local_sensitivity: horizon = 0\.015 is out of range: allowed a "
+                          r"positive integer multiple of the control period"),
+    (dict(control_period=0.015), r"control_period = 0\.015 is out of range: allowed a "
+                                 r"positive integer multiple of h"),
+    (dict(z0=[0.0, 0.0, 0.1]), r"local_sensitivity: z0 = \[0\.0, 0\.0, 0\.1\] is out of "
+                               r"range: allowed 4 finite numbers \(x, x_dot, alpha, alpha_dot\)"),
+    (dict(z0=[[0.0] * 4] * 2), r"z0 = \[\[0\.0, 0\.0, 0\.0, 0\.0\], \[0\.0, 0\.0, 0\.0, "
+                               r"0\.0\]\] is out of range"),
+    (dict(z0=[0.0, 0.0, np.nan, 0.0]), r"z0 = \[0\.0, 0\.0, nan, 0\.0\] is out of range"),
+    (dict(z0="abcd"), r"z0 = 'abcd' is out of range"),
     (dict(model="nope"), "unknown model 'nope'"),
-    (dict(step=0.1), "complex step must be a number in"),
-    (dict(controller="zero"), "controller must be a pendulab Policy"),
+    (dict(step=0.1), r"local_sensitivity: step = 0\.1 is out of range: allowed \(0, 1e-06\]"),
+    (dict(step=0.0), r"step = 0 is out of range"),
+    (dict(voltage_limit=-1.0), r"voltage_limit = -1 is out of range: allowed \(0, inf\) V"),
+    (dict(integrator="euler"), "unknown integrator 'euler'"),
+    (dict(params=Params(m_c=np.array([1.0, 2.0]))), "local_sensitivity: params: expected one "
+                                                    "pendulab Params set"),
+    (dict(controller="zero"), "local_sensitivity: controller: expected a pendulab Policy"),
+    (dict(controller=controllers.Policy([np.zeros((2, 1, 4))], [np.zeros((2, 1))], ["none"])),
+     "local_sensitivity: controller: one policy at a time"),
 ])
 def test_bad_input(kwargs, match):
     args = dict(model="lab", controller=controllers.zero(), z0=Z0, horizon=0.1)
@@ -149,10 +163,27 @@ def test_bad_input(kwargs, match):
 
 def test_unknown_parameter_name(mlp_comparison, tmp_path):
     r = mlp_comparison.results["forward"]
-    with pytest.raises(PendulabError, match="unknown parameter 'K_x'"):
+    with pytest.raises(PendulabError, match=r"LocalSensitivity\.column: param = 'K_x' is out of "
+                                            "range: allowed one of m_c, m_p"):
         r.column("K_x")
-    with pytest.raises(PendulabError, match="unknown parameter 'K_x'"):
+    with pytest.raises(PendulabError, match="plot_sensitivity: param = 'K_x' is out of range"):
         plot_sensitivity([r], "K_x", tmp_path / "s.png")
+    with pytest.raises(PendulabError, match="plot_sensitivity: need at least one result"):
+        plot_sensitivity([], "K_t", tmp_path / "s.png")
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(repeats=0), "compare_methods: repeats = 0 is out of range: allowed an integer >= 1"),
+    (dict(methods=()), "compare_methods: methods: give one or more of forward"),
+    (dict(methods="forward"), "compare_methods: methods: give one or more of forward"),
+    (dict(methods=("forward", "adjoint")), "compare_methods: method = 'adjoint' is out of "
+                                          "range"),
+    (dict(horizon=0.0), "compare_methods: horizon = 0 is out of range"),
+])
+def test_compare_methods_bad_input(kwargs, match):
+    args = {"horizon": 0.1, **kwargs}
+    with pytest.raises(PendulabError, match=match):
+        compare_methods("lab", controllers.zero(), Z0, args.pop("horizon"), **args)
 
 
 def test_plot_sensitivity(tmp_path):
@@ -207,9 +238,13 @@ def test_cli_sensitivity_local(tmp_path, capsys):
     assert (out / "sensitivity-grid.png").read_bytes()[:4] == b"\x89PNG"
     assert "complex-step" in (out / "methods.md").read_text()
     capsys.readouterr()
-    for argv, message in ((["--method", "foo"], "unknown method 'foo'"),
-                          (["--horizon", "-1"], "horizon must be"),
-                          (["--param", "Kt"], "unknown parameter 'Kt'")):
+    for argv, message in ((["--method", "foo"], "--method = 'foo' is out of range: allowed "
+                                                "one of forward, reverse, complex-step, "
+                                                "complex-step-naive, all"),
+                          (["--horizon", "-1"], "horizon = -1 is out of range"),
+                          (["--x0", "0,0"], "--x0 = '0,0' is out of range"),
+                          (["--param", "Kt"], "--param = 'Kt' is out of range: allowed one "
+                                              "of m_c")):
         assert main(["sensitivity", "local", "--out", str(out), *argv]) == 2
         err = capsys.readouterr().err
         assert err.startswith("pendulab: error: ") and message in err

@@ -82,13 +82,15 @@ def test_batched_simulation_equals_single_runs():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"duration": -1.0}, "duration must be a finite number > 0"),
-    ({"duration": float("nan")}, "duration must be"),
-    ({"h": 0.0}, "h must be a finite number > 0"),
-    ({"control_period": 0.015}, "integer multiple of h"),
+    ({"duration": -1.0}, r"simulate: duration = -1 is out of range: allowed \(0, inf\) s$"),
+    ({"duration": float("nan")}, "simulate: duration = nan is out of range"),
+    ({"h": 0.0}, r"simulate: h = 0 is out of range: allowed \(0, inf\) s"),
+    ({"control_period": 0.015}, r"control_period = 0.015 is out of range: allowed a "
+                                r"positive integer multiple of h \(0.01 s\)"),
     ({"duration": 0.005}, "positive integer multiple of the control period"),
     ({"integrator": "euler"}, "unknown integrator 'euler'"),
-    ({"voltage_limit": -1.0}, "voltage_limit must be"),
+    ({"voltage_limit": -1.0}, r"simulate: voltage_limit = -1 is out of range: "
+                              r"allowed \(0, inf\) V"),
 ])
 def test_bad_simulation_arguments(kwargs, message):
     args = {"duration": 1.0, **kwargs}
@@ -98,9 +100,10 @@ def test_bad_simulation_arguments(kwargs, message):
 
 
 def test_bad_initial_states():
-    with pytest.raises(pl.PendulabError, match="4 components"):
+    with pytest.raises(pl.PendulabError, match=r"simulate: z0 = \[0.0, 0.0, 0.1\] is out of "
+                                               r"range: allowed finite states of shape"):
         pl.simulate("lab", pl.zero(), [0, 0, 0.1], 1.0)
-    with pytest.raises(pl.PendulabError, match="finite"):
+    with pytest.raises(pl.PendulabError, match=r"z0 = \[0.0, 0.0, nan, 0.0\] is out of range"):
         pl.simulate("lab", pl.zero(), [0, 0, float("nan"), 0], 1.0)
 
 
@@ -139,7 +142,9 @@ def test_lqr_gain_satisfies_riccati():
     residual = A.T @ S + S @ A - S @ B @ np.linalg.solve(R, B.T) @ S + Q
     assert np.max(np.abs(residual)) < 1e-8 * np.max(np.abs(S))
     np.testing.assert_allclose(K, np.linalg.solve(R, B.T @ S))
-    with pytest.raises(pl.PendulabError, match="R must be positive definite"):
+    with pytest.raises(pl.PendulabError,
+                       match=r"lqr: R = \[\[-1.0\]\] is out of range: allowed a positive definite"):
         lqr.lqr(A, B, Q, -1.0)
-    with pytest.raises(pl.PendulabError, match="Q must be 4 weights"):
+    with pytest.raises(pl.PendulabError, match=r"lqr: Q.shape = \(3, 3\) is out of range: "
+                                               r"allowed \(4,\) weights or \(4, 4\)"):
         lqr.lqr(A, B, [1, 2, 3], 1.0)

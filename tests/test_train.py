@@ -1,4 +1,5 @@
-"""REINFORCE training (pendulab.train.run, pendulab.train.reinforce, pendulab.cli.train).
+"""REINFORCE training (pendulab.train: config, run, checkpoint, chunks, reinforce, gaussian,
+returns, policy, log; pendulab.cli.train).
 
 Most tests share one small configuration (horizon 200, threshold 120 over 20 episodes),
 so the kernel compiles once; seed 0 converges in it, seed 2 does not within 600 episodes.
@@ -24,12 +25,16 @@ import numpy as np
 import pytest
 
 import pendulab
+import pendulab.train as T
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.models import MODELS, Model, lab_accelerations, register_model
 from pendulab.params import Params
+from pendulab.simulation import simulate
+from pendulab.train import chunks as C
+from pendulab.train import gaussian as G
 from pendulab.train import reinforce as R
-from pendulab.train import run as T
+from pendulab.train.returns import discounted_returns
 
 SMALL = T.TrainConfig(model="lab", seeds=(0, 2), horizon=200, window=20, threshold=120.0,
                       max_episodes=600, lr=5e-3, checkpoint_every=100)
@@ -63,23 +68,47 @@ def test_parse_seeds():
     assert T.parse_seeds("0-3") == (0, 1, 2, 3)
     assert T.parse_seeds("0,3,5") == (0, 3, 5)
     assert T.parse_seeds("0-2,8") == (0, 1, 2, 8)
-    for bad in ("", "a", "3-1", "0,0", "-1", "1-2-3"):
-        with pytest.raises(PendulabError, match="--seeds"):
+    assert len(T.parse_seeds("0-4095")) == 4096
+    for bad in ("", "a", "3-1", "0,0", "-1", "1-2-3", "2147483648", "0-4096"):
+        with pytest.raises(PendulabError, match=r"^--seeds = '.*' is out of range: allowed"):
             T.parse_seeds(bad)
 
 
-@pytest.mark.parametrize("change, field", [
-    ({"lr": -1.0}, "lr"), ({"lr": math.nan}, "lr"), ({"gamma": 1.5}, "gamma"),
-    ({"window": 0}, "window"), ({"max_episodes": 10, "window": 100}, "window"),
-    ({"seeds": ()}, "seeds"), ({"seeds": (1, 1)}, "seeds"), ({"model": "nope"}, "nope"),
-    ({"params": {"m_c": -1.0}}, "m_c"), ({"dtype": "float16"}, "dtype"),
-    ({"episodes_per_update": 0}, "episodes_per_update"), ({"hidden": (0,)}, "hidden"),
-    ({"init_low": 0.1, "init_high": 0.0}, "init_low"), ({"horizon": 2.5}, "horizon"),
+OUT_OF_RANGE = "is out of range: allowed"
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"lr": -1.0}, r"lr = -1 .* \(0, 1e\+12\]"), ({"lr": math.nan}, "lr = nan"),
+    ({"gamma": 1.5}, r"gamma = 1.5 .* \[0, 1\]"), ({"window": 0}, "window = 0"),
+    ({"max_episodes": 10, "window": 100}, r"window = 100 .* max_episodes = 10\]"),
+    ({"seeds": ()}, r"seeds = \(\)"), ({"seeds": (1, 1)}, r"seeds = \[1, 1\]"),
+    ({"seeds": (0, True)}, r"seeds\[1\] = True"), ({"seeds": (2**31,)}, r"seeds\[0\]"),
+    ({"model": "nope"}, "model = 'nope' .* one of .*lab"), ({"dtype": "float16"}, "dtype"),
+    ({"episodes_per_update": 0}, "episodes_per_update = 0"), ({"hidden": (0,)}, r"hidden\[0\]"),
+    ({"hidden": ()}, r"hidden = \(\)"), ({"integrator": "euler"}, "integrator = 'euler'"),
+    ({"init_low": 0.1, "init_high": 0.0}, r"init_low = 0.1 .* \(-1e\+12, 0\]"),
+    ({"horizon": 2.5}, "horizon = 2.5"), ({"b1": 1.0}, r"b1 = 1 .* \[0, 1\)"),
+    ({"normalize_returns": 1}, "normalize_returns = 1 .* true or false"),
+    ({"params": []}, "params = \\[\\] .* parameter overrides"),
 ])
-def test_bad_config_is_one_line_error(change, field):
-    with pytest.raises(PendulabError, match=field) as err:
+def test_bad_config_is_one_line_error(change, message):
+    with pytest.raises(PendulabError, match=f"^TrainConfig: {message}") as err:
         T.TrainConfig(**change).resolved()
-    assert "\n" not in str(err.value)
+    assert "\n" not in str(err.value) and OUT_OF_RANGE in str(err.value)
+
+
+def test_bad_config_values_from_files_and_arguments(tmp_path):
+    with pytest.raises(PendulabError, match=f"^TrainConfig params: m_c = -1 {OUT_OF_RANGE}"):
+        T.TrainConfig(params={"m_c": -1.0}).resolved()
+    with pytest.raises(PendulabError, match=r"^run\.toml: unknown key lrate: allowed model"):
+        T.TrainConfig.from_mapping({"lrate": 1e-3}, source="run.toml")
+    with pytest.raises(PendulabError, match=rf"^run\.toml: gamma = 2 {OUT_OF_RANGE}"):
+        T.TrainConfig.from_mapping({"gamma": 2.0}, source="run.toml")
+    with pytest.raises(PendulabError, match=f"^train: devices = 0 {OUT_OF_RANGE}"):
+        T.train(SMALL, tmp_path / "run", devices=0)
+    assert not (tmp_path / "run").exists()  # checked before the folder is made
+    with pytest.raises(PendulabError, match=f"^balance_fraction: n = 0 {OUT_OF_RANGE}"):
+        T.balance_fraction(pendulab.zero(), n=0)
 
 
 def test_paper_preset_is_the_paper():
@@ -91,30 +120,30 @@ def test_paper_preset_is_the_paper():
     assert (p.action_scale, p.integrator) == (10.0, "semi-implicit-euler")
     assert (p.episodes_per_update, p.normalize_returns, p.entropy_coef) == (1, False, 0.0)
     assert T.TrainConfig(model="lti").resolved().lr == T.LEARNING_RATES["lti"]
-    with pytest.raises(PendulabError, match="preset"):
+    with pytest.raises(PendulabError, match=f"^preset: name = 'fast' {OUT_OF_RANGE} one of"):
         T.preset("fast")
 
 
 # -- the pieces of the kernel ------------------------------------------------------------------
 def test_init_like_pytorch_linear():
-    layers = R.init_params(3, (4, 36, 10, 2), np.float32)
+    layers = G.init_params(3, (4, 36, 10, 2), np.float32)
     assert [W.shape for W, _ in layers] == [(36, 4), (10, 36), (2, 10)]
     for (W, b), fan_in in zip(layers, (4, 36, 10), strict=True):
         bound = 1 / math.sqrt(fan_in)
         for x in (W, b):
             assert np.all(np.abs(x) <= bound)
             assert x.size < 30 or np.abs(x).max() > 0.8 * bound  # uniform, not normal
-    other = R.init_params(4, (4, 36, 10, 2), np.float32)
+    other = G.init_params(4, (4, 36, 10, 2), np.float32)
     assert not np.array_equal(layers[0][0], other[0][0])
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_softplus_matches_jax(dtype):
     x = np.concatenate([np.linspace(-60, 60, 24001), [0.0]]).astype(dtype)
-    got = np.asarray(jax.jit(R.softplus)(x))
+    got = np.asarray(jax.jit(G.softplus)(x))
     want = np.asarray(jax.nn.softplus(x.astype(np.float64)))
     assert np.max(np.abs(got - want) / want) < 4 * np.finfo(dtype).eps
-    grad = np.asarray(jax.jit(jax.vmap(jax.grad(R.softplus)))(x))
+    grad = np.asarray(jax.jit(jax.vmap(jax.grad(G.softplus)))(x))
     assert np.max(np.abs(grad - np.asarray(jax.nn.sigmoid(x.astype(np.float64))))) < \
         8 * np.finfo(dtype).eps
 
@@ -125,19 +154,25 @@ def test_discounted_returns():
     for t in range(56, -1, -1):
         acc = r[t] + 0.97 * acc
         want[t] = acc
-    np.testing.assert_allclose(R.discounted_returns(jnp.asarray(r), 0.97), want, rtol=1e-13)
+    np.testing.assert_allclose(discounted_returns(jnp.asarray(r), 0.97), want, rtol=1e-13)
 
 
-def _one_update(cfg: T.TrainConfig, seed: int = 0):
-    """Rollout buffers of one update of one seed, as the kernel makes them."""
+def _one_update(cfg: T.TrainConfig, seed: int = 0, zero_noise: bool = False, params=None):
+    """Rollout buffers of one update of one seed, as the kernel makes them (with the
+    seed's initial network, or ``params``)."""
     cfg = cfg.resolved()
-    spec, hp = T.kernel_spec(cfg), T.hyper(cfg)
-    physics = R.physics_leaves(Params(), spec.np_dtype)
+    spec, hp = C.kernel_spec(cfg), C.hyper(cfg)
+    physics = R.physics_leaves(Params(**cfg.params), spec.np_dtype)
     state = R.init_state(spec, np.array([seed]))
+    if params is not None:
+        state = state._replace(params=jax.tree.map(lambda x: np.asarray(x, spec.np_dtype),
+                                                   params))
     seeds = jnp.array([seed])
-    z0, noise = R._episode_noise(spec, hp, seeds, state.episode)
-    out = jax.jit(lambda p, z0, n: R._rollout(spec, hp, p, physics, z0, n,
-                                              jnp.ones(1, bool)))(state.params, z0, noise)
+    z0, noise = R.episode_noise(spec, hp, seeds, state.episode)
+    if zero_noise:
+        noise = jnp.zeros_like(noise)
+    out = jax.jit(lambda p, z0, n: R.rollout(spec, hp, p, physics, z0, n,
+                                             jnp.ones(1, bool)))(state.params, z0, noise)
     return spec, hp, state, [np.asarray(x) for x in out]
 
 
@@ -162,6 +197,32 @@ def test_rollout_is_the_envs_dynamics_and_freezes():
     assert np.all(np.isfinite(s))
 
 
+@pytest.mark.parametrize("model, integrator, network", [
+    ("lab", "semi-implicit-euler", "initial"), ("lti", "rk4", "initial"),
+    ("lab", "semi-implicit-euler", "trained")])
+def test_rollout_is_the_simulate_closed_loop(ref, model, integrator, network):
+    """The kernel's rollout is a deliberate second layout of the control period
+    (pendulab.train.reinforce): it computes the closed loop of
+    pendulab.simulation.control_step / simulate. With zero noise the action is the mean
+    network, i.e. the exported policy; simulate() drives that policy from the same
+    initial state, and the states agree over the whole episode, to 1e-12 in float64
+    (a seed's initial network, and the trained seed 0 of SMALL)."""
+    cfg = SMALL.replace(model=model, integrator=integrator, dtype="float64", horizon=400,
+                        seeds=(1,), params={"B_c": 4.0}).resolved()
+    trained = jax.tree.map(lambda x: x[:1], _params(ref[0], SMALL).params)
+    _, _, state, (s, a, ret, z_fin, _) = _one_update(
+        cfg, seed=1, zero_noise=True, params=trained if network == "trained" else None)
+    n = min(int(ret[0, 0]) + 1, cfg.horizon)                # steps taken
+    assert n > 30
+    policy = T.export_policy(cfg, jax.tree.map(lambda x: x[0], state.params), {})
+    traj = simulate(model, policy, s[0, 0, 0], n * cfg.h, Params(**cfg.params),
+                    h=cfg.h, integrator=integrator, check_finite=False)
+    np.testing.assert_allclose(10 * np.clip(a[:n, 0, 0], -1, 1), traj.V[:n], rtol=0,
+                               atol=1e-12)
+    np.testing.assert_allclose(s[:n, 0, 0], traj.z[:n], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(z_fin[0, 0], traj.z[n], rtol=0, atol=1e-12)
+
+
 def test_gradient_is_the_reinforce_gradient():
     """Against a direct transcription of Algorithm 1's loss, -sum_t log pi(a_t|s_t) G_t."""
     cfg = SMALL.replace(dtype="float64", horizon=400)
@@ -180,7 +241,7 @@ def test_gradient_is_the_reinforce_gradient():
         return -jnp.sum(logp * G)
 
     want = jax.grad(loss)(state.params)
-    got = R._gradient(spec, hp, state.params, jnp.asarray(s), jnp.asarray(a),
+    got = R.reinforce_gradient(spec, hp, state.params, jnp.asarray(s), jnp.asarray(a),
                       jnp.asarray(ret), jnp.ones(1, bool))
     for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-10)
@@ -262,8 +323,26 @@ def test_stop_and_resume_is_identical(ref, tmp_path):
     assert (run / "policy-seed0.json").read_text() == (out / "policy-seed0.json").read_text()
     # resuming a finished run changes nothing; the episode limit can only grow
     assert T.resume(run).seeds[0].converged_at == res.seeds[0].converged_at
-    with pytest.raises(PendulabError, match="raise the episode limit"):
+    with pytest.raises(PendulabError,
+                       match=f"^resume: max_episodes = 100 {OUT_OF_RANGE} an integer >= 600"):
         T.resume(run, max_episodes=100)
+
+
+def test_bad_run_folders_and_checkpoints(ref, tmp_path):
+    ckpt = ref[0] / "checkpoint.npz"
+    with pytest.raises(PendulabError, match=r"does not belong to this config\.toml"):
+        T.load_checkpoint(ckpt, SMALL.replace(lr=1e-3).resolved())
+    (tmp_path / "bad.npz").write_bytes(b"not a checkpoint")
+    with pytest.raises(PendulabError, match=r"bad\.npz: unreadable"):
+        T.load_checkpoint(tmp_path / "bad.npz", SMALL.resolved())
+    with pytest.raises(PendulabError, match=r"missing\.npz: not found"):
+        T.load_checkpoint(tmp_path / "missing.npz", SMALL.resolved())
+    (tmp_path / "config.toml").write_text("[pendulab]\nversion = '0'\n")
+    with pytest.raises(PendulabError, match=r"config\.toml: missing the \[train\] table"):
+        T.resume(tmp_path)
+    (tmp_path / "config.toml").write_text("[train]\nwindow = 0\n")
+    with pytest.raises(PendulabError, match=rf"config\.toml: window = 0 {OUT_OF_RANGE}"):
+        T.resume(tmp_path)
 
 
 def test_kill9_and_resume_is_identical(ref, tmp_path):
@@ -273,7 +352,7 @@ def test_kill9_and_resume_is_identical(ref, tmp_path):
     run = tmp_path / "run"
     script = textwrap.dedent(f"""
         import time, pendulab
-        from pendulab.train import run as T
+        import pendulab.train as T
         cfg = T.TrainConfig(**{SMALL.__dict__!r})
         T.train(cfg, {str(run)!r}, callback=lambda info: time.sleep(0.05))
     """)
@@ -359,10 +438,19 @@ def test_cli_train_and_resume(ref, capsys, tmp_path):
 
 
 @pytest.mark.parametrize("argv, expected", [
-    (["--seeds", "5-1"], "--seeds"), (["--lr", "-1"], "--lr"), (["--gamma", "2"], "--gamma"),
-    (["--episodes", "0"], "--episodes"), (["--preset", "nope"], "preset"),
-    (["--model", "nope"], "unknown model"), (["--window", "abc"], "--window"),
+    (["--seeds", "5-1"], f"--seeds = '5-1' {OUT_OF_RANGE}"),
+    (["--seeds", "0-5000"], "at most 4096 seeds"),
+    (["--lr", "-1"], f"--lr = -1 {OUT_OF_RANGE}"),
+    (["--gamma", "2"], f"--gamma = 2 {OUT_OF_RANGE}"),
+    (["--episodes", "0"], f"--episodes = 0 {OUT_OF_RANGE}"),
+    (["--window", "700", "--episodes", "600"], "--window = 700 is out of range: allowed an "
+                                               "integer in [1, --episodes = 600]"),
+    (["--preset", "nope"], f"--preset = 'nope' {OUT_OF_RANGE} one of paper"),
+    (["--model", "nope"], f"--model = 'nope' {OUT_OF_RANGE} one of"),
+    (["--window", "abc"], "--window"), (["--devices", "0"], f"devices = 0 {OUT_OF_RANGE}"),
     (["--resume", "RUN", "--lr", "1e-3"], "--lr"), (["--resume", "MISSING"], "not found"),
+    (["--resume", "RUN", "--episodes", "100"], f"--episodes = 100 {OUT_OF_RANGE} an integer "
+                                               ">= 600"),
 ])
 def test_cli_errors_are_one_line(capsys, tmp_path, ref, argv, expected):
     argv = [str(ref[0]) if a == "RUN" else str(tmp_path / "x") if a == "MISSING" else a

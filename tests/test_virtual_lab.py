@@ -34,23 +34,11 @@ from pendulab.integrators import semi_implicit_euler
 from pendulab.models import lab, motor_force
 from pendulab.params import Params
 from pendulab.simulation import simulate
-from pendulab.virtual_lab.config import (
-    PENDULUM_COUNT,
-    LabConfig,
-    Tap,
-    load_config,
-    parse_taps,
-    preset,
-)
-from pendulab.virtual_lab.lab import (
-    initial_states,
-    run_lab,
-    run_protocol,
-    sweep,
-    tap_velocities,
-    true_params,
-)
+from pendulab.virtual_lab.config import LabConfig, load_config, preset
+from pendulab.virtual_lab.draws import initial_states, true_params
+from pendulab.virtual_lab.lab import run_lab, run_protocol
 from pendulab.virtual_lab.report import RUN_COLUMNS, write_report, write_sweep
+from pendulab.virtual_lab.sections import PENDULUM_COUNT, Tap, parse_taps
 from pendulab.virtual_lab.sensors import (
     analytic_response,
     filter_rest_state,
@@ -61,6 +49,8 @@ from pendulab.virtual_lab.sensors import (
     tap_velocity,
     velocity_filter,
 )
+from pendulab.virtual_lab.sweeps import sweep
+from pendulab.virtual_lab.taps import tap_velocities
 
 DURATION, RUNS = 5.0, 3
 
@@ -97,6 +87,19 @@ def test_ideal_preset_reproduces_simulate_and_lqr_balances(K, ideal):
     ref = simulate("lab", net, res.z0, DURATION)
     np.testing.assert_allclose(res.z, ref.z[:, :n], rtol=0, atol=1e-12)
     assert res.survived == RUNS and np.max(np.abs(ref.z[:, -1])) < 1e-2
+
+
+def test_plant_steps_within_a_period_are_the_held_steps_of_simulate(K, ideal):
+    # two plant steps per controller period: the lab's per-step scan (which checks every
+    # step for a track end) must be simulation's control period, V held over both steps
+    cfg = ideal.replace(plant={"h": 0.005, "integrator": "rk4"})
+    assert cfg.substeps == 2
+    res = run_lab(K, cfg)
+    ref = simulate("lab", K, res.z0, DURATION, h=0.005, control_period=0.01,
+                   integrator="rk4")
+    n = cfg.n_samples
+    np.testing.assert_allclose(res.z, ref.z[:, ::2][:, :n], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.V, ref.V[:, ::2][:, :n], rtol=0, atol=1e-12)
 
 
 # -- sensors ---------------------------------------------------------------------------------------
@@ -334,20 +337,37 @@ def test_presets_and_toml_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize(("toml", "words"), [
-    ("[loop]\ndelay = -1\n", ["[loop] delay", "-1", "[0, 1000]"]),
-    ("[loop]\nrate = 2000.0\n", ["[loop] rate", "2000", "1000"]),
-    ("[loop]\nrate = 300.0\n", ["[loop] rate", "whole number of plant steps"]),
-    ("[sensors]\nvelocity = \"magic\"\n", ["[sensors] velocity", "filter"]),
-    ("[sensors]\nfilter_cutoff_hz = 400.0\n", ["filter_cutoff_hz", "Nyquist"]),
-    ("[safety]\nx_limit = 0.5\n", ["[safety] x_limit", "track_limit"]),
-    ("[protocol]\ntaps = [\"10:+14\"]\n", ["taps", "TIME:ANGLEdeg"]),
-    ("[protocol]\ntaps = [\"50:+14deg\"]\n", ["taps", "time", "within the run"]),
-    ("[protocol]\nruns = 0\n", ["[protocol] runs", "[1, 10000]"]),
-    ("[plant]\nparam_offset = { Q = 0.1 }\n", ["param_offset", "unknown parameter", "B_c"]),
+    ("[loop]\ndelay = -1\n", ["[loop]: delay = -1 is out of range", "[0, 1000]"]),
+    ("[loop]\ndelay = 1.5\n", ["[loop]: delay = 1.5 is out of range", "an integer"]),
+    ("[loop]\nrate = 2000.0\n", ["[loop]: rate = 2000 is out of range", "1000"]),
+    ("[loop]\nrate = 300.0\n", ["[loop]: rate = 300 is out of range",
+                                  "whole number of plant steps"]),
+    ("[sensors]\nvelocity = \"magic\"\n", ["[sensors]: velocity = 'magic'", "filter"]),
+    ("[sensors]\nfilter_cutoff_hz = 400.0\n", ["[sensors]: filter_cutoff_hz = 400",
+                                               "Nyquist"]),
+    ("[actuator]\ndac_resolution = 20.0\n", ["[actuator]: dac_resolution = 20", "[0, 10] V"]),
+    ("[safety]\nx_limit = 0.5\n", ["[safety]: x_limit = 0.5", "track_limit"]),
+    ("[safety]\nwatchdog = 1\n", ["[safety]: watchdog = 1", "true or false"]),
+    ("[protocol]\ntaps = [\"10:+14\"]\n", ["[protocol]: taps[0] = '10:+14'",
+                                          "TIME:ANGLEdeg"]),
+    ("[protocol]\ntaps = \"10:+14deg\"\n", ["[protocol]: taps = '10:+14deg'", "a list"]),
+    ("[protocol]\ntaps = [\"50:+14deg\"]\n", ["[protocol]: taps[0].time = 50",
+                                              "within the run"]),
+    ("[protocol]\ntaps = [\"5:0deg\"]\n", ["[protocol]: taps[0].angle = 0", "nonzero"]),
+    ("[protocol]\nduration = 40.001\n", ["[protocol]: duration = 40.001", "multiple of"]),
+    ("[protocol]\nstart = \"near-upright\"\ninitial_box = [0.02, 0.01, 0.3, 0.05]\n",
+     ["[protocol]: initial_box[2] = 0.3", "engage_angle"]),
+    ("[protocol]\ninitial_box = [0.02, 0.01]\n", ["[protocol]: initial_box", "4 half-widths"]),
+    ("[protocol]\nruns = 0\n", ["[protocol]: runs = 0 is out of range", "[1, 10000]"]),
+    ("[plant]\nparam_offset = { Q = 0.1 }\n", ["[plant] param_offset: unknown key Q", "B_c"]),
     ("[plant]\nparam_spread = { B_c = 0.6 }\nparam_offset = { B_c = -0.5 }\n",
-     ["param_offset", "B_c", "negative"]),
-    ("[plant]\nwobble = 1\n", ["unknown key [plant] wobble"]),
-    ("base = \"moon\"\n", ["base", "ideal"]),
+     ["[plant]: param_offset.B_c = -0.5", "negative"]),
+    ("[plant]\nmodel = \"moon\"\n", ["[plant]: model = 'moon'", "lab"]),
+    ("[plant]\nwobble = 1\n", ["[plant]: unknown key wobble"]),
+    ("[loop]\n[wobble]\n", ["unknown key wobble: allowed name, description, base, plant"]),
+    ("loop = 3\n", ["[loop] = 3 is out of range: allowed a table"]),
+    ("name = 3\n", ["name = 3 is out of range: allowed a string"]),
+    ("base = \"moon\"\n", ["base = 'moon' is out of range", "ideal"]),
     ("[loop\n", ["invalid TOML"]),
 ])
 def test_bad_fields_give_one_line_errors(tmp_path, toml, words):
@@ -362,8 +382,19 @@ def test_bad_fields_give_one_line_errors(tmp_path, toml, words):
 
 
 def test_unknown_preset():
-    with pytest.raises(PendulabError, match=r"unknown preset 'lab9'.*ideal, quanser-ip02"):
+    with pytest.raises(PendulabError, match=r"^load_config: preset = 'lab9' is out of range: "
+                       r"allowed one of ideal, quanser-ip02 or a TOML file$"):
         load_config("lab9")
+    with pytest.raises(PendulabError, match=r"^preset: name = 'lab9' is out of range"):
+        preset("lab9")
+    with pytest.raises(PendulabError, match=r"^LabConfig \[loop\]: delay = -2 is out of range"):
+        LabConfig().replace(loop={"delay": -2})
+    with pytest.raises(PendulabError, match=r"^LabConfig: unknown key wobble"):
+        LabConfig().replace(wobble={})
+    with pytest.raises(PendulabError, match=r"^virtual lab \[plant\]: friction_smoothing = "
+                       r"1e-05 is out of range: allowed >= "):
+        run_lab(zero(), LabConfig().replace(plant={"coulomb_friction": 5.0,
+                                                   "friction_smoothing": 1e-5}))
 
 
 # -- realism check ---------------------------------------------------------------------------------
@@ -386,8 +417,13 @@ def test_sweep_and_report_files(K, ideal, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "sweep-friction.csv")))
     assert len(rows) == 4 and rows[0]["survived"] == str(RUNS)
     assert paths[1].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    with pytest.raises(PendulabError, match="unknown knob 'wobble'"):
+    with pytest.raises(PendulabError, match=r"^--sweep: knob = 'wobble' is out of range"):
         sweep({"lqr": K}, ideal, "wobble", [1.0])
+    with pytest.raises(PendulabError, match=r"^--sweep delay=1.5: delay = 1.5 is out of range"):
+        sweep({"lqr": K}, ideal, "delay", [1.5])
+    with pytest.raises(PendulabError, match=r"^--sweep friction=-1 \[plant\]: "
+                       r"coulomb_friction = -1 is out of range"):
+        sweep({"lqr": K}, ideal, "friction", [-1.0])
     results = run_protocol({"lqr": K, "zero": zero()}, ideal)
     written = write_report(results, tmp_path / "rep", plots=False)
     assert {p.name for p in written} >= {"summary.csv", "summary.md", "config.toml"}
@@ -426,13 +462,18 @@ def test_cli_end_to_end(tmp_path, capsys, K):
 
 
 @pytest.mark.parametrize(("argv", "words"), [
-    (["--delay", "-1"], ["--delay", "-1", "[0, 1000]"]),
-    (["--preset", "nowhere"], ["unknown preset 'nowhere'"]),
-    (["--rate", "2000"], ["--rate", "2000", "1000"]),
-    (["--taps", "10:+14"], ["--taps", "TIME:ANGLEdeg"]),
-    (["--sweep", "delay"], ["--sweep", "KNOB=V1,V2"]),
-    (["--sweep", "wobble=1,2"], ["unknown knob 'wobble'"]),
-    (["--runs", "0"], ["--runs", "[1, 10000]"]),
+    (["--delay", "-1"], ["error: --delay = -1 is out of range", "[0, 1000]"]),
+    (["--preset", "nowhere"], ["error: --preset = 'nowhere' is out of range"]),
+    (["--rate", "2000"], ["error: --rate = 2000 is out of range", "1000"]),
+    (["--taps", "10:+14"], ["error: --taps = '10:+14' is out of range", "TIME:ANGLEdeg"]),
+    (["--taps", "50:+14deg"], ["error: --taps[0].time = 50 is out of range", "within"]),
+    (["--duration", "0"], ["error: --duration = 0 is out of range", "(0, 3600] s"]),
+    (["--sweep", "delay"], ["error: --sweep = 'delay' is out of range", "KNOB=V1,V2"]),
+    (["--sweep", "delay=1,x"], ["error: --sweep delay = '1,x' is out of range"]),
+    (["--sweep", "delay="], ["error: --sweep delay = '' is out of range", "one or more"]),
+    (["--sweep", "wobble=1,2"], ["--sweep: knob = 'wobble' is out of range"]),
+    (["--runs", "0"], ["error: --runs = 0 is out of range", "[1, 10000]"]),
+    (["--tap-calibration", "push"], ["error: --tap-calibration = 'push'", "energy"]),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, words):
     code = main(["lab", "--policy", "lqr", *argv, "--out", str(tmp_path / "o")])

@@ -5,6 +5,28 @@ Precision policy: importing pendulab enables JAX's float64 (``jax_enable_x64``),
 the physics checks, linearization, sensitivities and LQR need it. Code that wants speed
 (batch simulation, training) passes float32 arrays explicitly; JAX keeps float32 when all
 inputs are float32. The tests show where float32 gives the same answers.
+
+The main API, in the paper's notation (state ``z = (x, x_dot, alpha, alpha_dot)``, SI
+units, ``alpha = 0`` upright, voltage ``V`` in volts):
+
+>>> import numpy as np
+>>> import pendulab as pl
+>>> A, B = pl.linearize("lab")                  # Jacobians at upright, by AD
+>>> A.shape, B.shape
+((4, 4), (4, 1))
+>>> bool(max(np.linalg.eigvals(A).real) > 0)    # the upright pendulum is unstable
+True
+>>> dz = pl.lab([0.0, 0.0, 0.1, 0.0], 2.0)      # f(z, V, params) -> dz/dt
+>>> [round(float(v), 4) for v in dz]
+[0.0, 3.1925, 0.0, 9.4373]
+>>> from pendulab import lqr
+>>> traj = pl.simulate("lab", lqr.design("lab"), [0, 0, 0.1, 0], 5.0)
+>>> traj.z.shape, bool(abs(traj.z[-1, 2]) < 1e-3)   # 501 samples; balanced
+((501, 4), True)
+>>> pl.Params(B_c=4.3).B_c
+4.3
+
+See ``docs/architecture.md`` for the layers and where each paper concept lives.
 """
 
 from __future__ import annotations

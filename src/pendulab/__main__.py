@@ -1,7 +1,10 @@
-"""``python -m pendulab``: the command line (:func:`pendulab.cli`)."""
+"""``python -m pendulab``: the command line (:func:`pendulab.cli.main`)."""
 
 import sys
 
 from pendulab.cli import main
 
-sys.exit(main())
+__all__: list[str] = []
+
+if __name__ == "__main__":
+    sys.exit(main())

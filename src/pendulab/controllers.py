@@ -32,8 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from pendulab._internal.io import atomic_write_text
+from pendulab._internal.validate import check_positive, parse_floats
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
+
+__all__ = ["ACTIVATIONS", "FORMAT", "Policy", "constant", "linear", "linear_as_mlp",
+           "load_controller", "mlp", "random_mlp", "relu", "saturate", "zero"]
 
 FORMAT = "pendulab.policy/1"
 ACTIVATIONS = ("relu", "none")
@@ -191,8 +195,8 @@ class Policy:
             n_in = W.shape[0]
         if n_in != 1:
             raise fail(f"the last layer must have 1 output (the voltage), got {n_in}")
-        scale = _positive(data.get("output_scale", 10.0), "output_scale", fail)
-        limit = _positive(data.get("voltage_limit", 10.0), "voltage_limit", fail)
+        scale = check_positive(source, "output_scale", data.get("output_scale", 10.0))
+        limit = check_positive(source, "voltage_limit", data.get("voltage_limit", 10.0), "V")
         meta = data.get("metadata", {})
         if not isinstance(meta, Mapping):
             raise fail("field 'metadata' must be an object")
@@ -214,13 +218,6 @@ class Policy:
             raise PendulabError(f"policy file {path}: invalid JSON ({err.msg}, line "
                                 f"{err.lineno})") from None
         return cls.from_dict(data, source=f"policy file {path}")
-
-
-def _positive(value: Any, name: str, fail) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (
-            math.isfinite(value) and value > 0):
-        raise fail(f"field {name!r} must be a finite number > 0, got {value!r}")
-    return float(value)
 
 
 # -- constructors -------------------------------------------------------------------
@@ -306,11 +303,7 @@ def load_controller(spec: str | Path) -> Policy:
     if text == "zero":
         return zero()
     if text.startswith("constant:"):
-        try:
-            volts = float(text.split(":", 1)[1])
-        except ValueError:
-            raise PendulabError(f"controller {text!r}: expected constant:<volts>") from None
-        if not math.isfinite(volts):
-            raise PendulabError(f"controller {text!r}: volts must be finite")
+        (volts,) = parse_floats(text.split(":", 1)[1], "constant:<volts>", (1,),
+                                where=f"controller {text!r}")
         return constant(volts)
     return Policy.load(text)

@@ -8,6 +8,8 @@ It subclasses ``ValueError`` so generic ``except ValueError`` code keeps working
 
 from __future__ import annotations
 
+__all__ = ["PendulabError"]
+
 
 class PendulabError(ValueError):
     """Invalid input to pendulab. ``str(err)`` is a one-line, user-facing message."""

@@ -28,6 +28,17 @@ from pendulab.errors import PendulabError
 from pendulab.models import Model, get_model
 from pendulab.params import Params
 
+__all__ = [
+    "INTEGRATORS",
+    "ORDER",
+    "Integrator",
+    "State",
+    "get_integrator",
+    "rk4",
+    "semi_implicit_euler",
+    "solve_reference",
+]
+
 State = tuple[Any, Any, Any, Any]
 Integrator = Callable[[Model, State, Any, Params, float, Any], State]
 

@@ -12,10 +12,12 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy, linear
-from pendulab.errors import PendulabError
 from pendulab.models import Model, get_model, linearize
 from pendulab.params import Params
+
+__all__ = ["DEFAULT_Q", "DEFAULT_R", "design", "lqr"]
 
 #: Quanser-style weights in pendulab's state order (x, x_dot, alpha, alpha_dot).
 DEFAULT_Q: tuple[float, float, float, float] = (35.0, 0.1, 350.0, 0.1)
@@ -29,11 +31,12 @@ def lqr(A: Any, B: Any, Q: Any, R: Any) -> tuple[np.ndarray, np.ndarray, np.ndar
     Q = np.diag(np.asarray(Q, dtype=float)) if np.ndim(Q) == 1 else np.asarray(Q, float)
     R = np.atleast_2d(np.asarray(R, dtype=float))
     if Q.shape != (n, n):
-        raise PendulabError(f"Q must be {n} weights or an {n}x{n} matrix, got shape {Q.shape}")
+        raise out_of_range("lqr", "Q.shape", Q.shape, f"({n},) weights or ({n}, {n})")
     if R.shape != (B.shape[1], B.shape[1]) or np.any(np.linalg.eigvalsh(R) <= 0):
-        raise PendulabError(f"R must be positive definite of size {B.shape[1]}, got {R}")
+        raise out_of_range("lqr", "R", R.tolist(),
+                           f"a positive definite {B.shape[1]}x{B.shape[1]} matrix")
     if np.any(np.linalg.eigvalsh((Q + Q.T) / 2) < 0) or not np.all(np.isfinite(Q)):
-        raise PendulabError("Q must be finite and positive semi-definite")
+        raise out_of_range("lqr", "Q", Q.tolist(), "finite and positive semi-definite")
     S = scipy.linalg.solve_continuous_are(A, B, Q, R)
     K = np.linalg.solve(R, B.T @ S)
     E = np.linalg.eigvals(A - B @ K)

@@ -35,6 +35,29 @@ import jax.numpy as jnp
 from pendulab.errors import PendulabError
 from pendulab.params import Params
 
+__all__ = [
+    "MODELS",
+    "STATE_NAMES",
+    "STATE_UNITS",
+    "Accelerations",
+    "Model",
+    "get_model",
+    "lab",
+    "lab_accelerations",
+    "lab_as_printed",
+    "lab_as_printed_accelerations",
+    "lagrangian_energy",
+    "linearize",
+    "lti",
+    "lti_accelerations",
+    "lti_coefficients",
+    "lti_matrices",
+    "motor_force",
+    "register_model",
+    "simplified",
+    "simplified_accelerations",
+]
+
 #: (x, x_dot, alpha, alpha_dot, V, params, xp) -> (x_ddot, alpha_ddot)
 Accelerations = Callable[..., tuple[Any, Any]]
 

@@ -31,6 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from pendulab._internal.validate import check_keys, out_of_range
 from pendulab.errors import PendulabError
 
 
@@ -69,6 +70,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               allow_zero=True),
 )
 
+__all__ = ["DEFAULTS", "NAMES", "PARAMETERS", "SPECS", "ParamSpec", "Params", "stack",
+           "table_rows"]
+
 NAMES: tuple[str, ...] = tuple(s.name for s in PARAMETERS)
 SPECS: dict[str, ParamSpec] = {s.name: s for s in PARAMETERS}
 DEFAULTS: dict[str, float] = {s.name: s.default for s in PARAMETERS}
@@ -78,30 +82,24 @@ def _is_abstract(value: Any) -> bool:
     return isinstance(value, jax.core.Tracer)
 
 
-def _check(name: str, value: Any) -> Any:
+def _check(name: str, value: Any, where: str = "Params") -> Any:
     """Validate one value; return it as a float (scalar) or unchanged (array)."""
     spec = SPECS[name]
-    if isinstance(value, bool) or isinstance(value, str):
-        raise PendulabError(f"parameter {name}: expected a number in {spec.allowed}, "
-                            f"got {value!r}")
+    allowed = f"{spec.allowed} {spec.unit}".rstrip()
+    if isinstance(value, bool | str):
+        raise out_of_range(where, name, value, allowed)
     if _is_abstract(value):
         return value
     try:
         arr = np.asarray(value)
-    except Exception as exc:  # e.g. ragged lists
-        raise PendulabError(f"parameter {name}: not a number or array ({exc})") from None
+    except Exception:  # e.g. ragged lists
+        raise out_of_range(where, name, value, f"a number or array in {allowed}") from None
     if arr.dtype.kind not in "iufc":
-        raise PendulabError(f"parameter {name}: expected a number in {spec.allowed}, "
-                            f"got {value!r}")
-    if not np.all(np.isfinite(arr)):
-        raise PendulabError(f"parameter {name}: must be finite, in {spec.allowed}; "
-                            f"got {value!r}")
+        raise out_of_range(where, name, value, allowed)
     real = arr.real
-    bad = real < 0 if spec.allow_zero else real <= 0
+    bad = ~np.isfinite(arr) | (real < 0 if spec.allow_zero else real <= 0)
     if np.any(bad):
-        shown = real[bad].flat[0]
-        raise PendulabError(f"parameter {name} = {shown:g} {spec.unit} is out of range: "
-                            f"allowed {spec.allowed}")
+        raise out_of_range(where, name, arr[bad].flat[0], allowed)
     if arr.ndim == 0 and arr.dtype.kind in "iuf":
         return float(arr)  # plain floats keep the scalar (math) path fast
     return value
@@ -118,12 +116,13 @@ class Params:
     __slots__ = NAMES
 
     def __init__(self, **values: Any) -> None:
-        unknown = sorted(set(values) - set(NAMES))
-        if unknown:
-            raise PendulabError(f"unknown parameter {unknown[0]!r}: allowed names are "
-                                f"{', '.join(NAMES)}")
+        self._fill(values, "Params")
+
+    def _fill(self, values: Mapping[str, Any], where: str) -> None:
+        check_keys(where, values, NAMES)
         for name in NAMES:
-            object.__setattr__(self, name, _check(name, values.get(name, DEFAULTS[name])))
+            object.__setattr__(self, name,
+                               _check(name, values.get(name, DEFAULTS[name]), where))
 
     # -- pytree protocol: flatten in table order; rebuild without validation --------
     def tree_flatten(self) -> tuple[tuple[Any, ...], None]:
@@ -173,10 +172,7 @@ class Params:
     def unchecked_replace(self, **changes: Any) -> Params:
         """A copy with fields changed and *no* validation: for transformed values
         (complex-step perturbations, tracers) that validation cannot or should not see."""
-        unknown = sorted(set(changes) - set(NAMES))
-        if unknown:
-            raise PendulabError(f"unknown parameter {unknown[0]!r}: allowed names are "
-                                f"{', '.join(NAMES)}")
+        check_keys("Params.unchecked_replace", changes, NAMES)
         values = {**self.as_dict(), **changes}
         return Params.tree_unflatten(None, [values[n] for n in NAMES])
 
@@ -193,8 +189,8 @@ class Params:
         """Inverse of :meth:`as_array`; validated. Last axis = the 12 parameters."""
         arr = np.asarray(values)
         if arr.shape[-1:] != (len(NAMES),):
-            raise PendulabError(f"parameter array: last axis must have {len(NAMES)} entries "
-                                f"({', '.join(NAMES)}), got shape {arr.shape}")
+            raise out_of_range("Params.from_array", "shape", arr.shape,
+                               f"(..., {len(NAMES)}): the last axis is {', '.join(NAMES)}")
         return cls(**{n: arr[..., i] for i, n in enumerate(NAMES)})
 
     @classmethod
@@ -203,10 +199,9 @@ class Params:
         ``[params]`` table (the TOML layout written by :meth:`to_toml`)."""
         if "params" in data and isinstance(data["params"], Mapping):
             data = data["params"]
-        try:
-            return cls(**dict(data))
-        except PendulabError as err:
-            raise PendulabError(f"{source}: {err}") from None
+        obj = object.__new__(cls)
+        obj._fill(dict(data), source)
+        return obj
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Params:

@@ -14,7 +14,6 @@ parameter sets and controllers by broadcasting their leading axes.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -24,14 +23,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.validate import check_positive, out_of_range
 from pendulab.controllers import saturate
 from pendulab.errors import PendulabError
 from pendulab.integrators import State, get_integrator
 from pendulab.models import Model, get_model
 from pendulab.params import Params
 
+__all__ = ["DEFAULT_H", "DEFAULT_VOLTAGE_LIMIT", "Trajectory", "check_timing", "control_step",
+           "integrate_held", "parse_box", "positive_seconds", "simulate", "steps_in",
+           "whole_steps"]
+
 DEFAULT_H = 0.01
 DEFAULT_VOLTAGE_LIMIT = 10.0
+
+
+def integrate_held(model: Model, params: Params, z: State, V: Any, *, h: float = DEFAULT_H,
+                   substeps: int = 1, integrator: str = "semi-implicit-euler", xp=jnp,
+                   ) -> tuple[State, list[State]]:
+    """Hold the voltage ``V`` for ``substeps`` plant steps of ``h``:
+    ``z_{k+1} = step(f, z_k, V, p, h)``, ``k = 0 .. substeps - 1``.
+
+    Returns ``(z_next, states)``, ``states`` the state after each plant step (its last
+    entry is ``z_next``). The zero-order hold of every closed loop in pendulab.
+    """
+    step = get_integrator(integrator)
+    states = []
+    for _ in range(substeps):
+        z = step(model, z, V, params, h, xp)
+        states.append(z)
+    return z, states
 
 
 def control_step(model: Model, controller: Callable[[Any], Any], params: Params, z: State,
@@ -39,47 +60,48 @@ def control_step(model: Model, controller: Callable[[Any], Any], params: Params,
                  integrator: str = "semi-implicit-euler",
                  voltage_limit: float = DEFAULT_VOLTAGE_LIMIT, xp=jnp,
                  ) -> tuple[State, Any, list[State]]:
-    """One control period: sample the controller at ``z``, hold, integrate ``substeps``.
+    """One control period: sample the controller at ``z``, saturate, hold, integrate.
 
-    Returns ``(z_next, V, intermediate_states)``; ``intermediate_states`` holds the
-    state after each plant step (its last entry is ``z_next``).
+    ``V = clip(pi(z), -V_max, V_max)``, then :func:`integrate_held` for ``substeps``
+    plant steps. Returns ``(z_next, V, intermediate_states)``; ``intermediate_states``
+    holds the state after each plant step (its last entry is ``z_next``).
     """
-    step = get_integrator(integrator)
     V = saturate(controller(xp.stack(z, axis=-1)), voltage_limit, xp)
-    states = []
-    for _ in range(substeps):
-        z = step(model, z, V, params, h, xp)
-        states.append(z)
+    z, states = integrate_held(model, params, z, V, h=h, substeps=substeps,
+                               integrator=integrator, xp=xp)
     return z, V, states
 
 
-def positive_seconds(name: str, value: Any) -> float:
-    """``value`` as a float, or a PendulabError unless it is a finite number > 0."""
-    if isinstance(value, bool) or not (isinstance(value, int | float) and math.isfinite(value)
-                                       and value > 0):
-        raise PendulabError(f"{name} must be a finite number > 0 (seconds), got {value!r}")
-    return float(value)
+def positive_seconds(where: str, name: str, value: Any) -> float:
+    """``value`` as a float, or a PendulabError unless it is a finite number > 0 (s)."""
+    return check_positive(where, name, value, "s")
 
 
-def whole_steps(name: str, span: float, step: float, step_name: str = "h") -> int:
+def steps_in(span: float, step: float) -> int:
+    """The number of whole steps of length ``step`` in ``span`` (``round(span / step)``),
+    for spans already checked by :func:`whole_steps`."""
+    return round(span / step)
+
+
+def whole_steps(where: str, name: str, span: float, step: float, step_name: str = "h") -> int:
     """``span / step`` as an integer >= 1, or a PendulabError naming ``name``."""
-    n = round(span / step)
+    n = steps_in(span, step)
     if n < 1 or abs(n * step - span) > 1e-9 * max(span, 1.0):
-        raise PendulabError(f"{name} ({span:g} s) must be a positive integer multiple of "
-                            f"{step_name} ({step:g} s)")
+        raise out_of_range(where, name, span,
+                           f"a positive integer multiple of {step_name} ({step:g} s)")
     return n
 
 
 def check_timing(duration: float, h: float, control_period: float | None, *,
-                 name: str = "duration") -> tuple[int, int]:
+                 name: str = "duration", where: str = "simulate") -> tuple[int, int]:
     """Validate (duration, h, control_period); return (control steps, plant substeps).
     ``name`` is what the caller calls the duration in its error messages."""
-    positive_seconds(name, duration)
-    positive_seconds("h", h)
-    period = h if control_period is None else positive_seconds("control_period",
+    positive_seconds(where, name, duration)
+    positive_seconds(where, "h", h)
+    period = h if control_period is None else positive_seconds(where, "control_period",
                                                                control_period)
-    substeps = whole_steps("control_period", period, h)
-    n = whole_steps(name, duration, period, "the control period")
+    substeps = whole_steps(where, "control_period", period, h)
+    n = whole_steps(where, name, duration, period, "the control period")
     return n, substeps
 
 
@@ -138,15 +160,11 @@ def simulate(model: str | Model, controller: Callable[[Any], Any], z0: Any,
     get_integrator(integrator)
     p = Params() if params is None else params
     n, substeps = check_timing(duration, h, control_period)
-    if not (math.isfinite(voltage_limit) and voltage_limit > 0):
-        raise PendulabError(f"voltage_limit must be a finite number > 0 (volts), "
-                            f"got {voltage_limit!r}")
+    check_positive("simulate", "voltage_limit", voltage_limit, "V")
     z0 = jnp.asarray(z0, dtype=float)
-    if z0.shape[-1:] != (4,):
-        raise PendulabError(f"initial state must have 4 components (x, x_dot, alpha, "
-                            f"alpha_dot), got shape {tuple(z0.shape)}")
-    if not bool(jnp.all(jnp.isfinite(z0))):
-        raise PendulabError("initial state must be finite")
+    if z0.shape[-1:] != (4,) or not bool(jnp.all(jnp.isfinite(z0))):
+        raise out_of_range("simulate", "z0", np.asarray(z0).tolist(),
+                           "finite states of shape (..., 4): x, x_dot, alpha, alpha_dot")
     batch = _batch_shape(z0, p, controller)
     z0b = tuple(jnp.broadcast_to(z0[..., i], batch) for i in range(4))
     zs, Vs, V_final = _rollout(z0b, p, controller, model=f, n=n, substeps=substeps,

@@ -5,3 +5,5 @@ Private modules with public names: nothing here is user API, but any pendulab mo
 may import these names (and these modules import nothing from the rest of pendulab
 except :mod:`pendulab.errors`).
 """
+
+__all__: list[str] = []

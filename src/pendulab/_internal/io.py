@@ -8,6 +8,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+__all__ = ["atomic_write_bytes", "atomic_write_text", "read_toml"]
+
 
 def _umask() -> int:
     mask = os.umask(0)

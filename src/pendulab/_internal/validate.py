@@ -29,7 +29,7 @@ from pendulab.errors import PendulabError
 
 __all__ = [
     "check_bool", "check_choice", "check_integer", "check_keys", "check_nonnegative",
-    "check_number", "check_positive", "check_seed", "interval", "out_of_range",
+    "check_number", "check_positive", "check_seed", "check_state", "interval", "out_of_range",
     "parse_floats", "parse_ints",
 ]
 
@@ -41,9 +41,16 @@ def _show(value: Any) -> str:
 
 
 def out_of_range(where: str, field: str, value: Any, allowed: str) -> PendulabError:
-    """The error (to raise) for ``field = value`` given at ``where``."""
+    """The error (to raise) for ``field = value`` given at ``where``.
+
+    Numbers show as ``%g`` (``-1``, ``0.015``, ``nan``), strings quoted.
+    """
+    return _error(where, field, _show(value), allowed)
+
+
+def _error(where: str, field: str, shown: str, allowed: str) -> PendulabError:
     head = f"{where}: " if where else ""
-    return PendulabError(f"{head}{field} = {_show(value)} is out of range: allowed {allowed}")
+    return PendulabError(f"{head}{field} = {shown} is out of range: allowed {allowed}")
 
 
 def interval(low: float | None = None, high: float | None = None, *, low_open: bool = False,
@@ -86,7 +93,9 @@ def check_integer(where: str, field: str, value: Any, *, low: int | None = None,
     else:
         allowed = f"an integer in [{'-inf' if low is None else low}, {high}]"
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise out_of_range(where, field, value, allowed)
+        # repr: a float 2.0 must not read as the integer 2 in the message
+        shown = repr(value) if isinstance(value, float) else _show(value)
+        raise _error(where, field, shown, allowed)
     v = int(value)
     if (low is not None and v < low) or (high is not None and v > high):
         raise out_of_range(where, field, value, allowed)
@@ -111,6 +120,18 @@ def check_choice(where: str, field: str, value: Any, choices: Iterable[str]) -> 
     if not isinstance(value, str) or value not in choices:
         raise out_of_range(where, field, value, "one of " + ", ".join(choices))
     return value
+
+
+def check_state(where: str, field: str, value: Any) -> np.ndarray:
+    """One state ``(x, x_dot, alpha, alpha_dot)``: 4 finite numbers, as a float array."""
+    try:
+        z = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        z = np.full(0, np.nan)
+    if z.shape != (4,) or not np.all(np.isfinite(z)):
+        shown = value.tolist() if isinstance(value, np.ndarray) else value
+        raise out_of_range(where, field, shown, "4 finite numbers (x, x_dot, alpha, alpha_dot)")
+    return z
 
 
 def check_keys(where: str, mapping: Mapping[str, Any], allowed: Collection[str]) -> None:

@@ -3,7 +3,8 @@
 The command function :func:`evaluate_cmd` is registered on the main app in
 :mod:`pendulab.cli` (``app.command("evaluate")(evaluate_cmd)``). It only parses and
 validates options and calls :func:`pendulab.evaluate.core.evaluate` and
-:func:`pendulab.evaluate.core.write_report`, so the API and the command give the same numbers.
+:func:`pendulab.evaluate.report.write_report`, so the API and the command give the same
+numbers.
 Every bad argument raises :class:`~pendulab.errors.PendulabError` (one line; the main
 entry point prints it and exits with code 2).
 """
@@ -12,12 +13,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from pendulab.cli.common import parse_floats
 from pendulab.errors import PendulabError
+
+__all__ = ["evaluate_cmd", "policy_names"]
 
 _BOX_HELP = ("Initial-state box: LOW,HIGH for all four states, or 8 numbers: the low "
              "corner (x, x_dot, alpha, alpha_dot) then the high corner. Write "
@@ -75,29 +78,38 @@ def evaluate_cmd(
     and trajectory figures into --out.
     """
     from pendulab.controllers import Policy
-    from pendulab.evaluate.core import evaluate, write_report
+    from pendulab.evaluate import evaluate, write_report
     from pendulab.params import Params
     from pendulab.simulation import DEFAULT_H, positive_seconds, whole_steps
 
-    if not policy:
-        raise PendulabError("--policy: give at least one policy file "
-                            "(e.g. --policy lab.json --policy lti.json)")
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"--out {out}: exists and is not a folder")
-    names = policy_names(list(policy))
+    names = _check_paths(policy, out)
     controllers = {name: Policy.load(path) for name, path in names.items()}
     box_values = parse_floats(box, "--box", (2, 8))
     box_arg = box_values if len(box_values) == 2 else [box_values[:4], box_values[4:]]
     z0 = parse_floats(x0, "--x0", (4,))
     if plot_duration is not None:  # checked before the (longer) evaluation
-        whole_steps("--plot-duration", positive_seconds("--plot-duration", plot_duration),
-                    DEFAULT_H)
+        whole_steps("", "--plot-duration", positive_seconds("", "--plot-duration",
+                                                            plot_duration), DEFAULT_H)
     p = None if params is None else Params.from_toml(params)
     results = evaluate(controllers, list(model) if model else ["lab", "lti"],
                        episodes=episodes, duration=duration, seed=seed, box=box_arg,
                        params=p, sources={n: str(path) for n, path in names.items()},
                        settle_alpha=settle_threshold, settle_hold=settle_hold)
     written = write_report(results, out, x0=z0, plot_duration=plot_duration, plots=plots)
+    _print_summary(results)
+    typer.echo(f"wrote {', '.join(str(w) for w in written)}")
+
+
+def _check_paths(policy: list[Path] | None, out: Path) -> dict[str, Path]:
+    if not policy:
+        raise PendulabError("--policy: give at least one policy file "
+                            "(e.g. --policy lab.json --policy lti.json)")
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    return policy_names(list(policy))
+
+
+def _print_summary(results: list[Any]) -> None:
     width = max(len(r.controller) for r in results)
     for r in results:
         settle = ("not settled" if math.isnan(r.settling_time)
@@ -105,4 +117,3 @@ def evaluate_cmd(
         typer.echo(f"{r.controller:{width}s} on {r.model:14s} success {r.successes:4d}/{r.n} "
                    f"[{100 * r.ci_low:5.1f}, {100 * r.ci_high:5.1f}] %  "
                    f"steps {r.mean_steps:7.1f}  max|x| {r.max_abs_x:.3g} m  {settle}")
-    typer.echo(f"wrote {', '.join(str(w) for w in written)}")

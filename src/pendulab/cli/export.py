@@ -1,7 +1,7 @@
 """``pendulab export`` and ``pendulab import-torch``: command functions for the Typer app.
 
-They live apart from :mod:`pendulab.cli` so the (optional, heavy) export code is imported
-only when these commands run; ``cli.py`` registers them, e.g.
+The export code (:mod:`pendulab.export`) is imported inside the commands, so it loads only
+when they run; :mod:`pendulab.cli` registers them, e.g.
 ``app.command("export")(export_cmd)`` and ``app.command("import-torch")(import_torch_cmd)``.
 Errors are :class:`~pendulab.errors.PendulabError`, which ``pendulab.cli.main`` prints as
 one line with exit code 2.
@@ -13,6 +13,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from pendulab.errors import PendulabError
+
+__all__ = ["export_cmd", "import_torch_cmd"]
 
 
 def export_cmd(
@@ -37,7 +41,7 @@ def export_cmd(
     Prints the controller as the paper's explicit formula, the layer sizes and the files
     written, so what goes onto the rig can be checked against what was simulated.
     """
-    from pendulab.export.core import export_file
+    from pendulab.export.write import export_file
 
     report = export_file(policy, format, out, name=name, onnx_dtype=onnx_dtype)
     typer.echo(report.formula)
@@ -71,20 +75,17 @@ def import_torch_cmd(
     Keeps the mean output of the last layer (the lab controller is deterministic) and
     writes a pendulab.policy/1 file.
     """
-    from pendulab.export.core import formula, import_torch, layer_summary
+    from pendulab.export.common import formula, layer_summary
+    from pendulab.export.torch_io import import_torch
 
     policy = import_torch(state_dict, output_scale=output_scale, voltage_limit=voltage_limit,
                           mean_output=mean_output, hidden_activation=hidden_activation)
     target = state_dict.with_suffix(".json") if out is None else out
     if target.resolve() == state_dict.resolve():
-        from pendulab.errors import PendulabError
-
         raise PendulabError(f"--out {target}: would overwrite the state_dict file")
     try:
         policy.save(target)
     except OSError as err:
-        from pendulab.errors import PendulabError
-
         raise PendulabError(f"--out {target}: cannot write ({err.strerror or err})") from None
     typer.echo(formula(policy))
     typer.echo(f"layers: {layer_summary(policy)} (output {mean_output} of "

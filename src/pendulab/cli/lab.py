@@ -10,13 +10,16 @@ so the API and the command give the same numbers. Every bad option raises one
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from pendulab._internal.validate import out_of_range, parse_floats
+from pendulab.cli.common import ParamsOption, load_params, resolve_controller
 from pendulab.errors import PendulabError
+
+__all__ = ["lab_cmd", "parse_sweep"]
 
 _POLICY_HELP = ("Controller: a policy file (pendulab.policy/1), lqr (designed on the lab "
                 "model with the nominal parameters), zero or constant:VOLTS; repeat for "
@@ -29,9 +32,6 @@ _SWEEP_HELP = ("KNOB=V1,V2,...: instead of the protocol report, survival against
 
 def _controllers(specs: list[str], params) -> dict[str, object]:
     """name -> Policy; names are file stems (the spec itself where stems collide)."""
-    from pendulab import lqr
-    from pendulab.controllers import load_controller
-
     if len(set(specs)) != len(specs):
         dup = next(s for s in specs if specs.count(s) > 1)
         raise PendulabError(f"--policy {dup}: given twice; give each controller once")
@@ -39,26 +39,23 @@ def _controllers(specs: list[str], params) -> dict[str, object]:
     out = {}
     for spec, stem in zip(specs, stems, strict=True):
         name = stem if stems.count(stem) == 1 else spec
-        out[name] = lqr.design("lab", params) if spec == "lqr" else load_controller(spec)
+        out[name] = resolve_controller(spec, "lab", params)
     return out
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
     """``KNOB=V1,V2,...`` -> (knob, values); values finite numbers."""
-    from pendulab.virtual_lab.lab import knob_label
+    from pendulab.virtual_lab.sweeps import knob_label
 
     knob, sep, rest = text.partition("=")
     knob = knob.strip()
     if not sep or not knob:
-        raise PendulabError(f"--sweep {text!r}: expected KNOB=V1,V2,... (e.g. delay=0,1,2,4)")
+        raise out_of_range("", "--sweep", text, "KNOB=V1,V2,... (e.g. delay=0,1,2,4)")
     knob_label(knob)
-    try:
-        values = [float(v) for v in rest.replace(" ", "").split(",") if v != ""]
-    except ValueError:
-        raise PendulabError(f"--sweep {text!r}: values must be comma-separated numbers"
-                            ) from None
-    if not values or not all(math.isfinite(v) for v in values):
-        raise PendulabError(f"--sweep {text!r}: give one or more finite values")
+    values = parse_floats(rest, f"--sweep {knob}")
+    if not values:
+        raise out_of_range("", f"--sweep {knob}", rest, "one or more comma-separated "
+                           "finite numbers")
     return knob, values
 
 
@@ -82,8 +79,7 @@ def lab_cmd(
         help="Controller rate [Hz] (preset: 500; 100 as in training).")] = None,
     delay: Annotated[int | None, typer.Option(
         help="Loop delay in controller samples (preset: 1).")] = None,
-    params: Annotated[Path | None, typer.Option(
-        "--params", help="Nominal parameters, TOML (default: the paper's table).")] = None,
+    params: ParamsOption = None,
     sweep: Annotated[list[str] | None, typer.Option("--sweep", help=_SWEEP_HELP)] = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("lab"),
     plots: Annotated[bool, typer.Option(help="Draw the figures.")] = True,
@@ -93,44 +89,54 @@ def lab_cmd(
     Writes a CSV per run, summary.csv, summary.md and figures (x and alpha per run, as in
     the paper's appendix) into --out; with --sweep, survival against one imperfection.
     """
-    from pendulab.params import Params
     from pendulab.virtual_lab.config import load_config, parse_taps
-    from pendulab.virtual_lab.lab import run_protocol
-    from pendulab.virtual_lab.lab import sweep as run_sweep
-    from pendulab.virtual_lab.report import write_report, write_sweep
 
     if not policy:
         raise PendulabError("--policy: give at least one controller (e.g. --policy lqr "
                             "--policy lab.json)")
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
-    cfg = load_config(preset)
-    changes: dict[str, dict] = {"protocol": {}, "loop": {}}
-    for key, value in (("runs", runs), ("duration", duration), ("seed", seed),
-                       ("tap_calibration", tap_calibration)):
-        if value is not None:
-            changes["protocol"][key] = value
-    if taps is not None:
-        changes["protocol"]["taps"] = parse_taps(taps)
-    for key, value in (("rate", rate), ("delay", delay)):
-        if value is not None:
-            changes["loop"][key] = value
-    cfg = _with_option_names(cfg, changes)
+    cfg = _with_option_names(load_config(preset, "--preset", ""), {
+        "protocol": _given(runs=runs, duration=duration, seed=seed,
+                           tap_calibration=tap_calibration,
+                           taps=None if taps is None else parse_taps(taps)),
+        "loop": _given(rate=rate, delay=delay)})
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
-    p = None if params is None else Params.from_toml(params)
+    p = None if params is None else load_params(params)
     controllers = _controllers(list(policy), p)
     if sweeps:
-        written = []
-        for knob, values in sweeps:
-            res = run_sweep(controllers, cfg, knob, values, p)
-            for name in res.survived:
-                pairs = ", ".join(f"{v:g}: {k}/{res.runs}"
-                                  for v, k in zip(res.values, res.survived[name], strict=True))
-                typer.echo(f"{name:16s} {knob} -> survived {pairs}")
-            written += write_sweep(res, out, plots=plots)
-        cfg.to_toml(out / "config.toml")
-        typer.echo(f"wrote {', '.join(str(w) for w in [*written, out / 'config.toml'])}")
-        return
+        _run_sweeps(controllers, cfg, sweeps, p, out, plots)
+    else:
+        _run_report(controllers, cfg, p, out, plots)
+
+
+def _given(**values) -> dict:
+    """The options the user gave (typer passes None for the others)."""
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool) -> None:
+    """``--sweep``: survival per knob value, printed and written with the config."""
+    from pendulab.virtual_lab.report import write_sweep
+    from pendulab.virtual_lab.sweeps import sweep as run_sweep
+
+    written = []
+    for knob, values in sweeps:
+        res = run_sweep(controllers, cfg, knob, values, p)
+        for name in res.survived:
+            pairs = ", ".join(f"{v:g}: {k}/{res.runs}"
+                              for v, k in zip(res.values, res.survived[name], strict=True))
+            typer.echo(f"{name:16s} {knob} -> survived {pairs}")
+        written += write_sweep(res, out, plots=plots)
+    cfg.to_toml(out / "config.toml")
+    typer.echo(f"wrote {', '.join(str(w) for w in [*written, out / 'config.toml'])}")
+
+
+def _run_report(controllers, cfg, p, out: Path, plots: bool) -> None:
+    """The protocol report: every run of every controller, and a line per controller."""
+    from pendulab.virtual_lab.lab import run_protocol
+    from pendulab.virtual_lab.report import write_report
+
     results = run_protocol(controllers, cfg, p)
     written = write_report(results, out, plots=plots)
     for name, res in results.items():
@@ -142,20 +148,21 @@ def lab_cmd(
     typer.echo(f"wrote {len(written)} files into {out} (summary.md, summary.csv, ...)")
 
 
-#: LabConfig field -> the option that sets it, for error messages.
-_OPTIONS = {"[protocol] runs": "--runs", "[protocol] duration": "--duration",
-            "[protocol] seed": "--seed", "[protocol] tap_calibration": "--tap-calibration",
-            "[protocol] taps": "--taps", "[loop] rate": "--rate", "[loop] delay": "--delay"}
+#: The prefix of a LabConfig error about a field -> the option that sets it.
+_OPTIONS = {"[protocol]: runs": "--runs", "[protocol]: duration": "--duration",
+            "[protocol]: seed": "--seed", "[protocol]: tap_calibration": "--tap-calibration",
+            "[protocol]: taps": "--taps", "[loop]: rate": "--rate", "[loop]: delay": "--delay"}
 
 
 def _with_option_names(cfg, changes):
-    """Apply the option overrides, naming the option (not the TOML key) in any error."""
+    """Apply the option overrides, naming the option (not the TOML key) in any error:
+    ``options [loop]: delay = -1 ...`` becomes ``--delay = -1 ...``."""
     try:
         return cfg.replace("options", **changes)
     except PendulabError as err:
         text = str(err)
         for key, option in _OPTIONS.items():
-            prefix = f"options: {key}"
+            prefix = f"options {key}"
             if text.startswith(prefix):
                 raise PendulabError(option + text[len(prefix):]) from None
         raise

@@ -11,6 +11,11 @@ from typing import Annotated
 
 import typer
 
+from pendulab._internal.validate import check_choice
+from pendulab.errors import PendulabError
+
+__all__ = ["reproduce_cmd"]
+
 
 def reproduce_cmd(
     out: Annotated[Path, typer.Option(help="Run directory (created; rerun to resume).")
@@ -47,17 +52,14 @@ def reproduce_cmd(
     """Reproduce the paper's study: train, cross-evaluate, sensitivity, DGSM, region of
     attraction, virtual lab, and a report (report.html, report.md) beside the paper's
     numbers."""
-    from pendulab.errors import PendulabError
     from pendulab.study.config import PRESETS, parse_setting
     from pendulab.study.pipeline import run_study
-    from pendulab.train.run import parse_seeds
+    from pendulab.train.config import parse_seeds
 
     if full and quick:
         raise PendulabError("--full and --quick: choose one")
-    name = "full" if full else "quick" if quick else preset
-    if name not in PRESETS:
-        raise PendulabError(f"--preset: unknown preset {name!r}; allowed "
-                            f"{', '.join(PRESETS)}")
+    chosen = "full" if full else "quick" if quick else preset
+    name = check_choice("reproduce", "--preset", chosen, PRESETS)
     changes = {k: v for k, v in dict(
         max_episodes=max_episodes, eval_episodes=eval_episodes, dgsm_samples=dgsm_samples,
         sobol_samples=sobol_samples, roa_samples=roa_samples,

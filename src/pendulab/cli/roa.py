@@ -1,11 +1,12 @@
 """``pendulab roa``: region-of-attraction study from the command line (paper, section 4.3).
 
 :func:`roa_cmd` is registered on the main app in :mod:`pendulab.cli`
-(``app.command("roa")(roa_cmd)``). It builds a :class:`pendulab.roa.core.ROAConfig` from the
-options, runs :func:`pendulab.roa.core.run_study` with a progress bar (samples/s, the running
+(``app.command("roa")(roa_cmd)``). It builds a :class:`pendulab.roa.ROAConfig` from the
+options, runs :func:`pendulab.roa.run_study` with a progress bar (samples/s, the running
 fraction of every system with its interval) and prints the estimates. Rerunning the same
 command on the same ``--out`` resumes from the finished chunks. Every bad option raises
-one :class:`~pendulab.errors.PendulabError` line that names it.
+one :class:`~pendulab.errors.PendulabError` line that names it
+(``--samples = 0 is out of range: allowed an integer >= 1``).
 """
 
 from __future__ import annotations
@@ -15,39 +16,51 @@ from typing import Annotated, Any
 
 import typer
 
+from pendulab._internal.progress import ProgressRows
 from pendulab.errors import PendulabError
+from pendulab.stats import interval
+
+__all__ = ["roa_cmd"]
 
 _BOX_HELP = ("Sampling box: 4 half-widths (x, x_dot, alpha, alpha_dot: the box is +/- them), "
              "LOW,HIGH for all four states, or 8 numbers (the low corner, then the high "
              "corner). SI units; write --box=-0.2,0.2 when it starts with a minus. "
              "Default: the paper's D.")
 
-#: ROAConfig field (as its error messages start) -> the option that sets it.
-_OPTION_NAMES = {"samples": "--samples", "method": "--method", "box": "--box",
-                 "duration": "--duration", "final_window": "--final-window",
-                 "h": "--h", "x_limit": "--x-limit", "alpha_limit": "--alpha-limit",
-                 "dtype": "--dtype", "chunk_size": "--chunk-size", "segment": "--segment",
-                 "interval": "--interval", "confidence": "--confidence",
-                 "integrator": "--integrator", "seed": "--seed",
-                 "adaptive initial": "--adaptive-initial",
-                 "adaptive per_round": "--adaptive-round",
-                 "adaptive radius0": "--adaptive-radius",
-                 "adaptive growth": "--adaptive-growth"}
+#: Where a check names a value (its ``where: field``) -> the option that sets it.
+_OPTIONS = {
+    "ROAConfig": {"samples": "--samples", "method": "--method", "box": "--box",
+                  "duration": "--duration", "final_window": "--final-window", "h": "--h",
+                  "x_limit": "--x-limit", "alpha_limit": "--alpha-limit",
+                  "dtype": "--dtype", "chunk_size": "--chunk-size", "segment": "--segment",
+                  "interval": "--interval", "confidence": "--confidence",
+                  "integrator": "--integrator", "systems": "--label"},
+    "AdaptiveSettings": {"initial": "--adaptive-initial", "per_round": "--adaptive-round",
+                         "radius0": "--adaptive-radius", "growth": "--adaptive-growth"},
+    "System": {"label": "--label"},
+    "parse_box": {"box": "--box"},
+}
 
 
 def _as_option(err: PendulabError) -> PendulabError:
-    """Rephrase 'samples must be ...' as '--samples must be ...'."""
+    """Rephrase ``ROAConfig: samples = 0 ...`` as ``--samples = 0 ...``: the user gave
+    an option, not a config field."""
     text = str(err)
-    for name in sorted(_OPTION_NAMES, key=len, reverse=True):
-        for sep in (" ", ": ", " ("):
-            if text.startswith(name + sep):
-                return PendulabError(_OPTION_NAMES[name] + text[len(name):])
+    for where, fields in _OPTIONS.items():
+        if not text.startswith(where + ": "):
+            continue
+        rest = text[len(where) + 2:]
+        for name, option in fields.items():
+            if rest.startswith(name + " = "):
+                return PendulabError(option + rest[len(name):])
+            if rest.startswith((name + " ", name + ": ")):
+                return PendulabError(f"{option}: {rest[len(name):].lstrip(': ')}")
     return err
 
 
 def _box(text: str | None) -> Any:
-    from pendulab.cli.common import parse_floats
-    from pendulab.roa.core import PAPER_BOX
+    from pendulab._internal.validate import parse_floats
+    from pendulab.roa import PAPER_BOX
 
     if text is None:
         return PAPER_BOX
@@ -62,7 +75,7 @@ def _box(text: str | None) -> Any:
 def _systems(controllers: list[str], models: list[str], labels: list[str], params: Any):
     from pendulab.cli.common import resolve_controller
     from pendulab.models import get_model
-    from pendulab.roa.core import System
+    from pendulab.roa import System
 
     if not controllers:
         raise PendulabError("--controller: give at least one (zero, constant:VOLTS, lqr or a "
@@ -90,49 +103,27 @@ def _systems(controllers: list[str], models: list[str], labels: list[str], param
 
 
 class _Bar:
-    """Rich progress: one row for the samples (rate, time) and one per system with its
+    """Progress rows: one for the samples (rate, time) and one per system with its
     running fraction and interval."""
 
     def __init__(self, config, enabled: bool) -> None:
-        self.config, self.progress, self.tasks = config, None, []
-        if enabled:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self.progress = Progress(
-                TextColumn("{task.description:<18}"), BarColumn(bar_width=16),
-                MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True))
+        self.config, self.tasks = config, []
+        self.rows = ProgressRows(enabled, label_width=18, bar_width=16)
 
     def __enter__(self):
-        if self.progress is not None:
-            self.progress.__enter__()
-            n = self.config.samples
-            self.tasks = [self.progress.add_task("samples", total=n, info="")]
-            self.tasks += [self.progress.add_task(s.label[:18], total=n, info="")
-                           for s in self.config.systems]
+        self.rows.__enter__()
+        n = self.config.samples
+        self.tasks = [self.rows.add(label[:18], n)
+                      for label in ("samples", *(s.label for s in self.config.systems))]
         return self
 
     def __exit__(self, *exc):
-        if self.progress is not None:
-            self.progress.__exit__(*exc)
+        self.rows.__exit__(*exc)
 
     def update(self, p) -> None:
-        if self.progress is None:
-            return
-        from pendulab.stats import interval
-
         c = self.config
         rate = p.new_samples / p.elapsed_s if p.elapsed_s > 0 and p.new_samples else 0.0
-        self.progress.update(self.tasks[0], completed=p.samples_done,
-                             info=f"{rate:,.0f} samples/s")
+        self.rows.update(self.tasks[0], p.samples_done, f"{rate:,.0f} samples/s")
         for task, k in zip(self.tasks[1:], p.successes, strict=True):
             if c.method == "adaptive":
                 info = f"{100 * k / p.samples_done:5.2f} % of samples (biased)"
@@ -140,84 +131,85 @@ class _Bar:
                 lo, hi = interval(k, p.samples_done, c.interval, c.confidence)
                 info = (f"{100 * k / p.samples_done:5.2f} % "
                         f"[{100 * lo:.2f}, {100 * hi:.2f}]")
-            self.progress.update(task, completed=p.samples_done, info=info)
+            self.rows.update(task, p.samples_done, info)
+
+
+_Controllers = Annotated[list[str] | None, typer.Option(
+    "--controller", help="zero | constant:VOLTS | lqr (designed on its --model) | a policy "
+                         "JSON file; repeat for several systems.")]
+_Models = Annotated[list[str] | None, typer.Option(
+    "--model", help="Model of each system, zipped with --controller (one --model for all "
+                    "is fine); default lab.")]
+_Labels = Annotated[list[str] | None, typer.Option(
+    "--label", help="Name of each system in the report and figure (default: "
+                    "'CONTROLLER on MODEL').")]
+_Samples = Annotated[int, typer.Option(help="Initial conditions (>= 1).")]
+_Method = Annotated[str, typer.Option(
+    help="uniform (Monte Carlo) | sobol (scrambled QMC) | adaptive (the paper's "
+         "neighbourhood scheme; biased fractions).")]
+_Seed = Annotated[int, typer.Option(help="Seed of the samples (>= 0).")]
+_Out = Annotated[Path, typer.Option(
+    help="Folder for summary.json, samples.npz, roa.png and the chunk files; rerun on the "
+         "same folder to resume.")]
+_Box = Annotated[str | None, typer.Option(help=_BOX_HELP)]
+_Duration = Annotated[float, typer.Option(help="Seconds per run.")]
+_FinalWindow = Annotated[float, typer.Option(
+    help="|alpha| < --alpha-limit throughout the last this many seconds.")]
+_XLimit = Annotated[float, typer.Option(help="|x| <= this at every step [m].")]
+_AlphaLimit = Annotated[float, typer.Option(help="Final-window angle bound [rad].")]
+_H = Annotated[float, typer.Option(help="Plant step and control period [s].")]
+_Integrator = Annotated[str, typer.Option(help="semi-implicit-euler | rk4.")]
+_Dtype = Annotated[str, typer.Option(
+    help="float32 (tested to give the float64 labels) | float64.")]
+_Interval = Annotated[str, typer.Option(help="clopper-pearson (exact) | wilson.")]
+_Confidence = Annotated[float, typer.Option(help="Interval confidence level.")]
+_ChunkSize = Annotated[int, typer.Option(
+    help="Samples per chunk (the unit written to disk and resumed).")]
+_Segment = Annotated[float, typer.Option(
+    help="Early exit: seconds between drops of trajectories whose cart has left; 0 turns "
+         "it off (same labels, slower).")]
+_AdaptiveInitial = Annotated[int, typer.Option(help="adaptive: uniform samples of round 0.")]
+_AdaptiveRound = Annotated[int, typer.Option(help="adaptive: samples per later round.")]
+_AdaptiveRadius = Annotated[float, typer.Option(
+    help="adaptive: first neighbourhood half-width, as a fraction of the box's.")]
+_AdaptiveGrowth = Annotated[float, typer.Option(
+    help="adaptive: radius factor per round (>= 1).")]
+_ParamsFile = Annotated[Path | None, typer.Option(
+    "--params", help="TOML parameter file for every system (default: the paper's table).")]
+_Progress = Annotated[bool, typer.Option(
+    "--progress/--no-progress", help="Show a live progress bar.")]
+_Plot = Annotated[bool, typer.Option("--plot/--no-plot", help="Draw roa.png.")]
 
 
 def roa_cmd(
-    controller: Annotated[list[str] | None, typer.Option(
-        "--controller", help="zero | constant:VOLTS | lqr (designed on its --model) | a "
-                             "policy JSON file; repeat for several systems.")] = None,
-    model: Annotated[list[str] | None, typer.Option(
-        "--model", help="Model of each system, zipped with --controller (one --model for "
-                        "all is fine); default lab.")] = None,
-    label: Annotated[list[str] | None, typer.Option(
-        "--label", help="Name of each system in the report and figure (default: "
-                        "'CONTROLLER on MODEL').")] = None,
-    samples: Annotated[int, typer.Option(help="Initial conditions (>= 1).")] = 80_979,
-    method: Annotated[str, typer.Option(
-        help="uniform (Monte Carlo) | sobol (scrambled QMC) | adaptive (the paper's "
-             "neighbourhood scheme; biased fractions).")] = "uniform",
-    seed: Annotated[int, typer.Option(help="Seed of the samples (>= 0).")] = 0,
-    out: Annotated[Path, typer.Option(
-        help="Folder for summary.json, samples.npz, roa.png and the chunk files; rerun "
-             "on the same folder to resume.")] = Path("roa"),
-    box: Annotated[str | None, typer.Option(help=_BOX_HELP)] = None,
-    duration: Annotated[float, typer.Option(help="Seconds per run.")] = 40.0,
-    final_window: Annotated[float, typer.Option(
-        help="|alpha| < --alpha-limit throughout the last this many seconds.")] = 1.0,
-    x_limit: Annotated[float, typer.Option(help="|x| <= this at every step [m].")] = 0.2,
-    alpha_limit: Annotated[float, typer.Option(help="Final-window angle bound [rad].")
-                           ] = 0.05,
-    h: Annotated[float, typer.Option(help="Plant step and control period [s].")] = 0.01,
-    integrator: Annotated[str, typer.Option(help="semi-implicit-euler | rk4.")
-                          ] = "semi-implicit-euler",
-    dtype: Annotated[str, typer.Option(
-        help="float32 (tested to give the float64 labels) | float64.")] = "float32",
-    interval: Annotated[str, typer.Option(help="clopper-pearson (exact) | wilson.")
-                        ] = "clopper-pearson",
-    confidence: Annotated[float, typer.Option(help="Interval confidence level.")] = 0.95,
-    chunk_size: Annotated[int, typer.Option(
-        help="Samples per chunk (the unit written to disk and resumed).")] = 32_768,
-    segment: Annotated[float, typer.Option(
-        help="Early exit: seconds between drops of trajectories whose cart has left; 0 "
-             "turns it off (same labels, slower).")] = 1.0,
-    adaptive_initial: Annotated[int, typer.Option(
-        help="adaptive: uniform samples of round 0.")] = 5000,
-    adaptive_round: Annotated[int, typer.Option(help="adaptive: samples per later round.")
-                              ] = 5000,
-    adaptive_radius: Annotated[float, typer.Option(
-        help="adaptive: first neighbourhood half-width, as a fraction of the box's.")
-                               ] = 0.05,
-    adaptive_growth: Annotated[float, typer.Option(
-        help="adaptive: radius factor per round (>= 1).")] = 1.25,
-    params: Annotated[Path | None, typer.Option(
-        "--params", help="TOML parameter file for every system (default: the paper's "
-                         "table).")] = None,
-    progress: Annotated[bool, typer.Option(
-        "--progress/--no-progress", help="Show a live progress bar.")] = True,
-    plot: Annotated[bool, typer.Option("--plot/--no-plot", help="Draw roa.png.")] = True,
+    controller: _Controllers = None, model: _Models = None, label: _Labels = None,
+    samples: _Samples = 80_979, method: _Method = "uniform", seed: _Seed = 0,
+    out: _Out = Path("roa"), box: _Box = None, duration: _Duration = 40.0,
+    final_window: _FinalWindow = 1.0, x_limit: _XLimit = 0.2, alpha_limit: _AlphaLimit = 0.05,
+    h: _H = 0.01, integrator: _Integrator = "semi-implicit-euler", dtype: _Dtype = "float32",
+    interval: _Interval = "clopper-pearson", confidence: _Confidence = 0.95,
+    chunk_size: _ChunkSize = 32_768, segment: _Segment = 1.0,
+    adaptive_initial: _AdaptiveInitial = 5000, adaptive_round: _AdaptiveRound = 5000,
+    adaptive_radius: _AdaptiveRadius = 0.05, adaptive_growth: _AdaptiveGrowth = 1.25,
+    params: _ParamsFile = None, progress: _Progress = True, plot: _Plot = True,
 ) -> None:
     """Estimate the region of attraction of each system: the stabilised fraction of the
     box with a confidence interval, paired differences, and the paper's pairplot."""
     from pendulab.params import Params
-    from pendulab.roa.core import AdaptiveSettings, run_study
+    from pendulab.roa import run_study
 
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     p = None if params is None else Params.from_toml(params)
+    settings = dict(samples=samples, method=method, box=box, duration=duration, h=h,
+                    integrator=integrator, final_window=final_window, x_limit=x_limit,
+                    alpha_limit=alpha_limit, dtype=dtype, chunk_size=chunk_size,
+                    segment=segment, interval=interval, confidence=confidence)
+    rounds = dict(initial=adaptive_initial, per_round=adaptive_round,
+                  radius0=adaptive_radius, growth=adaptive_growth)
     try:
-        adaptive = AdaptiveSettings(initial=adaptive_initial, per_round=adaptive_round,
-                                    radius0=adaptive_radius, growth=adaptive_growth)
-        # Validate the numbers before designing controllers (an LQR design takes time).
-        _config(samples, method, box, duration, h, integrator, final_window, x_limit,
-                alpha_limit, dtype, chunk_size, segment, interval, confidence, adaptive,
-                systems=None)
-        systems = _systems(list(controller or []), list(model or []), list(label or []), p)
-        config = _config(samples, method, box, duration, h, integrator, final_window,
-                         x_limit, alpha_limit, dtype, chunk_size, segment, interval,
-                         confidence, adaptive, systems=systems)
-        if seed < 0:
-            raise PendulabError(f"seed must be an integer >= 0, got {seed}")
+        config = _checked_config(settings, rounds, seed, lambda: _systems(
+            list(controller or []), list(model or []), list(label or []), p))
     except PendulabError as err:
         raise _as_option(err) from None
     bar = _Bar(config, progress)
@@ -231,26 +223,33 @@ def roa_cmd(
     _report(result)
 
 
-def _config(samples, method, box, duration, h, integrator, final_window, x_limit,
-            alpha_limit, dtype, chunk_size, segment, interval, confidence, adaptive, *,
-            systems):
-    from pendulab.models import get_model
-    from pendulab.roa.core import ROAConfig, System
+def _checked_config(settings: dict[str, Any], rounds: dict[str, Any], seed: int,
+                    systems: Any):
+    """The study's ROAConfig; every number is checked before ``systems()`` designs the
+    controllers (an LQR design takes time)."""
+    from pendulab._internal.validate import check_seed
+    from pendulab.controllers import zero
+    from pendulab.roa import AdaptiveSettings, System
 
-    if systems is None:  # a placeholder system: validates everything but the controllers
-        from pendulab.controllers import zero
+    adaptive = AdaptiveSettings(**rounds)
+    probe = (System("probe", "lab", zero()),)  # validates everything but the controllers
+    _config(settings, adaptive, probe)
+    config = _config(settings, adaptive, systems())
+    check_seed("", seed, "--seed")
+    return config
 
-        systems = (System("probe", get_model("lab").name, zero()),)
-    return ROAConfig(systems=systems, samples=samples, method=method, box=_box(box),
-                     duration=duration, h=h, integrator=integrator,
-                     final_window=final_window, x_limit=x_limit, alpha_limit=alpha_limit,
-                     dtype=dtype, chunk_size=chunk_size,
-                     segment=segment if segment > 0 else None, interval=interval,
-                     confidence=confidence, adaptive=adaptive)
+
+def _config(settings: dict[str, Any], adaptive: Any, systems: Any):
+    from pendulab.roa import ROAConfig
+
+    s = dict(settings)
+    segment = s.pop("segment")
+    return ROAConfig(systems=systems, **{**s, "box": _box(s["box"])},
+                     segment=segment if segment > 0 else None, adaptive=adaptive)
 
 
 def _report(result) -> None:
-    from pendulab.roa.core import PAPER_ADAPTIVE
+    from pendulab.roa import PAPER_ADAPTIVE
 
     c = result.config
     if result.chunks_loaded:

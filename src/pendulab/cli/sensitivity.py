@@ -11,9 +11,13 @@ total indices.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+
+from pendulab.errors import PendulabError
+
+__all__ = ["global_cmd", "local_cmd", "sensitivity_app"]
 
 sensitivity_app = typer.Typer(no_args_is_help=True,
                               help="Parameter sensitivity of the closed loop (section 4).")
@@ -39,14 +43,9 @@ def local_cmd(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("sensitivity"),
 ) -> None:
     """Scaled sensitivity trajectories S[t, state, parameter] = p*_k dz_j/dp_k."""
-    import io
-
-    import numpy as np
-
-    from pendulab._internal.io import atomic_write_bytes, atomic_write_text
+    from pendulab._internal.validate import check_choice
     from pendulab.cli.common import load_params, parse_floats, resolve_controller
-    from pendulab.errors import PendulabError
-    from pendulab.models import STATE_NAMES, get_model
+    from pendulab.models import get_model
     from pendulab.params import NAMES
     from pendulab.sensitivity import local as sens
 
@@ -54,34 +53,54 @@ def local_cmd(
     p = load_params(params)
     ctrl = resolve_controller(controller, f, p)
     z0 = parse_floats(x0, "--x0", (4,))
-    if param not in NAMES:
-        raise PendulabError(f"--param: unknown parameter {param!r}; allowed {', '.join(NAMES)}")
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"--out {out}: exists and is not a folder")
+    check_choice("", "--param", param, NAMES)
+    check_choice("", "--method", method, (*sens.METHODS, "all"))
+    _check_out(out)
     if method == "all":
         cmp = sens.compare_methods(f, ctrl, z0, horizon, p, h=h, methods=sens.METHODS)
         results = [cmp.results[m] for m in sens.METHODS]
-        rows = ["| method | vs | relative MSE |", "|---|---|---:|"]
-        rows += [f"| {a} | {b} | {e:.3g} |" for (a, b), e in cmp.errors.items()]
-        rows += ["", "| method | seconds (median, compiled) |", "|---|---:|"]
-        rows += [f"| {m} | {s:.4g} |" for m, s in cmp.seconds.items()]
-        atomic_write_text(out / "methods.md", "\n".join(rows) + "\n")
-        typer.echo("\n".join(rows))
+        _write_methods_table(cmp, out)
     else:
-        if method not in sens.METHODS:
-            raise PendulabError(f"--method: unknown method {method!r}; allowed "
-                                f"{', '.join((*sens.METHODS, 'all'))}")
         results = [sens.local_sensitivity(f, ctrl, z0, horizon, p, method=method, h=h)]
     main = results[0]
-    buf = io.BytesIO()
-    np.savez(buf, t=main.t, z=main.z, S=main.S, param_names=np.array(NAMES),
-             state_names=np.array(STATE_NAMES), method=np.array(main.method))
-    atomic_write_bytes(out / "sensitivity.npz", buf.getvalue())
+    _write_npz(main, out / "sensitivity.npz")
     png = out / f"sensitivity-{param}.png"
     sens.plot_sensitivity(results, param, png)
     sens.plot_sensitivity_grid(results, out / "sensitivity-grid.png")
     typer.echo(f"wrote {out / 'sensitivity.npz'} (S: {main.S.shape[0]} x 4 x 12, method "
                f"{main.method}), {png} and {out / 'sensitivity-grid.png'}")
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+
+
+def _write_methods_table(cmp: Any, out: Path) -> None:
+    """``methods.md``: the relative MSE of every pair of methods and their run times."""
+    from pendulab._internal.io import atomic_write_text
+
+    rows = ["| method | vs | relative MSE |", "|---|---|---:|"]
+    rows += [f"| {a} | {b} | {e:.3g} |" for (a, b), e in cmp.errors.items()]
+    rows += ["", "| method | seconds (median, compiled) |", "|---|---:|"]
+    rows += [f"| {m} | {s:.4g} |" for m, s in cmp.seconds.items()]
+    atomic_write_text(out / "methods.md", "\n".join(rows) + "\n")
+    typer.echo("\n".join(rows))
+
+
+def _write_npz(result: Any, path: Path) -> None:
+    import io
+
+    import numpy as np
+
+    from pendulab._internal.io import atomic_write_bytes
+    from pendulab.models import STATE_NAMES
+    from pendulab.params import NAMES
+
+    buf = io.BytesIO()
+    np.savez(buf, t=result.t, z=result.z, S=result.S, param_names=np.array(NAMES),
+             state_names=np.array(STATE_NAMES), method=np.array(result.method))
+    atomic_write_bytes(path, buf.getvalue())
 
 
 @sensitivity_app.command("global")
@@ -121,56 +140,20 @@ def global_cmd(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("sensitivity-global"),
 ) -> None:
     """DGSM ranking of the 12 parameters (paper section 4.2, Table tab:sensitivity_rankings)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    from pendulab._internal.validate import count
-    from pendulab.cli.common import load_params, parse_floats, resolve_controller
-    from pendulab.errors import PendulabError
-    from pendulab.models import STATE_NAMES, get_model
+    from pendulab.cli.common import load_params, parse_floats
     from pendulab.sensitivity import dgsm
 
-    controllers = controller or ["zero"]
-    models = model or ["lab"]
-    if len(models) not in (1, len(controllers)):
-        raise PendulabError(f"--model: give one model or one per --controller "
-                            f"({len(controllers)}), got {len(models)}")
-    models = models * len(controllers) if len(models) == 1 else models
-    if label and len(label) != len(controllers):
-        raise PendulabError(f"--label: give one per --controller ({len(controllers)}), got "
-                            f"{len(label)}")
-    if rank_by not in ("mean", *STATE_NAMES):
-        raise PendulabError(f"--rank-by: allowed mean, {', '.join(STATE_NAMES)}; got "
-                            f"{rank_by!r}")
-    if isinstance(sobol_samples, bool) or sobol_samples < 0 or (
-            sobol_samples & (sobol_samples - 1)):
-        raise PendulabError(f"--sobol-samples must be 0 (skip) or a power of 2, got "
-                            f"{sobol_samples}")
-    count("--samples", samples, minimum=2)
-    count("--bootstrap", bootstrap)
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"--out {out}: exists and is not a folder")
+    controllers, models = _check_global(controller, model, label, samples, sobol_samples,
+                                        bootstrap, relative, rank_by, seed)
+    _check_out(out)
     p = load_params(params)
-    the_box = dgsm.ParameterBox.around(p, relative, dgsm.parse_box_overrides(box or []))
+    the_box = dgsm.ParameterBox.around(p, relative, dgsm.parse_box_overrides(box or []),
+                                       where="--box")
     z0 = parse_floats(x0, "--x0", (4,))
-    systems = []
-    for i, (c, m) in enumerate(zip(controllers, models, strict=True)):
-        f = get_model(m)
-        name = label[i] if label else f"{Path(c).stem if c.endswith('.json') else c}@{f.name}"
-        systems.append((name, dgsm.closed_loop(f, resolve_controller(c, f, p), z0, horizon, h=h)))
-
-    per_system = samples + sobol_samples * (len(dgsm.NAMES) + 2)
-    results, sobols = [], []
-    with Progress("[progress.description]{task.description}", BarColumn(),
-                  MofNCompleteColumn(), "runs", TimeRemainingColumn(),
-                  disable=not progress, transient=True) as bar:
-        for name, sys in systems:
-            task = bar.add_task(name, total=per_system)
-            step = lambda k, task=task: bar.advance(task, k)  # noqa: E731
-            results.append(dgsm.global_sensitivity(sys, the_box, samples=samples, seed=seed,
-                                                   n_bootstrap=bootstrap, label=name,
-                                                   progress=step))
-            sobols.append(dgsm.sobol_total(sys, the_box, sobol_samples, seed=seed,
-                                           progress=step) if sobol_samples else None)
+    systems = _systems(controllers, models, label, p, z0, horizon, h)
+    results, sobols = _run_systems(systems, the_box, samples=samples,
+                                   sobol_samples=sobol_samples, bootstrap=bootstrap,
+                                   seed=seed, progress=progress)
     settings = {"x0": z0, "horizon": horizon, "h": h, "samples": samples,
                 "sobol_samples": sobol_samples, "bootstrap": bootstrap, "seed": seed,
                 "relative": relative, "box_overrides": box or [],
@@ -180,3 +163,70 @@ def global_cmd(
     typer.echo((out / "ranking.md").read_text())
     typer.echo(f"wrote {out}/measures.csv, ranking.csv, ranking.md, dgsm.png, summary.json "
                f"({len(rankings)} systems)")
+
+
+def _check_global(controller: list[str] | None, model: list[str] | None,
+                  label: list[str] | None, samples: int, sobol_samples: int, bootstrap: int,
+                  relative: float, rank_by: str, seed: int) -> tuple[list[str], list[str]]:
+    """Every option of ``global`` that can be checked before any run; returns the
+    controllers and one model per controller."""
+    from pendulab._internal.validate import check_choice, check_integer, check_number, check_seed
+    from pendulab.models import STATE_NAMES
+    from pendulab.sensitivity.sobol import check_base_sample
+
+    controllers = controller or ["zero"]
+    models = model or ["lab"]
+    if len(models) not in (1, len(controllers)):
+        raise PendulabError(f"--model: give one model or one per --controller "
+                            f"({len(controllers)}), got {len(models)}")
+    if label and len(label) != len(controllers):
+        raise PendulabError(f"--label: give one per --controller ({len(controllers)}), got "
+                            f"{len(label)}")
+    check_choice("", "--rank-by", rank_by, ("mean", *STATE_NAMES))
+    check_base_sample("", "--sobol-samples", sobol_samples, allow_zero=True)
+    check_integer("", "--samples", samples, low=2)
+    check_integer("", "--bootstrap", bootstrap, low=1)
+    check_number("", "--relative", relative, low=0.0, high=1.0, high_open=True)
+    check_seed("", seed, "--seed")
+    return controllers, models * len(controllers) if len(models) == 1 else models
+
+
+def _systems(controllers: list[str], models: list[str], label: list[str] | None, p: Any,
+             z0: list[float], horizon: float, h: float) -> list[tuple[str, Any]]:
+    """(label, closed loop) per ``--controller``; labels default to CONTROLLER@MODEL."""
+    from pendulab.cli.common import resolve_controller
+    from pendulab.models import get_model
+    from pendulab.sensitivity import dgsm
+
+    systems = []
+    for i, (c, m) in enumerate(zip(controllers, models, strict=True)):
+        f = get_model(m)
+        name = label[i] if label else f"{Path(c).stem if c.endswith('.json') else c}@{f.name}"
+        systems.append((name, dgsm.closed_loop(f, resolve_controller(c, f, p), z0, horizon, h=h)))
+    return systems
+
+
+def _run_systems(systems: list[tuple[str, Any]], box: Any, *, samples: int,
+                 sobol_samples: int, bootstrap: int, seed: int, progress: bool
+                 ) -> tuple[list[Any], list[Any]]:
+    """The DGSM (and SALib's indices, unless ``sobol_samples`` is 0) of every system,
+    under one progress bar per system."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from pendulab.params import NAMES
+    from pendulab.sensitivity import dgsm
+
+    per_system = samples + sobol_samples * (len(NAMES) + 2)
+    results, sobols = [], []
+    with Progress("[progress.description]{task.description}", BarColumn(),
+                  MofNCompleteColumn(), "runs", TimeRemainingColumn(),
+                  disable=not progress, transient=True) as bar:
+        for name, sys in systems:
+            task = bar.add_task(name, total=per_system)
+            step = lambda k, task=task: bar.advance(task, k)  # noqa: E731
+            results.append(dgsm.global_sensitivity(sys, box, samples=samples, seed=seed,
+                                                   n_bootstrap=bootstrap, label=name,
+                                                   progress=step))
+            sobols.append(dgsm.sobol_total(sys, box, sobol_samples, seed=seed,
+                                           progress=step) if sobol_samples else None)
+    return results, sobols

@@ -2,8 +2,9 @@
 
 :func:`train_cmd` is a Typer command function; ``pendulab.cli`` registers it as
 ``train``. Options left out take the preset's values (``--preset paper``: the paper's
-algorithm, see :class:`pendulab.train.run.TrainConfig`). Every bad option ends in one
-:class:`~pendulab.errors.PendulabError` line naming it.
+algorithm, see :class:`pendulab.train.config.TrainConfig`). Every bad option ends in one
+:class:`~pendulab.errors.PendulabError` line naming it
+(``--lr = -1 is out of range: allowed (0, 1e+12]``).
 """
 
 from __future__ import annotations
@@ -11,9 +12,11 @@ from __future__ import annotations
 import time
 from functools import partial
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+
+__all__ = ["OPTION_NAMES", "RESUME_OPTIONS", "train_cmd"]
 
 #: Options that --resume accepts besides the folder (all others come from config.toml).
 RESUME_OPTIONS = ("--episodes", "--progress/--no-progress", "--devices")
@@ -59,41 +62,15 @@ def train_cmd(
         "--progress/--no-progress", help="Show a live progress bar per seed.")] = True,
 ) -> None:
     """Train controllers with REINFORCE (paper Algorithm 1) and export them as policy files."""
-    from pendulab.errors import PendulabError
-    from pendulab.params import Params
-    from pendulab.train import run as T
-
+    settings = {"model": model, "seeds": seeds, "max_episodes": episodes, "lr": lr,
+                "gamma": gamma, "threshold": threshold, "window": window, "params": params,
+                "episodes_per_update": episodes_per_update,
+                "normalize_returns": normalize_returns, "entropy_coef": entropy_coef,
+                "checkpoint_every": checkpoint_every}
     if resume is not None:
-        given = {"--model": model, "--seeds": seeds, "--lr": lr, "--gamma": gamma,
-                 "--threshold": threshold, "--window": window, "--params": params,
-                 "--episodes-per-update": episodes_per_update,
-                 "--normalize-returns": normalize_returns, "--entropy-coef": entropy_coef,
-                 "--out": out, "--checkpoint-every": checkpoint_every}
-        clash = [name for name, value in given.items() if value is not None]
-        if preset != "paper":
-            clash.insert(0, "--preset")
-        if clash:
-            raise PendulabError(f"{clash[0]}: --resume continues the run as configured in "
-                                f"{resume / 'config.toml'}; with --resume only "
-                                f"{', '.join(RESUME_OPTIONS)} are allowed")
-        folder = resume
-        run = partial(T.resume, resume, max_episodes=episodes)
+        folder, run = resume, _resumed(resume, preset, settings, out)
     else:
-        cfg = T.preset(preset)
-        changes = {"model": model, "lr": lr, "gamma": gamma, "threshold": threshold,
-                   "window": window, "max_episodes": episodes,
-                   "episodes_per_update": episodes_per_update,
-                   "normalize_returns": normalize_returns, "entropy_coef": entropy_coef,
-                   "checkpoint_every": checkpoint_every}
-        cfg = cfg.replace(**{k: v for k, v in changes.items() if v is not None})
-        if seeds is not None:
-            cfg = cfg.replace(seeds=T.parse_seeds(seeds))
-        if params is not None:
-            cfg = cfg.replace(params=Params.from_toml(params).as_dict())
-        cfg = _with_option_names(cfg)
-        if out is None:
-            out = Path("runs") / f"train-{cfg.model}-{time.strftime('%Y%m%d-%H%M%S')}"
-        folder, run = out, partial(T.train, cfg, out)
+        folder, run = _new_run(preset, settings, out)
     try:
         result = run(progress=progress, devices=devices)
     except KeyboardInterrupt:
@@ -103,28 +80,51 @@ def train_cmd(
     _report(result)
 
 
-#: TrainConfig field -> the CLI option that sets it (for error messages).
-_OPTION_NAMES = {"max_episodes": "--episodes", "lr": "--lr", "gamma": "--gamma",
-                 "threshold": "--threshold", "window": "--window",
-                 "episodes_per_update": "--episodes-per-update",
-                 "entropy_coef": "--entropy-coef", "checkpoint_every": "--checkpoint-every"}
+#: TrainConfig field -> the CLI option that sets it (named in error messages).
+OPTION_NAMES = {"model": "--model", "seeds": "--seeds", "params": "--params",
+                "max_episodes": "--episodes", "lr": "--lr", "gamma": "--gamma",
+                "threshold": "--threshold", "window": "--window",
+                "episodes_per_update": "--episodes-per-update",
+                "normalize_returns": "--normalize-returns",
+                "entropy_coef": "--entropy-coef", "checkpoint_every": "--checkpoint-every"}
 
 
-def _with_option_names(cfg):
-    """Validate, rephrasing 'config: lr must be ...' as '--lr must be ...'."""
+def _resumed(folder: Path, preset: str, settings: dict[str, Any], out: Path | None):
+    """``T.resume`` of ``folder``, after checking that only RESUME_OPTIONS were given."""
+    import pendulab.train as T
+    from pendulab._internal.validate import check_integer
     from pendulab.errors import PendulabError
-    from pendulab.train.run import validate
 
-    try:
-        validate(cfg)
-    except PendulabError as err:
-        text = str(err).removeprefix("config: ")
-        for field, option in _OPTION_NAMES.items():
-            if text.startswith(field + " "):
-                text = option + text[len(field):]
-                break
-        raise PendulabError(text) from None
-    return cfg
+    episodes = settings["max_episodes"]
+    given = {OPTION_NAMES[k]: v for k, v in settings.items() if k != "max_episodes"}
+    clash = [name for name, value in {**given, "--out": out}.items() if value is not None]
+    if preset != "paper":
+        clash.insert(0, "--preset")
+    if clash:
+        raise PendulabError(f"{clash[0]}: --resume continues the run as configured in "
+                            f"{folder / 'config.toml'}; with --resume only "
+                            f"{', '.join(RESUME_OPTIONS)} are allowed")
+    if episodes is not None:  # a resumed run can only raise its episode limit
+        check_integer("", "--episodes", episodes, low=T.load_config(folder).max_episodes)
+    return partial(T.resume, folder, max_episodes=episodes)
+
+
+def _new_run(preset: str, settings: dict[str, Any], out: Path | None):
+    """(run folder, ``T.train`` of the preset with the options given), validated."""
+    import pendulab.train as T
+    from pendulab._internal.validate import check_choice
+    from pendulab.params import Params
+
+    changes = {k: v for k, v in settings.items() if v is not None}
+    if "seeds" in changes:
+        changes["seeds"] = T.parse_seeds(changes["seeds"])
+    if "params" in changes:
+        changes["params"] = Params.from_toml(changes["params"]).as_dict()
+    cfg = T.PRESETS[check_choice("", "--preset", preset, T.PRESETS)].replace(**changes)
+    T.validate(cfg, "", OPTION_NAMES)
+    if out is None:
+        out = Path("runs") / f"train-{cfg.model}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return out, partial(T.train, cfg, out)
 
 
 def _report(result) -> None:

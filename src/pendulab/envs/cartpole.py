@@ -41,6 +41,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
+from pendulab._internal.validate import out_of_range
 from pendulab.envs.config import (
     check_render_mode,
     check_reset_options,
@@ -49,7 +50,9 @@ from pendulab.envs.config import (
     state_vector,
 )
 from pendulab.errors import PendulabError
-from pendulab.integrators import INTEGRATORS
+from pendulab.simulation import integrate_held
+
+__all__ = ["PendulabCartPoleEnv", "action_space", "observation_space"]
 
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 _RESET_KEYS = ("state", "init_low", "init_high")
@@ -75,6 +78,17 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
     ``substeps`` (control period ``dt = substeps * h``), ``init_low``/``init_high``
     (scalar or 4-vector), ``voltage_limit`` (V), ``render_width``/``render_height``.
     Episode length is ``gymnasium.make``'s ``max_episode_steps``.
+
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import pendulab  # registers the pendulab/ IDs
+    >>> env = gym.make("pendulab/LabCartPole-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, obs.dtype
+    ((4,), dtype('float64'))
+    >>> obs, reward, terminated, truncated, info = env.step(np.array([1.0], np.float32))
+    >>> reward, terminated, truncated, info["voltage"]
+    (1.0, False, False, 1.0)
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 100}
@@ -90,7 +104,7 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
         # Hot-path bindings: step() reads these once per call.
         self._model = c.model
         self._params = c.params
-        self._integrate = INTEGRATORS[c.integrator]
+        self._integrator = c.integrator
         self._h = c.h
         self._substeps = c.substeps
         self._x_thr = c.x_threshold
@@ -109,20 +123,22 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
             if "init_low" in opts or "init_high" in opts:
                 raise PendulabError("reset options: give either 'state' or "
                                     "'init_low'/'init_high', not both")
-            z = state_vector("reset option state", opts["state"],
+            z = state_vector("reset options", "state", opts["state"],
                              "4 finite numbers (x, x_dot, alpha, alpha_dot)")
         else:
             low, high = self._low, self._high
             if "init_low" in opts or "init_high" in opts:
                 low, high = (np.asarray(b) for b in init_box(
                     opts.get("init_low", low), opts.get("init_high", high),
-                    ("reset option init_low", "reset option init_high")))
+                    where="reset options"))
             z = tuple(float(v) for v in self.np_random.uniform(low, high))
         self._z = z  # type: ignore[assignment]
         return np.array(z, dtype=np.float64), {}
 
     def step(self, action: Any):
-        """Hold the clipped voltage for ``substeps`` plant steps; reward the next state."""
+        """Hold the clipped voltage for ``substeps`` plant steps
+        (:func:`pendulab.simulation.integrate_held` on Python floats, ``xp = math``);
+        reward the next state."""
         z = self._z
         if z is None:
             raise gym.error.ResetNeeded("call reset() before step()")
@@ -133,12 +149,13 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
         lim = self._v_lim
         if not -lim <= V <= lim:
             if V != V:
-                raise PendulabError(f"action: the voltage must be a number, got {V}")
+                raise out_of_range("step", "action", V, f"a voltage (clipped to [-{lim:g}, "
+                                   f"{lim:g}] V)")
             V = lim if V > 0 else -lim
-        model, p, h, integrate = self._model, self._params, self._h, self._integrate
         try:
-            for _ in range(self._substeps):
-                z = integrate(model, z, V, p, h, math)
+            z = integrate_held(self._model, self._params, z, V, h=self._h,
+                               substeps=self._substeps, integrator=self._integrator,
+                               xp=math)[0]
         except (ValueError, OverflowError):  # math.sin(inf) etc.: the state diverged
             z = _NAN4
         self._z = z

@@ -41,8 +41,10 @@ from gymnasium.experimental.functional import FuncEnv
 from pendulab.envs.cartpole import action_space, observation_space
 from pendulab.envs.config import EnvConfig, make_config
 from pendulab.envs.render import CartPoleRenderer
-from pendulab.integrators import INTEGRATORS
 from pendulab.params import Params
+from pendulab.simulation import integrate_held
+
+__all__ = ["UNROLL_LIMIT", "CartPoleFunctional", "EnvParams", "within_bounds"]
 
 #: Above this many substeps the plant loop is a ``fori_loop`` instead of unrolled.
 UNROLL_LIMIT = 16
@@ -104,16 +106,20 @@ class CartPoleFunctional(
 
     ``FuncEnv.__init__`` is given no options dict: the constants are the validated
     :class:`~pendulab.envs.config.EnvConfig` in ``self.config``.
+
+    >>> import jax
+    >>> import jax.numpy as jnp
+    >>> fenv = CartPoleFunctional(model="lab")
+    >>> z, a = jnp.array([0.0, 0.0, 0.05, 0.0]), jnp.array([1.0])
+    >>> z1 = jax.jit(fenv.transition)(z, a)
+    >>> z1.shape, bool(fenv.terminal(z1)), float(fenv.reward(z, a, z1))
+    ((4,), False, 1.0)
     """
 
     def __init__(self, config: EnvConfig | None = None, **options: Any) -> None:
         self.config = make_config(**options) if config is None else config
         self.observation_space = observation_space()
         self.action_space = action_space(self.config.voltage_limit)
-        self._model = self.config.model
-        self._integrate = INTEGRATORS[self.config.integrator]
-        self._h = self.config.h
-        self._substeps = self.config.substeps
         super().__init__()
 
     def get_default_params(self, **overrides: Any) -> EnvParams:
@@ -141,19 +147,21 @@ class CartPoleFunctional(
 
     def transition(self, state: jax.Array, action: jax.Array, rng: Any = None,
                    params: EnvParams | None = None) -> jax.Array:
-        """Hold the clipped voltage for ``substeps`` steps of the core integrator."""
-        p = self._p(params)
+        """Hold the clipped voltage for ``substeps`` steps of the core integrator
+        (:func:`pendulab.simulation.integrate_held`; above :data:`UNROLL_LIMIT` substeps
+        one held step inside a ``fori_loop``, so that the compiled size stays bounded)."""
+        p, c = self._p(params), self.config
         V = self.voltage(action, p)
 
-        def plant_step(z: tuple) -> tuple:
-            return self._integrate(self._model, z, V, p.physics, self._h, jnp)
+        def held(z: tuple, n: int) -> tuple:
+            return integrate_held(c.model, p.physics, z, V, h=c.h, substeps=n,
+                                  integrator=c.integrator, xp=jnp)[0]
 
         z = (state[0], state[1], state[2], state[3])
-        if self._substeps <= UNROLL_LIMIT:
-            for _ in range(self._substeps):
-                z = plant_step(z)
+        if c.substeps <= UNROLL_LIMIT:
+            z = held(z, c.substeps)
         else:
-            z = jax.lax.fori_loop(0, self._substeps, lambda _, s: plant_step(s), z)
+            z = jax.lax.fori_loop(0, c.substeps, lambda _, s: held(s, 1), z)
         return jnp.stack(z)
 
     def observation(self, state: jax.Array, rng: Any = None,

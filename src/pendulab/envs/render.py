@@ -22,6 +22,13 @@ import math
 
 import numpy as np
 
+__all__ = [
+    "BACKGROUND_BOTTOM", "BACKGROUND_TOP", "CART", "CART_EDGE", "PIVOT", "RAIL", "ROD",
+    "ROD_OUT", "SAFE", "STOP", "TICK", "WHEEL", "CartPoleRenderer",
+]
+
+# The palette, one RGB constant per drawn element (a table of data: its lines repeat in
+# shape on purpose, and tests import single colours such as ROD).
 BACKGROUND_TOP = (248, 249, 251)
 BACKGROUND_BOTTOM = (226, 231, 238)
 RAIL = (70, 74, 82)

@@ -45,8 +45,10 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 from jax.flatten_util import ravel_pytree
 
+from pendulab._internal.validate import check_integer, out_of_range
 from pendulab.envs.config import (
     DEFAULT_MAX_EPISODE_STEPS,
+    WHERE,
     EnvConfig,
     check_max_episode_steps,
     check_render_mode,
@@ -57,6 +59,7 @@ from pendulab.envs.functional import CartPoleFunctional, EnvParams
 from pendulab.errors import PendulabError
 from pendulab.models import Model
 
+__all__ = ["PendulabCartPoleVectorEnv", "flat_params"]
 
 @functools.lru_cache(maxsize=32)
 def _compiled(model: Model, integrator: str, h: float, substeps: int,
@@ -106,7 +109,18 @@ def flat_params(params: EnvParams) -> jax.Array:
 
 class PendulabCartPoleVectorEnv(gym.vector.VectorEnv, EzPickle):
     """``num_envs`` IP02 cart-poles stepped together; options as the single env's, plus
-    ``max_episode_steps`` (int >= 1 or None)."""
+    ``max_episode_steps`` (int >= 1 or None). For example (not a doctest: the first
+    reset and step compile for a few seconds; ``tests/test_envs.py`` runs the same)::
+
+        import gymnasium as gym
+        import numpy as np
+        import pendulab  # registers the pendulab/ IDs
+
+        envs = gym.make_vec("pendulab/LabCartPole-v0", num_envs=2,
+                            vectorization_mode="vector_entry_point")
+        obs, info = envs.reset(seed=0)                  # obs: (2, 4) float64
+        obs, rewards, terminated, truncated, info = envs.step(np.ones((2, 1)))
+    """
 
     metadata: ClassVar[dict[str, Any]] = {
         "render_modes": ["rgb_array"], "render_fps": 100,
@@ -117,10 +131,7 @@ class PendulabCartPoleVectorEnv(gym.vector.VectorEnv, EzPickle):
                  **options: Any) -> None:
         EzPickle.__init__(self, num_envs=num_envs, render_mode=render_mode,
                           max_episode_steps=max_episode_steps, **options)
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or \
-                num_envs < 1:
-            raise PendulabError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
-        self.num_envs = n = int(num_envs)
+        self.num_envs = n = check_integer(WHERE, "num_envs", num_envs, low=1)
         self.max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.config: EnvConfig = make_config(batch=n, **options)
         self.render_mode = check_render_mode(render_mode)
@@ -178,7 +189,7 @@ class PendulabCartPoleVectorEnv(gym.vector.VectorEnv, EzPickle):
             raise PendulabError(f"actions: expected shape ({n}, 1) or ({n},) volts, got "
                                 f"{shape}")
         if np.isnan(a).any():
-            raise PendulabError("actions: the voltages must be numbers, got NaN")
+            raise out_of_range("step", "actions", "NaN", "voltages (clipped to the limit)")
         self._carry, host = self._step_fn(self._carry, a.reshape(n, 1), self._flat_params)
         host = np.asarray(host)
         info = {"voltage": host[:, 7].copy(), "_voltage": np.ones(n, dtype=bool)}

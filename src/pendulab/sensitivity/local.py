@@ -3,7 +3,7 @@
 The paper (section 4, eq. ``sensitivity_matrix``) defines the scaled sensitivity of state
 ``z_j`` to parameter ``p_k`` at the nominal parameters ``p*`` as
 
-    S[t, j, k] = dz_j(t)/dp_k (p*) * p*_k,
+    S[t, j, k] = p*_k dz_j(t)/dp_k (p*),      in short S = p* dz/dp,
 
 i.e. the change of ``z_j`` per *relative* change of ``p_k``. Scaling by the nominal value
 makes parameters of very different magnitude (``J_m = 3.9e-7``, ``g = 9.8``) comparable;
@@ -12,10 +12,10 @@ a parameter whose nominal value is 0 (allowed for ``B_p``, ``B_c``, ``J_m``, ``K
 
 We differentiate with respect to the relative perturbation ``u`` in
 ``p = p* (1 + u)`` at ``u = 0``, so that ``dz/du_k = p*_k dz/dp_k = S[., ., k]``
-directly. The trajectory is the *same* discrete simulation as :func:`pendulab.simulation`
-(the same :func:`~pendulab.simulation.control_step`, integrator and step, in a
-``lax.scan``), so the sensitivities are those of the simulated trajectory, not of a
-re-derived continuous model. Four methods:
+directly. The trajectory is the *same* discrete simulation as
+:func:`pendulab.simulation.simulate` (the same :func:`~pendulab.simulation.control_step`,
+integrator and step, in a ``lax.scan``), so the sensitivities are those of the simulated
+trajectory, not of a re-derived continuous model. Four methods:
 
 ``forward``
     forward-mode AD, ``jax.jacfwd`` (12 tangents pushed through one scan);
@@ -25,12 +25,14 @@ re-derived continuous model. Four methods:
     the slowest by far on long horizons (about 6 s for 40 s on 2 CPU cores, against
     ~30 ms for the others): the right tool for a scalar cost, not for trajectories;
 ``complex-step``
-    eq. ``complex_diff``: ``dz/du_k ~ Im z(p* (1 + i s e_k)) / s`` with ``s = step``
-    (1e-30). All twelve perturbations run as ONE batched complex simulation: every
-    parameter leaf is a complex array of shape (12,) whose k-th entry carries the
-    perturbation of parameter k. Since every model is holomorphic and pendulab's ReLU
-    and saturation branch on the real part, this is exact to rounding (no subtractive
-    cancellation, so ``s`` can be tiny);
+    eq. ``complex_diff``: for ``f`` real-analytic, ``f(p + i h) = f(p) + i h f'(p) +
+    O(h^2)``, so ``df/dp ~ Im f(p + i h) / h`` (error ``O(h^2)``); here
+    ``dz/du_k ~ Im z(p* (1 + i s e_k)) / s`` with ``s = step`` (1e-30). All twelve
+    perturbations run as ONE batched complex simulation: every parameter leaf is a
+    complex array of shape (12,) whose k-th entry carries the perturbation of parameter k.
+    Since every model is holomorphic and pendulab's ReLU and saturation branch on the
+    real part, this is exact to rounding (no subtractive cancellation, so ``s`` can be
+    tiny);
 ``complex-step-naive``
     the paper's failure mode: the same complex step, but the controller's ReLU and
     voltage clip are evaluated the way a naive port to complex numbers does it, on the
@@ -65,17 +67,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.validate import (
+    check_choice,
+    check_integer,
+    check_number,
+    check_positive,
+    check_state,
+)
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.integrators import get_integrator
 from pendulab.models import Model, get_model
 from pendulab.params import NAMES, Params
+from pendulab.sensitivity.checks import check_policy, nominal_params
 from pendulab.simulation import (
     DEFAULT_H,
     DEFAULT_VOLTAGE_LIMIT,
     check_timing,
     control_step,
 )
+
+__all__ = ["METHODS", "LocalSensitivity", "MethodComparison", "compare_methods",
+           "local_sensitivity", "naive_clip", "naive_relu", "plot_sensitivity",
+           "plot_sensitivity_grid", "prepare", "relative_mse"]
 
 METHODS: tuple[str, ...] = ("forward", "reverse", "complex-step", "complex-step-naive")
 
@@ -95,14 +109,11 @@ class LocalSensitivity:
 
     def column(self, param: str) -> np.ndarray:
         """``S[:, :, k]`` for parameter ``param``: shape (T+1, 4)."""
-        return self.S[:, :, _param_index(param)]
+        return self.S[:, :, _param_index("LocalSensitivity.column", param)]
 
 
-def _param_index(param: str) -> int:
-    if param not in NAMES:
-        raise PendulabError(f"unknown parameter {param!r}: allowed names are "
-                            f"{', '.join(NAMES)}")
-    return NAMES.index(param)
+def _param_index(where: str, param: str) -> int:
+    return NAMES.index(check_choice(where, "param", param, NAMES))
 
 
 # -- the naive complex evaluation of the controller --------------------------------
@@ -184,61 +195,39 @@ def _kernel(method, model, n, substeps, h, integrator, limit, step):
     return jax.jit(run)
 
 
-def _prepare(model, controller, z0, horizon, params, method, h, integrator, step,
-             control_period, voltage_limit):
-    if method not in METHODS:
-        raise PendulabError(f"unknown sensitivity method {method!r}: choose one of "
-                            f"{', '.join(METHODS)}")
-    f = get_model(model)
+def _check_options(where: str, method: str, integrator: str, step: float,
+                   voltage_limit: float) -> None:
+    check_choice(where, "method", method, METHODS)
     get_integrator(integrator)
-    if not isinstance(controller, Policy):
-        raise PendulabError("controller must be a pendulab Policy (e.g. controllers.zero(),"
-                            f" controllers.linear(K), an MLP), got {type(controller).__name__}")
-    if any(np.ndim(W) != 2 for W in controller.weights):
-        raise PendulabError("controller: one policy at a time (got a batch of policies)")
-    n, substeps = check_timing(horizon, h, control_period, name="horizon")
-    if not (isinstance(step, int | float) and math.isfinite(step) and 0 < step <= 1e-6):
-        raise PendulabError(f"complex step must be a number in (0, 1e-6], got {step!r}")
-    if not (isinstance(voltage_limit, int | float) and math.isfinite(voltage_limit)
-            and voltage_limit > 0):
-        raise PendulabError(f"voltage_limit must be a finite number > 0 (volts), "
-                            f"got {voltage_limit!r}")
-    try:
-        z0 = np.asarray(z0, dtype=float)
-    except (TypeError, ValueError):
-        raise PendulabError("initial state must be 4 numbers (x, x_dot, alpha, "
-                            "alpha_dot)") from None
-    if z0.shape != (4,):
-        raise PendulabError(f"initial state must have shape (4,) (x, x_dot, alpha, "
-                            f"alpha_dot), got shape {z0.shape}")
-    if not np.all(np.isfinite(z0)):
-        raise PendulabError("initial state must be finite")
-    p = Params() if params is None else params
-    if not isinstance(p, Params) or p.batch_shape != ():
-        raise PendulabError("params must be one pendulab Params set (no batch)")
-    p_star = np.asarray(p.as_array(), dtype=float)
+    check_number(where, "step", step, low=0.0, high=1e-6, low_open=True)
+    check_positive(where, "voltage_limit", voltage_limit, "V")
+
+
+def prepare(model: str | Model, controller: Policy, z0: Any, horizon: float,
+            params: Params | None = None, *, method: str = "forward", h: float = DEFAULT_H,
+            integrator: str = "semi-implicit-euler", step: float = 1e-30,
+            control_period: float | None = None,
+            voltage_limit: float = DEFAULT_VOLTAGE_LIMIT, where: str = "local_sensitivity"):
+    """The checked, jitted computation of :func:`local_sensitivity`, not yet run.
+
+    Returns ``(kernel, args, t)``: ``kernel(*args)`` gives the nominal trajectory ``z``
+    (T+1, 4) and ``S`` (T+1, 4, 12) as JAX arrays (compiled on the first call), ``t``
+    (T+1,) the times. For timing the methods without their checks and conversions
+    (:func:`compare_methods`, ``benchmarks/bench_sensitivity.py``).
+    """
+    _check_options(where, method, integrator, step, voltage_limit)
+    f = get_model(model)
+    check_policy(where, controller)
+    n, substeps = check_timing(horizon, h, control_period, name="horizon", where=where)
+    z = check_state(where, "z0", z0)
+    p_star = np.asarray(nominal_params(where, params).as_array(), dtype=float)
     kernel = _kernel(method, f, n, substeps, float(h), integrator, float(voltage_limit),
                      float(step))
     t = np.arange(n * substeps + 1) * float(h)
-    return kernel, (jnp.asarray(z0), jnp.asarray(p_star), controller), t
+    return kernel, (jnp.asarray(z), jnp.asarray(p_star), controller), t
 
 
-def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: float,
-                      params: Params | None = None, *, method: str = "forward",
-                      h: float = DEFAULT_H, integrator: str = "semi-implicit-euler",
-                      step: float = 1e-30, control_period: float | None = None,
-                      voltage_limit: float = DEFAULT_VOLTAGE_LIMIT) -> LocalSensitivity:
-    """Scaled sensitivity trajectories ``S[t, j, k] = p*_k dz_j(t)/dp_k`` (eq.
-    ``sensitivity_matrix``) of the closed loop ``model`` + ``controller`` from ``z0``
-    over ``horizon`` seconds, simulated exactly as :func:`pendulab.simulation.simulate`
-    (plant step ``h``, controller every ``control_period``, default ``h``).
-
-    ``method`` is one of :data:`METHODS` (see the module docstring); ``step`` is the
-    complex step. Raises :class:`PendulabError` for bad input or a diverged run.
-    """
-    kernel, args, t = _prepare(model, controller, z0, horizon, params, method, h,
-                               integrator, step, control_period, voltage_limit)
-    z, S = kernel(*args)
+def _result(z: Any, S: Any, t: np.ndarray, method: str) -> LocalSensitivity:
     z, S = np.asarray(z), np.asarray(S)
     # the naive complex step may overflow its (wrong) sensitivities; that is its
     # failure to report, so only its nominal trajectory must stay finite
@@ -252,9 +241,64 @@ def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: 
     return LocalSensitivity(t=t, z=z, S=S, method=method)
 
 
+def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: float,
+                      params: Params | None = None, *, method: str = "forward",
+                      h: float = DEFAULT_H, integrator: str = "semi-implicit-euler",
+                      step: float = 1e-30, control_period: float | None = None,
+                      voltage_limit: float = DEFAULT_VOLTAGE_LIMIT) -> LocalSensitivity:
+    """Scaled sensitivity trajectories of the closed loop (eq. ``sensitivity_matrix``).
+
+    ``S[t, j, k] = p*_k dz_j(t)/dp_k (p*)``: the change of state ``z_j`` per relative
+    change of parameter ``p_k``, along the run of ``model`` + ``controller`` from ``z0``
+    over ``horizon`` seconds, simulated exactly as :func:`pendulab.simulation.simulate`.
+
+    Parameters
+    ----------
+    model : str or Model
+        The plant (see ``pendulab models``).
+    controller : Policy
+        One policy; the derivatives go through its network.
+    z0 : 4 numbers
+        The initial state ``(x, x_dot, alpha, alpha_dot)``.
+    horizon : float
+        Seconds, a multiple of the control period.
+    params : Params, optional
+        The nominal parameters ``p*`` (default: the paper's table).
+    method : str
+        One of :data:`METHODS` (module docstring): ``forward`` / ``reverse`` AD, or
+        ``complex-step``, ``dz/du_k ~ Im z(p* (1 + i s e_k)) / s`` (exact to rounding:
+        no subtraction), or ``complex-step-naive``.
+    h, integrator, control_period, voltage_limit
+        As in :func:`pendulab.simulation.simulate`.
+    step : float
+        The complex step ``s``, in (0, 1e-6].
+
+    Returns
+    -------
+    LocalSensitivity
+        ``t`` (T+1,), the nominal ``z`` (T+1, 4) and ``S`` (T+1, 4, 12).
+
+    Raises
+    ------
+    PendulabError
+        For bad input (one line, ``local_sensitivity: <field> = <value> is out of
+        range: ...``) or a diverged run.
+    """
+    kernel, args, t = prepare(model, controller, z0, horizon, params, method=method, h=h,
+                              integrator=integrator, step=step,
+                              control_period=control_period, voltage_limit=voltage_limit)
+    z, S = kernel(*args)
+    return _result(z, S, t, method)
+
+
 def relative_mse(S_a: np.ndarray, S_b: np.ndarray) -> float:
     """``sum_{t,j,k} (S_a - S_b)^2 / sum_{t,j,k} S_b^2``: the squared error of ``S_a``
-    relative to the energy of the reference ``S_b`` over the whole trajectory."""
+    relative to the energy of the reference ``S_b`` over the whole trajectory (``inf``
+    if either is not finite, or if ``S_b = 0`` and ``S_a`` is not).
+
+    >>> relative_mse([1.0, 2.0], [1.0, 2.0]), relative_mse([1.0, 1.0], [1.0, 2.0])
+    (0.0, 0.2)
+    """
     S_a, S_b = np.asarray(S_a), np.asarray(S_b)
     if not (np.all(np.isfinite(S_a)) and np.all(np.isfinite(S_b))):
         return math.inf
@@ -274,36 +318,49 @@ class MethodComparison:
     results: dict[str, LocalSensitivity]
 
 
+def _median_seconds(kernel: Any, args: tuple[Any, ...], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(kernel(*args))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def compare_methods(model: str | Model, controller: Policy, z0: Any, horizon: float,
                     params: Params | None = None, *,
                     methods: Sequence[str] = ("forward", "reverse", "complex-step"),
                     repeats: int = 3, **kwargs: Any) -> MethodComparison:
-    """Run each method, time it (compile excluded: one warm-up call, then the median
-    of ``repeats`` timed calls) and compute the relative MSE of every ordered pair,
-    ``sum (S_a - S_b)^2 / sum S_b^2`` over t, j and k (:func:`relative_mse`)."""
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise PendulabError(f"repeats must be an integer >= 1, got {repeats!r}")
-    if not methods:
-        raise PendulabError("methods: need at least one method")
+    """Run each method, time it and compute the relative MSE of every ordered pair.
+
+    Compile time is excluded: the first call of each method (which gives its result)
+    compiles, then the median of ``repeats`` timed calls. The errors are
+    ``sum (S_a - S_b)^2 / sum S_b^2`` over t, j and k (:func:`relative_mse`);
+    ``kwargs`` are those of :func:`local_sensitivity`.
+    """
+    where = "compare_methods"
+    repeats = check_integer(where, "repeats", repeats, low=1)
+    if isinstance(methods, str) or not methods:
+        raise PendulabError(f"{where}: methods: give one or more of {', '.join(METHODS)}")
+    for m in methods:
+        check_choice(where, "method", m, METHODS)
     results, seconds = {}, {}
     for m in methods:
-        results[m] = local_sensitivity(model, controller, z0, horizon, params, method=m,
-                                       **kwargs)
-        kernel, args, _ = _prepare(model, controller, z0, horizon, params, m,
-                                   kwargs.get("h", DEFAULT_H),
-                                   kwargs.get("integrator", "semi-implicit-euler"),
-                                   kwargs.get("step", 1e-30),
-                                   kwargs.get("control_period"),
-                                   kwargs.get("voltage_limit", DEFAULT_VOLTAGE_LIMIT))
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(kernel(*args))
-            times.append(time.perf_counter() - t0)
-        seconds[m] = float(np.median(times))
+        kernel, args, t = prepare(model, controller, z0, horizon, params, method=m,
+                                  where=where, **kwargs)
+        results[m] = _result(*kernel(*args), t, m)
+        seconds[m] = _median_seconds(kernel, args, repeats)
     errors = {(a, b): relative_mse(results[a].S, results[b].S)
               for a in methods for b in methods if a != b}
     return MethodComparison(errors=errors, seconds=seconds, results=results)
+
+
+def _some_results(where: str, results: Any) -> list[LocalSensitivity]:
+    if isinstance(results, LocalSensitivity):
+        return [results]
+    if not results:
+        raise PendulabError(f"{where}: need at least one result")
+    return list(results)
 
 
 def plot_sensitivity(results: Sequence[LocalSensitivity], param: str,
@@ -313,11 +370,8 @@ def plot_sensitivity(results: Sequence[LocalSensitivity], param: str,
     from pendulab._internal.figures import pyplot, save_figure
     from pendulab.models import STATE_NAMES
 
-    if isinstance(results, LocalSensitivity):
-        results = [results]
-    if not results:
-        raise PendulabError("plot_sensitivity: need at least one result")
-    k = _param_index(param)
+    results = _some_results("plot_sensitivity", results)
+    k = _param_index("plot_sensitivity", param)
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
     styles = ["-", "--", ":", "-."]
@@ -344,10 +398,7 @@ def plot_sensitivity_grid(results: Sequence[LocalSensitivity], path: str | Path)
     from pendulab._internal.figures import pyplot, save_figure
     from pendulab.models import STATE_NAMES, STATE_UNITS
 
-    if isinstance(results, LocalSensitivity):
-        results = [results]
-    if not results:
-        raise PendulabError("plot_sensitivity_grid: need at least one result")
+    results = _some_results("plot_sensitivity_grid", results)
     plt = pyplot()
     fig, axes = plt.subplots(4, len(NAMES), figsize=(2.1 * len(NAMES), 8.5), sharex=True,
                              sharey="row")

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pendulab.errors import PendulabError
-from pendulab.train.run import parse_seeds
+from pendulab.train.config import parse_seeds
 from pendulab.virtual_lab.config import load_config, parse_taps
 
 __all__ = ["FORMAT", "PRESETS", "StudyConfig", "parse_setting"]

@@ -1,27 +1,32 @@
 """The training run's log: ``metrics.csv`` (written durably, read back, cut back to the
 last checkpoint on resume), the learning-curve figure and the live progress bar.
 
-Split out of :mod:`pendulab.train.run`, which owns the run directory and re-exports these.
+``metrics.csv`` has one row per episode: ``seed, episode, return, length, wall_time_s``
+(episodes counted from 0; ``wall_time_s`` is the training time when the compiled call
+holding that episode returned).
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from pendulab._internal.io import atomic_write_text
+from pendulab._internal.progress import ProgressRows
+
+__all__ = ["METRICS_HEADER", "TrainProgress", "append_metrics", "plot_curves",
+           "read_metrics", "truncate_metrics"]
 
 METRICS_HEADER = ["seed", "episode", "return", "length", "wall_time_s"]
 
 
-def _append_metrics(path: Path, rows: list[tuple]) -> None:
+def append_metrics(path: Path, rows: list[tuple]) -> None:
     """Append rows durably (flush + fsync) before the checkpoint that covers them."""
-    import os
-
     new = not path.exists()
     with open(path, "a", newline="") as fh:
         w = csv.writer(fh)
@@ -52,7 +57,7 @@ def read_metrics(path: str | Path) -> dict[int, dict[str, np.ndarray]]:
     return {s: {k: np.asarray(v) for k, v in d.items()} for s, d in out.items()}
 
 
-def _truncate_metrics(path: Path, episodes: dict[int, int]) -> None:
+def truncate_metrics(path: Path, episodes: dict[int, int]) -> None:
     """Keep only rows the checkpoint covers (episode < its counter), atomically."""
     if not path.exists():
         return
@@ -107,43 +112,36 @@ def plot_curves(metrics: dict[int, dict[str, np.ndarray]], cfg: Any, path: Path,
     plt.close(fig)
 
 
-class _Progress:
-    """A rich progress bar per seed: episodes done and the running mean return."""
+class TrainProgress:
+    """A progress row per seed: episodes done, the running mean return, and the episode
+    at which the seed converged.
+
+    A context manager; :meth:`update` after every compiled call. ``enabled=False`` makes
+    every method a no-op.
+    """
 
     def __init__(self, cfg: Any, enabled: bool) -> None:
-        self.cfg, self.tasks, self.progress = cfg, [], None
-        if enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-            )
+        self.cfg, self.tasks = cfg, []
+        self.rows = ProgressRows(enabled, label_width=8, bar_width=24, remaining=False)
 
-            self.progress = Progress(
-                TextColumn("seed {task.fields[seed]:>3}"), BarColumn(bar_width=24),
-                MofNCompleteColumn(), TextColumn("mean return {task.fields[mean]:>6}"),
-                TextColumn("{task.fields[status]:<13}"), TimeElapsedColumn())
-
-    def __enter__(self):
-        if self.progress is not None:
-            self.progress.__enter__()
-            self.tasks = [self.progress.add_task("", total=self.cfg.max_episodes, seed=s,
-                                                 mean="-", status="")
-                          for s in self.cfg.seeds]
+    def __enter__(self) -> TrainProgress:
+        self.rows.__enter__()
+        self.tasks = [self.rows.add(f"seed {s:>3}", self.cfg.max_episodes,
+                                    self._info("-", ""))
+                      for s in self.cfg.seeds]
         return self
 
-    def __exit__(self, *exc):
-        if self.progress is not None:
-            self.progress.__exit__(*exc)
+    def __exit__(self, *exc: Any) -> None:
+        self.rows.__exit__(*exc)
+
+    @staticmethod
+    def _info(mean: str, status: str) -> str:
+        return f"mean return {mean:>6} {status:<13}"
 
     def update(self, state: Any, running: np.ndarray) -> None:
-        if self.progress is None:
-            return
+        """Show ``state``'s episode counters and ``running`` means (one per seed)."""
         for i, task in enumerate(self.tasks):
             mean = f"{running[i]:.0f}" if np.isfinite(running[i]) else "-"
             conv = int(state.converged_at[i])
-            status = f"done at {conv}" if conv >= 0 else ""
-            self.progress.update(task, completed=int(state.episode[i]), mean=mean,
-                                 status=status)
+            self.rows.update(task, int(state.episode[i]),
+                             self._info(mean, f"done at {conv}" if conv >= 0 else ""))

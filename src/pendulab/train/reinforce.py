@@ -1,4 +1,4 @@
-r"""The compiled core of :mod:`pendulab.train.run`: the Gaussian policy and REINFORCE updates.
+r"""The compiled REINFORCE kernel: rollouts, gradients and NAdam steps of many seeds.
 
 One call of :func:`chunk` runs ``updates_per_call`` REINFORCE updates for every seed it
 is given, entirely inside XLA: sample the initial state, roll the stochastic policy out
@@ -6,21 +6,26 @@ on the core's dynamics, compute the discounted returns, take the gradient of the
 REINFORCE loss, apply one NAdam step, and keep the convergence and divergence
 bookkeeping. The host only sees metrics and the state at the end of the call.
 
-Policy (paper, section 2.3 and Fig. 2): a 4-36-10-2 ReLU network ``f_theta``;
+**A deliberate second layout of the control period.** :func:`rollout` runs the closed
+loop of :func:`pendulab.simulation.control_step` (sample the controller, saturate, hold
+the voltage for one step of the same model and integrator) in a structure-of-arrays
+layout, for speed (below); ``control_step`` takes any controller callable and cannot be
+this loop. ``tests/test_train.py::test_rollout_is_the_simulate_closed_loop`` proves
+that both compute the same closed loop: with zero noise, the kernel's states over an
+episode equal those of :func:`pendulab.simulation.simulate` driving the exported policy,
+to 1e-12 in float64 (``test_rollout_is_the_envs_dynamics_and_freezes``: the same against
+the Gymnasium environment, with sampled actions).
 
-.. math::
-    \mu = f_\theta(s)_0,\qquad \sigma = \operatorname{softplus}(f_\theta(s)_1)
-    + \sigma_{min},\qquad a \sim \mathcal N(\mu, \sigma^2),\qquad
-    V = 10\,\operatorname{clip}(a, -1, 1)
-
-so ``V/10 = mu`` is the deterministic network of eq. ``control_implemented``.
+The policy, its log-density and softplus are :mod:`pendulab.train.gaussian`; the
+discounted returns :mod:`pendulab.train.returns`.
 
 REINFORCE (Algorithm 1), per episode of length ``T`` (first step whose next state leaves
 the bounds, or the horizon):
 
 .. math::
     G_t = \sum_{k=t}^{T-1} \gamma^{k-t} r_k,\qquad
-    L(\theta) = -\sum_{t=0}^{T-1} \log\pi_\theta(a_t \mid s_t)\, G_t
+    L(\theta) = -\sum_{t=0}^{T-1} \log\pi_\theta(a_t \mid s_t)\, G_t,\qquad
+    \nabla_\theta L = -\sum_{t=0}^{T-1} G_t\, \nabla_\theta \log\pi_\theta(a_t \mid s_t)
 
 (``log pi`` of the *unclipped* sample, as in Gymnasium's REINFORCE tutorial the paper
 adapted), then one NAdam step on ``L``.
@@ -51,14 +56,14 @@ program, and each seed's gradient is computed alone in a loop, so a seed's resul
 bitwise independent of the other seeds, of the number of devices and of
 ``updates_per_call`` (tested; XLA compiles loops of other widths with other roundings,
 and its vectorised ``exp``/``log`` differ from the scalar ones in the last bit, hence
-:func:`softplus` in plain arithmetic). The initial network of a seed comes from
-``key(seed)``; episode ``n`` uses ``fold_in(run_key(seed), n)``: the random stream is a
-pure function of (seed, episode index), so chunking and resuming do not change it.
+:func:`~pendulab.train.gaussian.softplus` in plain arithmetic). The initial network of a
+seed comes from ``key(seed)``; episode ``n`` uses ``fold_in(run_key(seed), n)``: the
+random stream is a pure function of (seed, episode index), so chunking and resuming do
+not change it.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 from functools import partial
@@ -73,6 +78,11 @@ from pendulab._internal.vecmath import vector_math
 from pendulab.integrators import get_integrator
 from pendulab.models import Model
 from pendulab.params import NAMES, Params
+from pendulab.train.gaussian import gaussian_head, init_params, log_prob, net_lanes, net_stored
+from pendulab.train.returns import return_weights
+
+__all__ = ["DIVERGED", "Hyper", "KernelSpec", "TrainState", "chunk", "episode_noise",
+           "init_state", "physics_leaves", "reinforce_gradient", "rollout", "run_key"]
 
 #: Divergence codes (first non-finite quantity found in an update).
 DIVERGED = {0: "", 1: "state", 2: "gradient", 3: "parameters"}
@@ -148,18 +158,6 @@ class TrainState(NamedTuple):
     diverged_what: Any   # (S,) int32: DIVERGED code
 
 
-def init_params(seed: int, sizes: tuple[int, ...], dtype: Any) -> tuple:
-    """PyTorch ``nn.Linear`` default init: W, b ~ U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
-    key = jax.random.split(jax.random.key(seed))[0]
-    layers = []
-    for n_in, n_out in itertools.pairwise(sizes):
-        key, kw, kb = jax.random.split(key, 3)
-        bound = 1.0 / math.sqrt(n_in)
-        layers.append((jax.random.uniform(kw, (n_out, n_in), dtype, -bound, bound),
-                       jax.random.uniform(kb, (n_out,), dtype, -bound, bound)))
-    return tuple(layers)
-
-
 def run_key(seed: Any) -> Any:
     """The key whose ``fold_in(., episode)`` drives episode ``episode`` of ``seed``."""
     return jax.random.split(jax.random.key(seed))[1]
@@ -178,90 +176,14 @@ def init_state(spec: KernelSpec, seeds: np.ndarray) -> TrainState:
     return jax.tree.map(np.asarray, state)
 
 
-# -- the policy ---------------------------------------------------------------------------
-def _exp_nonpositive(y: Any) -> Any:
-    """exp(y) for y <= 0 by plain arithmetic: y = n ln2 + r, Taylor series of e^r,
-    times 2^n built from its bits. (Clamped at the underflow limit, e^-87 / e^-708.)"""
-    single = y.dtype == jnp.float32
-    y = jnp.maximum(y, -87.0 if single else -708.0)
-    n = jnp.round(y * (1.0 / math.log(2.0)))
-    r = (y - n * 0.693145751953125) - n * 1.42860682030941723212e-6  # Cody-Waite ln 2
-    acc = jnp.ones_like(r)
-    for k in range(9 if single else 15, 0, -1):  # e^r = 1 + r (1 + r/2 (1 + r/3 (...)))
-        acc = 1.0 + r * acc * (1.0 / k)
-    if single:
-        two_n = jax.lax.bitcast_convert_type((n.astype(jnp.int32) + 127) << 23, jnp.float32)
-    else:
-        two_n = jax.lax.bitcast_convert_type((n.astype(jnp.int64) + 1023) << 52,
-                                             jnp.float64)
-    return acc * two_n
-
-
-def _log1p_unit(u: Any) -> Any:
-    """log(1 + u) for u in [0, 1]: 2 atanh(t), t = u / (2 + u) <= 1/3, by its series."""
-    t = u / (2.0 + u)
-    w = t * t
-    terms = 8 if u.dtype == jnp.float32 else 17
-    acc = jnp.full_like(u, 1.0 / (2 * terms - 1))
-    for k in range(terms - 2, -1, -1):
-        acc = acc * w + 1.0 / (2 * k + 1)
-    return 2.0 * t * acc
-
-
-def softplus(x: Any) -> Any:
-    """log(1 + e^x) = max(x, 0) + log1p(e^-|x|), in plain arithmetic.
-
-    Why not ``jax.nn.softplus``: XLA:CPU evaluates ``exp``/``log1p`` with vectorised
-    approximations in wide loops and scalar ones in narrow loops, which differ in the last
-    bit; then a seed's rollout would depend on how many seeds share its device. With
-    ``+ - * /`` only, every lane computes the same bits. Within a few ulp of
-    ``jax.nn.softplus`` (tested), value and derivative; below the underflow limit of exp
-    (x < -87 in float32) it returns e^-87 instead of e^x, an absolute error < 2e-38.
-    """
-    # -|x| and max(x, 0) written with `where` so that the derivative at 0 is 1/2
-    return jnp.where(x > 0, x, 0.0) + _log1p_unit(_exp_nonpositive(jnp.where(x > 0, -x, x)))
-
-
-def gaussian_head(out0: Any, out1: Any, std_floor: float) -> tuple[Any, Any]:
-    """(mean, std) from the two raw outputs: std = softplus(raw) + floor."""
-    return out0, softplus(out1) + std_floor
-
-
-def log_prob(a: Any, mean: Any, std: Any) -> Any:
-    """log N(a; mean, std^2)."""
-    return -0.5 * jnp.square((a - mean) / std) - jnp.log(std) - 0.5 * math.log(2 * math.pi)
-
-
-def _net_lanes(layers: list[tuple[Any, Any]], z: Any) -> Any:
-    """The network on states laid out (4, lanes); weights (out, in, lanes), biases
-    (out, lanes). Each layer is one broadcast product and a sum over its inputs: XLA
-    makes that one small reduction kernel per layer, which compiles fast and vectorises
-    over the lanes (the per-unit scalar form of :mod:`pendulab.batch` compiled 2x
-    slower and ran no faster at 8 lanes). Returns the raw outputs (2, lanes)."""
-    h = z
-    last = len(layers) - 1
-    for li, (W, b) in enumerate(layers):
-        h = b + jnp.sum(W * h[None], axis=1)
-        if li != last:
-            h = jnp.maximum(h, 0.0)
-    return h
-
-
-def _net_stored(params: tuple, s: Any) -> tuple[Any, Any]:
-    """Raw outputs of one seed's network for stored states ``s`` of shape (B, E, 4)."""
-    h = s
-    last = len(params) - 1
-    for li, (W, b) in enumerate(params):
-        h = h @ W.T + b
-        if li != last:
-            h = jax.nn.relu(h)
-    return h[..., 0], h[..., 1]
-
-
 # -- one update ---------------------------------------------------------------------------
-def _episode_noise(spec: KernelSpec, hp: Hyper, seeds: Any, episode: Any,
-                   ) -> tuple[Any, Any]:
-    """Initial states (S, E, 4) and standard normals (T, S, E) for the next update."""
+def episode_noise(spec: KernelSpec, hp: Hyper, seeds: Any, episode: Any) -> tuple[Any, Any]:
+    """Initial states (S, E, 4) and standard normals (T, S, E) for the next update.
+
+    Episode ``n`` of a seed uses ``fold_in(run_key(seed), n)``: ``s_0 ~ U(init_low,
+    init_high)^4`` and ``T`` standard normals per episode (``episode`` (S,): the first
+    episode of the update per seed).
+    """
     dt = spec.np_dtype
     E, T = spec.episodes_per_update, spec.horizon
     low, high = hp.init_low, hp.init_high
@@ -275,40 +197,29 @@ def _episode_noise(spec: KernelSpec, hp: Hyper, seeds: Any, episode: Any,
     return z0, jnp.moveaxis(eps, 1, 0)
 
 
-def _rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: Any,
-             noise: Any, active: Any):
-    """Roll out every lane (seed x episode) with the stochastic policy.
+def _lane_weights(params: tuple, E: int) -> list[tuple[Any, Any]]:
+    """Each seed's layers repeated for its ``E`` lanes, laid out (out, in, L) so that
+    ``W[k, i]`` is a contiguous lane vector."""
+    return [(jnp.moveaxis(jnp.repeat(W, E, axis=0), 0, -1),
+             jnp.moveaxis(jnp.repeat(b, E, axis=0), 0, -1)) for W, b in params]
 
-    Returns ``(s, a)`` buffers of shape (T, S, E, 4) and (T, S, E) (entries after an
-    episode's end are the frozen terminal state and a stale action: the gradient pass
-    masks them), the undiscounted return ``R`` (S, E) (steps whose next state is
-    within the bounds: the episode survived ``R`` steps), the final (frozen) states
-    (S, E, 4), and the number of steps the loop ran. ``active`` (S,): seeds that train in
-    this update; the others' lanes end at once.
 
-    Lean on purpose, because XLA:CPU pays per fused kernel per step: the state is one
-    (4, L) array; "alive" is not carried but is ``R == t`` (a lane is alive at step t iff
-    every step so far was rewarded); non-finite states need no per-step check, because a
-    NaN state fails the bounds test, ends the episode and stays frozen in the final state.
-    """
-    dt = spec.np_dtype
-    S, E, T, U = z0.shape[0], z0.shape[1], spec.horizon, spec.unroll
-    L = S * E
-    step = get_integrator(spec.integrator)
-    # weights per lane, laid out (out, in, L) so that W[k, i] is a contiguous lane vector
-    lanes = [(jnp.moveaxis(jnp.repeat(W, E, axis=0), 0, -1),
-            jnp.moveaxis(jnp.repeat(b, E, axis=0), 0, -1)) for W, b in params]
-    # one extra row: the loop samples the action of step t + 1 at the end of step t
-    noise = jnp.concatenate([noise.reshape(T, L), jnp.zeros((1, L), dt)])
+def _lane_step(spec: KernelSpec, hp: Hyper, lanes: list[tuple[Any, Any]], physics: Params,
+               step: Any) -> tuple[Any, Any]:
+    """``(sample, inner)``: the sampled action at a state, and one control period of
+    every lane as a ``lax.scan`` body over the next step's noise (see :func:`rollout`)."""
     lim_x, lim_a, scale = hp.x_threshold, hp.alpha_threshold, hp.action_scale
 
     def sample(z, eps_t):
         """The sampled (unclipped) action at z: one output, so one fusion computes it."""
-        out = _net_lanes(lanes, z)
+        out = net_lanes(lanes, z)
         mean, std = gaussian_head(out[0], out[1], hp.std_floor)
         return mean + std * eps_t
 
     def inner(c, eps_next):
+        # "alive" is not carried: a lane is alive at step t iff every step so far was
+        # rewarded (R == t). A NaN state needs no check: it fails the bounds test, ends
+        # the episode and stays frozen in the final state.
         t, z, a, ret = c
         alive = ret == t
         V = jnp.clip(a, -1.0, 1.0) * scale
@@ -321,6 +232,13 @@ def _rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: An
         # voltage): sampled at the top of the step, XLA would duplicate the network into
         # every fusion that consumes it.
         return (t + 1, z_new, sample(z_new, eps_next), ret), (z, a)
+
+    return sample, inner
+
+
+def _block_loop(T: int, U: int, inner: Any, noise: Any, init: tuple) -> tuple:
+    """Blocks of ``U`` steps of ``inner`` until every lane has ended or ``T`` steps ran;
+    ``init`` and the result: (t, z, a, R, state buffer, action buffer)."""
 
     def cond(carry):
         t, _, _, ret = carry[:4]
@@ -336,58 +254,63 @@ def _rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: An
         a_buf = jax.lax.dynamic_update_slice_in_dim(a_buf, a_blk, t - U, axis=0)
         return t, z, a, ret, s_buf, a_buf
 
+    return jax.lax.while_loop(cond, body, init)
+
+
+def rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: Any,
+            noise: Any, active: Any) -> tuple[Any, Any, Any, Any, Any]:
+    r"""Roll out every lane (seed x episode) with the stochastic policy.
+
+    Per lane, step :math:`t` is one control period of
+    :func:`pendulab.simulation.control_step`: :math:`a_t = \mu(s_t) + \sigma(s_t)
+    \epsilon_t`, :math:`V_t = c\,\mathrm{clip}(a_t, -1, 1)` held for one step ``h``;
+    :math:`r_t = 1` while :math:`s_{t+1}` is within the bounds, else the episode ends.
+
+    Parameters
+    ----------
+    spec, hp : KernelSpec, Hyper
+        The kernel's structure and numbers.
+    params : tuple of (W, b)
+        Per-seed layers, ``W`` of shape (S, out, in).
+    physics : Params
+        The plant's parameters (:func:`physics_leaves`).
+    z0, noise : array
+        Initial states (S, E, 4) and standard normals (T, S, E) (:func:`episode_noise`).
+    active : array
+        (S,) bool: seeds that train in this update; the others' lanes end at once.
+
+    Returns
+    -------
+    s, a, R, z_final, steps : arrays
+        Buffers of states (T, S, E, 4) and unclipped actions (T, S, E) (entries after an
+        episode's end are the frozen terminal state and a stale action: the gradient
+        pass masks them), the undiscounted return ``R`` (S, E) (the episode survived
+        ``R`` steps), the final (frozen) states (S, E, 4), and the steps the loop ran.
+    """
+    dt = spec.np_dtype
+    S, E, T, U = z0.shape[0], z0.shape[1], spec.horizon, spec.unroll
+    L = S * E
+    step = get_integrator(spec.integrator)
+    lanes = _lane_weights(params, E)
+    # one extra row: the loop samples the action of step t + 1 at the end of step t
+    noise = jnp.concatenate([noise.reshape(T, L), jnp.zeros((1, L), dt)])
+    sample, inner = _lane_step(spec, hp, lanes, physics, step)
     z_init = jnp.moveaxis(z0.reshape(L, 4), 0, 1)
     # inactive lanes start "dead": R = -1 never equals t
     ret0 = jnp.where(jnp.repeat(active, E), 0, -1).astype(jnp.int32)
     init = (jnp.zeros((), jnp.int32), z_init, sample(z_init, noise[0]), ret0,
             jnp.zeros((T, 4, L), dt), jnp.zeros((T, L), dt))
-    t_end, z_fin, _, ret, s_buf, a_buf = jax.lax.while_loop(cond, body, init)
+    t_end, z_fin, _, ret, s_buf, a_buf = _block_loop(T, U, inner, noise, init)
     s = jnp.moveaxis(s_buf, 1, -1).reshape(T, S, E, 4)
     return (s, a_buf.reshape(T, S, E), jnp.maximum(ret, 0).reshape(S, E),
             jnp.moveaxis(z_fin, 0, 1).reshape(S, E, 4), t_end)
 
 
-def discounted_returns(r: Any, gamma: float) -> Any:
-    r"""G_t = r_t + gamma G_{t+1} along axis 0 (``G_T = 0``), by an associative scan:
-    the affine maps ``G -> r + gamma G`` compose as ``(a1, b1) o (a2, b2) = (a1 a2,
-    b1 + a1 b2)``, so depth is log T and every step is vectorised."""
-    a = jnp.full_like(r, gamma)
+def _seed_gradient(spec: KernelSpec, hp: Hyper, args: tuple) -> Any:
+    """One seed's gradient: ``args`` = (layers, s (T, E, 4), a (T, E), R (E,)).
 
-    def compose(later, earlier):  # reverse scan: `later` holds the larger t
-        a2, b2 = later
-        a1, b1 = earlier
-        return a1 * a2, b1 + a1 * b2
-
-    _, G = jax.lax.associative_scan(compose, (a, r), reverse=True, axis=0)
-    return G
-
-
-def _weights(hp: Hyper, normalize: bool, r: Any, valid: Any) -> Any:
-    """One seed's per-step weights of log pi in the loss, shape (T, E): ``G_t``, or with
-    ``normalize`` ``(G_t - mean) / std`` over the update's valid steps (a constant
-    baseline and a scale); 0 where the step was not taken."""
-    G = discounted_returns(r, hp.gamma)
-    v = valid.astype(r.dtype)
-    if normalize:
-        n = jnp.maximum(v.sum(), 1.0)
-        mean = (G * v).sum() / n
-        std = jnp.sqrt((jnp.square(G - mean) * v).sum() / n)
-        G = (G - mean) / (std + 1e-8)
-    return G * v
-
-
-def _gradient(spec: KernelSpec, hp: Hyper, params: tuple, s: Any, a: Any, ret: Any,
-              active: Any) -> Any:
-    r"""Per seed, d/dtheta of the REINFORCE loss of its ``E`` episodes:
-
-    .. math:: L = -\frac1E \sum_e \sum_{t < T_e} \big(w_{e,t} \log\pi(a_{e,t}|s_{e,t})
-              + c\, H(\pi(\cdot|s_{e,t}))\big)
-
-    Seeds are done one after another (``lax.map``), each with the same unbatched matrix
-    products, so a seed's gradient is bitwise the same whatever other seeds share the
-    call (batched products may sum in another order). Within a seed, blocks of
-    ``grad_block`` steps up to its longest episode: entries past an episode's end are
-    zeroed and weighted 0, so they add exactly 0.
+    Blocks of ``grad_block`` steps up to its longest episode: entries past an episode's
+    end are zeroed and weighted 0, so they add exactly 0.
     """
     B, E, T = spec.grad_block, spec.episodes_per_update, spec.horizon
     t = jnp.arange(T)[:, None]
@@ -397,7 +320,7 @@ def _gradient(spec: KernelSpec, hp: Hyper, params: tuple, s: Any, a: Any, ret: A
         # reach the gradient as 0 * NaN)
         sb = jnp.where(vb[..., None] > 0, sb, 0.0)
         ab = jnp.where(vb > 0, ab, 0.0)
-        out0, out1 = _net_stored(p, sb)
+        out0, out1 = net_stored(p, sb)
         mean, std = gaussian_head(out0, out1, hp.std_floor)
         loss = -jnp.sum(wb * log_prob(ab, mean, std))
         # entropy of N(mu, sigma^2): log sigma + log(2 pi e) / 2 (zero weight by default)
@@ -406,26 +329,60 @@ def _gradient(spec: KernelSpec, hp: Hyper, params: tuple, s: Any, a: Any, ret: A
         return loss / E
 
     grad_fn = jax.grad(block_loss)
+    p, s1, a1, ret1 = args
+    length = jnp.minimum(ret1 + 1, T)
+    valid = t < length
+    r = (t < ret1).astype(s1.dtype)
+    w = return_weights(hp.gamma, spec.normalize_returns, r, valid)
+    v = valid.astype(s1.dtype)
 
-    def one_seed(args):
-        p, s1, a1, ret1 = args                      # (T, E, 4), (T, E), (E,)
-        length = jnp.minimum(ret1 + 1, T)
-        valid = t < length
-        r = (t < ret1).astype(s1.dtype)
-        w = _weights(hp, spec.normalize_returns, r, valid)
-        v = valid.astype(s1.dtype)
+    def body(i, acc):
+        sl = [jax.lax.dynamic_slice_in_dim(x, i * B, B, axis=0) for x in (s1, a1, w, v)]
+        return jax.tree.map(jnp.add, acc, grad_fn(p, *sl))
 
-        def body(i, acc):
-            sl = [jax.lax.dynamic_slice_in_dim(x, i * B, B, axis=0) for x in (s1, a1, w, v)]
-            return jax.tree.map(jnp.add, acc, grad_fn(p, *sl))
+    n_blocks = (jnp.max(length) + B - 1) // B
+    return jax.lax.fori_loop(0, n_blocks, body, jax.tree.map(jnp.zeros_like, p))
 
-        n_blocks = (jnp.max(length) + B - 1) // B
-        return jax.lax.fori_loop(0, n_blocks, body, jax.tree.map(jnp.zeros_like, p))
 
+def reinforce_gradient(spec: KernelSpec, hp: Hyper, params: tuple, s: Any, a: Any,
+                       ret: Any, active: Any) -> Any:
+    r"""Per seed, the gradient of the REINFORCE loss of its ``E`` episodes.
+
+    .. math::
+        L = -\frac1E \sum_e \sum_{t < T_e} \big(w_{e,t} \log\pi_\theta(a_{e,t}|s_{e,t})
+        + c\, H(\pi_\theta(\cdot|s_{e,t}))\big),\qquad
+        \nabla_\theta L = -\frac1E \sum_e \sum_{t < T_e} w_{e,t}\,
+        \nabla_\theta \log\pi_\theta(a_{e,t}|s_{e,t}) - c \nabla_\theta \sum H
+
+    with :math:`w_{e,t} = G_t` (:func:`discounted_returns`), or standardised with
+    ``normalize_returns``, and :math:`T_e` the steps episode ``e`` took.
+
+    Parameters
+    ----------
+    spec, hp : KernelSpec, Hyper
+        The kernel's structure and numbers.
+    params : tuple of (W, b)
+        Per-seed layers (leading axis S).
+    s, a, ret : array
+        :func:`rollout`'s states (T, S, E, 4), actions (T, S, E) and returns (S, E).
+    active : array
+        (S,) bool; inactive seeds get a zero gradient.
+
+    Returns
+    -------
+    pytree like ``params``
+
+    Notes
+    -----
+    Seeds are done one after another (a ``fori_loop``), each with the same unbatched
+    matrix products, so a seed's gradient is bitwise the same whatever other seeds share
+    the call (batched products may sum in another order).
+    """
     # A loop whose trip count XLA cannot see: with one seed it would otherwise inline the
     # body and fuse it differently (another rounding than the same seed among several).
     n_seeds = jax.lax.optimization_barrier(jnp.int32(ret.shape[0]))
     s, a = jnp.moveaxis(s, 1, 0), jnp.moveaxis(a, 1, 0)
+    one_seed = partial(_seed_gradient, spec, hp)
 
     def seed_body(i, grads):
         take = partial(jax.lax.dynamic_index_in_dim, index=i, axis=0, keepdims=False)
@@ -460,9 +417,9 @@ def _update(spec: KernelSpec, hp: Hyper, physics: Params, seeds: Any, state: Tra
     E = spec.episodes_per_update
     active = (state.converged_at < 0) & (state.diverged_at < 0) & (
         state.episode < hp.max_episodes)
-    z0, noise = _episode_noise(spec, hp, seeds, state.episode)
-    s, a, ret, z_fin, _ = _rollout(spec, hp, state.params, physics, z0, noise, active)
-    grads = _gradient(spec, hp, state.params, s, a, ret, active)
+    z0, noise = episode_noise(spec, hp, seeds, state.episode)
+    s, a, ret, z_fin, _ = rollout(spec, hp, state.params, physics, z0, noise, active)
+    grads = reinforce_gradient(spec, hp, state.params, s, a, ret, active)
     updates, opt_state = jax.vmap(hp.optimizer().update)(grads, state.opt_state,
                                                          state.params)
     params = optax.apply_updates(state.params, updates)
@@ -516,7 +473,7 @@ def chunk(spec: KernelSpec, hp: Hyper, physics: Params, seeds: Any, state: Train
 
     if n_groups == 1:
         return group(seeds, state)
-    # a loop XLA cannot unroll or inline (see _gradient): the same program for every group
+    # a loop XLA cannot unroll or inline (see reinforce_gradient): the same program for every group
     trips = jax.lax.optimization_barrier(jnp.int32(n_groups))
     metrics0 = jax.eval_shape(group, seeds[:W], jax.tree.map(lambda x: x[:W], state))[1]
     metrics0 = jax.tree.map(lambda m: jnp.zeros((K, seeds.shape[0], *m.shape[2:]), m.dtype),

@@ -8,11 +8,12 @@
     OUT/<controller>/runs.png       x and alpha against time, one row per run
     OUT/<controller>/overlay.png    all runs overlaid (the paper's appendix figures)
 
-:func:`write_sweep` writes ``sweep-<knob>.csv`` and ``sweep-<knob>.png`` (survival rate
-against the swept value, one line per controller, 95 % Clopper-Pearson bars). Every file
-is written atomically (:mod:`pendulab._internal.io`). NaN in a table means "does not apply" (for
-instance the recovery time of a tap the pendulum did not recover from) and is spelled out
-in the markdown.
+:func:`write_sweep` writes, for a :class:`~pendulab.virtual_lab.sweeps.SweepResult`,
+``sweep-<knob>.csv`` and ``sweep-<knob>.png`` (survival rate against the swept value, one
+line per controller, 95 % Clopper-Pearson bars). Every file is written atomically
+(:mod:`pendulab._internal.io`). NaN in a table means "does not apply" (for instance the
+recovery time of a tap the pendulum did not recover from) and is spelled out in the
+markdown.
 """
 
 from __future__ import annotations
@@ -28,7 +29,15 @@ import numpy as np
 
 from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
-from pendulab.virtual_lab.lab import REASONS, LabRun, SweepResult, knob_label
+from pendulab.virtual_lab.config import LabConfig, Tap
+from pendulab.virtual_lab.lab import LabRun
+from pendulab.virtual_lab.metrics import REASONS
+from pendulab.virtual_lab.sweeps import SweepResult, knob_label
+
+__all__ = [
+    "RUN_COLUMNS", "plot_overlay", "plot_runs", "plot_sweep", "run_csv", "slug", "summary_columns",
+    "summary_csv", "summary_markdown", "sweep_csv", "write_report", "write_sweep",
+]
 
 #: Columns of a run CSV, in order (SI units; angles in rad; V in volts).
 RUN_COLUMNS: tuple[str, ...] = (
@@ -55,6 +64,7 @@ def run_csv(res: LabRun, i: int) -> str:
 
 
 def summary_columns(n_taps: int) -> list[str]:
+    """The header of ``summary.csv`` for ``n_taps`` taps."""
     cols = ["controller", "run", "survived", "fail_time", "reason", "rms_x", "max_abs_x",
             "max_abs_alpha", "rms_voltage", "voltage_tv_per_s", "saturated_fraction"]
     for j in range(1, n_taps + 1):
@@ -98,54 +108,68 @@ def _mean_recovery(times: list[float]) -> str:
     return f"{got} ({len(ok)}/{len(times)} recovered)"
 
 
-def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ()) -> str:
-    """Per-controller totals, then every run, then the figures."""
-    first = next(iter(results.values()))
-    cfg = first.config
+def _header(cfg: LabConfig) -> list[str]:
+    """The title and the one-paragraph description of the configuration that ran."""
     pr = cfg.protocol
     taps = ", ".join(t.label() for t in pr.taps) or "none"
-    lines = [
+    return [
         f"# Virtual lab: preset {cfg.name}", "",
         f"{cfg.description}. {pr.runs} runs of {pr.duration:g} s per controller "
         f"(seed {pr.seed}, start {pr.start}); controller at {cfg.loop.rate:g} Hz, delay "
         f"{cfg.loop.delay} sample(s), velocities: {cfg.sensors.velocity}; watchdog "
         f"{'on' if cfg.safety.watchdog else 'off'} (|x| > {cfg.safety.x_limit:g} m, "
         f"|alpha| > {math.degrees(cfg.safety.alpha_limit):g} deg); taps: {taps} "
-        f"({pr.tap_calibration} calibration).", "",
-        "| controller | survived | failures (time, reason) | median RMS x [m] | "
-        "median V TV [V/s] | mean recovery, ccw (+) taps [s] | "
-        "mean recovery, cw (-) taps [s] |",
-        "|---|---|---|---|---|---|---|",
-    ]
+        f"({pr.tap_calibration} calibration).", ""]
+
+
+def _totals(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
+    """One row per controller: survived, failures, medians, mean recovery per direction."""
+    lines = ["| controller | survived | failures (time, reason) | median RMS x [m] | "
+             "median V TV [V/s] | mean recovery, ccw (+) taps [s] | "
+             "mean recovery, cw (-) taps [s] |",
+             "|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         ms = res.metrics
         fails = "; ".join(f"run {m.run}: {m.fail_time:.2f} s, {m.reason}" for m in ms
                           if not m.survived) or "none"
         rec = {+1: [], -1: []}
         for m in ms:
-            for tap, r in zip(pr.taps, m.tap_recoveries, strict=True):
+            for tap, r in zip(taps, m.tap_recoveries, strict=True):
                 rec[1 if tap.angle > 0 else -1].append(r)
         lines.append(f"| {name} | {res.survived}/{len(ms)} | {fails} | "
                      f"{_fmt(_median([m.rms_x for m in ms]), '.4f')} | "
                      f"{_fmt(_median([m.voltage_tv_per_s for m in ms]), '.1f')} | "
                      f"{_mean_recovery(rec[1])} | {_mean_recovery(rec[-1])} |")
-    lines += ["", "## Runs", "",
-              "| controller | run | outcome | RMS x [m] | max abs x [m] | max abs alpha [deg] "
-              "| RMS V [V] | V TV [V/s] | saturated | taps: peak [deg] / recovery [s] |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    return lines
+
+
+def _run_rows(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
+    """One row per controller and run."""
+    lines = ["## Runs", "",
+             "| controller | run | outcome | RMS x [m] | max abs x [m] | max abs alpha [deg] "
+             "| RMS V [V] | V TV [V/s] | saturated | taps: peak [deg] / recovery [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         for m in res.metrics:
             outcome = "survived" if m.survived else f"{m.reason} at {m.fail_time:.2f} s"
             tap_txt = ", ".join(
                 f"{t.label()}: {_fmt(math.degrees(p), '+.1f')} / "
                 f"{_fmt(r, '.2f', 'not recovered' if math.isfinite(p) else 'after failure')}"
-                for t, p, r in zip(pr.taps, m.tap_peaks, m.tap_recoveries, strict=True)
+                for t, p, r in zip(taps, m.tap_peaks, m.tap_recoveries, strict=True)
             ) or "-"
             lines.append(f"| {name} | {m.run} | {outcome} | {_fmt(m.rms_x, '.4f')} | "
                          f"{_fmt(m.max_abs_x, '.3f')} | "
                          f"{_fmt(math.degrees(m.max_abs_alpha), '.2f')} | "
                          f"{_fmt(m.rms_voltage, '.2f')} | {_fmt(m.voltage_tv_per_s, '.1f')} | "
                          f"{_fmt(100 * m.saturated_fraction, '.1f')} % | {tap_txt} |")
+    return lines
+
+
+def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ()) -> str:
+    """Per-controller totals, then every run, then the figures."""
+    cfg = next(iter(results.values())).config
+    pr = cfg.protocol
+    lines = [*_header(cfg), *_totals(results, pr.taps), "", *_run_rows(results, pr.taps)]
     lines += [
         "", "Metrics over the samples before the run stopped, on the true state: RMS x = "
         "sqrt(mean x^2); V TV = total variation of the applied voltage per second "
@@ -159,6 +183,14 @@ def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ())
     if figures:
         lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in figures]
     return "\n".join(lines) + "\n"
+
+
+def _out_dir(out_dir: str | Path) -> Path:
+    """The output folder (it need not exist yet; a file of that name is an error)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    return out
 
 
 # -- figures ----------------------------------------------------------------------------------
@@ -259,9 +291,7 @@ def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
     """Write every output listed in the module docstring; return the paths written."""
     if not results:
         raise PendulabError("virtual lab report: no results")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"--out {out}: exists and is not a folder")
+    out = _out_dir(out_dir)
     written: list[Path] = []
     figures: list[str] = []
     used: set[str] = set()
@@ -289,6 +319,7 @@ def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
 
 # -- sweeps ------------------------------------------------------------------------------
 def sweep_csv(res: SweepResult) -> str:
+    """One row per controller and value: survived, rate and its 95 % interval."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["controller", res.knob, "runs", "survived", "survival_rate", "ci_low",
@@ -334,9 +365,7 @@ def plot_sweep(res: SweepResult, path: str | Path) -> None:
 
 def write_sweep(res: SweepResult, out_dir: str | Path, *, plots: bool = True) -> list[Path]:
     """``sweep-<knob>.csv`` and ``sweep-<knob>.png`` in ``out_dir``."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"--out {out}: exists and is not a folder")
+    out = _out_dir(out_dir)
     p_csv = out / f"sweep-{slug(res.knob)}.csv"
     atomic_write_text(p_csv, sweep_csv(res))
     written = [p_csv]

@@ -31,9 +31,37 @@ import scipy.signal
 from pendulab.models import Model, motor_force
 from pendulab.params import Params
 
+__all__ = [
+    "DiscreteFilter", "analytic_response", "difference_step", "filter_rest_state",
+    "filter_step", "friction_voltage", "pendulum_rate", "quantize", "tap_velocity",
+    "velocity_filter", "with_coulomb_friction",
+]
+
 
 def quantize(y: Any, q: Any, xp=jnp) -> Any:
-    """``q round(y / q)`` (round half to even), or ``y`` unchanged where ``q == 0``."""
+    r"""An encoder or a DAC of resolution ``q``:
+
+    .. math:: Q_q(y) = q \,\mathrm{round}(y / q), \qquad |Q_q(y) - y| \le q / 2,
+
+    rounding half to even; ``y`` unchanged where ``q == 0`` (an exact sensor).
+
+    Parameters
+    ----------
+    y
+        The signal (any shape).
+    q
+        The resolution (units of ``y`` per count), broadcast against ``y``; ``0``: exact.
+    xp
+        The array namespace (``jax.numpy`` in the compiled loop, or ``numpy``).
+
+    Returns
+    -------
+    array
+        ``y`` on the grid of whole counts.
+
+    >>> float(quantize(0.0123, 0.01))
+    0.01
+    """
     safe = xp.where(q > 0, q, 1.0)
     return xp.where(q > 0, safe * xp.round(y / safe), y)
 
@@ -50,6 +78,7 @@ class DiscreteFilter:
     T: float
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, B, C, D)``, ``D`` as a 0-d array, as :func:`filter_step` takes them."""
         return self.A, self.B, self.C, np.asarray(self.D)
 
     def frequency_response(self, omega: Any) -> np.ndarray:
@@ -62,17 +91,45 @@ class DiscreteFilter:
 
 
 def analytic_response(omega: Any, cutoff: float, damping: float) -> np.ndarray:
-    """``H(j omega) = wc^2 j omega / (-omega^2 + 2 zeta wc j omega + wc^2)``."""
+    r"""The continuous filter's frequency response,
+
+    .. math:: H(j\omega) = \frac{\omega_c^2\, j\omega}
+        {-\omega^2 + 2\zeta\omega_c\, j\omega + \omega_c^2},
+
+    at ``omega`` (rad/s), for cut-off ``cutoff = omega_c`` (rad/s) and ``damping = zeta``.
+    """
     s = 1j * np.asarray(omega, dtype=float)
     return cutoff**2 * s / (s * s + 2 * damping * cutoff * s + cutoff**2)
 
 
 def velocity_filter(cutoff: float, damping: float, T: float, method: str = "bilinear"
                     ) -> DiscreteFilter:
-    """Discretise ``H(s)`` (cut-off ``cutoff`` in rad/s) at period ``T``.
+    r"""The rig's velocity estimator, discretised at the controller period ``T``.
 
-    Continuous realisation (controllable canonical form):
-    ``A = [[0, 1], [-wc^2, -2 zeta wc]]``, ``B = [0, 1]``, ``C = [0, wc^2]``, ``D = 0``.
+    The differentiating low-pass
+
+    .. math:: H(s) = \frac{\omega_c^2 s}{s^2 + 2\zeta\omega_c s + \omega_c^2}
+        \approx s \left(1 - \frac{2\zeta}{\omega_c} s\right) \quad (s \to 0),
+
+    a derivative delayed by ``2 zeta / omega_c`` at low frequency, realised in
+    controllable canonical form ``A = [[0, 1], [-wc^2, -2 zeta wc]]``, ``B = [0, 1]``,
+    ``C = [0, wc^2]``, ``D = 0`` and discretised with SciPy ``cont2discrete``.
+
+    Parameters
+    ----------
+    cutoff
+        ``omega_c`` (rad/s).
+    damping
+        ``zeta``.
+    T
+        The sample period (s).
+    method
+        ``"bilinear"`` (Tustin) or ``"zoh"``.
+
+    Returns
+    -------
+    DiscreteFilter
+        ``w_{k+1} = A w_k + B y_k``, ``v_k = C w_k + D y_k``.
     """
     A = np.array([[0.0, 1.0], [-cutoff**2, -2.0 * damping * cutoff]])
     B = np.array([[0.0], [1.0]])
@@ -84,8 +141,23 @@ def velocity_filter(cutoff: float, damping: float, T: float, method: str = "bili
 
 
 def filter_step(w: Any, y: Any, A: Any, B: Any, C: Any, D: Any) -> tuple[Any, Any]:
-    """One sample of the recursion for several channels at once: ``w`` of shape
-    ``(channels, 2)``, ``y`` of ``(channels,)``. Returns ``(w_next, v)``."""
+    """One sample of the recursion ``v_k = C w_k + D y_k``, ``w_{k+1} = A w_k + B y_k``
+    for several channels at once.
+
+    Parameters
+    ----------
+    w
+        The filter states, ``(channels, 2)``.
+    y
+        The inputs, ``(channels,)``.
+    A, B, C, D
+        :meth:`DiscreteFilter.arrays`.
+
+    Returns
+    -------
+    tuple
+        ``(w_next, v)``: the next states and the outputs ``(channels,)``.
+    """
     v = w @ C + D * y
     return w @ A.T + y[:, None] * B, v
 
@@ -101,8 +173,11 @@ def difference_step(y_prev: Any, y: Any, T: float) -> Any:
 
 
 def pendulum_rate(p: Params) -> Any:
-    """``lambda = sqrt(m_p g l_p / J_p) = sqrt(3 g / (4 l_p))`` (rad/s), the pendulum's own
-    rate about a fixed pivot: its unstable eigenvalue upright, its swing frequency hanging."""
+    r"""The pendulum's own rate about a fixed pivot (rad/s),
+
+    .. math:: \lambda = \sqrt{m_p g l_p / J_p} = \sqrt{3 g / (4 l_p)},
+
+    its unstable eigenvalue upright and its swing frequency hanging."""
     return (3.0 * p.g / (4.0 * p.l_p)) ** 0.5
 
 
@@ -122,6 +197,22 @@ def tap_velocity(angle: float, p: Params) -> float:
     pendulum reaches ``theta`` after ``asinh(1) / lambda`` (0.19 s on the rig). How far the
     *balanced* pendulum actually goes depends on the controller; the lab reports it (peak
     deflection per tap). 14 deg on the IP02: 1.15 rad/s.
+
+    Parameters
+    ----------
+    angle
+        The deflection ``theta`` (rad, signed: positive is counter-clockwise).
+    p
+        The nominal parameters (one set).
+
+    Returns
+    -------
+    float
+        ``Delta alpha_dot`` (rad/s), with the sign of ``angle``.
+
+    >>> from pendulab.params import Params
+    >>> round(tap_velocity(math.radians(14), Params()), 2)
+    1.15
     """
     return math.copysign(2.0 * float(pendulum_rate(p)) * math.sin(abs(angle) / 2.0), angle)
 
@@ -135,6 +226,22 @@ def friction_voltage(x_dot: Any, coulomb: Any, smoothing: Any, p: Params, xp=jnp
     is exactly ``Delta V = F / (dF/dV)`` added to the motor voltage, downstream of the DAC
     (friction does not saturate). tanh rather than sign: a smooth band of width ``v_eps``
     keeps the fixed-step integrator stable (stiffness ``F_c / (v_eps m)``).
+
+    Parameters
+    ----------
+    x_dot
+        Cart velocity (m/s).
+    coulomb, smoothing
+        ``F_c`` (N) and ``v_eps`` (m/s).
+    p
+        The parameters of the motor-force relation.
+    xp
+        The array namespace.
+
+    Returns
+    -------
+    array
+        The equivalent voltage ``Delta V`` (V).
     """
     per_volt = motor_force(0.0, 1.0, p) - motor_force(0.0, 0.0, p)
     return -coulomb * xp.tanh(x_dot / smoothing) / per_volt

@@ -7,8 +7,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pendulab import evaluate as E
 from pendulab.errors import PendulabError
-from pendulab.evaluate import core as E
 from pendulab.simulation import simulate
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext, finite_or_none

@@ -10,7 +10,7 @@ import numpy as np
 
 from pendulab import lqr
 from pendulab.stats import over_seeds
-from pendulab.study.report import lab_animation
+from pendulab.study.report.animation import lab_animation
 from pendulab.study.stage import Stage, StageContext, finite_or_none
 from pendulab.study.stages.common import need_pairs, policy
 from pendulab.virtual_lab import config as VC

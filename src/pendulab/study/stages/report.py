@@ -1,11 +1,11 @@
 """Stage ``report``: report.html / report.md / report.json beside the paper's numbers
-(:mod:`pendulab.study.report`)."""
+(:mod:`pendulab.study.report.write`)."""
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from pendulab.study.report import write_report
+from pendulab.study.report.write import write_report
 from pendulab.study.stage import Stage, StageContext
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code

@@ -7,8 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pendulab import lqr
-from pendulab.roa import core as roa
+from pendulab import lqr, roa
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext
 from pendulab.study.stages.common import need_pairs, policy

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from pendulab import train as T
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext
 from pendulab.study.stages.common import MODELS
-from pendulab.train import run as T
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig

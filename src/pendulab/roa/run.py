@@ -1,0 +1,143 @@
+"""Running a study: chunks, resume, the result.
+
+The ``n`` samples are cut into chunks of ``chunk_size``. A chunk is a pure function of
+``(config, seed, chunk_index)`` (:func:`~pendulab.roa.labels.run_chunk`): its samples come
+from a random stream keyed by (seed, chunk index) (:mod:`pendulab.roa.sampling`), so
+chunks can run in any order, on any machine. With an output folder, every finished chunk
+is written atomically to ``chunks/`` (:mod:`pendulab.roa.outputs`); a rerun of the same
+study (same :func:`~pendulab.roa.config.fingerprint`) loads them and computes only the
+missing ones, so an interrupted run resumes and ends with exactly the uninterrupted
+result. Adaptive rounds are the chunks of the adaptive method; round ``k`` also depends
+on the labels of the rounds before it, so those are resumed in order.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pendulab._internal.validate import check_integer, check_seed
+from pendulab.roa.config import ROAConfig, fingerprint
+from pendulab.roa.estimates import paired_differences, system_estimates
+from pendulab.roa.labels import evaluate_samples
+from pendulab.roa.outputs import load_chunk, prepare_out, save_chunk, write_outputs
+from pendulab.roa.result import ROAResult, StudyProgress
+from pendulab.roa.sampling import adaptive_round_samples, chunk_samples
+
+__all__ = ["run_study"]
+
+
+@dataclass
+class _Done:
+    """The chunks done so far, in order, and where they came from."""
+
+    n_sys: int
+    z_parts: list[np.ndarray] = field(default_factory=list)
+    lab_parts: list[np.ndarray] = field(default_factory=list)
+    loaded: int = 0
+    computed: int = 0
+    new: int = 0  # samples computed in this call
+
+    def add(self, z0: np.ndarray, labels: np.ndarray) -> None:
+        self.z_parts.append(z0)
+        self.lab_parts.append(labels)
+
+    def z0(self) -> np.ndarray:
+        return np.concatenate(self.z_parts) if self.z_parts else np.zeros((0, 4))
+
+    def labels(self) -> np.ndarray:
+        return (np.concatenate(self.lab_parts, axis=1) if self.lab_parts
+                else np.zeros((self.n_sys, 0), bool))
+
+
+def _compute_chunk(config: ROAConfig, seed: int, k: int, done: _Done
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    if config.method == "adaptive":
+        validated = done.z0()[done.labels().any(axis=0)]
+        z0 = adaptive_round_samples(config, seed, k, validated)
+    else:
+        z0 = chunk_samples(config, seed, k)
+    return z0, evaluate_samples(config, z0)
+
+
+def _progress(config: ROAConfig, done: _Done, chunks_total: int, t0: float
+              ) -> StudyProgress:
+    return StudyProgress(
+        chunks_done=len(done.z_parts), chunks_total=chunks_total,
+        samples_done=sum(len(z) for z in done.z_parts), samples_total=config.samples,
+        new_samples=done.new, elapsed_s=time.perf_counter() - t0,
+        successes=tuple(int(lab.sum()) for lab in done.labels()),
+        labels=tuple(s.label for s in config.systems))
+
+
+def _result(config: ROAConfig, seed: int, fp: str, done: _Done, chunks_total: int,
+            out: Path | None) -> ROAResult:
+    labels = done.labels()
+    chunk_index = np.repeat(np.arange(len(done.z_parts)), [len(z) for z in done.z_parts])
+    return ROAResult(config=config, seed=seed, z0=done.z0(), labels=labels,
+                     chunk_index=chunk_index, estimates=system_estimates(config, labels),
+                     paired=paired_differences(config, labels),
+                     complete=len(done.z_parts) == chunks_total,
+                     chunks_done=len(done.z_parts), chunks_total=chunks_total,
+                     chunks_loaded=done.loaded, fingerprint=fp, out_dir=out)
+
+
+def run_study(config: ROAConfig, seed: int = 0, out_dir: str | Path | None = None, *,
+              callback: Callable[[StudyProgress], None] | None = None,
+              max_chunks: int | None = None, plot: bool = True) -> ROAResult:
+    """Run (or resume) a study.
+
+    Parameters
+    ----------
+    config : ROAConfig
+        The study.
+    seed : int
+        Of the samples (>= 0).
+    out_dir : path, optional
+        With it, chunks are written there and loaded on a rerun (resume) and, when the
+        study is complete, ``summary.json``, ``samples.npz`` and (``plot``) ``roa.png``.
+    callback : callable, optional
+        Gets a :class:`~pendulab.roa.result.StudyProgress` after every chunk.
+    max_chunks : int, optional
+        Compute at most this many chunks in this call, then return an incomplete result
+        (the way tests and schedulers stop a run early).
+
+    Returns
+    -------
+    ROAResult
+        Samples, labels and estimates (``k / n`` with its interval per system, paired
+        differences per pair; see :mod:`pendulab.roa.estimates`).
+    """
+    seed = check_seed("run_study", seed)
+    if max_chunks is not None:
+        check_integer("run_study", "max_chunks", max_chunks, low=0)
+    fp = fingerprint(config, seed)
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        prepare_out(out, config, seed, fp)
+    sizes = config.chunk_sizes()
+    done = _Done(len(config.systems))
+    t0 = time.perf_counter()
+    for k, size in enumerate(sizes):
+        got = None if out is None else load_chunk(out, fp, k, size, done.n_sys)
+        if got is not None:
+            done.loaded += 1
+        elif max_chunks is not None and done.computed >= max_chunks:
+            break
+        else:
+            got = _compute_chunk(config, seed, k, done)
+            done.computed += 1
+            done.new += size
+            if out is not None:
+                save_chunk(out, k, *got, fp)
+        done.add(*got)
+        if callback is not None:
+            callback(_progress(config, done, len(sizes), t0))
+    result = _result(config, seed, fp, done, len(sizes), out)
+    if out is not None and result.complete:
+        result.written = write_outputs(result, out, plot=plot)
+    return result

@@ -1,0 +1,94 @@
+"""Validation of the DGSM bounds by a second method: total Sobol indices from SALib's
+Saltelli sampling and Jansen estimator, on the same quantities. The bound must lie above
+them, up to the estimator's noise."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pendulab._internal.validate import check_integer, check_number, check_seed, out_of_range
+from pendulab.models import STATE_NAMES
+from pendulab.params import NAMES
+from pendulab.sensitivity.box import ParameterBox
+from pendulab.sensitivity.closed_loop import ClosedLoop
+from pendulab.sensitivity.estimator import CONFIDENCE
+
+__all__ = ["SobolTotal", "check_base_sample", "sobol_total", "sobol_total_indices"]
+
+
+@dataclass(frozen=True)
+class SobolTotal:
+    """Total Sobol indices ``total[j, k]`` and their ``conf`` half-widths from SALib."""
+
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    total: np.ndarray
+    conf: np.ndarray
+    evaluations: int
+
+
+def check_base_sample(where: str, field: str, n_base: Any, *, allow_zero: bool = False
+                      ) -> int:
+    """Saltelli's base sample: a power of two ``>= 2`` (or 0 = skip, ``allow_zero``)."""
+    allowed = ("0 (skip) or " if allow_zero else "") + "a power of 2 >= 2"
+    n = check_integer(where, field, n_base, low=0 if allow_zero else 2)
+    if n == 1 or n & (n - 1):
+        raise out_of_range(where, field, n, allowed)
+    return n
+
+
+def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high: Any,
+                        n_base: int, *, inputs: Sequence[str] | None = None,
+                        outputs: Sequence[str] | None = None, seed: int = 0,
+                        confidence: float = CONFIDENCE) -> SobolTotal:
+    """Total Sobol indices ``S_k^tot = E[Var(Y | p_~k)] / Var Y`` of ``fun``
+    ((N, d) -> (N, m) or (N,)) for independent uniform inputs on ``[low, high]``.
+
+    SALib's Saltelli sampling (``n_base * (d + 2)`` evaluations; ``n_base`` a power of
+    two) and Jansen's estimator in ``SALib.analyze.sobol``; ``conf`` is its bootstrap
+    half-width at ``confidence``. An input with ``low == high`` has index 0.
+    """
+    from SALib.analyze import sobol as sobol_analyze
+    from SALib.sample import sobol as sobol_sample
+
+    where = "sobol_total_indices"
+    low, high = np.asarray(low, float), np.asarray(high, float)
+    d = low.shape[0]
+    n_base = check_base_sample(where, "n_base", n_base)
+    seed = check_seed(where, seed)
+    check_number(where, "confidence", confidence, low=0.0, high=1.0, low_open=True,
+                 high_open=True)
+    names = list(inputs or (f"p{k}" for k in range(d)))
+    # SALib rejects zero-width ranges; a fixed parameter has total index 0
+    free = np.flatnonzero(high > low)
+    problem = {"num_vars": len(free), "names": [names[k] for k in free],
+               "bounds": [[low[k], high[k]] for k in free]}
+    X_free = sobol_sample.sample(problem, n_base, calc_second_order=False, seed=seed)
+    X = np.broadcast_to(low, (X_free.shape[0], d)).copy()
+    X[:, free] = X_free
+    Y = np.asarray(fun(X), float)
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    m = Y.shape[1]
+    total, conf = np.zeros((m, d)), np.zeros((m, d))
+    for j in range(m):
+        if np.var(Y[:, j]) == 0:
+            continue
+        res = sobol_analyze.analyze(problem, Y[:, j], calc_second_order=False,
+                                    conf_level=confidence, seed=seed)
+        total[j, free], conf[j, free] = res["ST"], res["ST_conf"]
+    return SobolTotal(inputs=tuple(names), outputs=tuple(outputs or (f"y{j}" for j in range(m))),
+                      total=total, conf=conf, evaluations=X.shape[0])
+
+
+def sobol_total(system: ClosedLoop, box: ParameterBox, n_base: int = 256, *,
+                seed: int = 0, progress: Callable[[int], None] | None = None) -> SobolTotal:
+    """:func:`sobol_total_indices` of the four l2 norms of ``system`` over ``box``
+    (``n_base * 14`` closed-loop runs)."""
+    return sobol_total_indices(lambda X: system.evaluate(X, progress=progress), box.low,
+                               box.high, n_base, inputs=NAMES, outputs=STATE_NAMES,
+                               seed=seed)

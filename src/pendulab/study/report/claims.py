@@ -1,0 +1,269 @@
+"""The paper's claims, one function each: the statement, this run's measurement (every
+value read from the stage results with its source) and the verdict with its reason.
+
+Verdicts: ``reproduced`` (the measurement supports the paper's statement), ``not
+reproduced`` (it contradicts it) and ``differs`` (same direction, different size, or a
+statement that depends on the paper's particular controllers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from pendulab.study.report.values import (
+    DIFFERS,
+    NOT_REPRODUCED,
+    REPRODUCED,
+    Claim,
+    dist,
+    fixed,
+    num,
+)
+
+__all__ = [
+    "CLAIMS", "PAPER", "claim_complex_step", "claim_dgsm_ranking", "claim_lab_protocol",
+    "claim_lti_on_lab", "claim_roa", "claim_training", "claim_uncontrolled_sensitivity",
+    "claims",
+]
+
+Results = Mapping[str, Any]
+EV = "evaluate:summary"
+LAB = "lab:summary"
+
+#: What the paper says: claim id -> (title, statement).
+PAPER: dict[str, tuple[str, str]] = {
+    "training": (
+        "Both controllers stabilise their training model",
+        "REINFORCE converges on both the LTI and the lab model; each controller balances "
+        "the model it was trained on."),
+    "lti_on_lab": (
+        "The LTI-trained controller fails on the lab model",
+        "Simulated on the lab model, the LTI-trained controller drives the cart past 0.2 m "
+        "(section 3.2 figures), while it balances the LTI model."),
+    "lab_protocol": (
+        "Lab experiments: LTI fails 3 of 5, lab-trained 5 of 5",
+        "On the rig, the LTI-trained controller fails in 3 of 5 balancing runs and "
+        "chatters in the other 2; the lab-trained one balances in all 5 and rejects taps "
+        "of up to about 14 deg."),
+    "uncontrolled_sensitivity": (
+        "Uncontrolled sensitivity is led by l_p and g",
+        "Without control the trajectories are most sensitive to the pendulum length and "
+        "gravity (section 4.2)."),
+    "complex_step": (
+        "Complex step agrees with AD and is faster than JAX",
+        "The complex-step and JAX sensitivities agree (relative error < 1e-5) for smooth "
+        "systems; the complex step is up to 5x faster than JAX; it fails for ReLU "
+        "controllers (the K_t figure)."),
+    "dgsm_ranking": (
+        "DGSM rankings of the closed loops (Table sensitivity_rankings)",
+        "The rankings differ between the LTI- and lab-trained controllers; B_c ranks 5th "
+        "with the LTI-trained controller and 9th with the lab-trained one; K_m ranks 2nd "
+        "and 5th."),
+    "roa": (
+        "Region of attraction: 33 % / 20 % / 57 % for (a) / (b) / (c)",
+        "With adaptive sampling (80,979 samples) the stable fractions are 33 % (LTI-trained "
+        "on LTI), 20 % (LTI-trained on lab) and 57 % (lab-trained on lab): c > a > b."),
+}
+
+
+def _new(cid: str) -> Claim:
+    """The claim ``cid`` with the paper's title and statement, nothing measured yet."""
+    return Claim(cid, *PAPER[cid])
+
+
+def claim_training(results: Results) -> Claim:
+    c = _new("training")
+    lti, lab, conv_lti, conv_lab = c.read(results, {
+        "lti_on_lti": f"{EV}.lti@lti.success_rate",
+        "lab_on_lab": f"{EV}.lab@lab.success_rate",
+        "converged_lti": "train:models.lti.converged",
+        "converged_lab": "train:models.lab.converged",
+    })
+    c.measured = (f"converged seeds: LTI {dist(conv_lti)}, lab {dist(conv_lab)}; "
+                  f"balanced for the whole episode from the training box: LTI-trained on "
+                  f"LTI {dist(lti)}, lab-trained on lab {dist(lab)}.")
+    c.judge((lti.get("median") or 0) >= 0.95 and (lab.get("median") or 0) >= 0.95,
+            "both medians >= 95 % success on their own model",
+            "a median success rate on the training model is below 95 %")
+    return c
+
+
+def claim_lti_on_lab(results: Results) -> Claim:
+    c = _new("lti_on_lab")
+    excursions, printed, on_lab = c.read(results, {
+        "max_x_from_figure_x0": "evaluate:lti_on_lab_max_x_from_figure_x0",
+        "max_x_on_printed_model": "evaluate:lti_on_printed_lab_max_x_from_figure_x0",
+        "lti_on_lab_success": f"{EV}.lti@lab.success_rate",
+    })
+    past = sum(v > 0.2 for v in excursions.values())
+    past_printed = sum(v > 0.2 for v in printed.values())
+    c.measured = (f"from the figure's start (alpha = 0.05 rad) the cart passes 0.2 m in "
+                  f"{past} of {len(excursions)} seeds on the (corrected) lab model (max "
+                  f"abs x {', '.join(f'{v:.3g}' for v in excursions.values())} m), and in "
+                  f"{past_printed} of {len(printed)} on the lab model as printed in the "
+                  f"paper; success from the training box on the lab model {dist(on_lab)}.")
+    if past > len(excursions) / 2:
+        c.verdict, c.reason = REPRODUCED, "most LTI-trained seeds leave the 0.2 m band"
+    elif past:
+        c.verdict, c.reason = DIFFERS, "only some LTI-trained seeds leave the 0.2 m band"
+    else:
+        c.verdict, c.reason = NOT_REPRODUCED, (
+            "on the Lagrangian-consistent lab model the LTI-trained controllers transfer"
+            + (" (they fail only on the printed model, whose errors also topple a "
+               "controller trained on the corrected one: see Model errata)"
+               if past_printed else ""))
+    return c
+
+
+def _lab_verdict(c: Claim, runs: int, med: Mapping[str, float | None]) -> None:
+    """Balancing and tapped runs survived (medians over seeds) -> the lab claim's verdict."""
+    if None in med.values():
+        c.verdict, c.reason = NOT_REPRODUCED, "no virtual lab runs"
+    elif med["bb"] >= runs and med["tb"] >= runs and med["bl"] < runs:
+        c.verdict, c.reason = REPRODUCED, ("the LTI-trained controller fails balancing runs, "
+                                          "the lab-trained one survives them and the taps")
+    elif med["bb"] >= runs and med["bl"] >= runs:
+        c.verdict, c.reason = NOT_REPRODUCED, (
+            "both controllers balance every run in the virtual lab"
+            + ("; both are stopped by the watchdog after the taps"
+               if med["tb"] < runs and med["tl"] < runs else "")
+            + ": the virtual lab's imperfections do not break the LTI-trained controller")
+    else:
+        c.verdict, c.reason = DIFFERS, "see the per-seed table in the Virtual lab section"
+
+
+def claim_lab_protocol(results: Results) -> Claim:
+    c = _new("lab_protocol")
+    runs, b_lti, b_lab, t_lti, t_lab, tv_lti, tv_lab, taps = c.read(results, {
+        "runs": "lab:runs",
+        "lti_balance": f"{LAB}.balance.LTI-trained.survived",
+        "lab_balance": f"{LAB}.balance.lab-trained.survived",
+        "lti_taps": f"{LAB}.taps.LTI-trained.survived",
+        "lab_taps": f"{LAB}.taps.lab-trained.survived",
+        "lti_chatter": f"{LAB}.balance.LTI-trained.chatter_tv_per_s",
+        "lab_chatter": f"{LAB}.balance.lab-trained.chatter_tv_per_s",
+        "taps": "lab:taps",
+    })
+    volts = fixed(0, " V/s")
+    c.measured = (f"virtual lab ({results['lab']['preset']} preset), runs survived out of "
+                  f"{runs}: balancing, LTI-trained {dist(b_lti, num)}, lab-trained "
+                  f"{dist(b_lab, num)}; with taps {taps}, LTI-trained "
+                  f"{dist(t_lti, num)}, lab-trained {dist(t_lab, num)}. Voltage total "
+                  f"variation while balancing (chattering): LTI-trained "
+                  f"{dist(tv_lti, volts)}, lab-trained {dist(tv_lab, volts)}.")
+    _lab_verdict(c, runs, {k: d.get("median") for k, d in (
+        ("bl", b_lti), ("bb", b_lab), ("tl", t_lti), ("tb", t_lab))})
+    return c
+
+
+def claim_uncontrolled_sensitivity(results: Results) -> Claim:
+    c = _new("uncontrolled_sensitivity")
+    top2, local = c.read(results, {
+        "dgsm_top2": "dgsm:uncontrolled_top2",
+        "local_order": "sensitivity:uncontrolled.order_by_peak",
+    })
+    c.measured = (f"DGSM ranking (uncontrolled, lab model): top two {', '.join(top2)}; "
+                  f"local sensitivity peaks: {', '.join(local[:3])}, ...")
+    c.judge(set(top2) == {"l_p", "g"}, "l_p and g rank first and second",
+            "another parameter is in the top two")
+    return c
+
+
+def claim_complex_step(results: Results) -> Claim:
+    c = _new("complex_step")
+    errors = "sensitivity:controlled_linear.errors"
+    e_unc, e_ctl, e_naive, t, horizon = c.read(results, {
+        "uncontrolled_cs_vs_forward": "sensitivity:uncontrolled.errors.complex-step vs forward",
+        "controlled_cs_vs_forward": f"{errors}.complex-step vs forward",
+        "controlled_naive_vs_forward": f"{errors}.complex-step-naive vs forward",
+        "timing": "sensitivity:timing.seconds",
+        "timing_horizon": "sensitivity:timing.horizon",
+    })
+    speed = t["reverse"] / t["complex-step"]
+    c.measured = (f"relative MSE complex step vs forward AD: uncontrolled {e_unc:.2g}, "
+                  f"ReLU-controlled linear system {e_ctl:.2g}; the naive complex step "
+                  f"{num(e_naive, '.2g')}. Over {horizon:g} s: complex step "
+                  f"{1e3 * t['complex-step']:.1f} ms, reverse-mode JAX "
+                  f"{1e3 * t['reverse']:.0f} ms ({speed:.0f}x), forward-mode JAX "
+                  f"{1e3 * t['forward']:.1f} ms.")
+    c.judge(e_unc < 1e-5 and e_ctl < 1e-5 and speed >= 5
+            and (e_naive is None or e_naive > 1e-5),
+            "agreement < 1e-5, the complex step beats reverse mode by more than 5x, and "
+            "the naive complex step fails with ReLU as in the paper; with ReLU and "
+            "clip branching on the real part the complex step stays exact, and "
+            "forward-mode AD is faster still",
+            "see the numbers: one of agreement, speed or the naive failure differs", DIFFERS)
+    return c
+
+
+def claim_dgsm_ranking(results: Results) -> Claim:
+    c = _new("dgsm_ranking")
+    rho_lti, rho_lab, bc_lti, bc_lab, km_lti, km_lab = c.read(results, {
+        "spearman_lti": "dgsm:summary.LTI-trained.spearman_vs_paper",
+        "spearman_lab": "dgsm:summary.lab-trained.spearman_vs_paper",
+        "B_c_lti": "dgsm:summary.LTI-trained.rank_over_seeds.B_c",
+        "B_c_lab": "dgsm:summary.lab-trained.rank_over_seeds.B_c",
+        "K_m_lti": "dgsm:summary.LTI-trained.rank_over_seeds.K_m",
+        "K_m_lab": "dgsm:summary.lab-trained.rank_over_seeds.K_m",
+    })
+    rank, rho = fixed(1), fixed(2)
+    c.measured = (f"Spearman correlation with the paper's ranks: LTI-trained "
+                  f"{dist(rho_lti, rho)}, lab-trained {dist(rho_lab, rho)}; rank of B_c: "
+                  f"LTI-trained {dist(bc_lti, rank)}, lab-trained {dist(bc_lab, rank)}; "
+                  f"rank of K_m: LTI-trained {dist(km_lti, rank)}, lab-trained "
+                  f"{dist(km_lab, rank)}.")
+    bc_dir = (bc_lti.get("median") or 0) < (bc_lab.get("median") or 0)
+    good = (rho_lti.get("median") or 0) > 0.5 and (rho_lab.get("median") or 0) > 0.5
+    c.judge(good and bc_dir,
+            "the rankings correlate with the paper's and B_c matters more for the "
+            "LTI-trained controller",
+            "the ranking depends on the particular trained controller (the paper's "
+            "are not available); see the per-seed table" +
+            ("; B_c does matter more for the LTI-trained controller" if bc_dir else ""),
+            DIFFERS)
+    return c
+
+
+def claim_roa(results: Results) -> Claim:
+    c = _new("roa")
+    names = ("LTI-trained on LTI", "LTI-trained on lab", "lab-trained on lab")
+    uni = {n: c.add(results, f"uniform {n}", f"roa:summary.uniform.{n}") for n in names}
+    ada = ({n: c.add(results, f"adaptive {n}", f"roa:summary.adaptive.{n}") for n in names}
+           if "adaptive" in results["roa"]["summary"] else None)
+    order = c.add(results, "paper_order_fraction", "roa:paper_order_fraction")
+
+    def fractions(by_name: Mapping[str, Any]) -> str:
+        return "; ".join(f"({k}) {dist(by_name[n])}" for k, n in zip("abc", names, strict=True))
+
+    c.measured = f"uniform Monte Carlo (unbiased volume fraction of the box): {fractions(uni)}."
+    if ada:
+        c.measured += f" Adaptive sampling (biased, like the paper's): {fractions(ada)}."
+    c.measured += f" Order c > a > b in {100 * order:.0f} % of the seeds."
+    c.judge(order > 0.5,
+            "the paper's order holds for most seeds (the absolute fractions depend on "
+            "the sampling scheme and on the controllers)",
+            "the order of the fractions differs from the paper's for most seeds", DIFFERS)
+    return c
+
+
+#: The claims in the order of the report.
+CLAIMS: tuple[Callable[[Results], Claim], ...] = (
+    claim_training, claim_lti_on_lab, claim_lab_protocol, claim_uncontrolled_sensitivity,
+    claim_complex_step, claim_dgsm_ranking, claim_roa)
+
+
+def claims(results: Results) -> list[Claim]:
+    """Every claim of :data:`CLAIMS`, measured on the stage results of one run.
+
+    Parameters
+    ----------
+    results : mapping
+        Stage name -> that stage's ``result.json`` content.
+
+    Returns
+    -------
+    list of Claim
+        Each with its measured text, verdict, reason and the values with their sources.
+    """
+    return [claim(results) for claim in CLAIMS]

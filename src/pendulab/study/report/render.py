@@ -1,0 +1,325 @@
+"""The report's text: markdown, one function per section, and a self-contained HTML
+rendering of it (figures embedded as data URIs)."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import re
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from pendulab.params import NAMES
+from pendulab.study.report.values import Claim, dist, fixed, num, pct
+
+__all__ = [
+    "SECTIONS", "figure", "markdown", "section_claims", "section_dgsm",
+    "section_environment", "section_errata", "section_evaluate", "section_lab",
+    "section_roa", "section_sensitivity", "section_stages", "section_training", "table",
+    "to_html",
+]
+
+SECTIONS = ("Environment", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
+            "Global sensitivity (DGSM)", "Region of attraction", "Virtual lab",
+            "Model errata", "Stages")
+#: The paper's stable fractions (adaptive sampling), beside this run's.
+PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
+             "lab-trained on lab": "57 %"}
+
+Results = Mapping[str, Any]
+
+
+def figure(path: str, caption: str) -> str:
+    """A markdown image with its caption below."""
+    return f"![{caption}]({path})\n\n*{caption}*\n"
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A markdown table.
+
+    >>> print(table(["a", "b"], [[1, "|x|"]]), end="")
+    | a | b |
+    |---|---|
+    | 1 | \\|x\\| |
+    """
+    def cell(c: Any) -> str:  # a pipe inside a cell (|x|) would end it
+        return str(c).replace("|", "\\|")
+
+    out = ["| " + " | ".join(cell(c) for c in header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(cell(c) for c in r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+# -- the sections ----------------------------------------------------------------------
+def section_environment(results: Results, env: Mapping[str, Any]) -> list[str]:
+    cfg = json.dumps(results.get("study_config", {}))
+    rows = [["pendulab", env["pendulab"]], ["git commit", env["git_commit"] or "n/a"],
+            ["python", env["python"]], ["machine", f"{env['machine']}, {env['cpus']} CPUs, "
+                                                   f"{env['system']}"],
+            ["created", env["created"]], ["study settings", f"`{cfg}`"]]
+    rows += [[p, v or "not installed"] for p, v in env["packages"].items()]
+    return ["## Environment\n", table(["", ""], rows)]
+
+
+def section_claims(cl: Sequence[Claim]) -> list[str]:
+    return ["## Claims\n",
+            table(["claim", "paper", "this run", "verdict"],
+                  [[c.title, c.paper, c.measured, f"**{c.verdict}**: {c.reason}"]
+                   for c in cl])]
+
+
+def section_training(results: Results) -> list[str]:
+    tr = results["train"]["models"]
+    md = ["## Training\n",
+          table(["model", "seeds converged", "episodes to converge", "learning rate",
+                 "wall time"],
+                [[m, dist(tr[m]["converged"]), dist(tr[m]["episodes_to_converge"], fixed(0)),
+                  f"{tr[m]['learning_rate']:g}", f"{tr[m]['wall_time_s']:.1f} s"]
+                 for m in ("lti", "lab")])]
+    for m in ("lti", "lab"):
+        md.append(figure(tr[m]["curves"], f"Learning curves, {m} model (the paper's "
+                                          "training figure), one line per seed"))
+    return md
+
+
+def section_evaluate(results: Results) -> list[str]:
+    ev = results["evaluate"]
+    n_starts = next(iter(ev["rows"].values()))["n"]
+    md = ["## Cross-evaluation\n",
+          f"Every trained controller on both models from {n_starts} seeded starts in "
+          "the training box (the same starts for every pair).\n",
+          table(["controller on model", "success", "max |x| [m]", "V TV [V/s]"],
+                [[k, dist(v["success_rate"]), dist(v["max_abs_x"], num),
+                  dist(v["voltage_tv_per_s"], lambda x: f"{x:.3g}")]
+                 for k, v in ev["summary"].items()])]
+    for f in ev["figures"]:
+        what = Path(f).stem.removeprefix("trajectories_")
+        what = ("every controller on every model" if what == "grid" else
+                f"controller {what} on both models")
+        md.append(figure(f, f"Seed {ev['figure_seed']}, {what}: trajectories from x0 = "
+                            f"{tuple(ev['figure_x0'])} (the paper's 'Control learned with "
+                            "different systems')"))
+    return md
+
+
+def section_sensitivity(results: Results) -> list[str]:
+    se = results["sensitivity"]
+    rows = []
+    for case in ("uncontrolled", "controlled_linear"):
+        for pair, e in se[case]["errors"].items():
+            if pair.endswith("vs forward"):
+                rows.append([case.replace("_", " "), pair, num(e, ".2e")])
+    t = se["timing"]["seconds"]
+    return [
+        "## Local sensitivity\n",
+        table(["system", "methods", "relative MSE"], rows),
+        table(["method", f"seconds for {se['timing']['horizon']:g} s, 12 parameters"],
+              [[m, f"{s:.4g}"] for m, s in t.items()]),
+        figure(se["uncontrolled"]["figures"][0], "Uncontrolled lab model: sensitivity to "
+               "K_t, methods overlaid"),
+        figure(se["controlled_linear"]["figures"][0], "Controlled linear system (LTI-"
+               "trained controller on the LTI model): sensitivity to K_t; the naive "
+               "complex step leaves the exact curves (the paper's Figure "
+               "sensitivity_controlled_lin_lin_Kt)"),
+        figure(se["controlled_linear"]["figures"][1], "All 12 parameters, controlled "
+               "linear system"),
+    ]
+
+
+def section_dgsm(results: Results) -> list[str]:
+    dg = results["dgsm"]
+    rows = []
+    for n in NAMES:
+        row = [n]
+        for system in ("uncontrolled", "LTI-trained", "lab-trained"):
+            d = dg["summary"][system]["rank_over_seeds"][n]
+            row.append(dist(d, fixed(1)).replace(" over ", " / "))
+            if system in dg["paper"]:
+                row.append(dg["paper"][system][n])
+        rows.append(row)
+    return [
+        "## Global sensitivity (DGSM)\n",
+        f"Sobol–Kucherenko bounds from {dg['samples']} scrambled Sobol points of the "
+        f"+/-10 % box, SALib total indices from {dg['sobol_samples']} base samples. "
+        "Rank over seeds: median [range] of the rank position (ties count as the "
+        "mean of their positions).\n",
+        table(["parameter", "uncontrolled", "LTI-trained", "LTI-trained (paper)",
+               "lab-trained", "lab-trained (paper)"], rows),
+        figure(dg["first"]["figure"], f"Seed {dg['first']['seed']}: DGSM bounds per "
+               "state and parameter (the paper's Figure sensitivity-l2-cost)"),
+    ]
+
+
+def section_roa(results: Results) -> list[str]:
+    ro = results["roa"]
+    rows = []
+    for method, systems in ro["summary"].items():
+        for label, d in systems.items():
+            rows.append([method + (" (biased)" if method == "adaptive" else " (unbiased)"),
+                         label, dist(d),
+                         PAPER_ROA.get(label, "—") if method == "adaptive" else "—"])
+    md = ["## Region of attraction\n",
+          table(["method", "system", "stable fraction", "paper (adaptive)"], rows)]
+    first = str(ro["seeds"][0])
+    for method in ro["per_seed"][first]:
+        fig = ro["per_seed"][first][method].get("figure")
+        if fig:
+            md.append(figure(fig, f"Seed {first}, {method} sampling: stable initial "
+                                  "conditions (the paper's Figure ROA_more_samples)"))
+    paired = ro["per_seed"][first]["uniform"]["paired"]
+    md.append(table(["first", "second", "difference", "95 % interval", "larger"],
+                    [[p["first"], p["second"], pct(p["difference"]),
+                      f"[{pct(p['ci_low'])}, {pct(p['ci_high'])}]", p["larger"] or "tie"]
+                     for p in paired]))
+    return md
+
+
+def _lab_rows(lb: Mapping[str, Any]) -> list[list[Any]]:
+    """One row per seed, protocol and controller: runs survived, why the others stopped."""
+    rows = []
+    for s, entry in lb["per_seed"].items():
+        for proto, byname in entry.items():
+            for name, e in byname.items():
+                fails = [f"{r} at {t:.1f} s" for r, t in zip(e["reasons"], e["fail_times"],
+                                                               strict=True) if t is not None]
+                stops = "; ".join(f"{k} x {f}" if k > 1 else f
+                                  for f, k in Counter(fails).items())
+                rows.append([s, proto, name, f"{e['survived']}/{e['runs']}",
+                             stops or "none",
+                             ", ".join(num(v, ".0f") for v in e["voltage_tv_per_s"])])
+    return rows
+
+
+def section_lab(results: Results) -> list[str]:
+    lb = results["lab"]
+    md = ["## Virtual lab\n",
+          f"The {lb['preset']} preset (the rig's encoders, velocity filter, 500 Hz loop "
+          f"with delay, watchdog; docs/virtual-lab.md), {lb['runs']} runs per controller "
+          f"and seed: balancing runs, then runs with taps {lb['taps']}.\n",
+          table(["seed", "protocol", "controller", "survived", "stops",
+                 "V TV per run [V/s]"], _lab_rows(lb))]
+    for f in lb.get("figures", []):
+        md.append(figure(f, f"Virtual lab, {Path(f).parent.parent.name.split('-')[-1]} "
+                            f"protocol, {Path(f).parent.name}: cart position and pendulum "
+                            "angle of every run (the paper's appendix)"))
+    for name, g in lb.get("gifs", {}).items():
+        md.append(figure(g, f"Animation: {name}, first run with taps"))
+    return md
+
+
+def section_errata(errata: Mapping[str, Any]) -> list[str]:
+    return [
+        "## Model errata\n",
+        "The paper's printed lab equations have two errors (`ERRATA.md`); pendulab "
+        "uses the Lagrangian-consistent model. Simulated side by side:\n",
+        table(["case", "max |dx| [m]", "max |dalpha| [rad]"],
+              [[k, num(v["max_abs_dx"]), num(v["max_abs_dalpha"])]
+               for k, v in errata["cases"].items()]),
+        figure(errata["figure"], "Printed vs corrected lab model"),
+    ]
+
+
+def section_stages(results: Results) -> list[str]:
+    return ["## Stages\n",
+            table(["stage", "wall time"],
+                  [[k, f"{v.get('wall_s', 0):.1f} s"] for k, v in results.items()
+                   if isinstance(v, Mapping) and "wall_s" in v])]
+
+
+def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
+             errata: Mapping[str, Any]) -> str:
+    """The report as markdown (figures as paths relative to the run directory).
+
+    Parameters
+    ----------
+    results : mapping
+        Stage name -> result, plus ``study_config`` (the study's settings).
+    cl : list of Claim
+        The claims (:func:`pendulab.study.report.claims.claims`).
+    env : mapping
+        The environment (:func:`pendulab.study.report.write.environment`).
+    errata : mapping
+        ``cases`` (name -> ``max_abs_dx``, ``max_abs_dalpha``) and ``figure``.
+
+    Returns
+    -------
+    str
+        One ``## `` section per entry of :data:`SECTIONS`, in that order.
+    """
+    md = ["# pendulab: the study of Xu & Tran, reproduced\n",
+          "Each claim of the paper, the paper's number or statement, this run's "
+          "measurement and a verdict. Every number below was measured in this run "
+          "(`report.json` says where each one came from); numbers labelled *paper* are "
+          "the paper's.\n"]
+    md += section_environment(results, env)
+    md += section_claims(cl)
+    for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
+                    section_roa, section_lab):
+        md += section(results)
+    md += section_errata(errata)
+    md += section_stages(results)
+    return "\n".join(md)
+
+
+# -- HTML ------------------------------------------------------------------------------
+def _inline(s: str) -> str:
+    s = html.escape(s)
+    s = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", s)
+    s = re.sub(r"`(.+?)`", r"<code>\1</code>", s)
+    return re.sub(r"\*(.+?)\*", r"<i>\1</i>", s)
+
+
+def _html_table(rows: list[list[str]]) -> str:
+    head, rest = rows[0], rows[2:]  # rows[1] is the |---| line
+    t = ["<table><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head) + "</tr>"]
+    t += ["<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in rest]
+    return "".join(t) + "</table>"
+
+
+def _html_figure(line: str, run_dir: Path) -> str | None:
+    m = re.match(r"!\[(.*)\]\((.*)\)", line)
+    if not m:
+        return None
+    p = run_dir / m.group(2)
+    mime = "image/gif" if p.suffix == ".gif" else "image/png"
+    data = base64.b64encode(p.read_bytes()).decode()
+    return f'<figure><img alt="{html.escape(m.group(1))}" src="data:{mime};base64,{data}"></figure>'
+
+
+_STYLE = ("body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;"
+          "padding:0 1em;color:#222}table{border-collapse:collapse;margin:1em 0}"
+          "td,th{border:1px solid #ccc;padding:4px 8px;vertical-align:top;font-size:14px}"
+          "th{background:#f2f4f7}img{max-width:100%}figure{margin:1em 0}"
+          "code{background:#f4f4f4;padding:0 3px}")
+
+
+def to_html(md: str, run_dir: Path) -> str:
+    """A small markdown-to-HTML rendering (headings, tables, figures, paragraphs) with
+    every figure embedded, so the file stands alone."""
+    body, lines, i = [], md.splitlines(), 0
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            body.append(f"<h{level}>{_inline(line[level:].strip())}</h{level}>")
+        elif line.startswith("!["):
+            fig = _html_figure(line, run_dir)
+            if fig:
+                body.append(fig)
+        elif line.startswith("|"):
+            rows = []
+            while i < len(lines) and lines[i].startswith("|"):
+                cells = re.split(r"(?<!\\)\|", lines[i].strip()[1:-1])
+                rows.append([c.strip().replace("\\|", "|") for c in cells])
+                i += 1
+            body.append(_html_table(rows))
+            continue
+        elif line.strip():
+            body.append(f"<p>{_inline(line)}</p>")
+        i += 1
+    return ("<!doctype html><html><head><meta charset='utf-8'><title>pendulab report"
+            f"</title><style>{_STYLE}</style></head><body>" + "\n".join(body) +
+            "</body></html>\n")

@@ -1,0 +1,92 @@
+"""A claim and its values, each with the place in the stage results it came from, and
+the number formats the claims and the tables share."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "DIFFERS", "NOT_REPRODUCED", "REPRODUCED", "Claim", "dist", "fixed", "lookup", "num", "pct",
+]
+
+REPRODUCED, NOT_REPRODUCED, DIFFERS = "reproduced", "not reproduced", "differs"
+
+
+def lookup(results: Mapping[str, Any], source: str) -> Any:
+    """The value at ``"stage:key.key..."`` in the stage results (list indices allowed).
+
+    >>> lookup({"roa": {"seeds": [3, 5]}}, "roa:seeds.1")
+    5
+    """
+    stage, _, path = source.partition(":")
+    value: Any = results[stage]
+    for part in path.split(".") if path else []:
+        value = value[int(part)] if isinstance(value, list) else value[part]
+    return value
+
+
+@dataclass
+class Claim:
+    """One statement of the paper and what this run measured."""
+
+    id: str
+    title: str
+    paper: str
+    measured: str = ""
+    verdict: str = ""
+    reason: str = ""
+    values: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def add(self, results: Mapping[str, Any], name: str, source: str) -> Any:
+        """The value at ``source`` (see :func:`lookup`), recorded under ``name``."""
+        v = lookup(results, source)
+        self.values[name] = {"value": v, "source": source}
+        return v
+
+    def read(self, results: Mapping[str, Any], sources: Mapping[str, str]) -> list[Any]:
+        """The values of ``{name: source}``, in that order, each recorded (:meth:`add`)."""
+        return [self.add(results, name, source) for name, source in sources.items()]
+
+    def judge(self, ok: bool, reason_ok: str, reason_not: str,
+              otherwise: str = NOT_REPRODUCED) -> None:
+        """``reproduced`` for the reason ``reason_ok``, else ``otherwise`` for ``reason_not``."""
+        self.verdict, self.reason = (REPRODUCED, reason_ok) if ok else (otherwise, reason_not)
+
+
+def pct(x: float | None) -> str:
+    """A fraction as a percentage, ``"n/a"`` for none.
+
+    >>> pct(0.3141), pct(None)
+    ('31.4 %', 'n/a')
+    """
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def num(x: float | None, spec: str = ".3g") -> str:
+    """A number in ``spec``, ``"n/a"`` for none."""
+    return "n/a" if x is None else format(x, spec)
+
+
+def fixed(digits: int, suffix: str = "") -> Callable[[float], str]:
+    """A number format: ``digits`` decimals, then ``suffix``.
+
+    >>> fixed(0, " V/s")(12.6)
+    '13 V/s'
+    """
+    return lambda v: f"{v:.{digits}f}{suffix}"
+
+
+def dist(d: Mapping[str, Any], fmt: Callable[[Any], str] = pct) -> str:
+    """``median [low, high] over n seeds`` of a statistic over seeds.
+
+    >>> dist({"median": 0.5, "low": 0.25, "high": 0.75, "n": 4})
+    '50.0 % [25.0 %, 75.0 %] over 4 seeds'
+    """
+    if not d or d.get("median") is None:
+        return "n/a"
+    if d["n"] == 1:
+        return f"{fmt(d['median'])} (1 seed)"
+    return (f"{fmt(d['median'])} [{fmt(d['low'])}, {fmt(d['high'])}] over {d['n']} "
+            "seeds")

@@ -1,0 +1,187 @@
+"""The compiled loop of the virtual lab: one ``jax.lax.scan`` over controller periods per
+run, vmapped over runs (the steps of a period are listed in :mod:`pendulab.virtual_lab.lab`).
+
+Each stage of a period is its own small function (tap, sample, estimate, watchdog,
+actuate, plant), all pure JAX on per-run scalars so that ``jax.vmap`` batches the runs.
+The plant is :func:`pendulab.simulation.integrate_held` (the zero-order hold of every
+closed loop in pendulab) on the registered model and integrator, one plant step at a time
+so that each step is checked for a stop at a track end or a non-finite state (see
+:func:`_plant` for why that layout).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from pendulab.controllers import saturate
+from pendulab.models import Model
+from pendulab.params import Params
+from pendulab.simulation import integrate_held
+from pendulab.virtual_lab.config import LabConfig
+from pendulab.virtual_lab.sensors import (
+    filter_rest_state,
+    filter_step,
+    quantize,
+    velocity_filter,
+)
+from pendulab.virtual_lab.taps import tap_impulses
+
+__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic", "run_kernel",
+           "shared_inputs"]
+
+#: Status codes of a run (see :data:`pendulab.virtual_lab.metrics.REASONS`).
+WATCHDOG_X, WATCHDOG_ALPHA, TRACK_END, DIVERGED = 1, 2, 3, 4
+
+
+@dataclass(frozen=True)
+class LoopStatic:
+    """Everything that changes the compiled program (shapes, branches)."""
+
+    model: Model
+    integrator: str
+    h: float
+    T: float
+    substeps: int
+    n: int
+    n_hist: int
+    delay: int
+    velocity: str
+    friction: bool
+
+
+def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
+    """The arrays every run of ``cfg`` shares: filter matrices, resolutions, limits, taps."""
+    se, sa = cfg.sensors, cfg.safety
+    filt = velocity_filter(2 * math.pi * se.filter_cutoff_hz, se.filter_damping, cfg.period,
+                           se.filter_method)
+    off = math.inf
+    return {
+        "filter": tuple(jnp.asarray(a) for a in filt.arrays()),
+        "rest": jnp.asarray(filter_rest_state(filt, 1.0)),
+        "q": jnp.asarray([se.x_resolution, se.alpha_resolution]),
+        "noise": jnp.asarray([se.x_noise, se.alpha_noise]),
+        "watchdog": jnp.asarray([sa.x_limit, sa.alpha_limit] if sa.watchdog else [off, off]),
+        "track": jnp.asarray(sa.track_limit),
+        "dac": jnp.asarray(cfg.actuator.dac_resolution),
+        "vlim": jnp.asarray(cfg.actuator.voltage_limit),
+        "coulomb": jnp.asarray(cfg.plant.coulomb_friction),
+        "smoothing": jnp.asarray(cfg.plant.friction_smoothing),
+        "kicks": jnp.asarray(tap_impulses(cfg, kicks)),
+    }
+
+
+def _warm_filter(z0: jax.Array, shared: dict, s: LoopStatic) -> tuple[jax.Array, jax.Array]:
+    """(filter state, last measurement) after the approach before engagement: the
+    estimator sees the hand's linear motion to ``z0``, encoder-quantized."""
+    q = shared["q"]
+    pos0, vel0 = jnp.stack([z0[0], z0[2]]), jnp.stack([z0[1], z0[3]])
+    ts = -(s.n_hist - jnp.arange(s.n_hist)) * s.T
+    y_hist = quantize(pos0[None, :] + vel0[None, :] * ts[:, None], q)
+    y_first = y_hist[0] if s.n_hist else quantize(pos0, q)
+    w0 = y_first[:, None] * shared["rest"][None, :]
+    w0 = jax.lax.scan(lambda w, y: (filter_step(w, y, *shared["filter"])[0], None), w0,
+                      y_hist)[0]
+    return w0, (y_hist[-1] if s.n_hist else y_first)
+
+
+def _estimate(w, y, y_prev, z, shared: dict, s: LoopStatic):
+    """(filter state, velocity estimates): the filter, a backward difference or exact."""
+    if s.velocity == "filter":
+        return filter_step(w, y, *shared["filter"])
+    if s.velocity == "difference":
+        return w, (y - y_prev) / s.T
+    return w, jnp.stack([z[1], z[3]])
+
+
+def _watchdog(y, status, fail_t, t, limits):
+    """Stop a live run whose measured ``|x|`` or ``|alpha|`` is past its limit (x first)."""
+    alive = status == 0
+    trip_x, trip_a = jnp.abs(y[0]) > limits[0], jnp.abs(y[1]) > limits[1]
+    status = jnp.where(alive & trip_x, WATCHDOG_X,
+                       jnp.where(alive & trip_a, WATCHDOG_ALPHA, status))
+    return status, jnp.where(alive & (trip_x | trip_a), t, fail_t)
+
+
+def _actuate(u, buf, engaged, shared: dict, s: LoopStatic):
+    """(applied voltage, FIFO): ``u`` through ``delay`` samples, the DAC and the
+    saturation; 0 V once the run has stopped."""
+    if s.delay:
+        u, buf = buf[0], jnp.concatenate([buf[1:], u[None]])
+    V = saturate(quantize(u, shared["dac"]), shared["vlim"])
+    return jnp.where(engaged, V, 0.0), buf
+
+
+def _plant(z, V, status, fail_t, k, params: Params, shared: dict, s: LoopStatic):
+    """One controller period of the true plant: ``T / h`` plant steps with ``V`` held.
+
+    Each step is :func:`pendulab.simulation.integrate_held` (one step), inside a
+    ``jax.lax.scan`` over the period's steps rather than one held call of ``T / h`` steps:
+    every plant step is checked (the first at a track end or non-finite stops the run at
+    its time and freezes the state, the last finite one, so no NaN enters the record), and
+    an unrolled period would compile in time growing with ``T / h`` (20 RK4 steps: 3x).
+    ``tests/test_virtual_lab.py`` checks the result against
+    :func:`pendulab.simulation.simulate` with several plant steps per period."""
+
+    def plant_step(carry, xs):
+        z, status, fail_t = carry
+        j, V = xs
+        alive = status == 0
+        z_new = integrate_held(s.model, params, z, V, h=s.h, integrator=s.integrator)[0]
+        finite = jnp.all(jnp.isfinite(jnp.stack(z_new)))
+        hit = jnp.abs(z_new[0]) >= shared["track"]
+        status = jnp.where(alive & ~finite, DIVERGED,
+                           jnp.where(alive & hit, TRACK_END, status))
+        fail_t = jnp.where(alive & (~finite | hit), (j + 1) * s.h, fail_t)
+        z = tuple(jnp.where(alive & finite, a, b) for a, b in zip(z_new, z, strict=True))
+        return (z, status, fail_t), None
+
+    # V rides along as a scanned input (one copy per step), not as a closed-over constant,
+    # which XLA fuses differently: the last bit of the records would change.
+    held = jax.tree.map(lambda a: jnp.broadcast_to(a, (s.substeps,)), V)
+    js = k * s.substeps + jnp.arange(s.substeps)
+    return jax.lax.scan(plant_step, (z, status, fail_t), (js, held))[0]
+
+
+def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, carry, xs):
+    """Controller period ``k``: tap, sample, estimate, watchdog, controller, plant."""
+    z, w, y_prev, buf, status, fail_t = carry
+    k, noise, kick = xs
+    z = (z[0], z[1], z[2], z[3] + jnp.where(status == 0, kick, 0.0))
+    y = quantize(jnp.stack([z[0], z[2]]) + noise, shared["q"])
+    w, v = _estimate(w, y, y_prev, z, shared, s)
+    status, fail_t = _watchdog(y, status, fail_t, k * s.T, shared["watchdog"])
+    u = controller(jnp.stack([y[0], v[0], y[1], v[1]]))
+    engaged = status == 0
+    V, buf = _actuate(u, buf, engaged, shared, s)
+    V_in = (V, shared["coulomb"], shared["smoothing"]) if s.friction else V
+    z_next, status, fail_t = _plant(z, V_in, status, fail_t, k, params, shared, s)
+    return (z_next, w, y, buf, status, fail_t), (jnp.stack(z), y, v, u, V, engaged)
+
+
+def _run_one(controller, shared, params, z0, key, *, s: LoopStatic):
+    """One run: the per-sample record and the final status and failure time."""
+    w0, y_prev0 = _warm_filter(z0, shared, s)
+    noise = jax.random.normal(key, (s.n, 2)) * shared["noise"]
+    carry0 = (tuple(z0[i] for i in range(4)), w0, y_prev0, jnp.zeros(s.delay),
+              jnp.asarray(0), jnp.asarray(jnp.nan))
+    (_, _, _, _, status, fail_t), rec = jax.lax.scan(
+        partial(_period, controller, params, shared, s), carry0,
+        (jnp.arange(s.n), noise, shared["kicks"]))
+    return rec, status, fail_t
+
+
+@partial(jax.jit, static_argnames=("s",))
+def run_kernel(controller: Callable, shared: dict, params: Params, z0: jax.Array,
+               keys: jax.Array, *, s: LoopStatic):
+    """All runs at once: ``(record, status, fail_time)`` with a leading axis of runs;
+    ``record`` = (true state, measured positions, velocity estimates, controller output,
+    applied voltage, engaged) per controller sample."""
+    return jax.vmap(partial(_run_one, controller, shared, s=s))(params, z0, keys)
+

@@ -1,0 +1,128 @@
+"""Per-run metrics of the virtual lab, from the recorded true state and applied voltage.
+
+Times in s, angles in rad; NaN means "does not apply" (the ``fail_time`` of a survivor,
+the recovery of a tap the pendulum did not recover from or that came after the failure).
+See ``docs/virtual-lab.md`` for what each column means.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pendulab.simulation import steps_in
+from pendulab.virtual_lab.config import LabConfig
+from pendulab.virtual_lab.taps import CALIBRATION_WINDOW
+
+__all__ = ["REASONS", "RunMetrics", "recovery", "run_metrics"]
+
+#: Why a run stopped, by status code (0: it survived the whole duration).
+REASONS: dict[int, str] = {0: "", 1: "watchdog x", 2: "watchdog alpha", 3: "track end",
+                           4: "diverged"}
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """One run's metrics (see ``docs/virtual-lab.md`` and :func:`run_metrics`)."""
+
+    run: int
+    survived: bool
+    fail_time: float
+    reason: str
+    rms_x: float
+    max_abs_x: float
+    max_abs_alpha: float
+    rms_voltage: float
+    voltage_tv_per_s: float
+    saturated_fraction: float
+    tap_peaks: tuple[float, ...]
+    tap_recoveries: tuple[float, ...]
+
+
+def recovery(t: np.ndarray, alpha: np.ndarray, lo: int, hi: int, sign: float,
+             band: float, hold: int, peak_len: int) -> tuple[float, float]:
+    """(peak deflection in the tap's direction, recovery time) for a tap at sample ``lo``
+    whose window ends at ``hi`` (the next tap, the stop or the end).
+
+    Peak: ``max sign * alpha`` over the first ``peak_len`` samples of the window (the
+    swing-out; later drift is not the tap's). Recovery: from the tap to the first sample
+    at or after the peak from which ``|alpha| <= band`` holds for ``hold`` more samples,
+    all inside the window; NaN if there is none."""
+    seg = alpha[lo:hi]
+    if seg.size == 0:
+        return math.nan, math.nan
+    k_peak = int(np.argmax(sign * seg[:peak_len]))
+    ok = np.abs(seg) <= band
+    run = np.zeros(len(ok) + 1, dtype=np.int64)  # run[k]: length of the run of ok from k
+    for k in range(len(ok) - 1, -1, -1):
+        run[k] = run[k + 1] + 1 if ok[k] else 0
+    good = np.nonzero(run[k_peak:-1] > hold)[0]
+    rec = math.nan if good.size == 0 else float(t[lo + k_peak + good[0]] - t[lo])
+    return float(sign * seg[k_peak]), rec
+
+
+def _signal_metrics(cfg: LabConfig, x: np.ndarray, alpha: np.ndarray, V: np.ndarray
+                    ) -> tuple[float, ...]:
+    """(rms_x, max_abs_x, max_abs_alpha, rms_voltage, voltage_tv_per_s, saturated_fraction)
+    of the active samples; all NaN for a run with none."""
+    n = len(x)
+    if n == 0:
+        return (math.nan,) * 6
+    return (float(np.sqrt(np.mean(x * x))), float(np.max(np.abs(x))),
+            float(np.max(np.abs(alpha))), float(np.sqrt(np.mean(V * V))),
+            float(np.sum(np.abs(np.diff(V))) / (n * cfg.period)),
+            float(np.mean(np.abs(V) >= cfg.actuator.voltage_limit * (1 - 1e-12))))
+
+
+def _tap_metrics(cfg: LabConfig, t: np.ndarray, alpha: np.ndarray, n: int
+                 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(peaks, recoveries) of every tap, NaN for taps at or after the stop (sample ``n``)."""
+    pr = cfg.protocol
+    hold = steps_in(pr.recovery_hold, cfg.period)
+    peak_len = steps_in(CALIBRATION_WINDOW, cfg.period)
+    taps = pr.taps
+    peaks, recs = [], []
+    for i, tap in enumerate(taps):
+        lo = int(np.searchsorted(t, tap.time - 1e-12))
+        hi = int(np.searchsorted(t, taps[i + 1].time - 1e-12)) if i + 1 < len(taps) else len(t)
+        peak, rec = (math.nan, math.nan) if lo >= n else recovery(
+            t, alpha, lo, min(hi, n), math.copysign(1.0, tap.angle), pr.recovery_band, hold,
+            peak_len)
+        peaks.append(peak)
+        recs.append(rec)
+    return tuple(peaks), tuple(recs)
+
+
+def run_metrics(cfg: LabConfig, run: int, t: np.ndarray, z: np.ndarray, V: np.ndarray,
+                active: np.ndarray, status: int, fail_time: float) -> RunMetrics:
+    """Metrics of one run from its record (true state; ``active`` samples only).
+
+    ``rms_x = sqrt(mean x^2)``; ``voltage_tv_per_s = sum |V_k - V_{k-1}| / (n T)`` (the
+    chattering measure of :mod:`pendulab.evaluate.core`); ``saturated_fraction`` of samples
+    at the voltage limit; per tap the peak signed deflection ``sign(theta) alpha`` within
+    :data:`~pendulab.virtual_lab.taps.CALIBRATION_WINDOW` s and the recovery time (see
+    :func:`recovery`), NaN for taps at or after the failure.
+
+    Parameters
+    ----------
+    cfg
+        The configuration that ran.
+    run
+        The run's index (0-based; :attr:`RunMetrics.run` counts from 1).
+    t, z, V, active
+        The run's record: sample times ``(n,)``, true states ``(n, 4)``, applied voltages
+        ``(n,)`` and the mask of samples before the stop.
+    status, fail_time
+        The kernel's status code (:data:`REASONS`) and failure time (s).
+
+    Returns
+    -------
+    RunMetrics
+    """
+    act = np.asarray(active, bool)
+    peaks, recs = _tap_metrics(cfg, t, z[:, 2], int(act.sum()))
+    return RunMetrics(run + 1, status == 0, fail_time if status else math.nan,
+                      REASONS[status], *_signal_metrics(cfg, z[act, 0], z[act, 2], V[act]),
+                      peaks, recs)
