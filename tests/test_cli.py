@@ -62,7 +62,7 @@ def test_linearize_and_models(capsys):
     (["simulate", "--x0", "0,0,0.1"], "--x0 = '0,0,0.1' is out of range: allowed 4 comma-separated "
                                        "finite numbers"),
     (["simulate", "--x0", "0,0,a,0"], "--x0 = '0,0,a,0' is out of range"),
-    (["simulate", "--model", "cartpole"], "unknown model 'cartpole'"),
+    (["simulate", "--model", "cartpole"], "model = 'cartpole' is out of range: allowed one of"),
     (["simulate", "--duration", "-3"], "simulate: duration = -3 is out of range: "
                                         "allowed (0, inf) s"),
     (["simulate", "--duration", "abc"], "Invalid value for '--duration'"),
@@ -96,7 +96,8 @@ def test_console_script_exit_code():
     proc = subprocess.run([sys.executable, "-m", "pendulab", "simulate", "--model", "x"],
                           capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr.strip().startswith("pendulab: error: unknown model 'x'")
+    assert proc.stderr.strip().startswith(
+        "pendulab: error: get_model: model = 'x' is out of range: allowed one of")
     assert len(proc.stderr.strip().splitlines()) == 1
 
 

@@ -280,7 +280,7 @@ def good_policy(tmp_path):
     (("--policy", "{tmp}/bad.json"), "invalid JSON"),
     (("--policy", "{tmp}/wrong.json"), "field 'format'"),
     (("--policy", "{tmp}/p.json", "--policy", "{tmp}/p.json"), "given twice"),
-    (("--policy", "{tmp}/p.json", "--model", "nope"), "unknown model 'nope'"),
+    (("--policy", "{tmp}/p.json", "--model", "nope"), "model = 'nope' is out of range"),
     (("--policy", "{tmp}/p.json", "--episodes", 0), "evaluate: episodes = 0 is out of range: "
                                                      "allowed an integer >= 1"),
     (("--policy", "{tmp}/p.json", "--duration", 0.015), "duration = 0.015 is out of range: "
@@ -322,7 +322,7 @@ def test_command_errors(app, tmp_path, args, needle):
     ({"controllers": {"a": 3}}, "expected a pendulab Policy"),
     ({"models": []}, "at least one model"),
     ({"models": ["lab", "lab"]}, "given twice"),
-    ({"models": ["lab", "LTI"]}, "unknown model 'LTI'"),
+    ({"models": ["lab", "LTI"]}, "model = 'LTI' is out of range: allowed one of"),
     ({"episodes": 0}, "evaluate: episodes = 0 is out of range: allowed an integer >= 1"),
     ({"episodes": 2.5}, "evaluate: episodes = 2.5 is out of range: allowed an integer >= 1"),
     ({"episodes": True}, "evaluate: episodes = True is out of range"),

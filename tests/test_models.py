@@ -226,7 +226,7 @@ def test_registry_accepts_user_models_and_rejects_unknown_names():
     m = pl.register_model(pl.Model("test-free-cart", accel, "a free cart"), overwrite=True)
     assert pl.get_model("test-free-cart") is m
     np.testing.assert_allclose(m(np.zeros(4), 0.94), [0.0, 1.0, 0.0, 0.0])
-    with pytest.raises(pl.PendulabError, match="unknown model 'nope'"):
+    with pytest.raises(pl.PendulabError, match="model = 'nope' is out of range: allowed one of"):
         pl.get_model("nope")
     with pytest.raises(pl.PendulabError, match="already registered"):
         pl.register_model(pl.Model("lab", accel, ""))

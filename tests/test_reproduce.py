@@ -113,24 +113,34 @@ def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     assert json.loads((run / "lab" / "result.json").read_text())["runs"] == 2
 
 
-def test_bad_settings_are_one_line_errors(tmp_path, capsys):
-    with pytest.raises(PendulabError, match="roa_duration"):
+def test_bad_settings_are_one_line_errors():
+    with pytest.raises(PendulabError, match=r"StudyConfig: roa_duration = 0.5 is out of "
+                                            r"range: allowed \[1, inf\) s"):
         reproduce.PRESETS["smoke"].replace(roa_duration=0.5).validate()
-    with pytest.raises(PendulabError, match="unknown study setting"):
+    with pytest.raises(PendulabError, match="StudyConfig: unknown key roa_sample: allowed"):
         reproduce.PRESETS["smoke"].replace(roa_sample=3)
-    for argv, message in ((["--preset", "huge"], "reproduce: --preset = 'huge' is out of range: "
-                                                "allowed one of quick, full, smoke"),
-                          (["--full", "--quick"], "--full and --quick: choose one"),
-                          (["--roa-samples", "0"], "roa_samples must be an integer >= 1"),
-                          (["--sobol-samples", "48"], "power of 2"),
-                          (["--only", "plots"], "unknown stage(s) plots"),
-                          (["--set", "roa_duration=abc"], "roa_duration needs a float"),
-                          (["--set", "colour=red"], "expected KEY=VALUE with KEY one of"),
-                          (["--set", "roa_duration=0.5"], "roa_duration (0.5 s) is shorter")):
-        assert main(["reproduce", "--out", str(tmp_path / "r"), "--no-progress",
-                     *argv]) == 2
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--preset", "huge"],
+     "reproduce: --preset = 'huge' is out of range: allowed one of quick, full, smoke"),
+    (["--full", "--quick"], "--full and --quick: choose one"),
+    (["--roa-samples", "0"],
+     "StudyConfig: roa_samples = 0 is out of range: allowed an integer >= 1"),
+    (["--sobol-samples", "48"],
+     "sobol_samples = 48 is out of range: allowed 0 (skip) or a power of 2"),
+    (["--only", "plots"],
+     "run_study: only = 'plots' is out of range: allowed one of train, evaluate"),
+    (["--set", "roa_duration=abc"],
+     "--set: roa_duration = 'abc' is out of range: allowed a float"),
+    (["--set", "colour=red"],
+     "--set: KEY = 'colour' is out of range: allowed KEY=VALUE with KEY one of"),
+    (["--set", "roa_duration=0.5"], "roa_duration = 0.5 is out of range: allowed [1, inf) s"),
+])
+def test_bad_command_lines_are_one_line_errors(tmp_path, capsys, argv, message):
+    assert main(["reproduce", "--out", str(tmp_path / "r"), "--no-progress", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
 
 
 def test_report_tables_are_rendered_from_the_results(study):

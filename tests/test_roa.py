@@ -477,7 +477,7 @@ def test_command_adaptive_reports_the_paper(capsys, tmp_path):
     (("--controller", "zero", "--controller", "zero"),
      "--label: label 'zero on lab' is given twice"),
     (("--controller", "{tmp}/missing.json"), "not found"),
-    (("--model", "nope"), "unknown model 'nope'"),
+    (("--model", "nope"), "model = 'nope' is out of range: allowed one of"),
     (("--out", "{tmp}/file.txt"), "is not a folder"),
     (("--adaptive-growth", 0.5), "--adaptive-growth = 0.5 is out of range: allowed [1, inf)"),
     (("--adaptive-initial", 0), "--adaptive-initial = 0 is out of range: allowed an integer"),
@@ -524,7 +524,7 @@ def test_command_needs_a_controller(capsys, tmp_path):
     ({"interval": "wald"}, "ROAConfig: interval = 'wald' is out of range"),
     ({"confidence": 1}, "ROAConfig: confidence = 1 is out of range: allowed (0, 1)"),
     ({"adaptive": {"initial": 5}}, "ROAConfig: adaptive = <class 'dict'> is out of range"),
-    ({"integrator": "euler"}, "unknown integrator 'euler'"),
+    ({"integrator": "euler"}, "integrator = 'euler' is out of range: allowed one of"),
 ])
 def test_config_errors(kwargs, needle):
     args = {"systems": (roa.System("z", "lab", zero()),), **kwargs}
@@ -548,7 +548,7 @@ def test_adaptive_settings_errors(kwargs, needle):
 
 @pytest.mark.parametrize(("kwargs", "needle"), [
     ({"label": " "}, "System: label = ' ' is out of range: allowed a non-empty string"),
-    ({"model": "nope"}, "unknown model 'nope'"),
+    ({"model": "nope"}, "model = 'nope' is out of range: allowed one of"),
     ({"controller": 3}, "System 'z': controller = <class 'int'> is out of range"),
     ({"params": {"m_c": 1.0}}, "System 'z': params = <class 'dict'> is out of range"),
     ({"params": pendulab.Params(m_c=np.ones(3))}, "System 'z': params batch shape = (3,) is "

@@ -141,11 +141,11 @@ def test_long_horizon_40s(lab_mlp):
                                r"0\.0\]\] is out of range"),
     (dict(z0=[0.0, 0.0, np.nan, 0.0]), r"z0 = \[0\.0, 0\.0, nan, 0\.0\] is out of range"),
     (dict(z0="abcd"), r"z0 = 'abcd' is out of range"),
-    (dict(model="nope"), "unknown model 'nope'"),
+    (dict(model="nope"), "model = 'nope' is out of range: allowed one of"),
     (dict(step=0.1), r"local_sensitivity: step = 0\.1 is out of range: allowed \(0, 1e-06\]"),
     (dict(step=0.0), r"step = 0 is out of range"),
     (dict(voltage_limit=-1.0), r"voltage_limit = -1 is out of range: allowed \(0, inf\) V"),
-    (dict(integrator="euler"), "unknown integrator 'euler'"),
+    (dict(integrator="euler"), "integrator = 'euler' is out of range: allowed one of"),
     (dict(params=Params(m_c=np.array([1.0, 2.0]))), "local_sensitivity: params: expected one "
                                                     "pendulab Params set"),
     (dict(controller="zero"), "local_sensitivity: controller: expected a pendulab Policy"),

@@ -88,7 +88,7 @@ def test_batched_simulation_equals_single_runs():
     ({"control_period": 0.015}, r"control_period = 0.015 is out of range: allowed a "
                                 r"positive integer multiple of h \(0.01 s\)"),
     ({"duration": 0.005}, "positive integer multiple of the control period"),
-    ({"integrator": "euler"}, "unknown integrator 'euler'"),
+    ({"integrator": "euler"}, "integrator = 'euler' is out of range: allowed one of"),
     ({"voltage_limit": -1.0}, r"simulate: voltage_limit = -1 is out of range: "
                               r"allowed \(0, inf\) V"),
 ])

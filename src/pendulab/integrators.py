@@ -24,7 +24,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from pendulab.errors import PendulabError
+from pendulab._internal.validate import out_of_range
 from pendulab.models import Model, get_model
 from pendulab.params import Params
 
@@ -79,11 +79,10 @@ ORDER: dict[str, int] = {"semi-implicit-euler": 1, "rk4": 4}
 
 
 def get_integrator(name: str) -> Integrator:
-    try:
+    """The integrator registered as ``name`` (``semi-implicit-euler`` or ``rk4``)."""
+    if isinstance(name, str) and name in INTEGRATORS:
         return INTEGRATORS[name]
-    except (KeyError, TypeError):
-        raise PendulabError(f"unknown integrator {name!r}: choose one of "
-                            f"{', '.join(INTEGRATORS)}") from None
+    raise out_of_range("get_integrator", "integrator", name, "one of " + ", ".join(INTEGRATORS))
 
 
 def solve_reference(model: str | Model, z0: Any, ts: Any, params: Params | None = None,

@@ -32,6 +32,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from pendulab._internal.validate import out_of_range
 from pendulab.errors import PendulabError
 from pendulab.params import Params
 
@@ -214,13 +215,12 @@ def get_model(model: str | Model) -> Model:
     """Look a model up by name (or pass a :class:`Model` through)."""
     if isinstance(model, Model):
         return model
-    try:
+    if isinstance(model, str) and model in MODELS:
         return MODELS[model]
-    except (KeyError, TypeError):
-        raise PendulabError(f"unknown model {model!r}: choose one of "
-                            f"{', '.join(sorted(MODELS))}") from None
+    raise out_of_range("get_model", "model", model, "one of " + ", ".join(sorted(MODELS)))
 
 
+# The four built-in models, registered alike so that every tool finds them by name.
 lab = register_model(Model(
     "lab", lab_accelerations,
     "detailed nonlinear lab model, Lagrangian-consistent (paper eq. Sys2ndOrder, errata fixed)"))

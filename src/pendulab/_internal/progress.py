@@ -8,6 +8,7 @@ goes to stderr: stdout stays the command's result.
 >>> with ProgressRows(enabled=False) as rows:
 ...     task = rows.add("samples", total=10)
 ...     rows.update(task, 5, "1,000 samples/s")
+...     rows.advance(task, 2)
 """
 
 from __future__ import annotations
@@ -28,10 +29,12 @@ class ProgressRows:
         Columns of the label and of the bar.
     remaining
         Also show the estimated time remaining (runs whose rate is steady).
+    transient
+        Clear the rows when the run ends (for a step inside a longer command).
     """
 
     def __init__(self, enabled: bool = True, *, label_width: int = 18, bar_width: int = 20,
-                 remaining: bool = True) -> None:
+                 remaining: bool = True, transient: bool = False) -> None:
         self._progress: Any = None
         if not enabled:
             return
@@ -50,7 +53,8 @@ class ProgressRows:
                    TextColumn("{task.fields[info]}"), TimeElapsedColumn()]
         if remaining:
             columns.append(TimeRemainingColumn())
-        self._progress = Progress(*columns, console=Console(stderr=True))
+        self._progress = Progress(*columns, console=Console(stderr=True),
+                                  transient=transient)
 
     def __enter__(self) -> ProgressRows:
         if self._progress is not None:
@@ -73,3 +77,8 @@ class ProgressRows:
             return
         fields = {} if info is None else {"info": info}
         self._progress.update(task, completed=completed, **fields)
+
+    def advance(self, task: int, units: int = 1) -> None:
+        """Count ``units`` more finished units on a row."""
+        if self._progress is not None:
+            self._progress.advance(task, units)

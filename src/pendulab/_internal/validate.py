@@ -179,16 +179,3 @@ def parse_ints(text: str, field: str, *, low: int | None = None, where: str = ""
     if not out or len(set(out)) != len(out) or (low is not None and min(out) < low):
         raise out_of_range(where, field, text, allowed)
     return out
-
-
-# -- legacy signatures, kept only while callers move to the check_* functions above ----------
-def count(name: str, value: Any, minimum: int = 1) -> int:
-    return check_integer("", name, value, low=minimum)
-
-
-def seed(value: Any) -> int:
-    return check_seed("", value)
-
-
-def positive(name: str, value: Any, unit: str | None = None) -> float:
-    return check_positive("", name, value, unit)

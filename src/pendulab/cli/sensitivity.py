@@ -211,18 +211,15 @@ def _run_systems(systems: list[tuple[str, Any]], box: Any, *, samples: int,
                  ) -> tuple[list[Any], list[Any]]:
     """The DGSM (and SALib's indices, unless ``sobol_samples`` is 0) of every system,
     under one progress bar per system."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
+    from pendulab._internal.progress import ProgressRows
     from pendulab.params import NAMES
     from pendulab.sensitivity import dgsm
 
     per_system = samples + sobol_samples * (len(NAMES) + 2)
     results, sobols = [], []
-    with Progress("[progress.description]{task.description}", BarColumn(),
-                  MofNCompleteColumn(), "runs", TimeRemainingColumn(),
-                  disable=not progress, transient=True) as bar:
+    with ProgressRows(progress, label_width=24, transient=True) as bar:
         for name, sys in systems:
-            task = bar.add_task(name, total=per_system)
+            task = bar.add(name[:24], per_system, "runs")
             step = lambda k, task=task: bar.advance(task, k)  # noqa: E731
             results.append(dgsm.global_sensitivity(sys, box, samples=samples, seed=seed,
                                                    n_bootstrap=bootstrap, label=name,

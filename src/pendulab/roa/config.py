@@ -252,6 +252,9 @@ class ROAConfig:
         """The box's high corner (4,)."""
         return np.asarray(self.box[1])
 
+    # The same two step counts as pendulab.evaluate.core.EvalSettings, on purpose: each
+    # study names its own windows (the studies may not import each other); both count
+    # through simulation.steps_in, the one home of the arithmetic.
     @property
     def n_plant_steps(self) -> int:
         """Plant steps of one run, ``duration / h``."""

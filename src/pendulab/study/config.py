@@ -4,11 +4,18 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
 
-from pendulab.errors import PendulabError
+from pendulab._internal.validate import (
+    check_bool,
+    check_integer,
+    check_keys,
+    check_number,
+    check_positive,
+    check_seed,
+    out_of_range,
+)
 from pendulab.train.config import parse_seeds
 from pendulab.virtual_lab.config import load_config, parse_taps
 
@@ -40,39 +47,32 @@ class StudyConfig:
     gif: bool = True
 
     def replace(self, **changes: Any) -> StudyConfig:
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
-        if unknown:
-            raise PendulabError(f"unknown study setting(s) {', '.join(sorted(unknown))}; "
-                                f"allowed {', '.join(f.name for f in dataclasses.fields(self))}")
+        """A copy with some settings changed (names checked; values by :meth:`validate`)."""
+        check_keys("StudyConfig", changes, [f.name for f in dataclasses.fields(self)])
         return dataclasses.replace(self, **changes)
 
     def validate(self) -> StudyConfig:
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
-                isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds):
-            raise PendulabError(f"seeds must be distinct integers >= 0, got {self.seeds!r}")
+        """Check every setting (one line naming the first bad one); return ``self``."""
+        where = "StudyConfig"
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise out_of_range(where, "seeds", self.seeds, "distinct integers >= 0")
+        for s in self.seeds:
+            check_seed(where, s, "seeds")
         for name, lo in (("max_episodes", 100), ("eval_episodes", 1), ("dgsm_samples", 2),
-                         ("roa_samples", 1), ("lab_runs", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise PendulabError(f"{name} must be an integer >= {lo}, got {v!r}")
-        for name in ("sobol_samples", "roa_adaptive_samples"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise PendulabError(f"{name} must be an integer >= 0 (0 = skip), got {v!r}")
+                         ("roa_samples", 1), ("lab_runs", 1), ("sobol_samples", 0),
+                         ("roa_adaptive_samples", 0)):
+            check_integer(where, name, getattr(self, name), low=lo)
         if self.sobol_samples & (self.sobol_samples - 1):
-            raise PendulabError(f"sobol_samples must be 0 or a power of 2, got "
-                                f"{self.sobol_samples}")
-        for name in ("eval_duration", "sens_horizon", "timing_horizon", "dgsm_horizon",
-                     "roa_duration"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not (
-                    math.isfinite(v) and v > 0):
-                raise PendulabError(f"{name} must be a number of seconds > 0, got {v!r}")
-        load_config(self.lab_preset)          # unknown preset or bad file: fail now,
-        parse_taps(self.lab_taps, "lab_taps")  # not after the training stage
-        if self.roa_duration < 1.0:
-            raise PendulabError(f"roa_duration ({self.roa_duration:g} s) is shorter than the "
-                                "final 1 s window of the success test; allowed >= 1")
+            raise out_of_range(where, "sobol_samples", self.sobol_samples,
+                               "0 (skip) or a power of 2")
+        for name in ("eval_duration", "sens_horizon", "timing_horizon", "dgsm_horizon"):
+            check_positive(where, name, getattr(self, name), "s")
+        # the success test looks at the final second of each run
+        check_number(where, "roa_duration", self.roa_duration, low=1.0, unit="s")
+        check_bool(where, "gif", self.gif)
+        # an unknown preset or bad taps fail now, not after the training stage
+        load_config(self.lab_preset, field="lab_preset", where=where)
+        parse_taps(self.lab_taps, "lab_taps")
         return self
 
     def as_dict(self) -> dict[str, Any]:
@@ -83,29 +83,32 @@ class StudyConfig:
 
 def parse_setting(item: str) -> tuple[str, Any]:
     """``KEY=VALUE`` for one :class:`StudyConfig` field, VALUE read as the field's type
-    (``seeds`` as ``0-3`` or ``0,2``; booleans as true/false)."""
+    (``seeds`` as ``0-3`` or ``0,2``; booleans as true/false).
+
+    >>> parse_setting("roa_samples=4096")
+    ('roa_samples', 4096)
+    """
     key, sep, text = item.partition("=")
     key, text = key.strip().replace("-", "_"), text.strip()
-    fields = {f.name: f for f in dataclasses.fields(StudyConfig)}
+    fields = [f.name for f in dataclasses.fields(StudyConfig)]
     if not sep or key not in fields:
-        raise PendulabError(f"--set {item!r}: expected KEY=VALUE with KEY one of "
-                            f"{', '.join(fields)}")
+        raise out_of_range("--set", "KEY", key if sep else item,
+                           "KEY=VALUE with KEY one of " + ", ".join(fields))
     default = getattr(StudyConfig(), key)
+    if key == "seeds":
+        return key, tuple(parse_seeds(text))
     try:
-        if key == "seeds":
-            return key, parse_seeds(text)
         if isinstance(default, bool):
-            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            if text.lower() not in _BOOLEANS:
                 raise ValueError
             return key, text.lower() in ("true", "1", "yes")
-        if isinstance(default, int):
-            return key, int(text)
-        if isinstance(default, float):
-            return key, float(text)
-        return key, text
+        return key, type(default)(text)
     except ValueError:
-        raise PendulabError(f"--set {item!r}: {key} needs a {type(default).__name__}"
-                            ) from None
+        allowed = "true or false" if isinstance(default, bool) else f"a {type(default).__name__}"
+        raise out_of_range("--set", key, text, allowed) from None
+
+
+_BOOLEANS = ("true", "false", "1", "0", "yes", "no")
 
 
 PRESETS: dict[str, StudyConfig] = {

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from pendulab._internal.io import atomic_write_text
+from pendulab._internal.validate import check_choice
 from pendulab.errors import PendulabError
 from pendulab.study.config import FORMAT, PRESETS, StudyConfig
 from pendulab.study.stage import (
@@ -70,10 +71,8 @@ def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,
     names = [s.name for s in STAGES]
     last = len(STAGES) - 1
     if only:
-        bad = [n for n in only if n not in names]
-        if bad:
-            raise PendulabError(f"unknown stage(s) {', '.join(bad)}; allowed "
-                                f"{', '.join(names)}")
+        for n in only:
+            check_choice("run_study", "only", n, names)
         last = max(names.index(n) for n in only)
     keys = stage_keys(cfg, STAGES[:last + 1])
     results: dict[str, dict[str, Any]] = {}
