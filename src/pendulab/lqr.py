@@ -45,7 +45,33 @@ def lqr(A: Any, B: Any, Q: Any, R: Any) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def design(model: str | Model = "lab", params: Params | None = None,
            Q: Any = DEFAULT_Q, R: Any = DEFAULT_R, *, voltage_limit: float = 10.0) -> Policy:
-    """LQR policy ``V = -K z`` for ``model`` linearized at the upright equilibrium."""
+    """LQR policy ``V = -K z`` for ``model`` linearized at the upright equilibrium.
+
+    Parameters
+    ----------
+    model : str or Model
+        Linearized at ``z = 0, V = 0`` with :func:`~pendulab.models.linearize`.
+    params : Params, optional
+        Default: the paper's table.
+    Q : 4 weights or a 4x4 matrix
+        State weights in the order ``x, x_dot, alpha, alpha_dot``.
+    R : float
+        Voltage weight (> 0).
+    voltage_limit : float
+        The policy's saturation (V).
+
+    Returns
+    -------
+    Policy
+        One linear layer ``-K``; ``metadata`` holds ``K``, ``Q``, ``R`` and the
+        closed-loop poles.
+
+    Examples
+    --------
+    >>> policy = design("lab")
+    >>> [round(k, 2) for k in policy.metadata["K"]]
+    [-41.83, -47.93, 190.44, 28.49]
+    """
     f = get_model(model)
     A, B = linearize(f, 0.0, 0.0, params)
     K, _, E = lqr(np.asarray(A), np.asarray(B), Q, R)

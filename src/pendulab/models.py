@@ -212,7 +212,11 @@ def register_model(model: Model, *, overwrite: bool = False) -> Model:
 
 
 def get_model(model: str | Model) -> Model:
-    """Look a model up by name (or pass a :class:`Model` through)."""
+    """Look a model up by name (or pass a :class:`Model` through).
+
+    >>> get_model("lab").name
+    'lab'
+    """
     if isinstance(model, Model):
         return model
     if isinstance(model, str) and model in MODELS:
@@ -237,9 +241,37 @@ lti = register_model(Model(
 
 def linearize(model: str | Model, z_eq: Any = 0.0, V_eq: Any = 0.0,
               params: Params | None = None) -> tuple[jax.Array, jax.Array]:
-    """Jacobians (A, B) of ``f`` at ``(z_eq, V_eq)`` by forward-mode AD.
+    r"""Jacobians of ``f`` at ``(z_eq, V_eq)`` by forward-mode AD:
 
-    ``A = df/dz`` has shape (4, 4) and ``B = df/dV`` shape (4, 1), as in python-control.
+    .. math::
+
+        A = \frac{\partial f}{\partial z}\Big|_{(z_{eq}, V_{eq})}, \qquad
+        B = \frac{\partial f}{\partial V}\Big|_{(z_{eq}, V_{eq})}
+
+    so that ``d(dz)/dt ~ A dz + B dV`` near the equilibrium.
+
+    Parameters
+    ----------
+    model : str or Model
+        The plant.
+    z_eq : array_like, shape (4,) or scalar
+        Equilibrium state (default: upright at rest).
+    V_eq : float
+        Equilibrium voltage.
+    params : Params, optional
+        Default: the paper's table.
+
+    Returns
+    -------
+    A : jax.Array, shape (4, 4)
+    B : jax.Array, shape (4, 1)
+        As python-control expects.
+
+    Examples
+    --------
+    >>> A, B = linearize("lti")
+    >>> bool(jnp.allclose(A, lti_matrices(Params())[0]))   # LTI: its own linearization
+    True
     """
     f = get_model(model)
     p = Params() if params is None else params

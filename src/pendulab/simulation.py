@@ -150,11 +150,48 @@ def simulate(model: str | Model, controller: Callable[[Any], Any], z0: Any,
              control_period: float | None = None, integrator: str = "semi-implicit-euler",
              voltage_limit: float = DEFAULT_VOLTAGE_LIMIT, check_finite: bool = True,
              ) -> Trajectory:
-    """Simulate the closed loop from ``z0`` (shape ``(..., 4)``) for ``duration`` seconds.
+    r"""Simulate the closed loop from ``z0`` for ``duration`` seconds.
 
-    Leading axes of ``z0``, of the parameter leaves and of the controller's weights
-    broadcast against each other. Raises :class:`PendulabError` if a state becomes NaN
-    or inf (``check_finite``), naming the first time it happened.
+    Every control period ``T = control_period`` (a multiple of ``h``) the controller is
+    sampled and its voltage held (zero-order hold) while the plant integrates:
+
+    .. math::
+
+        V_k = \mathrm{clip}(\pi(z(kT)), -V_{max}, V_{max}), \qquad
+        \dot z = f(z, V_k, p) \ \text{on}\ [kT, (k+1)T)
+
+    (:func:`control_step`). Leading axes of ``z0``, of the parameter leaves and of the
+    controller's weights broadcast against each other.
+
+    Parameters
+    ----------
+    model : str or Model
+        ``"lab"``, ``"lab-as-printed"``, ``"simplified"``, ``"lti"`` or a registered model.
+    controller : callable
+        ``z (..., 4) -> V``, e.g. a :class:`~pendulab.controllers.Policy`.
+    z0 : array_like, shape (..., 4)
+        Initial state ``(x, x_dot, alpha, alpha_dot)`` in SI units.
+    duration : float
+        Seconds, a whole number of control periods.
+    params : Params, optional
+        The physical parameters (default: the paper's table); may be batched.
+    h, control_period, integrator, voltage_limit
+        Plant step (s), controller period (s, default ``h``), ``"semi-implicit-euler"``
+        or ``"rk4"``, and the saturation (V).
+    check_finite : bool
+        Raise :class:`PendulabError` naming the first time a state became NaN or inf.
+
+    Returns
+    -------
+    Trajectory
+        ``t`` (n + 1,), ``z`` (..., n + 1, 4) and the held ``V`` (..., n + 1).
+
+    Examples
+    --------
+    >>> import pendulab as pl
+    >>> tr = pl.simulate("lti", pl.zero(), [0.0, 0.0, 0.01, 0.0], 0.5)
+    >>> tr.z.shape, bool(tr.z[-1, 2] > 0.01)    # uncontrolled: it falls
+    ((51, 4), True)
     """
     f = get_model(model)
     get_integrator(integrator)

@@ -306,14 +306,15 @@ def rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: Any
             jnp.moveaxis(z_fin, 0, 1).reshape(S, E, 4), t_end)
 
 
-def _seed_gradient(spec: KernelSpec, hp: Hyper, args: tuple) -> Any:
-    """One seed's gradient: ``args`` = (layers, s (T, E, 4), a (T, E), R (E,)).
+def _seed_gradient(spec: KernelSpec, hp: Hyper, t: Any, args: tuple) -> Any:
+    """One seed's gradient: ``args`` = (layers, s (T, E, 4), a (T, E), R (E,)); ``t`` the
+    step indices (T, 1), made once outside the loop over seeds (made inside it, XLA gets
+    a different program than the one ``benchmarks/bench_train.py`` measured).
 
     Blocks of ``grad_block`` steps up to its longest episode: entries past an episode's
     end are zeroed and weighted 0, so they add exactly 0.
     """
     B, E, T = spec.grad_block, spec.episodes_per_update, spec.horizon
-    t = jnp.arange(T)[:, None]
 
     def block_loss(p, sb, ab, wb, vb):
         # masked entries become zeros *before* the network (a NaN there would otherwise
@@ -382,7 +383,7 @@ def reinforce_gradient(spec: KernelSpec, hp: Hyper, params: tuple, s: Any, a: An
     # body and fuse it differently (another rounding than the same seed among several).
     n_seeds = jax.lax.optimization_barrier(jnp.int32(ret.shape[0]))
     s, a = jnp.moveaxis(s, 1, 0), jnp.moveaxis(a, 1, 0)
-    one_seed = partial(_seed_gradient, spec, hp)
+    one_seed = partial(_seed_gradient, spec, hp, jnp.arange(spec.horizon)[:, None])
 
     def seed_body(i, grads):
         take = partial(jax.lax.dynamic_index_in_dim, index=i, axis=0, keepdims=False)
