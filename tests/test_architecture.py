@@ -126,6 +126,16 @@ MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 60
 
 
+def _code_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    """A function's lines without its docstring (numpydoc sections and equations are
+    wanted, not counted)."""
+    body = node.body
+    if (len(body) > 1 and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+        return (node.end_lineno - node.lineno + 1) - (body[0].end_lineno - body[0].lineno + 1)
+    return node.end_lineno - node.lineno + 1
+
+
 def test_modules_and_functions_are_short():
     long_modules, long_functions = [], []
     for name, path in MODULES.items():
@@ -134,7 +144,7 @@ def test_modules_and_functions_are_short():
             long_modules.append(f"{name}: {text.count(chr(10))} lines")
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
-                size = node.end_lineno - node.lineno + 1
+                size = _code_lines(node)
                 key = f"{name}.{node.name}"
                 if size > MAX_FUNCTION_LINES and key not in LONG_FUNCTIONS:
                     long_functions.append(f"{key}: {size} lines")

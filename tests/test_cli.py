@@ -101,6 +101,18 @@ def test_console_script_exit_code():
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_version_from_the_command_and_python_m(capsys):
+    import pendulab
+
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and out.strip() == f"pendulab {pendulab.__version__}"
+    proc = subprocess.run([sys.executable, "-m", "pendulab", "--version"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == f"pendulab {pendulab.__version__}"
+    from importlib.metadata import version
+    assert version("pendulab") == pendulab.__version__   # one home: _internal/version.py
+
+
 def test_outputs_get_normal_permissions(tmp_path):
     import os
     import stat

@@ -85,18 +85,21 @@ def good_dict():
 
 
 @pytest.mark.parametrize("mutate, message", [
-    (lambda d: d.update(format="other/1"), "field 'format' must be"),
+    (lambda d: d.update(format="other/1"),
+     "bad.json: format = 'other/1' is out of range: allowed 'pendulab.policy/1'"),
     (lambda d: d.update(layers=[]), "'layers' must be a non-empty list"),
     (lambda d: d["layers"][0].update(weight=[[1.0, 2.0]]), r"weight must have shape \(out, 4\)"),
     (lambda d: d["layers"][0].update(bias=[1.0, 2.0]), r"bias must have shape \(1,\)"),
-    (lambda d: d["layers"][0].update(activation="tanh"), "activation must be one of"),
+    (lambda d: d["layers"][0].update(activation="tanh"),
+     r"layers\[0\].activation = 'tanh' is out of range: allowed one of relu, none"),
     (lambda d: d["layers"][0].update(weight=[[1.0, float("nan"), 0.0, 0.0]]), "NaN or inf"),
     (lambda d: d["layers"][0].pop("bias"), "missing field 'bias'"),
     (lambda d: d.update(output_scale=-1), r"bad.json: output_scale = -1 is out of range: "
                                            r"allowed \(0, inf\)"),
     (lambda d: d.update(voltage_limit="10"), r"voltage_limit = '10' is out of range: "
                                               r"allowed \(0, inf\) V"),
-    (lambda d: d.update(state_order=["alpha", "x", "x_dot", "alpha_dot"]), "state_order"),
+    (lambda d: d.update(state_order=["alpha", "x", "x_dot", "alpha_dot"]),
+     r"state_order = \['alpha', 'x', 'x_dot', 'alpha_dot'\] is out of range"),
     (lambda d: d["layers"][0].update(weight=[[1.0] * 4] * 2, bias=[0.0, 0.0]),
      "last layer must have 1 output"),
 ])

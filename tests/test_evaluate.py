@@ -278,7 +278,7 @@ def good_policy(tmp_path):
     ((), "--policy: give at least one"),
     (("--policy", "{tmp}/missing.json"), "not found"),
     (("--policy", "{tmp}/bad.json"), "invalid JSON"),
-    (("--policy", "{tmp}/wrong.json"), "field 'format'"),
+    (("--policy", "{tmp}/wrong.json"), "format = 'other' is out of range"),
     (("--policy", "{tmp}/p.json", "--policy", "{tmp}/p.json"), "given twice"),
     (("--policy", "{tmp}/p.json", "--model", "nope"), "model = 'nope' is out of range"),
     (("--policy", "{tmp}/p.json", "--episodes", 0), "evaluate: episodes = 0 is out of range: "

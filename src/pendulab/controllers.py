@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pendulab._internal.io import atomic_write_text
-from pendulab._internal.validate import check_positive, parse_floats
+from pendulab._internal.validate import check_choice, check_positive, out_of_range, parse_floats
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
 
@@ -160,10 +160,10 @@ class Policy:
         if not isinstance(data, Mapping):
             raise fail("expected a JSON object")
         if data.get("format") != FORMAT:
-            raise fail(f"field 'format' must be {FORMAT!r}, got {data.get('format')!r}")
+            raise out_of_range(source, "format", data.get("format"), repr(FORMAT))
         order = data.get("state_order", list(STATE_NAMES))
         if list(order) != list(STATE_NAMES):
-            raise fail(f"field 'state_order' must be {list(STATE_NAMES)}, got {order!r}")
+            raise out_of_range(source, "state_order", order, str(list(STATE_NAMES)))
         layers = data.get("layers")
         if not isinstance(layers, list) or not layers:
             raise fail("field 'layers' must be a non-empty list")
@@ -185,8 +185,7 @@ class Policy:
                            f"got {W.shape}")
             if b.shape != (W.shape[0],):
                 raise fail(f"layers[{i}].bias must have shape ({W.shape[0]},), got {b.shape}")
-            if act not in ACTIVATIONS:
-                raise fail(f"layers[{i}].activation must be one of {ACTIVATIONS}, got {act!r}")
+            check_choice(source, f"layers[{i}].activation", act, ACTIVATIONS)
             if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
                 raise fail(f"layers[{i}] contains NaN or inf")
             weights.append(W)
