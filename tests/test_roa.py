@@ -415,7 +415,7 @@ def test_command_end_to_end(capsys, tmp_path, net):
     code, stdout, err = run(capsys, *args)
     assert code == 0, err
     assert {p.name for p in out.iterdir()} == {"summary.json", "samples.npz", "roa.png",
-                                               "run.json", "chunks"}
+                                               "run.json", "chunks", ".pendulab.lock"}
     assert len(list((out / "chunks").glob("chunk-*.npz"))) == 3
     png = (out / "roa.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) < 600_000

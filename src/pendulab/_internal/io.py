@@ -1,12 +1,27 @@
-"""Atomic file writes: a reader never sees a half-written file, a crash never leaves one."""
+"""File writes that lose nothing: a reader never sees a half-written file, a crash never
+leaves one, and an error names the file the user asked for.
+
+* A regular file (or a new one) is written to a temporary file in the same folder and
+  renamed over the target (atomic on POSIX), with the usual permissions (0666 minus the
+  umask, not ``mkstemp``'s 0600).
+* A symbolic link is followed: its target is replaced, the link stays.
+* A device or a FIFO (``/dev/null``, ``/dev/stdout``, a named pipe) is written straight
+  through: renaming over it would replace the device with a regular file.
+* A folder is refused in one line (``--out .``).
+* Any ``OSError`` (a full disk, a read-only folder) is raised again with the *output*
+  path as its filename, never the temporary file's, and the temporary file is removed.
+"""
 
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 import tomllib
 from pathlib import Path
 from typing import Any
+
+from pendulab.errors import PendulabError
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "read_toml"]
 
@@ -17,12 +32,21 @@ def _umask() -> int:
     return mask
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename.
+def _target(path: Path) -> tuple[Path, int | None]:
+    """The file to write (symlinks followed) and its mode, or None if it does not exist."""
+    real = Path(os.path.realpath(path))
+    try:
+        return real, os.stat(real).st_mode
+    except FileNotFoundError:
+        return real, None
 
-    The file gets the usual permissions (0666 minus the umask), not mkstemp's 0600.
-    """
-    path = Path(path)
+
+def _write_through(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+
+
+def _write_replacing(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -37,18 +61,42 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see the module docstring for special files).
+
+    Raises
+    ------
+    PendulabError
+        ``path`` is a folder.
+    OSError
+        The write failed (``filename`` is ``path``); the old content is intact.
+    """
+    given = Path(path)
+    target, mode = _target(given)
+    if mode is not None and stat.S_ISDIR(mode):
+        raise PendulabError(f"{given}: is a folder; give a file name to write")
+    try:
+        if mode is not None and not stat.S_ISREG(mode):
+            _write_through(target, data)      # a device or a FIFO: never replace it
+        else:
+            _write_replacing(target, data)
+    except OSError as err:
+        raise OSError(err.errno, err.strerror or str(err), str(given)) from None
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
+    """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def read_toml(path: str | Path, label: str, *, missing_hint: str = "") -> dict[str, Any]:
     """Parse a TOML file; a missing or malformed file is a one-line PendulabError that
     starts with ``label`` (e.g. "parameter file rig.toml")."""
-    from pendulab.errors import PendulabError
-
     try:
         return tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
         raise PendulabError(f"{label}: not found{missing_hint}") from None
     except tomllib.TOMLDecodeError as err:
         raise PendulabError(f"{label}: invalid TOML ({err})") from None
+    except UnicodeDecodeError:
+        raise PendulabError(f"{label}: not a text file (not UTF-8)") from None

@@ -16,6 +16,7 @@ from typing import Annotated, Any
 
 import typer
 
+from pendulab._internal.lock import RunLock
 from pendulab._internal.progress import ProgressRows
 from pendulab.errors import PendulabError
 from pendulab.stats import interval
@@ -213,8 +214,11 @@ def roa_cmd(
     except PendulabError as err:
         raise _as_option(err) from None
     bar = _Bar(config, progress)
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out} exists and is not a folder")
     try:
-        with bar:
+        # the folder's lock before the progress rows: a refused run draws nothing
+        with RunLock(out, "region-of-attraction study"), bar:
             result = run_study(config, seed, out, callback=bar.update, plot=plot)
     except KeyboardInterrupt:
         typer.echo(f"interrupted; finished chunks are in {out / 'chunks'}: rerun the same "

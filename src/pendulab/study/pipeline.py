@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from pendulab._internal.io import atomic_write_text
+from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_choice
 from pendulab.errors import PendulabError
 from pendulab.study.config import FORMAT, PRESETS, StudyConfig
@@ -65,7 +66,12 @@ def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,
     run = Path(run_dir)
     if run.exists() and not run.is_dir():
         raise PendulabError(f"run directory {run} exists and is not a folder")
-    run.mkdir(parents=True, exist_ok=True)
+    with RunLock(run, "study"):          # two studies in one folder would mix stages
+        return _run_locked(run, cfg, only, progress, log)
+
+
+def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None, progress: bool,
+                log: Callable[[str], None]) -> dict[str, dict[str, Any]]:
     atomic_write_text(run / "study.json", json.dumps(
         {"format": FORMAT, "config": cfg.as_dict()}, indent=1) + "\n")
     names = [s.name for s in STAGES]

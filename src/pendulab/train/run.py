@@ -34,6 +34,7 @@ import jax
 import numpy as np
 
 from pendulab._internal.io import atomic_write_text, read_toml
+from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_integer
 from pendulab.errors import PendulabError
 from pendulab.params import Params
@@ -129,12 +130,14 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = False,
     cfg = config.resolved()
     n_dev = choose_devices(len(cfg.seeds), devices, "train")
     out = Path(out_dir)
-    if (out / "config.toml").exists():
-        raise PendulabError(f"output folder {out} already holds a training run; resume it "
-                            "(--resume) or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "config.toml", cfg.to_toml())
-    return _Session(cfg, out, initial_state(cfg), 0.0, 0, n_dev).run(progress, callback)
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"output folder {out} exists and is not a folder")
+    with RunLock(out, "training run"):
+        if (out / "config.toml").exists():
+            raise PendulabError(f"output folder {out} already holds a training run; resume "
+                                "it (--resume) or choose another --out")
+        atomic_write_text(out / "config.toml", cfg.to_toml())
+        return _Session(cfg, out, initial_state(cfg), 0.0, 0, n_dev).run(progress, callback)
 
 
 def load_config(out_dir: str | Path) -> TrainConfig:
@@ -156,6 +159,13 @@ def resume(out_dir: str | Path, *, max_episodes: int | None = None, progress: bo
     other arguments are those of :func:`train`.
     """
     out = Path(out_dir)
+    load_config(out)                      # not a run folder: say so before locking it
+    with RunLock(out, "training run"):    # another run on it would duplicate rows
+        return _resume_locked(out, max_episodes, progress, devices, callback)
+
+
+def _resume_locked(out: Path, max_episodes: int | None, progress: bool,
+                   devices: int | None, callback: Callback | None) -> TrainResult:
     cfg = load_config(out)
     n_dev = choose_devices(len(cfg.seeds), devices, "resume")
     ckpt = out / "checkpoint.npz"
