@@ -71,7 +71,10 @@ def test_linearize_and_models(capsys):
                                                  "allowed a positive integer multiple of h"),
     (["simulate", "--nope"], "No such option"),
     (["lqr", "--R", "0"], "lqr: R = [[0.0]] is out of range: allowed a "
-                              "positive definite"),
+                              "finite positive definite"),
+    (["lqr", "--R", "nan"], "lqr: R = [[nan]] is out of range"),
+    (["lqr", "--R", "inf"], "lqr: R = [[inf]] is out of range"),
+    (["lqr", "--R", "1e300"], "lqr: no stabilising Riccati solution"),
     (["lqr", "--Q", "1,2"], "--Q = '1,2' is out of range: allowed 4 comma-separated"),
     (["params", "show", "--file", "nothere.toml"], "nothere.toml: not found"),
 ])
@@ -99,6 +102,14 @@ def test_console_script_exit_code():
     assert proc.stderr.strip().startswith(
         "pendulab: error: get_model: model = 'x' is out of range: allowed one of")
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_lqr_on_an_overflowing_parameter_file_is_one_line(capsys, tmp_path):
+    rig = tmp_path / "rig.toml"
+    rig.write_text("[params]\nl_p = 1e300\n")
+    code, _, err = run(capsys, "lqr", "--params", str(rig), "--out", str(tmp_path / "k.json"))
+    assert code == 2 and err.count("\n") == 1 and "lqr: " in err and "Traceback" not in err
+    assert not (tmp_path / "k.json").exists()
 
 
 def test_version_from_the_command_and_python_m(capsys):

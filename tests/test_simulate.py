@@ -143,7 +143,7 @@ def test_lqr_gain_satisfies_riccati():
     assert np.max(np.abs(residual)) < 1e-8 * np.max(np.abs(S))
     np.testing.assert_allclose(K, np.linalg.solve(R, B.T @ S))
     with pytest.raises(pl.PendulabError,
-                       match=r"lqr: R = \[\[-1.0\]\] is out of range: allowed a positive definite"):
+                       match=r"lqr: R = \[\[-1.0\]\] is out of range: allowed a finite positive"):
         lqr.lqr(A, B, Q, -1.0)
     with pytest.raises(pl.PendulabError, match=r"lqr: Q.shape = \(3, 3\) is out of range: "
                                                r"allowed \(4,\) weights or \(4, 4\)"):

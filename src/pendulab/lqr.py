@@ -14,6 +14,7 @@ import scipy.linalg
 
 from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy, linear
+from pendulab.errors import PendulabError
 from pendulab.models import Model, get_model, linearize
 from pendulab.params import Params
 
@@ -25,21 +26,39 @@ DEFAULT_R: float = 0.02
 
 
 def lqr(A: Any, B: Any, Q: Any, R: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous-time LQR: returns (K, S, E), gain, Riccati solution, closed-loop poles."""
+    """Continuous-time LQR: returns (K, S, E), gain, Riccati solution, closed-loop poles.
+
+    ``K = R^-1 B' S`` with ``S`` the stabilising solution of
+    ``A'S + SA - S B R^-1 B' S + Q = 0``; ``E`` the eigenvalues of ``A - B K``.
+    """
     A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
     n = A.shape[0]
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        # e.g. a parameter file with l_p = 1e300: the linearization overflows
+        raise out_of_range("lqr", "A, B", "not finite", "finite matrices (check the "
+                           "parameters the model was linearized with)")
     Q = np.diag(np.asarray(Q, dtype=float)) if np.ndim(Q) == 1 else np.asarray(Q, float)
     R = np.atleast_2d(np.asarray(R, dtype=float))
     if Q.shape != (n, n):
         raise out_of_range("lqr", "Q.shape", Q.shape, f"({n},) weights or ({n}, {n})")
-    if R.shape != (B.shape[1], B.shape[1]) or np.any(np.linalg.eigvalsh(R) <= 0):
+    # finiteness first: NaN passes an eigenvalue test (every comparison with NaN is False)
+    if R.shape != (B.shape[1], B.shape[1]) or not np.all(np.isfinite(R)) or np.any(
+            np.linalg.eigvalsh(R) <= 0):
         raise out_of_range("lqr", "R", R.tolist(),
-                           f"a positive definite {B.shape[1]}x{B.shape[1]} matrix")
-    if np.any(np.linalg.eigvalsh((Q + Q.T) / 2) < 0) or not np.all(np.isfinite(Q)):
+                           f"a finite positive definite {B.shape[1]}x{B.shape[1]} matrix")
+    if not np.all(np.isfinite(Q)) or np.any(np.linalg.eigvalsh((Q + Q.T) / 2) < 0):
         raise out_of_range("lqr", "Q", Q.tolist(), "finite and positive semi-definite")
-    S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    try:
+        S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as err:
+        raise PendulabError(f"lqr: no stabilising Riccati solution for this linearization and "
+                            f"these Q, R "
+                            f"({' '.join(str(err).split())})") from None
     K = np.linalg.solve(R, B.T @ S)
     E = np.linalg.eigvals(A - B @ K)
+    if not (np.all(np.isfinite(K)) and np.all(E.real < 0)):
+        raise PendulabError("lqr: the design is not finite and stabilising; scale Q and R "
+                            "to moderate values")
     return K, S, E
 
 
