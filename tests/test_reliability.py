@@ -138,6 +138,13 @@ def test_a_killed_run_leaves_no_stale_lock(tmp_path):
         pass
 
 
+def test_a_file_is_not_a_run_folder(tmp_path):
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(PendulabError, match="f: exists and is not a folder"):
+        with RunLock(tmp_path / "f"):
+            pass
+
+
 def test_the_lock_is_reentrant_in_one_process(tmp_path):
     with RunLock(tmp_path / "r"), RunLock(tmp_path / "r"):
         pass

@@ -40,6 +40,8 @@ class RunLock:
         self._fd: int | None = None
 
     def __enter__(self) -> RunLock:
+        if self.folder.exists() and not self.folder.is_dir():
+            raise PendulabError(f"{self.folder}: exists and is not a folder")
         self.folder.mkdir(parents=True, exist_ok=True)
         key = self.folder.resolve()
         if key in RunLock._held:           # this process holds it already

@@ -214,8 +214,6 @@ def roa_cmd(
     except PendulabError as err:
         raise _as_option(err) from None
     bar = _Bar(config, progress)
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"--out {out} exists and is not a folder")
     try:
         # the folder's lock before the progress rows: a refused run draws nothing
         with RunLock(out, "region-of-attraction study"), bar:

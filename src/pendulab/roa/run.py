@@ -22,7 +22,6 @@ import numpy as np
 
 from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_integer, check_seed
-from pendulab.errors import PendulabError
 from pendulab.roa.config import ROAConfig, fingerprint
 from pendulab.roa.estimates import paired_differences, system_estimates
 from pendulab.roa.labels import evaluate_samples
@@ -121,8 +120,6 @@ def run_study(config: ROAConfig, seed: int = 0, out_dir: str | Path | None = Non
     out = None if out_dir is None else Path(out_dir)
     if out is None:
         return _run(config, seed, fp, None, callback, max_chunks, plot)
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"out: {out} exists and is not a folder")
     with RunLock(out, "region-of-attraction study"):   # two runs would write chunks twice
         return _run(config, seed, fp, out, callback, max_chunks, plot)
 

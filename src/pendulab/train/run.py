@@ -130,8 +130,6 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = False,
     cfg = config.resolved()
     n_dev = choose_devices(len(cfg.seeds), devices, "train")
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PendulabError(f"output folder {out} exists and is not a folder")
     with RunLock(out, "training run"):
         if (out / "config.toml").exists():
             raise PendulabError(f"output folder {out} already holds a training run; resume "
