@@ -270,31 +270,39 @@ class _Unhashable:
         return carry
 
 
+def _unchecked(weights, biases):
+    """A one-layer Policy rebuilt the way JAX rebuilds one (no validation), for
+    rollout's own shape checks behind the constructor's."""
+    like = Policy([np.ones((1, 4))], [np.zeros(1)], ["none"])
+    return jax.tree.unflatten(jax.tree.structure(like), [weights, biases])
+
+
 @pytest.mark.parametrize("kwargs,match", [
     ({"z0": np.zeros((5, 3))}, "shape"),
     ({"z0": np.full((2, 4), np.nan)}, "finite"),
-    ({"n_steps": 0}, "rollout: n_steps = 0 is out of range: allowed an integer >= 1"),
+    ({"n_steps": 0}, r"rollout: n_steps = 0 is out of range: allowed an integer in \[1, "),
     ({"h": -0.01}, r"rollout: h = -0.01 is out of range: allowed \(0, inf\) s"),
     ({"substeps": 1.5}, "rollout: substeps = 1.5 is out of range"),
     ({"voltage_limit": float("inf")}, "rollout: voltage_limit = inf is out of range"),
     ({"dtype": np.int32}, "rollout: dtype = int32 is out of range: allowed one of float32"),
     ({"dtype": "nonsense"}, "rollout: dtype = 'nonsense' is out of range"),
-    ({"chunk_size": 0}, "rollout: chunk_size = 0 is out of range: allowed an integer >= 1"),
+    ({"chunk_size": 0}, r"rollout: chunk_size = 0 is out of range: allowed an integer in \[1, "),
     ({"params": Params(m_c=np.ones(7))}, "z0 has 4 rows"),
     ({"params": Params(m_c=np.ones((4, 2)))},
      r"rollout: params.m_c shape = \(4, 2\) is out of range: allowed \(\) or \(4,\)"),
-    ({"params": {"m_c": 1.0}}, "rollout: params = <class 'dict'> is out of range"),
+    ({"params": [1.0]}, "rollout: params: expected a pendulab Params, a mapping"),
+    ({"params": {"m_c": 1e9}}, r"rollout: m_c = 1e\+09 is out of range: allowed \[0.00094, 940\]"),
     ({"params": Params(m_c=1 + 1e-3j)}, "complex"),
     ({"integrator": "euler"}, "integrator = 'euler' is out of range"),
     ({"model": "nope"}, "model = 'nope' is out of range"),
     ({"reducer": ROACriteria(99, 10)}, "expects 99 plant steps"),
     ({"reducer": object()}, "init, update and finalize"),
     ({"reducer": _Unhashable()}, "reducer must be hashable"),
-    ({"controller": 3.0}, "rollout: controller = <class 'float'> is out of range"),
+    ({"controller": 3.0}, "rollout: controller: expected a Policy or a JAX-traceable"),
     ({"controller": _Unhashable()}, "a callable controller must be hashable"),
     ({"controller": Policy([np.ones((5, 1, 4))], [np.zeros((5, 1))], ["none"])},
      "z0 has 4 rows"),
-    ({"controller": Policy([np.ones((1, 4))], [np.zeros((4, 3))], ["none"])},
+    ({"controller": _unchecked(np.ones((1, 4)), np.zeros((4, 3)))},
      "controller layer 0"),
     ({"devices": 99}, r"rollout: devices = 99 is out of range: allowed an integer in \[1, "),
     ({"devices": 0.5}, "rollout: devices = 0.5 is out of range"),

@@ -63,8 +63,8 @@ def test_linearize_and_models(capsys):
                                        "finite numbers"),
     (["simulate", "--x0", "0,0,a,0"], "--x0 = '0,0,a,0' is out of range"),
     (["simulate", "--model", "cartpole"], "model = 'cartpole' is out of range: allowed one of"),
-    (["simulate", "--duration", "-3"], "simulate: duration = -3 is out of range: "
-                                        "allowed (0, inf) s"),
+    (["simulate", "--duration", "-3"], "simulate: --duration = -3 is out of range: "
+                                        "allowed (0, 1e+06] s"),
     (["simulate", "--duration", "abc"], "Invalid value for '--duration'"),
     (["simulate", "--controller", "missing.json"], "policy file missing.json: not found"),
     (["simulate", "--control-period", "0.015"], "control_period = 0.015 is out of range: "
@@ -88,11 +88,13 @@ def test_bad_arguments_give_one_line_and_exit_2(capsys, tmp_path, monkeypatch, a
 
 def test_malformed_policy_file(capsys, tmp_path):
     bad = tmp_path / "bad.json"
-    bad.write_text('{"format": "pendulab.policy/1", "layers": [{"weight": [[1, 2]], '
-                   '"bias": [0], "activation": "relu"}]}')
+    bad.write_text('{"format": "pendulab.policy/1", "state_order": ["x", "x_dot", "alpha", '
+                   '"alpha_dot"], "output_scale": 1, "voltage_limit": 10, "layers": '
+                   '[{"weight": [[1, 2]], "bias": [0], "activation": "relu"}]}')
     code, _, err = run(capsys, "simulate", "--controller", str(bad),
                        "--out", str(tmp_path / "t.csv"))
-    assert code == 2 and "weight must have shape (out, 4)" in err
+    assert code == 2 and ("layers[0].weight shape = (1, 2) is out of range: allowed (out, 4)"
+                          in err)
 
 
 def test_console_script_exit_code():
@@ -108,7 +110,9 @@ def test_lqr_on_an_overflowing_parameter_file_is_one_line(capsys, tmp_path):
     rig = tmp_path / "rig.toml"
     rig.write_text("[params]\nl_p = 1e300\n")
     code, _, err = run(capsys, "lqr", "--params", str(rig), "--out", str(tmp_path / "k.json"))
-    assert code == 2 and err.count("\n") == 1 and "lqr: " in err and "Traceback" not in err
+    # refused when the file is read (every parameter has a range), before SciPy sees it
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert "l_p = 1e+300 is out of range: allowed [0.0003302, 330.2] m" in err
     assert not (tmp_path / "k.json").exists()
 
 

@@ -87,13 +87,17 @@ def good_dict():
 @pytest.mark.parametrize("mutate, message", [
     (lambda d: d.update(format="other/1"),
      "bad.json: format = 'other/1' is out of range: allowed 'pendulab.policy/1'"),
-    (lambda d: d.update(layers=[]), "'layers' must be a non-empty list"),
-    (lambda d: d["layers"][0].update(weight=[[1.0, 2.0]]), r"weight must have shape \(out, 4\)"),
-    (lambda d: d["layers"][0].update(bias=[1.0, 2.0]), r"bias must have shape \(1,\)"),
+    (lambda d: d.update(layers=[]), r"layers = \[\] is out of range: allowed a non-empty list"),
+    (lambda d: d["layers"][0].update(weight=[[1.0, 2.0]]),
+     r"layers\[0\]\.weight shape = \(1, 2\) is out of range: allowed \(out, 4\)"),
+    (lambda d: d["layers"][0].update(bias=[1.0, 2.0]),
+     r"layers\[0\]\.bias shape = \(2,\) is out of range: allowed \(1,\)"),
     (lambda d: d["layers"][0].update(activation="tanh"),
      r"layers\[0\].activation = 'tanh' is out of range: allowed one of relu, none"),
-    (lambda d: d["layers"][0].update(weight=[[1.0, float("nan"), 0.0, 0.0]]), "NaN or inf"),
-    (lambda d: d["layers"][0].pop("bias"), "missing field 'bias'"),
+    (lambda d: d["layers"][0].update(weight=[[1.0, float("nan"), 0.0, 0.0]]),
+     r"layers\[0\]\.weight\[0\]\[1\] = nan is out of range: allowed a finite real number"),
+    (lambda d: d["layers"][0].pop("bias"),
+     r"layers\[0\]: missing key bias: required weight, bias, activation"),
     (lambda d: d.update(output_scale=-1), r"bad.json: output_scale = -1 is out of range: "
                                            r"allowed \(0, inf\)"),
     (lambda d: d.update(voltage_limit="10"), r"voltage_limit = '10' is out of range: "
@@ -101,7 +105,7 @@ def good_dict():
     (lambda d: d.update(state_order=["alpha", "x", "x_dot", "alpha_dot"]),
      r"state_order = \['alpha', 'x', 'x_dot', 'alpha_dot'\] is out of range"),
     (lambda d: d["layers"][0].update(weight=[[1.0] * 4] * 2, bias=[0.0, 0.0]),
-     "last layer must have 1 output"),
+     r"outputs of the last layer = 2 is out of range: allowed 1 \(the voltage\)"),
 ])
 def test_malformed_policy_files_give_one_line_errors(tmp_path, mutate, message):
     d = good_dict()
@@ -125,8 +129,13 @@ def test_unreadable_policy_files(tmp_path):
 
 
 def test_diverged_policy_is_never_written(tmp_path):
-    pol = pl.linear([1.0, float("nan"), 0.0, 0.0])
-    with pytest.raises(pl.PendulabError, match="NaN or inf; not written"):
+    with pytest.raises(pl.PendulabError, match=r"^linear: K\[1\] = nan is out of range"):
+        pl.linear([1.0, float("nan"), 0.0, 0.0])
+    pol = pl.linear([1.0, 2.0, 0.0, 0.0])
+    pol.weights = (np.array([[1.0, np.nan, 0.0, 0.0]]),)  # as a diverged update leaves it
+    with pytest.raises(pl.PendulabError, match=r"weights\[0\]\[0\]\[1\] = nan is out of "
+                                               r"range: allowed a finite real number; not "
+                                               r"written$"):
         pol.save(tmp_path / "p.json")
     assert not (tmp_path / "p.json").exists()
 

@@ -205,7 +205,8 @@ def test_parse_box_overrides_bad_input(item, match):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(n_bootstrap=0), "dgsm: n_bootstrap = 0 is out of range: allowed an integer >= 1"),
+    (dict(n_bootstrap=0), r"dgsm: n_bootstrap = 0 is out of range: allowed an integer in "
+                          r"\[1, 100000\]"),
     (dict(confidence=1.0), r"dgsm: confidence = 1 is out of range: allowed \(0, 1\)"),
     (dict(seed=-2), "dgsm: seed = -2 is out of range: allowed an integer >= 0"),
     (dict(values=np.zeros((1, 1)), grads=np.zeros((1, 1, 2))),
@@ -227,7 +228,7 @@ def test_global_sobol_rank_and_output_errors(lqr_result, tmp_path):
     with pytest.raises(PendulabError, match="global_sensitivity: n_bootstrap = 0 is out of"):
         dgsm.global_sensitivity(sys, samples=4, n_bootstrap=0)
     with pytest.raises(PendulabError, match="sobol_total_indices: n_base = 100 is out of "
-                                            "range: allowed a power of 2 >= 2"):
+                                            "range: allowed a power of 2 in \\[2, 1048576\\]"):
         dgsm.sobol_total(sys, dgsm.ParameterBox.around(), 100)
     with pytest.raises(PendulabError, match="rank: by = 'theta' is out of range: allowed one "
                                             "of mean, x, x_dot, alpha, alpha_dot"):
@@ -244,7 +245,7 @@ def test_global_sobol_rank_and_output_errors(lqr_result, tmp_path):
 
 def test_horizon_and_divergence_errors():
     with pytest.raises(PendulabError, match=r"closed_loop: horizon = 0 is out of range: "
-                                            r"allowed \(0, inf\) s"):
+                                            r"allowed \(0, 3600\] s"):
         dgsm.closed_loop("lab", controllers.zero(), (0, 0, 0.1, 0), 0.0)
     with pytest.raises(PendulabError, match=r"closed_loop: z0 = \(0, 0, 0\.1\) is out of "
                                             r"range: allowed 4 finite numbers"):
@@ -289,13 +290,13 @@ def test_cli_global_writes_measures_ranking_and_figure(tmp_path, lqr_policy, cap
     (["--box", "m_c=-1:2"], "--box: low of m_c = -1 is out of range: allowed (0, inf) kg"),
     (["--box", "foo=0.1"], "--box: unknown key foo"),
     (["--box", "B_c"], "--box = 'B_c' is out of range: allowed NAME=R or NAME=LOW:HIGH"),
-    (["--horizon", "0"], "closed_loop: horizon = 0 is out of range"),
+    (["--horizon", "0"], "--horizon = 0 is out of range: allowed (0, 3600] s"),
     (["--sobol-samples", "100"], "--sobol-samples = 100 is out of range: allowed 0 (skip) or "
                                  "a power of 2"),
     (["--sobol-samples", "1"], "--sobol-samples = 1 is out of range"),
     (["--sobol-samples", "-4"], "--sobol-samples = -4 is out of range"),
-    (["--samples", "1"], "--samples = 1 is out of range: allowed an integer >= 2"),
-    (["--bootstrap", "0"], "--bootstrap = 0 is out of range: allowed an integer >= 1"),
+    (["--samples", "1"], "--samples = 1 is out of range: allowed an integer in [2, 4194304]"),
+    (["--bootstrap", "0"], "--bootstrap = 0 is out of range: allowed an integer in [1, 100000]"),
     (["--relative", "1.5"], "--relative = 1.5 is out of range: allowed [0, 1)"),
     (["--seed", "-1"], "--seed = -1 is out of range: allowed an integer >= 0"),
     (["--rank-by", "theta"], "--rank-by = 'theta' is out of range: allowed one of mean, x"),

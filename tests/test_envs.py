@@ -195,6 +195,7 @@ def test_max_episode_steps_truncates():
     assert flags == [(False, False)] * 4 + [(False, True)]
 
 
+@pytest.mark.filterwarnings("ignore:.*already returned terminated = True")  # on purpose
 def test_divergence_gives_nan_and_termination_not_an_exception():
     # A huge step makes the explicit integrator blow up: inf, then math.sin(inf) raises
     # inside the core; the env reports a NaN state, terminated, as the JAX env does.
@@ -386,6 +387,7 @@ def test_vector_options_validated():
 
 
 # -- native vs functional -----------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore:.*already returned terminated = True")  # on purpose
 @pytest.mark.parametrize("env_id", IDS)
 @pytest.mark.parametrize(("integrator", "substeps"),
                          [("semi-implicit-euler", 1), ("rk4", 1), ("semi-implicit-euler", 3)])
@@ -495,6 +497,7 @@ def test_vector_env_seeding():
     assert not np.array_equal(a.reset(seed=3)[0], a.reset(seed=4)[0])
 
 
+@pytest.mark.filterwarnings("ignore:.*already returned terminated = True")  # on purpose
 def test_vector_env_matches_single_env_and_autoresets():
     starts = np.array([[0.199, 2.0, 0.0, 0.0],     # leaves the bounds on the first step
                        [0.02, -0.1, 0.05, 0.2],

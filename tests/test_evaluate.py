@@ -18,6 +18,7 @@ import csv
 import json
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.stats
@@ -132,9 +133,11 @@ def test_aggregates_use_settled_runs_only_and_flag_divergence(controllers):
     assert m.settled_fraction == settled.mean()
     assert np.isnan(per["settling_time"][~settled]).all()
     assert m.mean_steps == per["steps"].mean() and m.max_abs_x == per["max_abs_x"].max()
-    # a controller whose voltage is NaN: every run diverges, and says so
-    nan_ctrl = Policy([np.zeros((1, 4))], [np.array([np.nan])], ["none"], output_scale=1.0)
-    d = pair_metrics("lti", nan_ctrl, STATES, s)
+    # a controller whose voltage is NaN: every run diverges, and says so (a callable: a
+    # Policy with a NaN bias is refused when it is made)
+    def nan_voltage(z):
+        return jnp.full(jnp.shape(z)[:-1], jnp.nan)
+    d = pair_metrics("lti", nan_voltage, STATES, s)
     assert d.n_diverged == len(STATES) and d.successes == 0
     assert d.max_abs_x == math.inf and math.isnan(d.rms_voltage)
     assert math.isnan(d.voltage_tv_per_s) and math.isnan(d.settling_time)
@@ -282,12 +285,12 @@ def good_policy(tmp_path):
     (("--policy", "{tmp}/p.json", "--policy", "{tmp}/p.json"), "given twice"),
     (("--policy", "{tmp}/p.json", "--model", "nope"), "model = 'nope' is out of range"),
     (("--policy", "{tmp}/p.json", "--episodes", 0), "evaluate: episodes = 0 is out of range: "
-                                                     "allowed an integer >= 1"),
+                                                     "allowed an integer in [1, 10000000]"),
     (("--policy", "{tmp}/p.json", "--duration", 0.015), "duration = 0.015 is out of range: "
                                                         "allowed a positive integer multiple "
                                                         "of h (0.01 s)"),
     (("--policy", "{tmp}/p.json", "--duration", -1), "evaluate: duration = -1 is out of "
-                                                     "range: allowed (0, inf) s"),
+                                                     "range: allowed (0, 3600] s"),
     (("--policy", "{tmp}/p.json", "--box", "0.1,-0.1"), "is inverted"),
     (("--policy", "{tmp}/p.json", "--box", "0.1,0.1"), "is empty"),
     (("--policy", "{tmp}/p.json", "--box", "1,2,3"), "--box = '1,2,3' is out of range: "
@@ -302,7 +305,7 @@ def good_policy(tmp_path):
                                                             "of range: allowed a positive "
                                                             "integer multiple of h"),
     (("--policy", "{tmp}/p.json", "--plot-duration", -2), "--plot-duration = -2 is out of "
-                                                          "range: allowed (0, inf) s"),
+                                                          "range: allowed (0, 3600] s"),
     (("--policy", "{tmp}/p.json", "--out", "{tmp}/p.json"), "is not a folder"),
 ])
 def test_command_errors(app, tmp_path, args, needle):
@@ -323,10 +326,12 @@ def test_command_errors(app, tmp_path, args, needle):
     ({"models": []}, "at least one model"),
     ({"models": ["lab", "lab"]}, "given twice"),
     ({"models": ["lab", "LTI"]}, "model = 'LTI' is out of range: allowed one of"),
-    ({"episodes": 0}, "evaluate: episodes = 0 is out of range: allowed an integer >= 1"),
-    ({"episodes": 2.5}, "evaluate: episodes = 2.5 is out of range: allowed an integer >= 1"),
+    ({"episodes": 0}, "evaluate: episodes = 0 is out of range: allowed an integer in "
+                      "[1, 10000000]"),
+    ({"episodes": 2.5}, "evaluate: episodes = 2.5 is out of range: allowed an integer in "
+                        "[1, 10000000]"),
     ({"episodes": True}, "evaluate: episodes = True is out of range"),
-    ({"duration": 0.0}, "evaluate: duration = 0 is out of range: allowed (0, inf) s"),
+    ({"duration": 0.0}, "evaluate: duration = 0 is out of range: allowed (0, 3600] s"),
     ({"h": -0.01}, "evaluate: h = -0.01 is out of range: allowed (0, inf) s"),
     ({"duration": 20.005}, "multiple of h"),
     ({"box": (0.08, -0.08)}, "x interval (0.08, -0.08) is inverted"),

@@ -112,10 +112,13 @@ def test_batched_and_broken_policies_are_refused():
         check_exportable(batch)
     with pytest.raises(PendulabError, match="batch of policies"):
         export_policy(batch, "c", "unused")
-    nan = Policy([np.full((1, 4), np.nan)], [np.zeros(1)], ["none"])
+    # Policy(...) refuses these; check_exportable guards policies changed after that
+    nan = linear(K_LQR)
+    nan.weights = (np.full((1, 4), np.nan),)
     with pytest.raises(PendulabError, match="NaN or inf"):
         c_source(nan)
-    two_out = Policy([np.zeros((2, 4))], [np.zeros(2)], ["none"])
+    two_out = linear(K_LQR)
+    two_out.weights, two_out.biases = (np.zeros((2, 4)),), (np.zeros(2),)
     with pytest.raises(PendulabError, match=r"^export: outputs of the last layer = 2 is out "
                                             r"of range: allowed 1 \(the voltage\)$"):
         matlab_source(two_out)
@@ -128,7 +131,8 @@ def test_batched_and_broken_policies_are_refused():
     with pytest.raises(PendulabError, match=r"^export: --onnx-dtype = 'float16' is out of "
                                             r"range: allowed one of float64, float32$"):
         export_policy(p, "onnx", "unused", onnx_dtype="float16")
-    tanh = Policy(p.weights, p.biases, ["relu", "tanh", "none"])
+    tanh = paper_policy()
+    tanh.activations = ("relu", "tanh", "none")
     with pytest.raises(PendulabError, match=r"^export: layers\[1\]\.activation = 'tanh' is "
                                             r"out of range: allowed one of relu, none$"):
         check_exportable(tanh)
@@ -309,13 +313,18 @@ def test_onnx_export_matches_onnxruntime(kind, dtype, states, tmp_path):
 
 def test_missing_extra_is_a_one_line_error(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx -> ImportError
-    with pytest.raises(PendulabError, match=r"pip install 'pendulab\[onnx\]'"):
+    with pytest.raises(PendulabError, match=r"^export: --format onnx needs the 'onnx' "
+                                            r"package, which is not installed: pip install "
+                                            r"'onnx>=1\.15'$"):
         export_policy(paper_policy(), "c,onnx", tmp_path / "out")
     assert not (tmp_path / "out").exists()  # nothing half-written
     monkeypatch.setitem(sys.modules, "torch", None)
-    with pytest.raises(PendulabError, match=r"pip install 'pendulab\[torch\]'"):
+    # as README says: torch==2.13.0 first, on its own
+    with pytest.raises(PendulabError, match=r"^export: --format torch needs PyTorch, which is "
+                                            r"not installed: pip install torch==2\.13\.0 "):
         export_policy(paper_policy(), ["numpy", "torch"], tmp_path / "out")
-    with pytest.raises(PendulabError, match=r"pip install 'pendulab\[torch\]'"):
+    with pytest.raises(PendulabError, match=r"^import-torch needs PyTorch, which is not "
+                                            r"installed: pip install torch==2\.13\.0 "):
         import_torch(tmp_path / "any.pt")
     assert not (tmp_path / "out").exists()
 

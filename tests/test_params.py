@@ -35,22 +35,32 @@ def test_non_finite_values_are_rejected_naming_the_field(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_range_policy(name):
+    """Zero where it is a meaningful simplification, else > 0; and within a factor 1000
+    of the paper's value (an absurd value is refused here, not met downstream)."""
     zero_ok = name in {"g", "B_p", "B_c", "J_m", "K_m"}
-    with pytest.raises(pl.PendulabError, match=rf"{name} = -1 .*allowed \[0, inf\)"
-                       if zero_ok else rf"{name} = -1 .*allowed \(0, inf\)"):
+    paper = PAPER_TABLE[name]
+    low = "0" if zero_ok else f"{paper / 1000:g}"
+    allowed = rf"allowed \[{low}, {paper * 1000:g}\]"
+    with pytest.raises(pl.PendulabError, match=rf"{name} = -1 .*{allowed}"):
         Params(**{name: -1.0})
     if zero_ok:
         assert getattr(Params(**{name: 0.0}), name) == 0.0
     else:
-        with pytest.raises(pl.PendulabError, match=r"allowed \(0, inf\)"):
+        with pytest.raises(pl.PendulabError, match=allowed):
             Params(**{name: 0.0})
+    for bad in (paper * 1001, 1e300):
+        with pytest.raises(pl.PendulabError, match=rf"Params: {name} = .* is out of range: "
+                                                   rf"{allowed}"):
+            Params(**{name: bad})
+    for ok in (paper * 1000, paper / 1000):
+        assert getattr(Params(**{name: ok}), name) == ok
 
 
 def test_unknown_names_and_non_numbers():
     with pytest.raises(pl.PendulabError, match=r"Params: unknown key mc: allowed m_c, m_p"):
         Params(mc=1.0)
     with pytest.raises(pl.PendulabError, match=r"Params: m_c = 'heavy' is out of range: "
-                                               r"allowed \(0, inf\) kg$"):
+                                               r"allowed \[0.00094, 940\] kg$"):
         Params(m_c="heavy")
     with pytest.raises(pl.PendulabError, match="Params: m_c = True is out of range"):
         Params(m_c=True)
@@ -85,7 +95,7 @@ def test_toml_errors_name_the_file_and_field(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[params]\nm_c = -2\n")
     with pytest.raises(pl.PendulabError, match=r"parameter file .*bad.toml: m_c = -2 is out "
-                                               r"of range: allowed \(0, inf\) kg"):
+                                               r"of range: allowed \[0.00094, 940\] kg"):
         Params.from_toml(bad)
     bad.write_text("[params]\nmass = 2\n")
     with pytest.raises(pl.PendulabError, match=r"bad.toml: unknown key mass: allowed m_c"):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import json
 import re
+import shutil
 
 import pytest
 
@@ -17,7 +18,7 @@ from pendulab.study import config as reproduce
 from pendulab.study import stage as stage_mod
 from pendulab.study.pipeline import run_study
 from pendulab.study.report.claims import claims
-from pendulab.study.report.render import SECTIONS, markdown
+from pendulab.study.report.render import SECTIONS, markdown, slug
 from pendulab.study.report.values import lookup
 from pendulab.study.report.write import environment
 
@@ -164,6 +165,79 @@ def test_report_tables_are_rendered_from_the_results(study):
     md = markdown(changed, claims(changed), env, errata)
     for text in ("4321.0 s", "31.4 %", "98.77", "7.8", "55.5 %", "12345", "0.000777"):
         assert text in md, text
+
+
+def test_verdicts_are_read_against_the_measurements(study):
+    """The complex-step verdict says which JAX mode it beats; the ROA verdict is 'not
+    reproduced' when the paper's order holds in no seed; the lab claim says how taps are
+    sized, how far the pendulum deflects and that the carts sit off centre."""
+    run, _, _ = study
+    stage = _stage_results(run)
+    changed = copy.deepcopy(stage)
+    t = changed["sensitivity"]["timing"]["seconds"]
+    t.update({"complex-step": 0.02, "forward": 0.01, "reverse": 2.0})
+    cs = next(c for c in claims(changed) if c.id == "complex_step")
+    assert cs.verdict == "differs"
+    assert "beats reverse-mode JAX (100x) but not forward-mode JAX" in cs.reason
+    t.update({"forward": 0.04})
+    assert next(c for c in claims(changed) if c.id == "complex_step").verdict == "reproduced"
+    for fraction, verdict in ((0.0, "not reproduced"), (0.5, "differs"), (1.0, "reproduced")):
+        changed["roa"]["paper_order_fraction"] = fraction
+        assert next(c for c in claims(changed) if c.id == "roa").verdict == verdict
+    lab = next(c for c in claims(stage) if c.id == "lab_protocol").measured
+    assert "sized by energy" in lab and "peak deflection after a tap" in lab
+    assert "RMS distance from the centre" in lab and "30 cm watchdog" in lab
+
+
+def test_the_report_has_contents_and_labelled_tables(study):
+    run, _, _ = study
+    md = (run / "report.md").read_text()
+    for section in SECTIONS:
+        assert f"[{section}](#{slug(section)})" in md, section
+    html = (run / "report.html").read_text()
+    assert '<a href="#region-of-attraction">' in html and '<h2 id="region-of-attraction">' in html
+    first = json.loads((run / "roa" / "result.json").read_text())["seeds"][0]
+    assert f"Seed {first}, uniform sampling: paired differences" in md
+    assert "max tap peak [deg]" in md and "Taps are sized by energy" in md
+    # the 12-parameter grid reads at page width: parameters down, four states across
+    from matplotlib.image import imread
+    height, width = imread(run / "sensitivity" / "controlled_linear-grid.png").shape[:2]
+    assert height > width and width <= 1600, (height, width)
+
+
+def test_a_damaged_file_is_named_with_the_redo_that_repairs_it(study, tmp_path, capsys):
+    src, _, _ = study
+    run = tmp_path / "copy"
+    shutil.copytree(src, run)
+    cfg = reproduce.PRESETS["smoke"].replace(lab_runs=2)   # as the test before left it
+    policy = next((run / "train" / "lab").glob("policy-seed*.json"))
+    data = bytearray(policy.read_bytes())
+    data[len(data) // 2] ^= 0x01                 # one flipped bit, still valid-looking JSON
+    policy.write_bytes(bytes(data))
+    with pytest.raises(PendulabError, match=(
+            rf"reproduce: train/lab/{policy.name} is missing or changed since the train "
+            r"stage wrote it .*rerun with --redo train")):
+        run_study(run, cfg, log=lambda _: None)
+    # the command line says it in one line, exit code 2
+    argv = ["reproduce", "--out", str(run), "--preset", "smoke", "--no-progress",
+            "--lab-runs", "2"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--redo train" in err and err.count("\n") == 1, err
+    # --redo repairs a stage: shown on a cheap one, a truncated DGSM table
+    policy.write_bytes(bytes(data[:len(data) // 2] + bytes([data[len(data) // 2] ^ 1])
+                             + data[len(data) // 2 + 1:]))
+    measures = next((run / "dgsm").rglob("measures.csv"))
+    good = measures.read_bytes()
+    measures.write_bytes(good[:10])
+    with pytest.raises(PendulabError, match="--redo dgsm"):
+        run_study(run, cfg, log=lambda _: None)
+    lines: list[str] = []
+    run_study(run, cfg, redo=["dgsm"], log=lines.append)
+    assert measures.read_bytes() == good
+    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/7] DGSM rankings"]
+    with pytest.raises(PendulabError, match="redo = 'trian' is out of range"):
+        run_study(run, cfg, redo=["trian"])
 
 
 def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):

@@ -457,8 +457,8 @@ def test_command_adaptive_reports_the_paper(capsys, tmp_path):
     (("--duration", 2, "--final-window", 3), "--duration = 2 is out of range: allowed [3, "),
     (("--duration", 40.005), "--duration = 40.005 is out of range: allowed a positive "
                              "integer multiple of h (0.01 s)"),
-    (("--samples", 0), "--samples = 0 is out of range: allowed an integer >= 1"),
-    (("--samples", -5), "--samples = -5 is out of range: allowed an integer >= 1"),
+    (("--samples", 0), "--samples = 0 is out of range: allowed an integer in [1, 1000000000]"),
+    (("--samples", -5), "--samples = -5 is out of range: allowed an integer in [1, "),
     (("--method", "grid"), "--method = 'grid' is out of range: allowed one of uniform, "
                            "sobol, adaptive"),
     (("--interval", "wald"), "--interval = 'wald' is out of range: allowed one of "
@@ -503,7 +503,7 @@ def test_command_needs_a_controller(capsys, tmp_path):
 @pytest.mark.parametrize(("kwargs", "needle"), [
     ({"systems": ()}, "ROAConfig: systems = () is out of range: allowed at least one"),
     ({"systems": ("not a system",)}, "ROAConfig: systems entry = <class 'str'> is out of range"),
-    ({"samples": 2.5}, "ROAConfig: samples = 2.5 is out of range: allowed an integer >= 1"),
+    ({"samples": 2.5}, "ROAConfig: samples = 2.5 is out of range: allowed an integer in [1, "),
     ({"box": ((0, 0, 0, 0), (1, 1, 1, 1, 1))}, "(low, high)"),
     ({"h": 0.0}, "ROAConfig: h = 0 is out of range: allowed (0, inf) s"),
     ({"duration": 40.005}, "ROAConfig: duration = 40.005 is out of range: allowed a "
@@ -534,7 +534,8 @@ def test_config_errors(kwargs, needle):
 
 
 @pytest.mark.parametrize(("kwargs", "needle"), [
-    ({"initial": 0}, "AdaptiveSettings: initial = 0 is out of range: allowed an integer >= 1"),
+    ({"initial": 0}, "AdaptiveSettings: initial = 0 is out of range: allowed an integer in "
+                     "[1, 1000000000]"),
     ({"per_round": 1.5}, "AdaptiveSettings: per_round = 1.5 is out of range"),
     ({"radius0": 0.0}, "AdaptiveSettings: radius0 = 0 is out of range: allowed (0, inf)"),
     ({"growth": 0.5}, "AdaptiveSettings: growth = 0.5 is out of range: allowed [1, inf)"),

@@ -129,7 +129,8 @@ def test_long_horizon_40s(lab_mlp):
 @pytest.mark.parametrize("kwargs, match", [
     (dict(method="adjoint"), r"local_sensitivity: method = 'adjoint' is out of range: "
                              r"allowed one of forward, reverse, complex-step"),
-    (dict(horizon=0.0), r"local_sensitivity: horizon = 0 is out of range: allowed \(0, inf\) s"),
+    (dict(horizon=0.0), r"local_sensitivity: horizon = 0 is out of range: allowed "
+                        r"\(0, 3600\] s"),
     (dict(horizon=-1.0), r"local_sensitivity: horizon = -1 is out of range"),
     (dict(horizon=0.015), r"local_sensitivity: horizon = 0\.015 is out of range: allowed a "
                           r"positive integer multiple of the control period"),
@@ -173,7 +174,8 @@ def test_unknown_parameter_name(mlp_comparison, tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(repeats=0), "compare_methods: repeats = 0 is out of range: allowed an integer >= 1"),
+    (dict(repeats=0), r"compare_methods: repeats = 0 is out of range: allowed an integer in "
+                      r"\[1, 1000\]"),
     (dict(methods=()), "compare_methods: methods: give one or more of forward"),
     (dict(methods="forward"), "compare_methods: methods: give one or more of forward"),
     (dict(methods=("forward", "adjoint")), "compare_methods: method = 'adjoint' is out of "

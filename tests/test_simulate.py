@@ -82,7 +82,7 @@ def test_batched_simulation_equals_single_runs():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"duration": -1.0}, r"simulate: duration = -1 is out of range: allowed \(0, inf\) s$"),
+    ({"duration": -1.0}, r"simulate: duration = -1 is out of range: allowed \(0, 1e\+06\] s$"),
     ({"duration": float("nan")}, "simulate: duration = nan is out of range"),
     ({"h": 0.0}, r"simulate: h = 0 is out of range: allowed \(0, inf\) s"),
     ({"control_period": 0.015}, r"control_period = 0.015 is out of range: allowed a "

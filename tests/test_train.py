@@ -255,8 +255,8 @@ def test_outputs(ref):
     assert s0.converged and s0.converged_at == s0.episodes and s0.running_mean >= 120
     assert not s2.converged and s2.episodes == 600 and s2.policy is None
     assert sorted(p.name for p in out.iterdir()) == [
-        ".pendulab.lock", "checkpoint.npz", "config.toml", "curves.png", "metrics.csv",
-        "policy-seed0.json", "summary.json"]
+        ".pendulab.lock", "checkpoint.npz", "checkpoint.prev.npz", "config.toml", "curves.png",
+        "metrics.csv", "policy-seed0.json", "summary.json"]
     assert T.load_config(out) == SMALL.resolved()
     assert f'version = "{pendulab.__version__}"' in (out / "config.toml").read_text()
     m = T.read_metrics(out / "metrics.csv")

@@ -90,3 +90,9 @@ def test_unknown_keys_name_every_allowed_key():
 def test_bad_integer_lists(text):
     with pytest.raises(PendulabError, match=r"--seeds = .* is out of range"):
         V.parse_ints(text, "--seeds", low=0)
+
+
+def test_an_integer_beyond_the_float_range_is_one_line():
+    # float(10**400) raises OverflowError, which is not a ValueError
+    with pytest.raises(PendulabError, match=r"^w: f = inf is out of range: allowed"):
+        V.check_number("w", "f", 10**400)

@@ -29,48 +29,40 @@ Measured on the project's 2-core AVX-512 machine (``benchmarks/bench_batch.py``)
 paper's 4-36-10 ReLU net on the lab model, N = 81,000, 1,000 steps: about 1.4-1.6e8
 closed-loop steps/s in float32 and 7.5-8e7 in float64 on two CPU devices, half that on
 one (NumPy: 4e6 / 1.8e6; gymnax CartPole-v1 under ``vmap``: 1.3e7). One step of the
-net costs about 1,180 floating-point operations (XLA:CPU keeps IEEE semantics, so no
-fused multiply-adds), i.e. ~37 cycles per trajectory with 16 float32 lanes: the kernel
-runs at that arithmetic ceiling, ~8e7 steps/s per core. What it took:
+net costs about 1,180 floating-point operations (IEEE semantics, no fused multiply-adds),
+~37 cycles per trajectory with 16 float32 lanes: the arithmetic ceiling. What it took:
 
-* **Structure of arrays.** The state is four arrays of n (2.5x faster than an n x 4
-  array), and the network is evaluated from them one output unit at a time, as
-  scalar-weight x vector products: plain elementwise arithmetic that XLA fuses into one
-  vectorized loop, with no small matrix products (a 10 x 36 ``dot`` was 1.3x slower).
-* **The voltage is carried in the loop.** With V computed from z at the top of the step,
-  XLA duplicates the network into both fused loops that produce the new velocities (it
-  runs twice per step). Computing the next voltage at the *end* of each period and
-  carrying it makes V a loop variable, computed once (1.4x).
-* **Vectorizable sin/cos.** XLA:CPU lowers ``sin``/``cos`` to scalar libm calls
-  (2.8 ns per element in float32, against 0.05 ns for a multiply): the lab model's
-  trigonometry cost more than the network. With ``vector_trig=True`` (default) the
-  model gets :data:`~pendulab._internal.vecmath.vector_math`: Cephes' polynomials that
-  vectorize (1.7x), within 1.5 ulp(1) of libm for ``|alpha| <= 1e5`` rad (float64),
-  ``<= 8192`` rad (float32); tested. ``vector_trig=False`` calls ``jnp.sin``/``jnp.cos``.
-* **512-bit vectors.** The kernel is compiled with ``xla_cpu_prefer_vector_width=512``
-  (LLVM's default on x86 is 256; 1.1-1.2x here), a per-computation option. (Fast math
-  would add ~10 %; not used: results would depend on the compiler.)
-* **Chunks.** Trajectories go through the kernel ``chunk_size`` per device at a time
-  (default: balanced chunks of at most 32,768, so a step's working set stays in L2);
-  chunks bound memory and do not change answers (bitwise; tested).
-* **float32** is twice as fast as float64 (16 lanes instead of 8). pendulab computes in
-  float64 unless told otherwise; float32 gives the float64 region-of-attraction labels
+* **Structure of arrays.** The state is four arrays of n (2.5x faster than n x 4), and
+  the network is evaluated from them one output unit at a time (scalar weight x vector):
+  elementwise arithmetic that XLA fuses into one vectorized loop (a 10 x 36 ``dot`` was
+  1.3x slower).
+* **The voltage is carried in the loop.** Computed from z at the top of the step, XLA
+  duplicated the network into both fused loops of the new velocities; computing the next
+  voltage at the *end* of each period and carrying it runs it once (1.4x).
+* **Vectorizable sin/cos.** XLA:CPU calls scalar libm (2.8 ns per float32 element, against
+  0.05 ns for a multiply). With ``vector_trig=True`` (default) the model gets
+  :data:`~pendulab._internal.vecmath.vector_math`: Cephes' polynomials that vectorize
+  (1.7x), within 1.5 ulp(1) of libm for ``|alpha| <= 1e5`` rad (float64), ``<= 8192`` rad
+  (float32); tested. ``vector_trig=False`` calls ``jnp.sin``/``jnp.cos``.
+* **512-bit vectors** (``xla_cpu_prefer_vector_width=512``, per computation; LLVM's x86
+  default is 256): 1.1-1.2x. Fast math (~10 %) is not used: results would depend on the
+  compiler.
+* **Chunks** of ``chunk_size`` trajectories per device (default: balanced, at most 32,768,
+  so a step's working set stays in L2) bound memory and do not change answers (bitwise;
+  tested).
+* **float32** is twice as fast as float64 (16 lanes instead of 8); pendulab computes in
+  float64 unless told otherwise. float32 gives the float64 region-of-attraction labels
   (>= 99.9 % of the paper's box, tested), so the ROA study defaults to it.
 
 Devices and threads
 -------------------
 XLA:CPU runs one of these loops on one thread (its intra-op threading made small scan
 loops 2-4x *slower* than one pinned core), so the batch is split across several CPU
-devices with ``jax.shard_map`` (2.0x on two cores). JAX creates one CPU device unless
-asked for more before its backend starts (at its first operation; importing pendulab
-does not start it), so either call :func:`configure_cpu_devices` right after ``import
-pendulab`` (it sets ``jax_num_cpu_devices``, by default to the cores this process may
-use; programs and command-line entry points do this before any computation), or set
-``XLA_FLAGS=--xla_force_host_platform_device_count=2`` before Python starts.
-
-If the backend already runs with another count, :func:`configure_cpu_devices` warns
-and leaves it; :func:`rollout` uses the devices there are (``devices=None``: all local
-devices), ~7e7 float32 steps/s on one. Accelerators take the same path (untested).
+devices with ``jax.shard_map`` (2.0x on two cores): call :func:`configure_cpu_devices`
+right after ``import pendulab`` (before JAX's backend starts; the CLI does), or set
+``XLA_FLAGS=--xla_force_host_platform_device_count=2`` before Python starts. Otherwise
+:func:`rollout` uses the devices there are (``devices=None``: all local devices), ~7e7
+float32 steps/s on one. Accelerators take the same path (untested).
 """
 
 from __future__ import annotations
@@ -87,6 +79,7 @@ import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
+from pendulab._internal.budget import check_memory
 from pendulab._internal.devices import configure_cpu_devices
 from pendulab._internal.validate import check_bool, check_integer, check_positive, out_of_range
 from pendulab._internal.vecmath import vector_math
@@ -94,14 +87,18 @@ from pendulab.controllers import Policy, relu, saturate
 from pendulab.errors import PendulabError
 from pendulab.integrators import State, get_integrator
 from pendulab.models import Model, get_model
-from pendulab.params import NAMES, Params
-from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT
+from pendulab.params import NAMES, Params, as_params
+from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, check_controller, check_output
 
-__all__ = ["MAX_CHUNK", "FunctionReducer", "Reducer", "RolloutResult", "configure_cpu_devices",
-           "rollout", "vector_math"]
+__all__ = ["MAX_CHUNK", "MAX_CHUNK_SIZE", "MAX_STEPS", "FunctionReducer", "Reducer",
+           "RolloutResult", "configure_cpu_devices", "rollout", "vector_math"]
 
 #: Largest number of trajectories one device takes per kernel call by default.
 MAX_CHUNK = 32_768
+#: Largest ``chunk_size`` accepted (trajectories per device per kernel call).
+MAX_CHUNK_SIZE = 2**22
+#: Most plant steps (n_steps x substeps) of a rollout; it keeps no trajectory: a time bound.
+MAX_STEPS = 10**9
 #: Per-device chunks are rounded up to a multiple of this (whole vector iterations).
 _ALIGN = 128
 #: Compiler options of the kernel (per computation, not process-wide).
@@ -169,8 +166,8 @@ def _policy_soa(spec: _PolicyStatic, weights: Sequence[Any], biases: Sequence[An
 
 def _kernel(z0: State, params: Params, weights: Any, biases: Any, *, model: Model,
             controller: Any, integrator: str, n_steps: int, substeps: int, h: float,
-            limit: float, reducer: Any, vector_trig: bool) -> tuple[State, Any, Any]:
-    """n_steps control periods on one shard: (z_final, V_final, reducer result)."""
+            limit: float, reducer: Any, vector_trig: bool) -> tuple[State, Any, Any, Any]:
+    """n_steps control periods on one shard: (z_final, V_final, reducer result, V_0)."""
     xp = vector_math if vector_trig else jnp
     step = get_integrator(integrator)
 
@@ -179,8 +176,7 @@ def _kernel(z0: State, params: Params, weights: Any, biases: Any, *, model: Mode
             V = _policy_soa(controller, weights, biases, z)
         else:
             V = controller(jnp.stack(z, axis=-1))
-        V = saturate(jnp.broadcast_to(jnp.asarray(V, z[0].dtype), z[0].shape), limit)
-        return V
+        return saturate(jnp.broadcast_to(jnp.asarray(V, z[0].dtype), z[0].shape), limit)
 
     def period(carry: Any, _: Any) -> tuple[Any, None]:
         z, V, k, acc = carry
@@ -195,7 +191,7 @@ def _kernel(z0: State, params: Params, weights: Any, biases: Any, *, model: Mode
     init = (tuple(z0), volts(tuple(z0)), jnp.zeros((), jnp.int32), acc0)
     (z, V, _, acc), _ = jax.lax.scan(period, init, None, length=n_steps)
     result = reducer.finalize(acc) if reducer is not None else None
-    return z, V, result
+    return z, V, result, init[1]  # V_0: free, and what check_policy looks at
 
 
 _STATIC = ("model", "controller", "integrator", "n_steps", "substeps", "h", "limit",
@@ -208,7 +204,11 @@ def _sharded_kernel(z0, params, weights, biases, *, model, controller, integrato
     body = partial(_kernel, model=model, controller=controller, integrator=integrator,
                    n_steps=n_steps, substeps=substeps, h=h, limit=limit, reducer=reducer,
                    vector_trig=vector_trig)
-    return jax.shard_map(body, mesh=mesh, in_specs=specs.value, out_specs=P("batch"),
+    p_spec = Params.tree_unflatten(None, [P("batch") if b else P() for b in specs[0]])
+    in_specs = ((P("batch"),) * 4, p_spec, [P(None, None, "batch") if b else P()
+                                            for b in specs[1]],
+                [P(None, "batch") if b else P() for b in specs[2]])
+    return jax.shard_map(body, mesh=mesh, in_specs=in_specs, out_specs=P("batch"),
                          check_vma=False)(z0, params, weights, biases)
 
 
@@ -225,10 +225,10 @@ class RolloutResult:
 
 
 def _resolve_devices(devices: Any) -> list[Any]:
+    have = jax.local_devices()
     if devices is None:
-        return list(jax.local_devices())
+        return list(have)
     if isinstance(devices, int | np.integer) and not isinstance(devices, bool):
-        have = jax.local_devices()
         if not 1 <= devices <= len(have):
             raise out_of_range("rollout", "devices", devices,
                                f"an integer in [1, {len(have)}] (the local devices; see "
@@ -251,7 +251,7 @@ def _chunking(n: int, n_dev: int, chunk_size: int | None) -> tuple[int, int]:
         per = math.ceil(n / (calls * n_dev))
         per = min(MAX_CHUNK, _ALIGN * math.ceil(per / _ALIGN))
     else:
-        per = check_integer("rollout", "chunk_size", chunk_size, low=1)
+        per = check_integer("rollout", "chunk_size", chunk_size, low=1, high=MAX_CHUNK_SIZE)
     return per, math.ceil(n / (per * n_dev))
 
 
@@ -281,14 +281,11 @@ def _pad_to(a: np.ndarray, length: int, axis: int) -> np.ndarray:
     return np.pad(a, pad, mode="edge")
 
 
-def _prepare_params(params: Params | None, n: int, dtype: Any) -> tuple[dict, dict]:
+def _prepare_params(params: Params, n: int, dtype: Any) -> tuple[dict, dict]:
     """Split parameter leaves into scalars and per-trajectory arrays of n."""
-    p = Params() if params is None else params
-    if not isinstance(p, Params):
-        raise out_of_range("rollout", "params", type(p), "a pendulab Params or None")
     scalars, batched = {}, {}
     for name in NAMES:
-        leaf = np.asarray(getattr(p, name))
+        leaf = np.asarray(getattr(params, name))
         if leaf.dtype.kind == "c":
             raise PendulabError(f"rollout: parameter {name}: rollout simulates real values; "
                                 "complex (complex-step) parameters need pendulab.simulation")
@@ -322,9 +319,7 @@ def _prepare_controller(controller: Any, n: int, dtype: Any):
             biases.append((np.moveaxis(b, 0, -1).astype(dtype), True) if b.ndim == 2
                           else (b.astype(dtype), False))
         return spec, weights, biases
-    if not callable(controller):
-        raise out_of_range("rollout", "controller", type(controller),
-                           "a Policy or a hashable callable z -> V")
+    check_controller("rollout", controller, (n,), dtype)
     try:
         hash(controller)
     except TypeError:
@@ -391,15 +386,18 @@ class _Layout:
         total = self.width * self.calls
         self.scal, bat = _prepare_params(params, n, dt)
         self.controller, weights, biases = _prepare_controller(controller, n, dt)
+        # held at once: the padded inputs, the kernel's outputs and their NumPy copies
+        per_traj = 5 + len(bat) + sum(w.size // n for w, b in weights + biases if b)
+        check_memory("rollout", "chunk_size" if chunk_size else "trajectories",
+                     chunk_size or n, 3 * total * dt.itemsize * per_traj,
+                     "lower chunk_size or roll out fewer trajectories at a time")
         self.z_cols = [_pad_to(z0[:, i].astype(dt), total, 0) for i in range(4)]
         self.bat = {k: _pad_to(v, total, 0) for k, v in bat.items()}
         self.weights = [(_pad_to(w, total, -1) if b else w, b) for w, b in weights]
         self.biases = [(_pad_to(w, total, -1) if b else w, b) for w, b in biases]
-        p_spec = Params.tree_unflatten(None, [P("batch") if k in self.bat else P()
-                                              for k in NAMES])
-        w_spec = [P(None, None, "batch") if b else P() for _, b in self.weights]
-        b_spec = [P(None, "batch") if b else P() for _, b in self.biases]
-        self.specs = _Hashable(((P("batch"),) * 4, p_spec, w_spec, b_spec))
+        # which leaves are per trajectory: hashable, a static argument of the kernel
+        self.specs = (tuple(k in self.bat for k in NAMES), tuple(b for _, b in self.weights),
+                      tuple(b for _, b in self.biases))
 
     def chunk(self, c: int) -> tuple[Any, Any, Any, Any]:
         """The arguments ``(z0, params, weights, biases)`` of kernel call ``c``."""
@@ -412,15 +410,16 @@ class _Layout:
         return zc, pc, wc, bc
 
 
-def _gather(outs: list[Any], n: int, reducer: Any) -> RolloutResult:
-    """The kernel calls' outputs as one result of n trajectories (padding dropped)."""
+def _gather(outs: list[Any], n: int, reducer: Any) -> tuple[RolloutResult, np.ndarray]:
+    """The kernel calls' outputs as one result of n trajectories (padding dropped), and
+    the voltages at the initial states."""
     z = np.concatenate([np.stack([np.asarray(a) for a in o[0]], axis=-1) for o in outs])[:n]
-    V = np.concatenate([np.asarray(o[1]) for o in outs])[:n]
+    V, V0 = (np.concatenate([np.asarray(o[i]) for o in outs])[:n] for i in (1, 3))
     reduced = None
     if reducer is not None:
         reduced = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs])[:n],
                                *[o[2] for o in outs])
-    return RolloutResult(z=z, V=V, reduced=reduced)
+    return RolloutResult(z=z, V=V, reduced=reduced), V0
 
 
 def rollout(model: str | Model, controller: Any, z0: Any, n_steps: int,
@@ -428,7 +427,8 @@ def rollout(model: str | Model, controller: Any, z0: Any, n_steps: int,
             integrator: str = "semi-implicit-euler",
             voltage_limit: float = DEFAULT_VOLTAGE_LIMIT, dtype: Any = jnp.float64,
             chunk_size: int | None = None, reducer: Reducer | None = None,
-            devices: Any = None, vector_trig: bool = True) -> RolloutResult:
+            devices: Any = None, vector_trig: bool = True, check_policy: bool = False,
+            ) -> RolloutResult:
     """Run ``n_steps`` control periods of the closed loop from each row of ``z0``.
 
     Each control period holds ``V = clip(pi(z), -V_max, V_max)`` for ``substeps`` plant
@@ -444,18 +444,23 @@ def rollout(model: str | Model, controller: Any, z0: Any, n_steps: int,
     z0 : array (N, 4) or (4,)
         Initial states; one state is shared by N parameter sets or controllers.
     n_steps, params, h, substeps, integrator, voltage_limit
-        The run: control period ``substeps * h``; each :class:`~pendulab.params.Params`
-        leaf a scalar or an array of N (domain randomization, sensitivity sweeps).
+        The run: control period ``substeps * h``, at most :data:`MAX_STEPS` plant steps;
+        each :class:`~pendulab.params.Params` leaf a scalar or an array of N (domain
+        randomization, sensitivity sweeps); a mapping ``{name: value}`` is validated.
     dtype
         ``jnp.float64`` (default) or ``jnp.float32`` (2x faster; use it where a test shows
         the answer does not change).
     chunk_size, devices
-        Trajectories per device per kernel call; None (all local devices), a count or a
-        list of devices. Neither changes the result.
+        Trajectories per device per kernel call (at most :data:`MAX_CHUNK_SIZE`; the
+        padded batch must fit in half the free memory); None (all local devices), a count
+        or a list of devices. Neither changes the result.
     reducer
         A :class:`Reducer` (sees every plant step) or an ``(init, update[, finalize])`` tuple.
     vector_trig
         Call the model with the vectorizable sin/cos (see the module docstring).
+    check_policy
+        Raise a :class:`PendulabError` when the controller's output is NaN at a finite
+        initial or final state (checked after the run, at no cost in the loop).
 
     Returns
     -------
@@ -465,14 +470,16 @@ def rollout(model: str | Model, controller: Any, z0: Any, n_steps: int,
     """
     f = get_model(model)
     get_integrator(integrator)
-    n_steps = check_integer("rollout", "n_steps", n_steps, low=1)
-    substeps = check_integer("rollout", "substeps", substeps, low=1)
+    params = as_params(params, "rollout")
+    substeps = check_integer("rollout", "substeps", substeps, low=1, high=MAX_STEPS)
+    n_steps = check_integer("rollout", "n_steps", n_steps, low=1, high=MAX_STEPS // substeps)
     h = check_positive("rollout", "h", h, "s")
     limit = check_positive("rollout", "voltage_limit", voltage_limit, "V")
     dt = _check_dtype(dtype)
     z0 = _check_z0(z0)
     reducer = _check_reducer(reducer, n_steps * substeps)
     vector_trig = check_bool("rollout", "vector_trig", vector_trig)
+    check_policy = check_bool("rollout", "check_policy", check_policy)
     z0, n = _batched(z0, params, controller)
     devs = _resolve_devices(devices)
     layout = _Layout(z0, params, controller, n, len(devs), chunk_size, dt)
@@ -482,17 +489,8 @@ def rollout(model: str | Model, controller: Any, z0: Any, n_steps: int,
                   specs=layout.specs)
     # dispatch is asynchronous: all chunks are queued before the first result is read
     outs = [_sharded_kernel(*layout.chunk(c), **static) for c in range(layout.calls)]
-    return _gather(outs, n, reducer)
-
-
-class _Hashable:
-    """Wrap a pytree of PartitionSpecs (lists inside) as a static jit argument."""
-
-    def __init__(self, value: Any) -> None:
-        self.value, self._key = value, repr(value)
-
-    def __hash__(self) -> int:
-        return hash(self._key)
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, _Hashable) and self._key == other._key
+    res, V0 = _gather(outs, n, reducer)
+    if check_policy:
+        check_output("rollout", z0, V0, "the initial ")
+        check_output("rollout", res.z, res.V, "the final ")
+    return res

@@ -15,7 +15,12 @@ ReLU and the clip branch on the *real part* of their input, which is exact for r
 numbers and keeps complex-step derivatives exact (the paper's complex-step failure with
 ReLU comes from evaluating ``max`` on complex numbers).
 
-The file format is JSON, documented in ``docs/policy-format.md``.
+The file format is JSON, documented in ``docs/policy-format.md``. One strict schema checks
+files (:meth:`Policy.load`) and policies built in Python (``Policy(...)``, :func:`mlp`,
+:func:`linear`, ...): every key but ``metadata`` is required, unknown keys are refused,
+every weight is a finite real number (named by its index, ``weights[0][2][1]``), the
+layers chain from the 4 states to the one voltage, and metadata is plain JSON.
+:meth:`Policy.save` checks the same, so it never writes a file that ``load`` rejects.
 """
 
 from __future__ import annotations
@@ -31,16 +36,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.budget import human_bytes
 from pendulab._internal.io import atomic_write_text
-from pendulab._internal.validate import check_choice, check_positive, out_of_range, parse_floats
+from pendulab._internal.jsonfile import brief, check_fields, json_value, read_json, real_array
+from pendulab._internal.validate import (
+    check_choice,
+    check_number,
+    check_positive,
+    out_of_range,
+    parse_floats,
+)
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
 
-__all__ = ["ACTIVATIONS", "FORMAT", "Policy", "constant", "linear", "linear_as_mlp",
+__all__ = ["ACTIVATIONS", "FORMAT", "KEYS", "LAYER_KEYS", "MAX_FILE_BYTES", "REQUIRED_KEYS",
+           "Policy", "constant", "linear", "linear_as_mlp",
            "load_controller", "mlp", "random_mlp", "relu", "saturate", "zero"]
 
 FORMAT = "pendulab.policy/1"
 ACTIVATIONS = ("relu", "none")
+#: The keys of a policy file, in the order pendulab writes them.
+KEYS = ("format", "state_order", "output_scale", "voltage_limit", "layers", "metadata")
+#: All but ``metadata``: a default for a missing scale, limit or state order would run the
+#: controller silently at another gain (``output_scale`` is 10 for the paper's network, 1
+#: for linear feedback) or on permuted states. Every file pendulab wrote has them all.
+REQUIRED_KEYS = KEYS[:-1]
+#: The keys of one layer, all required (a missing activation would run as linear).
+LAYER_KEYS = ("weight", "bias", "activation")
+#: Largest policy file read (the paper's 4-36-10-1 network takes about 20 kB).
+MAX_FILE_BYTES = 50_000_000
+
+#: How a layer's fields are named in errors: in a file, and in ``Policy(...)``.
+_FILE_FIELDS = ("layers[{}].weight", "layers[{}].bias", "layers[{}].activation")
+_PYTHON_FIELDS = ("weights[{}]", "biases[{}]", "activations[{}]")
 
 
 def relu(h: Any, xp=jnp) -> Any:
@@ -52,6 +80,72 @@ def saturate(V: Any, limit: float, xp=jnp) -> Any:
     """clip(V, -limit, limit), branching on the real part (exact under complex step)."""
     re = xp.real(V)
     return xp.where(re > limit, limit + 0.0 * V, xp.where(re < -limit, -limit + 0.0 * V, V))
+
+
+# -- the schema ----------------------------------------------------------------------
+def _layer_list(where: str, field: str, value: Any) -> tuple:
+    if not isinstance(value, list | tuple):
+        raise out_of_range(where, field, type(value), "a list with one entry per layer")
+    return tuple(value)
+
+
+def _check_layers(where: str, fields: tuple[str, str, str], weights: Any, biases: Any,
+                  activations: Any, *, batch: bool) -> tuple[tuple, tuple, tuple]:
+    """The layers' arrays, checked: real and finite, shapes chaining from the 4 states to
+    the 1 voltage; with ``batch``, leading axes (a batch of controllers) that broadcast."""
+    wf, bf, af = fields
+    weights, biases, activations = (_layer_list(where, f.split("[")[0], v) for f, v in
+                                    zip(fields, (weights, biases, activations), strict=True))
+    counts = (len(weights), len(biases), len(activations))
+    if len(set(counts)) != 1 or not weights:
+        raise PendulabError(f"{where}: weights, biases and activations have {counts[0]}, "
+                            f"{counts[1]} and {counts[2]} entries: need one of each per "
+                            "layer, at least one layer")
+    axes = " with optional leading batch axes" if batch else ""
+    Ws, bs, leading, n_in = [], [], [], len(STATE_NAMES)
+    for i, (W, b, act) in enumerate(zip(weights, biases, activations, strict=True)):
+        W, b = (real_array(where, wf.format(i), W, None if batch else 2),
+                real_array(where, bf.format(i), b, None if batch else 1))
+        check_choice(where, af.format(i), act, ACTIVATIONS)
+        shape = np.shape(W)
+        if len(shape) < 2 or (len(shape) > 2 and not batch) or shape[-1] != n_in or \
+                shape[-2] < 1:
+            raise out_of_range(where, f"{wf.format(i)} shape", shape,
+                               f"(out, {n_in}) with out >= 1{axes}")
+        n_out = shape[-2]
+        if np.ndim(b) < 1 or (np.ndim(b) > 1 and not batch) or np.shape(b)[-1] != n_out:
+            raise out_of_range(where, f"{bf.format(i)} shape", np.shape(b), f"({n_out},){axes}")
+        Ws.append(W)
+        bs.append(b)
+        leading += [shape[:-2], np.shape(b)[:-1]]
+        n_in = n_out
+    if n_in != 1:
+        raise out_of_range(where, "outputs of the last layer", n_in, "1 (the voltage)")
+    try:
+        np.broadcast_shapes(*leading)
+    except ValueError:
+        raise PendulabError(f"{where}: the batch axes of the layers, "
+                            f"{', '.join(map(str, leading))}, do not broadcast") from None
+    return tuple(Ws), tuple(bs), tuple(activations)
+
+
+def _positive(where: str, field: str, value: Any, unit: str | None = None) -> float:
+    try:
+        return check_positive(where, field, value, unit)
+    except OverflowError:  # an integer beyond the doubles (a 400-digit JSON number)
+        return check_positive(where, field, math.inf, unit)
+
+
+def _checked(where: str, fields: tuple[str, str, str], weights: Any, biases: Any,
+             activations: Any, scale: Any, limit: Any, metadata: Any, *, batch: bool
+             ) -> tuple[tuple, tuple, tuple, float, float, dict[str, Any]]:
+    """Every field of a policy checked against the one schema (files and Python)."""
+    Ws, bs, acts = _check_layers(where, fields, weights, biases, activations, batch=batch)
+    scale = _positive(where, "output_scale", scale)
+    limit = _positive(where, "voltage_limit", limit, "V")
+    if not isinstance(metadata, Mapping):
+        raise out_of_range(where, "metadata", brief(metadata), "a JSON object")
+    return Ws, bs, acts, scale, limit, json_value(where, "metadata", metadata)
 
 
 class _Metadata:
@@ -73,18 +167,21 @@ class _Metadata:
 
 @jax.tree_util.register_pytree_node_class
 class Policy:
-    """A deterministic feed-forward controller, V = clip(scale * net(z), -lim, lim)."""
+    """A deterministic feed-forward controller, V = clip(scale * net(z), -lim, lim).
+
+    Checked as a policy file is (see the module docstring); weights and biases may have
+    leading axes (a batch of controllers) that broadcast together. Errors name the field
+    as ``weights[i][row][column]``, ``biases[i]``, ``activations[i]``, ``metadata.key``.
+    """
 
     def __init__(self, weights: Sequence[Any], biases: Sequence[Any],
                  activations: Sequence[str], *, output_scale: float = 10.0,
                  voltage_limit: float = 10.0, metadata: Mapping[str, Any] | None = None,
                  ) -> None:
-        self.weights = tuple(weights)
-        self.biases = tuple(biases)
-        self.activations = tuple(activations)
-        self.output_scale = float(output_scale)
-        self.voltage_limit = float(voltage_limit)
-        self.metadata = dict(metadata or {})
+        (self.weights, self.biases, self.activations, self.output_scale, self.voltage_limit,
+         self.metadata) = _checked("Policy", _PYTHON_FIELDS, weights, biases, activations,
+                                   output_scale, voltage_limit,
+                                   {} if metadata is None else metadata, batch=True)
 
     # -- pytree ------------------------------------------------------------------
     def tree_flatten(self):
@@ -143,80 +240,67 @@ class Policy:
         }
 
     def save(self, path: str | Path) -> None:
-        """Write the policy file atomically."""
-        if any(np.ndim(W) != 2 for W in self.weights):
+        """Write the policy file atomically, after the checks ``load`` makes: a policy
+        changed after it was built (a NaN weight, a metadata object JSON cannot hold) is
+        refused, and the file is left as it was."""
+        if any(np.ndim(W) != 2 for W in self.weights) or any(
+                np.ndim(b) != 1 for b in self.biases):
             raise PendulabError("policy save: a batch of policies cannot be one file")
-        for i, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
-                raise PendulabError(f"policy save: layer {i} has NaN or inf; not written")
-        atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
+        where = f"policy save {path}"
+        try:
+            parts = _checked(where, _PYTHON_FIELDS, self.weights, self.biases,
+                             self.activations, self.output_scale, self.voltage_limit,
+                             self.metadata, batch=False)
+            text = json.dumps(_assemble(Policy, *parts).to_dict(), indent=1,
+                              allow_nan=False) + "\n"
+        except PendulabError as err:
+            raise PendulabError(f"{err}; not written") from None
+        if len(text.encode("utf-8")) > MAX_FILE_BYTES:
+            raise PendulabError(f"{where}: the file would take {human_bytes(len(text))}, "
+                                f"more than load reads ({human_bytes(MAX_FILE_BYTES)}); "
+                                "not written")
+        atomic_write_text(path, text)
 
     @classmethod
     def from_dict(cls, data: Any, *, source: str = "policy") -> Policy:
-        """Parse and validate a ``pendulab.policy/1`` mapping."""
-        def fail(msg: str) -> PendulabError:
-            return PendulabError(f"{source}: {msg}")
-
+        """Parse and validate a ``pendulab.policy/1`` mapping (the strict schema)."""
         if not isinstance(data, Mapping):
-            raise fail("expected a JSON object")
+            raise PendulabError(f"{source}: expected a JSON object")
         if data.get("format") != FORMAT:
-            raise out_of_range(source, "format", data.get("format"), repr(FORMAT))
-        order = data.get("state_order", list(STATE_NAMES))
-        if list(order) != list(STATE_NAMES):
-            raise out_of_range(source, "state_order", order, str(list(STATE_NAMES)))
-        layers = data.get("layers")
+            raise out_of_range(source, "format", brief(data.get("format")), repr(FORMAT))
+        check_fields(source, data, KEYS, REQUIRED_KEYS)
+        order = data["state_order"]
+        if order != list(STATE_NAMES):
+            raise out_of_range(source, "state_order", brief(order), str(list(STATE_NAMES)))
+        layers = data["layers"]
         if not isinstance(layers, list) or not layers:
-            raise fail("field 'layers' must be a non-empty list")
-        weights, biases, acts = [], [], []
-        n_in = len(STATE_NAMES)
+            raise out_of_range(source, "layers", brief(layers),
+                               "a non-empty list of {weight, bias, activation} objects")
         for i, layer in enumerate(layers):
             if not isinstance(layer, Mapping):
-                raise fail(f"layers[{i}] must be an object with weight, bias, activation")
-            try:
-                W = np.asarray(layer["weight"], dtype=float)
-                b = np.asarray(layer["bias"], dtype=float)
-            except KeyError as key:
-                raise fail(f"layers[{i}] is missing field {key}") from None
-            except (TypeError, ValueError):
-                raise fail(f"layers[{i}]: weight and bias must be numeric arrays") from None
-            act = layer.get("activation", "none")
-            if W.ndim != 2 or W.shape[1] != n_in:
-                raise fail(f"layers[{i}].weight must have shape (out, {n_in}), "
-                           f"got {W.shape}")
-            if b.shape != (W.shape[0],):
-                raise fail(f"layers[{i}].bias must have shape ({W.shape[0]},), got {b.shape}")
-            check_choice(source, f"layers[{i}].activation", act, ACTIVATIONS)
-            if not (np.all(np.isfinite(W)) and np.all(np.isfinite(b))):
-                raise fail(f"layers[{i}] contains NaN or inf")
-            weights.append(W)
-            biases.append(b)
-            acts.append(act)
-            n_in = W.shape[0]
-        if n_in != 1:
-            raise fail(f"the last layer must have 1 output (the voltage), got {n_in}")
-        scale = check_positive(source, "output_scale", data.get("output_scale", 10.0))
-        limit = check_positive(source, "voltage_limit", data.get("voltage_limit", 10.0), "V")
-        meta = data.get("metadata", {})
-        if not isinstance(meta, Mapping):
-            raise fail("field 'metadata' must be an object")
-        return cls(weights, biases, acts, output_scale=scale, voltage_limit=limit,
-                   metadata=meta)
+                raise out_of_range(source, f"layers[{i}]", brief(layer),
+                                   "an object with weight, bias, activation")
+            check_fields(f"{source}: layers[{i}]", layer, LAYER_KEYS, LAYER_KEYS)
+        parts = _checked(source, _FILE_FIELDS, *([layer[k] for layer in layers]
+                                                 for k in LAYER_KEYS),
+                         data["output_scale"], data["voltage_limit"],
+                         data.get("metadata", {}), batch=False)
+        return _assemble(cls, *parts)
 
     @classmethod
     def load(cls, path: str | Path) -> Policy:
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            raise PendulabError(f"policy file {path}: not found") from None
-        except OSError as err:
-            raise PendulabError(f"policy file {path}: cannot read ({err.strerror})") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise PendulabError(f"policy file {path}: invalid JSON ({err.msg}, line "
-                                f"{err.lineno})") from None
-        return cls.from_dict(data, source=f"policy file {path}")
+        """Read a policy file; anything wrong with it is one line naming the file."""
+        source = f"policy file {path}"
+        return cls.from_dict(read_json(path, source, MAX_FILE_BYTES), source=source)
+
+
+def _assemble(cls: type[Policy], weights: tuple, biases: tuple, activations: tuple,
+              scale: float, limit: float, metadata: dict[str, Any]) -> Policy:
+    """A Policy of fields already checked (no second pass over the weights)."""
+    obj = object.__new__(cls)
+    obj.weights, obj.biases, obj.activations = weights, biases, activations
+    obj.output_scale, obj.voltage_limit, obj.metadata = scale, limit, metadata
+    return obj
 
 
 # -- constructors -------------------------------------------------------------------
@@ -227,22 +311,27 @@ def zero() -> Policy:
 
 def constant(volts: float) -> Policy:
     """A constant voltage (clipped to the limit)."""
-    return Policy([np.zeros((1, 4))], [np.array([float(volts)])], ["none"], output_scale=1.0,
-                  metadata={"kind": "constant", "volts": float(volts)})
+    volts = check_number("constant", "volts", volts, unit="V")
+    return Policy([np.zeros((1, 4))], [np.array([volts])], ["none"], output_scale=1.0,
+                  metadata={"kind": "constant", "volts": volts})
 
 
 def linear(K: Any, *, voltage_limit: float = 10.0, metadata: Mapping[str, Any] | None = None,
            ) -> Policy:
     """Linear state feedback V = -K z (K of shape (4,) or (1, 4))."""
-    K = np.asarray(K, dtype=float).reshape(1, 4)
-    return Policy([-K], [np.zeros(1)], ["none"], output_scale=1.0,
+    K = real_array("linear", "K", K)
+    if np.shape(K) not in ((4,), (1, 4)):
+        raise out_of_range("linear", "K shape", np.shape(K), "(4,) or (1, 4)")
+    if metadata is not None and not isinstance(metadata, Mapping):
+        raise out_of_range("linear", "metadata", brief(metadata), "a JSON object")
+    return Policy([-K.reshape(1, 4)], [np.zeros(1)], ["none"], output_scale=1.0,
                   voltage_limit=voltage_limit, metadata={"kind": "linear", **(metadata or {})})
 
 
 def mlp(weights: Sequence[Any], biases: Sequence[Any], *, output_scale: float = 10.0,
         voltage_limit: float = 10.0, metadata: Mapping[str, Any] | None = None) -> Policy:
     """ReLU network (ReLU on every layer but the last), as in the paper."""
-    acts = ["relu"] * (len(weights) - 1) + ["none"]
+    acts = ["relu"] * (len(_layer_list("mlp", "weights", weights)) - 1) + ["none"]
     return Policy(weights, biases, acts, output_scale=output_scale,
                   voltage_limit=voltage_limit, metadata=metadata)
 

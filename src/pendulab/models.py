@@ -31,10 +31,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pendulab._internal.validate import out_of_range
 from pendulab.errors import PendulabError
-from pendulab.params import Params
+from pendulab.params import Params, as_params
 
 __all__ = [
     "MODELS",
@@ -42,6 +43,7 @@ __all__ = [
     "STATE_UNITS",
     "Accelerations",
     "Model",
+    "check_state_shape",
     "get_model",
     "lab",
     "lab_accelerations",
@@ -189,15 +191,42 @@ class Model:
         return x_dot, x_ddot, alpha_dot, alpha_ddot
 
     def __call__(self, z: Any, V: Any, params: Params | None = None) -> jax.Array:
-        """f(z, V, params) -> dz/dt with z of shape (..., 4), V broadcastable to (...)."""
-        p = Params() if params is None else params
-        z = jnp.asarray(z)
-        dz = self.fields(z[..., 0], z[..., 1], z[..., 2], z[..., 3], jnp.asarray(V), p, jnp)
+        """f(z, V, params) -> dz/dt with z of shape (..., 4), V broadcastable to (...).
+
+        Shapes are checked here (``z[..., 3]`` of a 3-vector would silently read a clamped
+        index under JAX): they are static under ``jit``/``vmap``, so the check costs
+        nothing at run time."""
+        p = as_params(params, self.name)
+        z = check_state_shape(self.name, "z", z)
+        V = jnp.asarray(V)
+        try:
+            np.broadcast_shapes(z.shape[:-1], V.shape, p.batch_shape)
+        except ValueError:
+            raise PendulabError(f"{self.name}: shapes do not broadcast: z {z.shape} "
+                                f"(batch {z.shape[:-1]}), V {V.shape}, params "
+                                f"{p.batch_shape}") from None
+        dz = self.fields(z[..., 0], z[..., 1], z[..., 2], z[..., 3], V, p, jnp)
         return jnp.stack(jnp.broadcast_arrays(*dz), axis=-1)
 
     def scalar_fields(self, z: tuple[float, float, float, float], V: float, p: Params):
         """dz/dt on Python floats via :mod:`math` (no JAX dispatch; ~1 us)."""
         return self.fields(*z, V, p, math)
+
+
+def check_state_shape(where: str, field: str, z: Any) -> jax.Array:
+    """``z`` as an array whose last axis is the 4 state components, or a one-line
+    PendulabError. Works on tracers (only the static shape is read)."""
+    try:
+        z = jnp.asarray(z)
+    except (TypeError, ValueError):
+        raise out_of_range(where, field, z, "an array of shape (..., 4): x, x_dot, alpha, "
+                           "alpha_dot") from None
+    if z.ndim == 0 or z.shape[-1] != 4:
+        raise out_of_range(where, f"{field}.shape", z.shape,
+                           "(..., 4): the last axis is x, x_dot, alpha, alpha_dot")
+    if z.dtype.kind not in "iufc":
+        raise out_of_range(where, f"{field}.dtype", z.dtype, "real or complex numbers")
+    return z
 
 
 MODELS: dict[str, Model] = {}
@@ -274,8 +303,12 @@ def linearize(model: str | Model, z_eq: Any = 0.0, V_eq: Any = 0.0,
     True
     """
     f = get_model(model)
-    p = Params() if params is None else params
-    z_eq = jnp.broadcast_to(jnp.asarray(z_eq, dtype=float), (4,))
+    p = as_params(params, "linearize")
+    z_eq = jnp.asarray(z_eq, dtype=float)
+    if z_eq.shape not in ((), (4,)):
+        raise out_of_range("linearize", "z_eq.shape", z_eq.shape,
+                           "() or (4,): x, x_dot, alpha, alpha_dot")
+    z_eq = jnp.broadcast_to(z_eq, (4,))
     V_eq = jnp.asarray(V_eq, dtype=float)
     A = jax.jacfwd(lambda z: f(z, V_eq, p))(z_eq)
     B = jax.jacfwd(lambda v: f(z_eq, v, p))(V_eq)
@@ -290,8 +323,8 @@ def lagrangian_energy(model: str | Model, z: Any, params: Params | None = None) 
     (``m_p l_p^2`` instead of ``4/3 m_p l_p^2``, no J_m). ``U = m_p g l_p cos(alpha)``.
     """
     name = get_model(model).name
-    p = Params() if params is None else params
-    z = jnp.asarray(z)
+    p = as_params(params, "lagrangian_energy")
+    z = check_state_shape("lagrangian_energy", "z", z)
     x_dot, alpha, alpha_dot = z[..., 1], z[..., 2], z[..., 3]
     if name == "lab":
         M, J = p.m_c + p.m_p + p.J_m * p.K_g**2 / p.r_mp**2, 4.0 / 3.0 * p.m_p * p.l_p**2

@@ -12,7 +12,12 @@ Validation policy (one place, :data:`PARAMETERS`):
 * ``g``, ``B_p``, ``B_c``, ``J_m`` and ``K_m`` may be 0: ``B_p = B_c = J_m = 0`` are the
   simplifications the paper makes for its reduced models, ``g = 0`` is a meaningful
   "no gravity" experiment, and ``K_m = 0`` removes the back-EMF (a current-driven or
-  open-circuit motor), which makes the undamped models conservative at ``V = 0``.
+  open-circuit motor), which makes the undamped models conservative at ``V = 0``;
+* every value lies within a factor :data:`RANGE_FACTOR` (1000) of the paper's: in
+  ``[paper / 1000, paper * 1000]`` (``[0, paper * 1000]`` where zero is allowed). That
+  spans every cart-pole rig from a desk toy to a crane, and keeps the models' arithmetic
+  (``r_mp^2`` against ``J_m K_g^2``, ``1 / l_p``) far from overflow, so that an absurd value
+  (``l_p = 1e300``) is refused here, not met as an overflow or a SciPy error downstream.
 
 :class:`Params` is an immutable JAX pytree. Its leaves may be Python floats (the fast
 scalar path of the single Gymnasium env), arrays of any shape (a batch of parameter sets,
@@ -34,6 +39,9 @@ import numpy as np
 from pendulab._internal.validate import check_keys, out_of_range
 from pendulab.errors import PendulabError
 
+#: Every parameter lies within this factor of the paper's value (module docstring).
+RANGE_FACTOR = 1000.0
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -46,8 +54,19 @@ class ParamSpec:
     allow_zero: bool = False
 
     @property
+    def low(self) -> float:
+        """The smallest allowed value: 0 where zero is allowed, else paper / RANGE_FACTOR."""
+        return 0.0 if self.allow_zero else self.default / RANGE_FACTOR
+
+    @property
+    def high(self) -> float:
+        """The largest allowed value, paper * RANGE_FACTOR."""
+        return self.default * RANGE_FACTOR
+
+    @property
     def allowed(self) -> str:
-        return "[0, inf)" if self.allow_zero else "(0, inf)"
+        """The range in interval notation, with the unit."""
+        return f"[{self.low:g}, {self.high:g}] {self.unit}".rstrip()
 
 
 #: The paper's Table ``TableOfParam``, in the paper's order and notation.
@@ -70,8 +89,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               allow_zero=True),
 )
 
-__all__ = ["DEFAULTS", "NAMES", "PARAMETERS", "SPECS", "ParamSpec", "Params", "stack",
-           "table_rows"]
+__all__ = ["DEFAULTS", "NAMES", "PARAMETERS", "RANGE_FACTOR", "SPECS", "ParamSpec", "Params",
+           "as_params", "read_toml_params", "stack", "table_rows"]
 
 NAMES: tuple[str, ...] = tuple(s.name for s in PARAMETERS)
 SPECS: dict[str, ParamSpec] = {s.name: s for s in PARAMETERS}
@@ -85,7 +104,7 @@ def _is_abstract(value: Any) -> bool:
 def _check(name: str, value: Any, where: str = "Params") -> Any:
     """Validate one value; return it as a float (scalar) or unchanged (array)."""
     spec = SPECS[name]
-    allowed = f"{spec.allowed} {spec.unit}".rstrip()
+    allowed = spec.allowed
     if isinstance(value, bool | str):
         raise out_of_range(where, name, value, allowed)
     if _is_abstract(value):
@@ -97,7 +116,8 @@ def _check(name: str, value: Any, where: str = "Params") -> Any:
     if arr.dtype.kind not in "iufc":
         raise out_of_range(where, name, value, allowed)
     real = arr.real
-    bad = ~np.isfinite(arr) | (real < 0 if spec.allow_zero else real <= 0)
+    # the bounds as printed (%g) are accepted: a relative tolerance of 1e-12
+    bad = ~np.isfinite(arr) | (real < spec.low * (1 - 1e-12)) | (real > spec.high * (1 + 1e-12))
     if np.any(bad):
         raise out_of_range(where, name, arr[bad].flat[0], allowed)
     if arr.ndim == 0 and arr.dtype.kind in "iuf":
@@ -205,11 +225,10 @@ class Params:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Params:
-        """Load from a TOML file (``[params]`` table or top-level keys)."""
-        from pendulab._internal.io import read_toml
-
-        data = read_toml(path, f"parameter file {path}")
-        return cls.from_mapping(data, source=f"parameter file {path}")
+        """Load from a TOML file (``[params]`` table or top-level keys); parameters left
+        out take the paper's values (:func:`read_toml_params` says which), a file that
+        gives none is an error."""
+        return read_toml_params(path)[0]
 
     def to_toml(self, path: str | Path) -> None:
         """Write atomically as a ``[params]`` table (scalar sets only)."""
@@ -226,6 +245,35 @@ class Params:
                           + tomli_w.dumps(body))
 
 
+def read_toml_params(path: str | Path) -> tuple[Params, frozenset[str]]:
+    """``(params, given)``: the set in a TOML parameter file and the names the file gives
+    (the others are the paper's values). A file that gives no parameter at all (empty, or
+    an empty ``[params]`` table) is an error: it is almost surely not the file meant."""
+    from pendulab._internal.io import read_toml
+
+    source = f"parameter file {path}"
+    data = read_toml(path, source)
+    table = data["params"] if isinstance(data.get("params"), Mapping) else data
+    if not table:
+        raise PendulabError(f"{source}: no parameters given (an empty file or [params] "
+                            f"table); allowed a [params] table with any of {', '.join(NAMES)}")
+    return Params.from_mapping(data, source=source), frozenset(table) & frozenset(NAMES)
+
+
+def as_params(value: Any, where: str) -> Params:
+    """``value`` as a :class:`Params`: a Params (unchanged), None (the paper's table) or a
+    mapping ``{name: value}`` (validated, missing names the paper's); anything else is a
+    one-line error naming ``where``."""
+    if isinstance(value, Params):
+        return value
+    if value is None:
+        return Params()
+    if isinstance(value, Mapping):
+        return Params.from_mapping(value, source=where)
+    raise PendulabError(f"{where}: params: expected a pendulab Params, a mapping of "
+                        f"parameter names to values or None, got {type(value).__name__}")
+
+
 def stack(sets: Sequence[Params]) -> Params:
     """Stack parameter sets into one batched set with leading axis ``len(sets)``."""
     if not sets:
@@ -233,11 +281,12 @@ def stack(sets: Sequence[Params]) -> Params:
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *sets)
 
 
-def table_rows(p: Params) -> list[tuple[str, str, str, str]]:
-    """(symbol, value, unit, description) rows, plus the derived J_p, for display."""
-    rows = [(s.name, f"{float(np.real(getattr(p, s.name))):.6g}", s.unit, s.description)
-            for s in PARAMETERS]
-    rows.append(("J_p", f"{float(np.real(p.J_p)):.6g}", "kg m^2",
+def table_rows(p: Params) -> list[tuple[str, str, str, str, str]]:
+    """(symbol, value, unit, allowed range, description) rows, plus the derived J_p, for
+    display."""
+    rows = [(s.name, f"{float(np.real(getattr(p, s.name))):.6g}", s.unit,
+             s.allowed.removesuffix(s.unit).strip(), s.description) for s in PARAMETERS]
+    rows.append(("J_p", f"{float(np.real(p.J_p)):.6g}", "kg m^2", "derived",
                  "pendulum inertia about the pivot, (4/3) m_p l_p^2 (derived)"))
     return rows
 

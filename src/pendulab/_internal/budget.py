@@ -104,8 +104,11 @@ def available_disk(path: str | os.PathLike[str]) -> float:
 
 def _refuse(where: str, flag: str, value: Any, need: float, kind: str, have: float,
             remedy: str) -> PendulabError:
-    shown = f"{value:g}" if isinstance(value, float | int) else str(value)
-    return PendulabError(f"{where}: {flag} = {shown} needs about {human_bytes(need)} of "
+    # integers exactly (a sample count), other numbers as %g (a duration)
+    shown = (str(value) if isinstance(value, int) else
+             f"{value:g}" if isinstance(value, float) else str(value))
+    head = f"{where}: " if where else ""
+    return PendulabError(f"{head}{flag} = {shown} needs about {human_bytes(need)} of "
                          f"{kind}, this machine has {human_bytes(have)} free: {remedy}")
 
 

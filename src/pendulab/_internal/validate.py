@@ -68,7 +68,10 @@ def check_number(where: str, field: str, value: Any, *, low: float | None = None
     allowed = interval(low, high, low_open=low_open, high_open=high_open, unit=unit)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise out_of_range(where, field, value, allowed)
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:            # an integer beyond the float range (a 400-digit one)
+        raise _error(where, field, "inf", allowed) from None
     if not math.isfinite(v) or (low is not None and (v <= low if low_open else v < low)) or (
             high is not None and (v >= high if high_open else v > high)):
         raise out_of_range(where, field, value, allowed)

@@ -8,6 +8,9 @@ never a traceback: :func:`main` runs the Typer app in non-standalone mode and tu
 from __future__ import annotations
 
 import sys
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated
 
 import typer
@@ -23,9 +26,9 @@ from pendulab.cli.roa import roa_cmd
 from pendulab.cli.sensitivity import sensitivity_app
 from pendulab.cli.simulate import linearize_cmd, lqr_cmd, simulate_cmd
 from pendulab.cli.train import train_cmd
-from pendulab.errors import PendulabError
+from pendulab.errors import PendulabError, PendulabWarning
 
-__all__ = ["app", "main"]
+__all__ = ["app", "main", "one_line_warnings"]
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   rich_markup_mode=None,
@@ -62,6 +65,27 @@ app.command("import-torch")(import_torch_cmd)
 app.add_typer(sensitivity_app, name="sensitivity")
 
 
+@contextmanager
+def one_line_warnings() -> Iterator[None]:
+    """Show every :class:`~pendulab.errors.PendulabWarning` as one line on stderr,
+    ``pendulab: warning: ...``, each message once; other warnings as Python shows them."""
+    shown: set[str] = set()
+    with warnings.catch_warnings():
+        original = warnings.showwarning
+
+        def show(message, category, *args, **kwargs):
+            if not issubclass(category, PendulabWarning):
+                return original(message, category, *args, **kwargs)
+            if str(message) not in shown:
+                shown.add(str(message))
+                print(f"pendulab: warning: {message}", file=sys.stderr, flush=True)
+            return None
+
+        warnings.simplefilter("always", PendulabWarning)
+        warnings.showwarning = show
+        yield
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, turning user errors into one line and exit code 2."""
     from pendulab._internal.devices import configure_cpu_devices
@@ -71,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     if not argv:
         argv = ["--help"]
     try:
-        result = app(args=argv, standalone_mode=False, prog_name="pendulab")
+        with one_line_warnings():
+            result = app(args=argv, standalone_mode=False, prog_name="pendulab")
     except PendulabError as err:
         print(f"pendulab: error: {err}", file=sys.stderr)
         return 2

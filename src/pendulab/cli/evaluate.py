@@ -78,26 +78,49 @@ def evaluate_cmd(
     and trajectory figures into --out.
     """
     from pendulab.controllers import Policy
-    from pendulab.evaluate import evaluate, write_report
+    from pendulab.evaluate import eval_settings, evaluate, write_report
     from pendulab.params import Params
-    from pendulab.simulation import DEFAULT_H, positive_seconds, whole_steps
 
     names = _check_paths(policy, out)
-    controllers = {name: Policy.load(path) for name, path in names.items()}
+    models = list(model) if model else ["lab", "lti"]
     box_values = parse_floats(box, "--box", (2, 8))
     box_arg = box_values if len(box_values) == 2 else [box_values[:4], box_values[4:]]
     z0 = parse_floats(x0, "--x0", (4,))
-    if plot_duration is not None:  # checked before the (longer) evaluation
-        whole_steps("", "--plot-duration", positive_seconds("", "--plot-duration",
-                                                            plot_duration), DEFAULT_H)
+    # the settings are checked, and the run's size planned, before any policy is loaded
+    _plan(eval_settings(episodes=episodes, duration=duration, seed=seed, box=box_arg,
+                        settle_alpha=settle_threshold, settle_hold=settle_hold),
+          plot_duration, plots, len(names) * len(models))
+    controllers = {name: Policy.load(path) for name, path in names.items()}
     p = None if params is None else Params.from_toml(params)
-    results = evaluate(controllers, list(model) if model else ["lab", "lti"],
+    results = evaluate(controllers, models,
                        episodes=episodes, duration=duration, seed=seed, box=box_arg,
                        params=p, sources={n: str(path) for n, path in names.items()},
                        settle_alpha=settle_threshold, settle_hold=settle_hold)
     written = write_report(results, out, x0=z0, plot_duration=plot_duration, plots=plots)
     _print_summary(results)
     typer.echo(f"wrote {', '.join(str(w) for w in written)}")
+
+
+def _plan(s: Any, plot_duration: float | None, plots: bool, pairs: int) -> None:
+    """Bound ``--plot-duration``, refuse an evaluation whose metrics or figures would not
+    fit in memory, and announce a long one on stderr (:mod:`pendulab.evaluate.limits`)."""
+    from pendulab._internal.budget import check_memory, human_seconds
+    from pendulab.evaluate import limits
+
+    # the count as given: check_memory shows numbers as %g (4.1943e+06)
+    check_memory("evaluate", "--episodes", str(s.episodes),
+                 limits.evaluate_bytes(s.episodes, pairs), "lower --episodes")
+    plot_steps = s.n_steps if plot_duration is None else limits.check_duration(
+        "", "--plot-duration", plot_duration, s.h)
+    if plots:
+        check_memory("evaluate", "--plot-duration", plot_steps * s.h,
+                     limits.figure_bytes(plot_steps, pairs),
+                     "lower --plot-duration or --no-plots")
+    seconds = limits.evaluate_seconds(s.episodes, s.n_steps, pairs)
+    if seconds >= limits.LONG_RUN_SECONDS:
+        typer.echo(f"pendulab: evaluate ({pairs} pairs x {s.episodes} runs of {s.n_steps} "
+                   f"steps): estimated time about {human_seconds(seconds)}; lower "
+                   f"--episodes or --duration to shorten it", err=True)
 
 
 def _check_paths(policy: list[Path] | None, out: Path) -> dict[str, Path]:

@@ -89,7 +89,7 @@ def lab_cmd(
     Writes a CSV per run, summary.csv, summary.md and figures (x and alpha per run, as in
     the paper's appendix) into --out; with --sweep, survival against one imperfection.
     """
-    from pendulab.virtual_lab.config import load_config, parse_taps
+    from pendulab.virtual_lab.config import check_resources, load_config, parse_taps
 
     if not policy:
         raise PendulabError("--policy: give at least one controller (e.g. --policy lqr "
@@ -102,6 +102,8 @@ def lab_cmd(
                            taps=None if taps is None else parse_taps(taps)),
         "loop": _given(rate=rate, delay=delay)})
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
+    # a sweep keeps one value's records at a time and writes no run CSV
+    check_resources(cfg, len(policy), None if sweeps else out)
     p = None if params is None else load_params(params)
     controllers = _controllers(list(policy), p)
     if sweeps:

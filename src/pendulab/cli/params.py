@@ -17,20 +17,32 @@ params_app = typer.Typer(no_args_is_help=True, help="The rig's physical paramete
 
 def params_show(file: Annotated[Path | None, typer.Option("--file", help="TOML parameter "
                                                           "file to show.")] = None) -> None:
-    """Print the parameter table with units (the paper's values unless --file)."""
+    """Print the parameter table with units and allowed ranges (the paper's values unless
+    --file; with --file, a column says which values the file gives and which are the
+    paper's defaults)."""
     from rich.console import Console
     from rich.table import Table
 
-    from pendulab.params import table_rows
+    from pendulab.params import Params, read_toml_params, table_rows
 
-    p = load_params(file)
+    p, given = (Params(), None) if file is None else read_toml_params(file)
     table = Table(title=f"pendulab parameters ({file or 'paper defaults'})")
-    for col, justify in (("symbol", "left"), ("value", "right"), ("unit", "left"),
-                         ("description", "left")):
+    columns = [("symbol", "left"), ("value", "right"), ("unit", "left"),
+               ("allowed", "left"), ("description", "left")]
+    if given is not None:
+        columns.insert(2, ("from", "left"))
+    for col, justify in columns:
         table.add_column(col, justify=justify)
     for row in table_rows(p):
+        if given is not None:
+            source = "file" if row[0] in given else ("derived" if row[0] == "J_p"
+                                                      else "default")
+            row = (*row[:2], source, *row[2:])
         table.add_row(*row)
     Console().print(table)
+    if given is not None and len(given) < len(p.as_dict()):
+        typer.echo(f"{len(p.as_dict()) - len(given)} of {len(p.as_dict())} parameters are "
+                   f"not in {file} and take the paper's values (from = default)")
 
 
 def params_write(out: Annotated[Path, typer.Argument(help="TOML file to write.")],

@@ -46,6 +46,9 @@ def reproduce_cmd(
     only: Annotated[list[str] | None, typer.Option(
         "--only", help="Run up to this stage (train, evaluate, sensitivity, dgsm, roa, "
                        "lab, report).")] = None,
+    redo: Annotated[list[str] | None, typer.Option(
+        "--redo", help="Redo this stage from scratch (its folder removed first), e.g. after "
+                       "a file in it was damaged; repeatable.")] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress",
                                            help="Progress bars while training.")] = True,
 ) -> None:
@@ -71,7 +74,7 @@ def reproduce_cmd(
         key, value = parse_setting(item)
         changes[key] = value
     cfg = PRESETS[name].replace(**changes)
-    results = run_study(out, cfg, only=only, progress=progress, log=typer.echo)
+    results = run_study(out, cfg, only=only, redo=redo or (), progress=progress, log=typer.echo)
     if "report" in results:
         verdicts = results["report"]["claims"]
         typer.echo("\n".join(f"  {k}: {v}" for k, v in verdicts.items()))

@@ -6,7 +6,10 @@ options, runs :func:`pendulab.roa.run_study` with a progress bar (samples/s, the
 fraction of every system with its interval) and prints the estimates. Rerunning the same
 command on the same ``--out`` resumes from the finished chunks. Every bad option raises
 one :class:`~pendulab.errors.PendulabError` line that names it
-(``--samples = 0 is out of range: allowed an integer >= 1``).
+(``--samples = 0 is out of range: allowed an integer in [1, 1000000000]``); a study that
+would not fit in this machine's memory or disk is refused before it starts, and a long
+one prints its estimated time. What the study repairs on the way (a damaged chunk file
+recomputed, float32 overflow recomputed in float64) is one ``pendulab: warning:`` line.
 """
 
 from __future__ import annotations
@@ -144,7 +147,8 @@ _Models = Annotated[list[str] | None, typer.Option(
 _Labels = Annotated[list[str] | None, typer.Option(
     "--label", help="Name of each system in the report and figure (default: "
                     "'CONTROLLER on MODEL').")]
-_Samples = Annotated[int, typer.Option(help="Initial conditions (>= 1).")]
+_Samples = Annotated[int, typer.Option(
+    help="Initial conditions (1 to 1e9; refused when the machine lacks the memory or disk).")]
 _Method = Annotated[str, typer.Option(
     help="uniform (Monte Carlo) | sobol (scrambled QMC) | adaptive (the paper's "
          "neighbourhood scheme; biased fractions).")]
@@ -153,7 +157,8 @@ _Out = Annotated[Path, typer.Option(
     help="Folder for summary.json, samples.npz, roa.png and the chunk files; rerun on the "
          "same folder to resume.")]
 _Box = Annotated[str | None, typer.Option(help=_BOX_HELP)]
-_Duration = Annotated[float, typer.Option(help="Seconds per run.")]
+_Duration = Annotated[float, typer.Option(
+    help="Seconds per run (at most 1e6 plant steps: 10,000 s at --h 0.01).")]
 _FinalWindow = Annotated[float, typer.Option(
     help="|alpha| < --alpha-limit throughout the last this many seconds.")]
 _XLimit = Annotated[float, typer.Option(help="|x| <= this at every step [m].")]
@@ -161,11 +166,13 @@ _AlphaLimit = Annotated[float, typer.Option(help="Final-window angle bound [rad]
 _H = Annotated[float, typer.Option(help="Plant step and control period [s].")]
 _Integrator = Annotated[str, typer.Option(help="semi-implicit-euler | rk4.")]
 _Dtype = Annotated[str, typer.Option(
-    help="float32 (tested to give the float64 labels) | float64.")]
+    help="float32 (tested to give the float64 labels; a system that overflows it is run "
+         "in float64) | float64.")]
 _Interval = Annotated[str, typer.Option(help="clopper-pearson (exact) | wilson.")]
 _Confidence = Annotated[float, typer.Option(help="Interval confidence level.")]
 _ChunkSize = Annotated[int, typer.Option(
-    help="Samples per chunk (the unit written to disk and resumed).")]
+    help="Samples per chunk (the unit written to disk and resumed; at most 4,194,304, and "
+         "at most 100,000 chunks).")]
 _Segment = Annotated[float, typer.Option(
     help="Early exit: seconds between drops of trajectories whose cart has left; 0 turns "
          "it off (same labels, slower).")]
@@ -213,6 +220,7 @@ def roa_cmd(
             list(controller or []), list(model or []), list(label or []), p))
     except PendulabError as err:
         raise _as_option(err) from None
+    _check_size(config, out)
     bar = _Bar(config, progress)
     try:
         # the folder's lock before the progress rows: a refused run draws nothing
@@ -223,6 +231,19 @@ def roa_cmd(
                    "command to resume", err=True)
         raise typer.Exit(130) from None
     _report(result)
+
+
+def _check_size(config, out: Path) -> None:
+    """Refuse a study this machine cannot hold (naming the flags); announce a long one."""
+    from pendulab._internal.budget import human_seconds
+    from pendulab.roa import check_resources, estimated_seconds
+
+    check_resources(config, out, where="roa", samples_flag="--samples",
+                    chunk_flag="--chunk-size")
+    seconds = estimated_seconds(config)
+    if seconds > 600:
+        typer.echo(f"roa: estimated time up to about {human_seconds(seconds)} on one core "
+                   "(the early exit usually cuts it several-fold)", err=True)
 
 
 def _checked_config(settings: dict[str, Any], rounds: dict[str, Any], seed: int,
@@ -268,7 +289,7 @@ def _report(result) -> None:
             line += (f"  [{100 * e.ci_low:.2f}, {100 * e.ci_high:.2f}] % "
                      f"({100 * c.confidence:g} % {name})")
         typer.echo(line)
-    if c.method == "adaptive":
+    if c.method == "adaptive" and c.adaptive.rounds(c.samples) > 1:  # else it warned
         paper = ", ".join(f"({s['system']}) {100 * s['successes'] / PAPER_ADAPTIVE['n']:.0f} %"
                           for s in PAPER_ADAPTIVE["systems"])
         typer.echo(f"paper (adaptive, {PAPER_ADAPTIVE['n']:,} samples; also biased): {paper}")

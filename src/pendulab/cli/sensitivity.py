@@ -40,6 +40,10 @@ def local_cmd(
     param: Annotated[str, typer.Option(help="Parameter whose trajectories are plotted.")
                      ] = "K_t",
     params: Annotated[Path | None, typer.Option(help="TOML parameter file.")] = None,
+    reverse_block: Annotated[int, typer.Option(
+        help="Reverse mode: output rows pulled back per backward pass (0 = all at once, "
+             "jax.jacrev: memory grows with the horizon squared; 256: the same numbers in "
+             "far less memory).")] = 0,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("sensitivity"),
 ) -> None:
     """Scaled sensitivity trajectories S[t, state, parameter] = p*_k dz_j/dp_k."""
@@ -56,12 +60,16 @@ def local_cmd(
     check_choice("", "--param", param, NAMES)
     check_choice("", "--method", method, (*sens.METHODS, "all"))
     _check_out(out)
+    block = _plan_local(sens.METHODS if method == "all" else (method,), ctrl, horizon, h,
+                        reverse_block)
     if method == "all":
-        cmp = sens.compare_methods(f, ctrl, z0, horizon, p, h=h, methods=sens.METHODS)
+        cmp = sens.compare_methods(f, ctrl, z0, horizon, p, h=h, methods=sens.METHODS,
+                                   repeats=_REPEATS, reverse_block=block)
         results = [cmp.results[m] for m in sens.METHODS]
         _write_methods_table(cmp, out)
     else:
-        results = [sens.local_sensitivity(f, ctrl, z0, horizon, p, method=method, h=h)]
+        results = [sens.local_sensitivity(f, ctrl, z0, horizon, p, method=method, h=h,
+                                          reverse_block=block)]
     main = results[0]
     _write_npz(main, out / "sensitivity.npz")
     png = out / f"sensitivity-{param}.png"
@@ -69,6 +77,45 @@ def local_cmd(
     sens.plot_sensitivity_grid(results, out / "sensitivity-grid.png")
     typer.echo(f"wrote {out / 'sensitivity.npz'} (S: {main.S.shape[0]} x 4 x 12, method "
                f"{main.method}), {png} and {out / 'sensitivity-grid.png'}")
+
+
+#: Timed repeats of each method with ``--method all``.
+_REPEATS = 3
+
+
+def _announce(seconds: float, what: str, remedy: str) -> None:
+    """One line on stderr before a run estimated to take long (cost model of
+    :mod:`pendulab.sensitivity.limits`)."""
+    from pendulab._internal.budget import human_seconds
+    from pendulab.sensitivity.limits import LONG_RUN_SECONDS
+
+    if seconds >= LONG_RUN_SECONDS:
+        typer.echo(f"pendulab: {what}: estimated time about {human_seconds(seconds)}; "
+                   f"{remedy} to shorten it", err=True)
+
+
+def _plan_local(methods: tuple[str, ...], ctrl: Any, horizon: float, h: float,
+                reverse_block: int) -> int | None:
+    """Bound ``--horizon`` and ``--reverse-block``, refuse a run that would not fit in
+    memory and announce a long one, before anything is compiled; returns the API's
+    ``reverse_block`` (None for 0)."""
+    from pendulab._internal.validate import check_integer
+    from pendulab.sensitivity import limits
+
+    block = check_integer("", "--reverse-block", reverse_block, low=0,
+                          high=limits.MAX_REVERSE_BLOCK) or None
+    n, substeps = limits.check_horizon("", horizon, h, name="--horizon")
+    steps = n * substeps
+    for m in methods:
+        limits.check_local_memory("sensitivity local", m, steps,
+                                  limits.policy_widths(ctrl), block, horizon,
+                                  flags=("--horizon", "--reverse-block"))
+    runs = 1 + (_REPEATS if len(methods) > 1 else 0)
+    seconds = runs * sum(limits.local_seconds(m, steps) for m in methods)
+    _announce(seconds, f"sensitivity local ({', '.join(methods)}, {steps} steps)",
+              "lower --horizon" + (" or leave out reverse mode" if "reverse" in methods
+                                   else ""))
+    return block
 
 
 def _check_out(out: Path) -> None:
@@ -146,6 +193,7 @@ def global_cmd(
     controllers, models = _check_global(controller, model, label, samples, sobol_samples,
                                         bootstrap, relative, rank_by, seed)
     _check_out(out)
+    _plan_global(len(controllers), horizon, h, samples, sobol_samples, bootstrap)
     p = load_params(params)
     the_box = dgsm.ParameterBox.around(p, relative, dgsm.parse_box_overrides(box or []),
                                        where="--box")
@@ -172,6 +220,7 @@ def _check_global(controller: list[str] | None, model: list[str] | None,
     controllers and one model per controller."""
     from pendulab._internal.validate import check_choice, check_integer, check_number, check_seed
     from pendulab.models import STATE_NAMES
+    from pendulab.sensitivity.limits import MAX_BOOTSTRAP, MAX_SAMPLES
     from pendulab.sensitivity.sobol import check_base_sample
 
     controllers = controller or ["zero"]
@@ -184,11 +233,29 @@ def _check_global(controller: list[str] | None, model: list[str] | None,
                             f"{len(label)}")
     check_choice("", "--rank-by", rank_by, ("mean", *STATE_NAMES))
     check_base_sample("", "--sobol-samples", sobol_samples, allow_zero=True)
-    check_integer("", "--samples", samples, low=2)
-    check_integer("", "--bootstrap", bootstrap, low=1)
+    check_integer("", "--samples", samples, low=2, high=MAX_SAMPLES)
+    check_integer("", "--bootstrap", bootstrap, low=1, high=MAX_BOOTSTRAP)
     check_number("", "--relative", relative, low=0.0, high=1.0, high_open=True)
     check_seed("", seed, "--seed")
     return controllers, models * len(controllers) if len(models) == 1 else models
+
+
+def _plan_global(systems: int, horizon: float, h: float, samples: int, sobol_samples: int,
+                 bootstrap: int) -> None:
+    """Bound ``--horizon``, refuse a run that would not fit in memory and announce a
+    long one, before any policy is loaded or any run compiled."""
+    from pendulab._internal.budget import check_memory
+    from pendulab.sensitivity import limits
+
+    n, substeps = limits.check_horizon("", horizon, h, name="--horizon")
+    # the count as given: check_memory shows numbers as %g (4.1943e+06)
+    check_memory("sensitivity global", "--samples", str(samples),
+                 limits.global_bytes(samples, sobol_samples, bootstrap, systems),
+                 "lower --samples, --sobol-samples or --bootstrap")
+    seconds = limits.global_seconds(samples, sobol_samples, bootstrap, n * substeps, systems)
+    _announce(seconds, f"sensitivity global ({systems} x ({samples} + 14 x {sobol_samples}) "
+                       f"runs of {n * substeps} steps)",
+              "lower --samples, --sobol-samples or --horizon")
 
 
 def _systems(controllers: list[str], models: list[str], label: list[str] | None, p: Any,

@@ -10,7 +10,7 @@ import typer
 
 from pendulab.cli.common import ParamsOption, load_params, parse_floats, resolve_controller
 
-__all__ = ["linearize_cmd", "lqr_cmd", "simulate_cmd"]
+__all__ = ["CSV_ROWS_PER_S", "CSV_ROW_BYTES", "linearize_cmd", "lqr_cmd", "simulate_cmd"]
 
 
 def simulate_cmd(
@@ -32,7 +32,9 @@ def simulate_cmd(
     plot: Annotated[Path | None, typer.Option(help="Also draw x, alpha and V to this PNG.")
                     ] = None,
 ) -> None:
-    """Simulate one closed-loop run and write its trajectory."""
+    """Simulate one closed-loop run and write its trajectory (at most 1e6 s and 1e8 plant
+    steps; refused before it starts when the trajectory or its CSV would not fit in
+    memory or on the disk)."""
     from pendulab.models import get_model
     from pendulab.plotting import plot_trajectories
     from pendulab.simulation import simulate
@@ -40,6 +42,7 @@ def simulate_cmd(
     f = get_model(model)
     p = load_params(params)
     z0 = parse_floats(x0, "--x0", (4,))
+    _check_size(duration, h, control_period, out)
     ctrl = resolve_controller(controller, f, p)
     traj = simulate(f, ctrl, z0, duration, p, h=h, control_period=control_period,
                     integrator=integrator)
@@ -50,6 +53,38 @@ def simulate_cmd(
         plot_trajectories([traj], [f"{controller} on {f.name}"], plot,
                           title=f"{f.name} model, controller {controller}, x0 = ({x0})")
         typer.echo(f"wrote {plot}")
+
+
+#: Bytes of one CSV row (``t`` and 5 values at 10 significant digits) on disk; building
+#: the text takes about 4x that in memory (the lines, the joined text, its UTF-8 bytes).
+CSV_ROW_BYTES = 100
+#: Rows per second that :meth:`~pendulab.simulation.Trajectory.to_csv` formats (2-core
+#: machine); the simulation itself is ~50x faster.
+CSV_ROWS_PER_S = 2e5
+
+
+def _check_size(duration: float, h: float, control_period: float | None, out: Path) -> None:
+    """``--duration``, ``--h``: bounded, and the run's memory and its CSV's disk estimated
+    before anything is computed; a long run says how long it will take."""
+    from pendulab._internal.budget import check_disk, check_memory, human_bytes, human_seconds
+    from pendulab.simulation import (
+        MAX_DURATION,
+        MAX_PLANT_STEPS,
+        TRAJECTORY_BYTES,
+        check_timing,
+    )
+
+    n, substeps = check_timing(duration, h, control_period, name="--duration",
+                               max_duration=MAX_DURATION, max_steps=MAX_PLANT_STEPS)
+    rows = n * substeps + 1
+    remedy = "lower --duration or raise --h"
+    check_memory("simulate", "--duration", duration,
+                 rows * (TRAJECTORY_BYTES + 4 * CSV_ROW_BYTES), remedy)
+    check_disk("simulate", "--duration", duration, rows * CSV_ROW_BYTES, out.parent, remedy)
+    if rows > 10**6:
+        typer.echo(f"simulating {rows - 1:.3g} plant steps and writing about "
+                   f"{human_bytes(rows * CSV_ROW_BYTES)} of CSV: about "
+                   f"{human_seconds(rows / CSV_ROWS_PER_S)}", err=True)
 
 
 def lqr_cmd(

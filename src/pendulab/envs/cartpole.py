@@ -29,6 +29,10 @@ The task (paper, section 3; Algorithm 1):
 ``reset(options=...)`` accepts ``{"state": z0}`` (start exactly at ``z0``) or
 ``{"init_low": ..., "init_high": ...}`` (a different box for this episode only).
 ``info`` of a step holds ``"voltage"``, the clipped voltage that was applied.
+
+``step()`` after ``terminated = True`` without ``reset()`` warns once per episode, as
+Gymnasium's own environments do (:data:`STEP_AFTER_TERMINATED`), and keeps simulating:
+the physics goes on, reward and termination judge the next state as before.
 """
 
 from __future__ import annotations
@@ -52,10 +56,16 @@ from pendulab.envs.config import (
 from pendulab.errors import PendulabError
 from pendulab.simulation import integrate_held
 
-__all__ = ["PendulabCartPoleEnv", "action_space", "observation_space"]
+__all__ = ["STEP_AFTER_TERMINATED", "PendulabCartPoleEnv", "action_space",
+           "observation_space"]
 
 _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 _RESET_KEYS = ("state", "init_low", "init_high")
+#: The warning of a step after the end (the words of Gymnasium's classic-control envs).
+STEP_AFTER_TERMINATED = (
+    "You are calling 'step()' even though this environment has already returned "
+    "terminated = True. You should always call 'reset()' once you receive "
+    "'terminated = True'; the physics carries on, but the episode has ended.")
 
 
 def observation_space() -> spaces.Box:
@@ -112,6 +122,8 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
         self._v_lim = c.voltage_limit
         self._low, self._high = np.asarray(c.init_low), np.asarray(c.init_high)
         self._z: tuple[float, float, float, float] | None = None
+        self._ended = False  # terminated = True was returned in this episode
+        self._warned = False
         self._renderer = None
 
     # -- Gymnasium API ------------------------------------------------------------------
@@ -133,6 +145,7 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
                     where="reset options"))
             z = tuple(float(v) for v in self.np_random.uniform(low, high))
         self._z = z  # type: ignore[assignment]
+        self._ended = self._warned = False
         return np.array(z, dtype=np.float64), {}
 
     def step(self, action: Any):
@@ -142,6 +155,9 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
         z = self._z
         if z is None:
             raise gym.error.ResetNeeded("call reset() before step()")
+        if self._ended and not self._warned:
+            gym.logger.warn(STEP_AFTER_TERMINATED)
+            self._warned = True
         if type(action) is np.ndarray and action.size == 1:
             V = float(action.item())
         else:
@@ -161,6 +177,7 @@ class PendulabCartPoleEnv(gym.Env[np.ndarray, np.ndarray], EzPickle):
         self._z = z
         x, alpha = z[0], z[2]
         ok = -self._x_thr <= x <= self._x_thr and -self._a_thr <= alpha <= self._a_thr
+        self._ended |= not ok
         return np.array(z, dtype=np.float64), 1.0 if ok else 0.0, not ok, False, {"voltage": V}
 
     def render(self):

@@ -35,6 +35,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.budget import check_memory
 from pendulab._internal.validate import (
     check_integer,
     check_number,
@@ -45,6 +46,7 @@ from pendulab._internal.validate import (
 from pendulab.batch import rollout
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.evaluate.limits import MAX_EPISODES, check_duration, evaluate_bytes
 from pendulab.evaluate.metrics import (
     ALPHA_BOUND,
     SETTLE_ALPHA,
@@ -119,20 +121,23 @@ def eval_settings(*, episodes: int = 200, duration: float = 20.0, seed: int = 0,
     """Validate the settings of :func:`evaluate`; every error is a one-line PendulabError
     ``evaluate: <field> = <value> is out of range: allowed <range>``.
 
-    ``duration`` and ``settle_hold`` (in ``[0, duration]``) must be whole multiples of
-    ``h``; ``box`` is read by :func:`pendulab.simulation.parse_box`.
+    ``duration`` (at most :data:`~pendulab.evaluate.limits.MAX_DURATION` s and
+    :data:`~pendulab.evaluate.limits.MAX_STEPS` steps) and ``settle_hold`` (in
+    ``[0, duration]``) must be whole multiples of ``h``; ``episodes`` is at most
+    :data:`~pendulab.evaluate.limits.MAX_EPISODES`; ``box`` is read by
+    :func:`pendulab.simulation.parse_box`.
 
     >>> s = eval_settings(duration=2.0, settle_hold=0.5)
     >>> s.n_steps, s.settle_hold_steps
     (200, 50)
-    >>> eval_settings(episodes=0)
+    >>> eval_settings(duration=1e9)
     Traceback (most recent call last):
     ...
-    pendulab.errors.PendulabError: evaluate: episodes = 0 is out of range: allowed an integer >= 1
+    pendulab.errors.PendulabError: evaluate: duration = 1e+09 is out of range: allowed (0, 3600] s
     """
     where = "evaluate"
     h = positive_seconds(where, "h", h)
-    n = whole_steps(where, "duration", positive_seconds(where, "duration", duration), h)
+    n = check_duration(where, "duration", duration, h)
     hold = check_number(where, "settle_hold", settle_hold, low=0.0, high=n * h, unit="s")
     if hold > 0:
         whole_steps(where, "settle_hold", hold, h)
@@ -141,7 +146,8 @@ def eval_settings(*, episodes: int = 200, duration: float = 20.0, seed: int = 0,
                             f"{type(params).__name__}")
     low, high = parse_box(box)
     return EvalSettings(
-        episodes=check_integer(where, "episodes", episodes, low=1), duration=n * h,
+        episodes=check_integer(where, "episodes", episodes, low=1, high=MAX_EPISODES),
+        duration=n * h,
         seed=check_seed(where, seed), box_low=tuple(map(float, low)),
         box_high=tuple(map(float, high)), h=h,
         voltage_limit=check_positive(where, "voltage_limit", voltage_limit, "V"),
@@ -161,7 +167,7 @@ def initial_states(episodes: int, box: Any = DEFAULT_BOX, seed: int = 0) -> np.n
     >>> z0.shape, bool(abs(z0).max() < 0.08)
     ((3, 4), True)
     """
-    n = check_integer("initial_states", "episodes", episodes, low=1)
+    n = check_integer("initial_states", "episodes", episodes, low=1, high=MAX_EPISODES)
     s = check_seed("initial_states", seed)
     low, high = parse_box(box)
     return np.random.default_rng(s).uniform(low, high, (n, 4))
@@ -275,7 +281,9 @@ def evaluate(controllers: Mapping[str, Policy], models: Sequence[str | Model] = 
     models : sequence of str or Model
         Model names (see ``pendulab models``), each once.
     episodes, duration, seed : int, float, int
-        Initial states per pair, seconds per run (a multiple of ``h``), their seed.
+        Initial states per pair, seconds per run (a multiple of ``h``), their seed; the
+        sizes are bounded (:mod:`pendulab.evaluate.limits`) and the memory the metrics
+        need is checked before the first run.
     box : see :func:`pendulab.simulation.parse_box`
         Where the initial states are drawn (uniformly); default the training box.
     params : Params, optional
@@ -297,6 +305,9 @@ def evaluate(controllers: Mapping[str, Policy], models: Sequence[str | Model] = 
     s = eval_settings(episodes=episodes, duration=duration, seed=seed, box=box, params=params,
                       **options)
     sources = dict(sources or {})
+    # the count as given: check_memory shows numbers as %g (4.1943e+06)
+    check_memory("evaluate", "episodes", str(s.episodes),
+                 evaluate_bytes(s.episodes, len(ctrls) * len(fs)), "lower episodes")
     z0 = initial_states(s.episodes, (s.box_low, s.box_high), s.seed)
     return [pair_metrics(f, ctrl, z0, s, name=name, path=str(sources.get(name, "")))
             for name, ctrl in ctrls.items() for f in fs]

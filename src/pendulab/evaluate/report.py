@@ -13,11 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from pendulab._internal.budget import check_memory
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.validate import check_state
 from pendulab.errors import PendulabError
 from pendulab.evaluate.core import CSV_COLUMNS, EvalSettings, PairMetrics
-from pendulab.simulation import Trajectory, positive_seconds, simulate, whole_steps
+from pendulab.evaluate.limits import check_duration, figure_bytes
+from pendulab.simulation import Trajectory, simulate
 
 __all__ = ["DEFAULT_X0", "metrics_csv", "metrics_markdown", "write_report"]
 
@@ -245,7 +247,8 @@ def write_report(results: Sequence[PairMetrics], out_dir: str | Path, *,
         Initial state of the figures (default :data:`DEFAULT_X0`).
     plot_duration : float, optional
         Seconds shown in the figures, a multiple of ``h`` (default: the evaluation's
-        duration; a shorter one shows the transient larger).
+        duration; a shorter one shows the transient larger), bounded as the duration is
+        (:func:`pendulab.evaluate.limits.check_duration`).
     plots : bool
         Draw ``trajectories_<controller>.png``, one per controller, x, alpha and V on
         every model overlaid (the paper's "Control Learned with LTI Systems Simulated
@@ -260,10 +263,12 @@ def write_report(results: Sequence[PairMetrics], out_dir: str | Path, *,
     results, out = list(results), Path(out_dir)
     s = _checked(results, out)
     z0 = tuple(float(v) for v in check_state("write_report", "x0", x0))
-    t_plot = s.duration if plot_duration is None else positive_seconds(
-        "write_report", "plot_duration", plot_duration)
-    whole_steps("write_report", "plot_duration", t_plot, s.h)
-    figures = _write_figures(results, out, z0, t_plot) if plots else []
+    t_plot = s.duration if plot_duration is None else plot_duration
+    steps = check_duration("write_report", "plot_duration", t_plot, s.h)
+    if plots:
+        check_memory("write_report", "plot_duration", t_plot,
+                     figure_bytes(steps, len(results)), "lower plot_duration")
+    figures = _write_figures(results, out, z0, float(t_plot)) if plots else []
     atomic_write_text(out / "metrics.csv", metrics_csv(results))
     atomic_write_text(out / "metrics.md", metrics_markdown(results, figures))
     return [out / "metrics.csv", out / "metrics.md", *(out / f for f in figures)]

@@ -27,7 +27,7 @@ from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES, STATE_UNITS
 
 __all__ = [
-    "DEFAULT_NAME", "MATLAB_MAX_NAME", "PER_LINE", "WHERE", "Layer", "check_exportable",
+    "DEFAULT_NAME", "INSTALL", "MATLAB_MAX_NAME", "PER_LINE", "WHERE", "Layer", "check_exportable",
     "check_name", "chunks", "float_arrays", "formula", "layer_labels",
     "layer_summary", "literal", "prepare_out_dir", "require", "shortest", "state_doc",
     "write_file",
@@ -199,14 +199,32 @@ def chunks(values: Sequence[str], n: int = PER_LINE) -> list[list[str]]:
 
 
 # -- optional packages and files -------------------------------------------------------
-def require(module: str, fmt: str) -> ModuleType:
-    """Import an optional package (``onnx``, ``torch``) or say which extra installs it."""
+#: An optional package: its name in messages, and how to install it (README: install
+#: torch on its own, before pendulab's extras; its CPU build is enough for pendulab).
+INSTALL = {
+    "torch": ("PyTorch", "pip install torch==2.13.0 (the CPU build is enough; see README)"),
+    "onnx": ("the 'onnx' package", "pip install 'onnx>=1.15'"),
+}
+
+
+def require(module: str, needed_by: str) -> ModuleType:
+    """Import an optional package (``onnx``, ``torch``), or say what needs it and how to
+    install it.
+
+    Parameters
+    ----------
+    module : {"torch", "onnx"}
+        The package.
+    needed_by : str
+        What asked, the start of the error: ``"export: --format torch"``,
+        ``"import-torch"``.
+    """
     try:
         return importlib.import_module(module)
     except ImportError:
-        extra = "onnx" if fmt == "onnx" else "torch"
-        raise PendulabError(f"--format {fmt} needs the {module!r} package: "
-                            f"pip install 'pendulab[{extra}]'") from None
+        name, how = INSTALL[module]
+        raise PendulabError(f"{needed_by} needs {name}, which is not installed: {how}"
+                            ) from None
 
 
 def prepare_out_dir(out_dir: str | Path) -> Path:

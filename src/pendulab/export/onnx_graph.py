@@ -88,7 +88,7 @@ def onnx_model(policy: Policy, dtype: str = "float64", *, source: str = "") -> A
     """
     check_exportable(policy)
     check_onnx_dtype(dtype)
-    onnx = require("onnx", "onnx")
+    onnx = require("onnx", f"{WHERE}: --format onnx")
     from onnx import TensorProto, helper, numpy_helper
 
     np_dtype = np.float64 if dtype == "float64" else np.float32

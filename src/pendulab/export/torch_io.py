@@ -31,16 +31,17 @@ import numpy as np
 from pendulab._internal.validate import check_choice, check_integer, check_positive
 from pendulab.controllers import ACTIVATIONS, Policy
 from pendulab.errors import PendulabError
-from pendulab.export.common import check_exportable, float_arrays, require, shortest
+from pendulab.export.common import WHERE, check_exportable, float_arrays, require, shortest
 from pendulab.models import STATE_NAMES
 
 __all__ = [
-    "CHECKPOINT_KEYS", "IMPORT_WHERE", "import_torch", "load_state_dict",
+    "CHECKPOINT_KEYS", "EXPORT_NEEDS", "IMPORT_WHERE", "import_torch", "load_state_dict",
     "policy_from_state_dict", "torch_bytes", "torch_note", "torch_sequential",
     "torch_state_dict",
 ]
 
 IMPORT_WHERE = "import-torch"  # the command, and the start of its option errors
+EXPORT_NEEDS = f"{WHERE}: --format torch"  # what needs torch when exporting
 CHECKPOINT_KEYS = ("state_dict", "model_state_dict", "policy_state_dict", "model", "policy")
 
 #: One Linear layer of a state_dict: its key prefix, weight (out, in) and bias (out,).
@@ -67,7 +68,7 @@ def torch_sequential(policy: Policy) -> Any:
         ``torch`` extra.
     """
     check_exportable(policy)
-    torch = require("torch", "torch")
+    torch = require("torch", EXPORT_NEEDS)
     modules = []
     for W, b, act in float_arrays(policy):
         lin = torch.nn.Linear(W.shape[1], W.shape[0], dtype=torch.float64)
@@ -88,7 +89,7 @@ def torch_state_dict(policy: Policy) -> OrderedDict:
 
 def torch_bytes(policy: Policy) -> bytes:
     """The ``NAME.pt`` file's bytes: ``torch.save`` of :func:`torch_state_dict`."""
-    torch = require("torch", "torch")
+    torch = require("torch", EXPORT_NEEDS)
     buf = io.BytesIO()
     torch.save(torch_state_dict(policy), buf)
     return buf.getvalue()
@@ -265,7 +266,7 @@ def policy_from_state_dict(state_dict: Mapping[str, Any], *, output_scale: float
 
 def load_state_dict(path: str | Path) -> Mapping[str, Any]:
     """Read a ``torch.save``-d state_dict safely (``weights_only``: no code is run)."""
-    torch = require("torch", "torch")
+    torch = require("torch", IMPORT_WHERE)  # not "--format": import-torch has none
     path = Path(path)
     if not path.is_file():
         raise PendulabError(f"state_dict file {path}: not found")

@@ -14,7 +14,8 @@ lab-trained controller on the lab model. See docs/roa.md.
 The modules, in the order they build on each other:
 
 * :mod:`~pendulab.roa.config`: :class:`System`, :class:`ROAConfig`,
-  :class:`AdaptiveSettings`, :func:`fingerprint`;
+  :class:`AdaptiveSettings`, :func:`fingerprint`, the size bounds (``MAX_*``) and
+  :class:`ROAWarning`;
 * :mod:`~pendulab.roa.criteria`: the success test (:class:`ROACriteria`,
   :func:`roa_labels`);
 * :mod:`~pendulab.roa.sampling`: seeded streams and the uniform, Sobol' and adaptive
@@ -23,16 +24,22 @@ The modules, in the order they build on each other:
 * :mod:`~pendulab.roa.estimates`: fractions, intervals, paired differences;
 * :mod:`~pendulab.roa.result`: :class:`ROAResult` and its ``summary.json``;
 * :mod:`~pendulab.roa.plot`: the pairplot; :mod:`~pendulab.roa.outputs`: the files;
+* :mod:`~pendulab.roa.resources`: memory, disk and time, estimated before a run;
 * :mod:`~pendulab.roa.run`: :func:`run_study` (chunks, resume).
 """
 
 from pendulab.roa.config import (
     FORMAT,
+    MAX_CHUNK_SIZE,
+    MAX_CHUNKS,
+    MAX_PLANT_STEPS,
+    MAX_SAMPLES,
     METHODS,
     PAPER_ADAPTIVE,
     PAPER_BOX,
     AdaptiveSettings,
     ROAConfig,
+    ROAWarning,
     System,
     fingerprint,
 )
@@ -47,12 +54,17 @@ from pendulab.roa.estimates import (
 from pendulab.roa.labels import evaluate_samples, plain_labels, run_chunk
 from pendulab.roa.outputs import write_outputs
 from pendulab.roa.plot import plot_pairplot
+from pendulab.roa.resources import check_resources, estimated_seconds
 from pendulab.roa.result import ROAResult, StudyProgress
 from pendulab.roa.run import run_study
 from pendulab.roa.sampling import adaptive_round_samples, chunk_samples, seeded_rng
 
 __all__ = [
     "FORMAT",
+    "MAX_CHUNKS",
+    "MAX_CHUNK_SIZE",
+    "MAX_PLANT_STEPS",
+    "MAX_SAMPLES",
     "METHODS",
     "PAPER_ADAPTIVE",
     "PAPER_BOX",
@@ -61,11 +73,14 @@ __all__ = [
     "ROAConfig",
     "ROACriteria",
     "ROAResult",
+    "ROAWarning",
     "StudyProgress",
     "System",
     "SystemEstimate",
     "adaptive_round_samples",
+    "check_resources",
     "chunk_samples",
+    "estimated_seconds",
     "evaluate_samples",
     "fingerprint",
     "paired_difference",

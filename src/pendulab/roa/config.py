@@ -11,7 +11,8 @@
 >>> ROAConfig(cfg.systems, samples=0)
 Traceback (most recent call last):
 ...
-pendulab.errors.PendulabError: ROAConfig: samples = 0 is out of range: allowed an integer >= 1
+pendulab.errors.PendulabError: ROAConfig: samples = 0 is out of range: allowed an integer in \
+[1, 1000000000]
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 from pendulab.controllers import Policy
-from pendulab.errors import PendulabError
+from pendulab.errors import PendulabError, PendulabWarning
+from pendulab.errors import warn as _warn
 from pendulab.integrators import get_integrator
 from pendulab.models import get_model
 from pendulab.params import Params
@@ -47,13 +49,26 @@ from pendulab.simulation import (
 )
 from pendulab.stats import INTERVALS
 
-__all__ = ["FORMAT", "METHODS", "PAPER_ADAPTIVE", "PAPER_BOX", "AdaptiveSettings",
-           "ROAConfig", "System", "fingerprint"]
+__all__ = ["FORMAT", "MAX_CHUNKS", "MAX_CHUNK_SIZE", "MAX_PLANT_STEPS", "MAX_SAMPLES",
+           "METHODS", "PAPER_ADAPTIVE", "PAPER_BOX", "AdaptiveSettings", "ROAConfig",
+           "ROAWarning", "System", "fingerprint", "warn"]
 
 #: The format tag of ``run.json``, ``summary.json`` and the fingerprint.
 FORMAT = "pendulab.roa/1"
 #: The estimators (see :mod:`pendulab.roa.sampling` and :mod:`pendulab.roa.estimates`).
 METHODS = ("uniform", "sobol", "adaptive")
+#: Hard upper bounds of a study's sizes (documented in docs/roa.md). Within them the memory
+#: and disk a run needs are still checked against the machine before it starts
+#: (:mod:`pendulab.roa.resources`). Samples: 12,000 times the paper's 80,979.
+MAX_SAMPLES = 1_000_000_000
+#: Samples of one chunk (and ``kernel_chunk``): a chunk is held in memory while it runs.
+MAX_CHUNK_SIZE = 4_194_304
+#: Chunks (or adaptive rounds) of one study: each is a file and a line of bookkeeping.
+MAX_CHUNKS = 100_000
+#: Plant steps of one run (``duration / h``): 250 times the paper's 4,000; the kernel's
+#: step counter is an int32, and the time of a study grows with it.
+MAX_PLANT_STEPS = 1_000_000
+
 #: The paper's sampling box D, as (low, high) in state order.
 PAPER_BOX: tuple[tuple[float, ...], tuple[float, ...]] = (
     (-0.2, -10.0, -0.2, -10.0), (0.2, 10.0, 0.2, 10.0))
@@ -69,6 +84,17 @@ PAPER_ADAPTIVE: dict[str, Any] = {
          "successes": 46_178},
     ],
 }
+
+
+class ROAWarning(PendulabWarning):
+    """Something a study repaired or a result to read with care (a damaged chunk file
+    recomputed, float32 overflow recomputed in float64, an adaptive study without
+    adaptive rounds). The command line prints it as one line."""
+
+
+def warn(message: str) -> None:
+    """Issue :class:`ROAWarning` ``message`` (one line)."""
+    _warn(message, ROAWarning, stacklevel=4)
 
 
 @dataclass(frozen=True)
@@ -125,13 +151,18 @@ class AdaptiveSettings:
 
     def __post_init__(self) -> None:
         for name in ("initial", "per_round"):
-            check_integer("AdaptiveSettings", name, getattr(self, name), low=1)
+            check_integer("AdaptiveSettings", name, getattr(self, name), low=1,
+                          high=MAX_SAMPLES)
         check_positive("AdaptiveSettings", "radius0", self.radius0, "(fraction of the box)")
         check_number("AdaptiveSettings", "growth", self.growth, low=1.0)
 
     def radius(self, round_index: int) -> float:
         """Neighbourhood half-width ``r_k`` of round ``k >= 1``, as a fraction of the box's."""
         return min(1.0, self.radius0 * self.growth ** (round_index - 1))
+
+    def rounds(self, n: int) -> int:
+        """The number of rounds of ``n`` samples (without listing them)."""
+        return 1 + max(0, -(-(n - self.initial) // self.per_round))
 
     def round_sizes(self, n: int) -> list[int]:
         """Samples per round until ``n`` in all."""
@@ -198,7 +229,7 @@ class ROAConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "systems", _checked_systems(self.systems))
-        check_integer("ROAConfig", "samples", self.samples, low=1)
+        check_integer("ROAConfig", "samples", self.samples, low=1, high=MAX_SAMPLES)
         check_choice("ROAConfig", "method", self.method, METHODS)
         low, high = parse_box(self.box)
         object.__setattr__(self, "box", (tuple(map(float, low)), tuple(map(float, high))))
@@ -215,6 +246,10 @@ class ROAConfig:
                                f"[{window:g}, inf) s (at least the final window)")
         check_integer(where, "substeps", self.substeps, low=1)
         n_plant = whole_steps(where, "duration", duration, h)
+        if n_plant > MAX_PLANT_STEPS:
+            raise out_of_range(where, "duration", self.duration,
+                               f"[{window:g}, {MAX_PLANT_STEPS * h:g}] s (at most "
+                               f"{MAX_PLANT_STEPS:,} plant steps of h = {h:g} s)")
         whole_steps(where, "final_window", window, h)
         if n_plant % self.substeps:
             raise out_of_range(where, "duration", self.duration,
@@ -227,19 +262,35 @@ class ROAConfig:
 
     def _check_work_and_report(self) -> None:
         where = "ROAConfig"
-        check_integer(where, "chunk_size", self.chunk_size, low=1)
+        check_integer(where, "chunk_size", self.chunk_size, low=1, high=MAX_CHUNK_SIZE)
+        self._check_chunk_count()
         if self.method == "sobol" and self.chunk_size & (self.chunk_size - 1):
             raise out_of_range(where, "chunk_size", self.chunk_size,
                                "a power of 2 with method sobol (the balance of Sobol' points)")
         if self.segment is not None:
             positive_seconds(where, "segment", self.segment)
-        check_integer(where, "kernel_chunk", self.kernel_chunk, low=1)
+        check_integer(where, "kernel_chunk", self.kernel_chunk, low=1, high=MAX_CHUNK_SIZE)
         check_choice(where, "interval", self.interval, INTERVALS)
         check_number(where, "confidence", self.confidence, low=0.0, high=1.0, low_open=True,
                      high_open=True)
         if not isinstance(self.adaptive, AdaptiveSettings):
             raise out_of_range(where, "adaptive", type(self.adaptive),
                                "an AdaptiveSettings")
+
+    def _check_chunk_count(self) -> None:
+        # counted, not listed: a list of 1e9 chunk sizes would itself exhaust memory
+        if self.method == "adaptive":
+            a = self.adaptive
+            if isinstance(a, AdaptiveSettings) and a.rounds(self.samples) > MAX_CHUNKS:
+                low = -(-(self.samples - a.initial) // (MAX_CHUNKS - 1))
+                raise out_of_range("AdaptiveSettings", "per_round", a.per_round,
+                                   f"an integer in [{low}, {MAX_SAMPLES}] (at most "
+                                   f"{MAX_CHUNKS:,} rounds of {self.samples:,} samples)")
+        elif -(-self.samples // self.chunk_size) > MAX_CHUNKS:
+            low = -(-self.samples // MAX_CHUNKS)
+            raise out_of_range("ROAConfig", "chunk_size", self.chunk_size,
+                               f"an integer in [{low}, {MAX_CHUNK_SIZE}] (at most "
+                               f"{MAX_CHUNKS:,} chunks of {self.samples:,} samples)")
 
     # -- derived ------------------------------------------------------------------------
     @property

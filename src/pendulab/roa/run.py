@@ -7,8 +7,13 @@ chunks can run in any order, on any machine. With an output folder, every finish
 is written atomically to ``chunks/`` (:mod:`pendulab.roa.outputs`); a rerun of the same
 study (same :func:`~pendulab.roa.config.fingerprint`) loads them and computes only the
 missing ones, so an interrupted run resumes and ends with exactly the uninterrupted
-result. Adaptive rounds are the chunks of the adaptive method; round ``k`` also depends
-on the labels of the rounds before it, so those are resumed in order.
+result. A stored chunk is used only when it reads in full, matches its checksum and holds
+the chunk's seeded samples (regenerated, which is cheap); a damaged one is reported in one
+line (:class:`~pendulab.roa.config.ROAWarning`) and recomputed. Before anything runs, the
+memory and disk the study needs are checked against the machine
+(:func:`~pendulab.roa.resources.check_resources`). Adaptive rounds are the chunks of the
+adaptive method; round ``k`` also depends on the labels of the rounds before it, so those
+are resumed in order.
 """
 
 from __future__ import annotations
@@ -22,10 +27,11 @@ import numpy as np
 
 from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_integer, check_seed
-from pendulab.roa.config import ROAConfig, fingerprint
+from pendulab.roa.config import ROAConfig, fingerprint, warn
 from pendulab.roa.estimates import paired_differences, system_estimates
 from pendulab.roa.labels import evaluate_samples
 from pendulab.roa.outputs import load_chunk, prepare_out, save_chunk, write_outputs
+from pendulab.roa.resources import check_resources
 from pendulab.roa.result import ROAResult, StudyProgress
 from pendulab.roa.sampling import adaptive_round_samples, chunk_samples
 
@@ -55,14 +61,12 @@ class _Done:
                 else np.zeros((self.n_sys, 0), bool))
 
 
-def _compute_chunk(config: ROAConfig, seed: int, k: int, done: _Done
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def _chunk_z0(config: ROAConfig, seed: int, k: int, done: _Done) -> np.ndarray:
+    """The samples of chunk ``k``: computed for a new chunk, and to check a stored one."""
     if config.method == "adaptive":
         validated = done.z0()[done.labels().any(axis=0)]
-        z0 = adaptive_round_samples(config, seed, k, validated)
-    else:
-        z0 = chunk_samples(config, seed, k)
-    return z0, evaluate_samples(config, z0)
+        return adaptive_round_samples(config, seed, k, validated)
+    return chunk_samples(config, seed, k)
 
 
 def _progress(config: ROAConfig, done: _Done, chunks_total: int, t0: float
@@ -118,10 +122,21 @@ def run_study(config: ROAConfig, seed: int = 0, out_dir: str | Path | None = Non
         check_integer("run_study", "max_chunks", max_chunks, low=0)
     fp = fingerprint(config, seed)
     out = None if out_dir is None else Path(out_dir)
+    check_resources(config, out)
+    _warn_without_rounds(config)
     if out is None:
         return _run(config, seed, fp, None, callback, max_chunks, plot)
     with RunLock(out, "region-of-attraction study"):   # two runs would write chunks twice
         return _run(config, seed, fp, out, callback, max_chunks, plot)
+
+
+def _warn_without_rounds(config: ROAConfig) -> None:
+    a = config.adaptive
+    if config.method == "adaptive" and config.samples <= a.initial:
+        warn(f"roa: method adaptive with samples = {config.samples} <= its first round "
+             f"(initial = {a.initial}, --adaptive-initial) runs no adaptive round: the "
+             "result is plain uniform sampling, not comparable with the paper's adaptive "
+             "numbers")
 
 
 def _run(config: ROAConfig, seed: int, fp: str, out: Path | None,
@@ -133,18 +148,19 @@ def _run(config: ROAConfig, seed: int, fp: str, out: Path | None,
     done = _Done(len(config.systems))
     t0 = time.perf_counter()
     for k, size in enumerate(sizes):
-        got = None if out is None else load_chunk(out, fp, k, size, done.n_sys)
-        if got is not None:
+        z0 = _chunk_z0(config, seed, k, done)
+        labels = None if out is None else load_chunk(out, fp, k, z0, done.n_sys)
+        if labels is not None:
             done.loaded += 1
         elif max_chunks is not None and done.computed >= max_chunks:
             break
         else:
-            got = _compute_chunk(config, seed, k, done)
+            labels = evaluate_samples(config, z0)
             done.computed += 1
             done.new += size
             if out is not None:
-                save_chunk(out, k, *got, fp)
-        done.add(*got)
+                save_chunk(out, k, z0, labels, fp)
+        done.add(z0, labels)
         if callback is not None:
             callback(_progress(config, done, len(sizes), t0))
     result = _result(config, seed, fp, done, len(sizes), out)

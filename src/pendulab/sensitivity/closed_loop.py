@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.budget import check_memory
 from pendulab._internal.validate import check_integer, check_positive, check_state
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
@@ -36,7 +37,8 @@ from pendulab.sensitivity.estimator import (
     dgsm,
     structural_ties,
 )
-from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, check_timing, control_step
+from pendulab.sensitivity.limits import MAX_SAMPLES, check_horizon, global_bytes
+from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, control_step
 
 __all__ = ["ClosedLoop", "GlobalSensitivity", "closed_loop", "global_sensitivity"]
 
@@ -110,8 +112,7 @@ class ClosedLoop:
     voltage_limit: float = DEFAULT_VOLTAGE_LIMIT
 
     def _kernel(self, with_grad: bool):
-        n, substeps = check_timing(self.horizon, self.h, self.control_period,
-                                   name="horizon", where="ClosedLoop")
+        n, substeps = check_horizon("ClosedLoop", self.horizon, self.h, self.control_period)
         return _qoi_kernel(self.model, n, substeps, float(self.h), self.integrator,
                            float(self.voltage_limit), with_grad)
 
@@ -158,7 +159,7 @@ def closed_loop(model: str | Model, controller: Policy, z0: Any = (0.0, 0.0, 0.1
     z = tuple(float(v) for v in check_state(where, "z0", z0))
     get_integrator(kwargs.get("integrator", "semi-implicit-euler"))
     sys = ClosedLoop(model=f, controller=controller, z0=z, horizon=horizon, **kwargs)
-    check_timing(sys.horizon, sys.h, sys.control_period, name="horizon", where=where)
+    check_horizon(where, sys.horizon, sys.h, sys.control_period)
     check_positive(where, "voltage_limit", sys.voltage_limit, "V")
     return sys
 
@@ -191,7 +192,9 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
     box : ParameterBox, optional
         Default +/-10 % around the paper's parameters.
     samples : int
-        Scrambled-Sobol points of the box (>= 2; a power of two keeps it balanced).
+        Scrambled-Sobol points of the box, in ``[2,``
+        :data:`~pendulab.sensitivity.limits.MAX_SAMPLES` ``]`` (a power of two keeps it
+        balanced); their memory is estimated before they are drawn.
     seed, n_bootstrap, confidence
         The Sobol scrambling and the bootstrap of :func:`~pendulab.sensitivity.estimator.dgsm`.
     label : str
@@ -207,8 +210,11 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
     """
     where = "global_sensitivity"
     box = ParameterBox.around() if box is None else box
-    n = check_integer(where, "samples", samples, low=2)
+    n = check_integer(where, "samples", samples, low=2, high=MAX_SAMPLES)
     n_bootstrap, confidence, seed = check_bootstrap(where, n_bootstrap, confidence, seed)
+    # the count as given: check_memory shows numbers as %g (4.1943e+06)
+    check_memory(where, "samples", str(n), global_bytes(n, 0, n_bootstrap),
+                 "lower samples (or n_bootstrap)")
     P = box.sample(n, seed)
     Y, G = system.evaluate(P, with_grad=True, progress=progress)
     measures = dgsm(Y, G, box.width, inputs=NAMES, outputs=STATE_NAMES,

@@ -23,6 +23,7 @@ import numpy as np
 from pendulab._internal.validate import check_integer, check_number, check_seed, out_of_range
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES
+from pendulab.sensitivity.limits import MAX_BOOTSTRAP
 
 __all__ = ["CONFIDENCE", "DGSM", "check_bootstrap", "dgsm", "structural_ties"]
 
@@ -61,9 +62,9 @@ def _bound(grads: np.ndarray, values: np.ndarray, width: np.ndarray):
 
 def check_bootstrap(where: str, n_bootstrap: Any, confidence: Any, seed: Any
                     ) -> tuple[int, float, int]:
-    """``n_bootstrap >= 1`` resamples, ``confidence`` in (0, 1), a seed ``>= 0``: checked
-    before the (costly) sample is drawn."""
-    return (check_integer(where, "n_bootstrap", n_bootstrap, low=1),
+    """``n_bootstrap`` resamples in ``[1, MAX_BOOTSTRAP]``, ``confidence`` in (0, 1), a
+    seed ``>= 0``: checked before the (costly) sample is drawn."""
+    return (check_integer(where, "n_bootstrap", n_bootstrap, low=1, high=MAX_BOOTSTRAP),
             check_number(where, "confidence", confidence, low=0.0, high=1.0, low_open=True,
                          high_open=True),
             check_seed(where, seed))

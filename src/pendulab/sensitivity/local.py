@@ -23,7 +23,10 @@ trajectory, not of a re-derived continuous model. Four methods:
     reverse-mode AD, ``jax.jacrev`` (the paper's JAX comparison). It stores the scan and
     needs one backward pass per *output*, 4 (T+1) of them, against 12 inputs, so it is
     the slowest by far on long horizons (about 6 s for 40 s on 2 CPU cores, against
-    ~30 ms for the others): the right tool for a scalar cost, not for trajectories;
+    ~30 ms for the others): the right tool for a scalar cost, not for trajectories.
+    ``jacrev`` pulls back the whole identity of the outputs at once, ``(4 (T+1))^2``
+    numbers (4.3 GB peak for 40 s); ``reverse_block=B`` pulls back ``B`` rows per pass
+    of the same tape (0.5 GB for B = 256, the same numbers to rounding);
 ``complex-step``
     eq. ``complex_diff``: for ``f`` real-analytic, ``f(p + i h) = f(p) + i h f'(p) +
     O(h^2)``, so ``df/dp ~ Im f(p + i h) / h`` (error ``O(h^2)``); here
@@ -80,12 +83,14 @@ from pendulab.integrators import get_integrator
 from pendulab.models import Model, get_model
 from pendulab.params import NAMES, Params
 from pendulab.sensitivity.checks import check_policy, nominal_params
-from pendulab.simulation import (
-    DEFAULT_H,
-    DEFAULT_VOLTAGE_LIMIT,
-    check_timing,
-    control_step,
+from pendulab.sensitivity.limits import (
+    MAX_REPEATS,
+    MAX_REVERSE_BLOCK,
+    check_horizon,
+    check_local_memory,
+    policy_widths,
 )
+from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, control_step
 
 __all__ = ["METHODS", "LocalSensitivity", "MethodComparison", "compare_methods",
            "local_sensitivity", "naive_clip", "naive_relu", "plot_sensitivity",
@@ -168,12 +173,36 @@ def _rollout(model, controller, p_leaves, z0, *, n, substeps, h, integrator, lim
     return jnp.concatenate([jnp.stack(zc, -1)[None], zs], axis=0)
 
 
+def _blocked_jacrev(traj, u0, block):
+    """The Jacobian of ``traj`` at ``u0`` by reverse mode, ``block`` output rows per
+    backward pass: one forward pass stores the tape, then ``lax.map`` pulls back the
+    one-hot rows in blocks, each made inside its pass. ``jax.jacrev`` instead builds the
+    whole identity over the ``rows = 4 (T+1)`` outputs and pulls it back at once:
+    ``rows^2`` numbers, 2 GB for 40 s, twice over."""
+    z, pullback = jax.vjp(traj, u0)
+    rows = z.size
+    blocks = -(-rows // block)
+
+    def pull(b):
+        idx = b * block + jnp.arange(block)
+        onehot = (jnp.arange(rows)[None, :] == idx[:, None]).astype(z.dtype)
+        return jax.vmap(pullback)(onehot.reshape(block, *z.shape))[0]
+
+    J = jax.lax.map(pull, jnp.arange(blocks)).reshape(blocks * block, u0.size)
+    return z, J[:rows].reshape(*z.shape, u0.size)
+
+
 @lru_cache(maxsize=64)
-def _kernel(method, model, n, substeps, h, integrator, limit, step):
+def _kernel(method, model, n, substeps, h, integrator, limit, step, reverse_block=None):
     """A jitted ``(z0, p_star (12,), policy) -> (z (T+1, 4), S (T+1, 4, 12))``."""
     kw = dict(n=n, substeps=substeps, h=h, integrator=integrator, limit=limit)
 
-    if method in ("forward", "reverse"):
+    if method == "reverse" and reverse_block is not None:
+        def run(z0, p_star, policy):
+            def traj(u):
+                return _rollout(model, policy, tuple(p_star * (1.0 + u)), z0, **kw)
+            return _blocked_jacrev(traj, jnp.zeros(len(NAMES)), reverse_block)
+    elif method in ("forward", "reverse"):
         jac = jax.jacfwd if method == "forward" else jax.jacrev
 
         def run(z0, p_star, policy):
@@ -196,33 +225,45 @@ def _kernel(method, model, n, substeps, h, integrator, limit, step):
 
 
 def _check_options(where: str, method: str, integrator: str, step: float,
-                   voltage_limit: float) -> None:
+                   voltage_limit: float, reverse_block: int | None) -> int | None:
     check_choice(where, "method", method, METHODS)
     get_integrator(integrator)
     check_number(where, "step", step, low=0.0, high=1e-6, low_open=True)
     check_positive(where, "voltage_limit", voltage_limit, "V")
+    if reverse_block is None:
+        return None
+    return check_integer(where, "reverse_block", reverse_block, low=1, high=MAX_REVERSE_BLOCK)
 
 
 def prepare(model: str | Model, controller: Policy, z0: Any, horizon: float,
             params: Params | None = None, *, method: str = "forward", h: float = DEFAULT_H,
             integrator: str = "semi-implicit-euler", step: float = 1e-30,
             control_period: float | None = None,
-            voltage_limit: float = DEFAULT_VOLTAGE_LIMIT, where: str = "local_sensitivity"):
+            voltage_limit: float = DEFAULT_VOLTAGE_LIMIT, reverse_block: int | None = None,
+            where: str = "local_sensitivity"):
     """The checked, jitted computation of :func:`local_sensitivity`, not yet run.
 
     Returns ``(kernel, args, t)``: ``kernel(*args)`` gives the nominal trajectory ``z``
     (T+1, 4) and ``S`` (T+1, 4, 12) as JAX arrays (compiled on the first call), ``t``
     (T+1,) the times. For timing the methods without their checks and conversions
-    (:func:`compare_methods`, ``benchmarks/bench_sensitivity.py``).
+    (:func:`compare_methods`, ``benchmarks/bench_sensitivity.py``). The horizon is
+    bounded (:func:`~pendulab.sensitivity.limits.check_horizon`) and the run's memory
+    estimated before anything is allocated.
     """
-    _check_options(where, method, integrator, step, voltage_limit)
+    block = _check_options(where, method, integrator, step, voltage_limit, reverse_block)
     f = get_model(model)
     check_policy(where, controller)
-    n, substeps = check_timing(horizon, h, control_period, name="horizon", where=where)
+    n, substeps = check_horizon(where, horizon, h, control_period)
     z = check_state(where, "z0", z0)
     p_star = np.asarray(nominal_params(where, params).as_array(), dtype=float)
+    if method != "reverse" or block is None:
+        block = None
+    else:  # a block beyond the output rows would pull back padding only
+        block = min(block, 4 * (n * substeps + 1))
+    check_local_memory(where, method, n * substeps, policy_widths(controller), block,
+                       horizon)
     kernel = _kernel(method, f, n, substeps, float(h), integrator, float(voltage_limit),
-                     float(step))
+                     float(step), block)
     t = np.arange(n * substeps + 1) * float(h)
     return kernel, (jnp.asarray(z), jnp.asarray(p_star), controller), t
 
@@ -245,7 +286,8 @@ def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: 
                       params: Params | None = None, *, method: str = "forward",
                       h: float = DEFAULT_H, integrator: str = "semi-implicit-euler",
                       step: float = 1e-30, control_period: float | None = None,
-                      voltage_limit: float = DEFAULT_VOLTAGE_LIMIT) -> LocalSensitivity:
+                      voltage_limit: float = DEFAULT_VOLTAGE_LIMIT,
+                      reverse_block: int | None = None) -> LocalSensitivity:
     """Scaled sensitivity trajectories of the closed loop (eq. ``sensitivity_matrix``).
 
     ``S[t, j, k] = p*_k dz_j(t)/dp_k (p*)``: the change of state ``z_j`` per relative
@@ -261,7 +303,9 @@ def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: 
     z0 : 4 numbers
         The initial state ``(x, x_dot, alpha, alpha_dot)``.
     horizon : float
-        Seconds, a multiple of the control period.
+        Seconds, a multiple of the control period, at most
+        :data:`~pendulab.sensitivity.limits.MAX_HORIZON` (and
+        :data:`~pendulab.sensitivity.limits.MAX_STEPS` plant steps).
     params : Params, optional
         The nominal parameters ``p*`` (default: the paper's table).
     method : str
@@ -272,6 +316,13 @@ def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: 
         As in :func:`pendulab.simulation.simulate`.
     step : float
         The complex step ``s``, in (0, 1e-6].
+    reverse_block : int, optional
+        Reverse mode only. ``None``: ``jax.jacrev``, every output row pulled back at once,
+        memory quadratic in the horizon (4.3 GB for 40 s); ``B`` in ``[1,``
+        :data:`~pendulab.sensitivity.limits.MAX_REVERSE_BLOCK` ``]``: ``B`` rows per
+        backward pass of one stored tape, the same numbers to rounding in about
+        ``3 B 4 (T+1) 8`` bytes (:data:`~pendulab.sensitivity.limits.LIGHT_REVERSE_BLOCK`
+        = 256: 0.5 GB for 40 s).
 
     Returns
     -------
@@ -282,11 +333,13 @@ def local_sensitivity(model: str | Model, controller: Policy, z0: Any, horizon: 
     ------
     PendulabError
         For bad input (one line, ``local_sensitivity: <field> = <value> is out of
-        range: ...``) or a diverged run.
+        range: ...``), a run that would not fit in memory (one line with the estimate),
+        or a diverged run.
     """
     kernel, args, t = prepare(model, controller, z0, horizon, params, method=method, h=h,
                               integrator=integrator, step=step,
-                              control_period=control_period, voltage_limit=voltage_limit)
+                              control_period=control_period, voltage_limit=voltage_limit,
+                              reverse_block=reverse_block)
     z, S = kernel(*args)
     return _result(z, S, t, method)
 
@@ -336,20 +389,22 @@ def compare_methods(model: str | Model, controller: Policy, z0: Any, horizon: fl
     Compile time is excluded: the first call of each method (which gives its result)
     compiles, then the median of ``repeats`` timed calls. The errors are
     ``sum (S_a - S_b)^2 / sum S_b^2`` over t, j and k (:func:`relative_mse`);
-    ``kwargs`` are those of :func:`local_sensitivity`.
+    ``kwargs`` are those of :func:`local_sensitivity` (``reverse_block`` for a
+    memory-light reverse mode); ``repeats`` at most
+    :data:`~pendulab.sensitivity.limits.MAX_REPEATS`.
     """
     where = "compare_methods"
-    repeats = check_integer(where, "repeats", repeats, low=1)
+    repeats = check_integer(where, "repeats", repeats, low=1, high=MAX_REPEATS)
     if isinstance(methods, str) or not methods:
         raise PendulabError(f"{where}: methods: give one or more of {', '.join(METHODS)}")
     for m in methods:
         check_choice(where, "method", m, METHODS)
-    results, seconds = {}, {}
-    for m in methods:
-        kernel, args, t = prepare(model, controller, z0, horizon, params, method=m,
-                                  where=where, **kwargs)
-        results[m] = _result(*kernel(*args), t, m)
-        seconds[m] = _median_seconds(kernel, args, repeats)
+    # every method checked (and its memory estimated) before the first one runs
+    runs = {m: prepare(model, controller, z0, horizon, params, method=m, where=where,
+                       **kwargs) for m in methods}
+    results = {m: _result(*kernel(*args), t, m) for m, (kernel, args, t) in runs.items()}
+    seconds = {m: _median_seconds(kernel, args, repeats)
+               for m, (kernel, args, _) in runs.items()}
     errors = {(a, b): relative_mse(results[a].S, results[b].S)
               for a in methods for b in methods if a != b}
     return MethodComparison(errors=errors, seconds=seconds, results=results)
@@ -392,34 +447,34 @@ def plot_sensitivity(results: Sequence[LocalSensitivity], param: str,
 
 
 def plot_sensitivity_grid(results: Sequence[LocalSensitivity], path: str | Path) -> None:
-    """All 12 parameters at once: one row per state, one column per parameter, the
-    y-axis shared along each row so that the columns compare the parameters directly;
-    several methods are overlaid (solid first, dashed after)."""
+    """All 12 parameters at once: one row per parameter, one column per state (so the
+    figure reads at page width), the y-axis shared down each column so that the rows
+    compare the parameters directly; several methods are overlaid (solid first, dashed
+    after)."""
     from pendulab._internal.figures import pyplot, save_figure
     from pendulab.models import STATE_NAMES, STATE_UNITS
 
     results = _some_results("plot_sensitivity_grid", results)
     plt = pyplot()
-    fig, axes = plt.subplots(4, len(NAMES), figsize=(2.1 * len(NAMES), 8.5), sharex=True,
-                             sharey="row")
+    fig, axes = plt.subplots(len(NAMES), 4, figsize=(10, 1.15 * len(NAMES) + 1.2),
+                             sharex=True, sharey="col")
     styles = ["-", "--", ":", "-."]
     for i, r in enumerate(results):
-        for j in range(4):
-            for k in range(len(NAMES)):
-                axes[j, k].plot(r.t, r.S[:, j, k], ls=styles[i % len(styles)], lw=1.2,
+        for k in range(len(NAMES)):
+            for j in range(4):
+                axes[k, j].plot(r.t, r.S[:, j, k], ls=styles[i % len(styles)], lw=1.2,
                                 label=r.method)
-    for k, name in enumerate(NAMES):
-        axes[0, k].set_title(name)
-        axes[-1, k].set_xlabel("t [s]")
     for j in range(4):
-        axes[j, 0].set_ylabel(f"{STATE_NAMES[j]} [{STATE_UNITS[j]}]")
+        axes[0, j].set_title(f"{STATE_NAMES[j]} [{STATE_UNITS[j]}]", fontsize=10)
+        axes[-1, j].set_xlabel("t [s]")
+    for k, name in enumerate(NAMES):
+        axes[k, 0].set_ylabel(name, rotation=0, ha="right", va="center", fontsize=10)
     for ax in axes.flat:
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=7)
-    axes[0, 0].legend(fontsize=7)
-    fig.suptitle("Scaled local sensitivities S = p* dz/dp of every state (rows) to every "
-                 "parameter (columns)")
-    fig.supylabel("p* dz/dp")
+    axes[0, -1].legend(fontsize=7, loc="upper right")
+    fig.suptitle("Scaled local sensitivities S = p* dz/dp: every parameter (rows), every "
+                 "state (columns)", fontsize=11)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)

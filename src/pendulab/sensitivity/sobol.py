@@ -10,12 +10,14 @@ from typing import Any
 
 import numpy as np
 
+from pendulab._internal.budget import check_memory
 from pendulab._internal.validate import check_integer, check_number, check_seed, out_of_range
 from pendulab.models import STATE_NAMES
 from pendulab.params import NAMES
 from pendulab.sensitivity.box import ParameterBox
 from pendulab.sensitivity.closed_loop import ClosedLoop
 from pendulab.sensitivity.estimator import CONFIDENCE
+from pendulab.sensitivity.limits import MAX_SOBOL_BASE, global_bytes
 
 __all__ = ["SobolTotal", "check_base_sample", "sobol_total", "sobol_total_indices"]
 
@@ -33,12 +35,22 @@ class SobolTotal:
 
 def check_base_sample(where: str, field: str, n_base: Any, *, allow_zero: bool = False
                       ) -> int:
-    """Saltelli's base sample: a power of two ``>= 2`` (or 0 = skip, ``allow_zero``)."""
-    allowed = ("0 (skip) or " if allow_zero else "") + "a power of 2 >= 2"
+    """Saltelli's base sample: a power of two in ``[2, MAX_SOBOL_BASE]`` (or 0 = skip,
+    ``allow_zero``)."""
+    allowed = (("0 (skip) or " if allow_zero else "")
+               + f"a power of 2 in [2, {MAX_SOBOL_BASE}]")
     n = check_integer(where, field, n_base, low=0 if allow_zero else 2)
-    if n == 1 or n & (n - 1):
+    if n == 1 or n & (n - 1) or n > MAX_SOBOL_BASE:
         raise out_of_range(where, field, n, allowed)
     return n
+
+
+def _generator(seed: int) -> np.random.Generator:
+    # SALib's analyze() seeds its bootstrap only `if seed:`, so seed 0 would draw from
+    # NumPy's global state; a Generator is always truthy, and default_rng(seed) is the
+    # stream SALib itself makes from a nonzero seed, so seeds >= 1 keep their numbers.
+    # (Its sample() hands an int seed to scipy, which seeds 0 too: left as it is.)
+    return np.random.default_rng(seed)
 
 
 def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high: Any,
@@ -49,8 +61,10 @@ def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high:
     ((N, d) -> (N, m) or (N,)) for independent uniform inputs on ``[low, high]``.
 
     SALib's Saltelli sampling (``n_base * (d + 2)`` evaluations; ``n_base`` a power of
-    two) and Jansen's estimator in ``SALib.analyze.sobol``; ``conf`` is its bootstrap
-    half-width at ``confidence``. An input with ``low == high`` has index 0.
+    two, at most :data:`~pendulab.sensitivity.limits.MAX_SOBOL_BASE`) and Jansen's
+    estimator in ``SALib.analyze.sobol``; ``conf`` is its bootstrap half-width at
+    ``confidence``. An input with ``low == high`` has index 0. Every ``seed``, 0
+    included, gives the same sample and the same ``conf`` on every run.
     """
     from SALib.analyze import sobol as sobol_analyze
     from SALib.sample import sobol as sobol_sample
@@ -67,6 +81,9 @@ def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high:
     free = np.flatnonzero(high > low)
     problem = {"num_vars": len(free), "names": [names[k] for k in free],
                "bounds": [[low[k], high[k]] for k in free]}
+    # the count as given: check_memory shows numbers as %g (4.1943e+06)
+    check_memory(where, "n_base", str(n_base), global_bytes(0, n_base, 0),
+                 "lower n_base (--sobol-samples)")
     X_free = sobol_sample.sample(problem, n_base, calc_second_order=False, seed=seed)
     X = np.broadcast_to(low, (X_free.shape[0], d)).copy()
     X[:, free] = X_free
@@ -79,7 +96,7 @@ def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high:
         if np.var(Y[:, j]) == 0:
             continue
         res = sobol_analyze.analyze(problem, Y[:, j], calc_second_order=False,
-                                    conf_level=confidence, seed=seed)
+                                    conf_level=confidence, seed=_generator(seed))
         total[j, free], conf[j, free] = res["ST"], res["ST_conf"]
     return SobolTotal(inputs=tuple(names), outputs=tuple(outputs or (f"y{j}" for j in range(m))),
                       total=total, conf=conf, evaluations=X.shape[0])

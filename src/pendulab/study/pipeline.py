@@ -42,6 +42,8 @@ from pendulab.study.stage import (
     Stage,
     StageContext,
     check_finite,
+    damaged_files,
+    file_digests,
     json_default,
     read_json,
     stage_keys,
@@ -56,44 +58,66 @@ STAGES: tuple[Stage, ...] = (train.STAGE, evaluate.STAGE, sensitivity.STAGE, dgs
 
 
 def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,
-              only: Sequence[str] | None = None, progress: bool = False,
+              only: Sequence[str] | None = None, redo: Sequence[str] = (),
+              progress: bool = False,
               log: Callable[[str], None] = print) -> dict[str, dict[str, Any]]:
     """Run (or resume) every stage into ``run_dir``; return each stage's result.
 
     ``only``: stop after the last of these stages (the ones before run as needed).
+    ``redo``: stages to redo from scratch (their folders removed first), the way out when
+    a finished stage's files were damaged: a reuse checks every file a stage wrote
+    against the sha256 it recorded, and refuses, naming the file and the ``--redo``.
     """
     cfg = (config or PRESETS["quick"]).validate()
+    names = [s.name for s in STAGES]
+    for n in (*(only or ()), *redo):
+        check_choice("run_study", "only" if n in (only or ()) else "redo", n, names)
     run = Path(run_dir)
     if run.exists() and not run.is_dir():
         raise PendulabError(f"run directory {run} exists and is not a folder")
     with RunLock(run, "study"):          # two studies in one folder would mix stages
-        return _run_locked(run, cfg, only, progress, log)
+        return _run_locked(run, cfg, only, tuple(redo), progress, log)
 
 
-def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None, progress: bool,
+def _reused(stage: Stage, d: Path, key: str) -> dict[str, Any] | None:
+    """The result of a finished stage with this key, its files checked; else None."""
+    meta = read_json(d / "stage.json") or {}
+    done = read_json(d / "result.json")
+    if not (meta.get("key") == key and meta.get("status") == "done" and done is not None):
+        if meta.get("key") not in (None, key) and d.exists():
+            shutil.rmtree(d)  # inputs changed: nothing in it is valid any more
+        return None
+    bad = damaged_files(d, meta.get("files", {}))
+    if bad:
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise PendulabError(
+            f"reproduce: {stage.name}/{bad[0]}{more} is missing or changed since the "
+            f"{stage.name} stage wrote it (truncated, corrupted or edited): rerun with "
+            f"--redo {stage.name} to redo that stage")
+    return done
+
+
+def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None,
+                redo: tuple[str, ...], progress: bool,
                 log: Callable[[str], None]) -> dict[str, dict[str, Any]]:
     atomic_write_text(run / "study.json", json.dumps(
         {"format": FORMAT, "config": cfg.as_dict()}, indent=1) + "\n")
     names = [s.name for s in STAGES]
-    last = len(STAGES) - 1
-    if only:
-        for n in only:
-            check_choice("run_study", "only", n, names)
-        last = max(names.index(n) for n in only)
+    last = max(names.index(n) for n in only) if only else len(STAGES) - 1
     keys = stage_keys(cfg, STAGES[:last + 1])
     results: dict[str, dict[str, Any]] = {}
     for i, stage in enumerate(STAGES[:last + 1]):
         key = keys[stage.name]
         d = run / stage.name
-        meta = read_json(d / "stage.json") or {}
-        done = read_json(d / "result.json")
         head = f"[{i + 1}/{last + 1}] {stage.title}"
-        if meta.get("key") == key and meta.get("status") == "done" and done is not None:
+        if stage.name in redo and d.exists():
+            shutil.rmtree(d)
+            log(f"{head}: removed its folder to redo it (--redo {stage.name})")
+        done = _reused(stage, d, key)
+        if done is not None:
             results[stage.name] = done
-            log(f"{head}: reused (finished earlier, {meta.get('wall_s', 0):.1f} s)")
+            log(f"{head}: reused (finished earlier, {done.get('wall_s', 0.0):.1f} s)")
             continue
-        if meta.get("key") not in (None, key) and d.exists():
-            shutil.rmtree(d)  # inputs changed: nothing in it is valid any more
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_text(d / "stage.json", json.dumps(
             {"key": key, "status": "running", "started": time.time()}) + "\n")
@@ -108,7 +132,8 @@ def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None, progres
         result["wall_s"] = wall
         atomic_write_text(d / "result.json", json.dumps(result, indent=1) + "\n")
         atomic_write_text(d / "stage.json", json.dumps(
-            {"key": key, "status": "done", "wall_s": wall}) + "\n")
+            {"key": key, "status": "done", "wall_s": wall, "files": file_digests(d)},
+            indent=1) + "\n")
         results[stage.name] = result
         log(f"{head}: done in {wall:.1f} s")
     return results

@@ -32,8 +32,9 @@ from pendulab.errors import PendulabError
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["PACKAGE_ROOT", "Stage", "StageContext", "check_finite", "code_digest",
-           "finite_or_none", "json_default", "read_json", "stage_keys"]
+__all__ = ["BOOKKEEPING", "PACKAGE_ROOT", "Stage", "StageContext", "check_finite",
+           "code_digest", "damaged_files", "file_digests", "finite_or_none", "json_default",
+           "read_json", "stage_keys"]
 
 #: The source folder of the installed pendulab package (what the keys hash).
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
@@ -104,6 +105,41 @@ def stage_keys(cfg: StudyConfig, stages: Sequence[Stage],
         keys[stage.name] = hashlib.sha256(
             json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]
     return keys
+
+
+#: A stage folder's own records, which are not among the outputs its digests cover.
+BOOKKEEPING = frozenset({"stage.json", "result.json", ".pendulab.lock"})
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_digests(folder: Path) -> dict[str, str]:
+    """The sha256 of every regular file a stage wrote into ``folder`` (relative paths,
+    sorted), so a reuse can tell a file that changed since the stage finished."""
+    return {str(p.relative_to(folder)): _sha256(p)
+            for p in sorted(folder.rglob("*"))
+            if p.is_file() and not p.is_symlink() and p.name not in BOOKKEEPING}
+
+
+def damaged_files(folder: Path, digests: Mapping[str, str]) -> list[str]:
+    """The files of ``digests`` that are missing from ``folder`` or no longer match
+    (truncated, bit-flipped, overwritten); empty when all are as the stage wrote them."""
+    bad = []
+    for rel, digest in digests.items():
+        path = folder / rel
+        try:
+            ok = path.is_file() and _sha256(path) == digest
+        except OSError:
+            ok = False
+        if not ok:
+            bad.append(rel)
+    return bad
 
 
 def read_json(path: Path) -> dict[str, Any] | None:

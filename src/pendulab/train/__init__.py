@@ -3,7 +3,9 @@
 * :mod:`~pendulab.train.config`: :class:`TrainConfig` (the algorithm and its settings),
   the ``paper`` preset, validation, ``--seeds`` lists;
 * :mod:`~pendulab.train.run`: :func:`train` and :func:`resume` (the run folder);
-* :mod:`~pendulab.train.checkpoint`: ``checkpoint.npz`` (the complete training state);
+* :mod:`~pendulab.train.checkpoint`: ``checkpoint.npz`` (the complete training state)
+  and the one before it, ``checkpoint.prev.npz``;
+* :mod:`~pendulab.train.resources`: the memory and disk a run needs, checked first;
 * :mod:`~pendulab.train.chunks`: the compiled chunk run over seeds and CPU devices;
 * :mod:`~pendulab.train.reinforce`: the compiled kernel (rollout, gradient, NAdam);
 * :mod:`~pendulab.train.policy`: a trained seed as a policy file, checked by simulation;
@@ -15,10 +17,21 @@
 ((0, 1, 2, 3), (36, 10), 2000)
 """
 
-from pendulab.train.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
+from pendulab.train.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CheckpointDamaged,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from pendulab.train.config import (
     DEFAULT_LR,
     LEARNING_RATES,
+    MAX_EPISODES,
+    MAX_HORIZON,
+    MAX_LAYERS,
+    MAX_SEEDS,
+    MAX_WIDTH,
     PRESETS,
     TrainConfig,
     parse_seeds,
@@ -27,6 +40,7 @@ from pendulab.train.config import (
 )
 from pendulab.train.log import METRICS_HEADER, plot_curves, read_metrics
 from pendulab.train.policy import balance_fraction, export_policy
+from pendulab.train.resources import check_resources
 from pendulab.train.run import (
     ChunkInfo,
     SeedResult,
@@ -38,9 +52,10 @@ from pendulab.train.run import (
 )
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "DEFAULT_LR", "LEARNING_RATES", "METRICS_HEADER", "PRESETS",
-    "ChunkInfo", "SeedResult", "TrainConfig", "TrainResult", "TrainingDiverged",
-    "balance_fraction", "export_policy", "load_checkpoint", "load_config", "parse_seeds",
-    "plot_curves", "preset", "read_metrics", "resume", "save_checkpoint", "train",
-    "validate",
+    "CHECKPOINT_FORMAT", "DEFAULT_LR", "LEARNING_RATES", "MAX_EPISODES", "MAX_HORIZON",
+    "MAX_LAYERS", "MAX_SEEDS", "MAX_WIDTH", "METRICS_HEADER", "PRESETS",
+    "CheckpointDamaged", "ChunkInfo", "SeedResult", "TrainConfig", "TrainResult",
+    "TrainingDiverged", "balance_fraction", "check_resources", "export_policy",
+    "load_checkpoint", "load_config", "parse_seeds", "plot_curves", "preset",
+    "read_checkpoint", "read_metrics", "resume", "save_checkpoint", "train", "validate",
 ]

@@ -49,8 +49,10 @@ from pendulab.integrators import INTEGRATORS
 from pendulab.models import MODELS
 from pendulab.params import Params
 
-__all__ = ["DEFAULT_LR", "LEARNING_RATES", "MAX_SEEDS", "PRESETS", "TrainConfig",
-           "parse_seeds", "preset", "validate", "version_table"]
+__all__ = ["DEFAULT_LR", "LEARNING_RATES", "MAX_EPISODES", "MAX_EPISODES_PER_UPDATE",
+           "MAX_HORIZON", "MAX_LAYERS", "MAX_SEEDS", "MAX_UPDATES_PER_CALL", "MAX_WIDTH",
+           "MAX_WINDOW", "PRESETS", "TrainConfig", "parse_seeds", "preset", "validate",
+           "version_table"]
 
 #: Default NAdam learning rate per model (``lr = None`` picks it; the paper tuned it per
 #: model but does not give it). Chosen by sweeps of 8 seeds with the paper preset: at
@@ -63,8 +65,20 @@ __all__ = ["DEFAULT_LR", "LEARNING_RATES", "MAX_SEEDS", "PRESETS", "TrainConfig"
 LEARNING_RATES: dict[str, float] = {"lab": 5e-4, "lti": 5e-4}
 DEFAULT_LR = 5e-4
 
-#: Seeds of one ``--seeds`` list at most (each is a controller trained side by side).
+# Hard upper bounds of the size-like settings (far beyond any real run; a run near them
+# is also checked against this machine's memory and disk, pendulab.train.resources).
+#: Seeds of one run at most (each is a controller trained side by side).
 MAX_SEEDS = 4096
+#: ``max_episodes`` at most (the episode counters are int32).
+MAX_EPISODES = 10**9
+#: ``horizon`` (steps per episode) at most: 10^4 s at the paper's h = 0.01 s.
+MAX_HORIZON = 10**6
+#: Hidden layers at most, and units per hidden layer at most.
+MAX_LAYERS, MAX_WIDTH = 16, 4096
+#: ``window`` at most (the running mean keeps that many returns per seed).
+MAX_WINDOW = 100_000
+#: ``episodes_per_update`` and ``updates_per_call`` at most.
+MAX_EPISODES_PER_UPDATE, MAX_UPDATES_PER_CALL = 1024, 100_000
 #: Seeds are ``jax.random.key`` seeds, kept in int32 range.
 _SEED_LIMIT = 2**31
 #: Upper bound of the "any positive number" fields: finite, and far beyond any use.
@@ -77,6 +91,11 @@ class TrainConfig:
 
     Build one with keyword arguments or from :data:`PRESETS`; :meth:`resolved` validates
     it (one-line :class:`~pendulab.errors.PendulabError` naming the first bad field).
+    Size-like fields have hard upper bounds: ``seeds`` at most :data:`MAX_SEEDS`
+    (4096), ``max_episodes`` :data:`MAX_EPISODES` (10^9), ``horizon``
+    :data:`MAX_HORIZON` (10^6 steps), ``hidden`` :data:`MAX_LAYERS` (16) layers of at
+    most :data:`MAX_WIDTH` (4096) units, ``window`` :data:`MAX_WINDOW` (10^5),
+    ``episodes_per_update`` 1024, ``updates_per_call`` 10^5, ``checkpoint_every`` 10^9.
 
     >>> TrainConfig(seeds=(0, 2), max_episodes=500).episodes_per_call
     20
@@ -218,14 +237,15 @@ class _Checker:
         check_integer(self.where, self.name(field_name), getattr(self.cfg, field_name),
                       low=1, high=high)
 
-    def integers(self, field_name: str, low: int, high: int, allowed: str) -> None:
-        """A non-empty list of distinct integers in ``[low, high]``."""
+    def integers(self, field_name: str, low: int, high: int, allowed: str, *,
+                 distinct: bool = True) -> None:
+        """A non-empty list of (``distinct``) integers in ``[low, high]``."""
         values, name = getattr(self.cfg, field_name), self.name(field_name)
         if not isinstance(values, tuple | list) or not values:
             raise out_of_range(self.where, name, values, allowed)
         for i, v in enumerate(values):
             check_integer(self.where, f"{name}[{i}]", v, low=low, high=high)
-        if len(set(values)) != len(values):
+        if distinct and len(set(values)) != len(values):
             raise out_of_range(self.where, name, list(values), allowed)
 
 
@@ -255,6 +275,9 @@ def _check_task(c: _Checker) -> None:
         raise out_of_range(c.where, c.name("params"), cfg.params,
                            "a table of parameter overrides")
     Params.from_mapping(cfg.params, source=f"{c.where} {c.name('params')}".strip())
+    if isinstance(cfg.seeds, tuple | list) and len(cfg.seeds) > MAX_SEEDS:
+        raise out_of_range(c.where, f"len({c.name('seeds')})", len(cfg.seeds),
+                           f"at most {MAX_SEEDS} seeds")
     # distinct: two identical seeds would train the same controller twice
     c.integers("seeds", 0, _SEED_LIMIT - 1, "a non-empty list of distinct integers in "
                "[0, 2^31)")
@@ -265,7 +288,7 @@ def _check_task(c: _Checker) -> None:
 def _check_environment(c: _Checker) -> None:
     cfg = c.cfg
     c.number("h", 0, 1.0, unit="s")
-    c.integer("horizon", 1_000_000)
+    c.integer("horizon", MAX_HORIZON)
     for name in ("x_threshold", "alpha_threshold", "action_scale"):
         c.number(name, 0, _BIG)
     c.number("init_high", -_BIG, _BIG)
@@ -274,7 +297,11 @@ def _check_environment(c: _Checker) -> None:
 
 def _check_algorithm(c: _Checker) -> None:
     cfg = c.cfg
-    c.integers("hidden", 1, 4096, "a non-empty list of layer widths in [1, 4096]")
+    allowed = f"a non-empty list of at most {MAX_LAYERS} layer widths in [1, {MAX_WIDTH}]"
+    if isinstance(cfg.hidden, tuple | list) and len(cfg.hidden) > MAX_LAYERS:
+        raise out_of_range(c.where, f"len({c.name('hidden')})", len(cfg.hidden),
+                           f"at most {MAX_LAYERS} hidden layers")
+    c.integers("hidden", 1, MAX_WIDTH, allowed, distinct=False)  # (64, 64) is a network
     c.number("std_floor", 0, 1.0, low_open=False)
     c.number("gamma", 0, 1.0, low_open=False)
     if cfg.lr is not None:
@@ -283,13 +310,13 @@ def _check_algorithm(c: _Checker) -> None:
         c.number(name, 0, 1.0, low_open=False, high_open=True)
     c.number("eps", 0, 1.0, low_open=False)
     c.number("threshold", -_BIG, _BIG)
-    c.integer("max_episodes", 10**9)
-    c.integer("window", 100_000)
+    c.integer("max_episodes", MAX_EPISODES)
+    c.integer("window", MAX_WINDOW)
     if cfg.window > cfg.max_episodes:  # the running mean needs that many episodes
         raise out_of_range(c.where, c.name("window"), cfg.window,
                            f"an integer in [1, {c.name('max_episodes')} = {cfg.max_episodes}]")
-    c.integer("episodes_per_update", 1024)
+    c.integer("episodes_per_update", MAX_EPISODES_PER_UPDATE)
     check_bool(c.where, c.name("normalize_returns"), cfg.normalize_returns)
     c.number("entropy_coef", 0, _BIG, low_open=False)
-    c.integer("updates_per_call", 100_000)
+    c.integer("updates_per_call", MAX_UPDATES_PER_CALL)
     c.integer("checkpoint_every", 10**9)

@@ -1,9 +1,12 @@
-"""The training run's log: ``metrics.csv`` (written durably, read back, cut back to the
-last checkpoint on resume), the learning-curve figure and the live progress bar.
+"""The training run's log: ``metrics.csv`` (written durably, read back, made to hold
+exactly the rows of the checkpoint a resume continues from), the learning-curve figure
+and the live progress bar.
 
 ``metrics.csv`` has one row per episode: ``seed, episode, return, length, wall_time_s``
 (episodes counted from 0; ``wall_time_s`` is the training time when the compiled call
-holding that episode returned).
+holding that episode returned). Each checkpoint keeps a compressed copy of the rows it
+covers, so a resume restores a ``metrics.csv`` that was cut, emptied or damaged
+(:func:`restore_metrics`).
 """
 
 from __future__ import annotations
@@ -11,35 +14,51 @@ from __future__ import annotations
 import csv
 import io
 import os
+from array import array
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pendulab._internal.io import atomic_write_text
+from pendulab._internal.io import atomic_write_bytes
 from pendulab._internal.progress import ProgressRows
+from pendulab.errors import PendulabError
 
-__all__ = ["METRICS_HEADER", "TrainProgress", "append_metrics", "plot_curves",
-           "read_metrics", "truncate_metrics"]
+__all__ = ["HEADER", "METRICS_HEADER", "TrainProgress", "append_metrics", "metrics_text",
+           "plot_curves", "read_metrics", "restore_metrics"]
 
 METRICS_HEADER = ["seed", "episode", "return", "length", "wall_time_s"]
 
 
-def append_metrics(path: Path, rows: list[tuple]) -> None:
-    """Append rows durably (flush + fsync) before the checkpoint that covers them."""
+def metrics_text(rows: Iterable[tuple]) -> str:
+    """Rows ``(seed, episode, return, length, wall_time_s)`` as metrics.csv lines (the
+    ``csv`` module's format, ``\\r\\n`` line ends, as in every metrics.csv so far)."""
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    return buf.getvalue()
+
+
+#: The first line of metrics.csv, as bytes.
+HEADER = metrics_text([METRICS_HEADER]).encode()
+
+
+def append_metrics(path: Path, text: str) -> None:
+    """Append rows (:func:`metrics_text`) durably (flush + fsync) before the checkpoint
+    that covers them."""
     new = not path.exists()
-    with open(path, "a", newline="") as fh:
-        w = csv.writer(fh)
+    with open(path, "ab") as fh:
         if new:
-            w.writerow(METRICS_HEADER)
-        w.writerows(rows)
+            fh.write(HEADER)
+        fh.write(text.encode())
         fh.flush()
         os.fsync(fh.fileno())
 
 
 def read_metrics(path: str | Path) -> dict[int, dict[str, np.ndarray]]:
     """metrics.csv as ``{seed: {"episode", "return", "length", "wall_time_s"}}``."""
-    out: dict[int, dict[str, list]] = {}
+    out: dict[int, dict[str, array]] = {}
+    kinds = dict(zip(METRICS_HEADER[1:], "qdqd", strict=True))
     with open(path, newline="") as fh:
         r = csv.reader(fh)
         next(r, None)
@@ -51,18 +70,71 @@ def read_metrics(path: str | Path) -> dict[int, dict[str, np.ndarray]]:
                     float(row[4])
             except ValueError:
                 continue
-            d = out.setdefault(s, {k: [] for k in METRICS_HEADER[1:]})
+            # typed arrays: a long run's rows as Python lists would take 5x the memory
+            d = out.setdefault(s, {k: array(t) for k, t in kinds.items()})
             for k, v in zip(METRICS_HEADER[1:], (e, ret, n, w), strict=True):
                 d[k].append(v)
     return {s: {k: np.asarray(v) for k, v in d.items()} for s, d in out.items()}
 
 
-def truncate_metrics(path: Path, episodes: dict[int, int]) -> None:
-    """Keep only rows the checkpoint covers (episode < its counter), atomically."""
-    if not path.exists():
-        return
-    keep, seen = [METRICS_HEADER], set()
-    with open(path, newline="") as fh:
+def _first_difference(a: bytes, b: bytes) -> int:
+    n = min(len(a), len(b))
+    diff = np.flatnonzero(np.frombuffer(a, np.uint8, n) != np.frombuffer(b, np.uint8, n))
+    return int(diff[0]) if diff.size else n
+
+
+def restore_metrics(path: Path, rows: bytes | None, episodes: dict[int, int]
+                    ) -> tuple[bytes, str | None]:
+    """Make ``metrics.csv`` hold exactly the rows a checkpoint covers, before a resume.
+
+    Parameters
+    ----------
+    path : Path
+        The run's ``metrics.csv``.
+    rows : bytes or None
+        The checkpoint's copy of its rows (without the header); None for a checkpoint
+        without one (format ``/1``).
+    episodes : dict
+        Seed -> the checkpoint's episode counter.
+
+    Returns
+    -------
+    (rows, note) : bytes, str or None
+        The rows now in the file, and a one-line note when rows had to be restored
+        (missing, cut, damaged). Rows past the checkpoint (a crash between the append
+        and the checkpoint) are cut silently: that is an ordinary resume.
+
+    Raises
+    ------
+    PendulabError
+        Rows are missing and the checkpoint holds no copy of them.
+    """
+    if rows is None:
+        return _cut_to_counters(path, episodes), None
+    want = HEADER + rows
+    have = path.read_bytes() if path.exists() else None
+    if have == want or (have is None and not rows):
+        return rows, None
+    n = rows.count(b"\n")
+    note = None
+    if have is None:
+        note = f"{path}: missing; rewritten from the checkpoint's copy of its {n} rows"
+    elif not have.startswith(want) and n:
+        good = max(HEADER.count(b"\n"), want.count(b"\n", 0, _first_difference(have, want)))
+        first = good - HEADER.count(b"\n") + 1
+        note = (f"{path}: cut or damaged from row {first} of the {n} rows the checkpoint "
+                f"covers; rows {first}-{n} restored from the checkpoint's copy")
+    atomic_write_bytes(path, want)
+    return rows, note
+
+
+def _cut_to_counters(path: Path, episodes: dict[int, int]) -> bytes:
+    """Without the checkpoint's copy: keep the rows it covers (episode < its counter),
+    refusing when some are missing."""
+    if not path.exists() and not any(episodes.values()):
+        return b""
+    keep, seen = [], set()
+    with open(path, newline="") if path.exists() else io.StringIO() as fh:
         r = csv.reader(fh)
         next(r, None)
         for row in r:
@@ -75,9 +147,15 @@ def truncate_metrics(path: Path, episodes: dict[int, int]) -> None:
                     seen.add(key)  # a row written twice (interrupted while writing)
             except (ValueError, IndexError):
                 continue
-    buf = io.StringIO()
-    csv.writer(buf).writerows(keep)
-    atomic_write_text(path, buf.getvalue())
+    need = sum(episodes.values())
+    if len(keep) < need:
+        raise PendulabError(
+            f"{path}: holds {len(keep)} of the {need} rows the checkpoint covers, and the "
+            "checkpoint (written by an older pendulab) keeps no copy to restore them: "
+            "restore metrics.csv from a backup, or train again into a new folder")
+    text = metrics_text(keep).encode()
+    atomic_write_bytes(path, HEADER + text)
+    return text
 
 
 def plot_curves(metrics: dict[int, dict[str, np.ndarray]], cfg: Any, path: Path,

@@ -7,17 +7,22 @@ compiled kernel is :mod:`pendulab.train.reinforce`, run over seeds and devices b
 * ``config.toml``: the configuration (everything to rerun it), pendulab's version;
 * ``metrics.csv``: ``seed, episode, return, length, wall_time_s`` per episode
   (:mod:`pendulab.train.log`);
-* ``checkpoint.npz``: the complete training state, written atomically every
-  ``checkpoint_every`` episodes (:mod:`pendulab.train.checkpoint`). :func:`resume`
-  continues a run from it and reaches the very same final policies as an uninterrupted
-  run (tested);
+* ``checkpoint.npz``: the complete training state and a copy of the rows of
+  ``metrics.csv`` it covers, written atomically every ``checkpoint_every`` episodes, and
+  the one before it, ``checkpoint.prev.npz`` (:mod:`pendulab.train.checkpoint`).
+  :func:`resume` continues a run from the newest good one (a damaged file is reported
+  in one line and skipped) and reaches the very same final policies as an uninterrupted
+  run (tested); it first makes ``metrics.csv`` hold exactly the checkpoint's rows
+  (restoring missing or damaged rows from the copy);
 * ``policy-seed<N>.json`` per converged seed: the deterministic mean network, format
   ``pendulab.policy/1`` (``V = 10 clip(mu(s), -1, 1)``, eq. ``control_implemented``;
   :mod:`pendulab.train.policy`);
 * ``curves.png`` (return per episode, running mean, threshold) and ``summary.json``.
 
 Non-finite parameters, gradients or states stop the run with :class:`TrainingDiverged`
-(naming seed and episode); no policy is written then.
+(naming seed and episode); no policy is written then. Before anything is allocated, the
+memory and disk a run can need are estimated (:mod:`pendulab.train.resources`) and an
+impossible run is refused in one line.
 """
 
 from __future__ import annotations
@@ -36,20 +41,27 @@ import numpy as np
 from pendulab._internal.io import atomic_write_text, read_toml
 from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_integer
-from pendulab.errors import PendulabError
+from pendulab.errors import PendulabError, warn
 from pendulab.params import Params
 from pendulab.train import reinforce as R
-from pendulab.train.checkpoint import load_checkpoint, save_checkpoint
+from pendulab.train.checkpoint import (
+    Checkpoint,
+    CheckpointWriter,
+    RowsCopy,
+    latest_checkpoint,
+)
 from pendulab.train.chunks import ChunkRunner, choose_devices, initial_state
 from pendulab.train.config import TrainConfig, version_table
 from pendulab.train.log import (
     TrainProgress,
     append_metrics,
+    metrics_text,
     plot_curves,
     read_metrics,
-    truncate_metrics,
+    restore_metrics,
 )
 from pendulab.train.policy import balance_fraction, export_policy
+from pendulab.train.resources import check_resources
 
 __all__ = ["Callback", "ChunkInfo", "SeedResult", "TrainResult", "TrainingDiverged",
            "load_config", "resume", "train"]
@@ -85,11 +97,17 @@ class TrainResult:
     status: str                      # "complete" or "stopped" (callback / interrupt)
     wall_time_s: float
     seeds: list[SeedResult]
+    notes: list[str] = dataclasses.field(default_factory=list)  # repairs made on resume
 
     @property
     def converged(self) -> list[SeedResult]:
         """The seeds that reached the threshold."""
         return [s for s in self.seeds if s.converged]
+
+    @property
+    def not_converged(self) -> list[SeedResult]:
+        """The seeds that did not reach the threshold (within ``max_episodes``, or yet)."""
+        return [s for s in self.seeds if not s.converged]
 
 
 @dataclass
@@ -130,12 +148,13 @@ def train(config: TrainConfig, out_dir: str | Path, *, progress: bool = False,
     cfg = config.resolved()
     n_dev = choose_devices(len(cfg.seeds), devices, "train")
     out = Path(out_dir)
+    check_resources(cfg, n_dev, out, "train")
     with RunLock(out, "training run"):
         if (out / "config.toml").exists():
             raise PendulabError(f"output folder {out} already holds a training run; resume "
                                 "it (--resume) or choose another --out")
         atomic_write_text(out / "config.toml", cfg.to_toml())
-        return _Session(cfg, out, initial_state(cfg), 0.0, 0, n_dev).run(progress, callback)
+        return _Session(cfg, out, initial_state(cfg), n_dev).run(progress, callback)
 
 
 def load_config(out_dir: str | Path) -> TrainConfig:
@@ -155,6 +174,11 @@ def resume(out_dir: str | Path, *, max_episodes: int | None = None, progress: bo
     At most one checkpoint interval is redone; the result is identical to an
     uninterrupted run. ``max_episodes`` may only raise the run's episode limit; the
     other arguments are those of :func:`train`.
+
+    A damaged ``checkpoint.npz`` falls back to ``checkpoint.prev.npz`` (or, if neither
+    is good, to a new start); rows missing from ``metrics.csv`` are restored from the
+    checkpoint's copy. Each repair is a :class:`~pendulab.errors.PendulabWarning` (one line,
+    ``pendulab: warning: ...`` from the CLI) and a line of :attr:`TrainResult.notes`.
     """
     out = Path(out_dir)
     load_config(out)                      # not a run folder: say so before locking it
@@ -162,38 +186,54 @@ def resume(out_dir: str | Path, *, max_episodes: int | None = None, progress: bo
         return _resume_locked(out, max_episodes, progress, devices, callback)
 
 
+def _warn(notes: list[str], message: str) -> None:
+    notes.append(message)
+    warn(message, stacklevel=4)
+
+
 def _resume_locked(out: Path, max_episodes: int | None, progress: bool,
                    devices: int | None, callback: Callback | None) -> TrainResult:
-    cfg = load_config(out)
+    cfg = stored = load_config(out)
     n_dev = choose_devices(len(cfg.seeds), devices, "resume")
-    ckpt = out / "checkpoint.npz"
-    if ckpt.exists():
-        state, wall, calls = load_checkpoint(ckpt, cfg)
-    else:  # killed before the first checkpoint
-        state, wall, calls = initial_state(cfg), 0.0, 0
     if max_episodes is not None:
         check_integer("resume", "max_episodes", max_episodes, low=cfg.max_episodes)
-    if max_episodes is not None and max_episodes != cfg.max_episodes:
         cfg = cfg.replace(max_episodes=max_episodes).resolved()
+    check_resources(cfg, n_dev, out, "resume")
+    notes: list[str] = []
+    ck = latest_checkpoint(out, stored, lambda m: _warn(notes, m))
+    state = initial_state(cfg) if ck is None else ck.state
+    rows, note = restore_metrics(out / "metrics.csv", b"" if ck is None else ck.metrics,
+                                 dict(zip(cfg.seeds, state.episode.tolist(), strict=True)))
+    if note:
+        _warn(notes, note)
+    session = _Session(cfg, out, state, n_dev, ck, rows)
+    if cfg != stored:
+        # config.toml first: a checkpoint of a lower limit still belongs (it records its
+        # limit), one of a higher limit would not
         atomic_write_text(out / "config.toml", cfg.to_toml())
-        save_checkpoint(ckpt, cfg, state, wall, calls)
-    truncate_metrics(out / "metrics.csv", dict(zip(cfg.seeds, state.episode.tolist(),
-                                                   strict=True)))
-    return _Session(cfg, out, state, wall, calls, n_dev).run(progress, callback)
+        if ck is not None:
+            session.checkpoint(ck.wall_time_s)
+    result = session.run(progress, callback)
+    result.notes[:0] = notes
+    return result
 
 
 # -- one session on a run folder ----------------------------------------------------------------
 class _Session:
     """Compiled calls until every seed is done, with the metrics and checkpoints they
-    owe the run folder. ``wall0`` and ``calls`` continue those of a checkpoint."""
+    owe the run folder; continuing the checkpoint ``ck`` (its time and calls), whose
+    rows are ``rows``, if given."""
 
-    def __init__(self, cfg: TrainConfig, out: Path, state: R.TrainState, wall0: float,
-                 calls: int, n_dev: int) -> None:
-        self.cfg, self.out, self.state, self.calls = cfg, out, state, calls
+    def __init__(self, cfg: TrainConfig, out: Path, state: R.TrainState, n_dev: int,
+                 ck: Checkpoint | None = None, rows: bytes = b"") -> None:
+        self.cfg, self.out, self.state = cfg, out, state
+        self.calls = 0 if ck is None else ck.calls
         self.chunk = ChunkRunner(cfg, n_dev)
         self.calls_per_ckpt = cfg.checkpoint_every // cfg.episodes_per_call
-        self.pending: list[tuple] = []   # metrics rows not yet in metrics.csv
-        self.t_start = time.perf_counter() - wall0
+        self.pending: list[str] = []     # metrics rows not yet in metrics.csv
+        self.rows = RowsCopy(rows)       # the rows in metrics.csv (the checkpoint's copy)
+        self.writer = CheckpointWriter(out, cfg, None if ck is None else ck.raw)
+        self.t_start = time.perf_counter() - (0.0 if ck is None else ck.wall_time_s)
 
     def done(self) -> np.ndarray:
         st = self.state
@@ -203,9 +243,11 @@ class _Session:
     def checkpoint(self, wall: float) -> None:
         # rows first: a checkpoint never covers episodes metrics.csv lacks
         if self.pending:
-            append_metrics(self.out / "metrics.csv", self.pending)
+            text = "".join(self.pending)
+            append_metrics(self.out / "metrics.csv", text)
+            self.rows.add(text.encode())
             self.pending.clear()
-        save_checkpoint(self.out / "checkpoint.npz", self.cfg, self.state, wall, self.calls)
+        self.writer.save(self.state, wall, self.calls, self.rows)
 
     def run(self, progress: bool, callback: Callback | None) -> TrainResult:
         status = "complete"
@@ -243,19 +285,18 @@ class _Session:
         # a seed trains in a prefix of the call's updates (then it is done), so update k
         # of the call holds its episodes ep0 + k E ... ep0 + k E + E - 1
         E, ep0, seeds = self.cfg.episodes_per_update, self.state.episode, self.cfg.seeds
-        for k, i in zip(*np.nonzero(m["trained"]), strict=True):
-            for e in range(E):
-                self.pending.append((int(seeds[i]), int(ep0[i]) + k * E + e,
-                                     float(m["return"][k, i, e]),
-                                     int(m["length"][k, i, e]), round(wall, 4)))
+        self.pending.append(metrics_text(
+            (int(seeds[i]), int(ep0[i]) + k * E + e, float(m["return"][k, i, e]),
+             int(m["length"][k, i, e]), round(wall, 4))
+            for k, i in zip(*np.nonzero(m["trained"]), strict=True) for e in range(E)))
 
 
 def _raise_diverged(cfg: TrainConfig, out: Path, state: R.TrainState,
-                    pending: list[tuple]) -> None:
+                    pending: list[str]) -> None:
     i = int(np.argmax(state.diverged_at >= 0))
     what = R.DIVERGED[int(state.diverged_what[i])]
     if pending:
-        append_metrics(out / "metrics.csv", pending)
+        append_metrics(out / "metrics.csv", "".join(pending))
     msg = (f"training diverged: non-finite {what} in seed {cfg.seeds[i]} at episode "
            f"{int(state.diverged_at[i])} (lr {cfg.learning_rate:g}); no policy written; "
            f"lower the learning rate (--lr)")
@@ -273,9 +314,11 @@ def _finish(cfg: TrainConfig, out: Path, state: R.TrainState, status: str,
     if metrics:
         plot_curves(metrics, cfg, out / "curves.png",
                     {r.seed: r.converged_at for r in results})
-    summary = {"status": status, "wall_time_s": wall, "seeds": [
-        {**dataclasses.asdict(r), "policy": r.policy.name if r.policy else None}
-        for r in results]}
+    summary = {"status": status, "wall_time_s": wall,
+               "converged": [r.seed for r in results if r.converged],
+               "not_converged": [r.seed for r in results if not r.converged],
+               "seeds": [{**dataclasses.asdict(r), "policy": r.policy.name if r.policy
+                          else None} for r in results]}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     return TrainResult(out, cfg, status, wall, results)
 

@@ -26,9 +26,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from pendulab._internal.budget import check_disk, check_memory
 from pendulab._internal.validate import check_choice, check_keys, out_of_range
 from pendulab.errors import PendulabError
-from pendulab.simulation import steps_in
+from pendulab.simulation import MAX_PLANT_STEPS, steps_in
 from pendulab.virtual_lab.checks import check_section, check_sections
 from pendulab.virtual_lab.sections import (
     CART_COUNT,
@@ -47,10 +48,18 @@ from pendulab.virtual_lab.sections import (
 )
 
 __all__ = [
-    "CART_COUNT", "PENDULUM_COUNT", "PRESETS", "SECTIONS", "ActuatorConfig", "LabConfig",
-    "LoopConfig", "PlantConfig", "ProtocolConfig", "SafetyConfig", "SensorConfig", "Tap",
-    "from_mapping", "load_config", "parse_tap", "parse_taps", "preset",
+    "CART_COUNT", "CSV_ROW_BYTES", "PENDULUM_COUNT", "PRESETS", "RECORD_BYTES", "SECTIONS",
+    "ActuatorConfig", "LabConfig", "LoopConfig", "PlantConfig", "ProtocolConfig",
+    "SafetyConfig", "SensorConfig", "Tap", "check_resources", "from_mapping", "load_config",
+    "parse_tap", "parse_taps", "preset",
 ]
+
+#: Bytes the lab holds per run, controller sample and controller: the record (true state,
+#: measured positions, estimated velocities, two voltages: 10 x 8 B, and a flag), the
+#: noise draws (2 x 8 B), and the copies made on the way out of the compiled loop (x2).
+RECORD_BYTES = 2 * (10 * 8 + 1 + 2 * 8)
+#: Bytes of one row of a run CSV (11 columns at 10 significant digits).
+CSV_ROW_BYTES = 180
 
 
 @dataclass(frozen=True)
@@ -91,8 +100,15 @@ class LabConfig:
         return dataclasses.replace(self, **changes).validated(source)
 
     def validated(self, source: str = "LabConfig") -> LabConfig:
-        """This config with every field checked and normalised (floats, tuples)."""
-        return dataclasses.replace(self, **check_sections(self, source))
+        """This config with every field checked and normalised (floats, tuples); a run
+        takes at most :data:`~pendulab.simulation.MAX_PLANT_STEPS` plant steps."""
+        cfg = dataclasses.replace(self, **check_sections(self, source))
+        h, duration = cfg.plant.h, cfg.protocol.duration
+        if duration / h > MAX_PLANT_STEPS * (1 + 1e-12):
+            raise out_of_range(f"{source} [protocol]", "duration", duration,
+                               f"(0, {MAX_PLANT_STEPS * h:g}] s: at most "
+                               f"{MAX_PLANT_STEPS:.0e} plant steps of [plant] h = {h:g} s")
+        return cfg
 
     def to_dict(self) -> dict[str, Any]:
         """The TOML layout: name, description and one table per section."""
@@ -117,6 +133,20 @@ class LabConfig:
         header = ("# pendulab virtual-lab configuration (SI units: m, rad, s, V, N; rates "
                   "in Hz)\n# schema: docs/virtual-lab.md\n\n")
         atomic_write_text(path, header + tomli_w.dumps(self.to_dict()))
+
+
+def check_resources(cfg: LabConfig, controllers: int = 1, out: str | Path | None = None, *,
+                    where: str = "lab", flag: str = "--duration",
+                    remedy: str = "lower --duration or --runs, or give fewer --policy",
+                    ) -> None:
+    """Refuse, before the first run, a protocol whose records (:data:`RECORD_BYTES` per
+    run, sample and controller, all kept until the report is written) would not fit in
+    half the free memory, or whose run CSVs (:data:`CSV_ROW_BYTES` a row) would not fit on
+    the disk that holds ``out`` (None: nothing written per run, as for sweeps)."""
+    samples = cfg.n_samples * cfg.protocol.runs * controllers
+    check_memory(where, flag, cfg.protocol.duration, samples * RECORD_BYTES, remedy)
+    if out is not None:
+        check_disk(where, flag, cfg.protocol.duration, samples * CSV_ROW_BYTES, out, remedy)
 
 
 def from_mapping(data: Mapping[str, Any], source: str = "LabConfig") -> LabConfig:

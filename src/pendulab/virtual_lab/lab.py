@@ -52,7 +52,7 @@ from pendulab.errors import PendulabError
 from pendulab.models import get_model
 from pendulab.params import Params
 from pendulab.simulation import steps_in
-from pendulab.virtual_lab.config import LabConfig, load_config
+from pendulab.virtual_lab.config import LabConfig, check_resources, load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
 from pendulab.virtual_lab.kernel import LoopStatic, run_kernel, shared_inputs
 from pendulab.virtual_lab.metrics import RunMetrics, run_metrics
@@ -163,6 +163,8 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
         raise PendulabError(f"virtual lab: the controller must be a Policy, got "
                             f"{type(controller).__name__}")
     cfg = load_config(config)
+    check_resources(cfg, 1, where="run_lab", flag="duration",
+                    remedy="lower duration or runs")
     nominal = Params() if params is None else params
     p_true = true_params(cfg, nominal)
     check_friction_step(cfg, p_true)
@@ -200,4 +202,7 @@ def run_protocol(controllers: Mapping[str, Policy], config: LabConfig | str = "q
     if not controllers:
         raise PendulabError("virtual lab: give at least one controller")
     cfg = load_config(config)
+    # every controller's records are kept until the caller writes its report
+    check_resources(cfg, len(controllers), where="run_protocol", flag="duration",
+                    remedy="lower duration or runs, or give fewer controllers")
     return {name: run_lab(c, cfg, params, name=name) for name, c in controllers.items()}

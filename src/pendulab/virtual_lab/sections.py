@@ -1,6 +1,6 @@
 """The six sections of a virtual-lab configuration, one frozen dataclass per part of the rig.
 
-Their defaults are the Quanser IP02 facts of ``shared/reference/QUANSER-IP02.md``, so the
+Their defaults are the Quanser IP02 facts of ``docs/rig.md``, so the
 shipped ``quanser-ip02`` preset and ``LabConfig()`` are the same thing (a test checks it):
 
 * :class:`PlantConfig` - the continuous "true" plant: model, integration step and method,

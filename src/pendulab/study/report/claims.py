@@ -133,6 +133,17 @@ def _lab_verdict(c: Claim, runs: int, med: Mapping[str, float | None]) -> None:
         c.verdict, c.reason = DIFFERS, "see the per-seed table in the Virtual lab section"
 
 
+def _tap_text(facts: Mapping[str, Any]) -> str:
+    """How the taps were sized, in words (docs/virtual-lab.md, Taps)."""
+    if facts["calibration"] == "energy":
+        kicks = ", ".join(f"{k:+.2f}" for k in facts["kicks_rad_s"])
+        return (f"each tap is an alpha_dot jump sized by energy, the kick that would swing "
+                f"the hanging pendulum out to the tap's angle (the same push for every "
+                f"controller: {kicks} rad/s)")
+    return ("each tap is the alpha_dot jump after which that controller, in the training "
+            "simulation, lets the pendulum reach the tap's angle")
+
+
 def claim_lab_protocol(results: Results) -> Claim:
     c = _new("lab_protocol")
     runs, b_lti, b_lab, t_lti, t_lab, tv_lti, tv_lab, taps = c.read(results, {
@@ -145,13 +156,27 @@ def claim_lab_protocol(results: Results) -> Claim:
         "lab_chatter": f"{LAB}.balance.lab-trained.chatter_tv_per_s",
         "taps": "lab:taps",
     })
-    volts = fixed(0, " V/s")
+    facts, peak_lti, peak_lab, x_lti, x_lab, limit = c.read(results, {
+        "tap_facts": "lab:tap_facts",
+        "lti_tap_peak": f"{LAB}.taps.LTI-trained.tap_peak_deg",
+        "lab_tap_peak": f"{LAB}.taps.lab-trained.tap_peak_deg",
+        "lti_rms_x": f"{LAB}.balance.LTI-trained.rms_x",
+        "lab_rms_x": f"{LAB}.balance.lab-trained.rms_x",
+        "watchdog_x": "lab:watchdog_x",
+    })
+    volts, deg, cm = fixed(0, " V/s"), fixed(1, " deg"), lambda v: f"{100 * v:.1f} cm"
     c.measured = (f"virtual lab ({results['lab']['preset']} preset), runs survived out of "
                   f"{runs}: balancing, LTI-trained {dist(b_lti, num)}, lab-trained "
                   f"{dist(b_lab, num)}; with taps {taps}, LTI-trained "
                   f"{dist(t_lti, num)}, lab-trained {dist(t_lab, num)}. Voltage total "
                   f"variation while balancing (chattering): LTI-trained "
-                  f"{dist(tv_lti, volts)}, lab-trained {dist(tv_lab, volts)}.")
+                  f"{dist(tv_lti, volts)}, lab-trained {dist(tv_lab, volts)}. "
+                  f"The taps: {_tap_text(facts)}; the pendulum's peak deflection after a "
+                  f"tap, LTI-trained {dist(peak_lti, deg)}, lab-trained "
+                  f"{dist(peak_lab, deg)}. While balancing, the cart sits off centre (RMS "
+                  f"distance from the centre: LTI-trained {dist(x_lti, cm)}, lab-trained "
+                  f"{dist(x_lab, cm)}), closer to the {100 * limit:.0f} cm watchdog before "
+                  f"any tap: the paper's reward never penalises the cart position.")
     _lab_verdict(c, runs, {k: d.get("median") for k, d in (
         ("bl", b_lti), ("bb", b_lab), ("tl", t_lti), ("tb", t_lab))})
     return c
@@ -180,20 +205,32 @@ def claim_complex_step(results: Results) -> Claim:
         "timing": "sensitivity:timing.seconds",
         "timing_horizon": "sensitivity:timing.horizon",
     })
+    block = c.add(results, "reverse_block", "sensitivity:timing.reverse_block")
     speed = t["reverse"] / t["complex-step"]
+    forward_gain = t["complex-step"] / t["forward"]   # > 1: forward mode is the faster
     c.measured = (f"relative MSE complex step vs forward AD: uncontrolled {e_unc:.2g}, "
                   f"ReLU-controlled linear system {e_ctl:.2g}; the naive complex step "
                   f"{num(e_naive, '.2g')}. Over {horizon:g} s: complex step "
                   f"{1e3 * t['complex-step']:.1f} ms, reverse-mode JAX "
-                  f"{1e3 * t['reverse']:.0f} ms ({speed:.0f}x), forward-mode JAX "
+                  f"{1e3 * t['reverse']:.0f} ms ({speed:.0f}x; {block} output rows per "
+                  f"backward pass), forward-mode JAX "
                   f"{1e3 * t['forward']:.1f} ms.")
-    c.judge(e_unc < 1e-5 and e_ctl < 1e-5 and speed >= 5
-            and (e_naive is None or e_naive > 1e-5),
-            "agreement < 1e-5, the complex step beats reverse mode by more than 5x, and "
-            "the naive complex step fails with ReLU as in the paper; with ReLU and "
-            "clip branching on the real part the complex step stays exact, and "
-            "forward-mode AD is faster still",
-            "see the numbers: one of agreement, speed or the naive failure differs", DIFFERS)
+    agrees = e_unc < 1e-5 and e_ctl < 1e-5 and (e_naive is None or e_naive > 1e-5)
+    if not agrees:
+        c.verdict, c.reason = DIFFERS, ("see the numbers: the agreement or the naive "
+                                        "complex step's failure differs")
+    elif speed >= 5 and forward_gain <= 1:
+        c.verdict, c.reason = REPRODUCED, (
+            f"agreement < 1e-5, the naive complex step fails with ReLU, and the complex "
+            f"step beats both reverse-mode ({speed:.0f}x) and forward-mode JAX")
+    else:
+        c.verdict, c.reason = DIFFERS, (
+            f"agreement < 1e-5 and the naive complex step fails with ReLU as in the paper; "
+            f"the complex step beats reverse-mode JAX ({speed:.0f}x) but not forward-mode "
+            f"JAX, which is {forward_gain:.1f}x faster than the complex step"
+            if speed >= 5 else
+            f"agreement < 1e-5, but the complex step is only {speed:.1f}x faster than "
+            f"reverse-mode JAX")
     return c
 
 
@@ -239,12 +276,30 @@ def claim_roa(results: Results) -> Claim:
     c.measured = f"uniform Monte Carlo (unbiased volume fraction of the box): {fractions(uni)}."
     if ada:
         c.measured += f" Adaptive sampling (biased, like the paper's): {fractions(ada)}."
-    c.measured += f" Order c > a > b in {100 * order:.0f} % of the seeds."
-    c.judge(order > 0.5,
+    n_seeds = len(results["roa"]["seeds"])
+    c.measured += (f" The paper's order c > a > b holds in {round(order * n_seeds)} of "
+                   f"{n_seeds} seeds.")
+    if order > 0.5:
+        c.verdict, c.reason = REPRODUCED, (
             "the paper's order holds for most seeds (the absolute fractions depend on "
-            "the sampling scheme and on the controllers)",
-            "the order of the fractions differs from the paper's for most seeds", DIFFERS)
+            "the sampling scheme and on the controllers)")
+    elif order > 0:
+        c.verdict, c.reason = DIFFERS, "the paper's order holds in some seeds, not in most"
+    else:
+        c.verdict, c.reason = NOT_REPRODUCED, (
+            "the paper's order c > a > b holds in no seed" +
+            (" and the paper's adaptive fractions lie outside this run's ranges"
+             if ada and not _paper_inside(ada, c.add(results, "paper", "roa:paper"))
+             else ""))
     return c
+
+
+def _paper_inside(ada: Mapping[str, Any], paper: Mapping[str, float]) -> bool:
+    """Whether each of the paper's adaptive fractions (``paper``: system letter ->
+    fraction) lies inside this run's 2.5-97.5 % range over seeds."""
+    names = ("LTI-trained on LTI", "LTI-trained on lab", "lab-trained on lab")
+    return all(ada[n].get("low") is not None and ada[n]["low"] <= paper[k] <= ada[n]["high"]
+               for k, n in zip("abc", names, strict=True))
 
 
 #: The claims in the order of the report.

@@ -18,8 +18,8 @@ from pendulab.study.report.values import Claim, dist, fixed, num, pct
 __all__ = [
     "SECTIONS", "figure", "markdown", "section_claims", "section_dgsm",
     "section_environment", "section_errata", "section_evaluate", "section_lab",
-    "section_roa", "section_sensitivity", "section_stages", "section_training", "table",
-    "to_html",
+    "section_roa", "section_sensitivity", "section_stages", "section_training", "slug",
+    "table", "to_html",
 ]
 
 SECTIONS = ("Environment", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
@@ -30,6 +30,20 @@ PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
              "lab-trained on lab": "57 %"}
 
 Results = Mapping[str, Any]
+
+
+def slug(title: str) -> str:
+    """A heading's anchor, as GitHub makes it (and :func:`to_html` gives each heading).
+
+    >>> slug("Global sensitivity (DGSM)")
+    'global-sensitivity-dgsm'
+    """
+    return re.sub(r"[^\w\- ]", "", title).strip().lower().replace(" ", "-")
+
+
+def contents() -> list[str]:
+    """The table of contents: one link per section."""
+    return ["**Contents:** " + " · ".join(f"[{t}](#{slug(t)})" for t in SECTIONS) + "\n"]
 
 
 def figure(path: str, caption: str) -> str:
@@ -170,6 +184,9 @@ def section_roa(results: Results) -> list[str]:
             md.append(figure(fig, f"Seed {first}, {method} sampling: stable initial "
                                   "conditions (the paper's Figure ROA_more_samples)"))
     paired = ro["per_seed"][first]["uniform"]["paired"]
+    md.append(f"Seed {first}, uniform sampling: paired differences of the stable fractions "
+              "(every system runs from the same samples; 95 % intervals for the "
+              "difference).\n")
     md.append(table(["first", "second", "difference", "95 % interval", "larger"],
                     [[p["first"], p["second"], pct(p["difference"]),
                       f"[{pct(p['ci_low'])}, {pct(p['ci_high'])}]", p["larger"] or "tie"]
@@ -187,10 +204,30 @@ def _lab_rows(lb: Mapping[str, Any]) -> list[list[Any]]:
                                                                strict=True) if t is not None]
                 stops = "; ".join(f"{k} x {f}" if k > 1 else f
                                   for f, k in Counter(fails).items())
+                peaks = [abs(p) for run in e["tap_peaks_deg"] for p in run if p is not None]
+                rms = [v for v in e["rms_x"] if v is not None]
                 rows.append([s, proto, name, f"{e['survived']}/{e['runs']}",
                              stops or "none",
-                             ", ".join(num(v, ".0f") for v in e["voltage_tv_per_s"])])
+                             ", ".join(num(v, ".0f") for v in e["voltage_tv_per_s"]),
+                             f"{100 * max(rms):.1f}" if rms else "n/a",
+                             f"{max(peaks):.1f}" if peaks else "—"])
     return rows
+
+
+def _tap_sentence(lb: Mapping[str, Any]) -> str:
+    facts = lb["tap_facts"]
+    if facts["calibration"] == "energy":
+        kicks = ", ".join(f"{k:+.2f}" for k in facts["kicks_rad_s"])
+        how = (f"sized by energy: each is the alpha_dot jump that would swing the hanging "
+               f"pendulum out to the tap's angle, the same push for every controller "
+               f"({kicks} rad/s)")
+    else:
+        how = ("calibrated in closed loop: per controller, the jump after which it lets "
+               "the pendulum reach the tap's angle in the training simulation")
+    return (f"Taps are {how}. How far the pendulum then deflects depends on the "
+            "controller (the last column, the largest peak over the runs). A controller "
+            "whose cart balances off centre (RMS x) starts each tap closer to the "
+            f"{100 * lb['watchdog_x']:.0f} cm watchdog.\n")
 
 
 def section_lab(results: Results) -> list[str]:
@@ -199,8 +236,10 @@ def section_lab(results: Results) -> list[str]:
           f"The {lb['preset']} preset (the rig's encoders, velocity filter, 500 Hz loop "
           f"with delay, watchdog; docs/virtual-lab.md), {lb['runs']} runs per controller "
           f"and seed: balancing runs, then runs with taps {lb['taps']}.\n",
+          _tap_sentence(lb),
           table(["seed", "protocol", "controller", "survived", "stops",
-                 "V TV per run [V/s]"], _lab_rows(lb))]
+                 "V TV per run [V/s]", "max RMS x [cm]", "max tap peak [deg]"],
+                _lab_rows(lb))]
     for f in lb.get("figures", []):
         md.append(figure(f, f"Virtual lab, {Path(f).parent.parent.name.split('-')[-1]} "
                             f"protocol, {Path(f).parent.name}: cart position and pendulum "
@@ -213,7 +252,8 @@ def section_lab(results: Results) -> list[str]:
 def section_errata(errata: Mapping[str, Any]) -> list[str]:
     return [
         "## Model errata\n",
-        "The paper's printed lab equations have two errors (`ERRATA.md`); pendulab "
+        "The paper's printed lab equations have two errors (docs/models.md, Errata); "
+        "pendulab "
         "uses the Lagrangian-consistent model. Simulated side by side:\n",
         table(["case", "max |dx| [m]", "max |dalpha| [rad]"],
               [[k, num(v["max_abs_dx"]), num(v["max_abs_dalpha"])]
@@ -254,6 +294,7 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
           "measurement and a verdict. Every number below was measured in this run "
           "(`report.json` says where each one came from); numbers labelled *paper* are "
           "the paper's.\n"]
+    md += contents()
     md += section_environment(results, env)
     md += section_claims(cl)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
@@ -269,6 +310,7 @@ def _inline(s: str) -> str:
     s = html.escape(s)
     s = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", s)
     s = re.sub(r"`(.+?)`", r"<code>\1</code>", s)
+    s = re.sub(r"\[([^\]]+)\]\((#[\w-]+)\)", r'<a href="\2">\1</a>', s)
     return re.sub(r"\*(.+?)\*", r"<i>\1</i>", s)
 
 
@@ -304,7 +346,8 @@ def to_html(md: str, run_dir: Path) -> str:
         line = lines[i]
         if line.startswith("#"):
             level = len(line) - len(line.lstrip("#"))
-            body.append(f"<h{level}>{_inline(line[level:].strip())}</h{level}>")
+            title = line[level:].strip()
+            body.append(f'<h{level} id="{slug(title)}">{_inline(title)}</h{level}>')
         elif line.startswith("!["):
             fig = _html_figure(line, run_dir)
             if fig:

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pendulab import lqr
+from pendulab.params import Params
 from pendulab.stats import over_seeds
 from pendulab.study.report.animation import lab_animation
 from pendulab.study.stage import Stage, StageContext, finite_or_none
@@ -16,6 +17,7 @@ from pendulab.study.stages.common import need_pairs, policy
 from pendulab.virtual_lab import config as VC
 from pendulab.virtual_lab import lab as VL
 from pendulab.virtual_lab import report as VR
+from pendulab.virtual_lab.taps import tap_velocities
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
@@ -48,6 +50,42 @@ def _median_or_none(values: list[float | None]) -> float | None:
     return float(np.median(xs)) if xs else None
 
 
+def _tap_facts(cfg: VC.LabConfig) -> dict[str, Any]:
+    """How the taps are sized: the calibration and, by energy, each tap's alpha_dot jump
+    (the same push for every controller; closed-loop kicks differ per controller)."""
+    how = cfg.protocol.tap_calibration
+    kicks = list(tap_velocities(cfg, Params())) if how == "energy" else None
+    return {"calibration": how, "kicks_rad_s": kicks,
+            "angles_deg": [math.degrees(t.angle) for t in cfg.protocol.taps]}
+
+
+def _summary(out: dict[str, Any], seeds: list[int], protocols: Any) -> dict[str, Any]:
+    """Per protocol and trained controller, over seeds: runs survived, chattering, the
+    cart's RMS distance from the centre (a controller that balances off centre is near
+    the watchdog before any tap) and the peak deflection of the taps."""
+    def per_seed(proto: str, name: str, field: str) -> list[float | None]:
+        return [_median_or_none(out["per_seed"][str(s)][proto][name][field]) for s in seeds]
+
+    def peaks(name: str) -> list[float | None]:
+        return [_median_or_none([abs(p) for run in out["per_seed"][str(s)]["taps"][name]
+                                 ["tap_peaks_deg"] for p in run if p is not None])
+                for s in seeds]
+
+    summary: dict[str, Any] = {}
+    for proto in protocols:
+        summary[proto] = {}
+        for name in ("LTI-trained", "lab-trained"):
+            entry = {"survived": over_seeds([out["per_seed"][str(s)][proto][name]
+                                             ["survived"] for s in seeds]),
+                     "chatter_tv_per_s": over_seeds(per_seed(proto, name,
+                                                             "voltage_tv_per_s")),
+                     "rms_x": over_seeds(per_seed(proto, name, "rms_x"))}
+            if proto == "taps":
+                entry["tap_peak_deg"] = over_seeds(peaks(name))
+            summary[proto][name] = entry
+    return summary
+
+
 def run_lab(ctx: StageContext) -> dict[str, Any]:
     """The paper's two lab experiments on the virtual rig: balancing runs without taps
     (where its LTI-trained controller failed 3 of 5 times) and runs with taps (which its
@@ -60,7 +98,9 @@ def run_lab(ctx: StageContext) -> dict[str, Any]:
         "taps": base.replace("reproduce", protocol={"runs": c.lab_runs,
                                                     "taps": VC.parse_taps(c.lab_taps)})}
     out: dict[str, Any] = {"preset": c.lab_preset, "runs": c.lab_runs, "taps": c.lab_taps,
-                           "paper": PAPER_LAB, "per_seed": {}, "figures": [], "gifs": {}}
+                           "paper": PAPER_LAB, "per_seed": {}, "figures": [], "gifs": {},
+                           "tap_facts": _tap_facts(protocols["taps"]),
+                           "watchdog_x": base.safety.x_limit}
     lqr_pol = lqr.design("lab")
     for seed in seeds:
         ctrls = {"LTI-trained": policy(ctx, "lti", seed),
@@ -85,14 +125,7 @@ def run_lab(ctx: StageContext) -> dict[str, Any]:
                         lab_animation(res, 0, path, seconds=30.0)
                         out["gifs"][name] = ctx.rel(path)
         out["per_seed"][str(seed)] = entry
-    out["summary"] = {
-        proto: {name: {
-            "survived": over_seeds([out["per_seed"][str(s)][proto][name]["survived"]
-                                    for s in seeds]),
-            "chatter_tv_per_s": over_seeds([_median_or_none(
-                out["per_seed"][str(s)][proto][name]["voltage_tv_per_s"]) for s in seeds])}
-            for name in ("LTI-trained", "lab-trained")}
-        for proto in protocols}
+    out["summary"] = _summary(out, seeds, protocols)
     return out
 
 

@@ -10,6 +10,7 @@ import numpy as np
 from pendulab import controllers
 from pendulab.params import NAMES
 from pendulab.sensitivity import local as S
+from pendulab.sensitivity.limits import LIGHT_REVERSE_BLOCK
 from pendulab.study.stage import Stage, StageContext, finite_or_none
 from pendulab.study.stages.common import SENS_X0, need_pairs, policy
 
@@ -47,13 +48,17 @@ def run_sensitivity(ctx: StageContext) -> dict[str, Any]:
             "figures": [ctx.rel(ctx.dir / f"{name}-K_t.png"),
                         ctx.rel(ctx.dir / f"{name}-grid.png")],
         }
-    # speed on the long horizon, the paper's claim (complex step vs JAX)
+    # speed on the long horizon, the paper's claim (complex step vs JAX). Reverse mode
+    # pulls back blocks of output rows: jax.jacrev's whole identity at once took 4.4 GB
+    # over 40 s, the blocks 0.5 GB, and are faster too (docs/sensitivity.md)
     timing = {}
     for m in ("forward", "complex-step", "reverse"):
         cmp = S.compare_methods("lti", lti_pol, SENS_X0, c.timing_horizon, methods=(m,),
-                                repeats=1 if m == "reverse" else 3)
+                                repeats=1 if m == "reverse" else 3,
+                                reverse_block=LIGHT_REVERSE_BLOCK)
         timing[m] = cmp.seconds[m]
-    out["timing"] = {"horizon": c.timing_horizon, "seconds": timing}
+    out["timing"] = {"horizon": c.timing_horizon, "seconds": timing,
+                     "reverse_block": LIGHT_REVERSE_BLOCK}
     return out
 
 
