@@ -38,6 +38,7 @@ LAYERS: list[list[str]] = [
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
      "pendulab.virtual_lab"],
+    ["pendulab.robustness"],
     ["pendulab.study", "pendulab.export"],
     ["pendulab.cli pendulab.__main__", "pendulab"],
 ]
