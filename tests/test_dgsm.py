@@ -160,10 +160,10 @@ def test_box_validation_and_overrides():
 @pytest.mark.parametrize("kwargs, match", [
     (dict(overrides={"mass": 0.1}), "ParameterBox.around: unknown key mass: allowed m_c, m_p"),
     (dict(overrides={"m_c": (-0.1, 1.0)}), r"ParameterBox.around: low of m_c = -0\.1 is out "
-                                           r"of range: allowed \(0, inf\) kg"),
-    (dict(overrides={"l_p": (0.0, 1.0)}), r"low of l_p = 0 is out of range: allowed \(0, inf\) m"),
+                                           r"of range: allowed \[0.00094, 940\] kg"),
+    (dict(overrides={"l_p": (0.0, 1.0)}), r"low of l_p = 0 is out of range: allowed \[0.0003302, 330.2\] m"),
     (dict(overrides={"B_c": (6.0, 4.0)}), r"high of B_c = 4 is out of range: allowed \[6, "
-                                          r"inf\) N s/m"),
+                                          r"5400\] N s/m"),
     (dict(overrides={"B_c": (4.0, 5.0, 6.0)}), r"B_c = \[4\.0, 5\.0, 6\.0\] is out of range: "
                                                r"allowed \(low, high\)"),
     (dict(overrides={"B_c": (4.0, float("inf"))}), "high of B_c = inf is out of range"),
@@ -287,7 +287,7 @@ def test_cli_global_writes_measures_ranking_and_figure(tmp_path, lqr_policy, cap
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--box", "m_c=-1:2"], "--box: low of m_c = -1 is out of range: allowed (0, inf) kg"),
+    (["--box", "m_c=-1:2"], "--box: low of m_c = -1 is out of range: allowed [0.00094, 940] kg"),
     (["--box", "foo=0.1"], "--box: unknown key foo"),
     (["--box", "B_c"], "--box = 'B_c' is out of range: allowed NAME=R or NAME=LOW:HIGH"),
     (["--horizon", "0"], "--horizon = 0 is out of range: allowed (0, 3600] s"),

@@ -302,3 +302,14 @@ def test_blocked_reverse_mode_memory_does_not_grow_with_the_square_of_the_horizo
     assert limits.local_bytes("reverse", 1000, (4, 4, 1)) > 250e6
     grown = _run_grows("256")
     assert grown < 100e6, f"peak RSS grew by {grown / 1e6:.0f} MB"
+
+
+def test_a_box_stays_inside_the_parameter_ranges():
+    """Before: a box only had to stay positive, so l_p up to 1e300 reached the models."""
+    from pendulab.sensitivity.box import ParameterBox
+
+    with pytest.raises(PendulabError, match=r"^ParameterBox.around: high of l_p = 1e\+300 "
+                                            r"is out of range: allowed \[0.3, 330.2\] m$"):
+        ParameterBox.around(relative=0.1, overrides={"l_p": (0.3, 1e300)})
+    with pytest.raises(PendulabError, match=r"low of m_c = 1e-06 is out of range"):
+        ParameterBox.around(relative=0.1, overrides={"m_c": (1e-6, 1.0)})

@@ -27,12 +27,12 @@ DEFAULT_RELATIVE = 0.10
 
 def check_range(where: str, name: str, low: float, high: float) -> None:
     """``[low, high]`` is a finite, non-empty range inside parameter ``name``'s allowed
-    values (:data:`pendulab.params.PARAMETERS`): a mass, length, resistance, gear ratio
-    or motor torque constant must stay > 0 on the whole box."""
+    values (:data:`pendulab.params.SPECS`: within a factor 1000 of the paper's value, or
+    down to 0 where zero is allowed) on the whole box."""
     spec = SPECS[name]
-    check_number(where, f"low of {name}", low, low=0.0, low_open=not spec.allow_zero,
-                 unit=spec.unit)
-    check_number(where, f"high of {name}", high, low=low, unit=spec.unit)
+    # the parameter's own range (params.SPECS), so no box reaches an absurd plant
+    check_number(where, f"low of {name}", low, low=spec.low, high=spec.high, unit=spec.unit)
+    check_number(where, f"high of {name}", high, low=low, high=spec.high, unit=spec.unit)
 
 
 def _relative(where: str, field: str, value: object) -> float:
