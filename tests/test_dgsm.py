@@ -161,7 +161,8 @@ def test_box_validation_and_overrides():
     (dict(overrides={"mass": 0.1}), "ParameterBox.around: unknown key mass: allowed m_c, m_p"),
     (dict(overrides={"m_c": (-0.1, 1.0)}), r"ParameterBox.around: low of m_c = -0\.1 is out "
                                            r"of range: allowed \[0.00094, 940\] kg"),
-    (dict(overrides={"l_p": (0.0, 1.0)}), r"low of l_p = 0 is out of range: allowed \[0.0003302, 330.2\] m"),
+    (dict(overrides={"l_p": (0.0, 1.0)}),
+     r"low of l_p = 0 is out of range: allowed \[0.0003302, 330.2\] m"),
     (dict(overrides={"B_c": (6.0, 4.0)}), r"high of B_c = 4 is out of range: allowed \[6, "
                                           r"5400\] N s/m"),
     (dict(overrides={"B_c": (4.0, 5.0, 6.0)}), r"B_c = \[4\.0, 5\.0, 6\.0\] is out of range: "
