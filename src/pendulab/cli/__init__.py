@@ -17,9 +17,11 @@ import typer
 from typer.exceptions import TyperException
 
 from pendulab._internal.version import VERSION
+from pendulab.cli.atlas import atlas_cmd
 from pendulab.cli.evaluate import evaluate_cmd
 from pendulab.cli.export import export_cmd, import_torch_cmd
 from pendulab.cli.lab import lab_cmd
+from pendulab.cli.margins import margins_cmd
 from pendulab.cli.params import models_list, params_app
 from pendulab.cli.reproduce import reproduce_cmd
 from pendulab.cli.roa import roa_cmd
@@ -58,6 +60,8 @@ app.command("linearize")(linearize_cmd)
 app.command("train")(train_cmd)
 app.command("evaluate")(evaluate_cmd)
 app.command("lab")(lab_cmd)
+app.command("atlas")(atlas_cmd)
+app.command("margins")(margins_cmd)
 app.command("roa")(roa_cmd)
 app.command("reproduce")(reproduce_cmd)
 app.command("export")(export_cmd)

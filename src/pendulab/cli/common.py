@@ -13,7 +13,8 @@ import typer
 
 from pendulab._internal.validate import parse_floats
 
-__all__ = ["ParamsOption", "load_params", "parse_floats", "resolve_controller"]
+__all__ = ["ParamsOption", "load_params", "named_controllers", "parse_floats",
+           "resolve_controller"]
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
                                                     "(default: the paper's table).")]
@@ -35,3 +36,22 @@ def resolve_controller(spec: str, model: Any, p: Any):
     if spec == "lqr":
         return lqr.design(model, p)
     return load_controller(spec)
+
+
+def named_controllers(specs: list[str], model: Any, p: Any, flag: str = "--controller"
+                      ) -> dict[str, Any]:
+    """Several ``--controller`` specs -> ``{name: Policy}``, in order. A name is the
+    file's stem, ``folder-stem`` where stems collide, else the spec itself; a spec given
+    twice is one line."""
+    if len(set(specs)) != len(specs):
+        dup = next(s for s in specs if specs.count(s) > 1)
+        from pendulab.errors import PendulabError
+
+        raise PendulabError(f"{flag} {dup}: given twice; give each controller once")
+    stems = [Path(s).stem if s.endswith(".json") else s for s in specs]
+    longer = [f"{Path(s).parent.name}-{Path(s).stem}" if s.endswith(".json") else s
+              for s in specs]
+    names = [stem if stems.count(stem) == 1 else (long if longer.count(long) == 1 else spec)
+             for spec, stem, long in zip(specs, stems, longer, strict=True)]
+    return {name: resolve_controller(spec, model, p)
+            for spec, name in zip(specs, names, strict=True)}

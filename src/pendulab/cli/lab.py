@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from pendulab._internal.validate import out_of_range, parse_floats
-from pendulab.cli.common import ParamsOption, load_params, resolve_controller
+from pendulab.cli.common import ParamsOption, load_params, named_controllers
 from pendulab.errors import PendulabError
 
 __all__ = ["lab_cmd", "parse_sweep"]
@@ -28,19 +28,6 @@ _SWEEP_HELP = ("KNOB=V1,V2,...: instead of the protocol report, survival against
                "imperfection (delay [samples], cutoff [Hz], friction [N], rate [Hz], "
                "x_noise [m], alpha_noise [rad], or a parameter name such as B_c: relative "
                "error of the true value); repeat for several sweeps.")
-
-
-def _controllers(specs: list[str], params) -> dict[str, object]:
-    """name -> Policy; names are file stems (the spec itself where stems collide)."""
-    if len(set(specs)) != len(specs):
-        dup = next(s for s in specs if specs.count(s) > 1)
-        raise PendulabError(f"--policy {dup}: given twice; give each controller once")
-    stems = [Path(s).stem if s.endswith(".json") else s for s in specs]
-    out = {}
-    for spec, stem in zip(specs, stems, strict=True):
-        name = stem if stems.count(stem) == 1 else spec
-        out[name] = resolve_controller(spec, "lab", params)
-    return out
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
@@ -105,7 +92,7 @@ def lab_cmd(
     # a sweep keeps one value's records at a time and writes no run CSV
     check_resources(cfg, len(policy), None if sweeps else out)
     p = None if params is None else load_params(params)
-    controllers = _controllers(list(policy), p)
+    controllers = named_controllers(list(policy), "lab", p, "--policy")
     if sweeps:
         _run_sweeps(controllers, cfg, sweeps, p, out, plots)
     else:

@@ -59,7 +59,7 @@ from pendulab.virtual_lab.metrics import RunMetrics, run_metrics
 from pendulab.virtual_lab.sensors import with_coulomb_friction
 from pendulab.virtual_lab.taps import tap_velocities
 
-__all__ = ["LabRun", "check_friction_step", "run_lab", "run_protocol"]
+__all__ = ["LabRun", "check_friction_step", "loop_static", "run_lab", "run_protocol"]
 
 
 @dataclass(frozen=True)
@@ -125,9 +125,16 @@ def _initial_states(cfg: LabConfig, z0: Any) -> np.ndarray:
     return z0
 
 
-def _static(cfg: LabConfig) -> LoopStatic:
+def loop_static(cfg: LabConfig, friction: bool | None = None) -> LoopStatic:
+    """The static part of ``cfg``'s compiled loop (what a change recompiles).
+
+    ``friction``: give the plant the Coulomb-friction input (None: where ``cfg`` has
+    friction). With it always on, a zero force adds exactly 0 V, so configurations with
+    and without friction share one compiled program (the mismatch atlas does that).
+    """
     model = get_model(cfg.plant.model)
-    friction = cfg.plant.coulomb_friction > 0
+    if friction is None:
+        friction = cfg.plant.coulomb_friction > 0
     return LoopStatic(with_coulomb_friction(model) if friction else model,
                       cfg.plant.integrator, cfg.plant.h, cfg.period, cfg.substeps,
                       cfg.n_samples, steps_in(cfg.protocol.history, cfg.period),
@@ -172,7 +179,7 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
     keys = jnp.stack([k[2] for k in run_keys(cfg.protocol.seed, cfg.protocol.runs)])
     kicks = tap_velocities(cfg, nominal, controller)
     rec, status, fail_t = run_kernel(controller, shared_inputs(cfg, kicks), p_true,
-                                     jnp.asarray(z0), keys, s=_static(cfg))
+                                     jnp.asarray(z0), keys, s=loop_static(cfg))
     z, y, v, V_cmd, V, active = (np.asarray(a) for a in rec)
     t = np.arange(cfg.n_samples) * cfg.period
     status, fail_t = np.asarray(status), np.asarray(fail_t, dtype=float)

@@ -1,0 +1,80 @@
+"""``pendulab atlas``: the mismatch atlas from the command line (``docs/robustness.md``).
+
+:func:`atlas_cmd` parses the options, loads the controllers (``--controller``, as every
+command: ``lqr``, ``zero``, ``constant:VOLTS`` or a policy file), and calls
+:func:`pendulab.robustness.atlas.run_atlas` and
+:func:`pendulab.robustness.atlas_report.write_atlas` inside a
+:class:`~pendulab._internal.lock.RunLock` on ``--out``. Every bad option is one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from pendulab.cli.common import ParamsOption, load_params, named_controllers
+from pendulab.errors import PendulabError
+
+__all__ = ["atlas_cmd"]
+
+_CONTROLLER_HELP = ("Controller: a policy file, lqr (designed on the lab model with the "
+                    "nominal parameters), zero or constant:VOLTS; repeat for several.")
+_KNOB_HELP = ("Only these knobs: a parameter name (both directions), NAME+ / NAME-, or "
+              "delay, cutoff, encoder, noise, friction, dac, rate, tap; =LIMIT sets the "
+              "search end (e.g. B_c+=4, delay=80). Repeatable; default all.")
+
+
+def atlas_cmd(
+    controller: Annotated[list[str] | None, typer.Option("--controller",
+                                                         help=_CONTROLLER_HELP)] = None,
+    preset: Annotated[str, typer.Option(
+        help="Virtual-lab preset or TOML file the imperfections start from.")
+    ] = "quanser-ip02",
+    uncertainty: Annotated[Path | None, typer.Option(
+        help="Plausible-uncertainty TOML (default: the shipped table).")] = None,
+    level: Annotated[float, typer.Option(help="Broken: success below this, in (0, 1).")
+                     ] = 0.5,
+    runs: Annotated[int, typer.Option(help="Runs per bisection point.")] = 64,
+    success: Annotated[str, typer.Option(
+        help="criterion (the paper's, on the evaluation's starts) | protocol (survival "
+             "of the virtual-lab protocol).")] = "criterion",
+    iterations: Annotated[int, typer.Option(help="Bisection steps per knob.")] = 8,
+    seed: Annotated[int, typer.Option(help="Seed of the starts and noise.")] = 0,
+    knob: Annotated[list[str] | None, typer.Option("--knob", help=_KNOB_HELP)] = None,
+    joint: Annotated[bool, typer.Option(help="Search the joint worst case.")] = True,
+    tap: Annotated[bool, typer.Option(help="Find the largest survivable tap.")] = True,
+    params: ParamsOption = None,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("atlas"),
+    progress: Annotated[bool, typer.Option(help="Progress bars on stderr.")] = True,
+) -> None:
+    """The mismatch atlas: per controller and knob, the smallest change that breaks it.
+
+    Writes atlas.csv, atlas.md, atlas.json and tornado charts into --out.
+    """
+    from pendulab._internal.lock import RunLock
+    from pendulab.robustness.atlas import run_atlas
+    from pendulab.robustness.atlas_report import write_atlas
+    from pendulab.robustness.knobs import select_knobs
+    from pendulab.robustness.uncertainty import load_uncertainty
+    from pendulab.virtual_lab.config import load_config
+
+    if not controller:
+        raise PendulabError("--controller: give at least one controller (e.g. --controller "
+                            "lqr --controller lab.json)")
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    cfg = load_config(preset, "--preset", "")
+    select_knobs(cfg, knob)                       # all input checked before any run
+    unc = load_uncertainty(uncertainty)
+    p = None if params is None else load_params(params)
+    ctrls = named_controllers(list(controller), "lab", p)
+    with RunLock(out, "atlas"):
+        atlas = run_atlas(ctrls, cfg, p, level=level, runs=runs, success=success,
+                          iterations=iterations, seed=seed, uncertainty=unc, knobs=knob,
+                          joint=joint, tap=tap, progress=progress)
+        written = write_atlas(atlas, out)
+    broken = [f"{r.controller} {r.knob.label}" for r in atlas.rows if r.breaks_at_plausible]
+    typer.echo(f"breaks at plausible size: {', '.join(broken) or 'none'}")
+    typer.echo(f"wrote {len(written)} files into {out} (atlas.md, atlas.csv, ...)")

@@ -1,0 +1,189 @@
+"""The mismatch atlas (issue 13): knobs, lock-step bisection, success definitions,
+the uncertainty table, the command and its files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+import pendulab  # noqa: F401  (float64)
+from pendulab import controllers, lqr
+from pendulab.cli import main
+from pendulab.errors import PendulabError
+from pendulab.evaluate.core import DEFAULT_BOX, eval_settings, initial_states, pair_metrics
+from pendulab.params import Params
+from pendulab.robustness.atlas import imperfection_config, run_atlas
+from pendulab.robustness.atlas_report import CSV_COLUMNS, write_atlas
+from pendulab.robustness.bisect import bisect_lockstep
+from pendulab.robustness.knobs import select_knobs
+from pendulab.robustness.uncertainty import load_uncertainty
+from pendulab.virtual_lab.config import LabConfig, load_config
+from pendulab.virtual_lab.lab import run_lab
+
+RUNS = 16
+
+
+@pytest.fixture(scope="module")
+def ctrl():
+    return lqr.design("lab")
+
+
+@pytest.fixture(scope="module")
+def bad(ctrl):
+    """The LQR with its cart gains cut to 30 %: balances nominally, but fragile."""
+    return controllers.linear(np.asarray(ctrl.metadata["K"]) * [0.3, 0.3, 1.0, 1.0])
+
+
+def test_bisection_finds_a_known_threshold():
+    """A synthetic success that drops at a known value, on a log1p knob, a linear knob
+    and an integer knob at once; a knob whose threshold lies past its end is not broken."""
+    cfg = LabConfig()
+    knobs = select_knobs(cfg, ["B_c+", "m_c-", "delay", "K_m+"])
+    thresholds = [2.0, -0.3, 17, 50.0]          # K_m+ is searched only up to +9
+    calls = []
+
+    def evaluate(points):
+        calls.append(len(points))
+        return [64 if abs(v) < abs(thresholds[i]) else 10 for i, v in points]
+
+    res = bisect_lockstep(knobs, evaluate, 64, lambda k, n: k / n < 0.5, iterations=14)
+    b, m, d, km = res
+    assert b.broken and b.last_ok < 2.0 <= b.value and b.value - b.last_ok < 2e-3 * 10
+    assert m.broken and m.last_ok > -0.3 >= m.value and m.last_ok - m.value < 1e-3
+    assert d.broken and (d.last_ok, d.value) == (16, 17)       # whole numbers, adjacent
+    assert not km.broken and km.value == 9.0
+    assert max(calls) == 4 and len(calls) <= 15                # lock-step: one call a step
+
+
+@pytest.mark.parametrize("preset", ["quanser-ip02", "ideal"])
+def test_every_knob_end_is_a_valid_configuration(preset):
+    """32 knobs; each imperfection's search end is a configuration the lab accepts, and
+    the start of each is the preset's own value."""
+    cfg = load_config(preset)
+    knobs = select_knobs(cfg)
+    assert len(knobs) == 32 and len([k for k in knobs if k.kind == "parameter"]) == 24
+    for k in knobs:
+        if k.kind == "imperfection":
+            imperfection_config(cfg, k, k.end)
+            if k.name != "cutoff" or cfg.sensors.velocity == "filter":
+                assert imperfection_config(cfg, k, k.start)[0] == cfg
+
+
+def test_breaking_value_agrees_with_a_direct_check(ctrl):
+    """l_p+ breaks the LQR under the criterion; evaluate's own pair_metrics (a second
+    method) gives success >= level just below and < level at the breaking value."""
+    a = run_atlas({"lqr": ctrl}, runs=RUNS, knobs=["l_p+"], joint=False, tap=False,
+                  iterations=6)
+    row = a.rows[0]
+    assert row.status == "broken" and 0 < row.last_ok < row.value
+    s = eval_settings(episodes=RUNS)
+    z0 = initial_states(RUNS, DEFAULT_BOX, 0)
+    l_p = Params().l_p
+
+    def direct(delta):
+        return pair_metrics("lab", ctrl, z0, s, name="lqr").successes if delta is None else \
+            pair_metrics("lab", ctrl, z0, eval_settings(
+                episodes=RUNS, params=Params(l_p=l_p * (1 + delta))), name="lqr").successes
+
+    assert direct(row.last_ok) / RUNS >= 0.5
+    assert direct(row.value) == row.successes and row.successes / RUNS < 0.5
+    assert row.ci[0] <= row.successes / RUNS <= row.ci[1]
+
+
+def test_protocol_breaking_delay_agrees_with_run_lab(ctrl):
+    """Protocol success on a short preset: the loop delay at which the LQR breaks agrees
+    with the virtual lab's own run_lab one sample below and at the breaking value."""
+    cfg = load_config("quanser-ip02").replace(protocol={"duration": 4.0, "runs": 8})
+    a = run_atlas({"lqr": ctrl}, cfg, runs=8, success="protocol", knobs=["delay=60"],
+                  joint=False, tap=False)
+    row = a.rows[0]
+    assert row.status == "broken" and row.last_ok == row.value - 1
+    for d, ok in ((row.last_ok, True), (row.value, False)):
+        got = run_lab(ctrl, cfg.replace(loop={"delay": int(d)})).survived
+        assert (got / 8 >= 0.5) is ok
+
+
+def test_robust_within_range_and_lqr_beats_a_bad_controller(ctrl, bad):
+    """The LQR is not broken by B_c up to +900 %; the detuned controller breaks earlier
+    (and at the plausible size or not, consistently with its own count)."""
+    a = run_atlas({"lqr": ctrl, "bad": bad}, runs=RUNS, knobs=["B_c+"], joint=False,
+                  tap=False, iterations=5)
+    good, weak = a.rows
+    assert good.status == "not broken" and good.value == 9.0 and good.successes / RUNS >= 0.5
+    assert weak.status == "broken" and weak.value < 9.0
+    for r in a.rows:
+        assert r.breaks_at_plausible == (r.plausible_successes / RUNS < 0.5)
+
+
+def test_uncertainty_table_is_strict(tmp_path):
+    u = load_uncertainty()
+    assert u.parameters["B_c"] == (-0.5, 0.5) and u.parameters["m_c"] == (-0.02, 0.02)
+    f = tmp_path / "u.toml"
+    f.write_text("[parameters]\nB_c = [-0.2, 1.0]\n")
+    assert load_uncertainty(f).parameters["B_c"] == (-0.2, 1.0)
+    for text, msg in (("[parameters]\nB_x = 0.1\n", "unknown key B_x"),
+                      ("[parameter]\n", "unknown key parameter"),
+                      ("[parameters]\nm_c = 1.5\n", "m_c = 1.5 is out of range: allowed "
+                                                    "[0, 0.999]"),
+                      ("[imperfections]\ndelay = -1\n", "delay = -1 is out of range"),
+                      ("[parameters\n", "invalid TOML")):
+        f.write_text(text)
+        with pytest.raises(PendulabError, match=msg.replace("[", r"\[")):
+            load_uncertainty(f)
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--level", "1.5"], "level = 1.5 is out of range: allowed (0, 1)"),
+    (["--level", "0"], "level = 0 is out of range"),
+    (["--knob", "B_x"], "--knob = 'B_x' is out of range"),
+    (["--knob", "m_c-=-1.5"], "m_c- limit = -1.5 is out of range: allowed [-0.999, 0)"),
+    (["--success", "lab"], "success = 'lab' is out of range: allowed one of criterion"),
+    (["--runs", "0"], "runs = 0 is out of range"),
+])
+def test_cli_bad_input_is_one_line(args, msg, tmp_path, capsys):
+    code = main(["atlas", "--controller", "lqr", "--out", str(tmp_path / "o"), *args])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and msg in err and "Traceback" not in err
+
+
+def test_outputs_exist_and_agree(ctrl, bad, tmp_path):
+    """Every file is written; the CSV, JSON and the rows agree; breaks-at-plausible is
+    the plausible count against the level; the charts are PNGs."""
+    cfg = load_config("quanser-ip02").replace(protocol={"duration": 4.0})
+    a = run_atlas({"lqr": ctrl, "bad": bad}, cfg, runs=4, knobs=["B_c+", "K_t-", "friction",
+                                                                "tap"], iterations=2)
+    paths = write_atlas(a, tmp_path)
+    names = {p.name for p in paths}
+    assert {"atlas.csv", "atlas.md", "atlas.json", "tornado.png", "tornado-lqr.png",
+            "tornado-bad.png"} <= names
+    for p in paths:
+        assert p.stat().st_size > 100
+        if p.suffix == ".png":
+            assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = list(csv.DictReader((tmp_path / "atlas.csv").open()))
+    data = json.loads((tmp_path / "atlas.json").read_text())
+    assert tuple(rows[0]) == CSV_COLUMNS and len(rows) == len(data["rows"]) == 2 * 4
+    for r, j, row in zip(rows, data["rows"], a.rows, strict=True):
+        assert r["knob"] == j["knob"] == row.knob.name and r["status"] == j["status"]
+        assert int(r["plausible_successes"]) == j["plausible_successes"]
+        assert (r["breaks_at_plausible"] == "True") == (int(r["plausible_successes"]) / 4
+                                                         < 0.5)
+        if j["breaking_value"] is not None:
+            assert math.isclose(float(r["breaking_value"]), j["breaking_value"], rel_tol=1e-5)
+    assert len(data["joint_worst_case"]) == 2 and len(data["largest_tap"]) == 2
+    assert "| lqr | B_c+ | not broken | beyond +900 % |" in (tmp_path / "atlas.md").read_text()
+
+
+def test_a_batch_that_does_not_fit_the_memory_is_one_line(tmp_path, capsys, monkeypatch):
+    """The lab's batched call is estimated before it runs (a 100 kB machine here)."""
+    monkeypatch.setenv("PENDULAB_MEMORY_BYTES", "100000")
+    out = tmp_path / "a"
+    code = main(["atlas", "--controller", "lqr", "--knob", "delay", "--runs", "4",
+                 "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2 and err.startswith("pendulab: error: atlas: --runs = 4 needs about")
+    assert "lower --runs" in err and not (out / "atlas.csv").exists()
