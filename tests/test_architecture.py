@@ -172,7 +172,7 @@ def _changed_by_editing(root: Path, module_path: str) -> set[str]:
     return {k for k in before if before[k] != after[k]}
 
 
-ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "report"}
+ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "report"}
 
 
 @pytest.mark.parametrize(("module_path", "expected"), [
@@ -180,12 +180,14 @@ ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "report"
     # redone, and with it every stage that reads the trained controllers
     ("_internal/vecmath.py", ALL_STAGES),
     ("train/log.py", ALL_STAGES),
-    # the batched rollout: cross-evaluation and the region of attraction, not training
-    ("batch.py", {"evaluate", "roa", "report"}),
-    ("evaluate/core.py", {"evaluate", "report"}),
+    # the batched rollout: cross-evaluation, the region of attraction and the atlas, not
+    # training
+    ("batch.py", {"evaluate", "roa", "robustness", "report"}),
+    ("evaluate/core.py", {"evaluate", "robustness", "report"}),   # the atlas's criterion
     ("sensitivity/dgsm.py", {"dgsm", "report"}),
     ("sensitivity/local.py", {"sensitivity", "report"}),
-    ("virtual_lab/sensors.py", {"lab", "report"}),
+    ("virtual_lab/sensors.py", {"lab", "robustness", "report"}),
+    ("robustness/margins.py", {"robustness", "report"}),
     ("roa/plot.py", {"roa", "report"}),
     ("models.py", ALL_STAGES),           # the physics: everything
     ("cli/roa.py", set()),               # the command line runs no stage

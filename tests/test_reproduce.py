@@ -24,7 +24,7 @@ from pendulab.study.report.write import environment
 
 pytestmark = pytest.mark.slow
 
-STAGES = ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "report")
+STAGES = ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "report")
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,7 @@ def test_every_section_and_claim_is_filled(study):
     report = json.loads((run / "report.json").read_text())
     ids = [c["id"] for c in report["claims"]]
     assert ids == ["training", "lti_on_lab", "lab_protocol", "uncontrolled_sensitivity",
-                   "complex_step", "dgsm_ranking", "roa"]
+                   "complex_step", "dgsm_ranking", "mismatch", "roa"]
     for c in report["claims"]:
         assert c["verdict"] in ("reproduced", "not reproduced", "differs")
         assert c["measured"] and c["reason"] and c["paper"]
@@ -103,7 +103,7 @@ def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     redone = run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
     # (its key is unchanged, so the stages after it are still valid and reused)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
-        "[5/7] region of attraction"]
+        "[5/8] region of attraction"]
     assert redone["roa"]["summary"] == results["roa"]["summary"]
     # a changed size: only the stages that depend on it
     lines.clear()
@@ -157,13 +157,16 @@ def test_report_tables_are_rendered_from_the_results(study):
     first = str(changed["dgsm"]["seeds"][0])
     changed["dgsm"]["summary"]["lab-trained"]["rank_over_seeds"]["B_p"]["median"] = 7.77
     changed["roa"]["summary"]["uniform"]["LQR on lab"]["median"] = 0.5555
+    changed["robustness"]["atlas"]["rank"]["LTI-trained"]["J_m"] = 11.25
+    changed["robustness"]["margins"]["summary"]["LTI-trained"]["pm_deg"]["median"] = 42.42
     entry = changed["lab"]["per_seed"][first]["balance"]["lab-trained"]
     entry["voltage_tv_per_s"][0] = 12345.0
     key = next(iter(errata["cases"]))
     errata = copy.deepcopy(errata)
     errata["cases"][key]["max_abs_dalpha"] = 0.000777
     md = markdown(changed, claims(changed), env, errata)
-    for text in ("4321.0 s", "31.4 %", "98.77", "7.8", "55.5 %", "12345", "0.000777"):
+    for text in ("4321.0 s", "31.4 %", "98.77", "7.8", "55.5 %", "12345", "0.000777",
+                 "11.25", "42.4"):
         assert text in md, text
 
 
@@ -184,6 +187,13 @@ def test_verdicts_are_read_against_the_measurements(study):
     for fraction, verdict in ((0.0, "not reproduced"), (0.5, "differs"), (1.0, "reproduced")):
         changed["roa"]["paper_order_fraction"] = fraction
         assert next(c for c in claims(changed) if c.id == "roa").verdict == verdict
+    atlas = changed["robustness"]["atlas"]
+    atlas["rank"]["LTI-trained"]["B_c"], atlas["rank"]["lab-trained"]["B_c"] = 1.0, 7.0
+    for top, broken, verdict in ((["B_c", "g", "l_p"], ["B_c+"], "reproduced"),
+                                 (["B_c", "g", "l_p"], [], "differs"),
+                                 (["g", "l_p", "m_p"], [], "not reproduced")):
+        atlas["top3"]["LTI-trained"], atlas["breaks_at_plausible"]["LTI-trained"] = top, broken
+        assert next(c for c in claims(changed) if c.id == "mismatch").verdict == verdict
     lab = next(c for c in claims(stage) if c.id == "lab_protocol").measured
     assert "sized by energy" in lab and "peak deflection after a tap" in lab
     assert "RMS distance from the centre" in lab and "30 cm watchdog" in lab
@@ -235,7 +245,7 @@ def test_a_damaged_file_is_named_with_the_redo_that_repairs_it(study, tmp_path, 
     lines: list[str] = []
     run_study(run, cfg, redo=["dgsm"], log=lines.append)
     assert measures.read_bytes() == good
-    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/7] DGSM rankings"]
+    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/8] DGSM rankings"]
     with pytest.raises(PendulabError, match="redo = 'trian' is out of range"):
         run_study(run, cfg, redo=["trian"])
 
@@ -253,4 +263,4 @@ def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):
     lines: list[str] = []
     run_study(run, cfg, log=lines.append)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
-        "[4/7] DGSM rankings", "[7/7] report"]
+        "[4/8] DGSM rankings", "[8/8] report"]

@@ -45,6 +45,8 @@ class StudyConfig:
     lab_preset: str = "quanser-ip02"
     lab_taps: str = "10:+14deg,20:-14deg"
     gif: bool = True
+    atlas_runs: int = 32                # mismatch atlas: starts per bisection point
+    atlas_iterations: int = 6           # bisection steps per parameter direction
 
     def replace(self, **changes: Any) -> StudyConfig:
         """A copy with some settings changed (names checked; values by :meth:`validate`)."""
@@ -62,6 +64,8 @@ class StudyConfig:
                          ("roa_samples", 1), ("lab_runs", 1), ("sobol_samples", 0),
                          ("roa_adaptive_samples", 0)):
             check_integer(where, name, getattr(self, name), low=lo)
+        check_integer(where, "atlas_runs", self.atlas_runs, low=1, high=4096)
+        check_integer(where, "atlas_iterations", self.atlas_iterations, low=1, high=30)
         if self.sobol_samples & (self.sobol_samples - 1):
             raise out_of_range(where, "sobol_samples", self.sobol_samples,
                                "0 (skip) or a power of 2")
@@ -114,8 +118,9 @@ _BOOLEANS = ("true", "false", "1", "0", "yes", "no")
 PRESETS: dict[str, StudyConfig] = {
     "quick": StudyConfig(),
     "full": StudyConfig(seeds=tuple(range(8)), eval_episodes=200, dgsm_samples=1024,
-                        sobol_samples=256, roa_samples=80_979, roa_adaptive_samples=80_979),
+                        sobol_samples=256, roa_samples=80_979, roa_adaptive_samples=80_979,
+                        atlas_runs=64, atlas_iterations=8),
     "smoke": StudyConfig(seeds=(0, 1), eval_episodes=40, dgsm_samples=64, sobol_samples=16,
                          timing_horizon=10.0, roa_samples=2048, roa_adaptive_samples=2048,
-                         lab_runs=3, gif=True),
+                         lab_runs=3, gif=True, atlas_runs=16, atlas_iterations=4),
 }

@@ -9,6 +9,7 @@ Stages, in order (each reads the outputs of the stages before it):
 ``dgsm``       DGSM bounds and rankings: uncontrolled, LTI-trained, lab-trained (lab model)
 ``roa``        region of attraction of the paper's three systems and an LQR reference
 ``lab``        the virtual lab protocol (5 runs per controller, taps) on the rig preset
+``robustness`` margins on the rig's loop; the mismatch atlas of the first seed pair
 ``report``     report.html / report.md beside the paper's numbers (:mod:`pendulab.study.report`)
 =============  ==========================================================================
 
@@ -48,13 +49,22 @@ from pendulab.study.stage import (
     read_json,
     stage_keys,
 )
-from pendulab.study.stages import dgsm, evaluate, lab, report, roa, sensitivity, train
+from pendulab.study.stages import (
+    dgsm,
+    evaluate,
+    lab,
+    report,
+    roa,
+    robustness,
+    sensitivity,
+    train,
+)
 
 __all__ = ["STAGES", "run_study"]
 
 #: The stages in the order they run (each reads the results of the ones before it).
 STAGES: tuple[Stage, ...] = (train.STAGE, evaluate.STAGE, sensitivity.STAGE, dgsm.STAGE,
-                             roa.STAGE, lab.STAGE, report.STAGE)
+                             roa.STAGE, lab.STAGE, robustness.STAGE, report.STAGE)
 
 
 def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,

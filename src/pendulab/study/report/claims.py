@@ -23,8 +23,8 @@ from pendulab.study.report.values import (
 
 __all__ = [
     "CLAIMS", "PAPER", "claim_complex_step", "claim_dgsm_ranking", "claim_lab_protocol",
-    "claim_lti_on_lab", "claim_roa", "claim_training", "claim_uncontrolled_sensitivity",
-    "claims",
+    "claim_lti_on_lab", "claim_mismatch", "claim_roa", "claim_training",
+    "claim_uncontrolled_sensitivity", "claims",
 ]
 
 Results = Mapping[str, Any]
@@ -60,6 +60,11 @@ PAPER: dict[str, tuple[str, str]] = {
         "The rankings differ between the LTI- and lab-trained controllers; B_c ranks 5th "
         "with the LTI-trained controller and 9th with the lab-trained one; K_m ranks 2nd "
         "and 5th."),
+    "mismatch": (
+        "B_c and K_m explain the LTI-trained controller's failure",
+        "From the DGSM ranking, the paper suggests that the cart damping B_c (and K_m) "
+        "explain why the LTI-trained controller failed on the rig while the lab-trained "
+        "one did not (section 4.2)."),
     "roa": (
         "Region of attraction: 33 % / 20 % / 57 % for (a) / (b) / (c)",
         "With adaptive sampling (80,979 samples) the stable fractions are 33 % (LTI-trained "
@@ -302,10 +307,58 @@ def _paper_inside(ada: Mapping[str, Any], paper: Mapping[str, float]) -> bool:
                for k, n in zip("abc", names, strict=True))
 
 
+def claim_mismatch(results: Results) -> Claim:
+    """The paper's hypothesis against the mismatch atlas: where B_c and K_m rank among
+    the parameters whose change breaks each controller (1 = breaks at the smallest
+    multiple of its plausible uncertainty), beside their DGSM ranks."""
+    c = _new("mismatch")
+    atlas = "robustness:atlas"
+    rank, top3, broken, seed, dg_bc, dg_km = c.read(results, {
+        "atlas_rank": f"{atlas}.rank", "atlas_top3": f"{atlas}.top3",
+        "breaks_at_plausible": f"{atlas}.breaks_at_plausible", "atlas_seed": f"{atlas}.seed",
+        "dgsm_B_c": "dgsm:summary.LTI-trained.rank_over_seeds.B_c",
+        "dgsm_K_m": "dgsm:summary.LTI-trained.rank_over_seeds.K_m"})
+    lti, lab = rank["LTI-trained"], rank["lab-trained"]
+    rk = fixed(1)
+    c.measured = (f"mismatch atlas (seed {seed}, each parameter up and down, the paper's "
+                  f"success criterion): rank of B_c among the 12 parameters by how little "
+                  f"of a change breaks the controller, LTI-trained {lti['B_c']:g}, "
+                  f"lab-trained {lab['B_c']:g}; of K_m {lti['K_m']:g} and {lab['K_m']:g}. "
+                  f"Most fragile: LTI-trained {', '.join(top3['LTI-trained'])}; lab-trained "
+                  f"{', '.join(top3['lab-trained'])}. Broken by a single mismatch of "
+                  f"plausible size: LTI-trained {', '.join(broken['LTI-trained']) or 'none'}"
+                  f", lab-trained {', '.join(broken['lab-trained']) or 'none'}. DGSM ranks "
+                  f"(LTI-trained): B_c {dist(dg_bc, rk)}, K_m {dist(dg_km, rk)}.")
+    suspects = {"B_c", "K_m"}
+    lead = sorted(suspects & set(top3["LTI-trained"]))
+    breaks = {b.rstrip("+-") for b in broken["LTI-trained"]} & suspects
+    # the paper's explanation needs them to matter more for the LTI-trained controller
+    sharper = [p for p in lead if lti[p] < lab[p]]
+    names = f"{' and '.join(lead)} {'ranks' if len(lead) == 1 else 'rank'}"
+    if lead and breaks and sharper:
+        c.verdict, c.reason = REPRODUCED, (
+            f"{names} among the three most fragile parameters of the LTI-trained controller,"
+            " higher than for the lab-trained one, and a plausible change breaks it")
+    elif lead:
+        why = ("no plausible change of them breaks it" if not breaks else
+               "they rank as high for the lab-trained controller")
+        if not sharper and not breaks:
+            why += ", and they rank as high for the lab-trained controller"
+        c.verdict, c.reason = DIFFERS, (
+            f"{names} among the LTI-trained controller's three most fragile parameters, "
+            f"but {why}")
+    else:
+        c.verdict, c.reason = NOT_REPRODUCED, (
+            "neither B_c nor K_m is among the LTI-trained controller's three most fragile "
+            f"parameters ({', '.join(top3['LTI-trained']) or 'none breaks in the range'})"
+            + ("" if breaks else ", and no plausible change of them breaks it"))
+    return c
+
+
 #: The claims in the order of the report.
 CLAIMS: tuple[Callable[[Results], Claim], ...] = (
     claim_training, claim_lti_on_lab, claim_lab_protocol, claim_uncontrolled_sensitivity,
-    claim_complex_step, claim_dgsm_ranking, claim_roa)
+    claim_complex_step, claim_dgsm_ranking, claim_mismatch, claim_roa)
 
 
 def claims(results: Results) -> list[Claim]:

@@ -18,13 +18,13 @@ from pendulab.study.report.values import Claim, dist, fixed, num, pct
 __all__ = [
     "SECTIONS", "figure", "markdown", "section_claims", "section_dgsm",
     "section_environment", "section_errata", "section_evaluate", "section_lab",
-    "section_roa", "section_sensitivity", "section_stages", "section_training", "slug",
-    "table", "to_html",
+    "section_roa", "section_robustness", "section_sensitivity", "section_stages",
+    "section_training", "slug", "table", "to_html",
 ]
 
 SECTIONS = ("Environment", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
             "Global sensitivity (DGSM)", "Region of attraction", "Virtual lab",
-            "Model errata", "Stages")
+            "Robustness", "Model errata", "Stages")
 #: The paper's stable fractions (adaptive sampling), beside this run's.
 PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
              "lab-trained on lab": "57 %"}
@@ -249,6 +249,35 @@ def section_lab(results: Results) -> list[str]:
     return md
 
 
+def section_robustness(results: Results) -> list[str]:
+    rb = results["robustness"]
+    ms, at = rb["margins"], rb["atlas"]
+    variant = next(iter(ms["per_seed"].values()))["variant"]
+    rows = []
+    for name, fields in ms["summary"].items():
+        rows.append([name, dist(fields["k_low"], fixed(3)).replace(" over ", " / "),
+                     dist(fields["k_high"], fixed(2)).replace(" over ", " / "),
+                     dist(fields["pm_deg"], fixed(1)).replace(" over ", " / "),
+                     dist(fields["delay_s"], lambda v: f"{1e3 * v:.1f} ms"
+                          ).replace(" over ", " / "),
+                     dist(fields["disk_alpha"], fixed(2)).replace(" over ", " / ")])
+    ranks = [[n, *(num(at["rank"][c][n], "g") for c in at["rank"])] for n in NAMES]
+    return [
+        "## Robustness\n",
+        f"Linear margins of the closed loop at upright, broken at the plant input, on the "
+        f"{rb['preset']} preset's sampled loop (`{variant}`; docs/robustness.md): median "
+        "[range] over seeds.\n",
+        table(["controller", "lower gain margin", "upper gain margin", "phase margin [deg]",
+               "delay margin", "disk margin"], rows),
+        f"Mismatch atlas, seed {at['seed']}, {at['runs']} starts per point: the rank of "
+        "each parameter by how small a change (as a multiple of its plausible "
+        "uncertainty) breaks the controller, 1 = most fragile.\n",
+        table(["parameter", *at["rank"]], ranks),
+        figure(at["figure"], f"Seed {at['seed']}: the mismatch atlas (margin factor per "
+                             "parameter direction; red lines: the plausible size)"),
+    ]
+
+
 def section_errata(errata: Mapping[str, Any]) -> list[str]:
     return [
         "## Model errata\n",
@@ -298,7 +327,7 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
     md += section_environment(results, env)
     md += section_claims(cl)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
-                    section_roa, section_lab):
+                    section_roa, section_lab, section_robustness):
         md += section(results)
     md += section_errata(errata)
     md += section_stages(results)
