@@ -187,3 +187,30 @@ def test_a_batch_that_does_not_fit_the_memory_is_one_line(tmp_path, capsys, monk
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert code == 2 and err.startswith("pendulab: error: atlas: --runs = 4 needs about")
     assert "lower --runs" in err and not (out / "atlas.csv").exists()
+
+
+@pytest.mark.parametrize("delay", [0, 1, 3])
+def test_the_traced_delay_gives_the_compiled_delays_voltages(delay):
+    """The atlas's ring buffer (one program for every delay) against the lab's FIFO."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from pendulab.virtual_lab.draws import run_keys, true_params
+    from pendulab.virtual_lab.kernel import run_kernel, shared_inputs
+    from pendulab.virtual_lab.lab import loop_static
+
+    cfg = load_config("ideal").replace("test", loop={"delay": delay},
+                                       protocol={"runs": 2, "duration": 3.0, "taps": ()})
+    shared = shared_inputs(cfg, [])
+    keys = jnp.stack([k[2] for k in run_keys(cfg.protocol.seed, 2)])
+    z0 = jnp.asarray([[0.0, 0.0, 0.05, 0.0], [0.01, 0.0, -0.04, 0.1]])
+    p = true_params(cfg, Params())
+    ctrl = lqr.design("lab")
+    fifo = run_kernel(ctrl, shared, p, z0, keys, s=loop_static(cfg))
+    ring_static = dataclasses.replace(loop_static(cfg), delay=0, ring=16)
+    ring = run_kernel(ctrl, {**shared, "delay": jnp.asarray(delay)}, p, z0, keys,
+                      s=ring_static)
+    for a, b in zip(fifo[0], ring[0], strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(fifo[1]), np.asarray(ring[1]))

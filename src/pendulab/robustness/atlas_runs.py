@@ -23,6 +23,7 @@ so that shrinking batches reuse compiled programs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -124,7 +125,17 @@ def lab_point(base: LabBase, controller: int, cfg: LabConfig | None = None,
     shared = shared_inputs(cfg, [0.0] * len(cfg.protocol.taps))
     shared["kicks"] = jnp.asarray(kicks)
     p = shift_params(base.true, base.nominal, deltas or {})
-    return LabPoint(controller, loop_static(cfg, friction=True), shared, p)
+    # the delay traced through a ring buffer: one compiled program for every delay the
+    # bisection tries (compiled in, each value was its own compilation, ~2-3 s)
+    ring = max(DELAY_RING, cfg.loop.delay)
+    static = dataclasses.replace(loop_static(cfg, friction=True), delay=0, ring=ring)
+    shared["delay"] = jnp.asarray(cfg.loop.delay)
+    return LabPoint(controller, static, shared, p)
+
+
+#: Ring-buffer length of the traced loop delay (samples): above the delay knob's search
+#: end (150 ms at 500 Hz is 75 samples); a longer delay gets a longer ring.
+DELAY_RING = 128
 
 
 def _padded(n: int, multiple: int) -> int:

@@ -54,6 +54,11 @@ class LoopStatic:
     delay: int
     velocity: str
     friction: bool
+    #: 0: the delay is ``delay``, compiled in (a FIFO). ``> 0``: the delay is traced,
+    #: ``shared["delay"]`` samples (at most ``ring``, which must then exceed it), read from a
+    #: ring buffer of ``ring + 1`` samples, so one compiled program serves every delay
+    #: (the mismatch atlas bisects over it); the same applied voltages either way.
+    ring: int = 0
 
 
 def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
@@ -109,10 +114,15 @@ def _watchdog(y, status, fail_t, t, limits):
     return status, jnp.where(alive & (trip_x | trip_a), t, fail_t)
 
 
-def _actuate(u, buf, engaged, shared: dict, s: LoopStatic):
+def _actuate(u, buf, k, engaged, shared: dict, s: LoopStatic):
     """(applied voltage, FIFO): ``u`` through ``delay`` samples, the DAC and the
-    saturation; 0 V once the run has stopped."""
-    if s.delay:
+    saturation; 0 V once the run has stopped. With ``s.ring``, sample ``k`` writes slot
+    ``k mod (ring + 1)`` and reads slot ``(k - delay) mod (ring + 1)``: zero (never
+    written) for ``k < delay``, as the FIFO's initial zeros."""
+    if s.ring:
+        buf = buf.at[k % (s.ring + 1)].set(u)
+        u = buf[(k - shared["delay"]) % (s.ring + 1)]
+    elif s.delay:
         u, buf = buf[0], jnp.concatenate([buf[1:], u[None]])
     V = saturate(quantize(u, shared["dac"]), shared["vlim"])
     return jnp.where(engaged, V, 0.0), buf
@@ -159,7 +169,7 @@ def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, c
     status, fail_t = _watchdog(y, status, fail_t, k * s.T, shared["watchdog"])
     u = controller(jnp.stack([y[0], v[0], y[1], v[1]]))
     engaged = status == 0
-    V, buf = _actuate(u, buf, engaged, shared, s)
+    V, buf = _actuate(u, buf, k, engaged, shared, s)
     V_in = (V, shared["coulomb"], shared["smoothing"]) if s.friction else V
     z_next, status, fail_t = _plant(z, V_in, status, fail_t, k, params, shared, s)
     return (z_next, w, y, buf, status, fail_t), (jnp.stack(z), y, v, u, V, engaged)
@@ -169,7 +179,8 @@ def _run_one(controller, shared, params, z0, key, *, s: LoopStatic):
     """One run: the per-sample record and the final status and failure time."""
     w0, y_prev0 = _warm_filter(z0, shared, s)
     noise = jax.random.normal(key, (s.n, 2)) * shared["noise"]
-    carry0 = (tuple(z0[i] for i in range(4)), w0, y_prev0, jnp.zeros(s.delay),
+    carry0 = (tuple(z0[i] for i in range(4)), w0, y_prev0,
+              jnp.zeros(s.ring + 1 if s.ring else s.delay),
               jnp.asarray(0), jnp.asarray(jnp.nan))
     (_, _, _, _, status, fail_t), rec = jax.lax.scan(
         partial(_period, controller, params, shared, s), carry0,
