@@ -160,6 +160,10 @@ def _tornado(ax, atlas: Atlas, controllers: list[str]) -> None:
         lab = r.knob.name if r.knob.kind == "parameter" else r.knob.label
         if lab not in labels:
             labels.append(lab)
+    # a knob whose plausible change is zero has no factor to draw: named below the axis
+    unscaled = [lab for lab in labels if all(r.plausible == r.knob.start for r in rows
+                                             if lab in (r.knob.name, r.knob.label))]
+    labels = [lab for lab in labels if lab not in unscaled]
     worst = {lab: min((margin_factor(r) for r in rows if lab in (r.knob.name, r.knob.label)),
                       default=math.inf) for lab in labels}
     labels.sort(key=lambda lab: -worst[lab] if math.isfinite(worst[lab]) else -math.inf)
@@ -178,7 +182,9 @@ def _tornado(ax, atlas: Atlas, controllers: list[str]) -> None:
     ax.set_xlim(-7.2, 7.2)
     ax.set_xlabel("margin factor: breaking change / plausible change (log; red: = 1)\n"
                   "<- parameter down | parameter up, imperfections ->  (hatched: not "
-                  "broken in the range, at least this; x: broken at nominal)")
+                  "broken in the range, at least this; x: broken at nominal)" +
+                  (f"\nnot drawn (no plausible change to compare with; see atlas.md): "
+                   f"{', '.join(unscaled)}" if unscaled else ""))
 
 
 def write_atlas(atlas: Atlas, out: str | Path) -> list[Path]:
