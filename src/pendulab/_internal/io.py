@@ -14,6 +14,7 @@ leaves one, and an error names the file the user asked for.
 
 from __future__ import annotations
 
+import io
 import os
 import stat
 import tempfile
@@ -21,9 +22,11 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pendulab.errors import PendulabError
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "read_toml"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "npz_bytes", "read_npz", "read_toml"]
 
 
 def _umask() -> int:
@@ -100,3 +103,20 @@ def read_toml(path: str | Path, label: str, *, missing_hint: str = "") -> dict[s
         raise PendulabError(f"{label}: invalid TOML ({err})") from None
     except UnicodeDecodeError:
         raise PendulabError(f"{label}: not a text file (not UTF-8)") from None
+
+
+def npz_bytes(**arrays: Any) -> bytes:
+    """``arrays`` as the bytes of an (uncompressed) ``.npz`` file, for
+    :func:`atomic_write_bytes`."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def read_npz(source: str | os.PathLike[str] | bytes) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file (a path, or its bytes), read in full so that every
+    member's CRC-32 is checked; no pickles. A damaged file raises what zipfile, zlib or
+    NumPy raise (``BadZipFile``, ``EOFError``, ``zlib.error``, ``ValueError``, ...)."""
+    with np.load(io.BytesIO(source) if isinstance(source, bytes) else source,
+                 allow_pickle=False) as f:
+        return {name: np.asarray(f[name]) for name in f.files}

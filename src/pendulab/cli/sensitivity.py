@@ -136,18 +136,17 @@ def _write_methods_table(cmp: Any, out: Path) -> None:
 
 
 def _write_npz(result: Any, path: Path) -> None:
-    import io
 
     import numpy as np
 
-    from pendulab._internal.io import atomic_write_bytes
+    from pendulab._internal.io import atomic_write_bytes, npz_bytes
     from pendulab.models import STATE_NAMES
     from pendulab.params import NAMES
 
-    buf = io.BytesIO()
-    np.savez(buf, t=result.t, z=result.z, S=result.S, param_names=np.array(NAMES),
-             state_names=np.array(STATE_NAMES), method=np.array(result.method))
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, npz_bytes(t=result.t, z=result.z, S=result.S,
+                                       param_names=np.array(NAMES),
+                                       state_names=np.array(STATE_NAMES),
+                                       method=np.array(result.method)))
 
 
 @sensitivity_app.command("global")

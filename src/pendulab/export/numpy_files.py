@@ -3,10 +3,9 @@ that needs only NumPy: the rig's PC may have neither pendulab nor JAX."""
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
+from pendulab._internal.io import npz_bytes as _npz_bytes
 from pendulab.controllers import Policy
 from pendulab.export.common import (
     DEFAULT_NAME,
@@ -61,9 +60,7 @@ def numpy_arrays(policy: Policy) -> dict[str, np.ndarray]:
 
 def npz_bytes(policy: Policy) -> bytes:
     """The ``NAME.npz`` file's bytes (:func:`numpy_arrays`, saved uncompressed)."""
-    buf = io.BytesIO()
-    np.savez(buf, **numpy_arrays(policy))
-    return buf.getvalue()
+    return _npz_bytes(**numpy_arrays(policy))
 
 
 NUMPY_EVALUATOR = '''\

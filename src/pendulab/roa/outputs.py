@@ -15,17 +15,15 @@
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import struct
 import zipfile
 import zlib
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from pendulab._internal.io import atomic_write_bytes, atomic_write_text
+from pendulab._internal.io import atomic_write_bytes, atomic_write_text, npz_bytes, read_npz
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
 from pendulab.roa.config import FORMAT, ROAConfig, warn
@@ -42,13 +40,6 @@ CHUNK_DIR = "chunks"
 def chunk_path(out: Path, k: int) -> Path:
     """The file of chunk ``k``."""
     return out / CHUNK_DIR / f"chunk-{k:06d}.npz"
-
-
-def npz_bytes(**arrays: Any) -> bytes:
-    """``arrays`` as the bytes of an (uncompressed) ``.npz`` file."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
 
 
 def chunk_checksum(fp: str, k: int, z0: np.ndarray, labels: np.ndarray) -> str:
@@ -76,12 +67,6 @@ def save_chunk(out: Path, k: int, z0: np.ndarray, labels: np.ndarray, fp: str) -
 #: unreadable files (OSError).
 _DAMAGE = (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zlib.error,
            struct.error, NotImplementedError, RuntimeError)
-
-
-def _read_chunk(path: Path) -> dict[str, np.ndarray]:
-    """Every array of a chunk file, read in full (so every CRC is checked)."""
-    with np.load(path, allow_pickle=False) as f:
-        return {name: np.asarray(f[name]) for name in f.files}
 
 
 def _chunk_problem(f: dict[str, np.ndarray], fp: str, k: int, z0: np.ndarray,
@@ -114,7 +99,7 @@ def load_chunk(out: Path, fp: str, k: int, z0: np.ndarray, n_sys: int) -> np.nda
     reported (one :class:`~pendulab.roa.config.ROAWarning` line naming the file)."""
     path = chunk_path(out, k)
     try:
-        arrays = _read_chunk(path)
+        arrays = read_npz(path)
         problem = _chunk_problem(arrays, fp, k, np.asarray(z0), n_sys)
     except FileNotFoundError:
         return None

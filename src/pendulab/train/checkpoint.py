@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import zlib
 from collections.abc import Callable
@@ -33,7 +32,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from pendulab._internal.io import atomic_write_bytes
+from pendulab._internal.io import atomic_write_bytes, npz_bytes, read_npz
 from pendulab.errors import PendulabError
 from pendulab.train import reinforce as R
 from pendulab.train.chunks import initial_state
@@ -113,9 +112,7 @@ def encode_checkpoint(cfg: TrainConfig, state: R.TrainState, wall: float, calls:
         arrays["metrics"] = np.frombuffer(metrics.compressed(), np.uint8)
         meta["metrics_rows"] = metrics.count
     meta["sha256"] = _content_digest(meta, arrays)
-    buf = io.BytesIO()
-    np.savez(buf, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
-    return buf.getvalue()
+    return npz_bytes(meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
 
 
 def save_checkpoint(path: Path, cfg: TrainConfig, state: R.TrainState, wall: float,
@@ -144,8 +141,7 @@ def _parse(raw: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Every member read in full: a cut or flipped byte fails here (zip CRC-32) or in the
     checksum. Any exception means unreadable bytes: zipfile, zlib, numpy and json each
     raise their own kinds (BadZipFile, EOFError, error, ValueError, ...)."""
-    with np.load(io.BytesIO(raw)) as data:
-        arrays = {name: data[name] for name in data.files}
+    arrays = read_npz(raw)
     meta = json.loads(bytes(arrays.pop("meta")).decode())
     if not isinstance(meta, dict):
         raise ValueError("header is not a table")
