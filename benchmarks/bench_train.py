@@ -171,7 +171,7 @@ def check_peer_gradient(layers) -> float:
     state = R.init_state(spec, np.array([0]))
     params = tuple((jnp.asarray(W[None]), jnp.asarray(b[None])) for W, b in layers)
     z0, noise = R.episode_noise(spec, hp, jnp.array([0]), state.episode)
-    s, a, ret, _, _ = R.rollout(spec, hp, params, physics, z0, noise, jnp.ones(1, bool))
+    s, a, ret, *_ = R.rollout(spec, hp, params, physics, z0, noise, jnp.ones(1, bool))
     g = R.reinforce_gradient(spec, hp, params, s, a, ret, jnp.ones(1, bool))
     n = int(ret[0, 0]) + (0 if int(ret[0, 0]) == cfg.horizon else 1)
     peer = TorchReinforce(layers, lr=1e-3)

@@ -34,10 +34,11 @@ MODULES = module_files(ROOT)
 LAYERS: list[list[str]] = [
     ["pendulab.errors pendulab._internal"],
     ["pendulab.params pendulab.models pendulab.integrators pendulab.controllers "
-     "pendulab.simulation pendulab.batch pendulab.lqr pendulab.stats pendulab.plotting"],
+     "pendulab.simulation pendulab.batch pendulab.lqr pendulab.stats pendulab.plotting "
+     "pendulab.sensing"],
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
-     "pendulab.virtual_lab"],
+     "pendulab.virtual_lab", "pendulab.baselines"],
     ["pendulab.robustness"],
     ["pendulab.study", "pendulab.export"],
     ["pendulab.cli pendulab.__main__", "pendulab"],

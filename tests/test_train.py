@@ -173,7 +173,7 @@ def _one_update(cfg: T.TrainConfig, seed: int = 0, zero_noise: bool = False, par
         noise = jnp.zeros_like(noise)
     out = jax.jit(lambda p, z0, n: R.rollout(spec, hp, p, physics, z0, n,
                                              jnp.ones(1, bool)))(state.params, z0, noise)
-    return spec, hp, state, [np.asarray(x) for x in out]
+    return spec, hp, state, [np.asarray(x) for x in out[:5]]
 
 
 def test_rollout_is_the_envs_dynamics_and_freezes():

@@ -20,7 +20,8 @@ from typing import Annotated, Any
 
 import typer
 
-__all__ = ["NOT_CONVERGED_EXIT", "OPTION_NAMES", "RESUME_OPTIONS", "train_cmd"]
+__all__ = ["NOT_CONVERGED_EXIT", "OPTION_NAMES", "RESUME_OPTIONS", "parse_angle",
+           "parse_randomize", "train_cmd"]
 
 #: Options that --resume accepts besides the folder (all others come from config.toml).
 RESUME_OPTIONS = ("--episodes", "--progress/--no-progress", "--devices",
@@ -28,52 +29,107 @@ RESUME_OPTIONS = ("--episodes", "--progress/--no-progress", "--devices",
 #: Exit code of ``--require-converged`` when a seed did not converge.
 NOT_CONVERGED_EXIT = 3
 
+# The options as types, so that the command's signature stays one line per option.
+_Model = Annotated[str | None, typer.Option(
+    help="Plant model to train on (see `pendulab models`); preset: lab.")]
+_Seeds = Annotated[str | None, typer.Option(
+    help="Seeds, one controller each: 0-7, 0,3,5 or 0-3,8 (at most 4096); preset: 0.")
+                 ]
+_Episodes = Annotated[int | None, typer.Option(
+    help="Episode limit per seed (not converged after it; at most 10^9); "
+         "preset: 20000.")]
+_Lr = Annotated[float | None, typer.Option(
+    help="NAdam learning rate; preset: per model (lab 5e-4, lti 5e-4).")]
+_Gamma = Annotated[float | None, typer.Option(help="Discount in [0, 1]; preset: 0.99.")
+                 ]
+_Threshold = Annotated[float | None, typer.Option(
+    help="Mean return of the last --window episodes that completes a seed; "
+         "preset: 1950.")]
+_Window = Annotated[int | None, typer.Option(
+    help="Episodes in that running mean (at most 100000); preset: 100.")]
+_Preset = Annotated[str, typer.Option(
+    "--preset", "--recipe",
+    help="Recipe: paper (the paper's algorithm) | robust (trained to survive the rig: "
+         "docs/training.md).")]
+_Params = Annotated[Path | None, typer.Option(
+    "--params", help="TOML parameter file of the rig (default: the paper's table).")
+                  ]
+_EpisodesPerUpdate = Annotated[int | None, typer.Option(
+    help="Beyond the paper: episodes averaged per NAdam step (at most 1024); "
+         "preset: 1.")]
+_NormalizeReturns = Annotated[bool | None, typer.Option(
+    "--normalize-returns/--no-normalize-returns",
+    help="Beyond the paper: standardise G_t per update; preset: off.")]
+_EntropyCoef = Annotated[float | None, typer.Option(
+    help="Beyond the paper: entropy bonus weight; preset: 0.")]
+_Out = Annotated[Path | None, typer.Option(
+    help="New run folder (default: runs/train-MODEL-DATE-TIME).")]
+_Resume = Annotated[Path | None, typer.Option(
+    help="Continue the run in this folder from its last checkpoint.")]
+_CheckpointEvery = Annotated[int | None, typer.Option(
+    help="Episodes between checkpoints; preset: 500.")]
+_Devices = Annotated[int | None, typer.Option(
+    help="CPU devices to split the seeds over (default: all, one per seed at most).")
+                   ]
+_Progress = Annotated[bool, typer.Option(
+    "--progress/--no-progress", help="Show a live progress bar per seed.")]
+_RequireConverged = Annotated[bool, typer.Option(
+    "--require-converged",
+    help="For scripts: exit with code 3 (after writing every output) if a seed did "
+         "not converge. Without it, not converging exits 0.")]
+_XThreshold = Annotated[float | None, typer.Option(
+    help="Episode bound on |x| [m]; preset: 0.2.")]
+_Randomize = Annotated[str | None, typer.Option(
+    help="Randomized plants: per-episode true parameters, NAME=W,... relative half-widths "
+         "(B_c=0.5,K_m=0.1), or atlas (the plausible-uncertainty table, "
+         "docs/robustness.md); preset: none.")]
+_Sensors = Annotated[str | None, typer.Option(
+    help="The policy's sensing: none (exact state) | rig (the Quanser IP02's encoders and "
+         "10 Hz velocity filter, as the virtual lab's quanser-ip02).")]
+_Delay = Annotated[int | None, typer.Option(
+    help="Controller samples from observation to voltage; preset: 0.")]
+_TapRate = Annotated[float | None, typer.Option(
+    help="Taps per second during episodes; preset: 0.")]
+_TapAngle = Annotated[str | None, typer.Option(
+    help="Largest tap, as the deflection of an energy-calibrated tap: 14deg or 0.24rad; "
+         "preset: 0.")]
+_RewardX = Annotated[float | None, typer.Option(
+    help="Shaped reward: weight of (x / x_threshold)^2; preset: 0 (the paper's).")]
+_RewardVoltage = Annotated[float | None, typer.Option(
+    help="Shaped reward: weight of (V / 10 V)^2; preset: 0.")]
+_Symmetry = Annotated[str | None, typer.Option(
+    help="none | odd (the policy's mean is odd, V(-s) = -V(s), by construction); "
+         "preset: none.")]
+
 
 def train_cmd(
-    model: Annotated[str | None, typer.Option(
-        help="Plant model to train on (see `pendulab models`); preset: lab.")] = None,
-    seeds: Annotated[str | None, typer.Option(
-        help="Seeds, one controller each: 0-7, 0,3,5 or 0-3,8 (at most 4096); preset: 0.")
-                     ] = None,
-    episodes: Annotated[int | None, typer.Option(
-        help="Episode limit per seed (not converged after it; at most 10^9); "
-             "preset: 20000.")] = None,
-    lr: Annotated[float | None, typer.Option(
-        help="NAdam learning rate; preset: per model (lab 5e-4, lti 5e-4).")] = None,
-    gamma: Annotated[float | None, typer.Option(help="Discount in [0, 1]; preset: 0.99.")
-                     ] = None,
-    threshold: Annotated[float | None, typer.Option(
-        help="Mean return of the last --window episodes that completes a seed; "
-             "preset: 1950.")] = None,
-    window: Annotated[int | None, typer.Option(
-        help="Episodes in that running mean (at most 100000); preset: 100.")] = None,
-    preset: Annotated[str, typer.Option(help="Base configuration: paper.")] = "paper",
-    params: Annotated[Path | None, typer.Option(
-        "--params", help="TOML parameter file of the rig (default: the paper's table).")
-                      ] = None,
-    episodes_per_update: Annotated[int | None, typer.Option(
-        help="Beyond the paper: episodes averaged per NAdam step (at most 1024); "
-             "preset: 1.")] = None,
-    normalize_returns: Annotated[bool | None, typer.Option(
-        "--normalize-returns/--no-normalize-returns",
-        help="Beyond the paper: standardise G_t per update; preset: off.")] = None,
-    entropy_coef: Annotated[float | None, typer.Option(
-        help="Beyond the paper: entropy bonus weight; preset: 0.")] = None,
-    out: Annotated[Path | None, typer.Option(
-        help="New run folder (default: runs/train-MODEL-DATE-TIME).")] = None,
-    resume: Annotated[Path | None, typer.Option(
-        help="Continue the run in this folder from its last checkpoint.")] = None,
-    checkpoint_every: Annotated[int | None, typer.Option(
-        help="Episodes between checkpoints; preset: 500.")] = None,
-    devices: Annotated[int | None, typer.Option(
-        help="CPU devices to split the seeds over (default: all, one per seed at most).")
-                       ] = None,
-    progress: Annotated[bool, typer.Option(
-        "--progress/--no-progress", help="Show a live progress bar per seed.")] = True,
-    require_converged: Annotated[bool, typer.Option(
-        "--require-converged",
-        help="For scripts: exit with code 3 (after writing every output) if a seed did "
-             "not converge. Without it, not converging exits 0.")] = False,
+    model: _Model = None,
+    seeds: _Seeds = None,
+    episodes: _Episodes = None,
+    lr: _Lr = None,
+    gamma: _Gamma = None,
+    threshold: _Threshold = None,
+    window: _Window = None,
+    preset: _Preset = "paper",
+    params: _Params = None,
+    episodes_per_update: _EpisodesPerUpdate = None,
+    normalize_returns: _NormalizeReturns = None,
+    entropy_coef: _EntropyCoef = None,
+    x_threshold: _XThreshold = None,
+    randomize: _Randomize = None,
+    sensors: _Sensors = None,
+    delay: _Delay = None,
+    tap_rate: _TapRate = None,
+    tap_angle: _TapAngle = None,
+    reward_x: _RewardX = None,
+    reward_voltage: _RewardVoltage = None,
+    symmetry: _Symmetry = None,
+    out: _Out = None,
+    resume: _Resume = None,
+    checkpoint_every: _CheckpointEvery = None,
+    devices: _Devices = None,
+    progress: _Progress = True,
+    require_converged: _RequireConverged = False,
 ) -> None:
     """Train controllers with REINFORCE (paper Algorithm 1) and export them as policy files.
 
@@ -84,7 +140,10 @@ def train_cmd(
                 "gamma": gamma, "threshold": threshold, "window": window, "params": params,
                 "episodes_per_update": episodes_per_update,
                 "normalize_returns": normalize_returns, "entropy_coef": entropy_coef,
-                "checkpoint_every": checkpoint_every}
+                "checkpoint_every": checkpoint_every, "x_threshold": x_threshold,
+                "randomize": randomize, "sensors": sensors, "delay": delay,
+                "tap_rate": tap_rate, "tap_angle": tap_angle, "reward_x": reward_x,
+                "reward_voltage": reward_voltage, "symmetry": symmetry}
     if resume is not None:
         folder, run = resume, _resumed(resume, preset, settings, out, devices)
     else:
@@ -113,7 +172,16 @@ OPTION_NAMES = {"model": "--model", "seeds": "--seeds", "params": "--params",
                 "threshold": "--threshold", "window": "--window",
                 "episodes_per_update": "--episodes-per-update",
                 "normalize_returns": "--normalize-returns",
-                "entropy_coef": "--entropy-coef", "checkpoint_every": "--checkpoint-every"}
+                "entropy_coef": "--entropy-coef", "checkpoint_every": "--checkpoint-every",
+                "x_threshold": "--x-threshold", "randomize": "--randomize",
+                "sensors": "--sensors", "delay": "--delay", "tap_rate": "--tap-rate",
+                "tap_angle": "--tap-angle", "reward_x": "--reward-x",
+                "reward_voltage": "--reward-voltage", "symmetry": "--symmetry",
+                # set by --sensors rig
+                "velocity": "--sensors", "x_resolution": "--sensors",
+                "alpha_resolution": "--sensors", "filter_cutoff_hz": "--sensors",
+                "filter_damping": "--sensors", "x_noise": "--sensors",
+                "alpha_noise": "--sensors"}
 
 
 def _resumed(folder: Path, preset: str, settings: dict[str, Any], out: Path | None,
@@ -155,6 +223,13 @@ def _new_run(preset: str, settings: dict[str, Any], out: Path | None, devices: i
         changes["seeds"] = T.parse_seeds(changes["seeds"])
     if "params" in changes:
         changes["params"] = Params.from_toml(changes["params"]).as_dict()
+    if "randomize" in changes:
+        changes["randomize"] = parse_randomize(changes["randomize"])
+    if "tap_angle" in changes:
+        changes["tap_angle"] = parse_angle(changes["tap_angle"], "--tap-angle")
+    if "sensors" in changes:
+        changes.update(T.SENSORS[check_choice("", "--sensors", changes.pop("sensors"),
+                                              T.SENSORS)])
     cfg = T.PRESETS[check_choice("", "--preset", preset, T.PRESETS)].replace(**changes)
     T.validate(cfg, "", OPTION_NAMES)
     if out is None:
@@ -162,6 +237,48 @@ def _new_run(preset: str, settings: dict[str, Any], out: Path | None, devices: i
     T.check_resources(cfg.resolved(), choose_devices(len(cfg.seeds), devices, ""), out,
                       "train", OPTION_NAMES)
     return out, partial(T.train, cfg, out)
+
+
+def parse_randomize(text: str) -> dict[str, Any]:
+    """``--randomize``: ``NAME=W,...`` (relative half-widths) or ``atlas`` (the plausible
+    box of :func:`pendulab.robustness.uncertainty.default_uncertainty`, ``[low, high]``)."""
+    from pendulab._internal.validate import out_of_range
+    from pendulab.params import NAMES
+
+    text = str(text).strip()
+    if text == "atlas":
+        from pendulab.robustness.uncertainty import default_uncertainty
+
+        return {n: [lo, hi] for n, (lo, hi) in default_uncertainty().box().items()}
+    table: dict[str, Any] = {}
+    for item in (t for t in text.split(",") if t.strip()):
+        name, eq, value = item.partition("=")
+        name = name.strip()
+        if not eq or name not in NAMES:
+            raise out_of_range("", "--randomize", text,
+                               "atlas or NAME=W,... with NAME one of " + ", ".join(NAMES))
+        try:
+            table[name] = float(value)
+        except ValueError:
+            raise out_of_range("", f"--randomize {name}", value.strip(),
+                               "a relative half-width in [0, 1)") from None
+    if not table:
+        raise out_of_range("", "--randomize", text, "atlas or NAME=W,...")
+    return table
+
+
+def parse_angle(text: str, field: str) -> float:
+    """``14deg``, ``0.24rad`` or ``0.24`` (rad) -> radians."""
+    import math
+
+    from pendulab._internal.validate import out_of_range
+
+    t = str(text).strip()
+    scale = math.pi / 180 if t.endswith("deg") else 1.0
+    try:
+        return float(t.removesuffix("deg").removesuffix("rad")) * scale
+    except ValueError:
+        raise out_of_range("", field, text, "an angle such as 14deg or 0.24rad") from None
 
 
 def _not_converged(result) -> str:

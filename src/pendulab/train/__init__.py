@@ -33,6 +33,7 @@ from pendulab.train.config import (
     MAX_SEEDS,
     MAX_WIDTH,
     PRESETS,
+    SENSORS,
     TrainConfig,
     parse_seeds,
     preset,
@@ -53,7 +54,7 @@ from pendulab.train.run import (
 
 __all__ = [
     "CHECKPOINT_FORMAT", "DEFAULT_LR", "LEARNING_RATES", "MAX_EPISODES", "MAX_HORIZON",
-    "MAX_LAYERS", "MAX_SEEDS", "MAX_WIDTH", "METRICS_HEADER", "PRESETS",
+    "MAX_LAYERS", "MAX_SEEDS", "MAX_WIDTH", "METRICS_HEADER", "PRESETS", "SENSORS",
     "CheckpointDamaged", "ChunkInfo", "SeedResult", "TrainConfig", "TrainResult",
     "TrainingDiverged", "balance_fraction", "check_resources", "export_policy",
     "load_checkpoint", "load_config", "parse_seeds", "plot_curves", "preset",

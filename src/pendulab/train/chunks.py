@@ -21,6 +21,7 @@ from pendulab.models import get_model
 from pendulab.params import Params
 from pendulab.train import reinforce as R
 from pendulab.train.config import TrainConfig
+from pendulab.train.transfer import transfer_spec
 
 __all__ = ["ChunkRunner", "call_chunk", "choose_devices", "clear_executables", "hyper",
            "initial_state", "kernel_spec", "pad_seeds"]
@@ -37,7 +38,8 @@ def kernel_spec(cfg: TrainConfig) -> R.KernelSpec:
         horizon=cfg.horizon, hidden=tuple(cfg.hidden),
         episodes_per_update=cfg.episodes_per_update, updates_per_call=cfg.updates_per_call,
         normalize_returns=cfg.normalize_returns, window=cfg.window, dtype=cfg.dtype,
-        unroll=_divisor_at_most(cfg.horizon, 50), grad_block=_divisor_at_most(cfg.horizon, 200))
+        unroll=_divisor_at_most(cfg.horizon, 50), grad_block=_divisor_at_most(cfg.horizon, 200),
+        transfer=transfer_spec(cfg))
 
 
 def hyper(cfg: TrainConfig) -> R.Hyper:

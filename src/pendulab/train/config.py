@@ -47,12 +47,13 @@ from pendulab._internal.validate import (
 from pendulab._internal.version import VERSION
 from pendulab.integrators import INTEGRATORS
 from pendulab.models import MODELS
-from pendulab.params import Params
+from pendulab.params import NAMES, Params
+from pendulab.train.transfer import VELOCITIES
 
-__all__ = ["DEFAULT_LR", "LEARNING_RATES", "MAX_EPISODES", "MAX_EPISODES_PER_UPDATE",
-           "MAX_HORIZON", "MAX_LAYERS", "MAX_SEEDS", "MAX_UPDATES_PER_CALL", "MAX_WIDTH",
-           "MAX_WINDOW", "PRESETS", "TrainConfig", "parse_seeds", "preset", "validate",
-           "version_table"]
+__all__ = ["DEFAULT_LR", "LEARNING_RATES", "MAX_DELAY", "MAX_EPISODES",
+           "MAX_EPISODES_PER_UPDATE", "MAX_HORIZON", "MAX_LAYERS", "MAX_SEEDS",
+           "MAX_UPDATES_PER_CALL", "MAX_WIDTH", "MAX_WINDOW", "PRESETS", "SENSORS", "SYMMETRIES",
+           "TrainConfig", "parse_seeds", "preset", "validate", "version_table"]
 
 #: Default NAdam learning rate per model (``lr = None`` picks it; the paper tuned it per
 #: model but does not give it). Chosen by sweeps of 8 seeds with the paper preset: at
@@ -79,6 +80,10 @@ MAX_LAYERS, MAX_WIDTH = 16, 4096
 MAX_WINDOW = 100_000
 #: ``episodes_per_update`` and ``updates_per_call`` at most.
 MAX_EPISODES_PER_UPDATE, MAX_UPDATES_PER_CALL = 1024, 100_000
+#: ``delay`` at most (controller samples; 1 s at the paper's h = 0.01 s).
+MAX_DELAY = 100
+#: The policy's symmetry: none (the paper's network) or odd (mean(-s) = -mean(s)).
+SYMMETRIES = ("none", "odd")
 #: Seeds are ``jax.random.key`` seeds, kept in int32 range.
 _SEED_LIMIT = 2**31
 #: Upper bound of the "any positive number" fields: finite, and far beyond any use.
@@ -131,6 +136,22 @@ class TrainConfig:
     episodes_per_update: int = 1    # E > 1: average the loss of E episodes per step
     normalize_returns: bool = False  # G_t -> (G_t - mean) / std over the update's steps
     entropy_coef: float = 0.0       # c > 0: loss -= c * sum_t H(pi(.|s_t)) (exploration)
+    # -- training that transfers (pendulab.train.transfer): all off in `paper` ----------
+    randomize: dict[str, Any] = field(default_factory=dict)  # per-episode true params:
+    #                                 name -> w (delta ~ U(-w, w)) or [low, high]
+    delay: int = 0                  # controller samples from observation to voltage
+    x_resolution: float = 0.0       # encoders [m/count], [rad/count]; 0: exact
+    alpha_resolution: float = 0.0
+    velocity: str = "exact"         # the policy's velocities: exact | filter | difference
+    filter_cutoff_hz: float = 10.0  # the velocity filter's cut-off [Hz] and damping
+    filter_damping: float = 0.9
+    x_noise: float = 0.0            # sensor noise standard deviations [m], [rad]
+    alpha_noise: float = 0.0
+    tap_rate: float = 0.0           # taps per second (at random steps), each up to ...
+    tap_angle: float = 0.0          # ... the push of an energy-calibrated tap of this [rad]
+    reward_x: float = 0.0           # r = 1 - reward_x (x/x_threshold)^2
+    reward_voltage: float = 0.0     #       - reward_voltage (V/action_scale)^2
+    symmetry: str = "none"          # none | odd: the policy's mean is odd by construction
     # -- execution (speed and bookkeeping) ---------------------------------------------
     dtype: str = "float32"          # float32 (fast, like PyTorch) or float64
     updates_per_call: int = 20      # updates per compiled call (amortises dispatch)
@@ -162,7 +183,9 @@ class TrainConfig:
         plain.update(seeds=tuple(int(s) for s in self.seeds),
                      checkpoint_every=per * math.ceil(self.checkpoint_every / per),
                      params={k: float(v) for k, v in self.params.items()},
-                     hidden=tuple(int(n) for n in self.hidden), lr=float(self.learning_rate))
+                     hidden=tuple(int(n) for n in self.hidden), lr=float(self.learning_rate),
+                     randomize={k: [float(x) for x in v] if isinstance(v, list | tuple)
+                                else float(v) for k, v in self.randomize.items()})
         return self.replace(**plain)
 
     def to_toml(self) -> str:
@@ -187,6 +210,19 @@ class TrainConfig:
         validate(cfg, source)
         return cfg
 
+
+#: ``--sensors``: the policy's sensing chain by name. ``rig``: the Quanser IP02's encoders
+#: (4096 counts per turn; the cart's 2.27485e-5 m per count) and its velocity estimator
+#: (10 Hz, damping 0.9, bilinear), as the virtual lab's ``quanser-ip02`` preset (a test
+#: checks they agree). The rig's loop delay, 1 sample at 500 Hz (2 ms), is under a
+#: fifth of the training step h = 10 ms, so ``delay`` stays 0.
+SENSORS: dict[str, dict[str, Any]] = {
+    "none": {"velocity": "exact", "x_resolution": 0.0, "alpha_resolution": 0.0,
+             "x_noise": 0.0, "alpha_noise": 0.0},
+    "rig": {"velocity": "filter", "x_resolution": 2.27485e-05,
+            "alpha_resolution": 2 * math.pi / 4096, "filter_cutoff_hz": 10.0,
+            "filter_damping": 0.9, "x_noise": 0.0, "alpha_noise": 0.0},
+}
 
 PRESETS: dict[str, TrainConfig] = {"paper": TrainConfig()}
 
@@ -266,6 +302,7 @@ def validate(cfg: TrainConfig, where: str = "TrainConfig",
     _check_task(c)
     _check_environment(c)
     _check_algorithm(c)
+    _check_transfer(c)
 
 
 def _check_task(c: _Checker) -> None:
@@ -320,3 +357,39 @@ def _check_algorithm(c: _Checker) -> None:
     c.number("entropy_coef", 0, _BIG, low_open=False)
     c.integer("updates_per_call", MAX_UPDATES_PER_CALL)
     c.integer("checkpoint_every", 10**9)
+
+
+def _check_randomize(c: _Checker) -> None:
+    """``randomize``: parameter names, each a half-width in [0, 1) or [low, high] with
+    -1 < low <= 0 <= high <= 10 (every drawn parameter stays positive and in its range)."""
+    table, name = c.cfg.randomize, c.name("randomize")
+    if not isinstance(table, dict):
+        raise out_of_range(c.where, name, table, "a table of relative half-widths")
+    check_keys(f"{c.where} {name}".strip(), table, NAMES)
+    for key, v in table.items():
+        if isinstance(v, list | tuple):
+            if len(v) != 2:
+                raise out_of_range(c.where, f"{name}.{key}", v, "a half-width or [low, high]")
+            check_number(c.where, f"{name}.{key}[0]", v[0], low=-1.0, high=0.0)
+            check_number(c.where, f"{name}.{key}[1]", v[1], low=0.0, high=10.0,
+                         low_open=False)
+        else:
+            check_number(c.where, f"{name}.{key}", v, low=0.0, high=1.0, low_open=False,
+                         high_open=True)
+
+
+def _check_transfer(c: _Checker) -> None:
+    cfg = c.cfg
+    _check_randomize(c)
+    check_integer(c.where, c.name("delay"), cfg.delay, low=0, high=MAX_DELAY)
+    for name in ("x_resolution", "alpha_resolution", "x_noise", "alpha_noise"):
+        c.number(name, 0, 1.0, low_open=False)
+    check_choice(c.where, c.name("velocity"), cfg.velocity, VELOCITIES)
+    # the filter is discretised at the training step: its cut-off below Nyquist
+    c.number("filter_cutoff_hz", 0, 0.5 / cfg.h, high_open=True, unit="Hz")
+    c.number("filter_damping", 0, 10.0)
+    c.number("tap_rate", 0, 1.0 / cfg.h, low_open=False, unit="1/s")
+    c.number("tap_angle", 0, math.pi / 2, low_open=False, unit="rad")
+    for name in ("reward_x", "reward_voltage"):
+        c.number(name, 0, 1000.0, low_open=False)
+    check_choice(c.where, c.name("symmetry"), cfg.symmetry, SYMMETRIES)

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["gaussian_head", "init_params", "log_prob", "net_lanes", "net_stored",
-           "softplus"]
+           "policy_outputs", "softplus"]
 
 
 def init_params(seed: int, sizes: tuple[int, ...], dtype: Any) -> tuple:
@@ -121,6 +121,17 @@ def net_lanes(layers: list[tuple[Any, Any]], z: Any) -> Any:
         if li != last:
             h = jnp.maximum(h, 0.0)
     return h
+
+
+def policy_outputs(lanes: list[tuple[Any, Any]], z: Any, symmetry: str) -> tuple[Any, Any]:
+    """The raw (mean, deviation) outputs at states (4, lanes); with ``symmetry = "odd"``
+    the odd part of the mean and the even part of the deviation
+    (:mod:`pendulab.train.transfer`)."""
+    out = net_lanes(lanes, z)
+    if symmetry != "odd":
+        return out[0], out[1]
+    neg = net_lanes(lanes, -z)
+    return (out[0] - neg[0]) * 0.5, (out[1] + neg[1]) * 0.5
 
 
 def net_stored(params: tuple, s: Any) -> tuple[Any, Any]:

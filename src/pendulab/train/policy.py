@@ -17,6 +17,7 @@ from pendulab.controllers import Policy
 from pendulab.params import Params
 from pendulab.simulation import simulate
 from pendulab.train.config import TrainConfig
+from pendulab.train.transfer import odd_layers
 
 __all__ = ["balance_fraction", "export_policy"]
 
@@ -28,6 +29,10 @@ def export_policy(cfg: TrainConfig, params: Any, meta: dict[str, Any]) -> Policy
 
     with :math:`\mu_\theta` the mean output of the network and :math:`c` =
     ``cfg.action_scale`` (10 V); the standard-deviation row of the last layer is dropped.
+    An odd-symmetric policy (``cfg.symmetry = "odd"``) is written as the plain ReLU network
+    of its mean :math:`(f_0(s) - f_0(-s)) / 2` (:func:`pendulab.train.transfer.odd_layers`,
+    twice as wide), so every reader and export format runs it exactly;
+    ``metadata["symmetry"]`` says so.
 
     Parameters
     ----------
@@ -40,6 +45,9 @@ def export_policy(cfg: TrainConfig, params: Any, meta: dict[str, Any]) -> Policy
     """
     layers = [(np.asarray(W, np.float64), np.asarray(b, np.float64)) for W, b in params]
     layers[-1] = (layers[-1][0][:1], layers[-1][1][:1])  # the mean row only
+    if cfg.symmetry == "odd":
+        layers = odd_layers(layers)
+        meta = {**meta, "symmetry": "odd"}
     acts = ["relu"] * (len(layers) - 1) + ["none"]
     return Policy([W for W, _ in layers], [b for _, b in layers], acts,
                   output_scale=cfg.action_scale, voltage_limit=cfg.action_scale,

@@ -64,8 +64,7 @@ not change it.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -78,11 +77,21 @@ from pendulab._internal.vecmath import vector_math
 from pendulab.integrators import get_integrator
 from pendulab.models import Model
 from pendulab.params import NAMES, Params
-from pendulab.train.gaussian import gaussian_head, init_params, log_prob, net_lanes, net_stored
-from pendulab.train.returns import return_weights
+from pendulab.train.gaussian import gaussian_head, init_params, policy_outputs
+from pendulab.train.gradient import reinforce_gradient
+from pendulab.train.transfer import (
+    Extras,
+    Transfer,
+    actuate,
+    draw_extras,
+    reward,
+    sense,
+    sense_start,
+)
 
-__all__ = ["DIVERGED", "Hyper", "KernelSpec", "TrainState", "chunk", "episode_noise",
-           "init_state", "physics_leaves", "reinforce_gradient", "rollout", "run_key"]
+__all__ = ["DIVERGED", "Hyper", "KernelSpec", "TrainState", "chunk", "episode_extras",
+           "episode_noise", "init_state", "physics_leaves", "reinforce_gradient", "rollout",
+           "run_key"]
 
 #: Divergence codes (first non-finite quantity found in an update).
 DIVERGED = {0: "", 1: "state", 2: "gradient", 3: "parameters"}
@@ -109,6 +118,7 @@ class KernelSpec:
     unroll: int        # rollout steps per early-exit test (divides horizon)
     grad_block: int    # steps per block of the gradient pass (divides horizon)
     lanes: int = 8     # seeds per compiled group (see chunk)
+    transfer: Transfer = field(default_factory=Transfer)  # pendulab.train.transfer; off
 
     @property
     def sizes(self) -> tuple[int, ...]:
@@ -197,6 +207,17 @@ def episode_noise(spec: KernelSpec, hp: Hyper, seeds: Any, episode: Any) -> tupl
     return z0, jnp.moveaxis(eps, 1, 0)
 
 
+def episode_extras(spec: KernelSpec, seeds: Any, episode: Any, physics: Params
+                   ) -> Extras | None:
+    """The update's draws beyond the paper's (:func:`pendulab.train.transfer.draw_extras`),
+    from the same per-episode keys as :func:`episode_noise`; None in the paper's recipe."""
+    if not spec.transfer.draws:
+        return None
+    keys = jax.vmap(lambda seed, ep: jax.random.fold_in(run_key(seed), ep))(seeds, episode)
+    return draw_extras(spec.transfer, spec.np_dtype, keys, spec.episodes_per_update,
+                       spec.horizon, physics)
+
+
 def _lane_weights(params: tuple, E: int) -> list[tuple[Any, Any]]:
     """Each seed's layers repeated for its ``E`` lanes, laid out (out, in, L) so that
     ``W[k, i]`` is a contiguous lane vector."""
@@ -209,11 +230,11 @@ def _lane_step(spec: KernelSpec, hp: Hyper, lanes: list[tuple[Any, Any]], physic
     """``(sample, inner)``: the sampled action at a state, and one control period of
     every lane as a ``lax.scan`` body over the next step's noise (see :func:`rollout`)."""
     lim_x, lim_a, scale = hp.x_threshold, hp.alpha_threshold, hp.action_scale
+    tr = spec.transfer
 
     def sample(z, eps_t):
         """The sampled (unclipped) action at z: one output, so one fusion computes it."""
-        out = net_lanes(lanes, z)
-        mean, std = gaussian_head(out[0], out[1], hp.std_floor)
+        mean, std = gaussian_head(*policy_outputs(lanes, z, tr.symmetry), hp.std_floor)
         return mean + std * eps_t
 
     def inner(c, eps_next):
@@ -233,38 +254,85 @@ def _lane_step(spec: KernelSpec, hp: Hyper, lanes: list[tuple[Any, Any]], physic
         # every fusion that consumes it.
         return (t + 1, z_new, sample(z_new, eps_next), ret), (z, a)
 
-    return sample, inner
+    def inner_transfer(c, xs):
+        # The same period with the transfer pieces: the policy acts on the observation
+        # o (what the sensors report), the plant on the FIFO's voltage, taps kick the
+        # true state, the reward may be shaped. Buffers store (o, a[, r]).
+        eps_next, noise_next, kick_next = xs
+        (t, z, a, ret), o, st = c
+        alive = ret == t
+        V = jnp.clip(a, -1.0, 1.0) * scale
+        V_plant, st = actuate(st, V)
+        z_next = jnp.stack(step(spec.model, (z[0], z[1], z[2], z[3]), V_plant, physics,
+                                spec.h, vector_math))
+        if kick_next is not None:
+            z_next = z_next.at[3].add(kick_next)
+        z_new = jnp.where(alive, z_next, z)
+        ok = (jnp.abs(z_new[0]) <= lim_x) & (jnp.abs(z_new[2]) <= lim_a)
+        ret = ret + (alive & ok).astype(jnp.int32)
+        o_new, st = sense(tr, z_new, noise_next, st, spec.h)
+        out = (o, a)
+        if tr.shaped:
+            out = (o, a, jnp.where(alive & ok, reward(tr, hp, z_new, V), 0.0))
+        return ((t + 1, z_new, sample(o_new, eps_next), ret), o_new, st), out
+
+    return sample, (inner if tr == Transfer() else inner_transfer)
 
 
-def _block_loop(T: int, U: int, inner: Any, noise: Any, init: tuple) -> tuple:
-    """Blocks of ``U`` steps of ``inner`` until every lane has ended or ``T`` steps ran;
-    ``init`` and the result: (t, z, a, R, state buffer, action buffer)."""
+def _block_loop(T: int, U: int, inner: Any, xs: Any, init: tuple, bufs: tuple) -> tuple:
+    """Blocks of ``U`` steps of ``inner`` until every lane has ended or ``T`` steps ran.
 
-    def cond(carry):
-        t, _, _, ret = carry[:4]
+    ``init``: the carry, whose first entry (or the entry itself) starts with
+    ``(t, z, a, R)``; ``xs``: the per-step inputs (time on axis 0, one row ahead);
+    ``bufs``: the episode buffers the scan's outputs are written into. Returns
+    ``(carry, bufs)``."""
+
+    def head(carry):
+        return carry[0] if isinstance(carry[0], tuple) else carry
+
+    def cond(c):
+        t, _, _, ret = head(c[0])[:4]
         return (t < T) & jnp.any(ret == t)
 
-    def body(carry):
+    def body(c):
         # a block of U steps as a scan (its outputs are written in place), then one
         # copy into the episode buffers: early exit at block granularity
-        t, z, a, ret, s_buf, a_buf = carry
-        eps_blk = jax.lax.dynamic_slice_in_dim(noise, t + 1, U, axis=0)
-        (t, z, a, ret), (s_blk, a_blk) = jax.lax.scan(inner, (t, z, a, ret), eps_blk)
-        s_buf = jax.lax.dynamic_update_slice_in_dim(s_buf, s_blk, t - U, axis=0)
-        a_buf = jax.lax.dynamic_update_slice_in_dim(a_buf, a_blk, t - U, axis=0)
-        return t, z, a, ret, s_buf, a_buf
+        carry, bufs = c
+        t = head(carry)[0]
+        xs_blk = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(x, t + 1, U, axis=0), xs)
+        carry, blk = jax.lax.scan(inner, carry, xs_blk)
+        t = head(carry)[0]
+        bufs = jax.tree.map(lambda b, x: jax.lax.dynamic_update_slice_in_dim(b, x, t - U, axis=0),
+                            bufs, blk)
+        return carry, bufs
 
-    return jax.lax.while_loop(cond, body, init)
+    return jax.lax.while_loop(cond, body, (init, bufs))
+
+
+class Rollout(NamedTuple):
+    """:func:`rollout`'s buffers and results (see there); ``r`` (T, S, E) the shaped
+    rewards per step, None with the paper's reward (1 per step inside the bounds)."""
+
+    s: Any
+    a: Any
+    R: Any
+    z_final: Any
+    steps: Any
+    r: Any = None
 
 
 def rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: Any,
-            noise: Any, active: Any) -> tuple[Any, Any, Any, Any, Any]:
+            noise: Any, active: Any, extras: Extras | None = None) -> Rollout:
     r"""Roll out every lane (seed x episode) with the stochastic policy.
 
     Per lane, step :math:`t` is one control period of
     :func:`pendulab.simulation.control_step`: :math:`a_t = \mu(s_t) + \sigma(s_t)
     \epsilon_t`, :math:`V_t = c\,\mathrm{clip}(a_t, -1, 1)` held for one step ``h``;
     :math:`r_t = 1` while :math:`s_{t+1}` is within the bounds, else the episode ends.
+    With the transfer options (:mod:`pendulab.train.transfer`) the policy acts on the
+    sensors' observation :math:`o_t` instead of :math:`s_t`, the plant gets the delayed
+    voltage, the plant's parameters are the lane's own, taps kick :math:`\dot\alpha`
+    and the reward may be shaped.
 
     Parameters
     ----------
@@ -278,123 +346,51 @@ def rollout(spec: KernelSpec, hp: Hyper, params: tuple, physics: Params, z0: Any
         Initial states (S, E, 4) and standard normals (T, S, E) (:func:`episode_noise`).
     active : array
         (S,) bool: seeds that train in this update; the others' lanes end at once.
+    extras : Extras, optional
+        The transfer draws (:func:`episode_extras`): per-lane parameters, sensor noise,
+        taps.
 
     Returns
     -------
-    s, a, R, z_final, steps : arrays
-        Buffers of states (T, S, E, 4) and unclipped actions (T, S, E) (entries after an
-        episode's end are the frozen terminal state and a stale action: the gradient
-        pass masks them), the undiscounted return ``R`` (S, E) (the episode survived
-        ``R`` steps), the final (frozen) states (S, E, 4), and the steps the loop ran.
+    Rollout
+        Buffers of what the policy saw ``s`` (T, S, E, 4) (the states, or the
+        observations) and unclipped actions ``a`` (T, S, E) (entries after an episode's
+        end are stale: the gradient pass masks them), the steps survived ``R`` (S, E)
+        (the paper's undiscounted return), the final (frozen) true states (S, E, 4), the
+        steps the loop ran, and the shaped rewards ``r`` (or None).
     """
     dt = spec.np_dtype
     S, E, T, U = z0.shape[0], z0.shape[1], spec.horizon, spec.unroll
     L = S * E
+    tr = spec.transfer
     step = get_integrator(spec.integrator)
     lanes = _lane_weights(params, E)
+    if extras is not None and extras.physics is not None:
+        physics = extras.physics
     # one extra row: the loop samples the action of step t + 1 at the end of step t
     noise = jnp.concatenate([noise.reshape(T, L), jnp.zeros((1, L), dt)])
     sample, inner = _lane_step(spec, hp, lanes, physics, step)
     z_init = jnp.moveaxis(z0.reshape(L, 4), 0, 1)
     # inactive lanes start "dead": R = -1 never equals t
     ret0 = jnp.where(jnp.repeat(active, E), 0, -1).astype(jnp.int32)
-    init = (jnp.zeros((), jnp.int32), z_init, sample(z_init, noise[0]), ret0,
-            jnp.zeros((T, 4, L), dt), jnp.zeros((T, L), dt))
-    t_end, z_fin, _, ret, s_buf, a_buf = _block_loop(T, U, inner, noise, init)
-    s = jnp.moveaxis(s_buf, 1, -1).reshape(T, S, E, 4)
-    return (s, a_buf.reshape(T, S, E), jnp.maximum(ret, 0).reshape(S, E),
-            jnp.moveaxis(z_fin, 0, 1).reshape(S, E, 4), t_end)
-
-
-def _seed_gradient(spec: KernelSpec, hp: Hyper, t: Any, args: tuple) -> Any:
-    """One seed's gradient: ``args`` = (layers, s (T, E, 4), a (T, E), R (E,)); ``t`` the
-    step indices (T, 1), made once outside the loop over seeds (made inside it, XLA gets
-    a different program than the one ``benchmarks/bench_train.py`` measured).
-
-    Blocks of ``grad_block`` steps up to its longest episode: entries past an episode's
-    end are zeroed and weighted 0, so they add exactly 0.
-    """
-    B, E, T = spec.grad_block, spec.episodes_per_update, spec.horizon
-
-    def block_loss(p, sb, ab, wb, vb):
-        # masked entries become zeros *before* the network (a NaN there would otherwise
-        # reach the gradient as 0 * NaN)
-        sb = jnp.where(vb[..., None] > 0, sb, 0.0)
-        ab = jnp.where(vb > 0, ab, 0.0)
-        out0, out1 = net_stored(p, sb)
-        mean, std = gaussian_head(out0, out1, hp.std_floor)
-        loss = -jnp.sum(wb * log_prob(ab, mean, std))
-        # entropy of N(mu, sigma^2): log sigma + log(2 pi e) / 2 (zero weight by default)
-        ent = jnp.log(std) + 0.5 * math.log(2 * math.pi * math.e)
-        loss = loss - hp.entropy_coef * jnp.sum(vb * ent)
-        return loss / E
-
-    grad_fn = jax.grad(block_loss)
-    p, s1, a1, ret1 = args
-    length = jnp.minimum(ret1 + 1, T)
-    valid = t < length
-    r = (t < ret1).astype(s1.dtype)
-    w = return_weights(hp.gamma, spec.normalize_returns, r, valid)
-    v = valid.astype(s1.dtype)
-
-    def body(i, acc):
-        sl = [jax.lax.dynamic_slice_in_dim(x, i * B, B, axis=0) for x in (s1, a1, w, v)]
-        return jax.tree.map(jnp.add, acc, grad_fn(p, *sl))
-
-    n_blocks = (jnp.max(length) + B - 1) // B
-    return jax.lax.fori_loop(0, n_blocks, body, jax.tree.map(jnp.zeros_like, p))
-
-
-def reinforce_gradient(spec: KernelSpec, hp: Hyper, params: tuple, s: Any, a: Any,
-                       ret: Any, active: Any) -> Any:
-    r"""Per seed, the gradient of the REINFORCE loss of its ``E`` episodes.
-
-    .. math::
-        L = -\frac1E \sum_e \sum_{t < T_e} \big(w_{e,t} \log\pi_\theta(a_{e,t}|s_{e,t})
-        + c\, H(\pi_\theta(\cdot|s_{e,t}))\big),\qquad
-        \nabla_\theta L = -\frac1E \sum_e \sum_{t < T_e} w_{e,t}\,
-        \nabla_\theta \log\pi_\theta(a_{e,t}|s_{e,t}) - c \nabla_\theta \sum H
-
-    with :math:`w_{e,t} = G_t` (:func:`discounted_returns`), or standardised with
-    ``normalize_returns``, and :math:`T_e` the steps episode ``e`` took.
-
-    Parameters
-    ----------
-    spec, hp : KernelSpec, Hyper
-        The kernel's structure and numbers.
-    params : tuple of (W, b)
-        Per-seed layers (leading axis S).
-    s, a, ret : array
-        :func:`rollout`'s states (T, S, E, 4), actions (T, S, E) and returns (S, E).
-    active : array
-        (S,) bool; inactive seeds get a zero gradient.
-
-    Returns
-    -------
-    pytree like ``params``
-
-    Notes
-    -----
-    Seeds are done one after another (a ``fori_loop``), each with the same unbatched
-    matrix products, so a seed's gradient is bitwise the same whatever other seeds share
-    the call (batched products may sum in another order).
-    """
-    # A loop whose trip count XLA cannot see: with one seed it would otherwise inline the
-    # body and fuse it differently (another rounding than the same seed among several).
-    n_seeds = jax.lax.optimization_barrier(jnp.int32(ret.shape[0]))
-    s, a = jnp.moveaxis(s, 1, 0), jnp.moveaxis(a, 1, 0)
-    one_seed = partial(_seed_gradient, spec, hp, jnp.arange(spec.horizon)[:, None])
-
-    def seed_body(i, grads):
-        take = partial(jax.lax.dynamic_index_in_dim, index=i, axis=0, keepdims=False)
-        p = jax.tree.map(take, params)
-        g = jax.lax.cond(take(active), one_seed, lambda args: jax.tree.map(jnp.zeros_like,
-                                                                           args[0]),
-                         (p, take(s), take(a), take(ret)))
-        return jax.tree.map(lambda acc, x: jax.lax.dynamic_update_index_in_dim(acc, x, i, 0),
-                            grads, g)
-
-    return jax.lax.fori_loop(0, n_seeds, seed_body, jax.tree.map(jnp.zeros_like, params))
+    bufs = (jnp.zeros((T, 4, L), dt), jnp.zeros((T, L), dt))
+    if tr == Transfer():
+        init = (jnp.zeros((), jnp.int32), z_init, sample(z_init, noise[0]), ret0)
+        xs = noise
+    else:
+        obs_noise = None if extras is None else extras.obs_noise
+        kicks = None if extras is None else extras.kicks
+        o0, st0 = sense_start(tr, z_init, None if obs_noise is None else obs_noise[0], spec.h)
+        init = ((jnp.zeros((), jnp.int32), z_init, sample(o0, noise[0]), ret0), o0, st0)
+        xs = (noise, obs_noise, kicks)
+        if tr.shaped:
+            bufs = (*bufs, jnp.zeros((T, L), dt))
+    carry, bufs = _block_loop(T, U, inner, xs, init, bufs)
+    t_end, z_fin, _, ret = carry if tr == Transfer() else carry[0]
+    s = jnp.moveaxis(bufs[0], 1, -1).reshape(T, S, E, 4)
+    r = bufs[2].reshape(T, S, E) if len(bufs) > 2 else None
+    return Rollout(s, bufs[1].reshape(T, S, E), jnp.maximum(ret, 0).reshape(S, E),
+                   jnp.moveaxis(z_fin, 0, 1).reshape(S, E, 4), t_end, r)
 
 
 def _all_finite(tree: Any) -> Any:
@@ -419,8 +415,10 @@ def _update(spec: KernelSpec, hp: Hyper, physics: Params, seeds: Any, state: Tra
     active = (state.converged_at < 0) & (state.diverged_at < 0) & (
         state.episode < hp.max_episodes)
     z0, noise = episode_noise(spec, hp, seeds, state.episode)
-    s, a, ret, z_fin, _ = rollout(spec, hp, state.params, physics, z0, noise, active)
-    grads = reinforce_gradient(spec, hp, state.params, s, a, ret, active)
+    extras = episode_extras(spec, seeds, state.episode, physics)
+    s, a, ret, z_fin, _, r = rollout(spec, hp, state.params, physics, z0, noise, active,
+                                     extras)
+    grads = reinforce_gradient(spec, hp, state.params, s, a, ret, active, r)
     updates, opt_state = jax.vmap(hp.optimizer().update)(grads, state.opt_state,
                                                          state.params)
     params = optax.apply_updates(state.params, updates)
@@ -434,7 +432,8 @@ def _update(spec: KernelSpec, hp: Hyper, physics: Params, seeds: Any, state: Tra
     params = _where_seed(keep, params, state.params)
     opt_state = _where_seed(keep, opt_state, state.opt_state)
 
-    returns = ret.astype(s.dtype)                         # (S, E) undiscounted
+    # (S, E) undiscounted: the paper's return is the steps survived
+    returns = ret.astype(s.dtype) if r is None else r.sum(axis=0)
     lengths = jnp.minimum(ret + 1, spec.horizon)          # (S, E) steps taken
     recent = state.recent
     for e in range(E):  # ring buffer of the last `window` returns

@@ -23,14 +23,16 @@ import jax.numpy as jnp
 from pendulab.controllers import saturate
 from pendulab.models import Model
 from pendulab.params import Params
-from pendulab.simulation import integrate_held
-from pendulab.virtual_lab.config import LabConfig
-from pendulab.virtual_lab.sensors import (
+from pendulab.sensing import (
+    delay_push,
     filter_rest_state,
     filter_step,
     quantize,
     velocity_filter,
+    warm_filter,
 )
+from pendulab.simulation import integrate_held
+from pendulab.virtual_lab.config import LabConfig
 from pendulab.virtual_lab.taps import tap_impulses
 
 __all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic", "run_kernel",
@@ -85,15 +87,8 @@ def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
 def _warm_filter(z0: jax.Array, shared: dict, s: LoopStatic) -> tuple[jax.Array, jax.Array]:
     """(filter state, last measurement) after the approach before engagement: the
     estimator sees the hand's linear motion to ``z0``, encoder-quantized."""
-    q = shared["q"]
-    pos0, vel0 = jnp.stack([z0[0], z0[2]]), jnp.stack([z0[1], z0[3]])
-    ts = -(s.n_hist - jnp.arange(s.n_hist)) * s.T
-    y_hist = quantize(pos0[None, :] + vel0[None, :] * ts[:, None], q)
-    y_first = y_hist[0] if s.n_hist else quantize(pos0, q)
-    w0 = y_first[:, None] * shared["rest"][None, :]
-    w0 = jax.lax.scan(lambda w, y: (filter_step(w, y, *shared["filter"])[0], None), w0,
-                      y_hist)[0]
-    return w0, (y_hist[-1] if s.n_hist else y_first)
+    return warm_filter(jnp.stack([z0[0], z0[2]]), jnp.stack([z0[1], z0[3]]), shared["q"],
+                       shared["rest"], shared["filter"], s.n_hist, s.T)
 
 
 def _estimate(w, y, y_prev, z, shared: dict, s: LoopStatic):
@@ -122,8 +117,8 @@ def _actuate(u, buf, k, engaged, shared: dict, s: LoopStatic):
     if s.ring:
         buf = buf.at[k % (s.ring + 1)].set(u)
         u = buf[(k - shared["delay"]) % (s.ring + 1)]
-    elif s.delay:
-        u, buf = buf[0], jnp.concatenate([buf[1:], u[None]])
+    else:
+        u, buf = delay_push(buf, u)
     V = saturate(quantize(u, shared["dac"]), shared["vlim"])
     return jnp.where(engaged, V, 0.0), buf
 
