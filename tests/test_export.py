@@ -60,8 +60,21 @@ def odd_policy() -> Policy:
     return Policy(Ws, bs, ["relu", "none", "none"], output_scale=3.0, voltage_limit=6.5)
 
 
+def odd_symmetric_policy() -> Policy:
+    """A trained-shape network exported with the odd symmetry (pendulab.train.transfer):
+    a 72-20 ReLU network, V(-z) = -V(z)."""
+    import pendulab.train as T
+
+    rng = np.random.default_rng(3)
+    layers = [(rng.normal(size=(36, 4)), rng.normal(size=36)),
+              (rng.normal(size=(10, 36)) / 6, rng.normal(size=10)),
+              (rng.normal(size=(2, 10)) / 3, rng.normal(size=2))]
+    return T.export_policy(T.TrainConfig(symmetry="odd").resolved(), layers, {})
+
+
 POLICIES = {
     "paper": paper_policy,
+    "odd_symmetric": odd_symmetric_policy,
     "linear": lambda: linear(K_LQR),
     "linear_as_mlp": lambda: linear_as_mlp(K_LQR),
     "odd": odd_policy,
@@ -293,7 +306,7 @@ def test_matlab_export_runs_in_octave(kind, states, tmp_path):
 
 # -- ONNX -----------------------------------------------------------------------------
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
-@pytest.mark.parametrize("kind", ["paper", "linear", "odd"])
+@pytest.mark.parametrize("kind", ["paper", "linear", "odd", "odd_symmetric"])
 def test_onnx_export_matches_onnxruntime(kind, dtype, states, tmp_path):
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
@@ -369,7 +382,7 @@ def _torch_volts(torch, net, Z, scale=10.0, limit=10.0, row=0):
     return np.clip(scale * out[:, row].numpy(), -limit, limit)
 
 
-@pytest.mark.parametrize("kind", ["paper", "linear_as_mlp", "odd"])
+@pytest.mark.parametrize("kind", ["paper", "linear_as_mlp", "odd", "odd_symmetric"])
 def test_torch_export_loads_into_sequential_and_round_trips(kind, states, tmp_path):
     torch = pytest.importorskip("torch")
     policy = POLICIES[kind]()

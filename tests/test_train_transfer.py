@@ -36,7 +36,7 @@ ALL = dict(model="lab", seeds=(3,), horizon=300, window=20, threshold=250.0,
            randomize={"B_c": 0.5, "K_m": [-0.1, 0.2]}, delay=2, velocity="filter",
            x_resolution=2.27485e-05, alpha_resolution=2 * math.pi / 4096,
            x_noise=1e-4, alpha_noise=2e-3, tap_rate=3.0, tap_angle=0.1, reward_x=0.5,
-           reward_voltage=0.1, x_threshold=0.3)
+           reward_alpha=0.3, reward_voltage=0.1, x_threshold=0.3)
 
 
 def _rollout(cfg: T.TrainConfig, seed: int = 3):
@@ -103,6 +103,7 @@ def _numpy_episode(cfg, layers, z0, extras, odd: bool):
         if not inside:
             return np.array(obs), np.array(volts), np.array(rewards), t
         rewards.append(1 - cfg.reward_x * (z[0] / cfg.x_threshold) ** 2
+                       - cfg.reward_alpha * (z[2] / cfg.alpha_threshold) ** 2
                        - cfg.reward_voltage * (V / cfg.action_scale) ** 2)
         obs.append(observe(z, t + 1))
     return np.array(obs[:-1]), np.array(volts), np.array(rewards), cfg.horizon
@@ -257,3 +258,28 @@ def test_cli_resume_refuses_transfer_options(capsys, tmp_path):
     (tmp_path / "config.toml").write_text("[train]\n")
     code = main(["train", "--resume", str(tmp_path), "--sensors", "rig"])
     assert code == 2 and "--sensors: --resume continues the run" in capsys.readouterr().err
+
+
+def test_recipes_are_valid_and_robust_is_documented():
+    for name in T.PRESETS:
+        T.preset(name).resolved()
+    robust = C.kernel_spec(T.preset("robust").resolved()).transfer
+    assert robust.taps and robust.shaped and robust.symmetry == "odd" and not robust.sensing
+    assert abs(robust.tap_dv - 1.15) < 1e-3  # the energy-calibrated 14 deg push
+    assert T.preset("symmetric") == T.preset("paper").replace(symmetry="odd")
+
+
+def test_plausible_balance_finds_the_worst_corner():
+    from pendulab.controllers import constant
+    from pendulab.lqr import design
+    from pendulab.robustness.plausible import plausible_balance, plausible_corners
+
+    corners = plausible_corners(3, seed=1)
+    assert len(corners) == 3 and corners[0]["B_c"] in (-0.5, 0.5)
+    assert plausible_corners(3, seed=1) == corners
+    good = plausible_balance(design("lab"), corners=3, starts=8, duration=3.0)
+    assert good.worst == 1.0 and good.corners == 4
+    bad = plausible_balance(constant(0.0), corners=2, starts=8, duration=3.0)
+    assert bad.worst == 0.0 and bad.mean == 0.0
+    with pytest.raises(PendulabError, match="^plausible_balance: corners = -1"):
+        plausible_balance(constant(0.0), corners=-1)

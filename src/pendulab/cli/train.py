@@ -95,6 +95,8 @@ _TapAngle = Annotated[str | None, typer.Option(
          "preset: 0.")]
 _RewardX = Annotated[float | None, typer.Option(
     help="Shaped reward: weight of (x / x_threshold)^2; preset: 0 (the paper's).")]
+_RewardAlpha = Annotated[float | None, typer.Option(
+    help="Shaped reward: weight of (alpha / 0.2 rad)^2; preset: 0.")]
 _RewardVoltage = Annotated[float | None, typer.Option(
     help="Shaped reward: weight of (V / 10 V)^2; preset: 0.")]
 _Symmetry = Annotated[str | None, typer.Option(
@@ -122,6 +124,7 @@ def train_cmd(
     tap_rate: _TapRate = None,
     tap_angle: _TapAngle = None,
     reward_x: _RewardX = None,
+    reward_alpha: _RewardAlpha = None,
     reward_voltage: _RewardVoltage = None,
     symmetry: _Symmetry = None,
     out: _Out = None,
@@ -143,6 +146,7 @@ def train_cmd(
                 "checkpoint_every": checkpoint_every, "x_threshold": x_threshold,
                 "randomize": randomize, "sensors": sensors, "delay": delay,
                 "tap_rate": tap_rate, "tap_angle": tap_angle, "reward_x": reward_x,
+                "reward_alpha": reward_alpha,
                 "reward_voltage": reward_voltage, "symmetry": symmetry}
     if resume is not None:
         folder, run = resume, _resumed(resume, preset, settings, out, devices)
@@ -176,6 +180,7 @@ OPTION_NAMES = {"model": "--model", "seeds": "--seeds", "params": "--params",
                 "x_threshold": "--x-threshold", "randomize": "--randomize",
                 "sensors": "--sensors", "delay": "--delay", "tap_rate": "--tap-rate",
                 "tap_angle": "--tap-angle", "reward_x": "--reward-x",
+                "reward_alpha": "--reward-alpha",
                 "reward_voltage": "--reward-voltage", "symmetry": "--symmetry",
                 # set by --sensors rig
                 "velocity": "--sensors", "x_resolution": "--sensors",

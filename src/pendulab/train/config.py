@@ -150,6 +150,7 @@ class TrainConfig:
     tap_rate: float = 0.0           # taps per second (at random steps), each up to ...
     tap_angle: float = 0.0          # ... the push of an energy-calibrated tap of this [rad]
     reward_x: float = 0.0           # r = 1 - reward_x (x/x_threshold)^2
+    reward_alpha: float = 0.0       #       - reward_alpha (alpha/alpha_threshold)^2
     reward_voltage: float = 0.0     #       - reward_voltage (V/action_scale)^2
     symmetry: str = "none"          # none | odd: the policy's mean is odd by construction
     # -- execution (speed and bookkeeping) ---------------------------------------------
@@ -224,7 +225,22 @@ SENSORS: dict[str, dict[str, Any]] = {
             "filter_damping": 0.9, "x_noise": 0.0, "alpha_noise": 0.0},
 }
 
-PRESETS: dict[str, TrainConfig] = {"paper": TrainConfig()}
+#: The recipes: ``paper`` (the paper's algorithm, the default), ``symmetric`` (the paper's
+#: with the odd-symmetric policy) and ``robust`` (trained to survive the rig's tap
+#: protocol; docs/training.md has the measurements behind each choice): 14 deg taps at
+#: random times (0.2 per second, sizes up to that) so that the policy learns to catch
+#: them; an x bound of 0.25 m, tighter than the rig's 0.3 m watchdog, because the rig's
+#: filter and delay add about 15 % to a tap's cart travel; a reward for staying centred
+#: and upright (the paper's reward never penalises the cart's offset, and a pendulum that
+#: deflects further needs more travel to be caught); the odd-symmetric policy (the plant
+#: is symmetric, and so is the protocol's pair of taps); the threshold lowered to the
+#: shaped reward's 1700, which a centred, upright policy earns.
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(),
+    "symmetric": TrainConfig(symmetry="odd"),
+    "robust": TrainConfig(x_threshold=0.25, reward_x=1.0, reward_alpha=2.0, tap_rate=0.2,
+                          tap_angle=math.radians(14), threshold=1700.0, symmetry="odd"),
+}
 
 
 def preset(name: str) -> TrainConfig:
@@ -390,6 +406,6 @@ def _check_transfer(c: _Checker) -> None:
     c.number("filter_damping", 0, 10.0)
     c.number("tap_rate", 0, 1.0 / cfg.h, low_open=False, unit="1/s")
     c.number("tap_angle", 0, math.pi / 2, low_open=False, unit="rad")
-    for name in ("reward_x", "reward_voltage"):
+    for name in ("reward_x", "reward_alpha", "reward_voltage"):
         c.number(name, 0, 1000.0, low_open=False)
     check_choice(c.where, c.name("symmetry"), cfg.symmetry, SYMMETRIES)

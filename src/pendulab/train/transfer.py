@@ -23,13 +23,16 @@ field of :class:`~pendulab.train.config.TrainConfig`:
   :math:`u \sim U(0, 1)`, with :math:`\Delta_{max}` the energy-calibrated push of a tap of
   ``tap_angle`` (:func:`pendulab.sensing.tap_velocity`, the virtual lab's ``energy``
   calibration).
-* **A shaped reward** (``reward_x``, ``reward_voltage``): inside the bounds
+* **A shaped reward** (``reward_x``, ``reward_alpha``, ``reward_voltage``): inside the
+  bounds
 
   .. math:: r_t = 1 - w_x \Big(\frac{x_{t+1}}{x_{thr}}\Big)^2
+      - w_\alpha \Big(\frac{\alpha_{t+1}}{\alpha_{thr}}\Big)^2
       - w_V \Big(\frac{V_t}{c}\Big)^2
 
-  (the paper's ``r_t = 1`` when both weights are 0), which rewards staying centred and
-  penalises effort; the episode still ends when the next state leaves the bounds.
+  (the paper's ``r_t = 1`` when every weight is 0), which rewards staying centred and
+  upright and penalises effort; the episode still ends when the next state leaves the
+  bounds.
 * **An odd-symmetric policy** (``symmetry = "odd"``): the network's mean is
   :math:`\mu(s) = (f_0(s) - f_0(-s)) / 2` and its raw deviation
   :math:`(f_1(s) + f_1(-s)) / 2`, so that :math:`\pi(-a \mid -s) = \pi(a \mid s)`: the
@@ -84,8 +87,8 @@ class Transfer:
     noise standard deviations; ``filt``: the discretised filter's ``(A, B, C, D, rest)``
     as nested tuples (hashable); ``n_hist``: samples of warm-up history; ``tap_prob``,
     ``tap_dv``: the chance of a tap per step and the largest push (rad/s);
-    ``reward_x``, ``reward_voltage``: the shaped reward's weights; ``symmetry``: ``"none"``
-    or ``"odd"``.
+    ``reward_x``, ``reward_alpha``, ``reward_voltage``: the shaped reward's weights;
+    ``symmetry``: ``"none"`` or ``"odd"``.
     """
 
     randomize: tuple[tuple[str, float, float], ...] = ()
@@ -100,6 +103,7 @@ class Transfer:
     reward_x: float = 0.0
     reward_voltage: float = 0.0
     symmetry: str = "none"
+    reward_alpha: float = 0.0
 
     @property
     def sensing(self) -> bool:
@@ -109,7 +113,7 @@ class Transfer:
 
     @property
     def shaped(self) -> bool:
-        return self.reward_x != 0.0 or self.reward_voltage != 0.0
+        return self.reward_x != 0.0 or self.reward_voltage != 0.0 or self.reward_alpha != 0.0
 
     @property
     def taps(self) -> bool:
@@ -145,7 +149,8 @@ def transfer_spec(cfg: Any) -> Transfer:
                     (float(cfg.x_resolution), float(cfg.alpha_resolution)),
                     (float(cfg.x_noise), float(cfg.alpha_noise)), filt, n_hist,
                     float(min(cfg.tap_rate * cfg.h, 1.0)), float(tap_dv),
-                    float(cfg.reward_x), float(cfg.reward_voltage), cfg.symmetry)
+                    float(cfg.reward_x), float(cfg.reward_voltage), cfg.symmetry,
+                    float(cfg.reward_alpha))
 
 
 class Extras(NamedTuple):
@@ -271,6 +276,8 @@ def actuate(st: Sensed, V: Any) -> tuple[Any, Sensed]:
 def reward(tr: Transfer, hp: Any, z_next: Any, V: Any) -> Any:
     """The shaped reward of a step inside the bounds (module docstring)."""
     r = 1.0 - tr.reward_x * jnp.square(z_next[0] / hp.x_threshold)
+    if tr.reward_alpha:
+        r = r - tr.reward_alpha * jnp.square(z_next[2] / hp.alpha_threshold)
     return r - tr.reward_voltage * jnp.square(V / hp.action_scale)
 
 
