@@ -25,9 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import load_note
-
 import pendulab.train as T
+from _common import load_note
 from pendulab.controllers import Policy
 from pendulab.virtual_lab import load_config, parse_taps, run_lab
 
