@@ -52,7 +52,7 @@ from pendulab.virtual_lab.sensors import pendulum_rate
 __all__ = [
     "BoundSettings", "TapTrajectory", "energy_angle",
     "largest_recoverable_deflection", "largest_survivable_kick", "min_peak_travel",
-    "min_travel_for_deflection", "null_controllable_kick", "period_maps",
+    "min_travel_for_deflection", "null_controllable_kick", "period_maps", "total_variation",
 ]
 
 #: Penalty of the exact-penalty merit: above every constraint's multiplier here.
@@ -69,7 +69,11 @@ class BoundSettings:
 
     ``x_limit`` (m), ``alpha_limit`` (rad), ``voltage_limit`` (V), ``control_period`` (s,
     a whole number of plant steps ``h``), ``horizon`` (s, whole periods), ``window`` (s,
-    the peak's latest time), ``terminal_tol`` (rest at the horizon), ``iterations`` (SLP).
+    the peak's latest time), ``terminal_tol`` (rest at the horizon), ``iterations`` (SLP),
+    ``tv_weight`` (objective units per volt: the weight of the voltages' total variation
+    ``sum_k |V_k - V_(k-1)|`` added to every objective; it picks, among the voltage
+    sequences that tie on the bound, the least chattering one, and is small enough to
+    move the bound's value by well under 1 %; 0: none).
     """
 
     x_limit: float = 0.3
@@ -81,6 +85,7 @@ class BoundSettings:
     window: float = 2.0
     terminal_tol: float = 1e-3
     iterations: int = 150
+    tv_weight: float = 1e-5
     model: str = "lab"
     params: Params = field(default_factory=Params)
 
@@ -100,6 +105,7 @@ class BoundSettings:
                      unit="s")
         check_number(w, "terminal_tol", self.terminal_tol, low=0.0, low_open=True)
         check_integer(w, "iterations", self.iterations, low=0, high=10_000)
+        check_number(w, "tv_weight", self.tv_weight, low=0.0, high=1.0)
         get_model(self.model)
 
     @property
@@ -153,6 +159,11 @@ class TapTrajectory:
         """max alpha, in the tap's direction (rad)."""
         return float(np.max(self.z[:, 2]))
 
+    @property
+    def total_variation(self) -> float:
+        """``sum_k |V_k - V_(k-1)|`` (V), :func:`total_variation`."""
+        return total_variation(self.V)
+
 
 @dataclass(frozen=True)
 class _Problem:
@@ -160,6 +171,12 @@ class _Problem:
     dv: float | None          # fixed kick, or None (free, >= 0)
     peak: int | None = None   # k* of the deflection constraint / objective
     theta: float | None = None  # travel with alpha_{k*} >= theta
+
+    @property
+    def rising(self) -> int:
+        """Nodes ``0..k*`` where ``alpha_dot >= 0`` (the deflection problems: the tap's own
+        swing, alpha rising in the kick's direction up to the peak; 0: none)."""
+        return 0 if self.peak is None else self.peak + 1
 
 
 def energy_angle(dv: float, p: Params | None = None) -> float:
@@ -226,6 +243,8 @@ def _violation(pr: _Problem, s: BoundSettings, Z: np.ndarray) -> float:
         v.append(np.max(np.abs(Z[:, 0])) - s.x_limit)
     if pr.theta is not None:
         v.append(pr.theta - Z[pr.peak, 2])
+    if pr.rising:
+        v.append(np.max(-Z[:pr.rising, 3]))
     worst = float(max(v))
     return max(0.0, worst) if math.isfinite(worst) else math.inf  # max(0, nan) is 0
 
@@ -235,6 +254,17 @@ def _objective(pr: _Problem, Z: np.ndarray, dv: float) -> float:
     if pr.kind == "travel":
         return float(np.max(np.abs(Z[:, 0])))
     return -dv if pr.kind == "kick" else -float(Z[pr.peak, 2])
+
+
+def total_variation(V: np.ndarray) -> float:
+    r"""``sum_k |V_k - V_(k-1)|`` (V): how much a voltage sequence chatters."""
+    return float(np.sum(np.abs(np.diff(np.asarray(V, float)))))
+
+
+def _merit(pr: _Problem, s: BoundSettings, Z, U, dv, dmax: float) -> float:
+    """The exact-penalty merit ``J + w_TV TV(U) + M (violation + defect)``."""
+    return (_objective(pr, Z, dv) + s.tv_weight * total_variation(U)
+            + PENALTY * (_violation(pr, s, Z) + dmax))
 
 
 def _defect(step, Z: np.ndarray, U: np.ndarray, dv: float) -> tuple[np.ndarray, float]:
@@ -249,43 +279,81 @@ def _rows(n_var: int, entries: list[tuple[np.ndarray, np.ndarray, np.ndarray]], 
     return scipy.sparse.csr_matrix((v, (r, c)), shape=(n_rows, n_var))
 
 
-def _layout(N: int) -> tuple[int, int, int, int, int]:
-    """Offsets of ``dz``, ``du``, ``ddv``, ``s``, ``sigma`` in the LP's variables."""
-    iu = 4 * (N + 1)
-    return 0, iu, iu + N, iu + N + 1, iu + N + 2
+@dataclass(frozen=True)
+class _Layout:
+    """Offsets of ``dz`` ((N+1) x 4), ``du`` (N), ``ddv``, ``s`` (the travel bound),
+    ``sigma`` (the penalised violation) and ``w`` (``nw``: ``w_k >= |V_k - V_(k-1)|``,
+    the total variation's epigraph; none without its weight) in the LP's variables."""
+
+    N: int
+    nw: int
+
+    @property
+    def iz(self) -> int:
+        return 0
+
+    @property
+    def iu(self) -> int:
+        return 4 * (self.N + 1)
+
+    @property
+    def idv(self) -> int:
+        return self.iu + self.N
+
+    @property
+    def i_s(self) -> int:
+        return self.idv + 1
+
+    @property
+    def isg(self) -> int:
+        return self.idv + 2
+
+    @property
+    def iw(self) -> int:
+        return self.idv + 3
+
+    @property
+    def n_var(self) -> int:
+        return self.iw + self.nw
 
 
-def _equalities(N: int, Z, dv, A, B, d):
+def _layout(s: BoundSettings) -> _Layout:
+    return _Layout(s.n, s.n - 1 if s.tv_weight > 0 else 0)
+
+
+def _equalities(L: _Layout, Z, dv, A, B, d):
     """``zbar_0 + dz_0 = e_4 (dv + ddv)`` and ``dz_{k+1} - A_k dz_k - B_k du_k = d_k``."""
-    iz, iu, idv, _, isg = _layout(N)
+    N, iz, iu = L.N, L.iz, L.iu
     k, i = np.repeat(np.arange(N), 4), np.tile(np.arange(4), N)
     rows = 4 + 4 * k + i
     eq = [(np.arange(4), iz + np.arange(4), np.ones(4)),
-          (np.array([3]), np.array([idv]), -np.ones(1)),
+          (np.array([3]), np.array([L.idv]), -np.ones(1)),
           (rows, iz + 4 * (k + 1) + i, np.ones(4 * N)), (rows, iu + k, -B.reshape(-1))]
     eq += [(rows, iz + 4 * k + j, -A[:, :, j].reshape(-1)) for j in range(4)]
     b = np.concatenate([np.array([0.0, 0.0, 0.0, dv]) - Z[0], d.reshape(-1)])
-    return _rows(isg + 1, eq, 4 * (N + 1)), b
+    return _rows(L.n_var, eq, 4 * (N + 1)), b
 
 
-def _inequalities(pr: _Problem, s: BoundSettings, Z):
+def _inequalities(pr: _Problem, s: BoundSettings, L: _Layout, Z, U):
     """``+-x_k <= X + sigma`` (``<= s`` for travel), ``+-alpha_k <= A + sigma``,
-    ``+-z_{N,i} <= tol + sigma`` (i = 1..3), ``-alpha_{k*} <= -theta + sigma``."""
-    N = s.n
-    iz, _, _, i_s, isg = _layout(N)
+    ``+-z_{N,i} <= tol + sigma`` (i = 1..3), ``-alpha_{k*} <= -theta + sigma``,
+    ``-alpha_dot_k <= sigma`` (k <= k*: the tap's own swing) and
+    ``+-(V_k - V_(k-1)) <= w_k``."""
+    N, iz, isg = L.N, L.iz, L.isg
     nodes = np.arange(N + 1)
     ub, b, r0 = [], [], 0
 
-    def add(cols, coef, slack_col, rhs):
+    def add(cols, coef, slack_cols, rhs):
         nonlocal r0
         rr = r0 + np.arange(len(cols))
-        ub.extend([(rr, cols, coef), (rr, np.full(len(cols), slack_col), -np.ones(len(cols)))])
+        ub.extend([(rr, cols, coef), (rr, np.broadcast_to(slack_cols, rr.shape),
+                                      -np.ones(len(cols)))])
         b.append(rhs)
         r0 += len(cols)
 
     travel = pr.kind == "travel"
     for sign in (1.0, -1.0):
-        add(iz + 4 * nodes, np.full(N + 1, sign), i_s if travel else isg,
+        add(iz + 4 * nodes, np.full(N + 1, sign), L.i_s if travel else isg,
             (0.0 if travel else s.x_limit) - sign * Z[:, 0])
         add(iz + 4 * nodes + 2, np.full(N + 1, sign), isg, s.alpha_limit - sign * Z[:, 2])
         add(iz + 4 * N + np.arange(1, 4), np.full(3, sign), isg,
@@ -293,19 +361,30 @@ def _inequalities(pr: _Problem, s: BoundSettings, Z):
     if pr.theta is not None:
         add(np.array([iz + 4 * pr.peak + 2]), -np.ones(1), isg,
             np.array([Z[pr.peak, 2] - pr.theta]))
-    return _rows(isg + 1, ub, r0), np.concatenate(b)
+    if pr.rising:
+        k = np.arange(pr.rising)
+        add(iz + 4 * k + 3, -np.ones(pr.rising), isg, Z[k, 3])
+    if L.nw:
+        # sign (du_k - du_{k-1}) - w_k <= -sign (U_k - U_{k-1}); two columns per row
+        k = np.arange(1, N)
+        for sign in (1.0, -1.0):
+            add(L.iu + k, np.full(N - 1, sign), L.iw + k - 1, -sign * np.diff(U))
+            rr = r0 - (N - 1) + np.arange(N - 1)
+            ub.append((rr, L.iu + k - 1, np.full(N - 1, -sign)))
+    return _rows(L.n_var, ub, r0), np.concatenate(b)
 
 
 def _lp(pr: _Problem, s: BoundSettings, Z, U, dv, A, B, d, rho: float):
-    r"""One linear program in ``y = (dz (N+1)x4, du N, ddv, s, sigma)``: minimise
-    ``J + M sigma`` subject to :func:`_equalities`, :func:`_inequalities` and the trust
-    region ``|du| <= rho``, ``|ddv| <= KICK_PER_VOLT rho``. Returns the stepped
+    r"""One linear program in ``y = (dz (N+1)x4, du N, ddv, s, sigma, w)``: minimise
+    ``J + w_TV sum w + M sigma`` subject to :func:`_equalities`, :func:`_inequalities` and
+    the trust region ``|du| <= rho``, ``|ddv| <= KICK_PER_VOLT rho``. Returns the stepped
     ``(Z, U, dv)`` and the predicted merit."""
-    N = s.n
-    iz, iu, idv, i_s, isg = _layout(N)
+    L = _layout(s)
+    N, iz, iu, idv, i_s, isg = L.N, L.iz, L.iu, L.idv, L.i_s, L.isg
     travel = pr.kind == "travel"
-    c = np.zeros(isg + 1)
+    c = np.zeros(L.n_var)
     c[isg] = PENALTY
+    c[L.iw:] = s.tv_weight
     c[i_s if travel else (idv if pr.kind == "kick" else iz + 4 * pr.peak + 2)] = (
         1.0 if travel else -1.0)
     vl = s.voltage_limit
@@ -315,8 +394,9 @@ def _lp(pr: _Problem, s: BoundSettings, Z, U, dv, A, B, d, rho: float):
     bounds.append((0.0, 0.0) if pr.dv is not None else
                   (max(-dv, -rdv), rdv if math.isfinite(rdv) else None))
     bounds += [(0.0, None) if travel else (0.0, 0.0), (0.0, None)]
-    A_eq, b_eq = _equalities(N, Z, dv, A, B, d)
-    A_ub, b_ub = _inequalities(pr, s, Z)
+    bounds += [(0.0, None)] * L.nw
+    A_eq, b_eq = _equalities(L, Z, dv, A, B, d)
+    A_ub, b_ub = _inequalities(pr, s, L, Z, U)
     # HiGHS's simplex occasionally stalls on these (badly scaled: the unstable mode grows
     # ~e^(4.8 t)); its interior-point method then solves them
     for method in ("highs", "highs-ipm"):
@@ -329,14 +409,15 @@ def _lp(pr: _Problem, s: BoundSettings, Z, U, dv, A, B, d, rho: float):
     y = res.x
     Zn, dvn = Z + y[:iu].reshape(N + 1, 4), dv + y[idv]
     pred = y[i_s] if travel else _objective(pr, Zn, dvn)
-    return Zn, U + y[iu:idv], dvn, pred + PENALTY * y[isg]
+    return (Zn, U + y[iu:idv], dvn,
+            pred + s.tv_weight * float(np.sum(y[L.iw:])) + PENALTY * y[isg])
 
 
 def _slp(pr: _Problem, s: BoundSettings, Z, U, dv, rho0: float = 1.0):
     """Sequential linear programming with a trust region; returns (Z, U, dv, iterations)."""
     _, jac, step = period_maps(s)
     d, dmax = _defect(step, Z, U, dv)
-    phi = _objective(pr, Z, dv) + PENALTY * (_violation(pr, s, Z) + dmax)
+    phi = _merit(pr, s, Z, U, dv, dmax)
     rho, it = rho0, 0
     while it < s.iterations and rho > 1e-7 and math.isfinite(phi):
         it += 1
@@ -350,7 +431,7 @@ def _slp(pr: _Problem, s: BoundSettings, Z, U, dv, rho0: float = 1.0):
         if phi - pred <= 1e-10 * max(1.0, abs(phi)):
             break
         dn, dnmax = _defect(step, Zn, Un, dvn)
-        phin = _objective(pr, Zn, dvn) + PENALTY * (_violation(pr, s, Zn) + dnmax)
+        phin = _merit(pr, s, Zn, Un, dvn, dnmax)
         ratio = (phi - phin) / (phi - pred)
         if math.isfinite(phin) and ratio > 0.1:
             Z, U, dv, d, phi = Zn, Un, dvn, dn, phin

@@ -180,7 +180,8 @@ def plot_curves(metrics: dict[int, dict[str, np.ndarray]], cfg: Any, path: Path,
     ax.axhline(cfg.threshold, color="tab:red", ls="--", lw=1.0,
                label=f"threshold {cfg.threshold:g}")
     ax.set_xlabel("episode")
-    ax.set_ylabel("return (steps balanced)")
+    shaped = any(getattr(cfg, w, 0.0) for w in ("reward_x", "reward_alpha", "reward_voltage"))
+    ax.set_ylabel("return (shaped reward)" if shaped else "return (steps balanced)")
     ax.set_ylim(0, cfg.horizon * 1.05)
     ax.set_title(f"REINFORCE on the {cfg.model} model: return per episode (thin) and mean "
                  f"of the last {cfg.window} (thick); lr {cfg.learning_rate:g}", fontsize=10)
