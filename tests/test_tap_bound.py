@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -10,7 +11,7 @@ import pytest
 
 from pendulab.errors import PendulabError
 from pendulab.robustness import tap_bound as tb
-from pendulab.robustness.tap_lqr import tap_survival, tune_tap_lqr, verify
+from pendulab.robustness.tap_lqr import plot_tap_trajectory, tap_survival, tune_tap_lqr, verify
 
 #: Coarse but honest: 20 ms periods over 2.5 s keep each problem to about a second.
 COARSE = tb.BoundSettings(control_period=0.02, h=0.002, horizon=2.0, window=1.2,
@@ -47,18 +48,122 @@ def test_absurd_tap_not_recoverable():
     assert not (r.recovered and r.value <= 0.3)
 
 
-def test_kick_bound_below_analytic(small_tap):
-    r = tb.largest_survivable_kick(COARSE)
+@pytest.fixture(scope="module")
+def max_kick():
+    return tb.largest_survivable_kick(COARSE)
+
+
+def test_kick_bound_below_analytic(max_kick):
+    r = max_kick
     assert r.recovered and 0.5 < r.kick < tb.null_controllable_kick(COARSE)
     assert abs(r.peak_x - 0.3) < 1e-6          # the track binds
     assert 0 < tb.energy_angle(r.kick) < math.radians(25)
+
+
+def test_tv_term_keeps_the_value_and_removes_the_chatter(small_tap):
+    bare = tb.min_peak_travel(0.5, replace(COARSE, tv_weight=0.0))
+    assert abs(small_tap.value - bare.value) < 0.01 * bare.value
+    assert small_tap.total_variation < 0.5 * bare.total_variation
+
+
+@pytest.fixture(scope="module")
+def closed_loop_10deg():
+    return tb.min_travel_for_deflection(math.radians(10.0), settings=COARSE)
+
+
+def test_closed_loop_deflection_is_the_taps_own_swing(closed_loop_10deg, small_tap, tmp_path):
+    r, theta = closed_loop_10deg, math.radians(10.0)
+    k = r.peak_index
+    assert r.recovered and r.value < 0.3
+    # alpha rises from the tap to the peak node (no swing the other way first), reaching
+    # theta within the calibration window
+    assert np.all(r.z[:k + 1, 3] >= -1e-6) and np.all(np.diff(r.z[:k + 1, 2]) >= -1e-8)
+    assert r.z[k, 2] >= theta - 1e-6 and r.t[k] <= COARSE.window + 1e-9
+    plot_tap_trajectory([small_tap, r], tmp_path / "t.png")
+    assert (tmp_path / "t.png").stat().st_size > 1000
+
+
+@pytest.fixture(scope="module")
+def max_deflection():
+    return tb.largest_recoverable_deflection(COARSE)
+
+
+def test_largest_deflection_rises_and_the_track_binds(max_deflection):
+    r = max_deflection
+    k = r.peak_index
+    assert r.recovered and np.all(r.z[:k + 1, 3] >= -1e-6)
+    assert math.radians(10.0) < r.value < COARSE.alpha_limit   # below the watchdog's cap
+    assert abs(r.peak_x - 0.3) < 1e-5                           # the track binds
+    assert r.value <= r.linear_value + 0.02
+
+
+@pytest.fixture
+def cli(monkeypatch):
+    """``main``, with ``tap-bound`` registered for the test where the app lacks it."""
+    from pendulab.cli import app, main
+    from pendulab.cli.tap_bound import tap_bound_cmd
+
+    if not any(c.name == "tap-bound" for c in app.registered_commands):
+        monkeypatch.setattr(app, "registered_commands", list(app.registered_commands))
+        app.command("tap-bound")(tap_bound_cmd)
+    return main
+
+
+def test_cli_writes_json_md_png(cli, tmp_path, capsys, monkeypatch, max_kick, small_tap,
+                                max_deflection, closed_loop_10deg):
+    # the command's own work is the four solves the tests above check: reuse them (the
+    # settings are --quick's but for the horizon and iterations), check what it writes
+    import pendulab.cli.tap_bound as cmd
+
+    monkeypatch.setattr(cmd, "QUICK", {"control_period": COARSE.control_period,
+                                       "h": COARSE.h, "window": COARSE.window})
+    seen = {}
+
+    def solved(name, r):
+        def f(*args, settings=None, **kw):
+            seen[name] = settings if settings is not None else args[-1]
+            return r
+        return f
+
+    monkeypatch.setattr(tb, "largest_survivable_kick", solved("kick", max_kick))
+    monkeypatch.setattr(tb, "min_peak_travel", solved("travel", small_tap))
+    monkeypatch.setattr(tb, "largest_recoverable_deflection", solved("dfl", max_deflection))
+    monkeypatch.setattr(tb, "min_travel_for_deflection", solved("cl", closed_loop_10deg))
+    out = tmp_path / "b"
+    assert cli(["tap-bound", "--out", str(out), "--angle", "10deg", "--quick",
+                "--horizon", "2"]) == 0
+    assert {s.horizon for s in seen.values()} == {2.0} and len(seen) == 4
+    assert seen["cl"].x_limit == 0.3 and seen["cl"].voltage_limit == 10.0
+    doc = json.loads((out / "bound.json").read_text())
+    cl = doc["closed_loop"]
+    assert cl["angle_deg"] == pytest.approx(10.0) and cl["survivable"] is True
+    assert cl["min_travel"]["value"] == closed_loop_10deg.value
+    assert doc["energy"]["largest_kick"]["recovered"] and 15 < doc["energy"]["energy_deg"] < 20
+    assert cl["largest_deflection"]["value_deg"] == pytest.approx(
+        math.degrees(max_deflection.value))
+    assert "| problem |" in (out / "bound.md").read_text()
+    assert (out / "bound.png").stat().st_size > 1000
+    assert "bound.json" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["--angle", "abc"], "--angle = 'abc' is out of range"),
+    (["--angle", "25deg"], "--angle = 25deg is out of range"),
+    (["--horizon", "0.015", "--quick"], "--horizon = 0.015 is out of range"),
+    (["--preset", "nope"], "--preset = 'nope' is out of range"),
+])
+def test_cli_bad_input_is_one_line(cli, tmp_path, capsys, argv, words):
+    assert cli(["tap-bound", "--out", str(tmp_path / "o"), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err and "Traceback" not in err
 
 
 def test_bad_inputs_one_line():
     for call in (lambda: tb.BoundSettings(x_limit=-1), lambda: tb.BoundSettings(horizon=0.015),
                  lambda: tb.min_peak_travel(float("nan")),
                  lambda: tb.min_travel_for_deflection(0.0),
-                 lambda: tb.energy_angle(50.0),
+                 lambda: tb.energy_angle(50.0), lambda: tb.BoundSettings(tv_weight=-1),
+                 lambda: tb.largest_recoverable_deflection(COARSE, dv=-1.0),
                  lambda: tune_tap_lqr(dims=("theta",)), lambda: tune_tap_lqr(rounds=-1),
                  lambda: tap_survival({})):
         with pytest.raises(PendulabError) as err:

@@ -267,6 +267,8 @@ def test_recipes_are_valid_and_robust_is_documented():
     assert robust.taps and robust.shaped and robust.symmetry == "odd" and not robust.sensing
     assert abs(robust.tap_dv - 1.15) < 1e-3  # the energy-calibrated 14 deg push
     assert T.preset("symmetric") == T.preset("paper").replace(symmetry="odd")
+    box = {k: [-w, w] for k, w in T.preset("robust").randomize.items()}
+    assert box == parse_randomize("atlas")  # the plausible-uncertainty table
 
 
 def test_plausible_balance_finds_the_worst_corner():

@@ -9,23 +9,32 @@ controller produces one), RK4 with step ``h``. *Recovered*: ``|x_k| <= X`` (0.3 
 (``|x_dot|, |alpha|, |alpha_dot| <= tol``, the cart anywhere on the track). Problems:
 :func:`min_peak_travel` (``min max|x|`` for a given ``dv``), :func:`largest_survivable_kick`
 (``max dv``: the energy calibration, :func:`energy_angle`),
-:func:`largest_recoverable_deflection` (``max alpha_{k*}``, ``t_{k*} <= window``, any
-``dv``) and :func:`min_travel_for_deflection` (``min max|x|`` with ``alpha_{k*} >= theta``:
-a closed-loop-calibrated ``theta`` tap is survivable by some controller iff it is
-``<= X``; any recovered trajectory is realisable by a feedback law that tracks it).
+:func:`largest_recoverable_deflection` (``max alpha_{k*}``) and
+:func:`min_travel_for_deflection` (``min max|x|`` with ``alpha_{k*} >= theta``): the
+closed-loop calibration, whose deflection is the tap's own swing, so ``alpha`` rises from
+the tap to the peak node, ``alpha_dot_k >= 0`` for ``k <= k*``, ``t_{k*} <= window``
+(2 s, :data:`pendulab.virtual_lab.taps.CALIBRATION_WINDOW`; without it an optimum may
+swing the pendulum the other way first and reach ``theta`` on the back swing). A
+closed-loop-calibrated ``theta`` tap is survivable by some controller iff the least
+travel is ``<= X``; any recovered trajectory is realisable by a feedback law that tracks
+it. Every objective carries a small total-variation term ``w_TV sum_k |V_k - V_(k-1)|``
+(``BoundSettings.tv_weight``): where no constraint binds the optimal voltages are not
+unique, and it picks the least chattering ones without moving the bound's value.
 
 Solved first on the linearisation at upright, where each problem is one linear program
 (HiGHS) with a *global* optimum, then on the nonlinear plant by sequential linear
 programming on a multiple-shooting transcription started there:
 
 .. math::
-    \min_{\delta} J + M\sigma \quad\text{s.t.}\quad
+    \min_{\delta} J + w_{TV} \sum_k w_k + M\sigma \quad\text{s.t.}\quad
     \delta z_{k+1} = A_k \delta z_k + B_k \delta u_k + F(\bar z_k, \bar u_k) - \bar z_{k+1},
-    \quad g(\bar z + \delta z) \le \sigma,\quad |\delta u_k| \le \rho,
+    \quad g(\bar z + \delta z) \le \sigma,\quad \pm(u_k - u_{k-1}) \le w_k,
+    \quad |\delta u_k| \le \rho,
 
 ``A_k, B_k`` the JAX Jacobians of the RK4 period map ``F`` (the core's model and
-integrator), a step accepted when the merit ``J + M (violation + defect)`` falls by a tenth
-of the predicted fall, ``rho`` (V) cut otherwise: a local optimum of the nonlinear plant.
+integrator), ``u_k = ubar_k + delta u_k``, a step accepted when the merit
+``J + w_TV TV(u) + M (violation + defect)`` falls by a tenth of the predicted fall, ``rho``
+(V) cut otherwise: a local optimum of the nonlinear plant.
 Checks: :func:`pendulab.robustness.tap_lqr.verify` (diffrax replay, LQR hand-over),
 :func:`null_controllable_kick`; figure: :func:`pendulab.robustness.tap_lqr.plot_tap_trajectory`.
 """
@@ -489,8 +498,10 @@ def largest_survivable_kick(settings: BoundSettings | None = None) -> TapTraject
     return _solve(_Problem("kick", None), (settings or BoundSettings()), "max-kick")
 
 
-def _scan_peaks(pr: _Problem, s: BoundSettings, better) -> int:
-    """``k*`` of the best linear optimum over peak times on a grid within the window."""
+def _scan_peaks(pr: _Problem, s: BoundSettings) -> int:
+    """``k*`` of the best linear optimum over peak times on a grid within the window, the
+    earliest of ties (with no kick the problem is invariant to waiting at rest, so every
+    late enough ``k*`` ties; the earliest leaves the most time to recover)."""
     last = round(s.window / s.control_period)
     grid = np.unique(np.linspace(1, last, min(last, 21)).round().astype(int))
     best, best_k = None, int(grid[-1])
@@ -500,36 +511,38 @@ def _scan_peaks(pr: _Problem, s: BoundSettings, better) -> int:
         if _violation(q, s, Z) > FEASIBLE_TOL:
             continue
         v = _objective(q, Z, dv)
-        if best is None or better(v, best):
+        if best is None or v < best - 1e-7 * max(1.0, abs(best)):
             best, best_k = v, int(k)
     return best_k
 
 
-def largest_recoverable_deflection(settings: BoundSettings | None = None) -> TapTrajectory:
-    r"""``max alpha_{k*}`` over kicks ``dv >= 0`` and recovered trajectories, the peak
-    within ``window`` (``value``, rad): the largest deflection of a tap that some
-    controller recovers. Capped by ``alpha_limit`` (the watchdog); with the cap lifted it
-    is the track and the voltage that bind."""
+def _kick(where: str, dv: float | None) -> float | None:
+    return None if dv is None else check_number(where, "dv", dv, low=0.0, high=100.0,
+                                                unit="rad/s")
+
+
+def largest_recoverable_deflection(settings: BoundSettings | None = None,
+                                   dv: float | None = None) -> TapTrajectory:
+    r"""``max alpha_{k*}`` over recovered trajectories whose ``alpha`` rises from the tap
+    to the peak node ``k*`` (``alpha_dot_k >= 0``, ``k <= k*``, ``t_{k*} <= window``),
+    after the kick ``dv`` (rad/s; None: any ``dv >= 0``): ``value`` (rad), the largest
+    closed-loop deflection (the tap's own swing) that some controller recovers. Capped
+    by ``alpha_limit`` (the watchdog); below it the track binds."""
     s = (settings or BoundSettings())
-    pr = _Problem("deflection", None)
-    # among peak times the linear plant ties on (the cap binds), the latest leaves the
-    # most time to get there with the least travel
-    k = _scan_peaks(pr, s, lambda v, b: v <= b + 1e-9)
-    return _solve(replace(pr, peak=k), s, "max-deflection")
+    pr = _Problem("deflection", _kick("largest_recoverable_deflection", dv))
+    return _solve(replace(pr, peak=_scan_peaks(pr, s)), s, "max-deflection")
 
 
 def min_travel_for_deflection(theta: float, dv: float | None = None,
                               settings: BoundSettings | None = None) -> TapTrajectory:
-    r"""The least peak travel (``value``, m) of a recovered trajectory whose deflection
-    reaches ``theta`` (rad) within ``window``, after the kick ``dv`` (None: any
-    ``dv >= 0``). A closed-loop-calibrated ``theta`` tap is survivable by some controller
-    iff ``recovered`` and ``value <= x_limit``."""
+    r"""The least peak travel (``value``, m) of a recovered trajectory whose ``alpha``
+    rises from the tap to ``theta`` (rad) at a node ``k*`` within ``window``
+    (``alpha_dot_k >= 0`` for ``k <= k*``: the tap's own swing, as the closed-loop
+    calibration measures it), after the kick ``dv`` (None: any ``dv >= 0``). A
+    closed-loop-calibrated ``theta`` tap is survivable by some controller iff
+    ``recovered`` and ``value <= x_limit``."""
     s = (settings or BoundSettings())
     theta = check_number("min_travel_for_deflection", "theta", theta, low=0.0,
                          high=math.pi, low_open=True, unit="rad")
-    if dv is not None:
-        dv = check_number("min_travel_for_deflection", "dv", dv, low=0.0, high=100.0,
-                          unit="rad/s")
-    pr = _Problem("travel", dv, theta=theta)
-    k = _scan_peaks(pr, s, lambda v, b: v < b - 1e-9)
-    return _solve(replace(pr, peak=k), s, "min-travel-deflection")
+    pr = _Problem("travel", _kick("min_travel_for_deflection", dv), theta=theta)
+    return _solve(replace(pr, peak=_scan_peaks(pr, s)), s, "min-travel-deflection")

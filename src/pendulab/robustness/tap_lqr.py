@@ -53,6 +53,9 @@ from pendulab.virtual_lab.taps import CALIBRATION_WINDOW
 __all__ = ["DIMS", "Replay", "TapCandidate", "TapLQR", "closed_loop_angle",
            "plot_tap_trajectory", "tap_survival", "tune_tap_lqr", "verify"]
 
+#: The :class:`TapTrajectory` problems with a peak node ``k*`` (the deflection ones).
+_PEAK_PROBLEMS = ("max-deflection", "min-travel-deflection")
+
 #: The searchable weights, in the order of ``Q``.
 DIMS: tuple[str, ...] = ("x", "x_dot", "alpha", "alpha_dot")
 
@@ -324,7 +327,8 @@ def verify(traj: TapTrajectory, handover: float = 5.0) -> Replay:
 def plot_tap_trajectory(trajs: TapTrajectory | list[TapTrajectory], path,
                         labels: list[str] | None = None) -> None:
     """PNG: cart position, pendulum angle (deg) and voltage against time for each
-    trajectory, with the watchdog's limits dashed red and the voltage limit."""
+    trajectory, with the watchdog's limits dashed red and the voltage limit; a dot marks
+    the deflection problems' peak node."""
     trajs = [trajs] if isinstance(trajs, TapTrajectory) else list(trajs)
     if not trajs:
         raise PendulabError("plot_tap_trajectory: give at least one trajectory")
@@ -333,9 +337,13 @@ def plot_tap_trajectory(trajs: TapTrajectory | list[TapTrajectory], path,
     plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(7.5, 7), sharex=True)
     for tr, lab in zip(trajs, labels, strict=True):
-        axes[0].plot(tr.t, tr.z[:, 0], label=lab)
-        axes[1].plot(tr.t, np.degrees(tr.z[:, 2]))
-        axes[2].step(tr.t[:-1], tr.V, where="post")
+        line, = axes[0].plot(tr.t, tr.z[:, 0], label=lab)
+        axes[1].plot(tr.t, np.degrees(tr.z[:, 2]), color=line.get_color())
+        if tr.problem in _PEAK_PROBLEMS:
+            # the deflection problems' peak node k*: alpha rises to it (the tap's swing)
+            k = tr.peak_index
+            axes[1].plot(tr.t[k], np.degrees(tr.z[k, 2]), "o", color=line.get_color(), ms=4)
+        axes[2].step(tr.t[:-1], tr.V, where="post", color=line.get_color(), lw=1.0)
     draw_bounds(axes[0], s.x_limit)
     draw_bounds(axes[1], math.degrees(s.alpha_limit))
     draw_bounds(axes[2], s.voltage_limit)

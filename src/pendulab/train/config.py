@@ -234,12 +234,18 @@ SENSORS: dict[str, dict[str, Any]] = {
 #: and upright (the paper's reward never penalises the cart's offset, and a pendulum that
 #: deflects further needs more travel to be caught); the odd-symmetric policy (the plant
 #: is symmetric, and so is the protocol's pair of taps); the threshold lowered to the
-#: shaped reward's 1700, which a centred, upright policy earns.
+#: shaped reward's 1700, which a centred, upright policy earns; randomized plants over
+#: the plausible-uncertainty box (``robustness/uncertainty.toml``, copied here because
+#: training sits below robustness; a test checks they agree), at no measurable cost.
+PLAUSIBLE_BOX: dict[str, float] = {
+    "m_c": 0.02, "m_p": 0.02, "l_p": 0.02, "g": 0.001, "r_mp": 0.01, "R_m": 0.15,
+    "B_p": 0.5, "B_c": 0.5, "K_g": 0.01, "K_m": 0.1, "K_t": 0.1, "J_m": 0.2}
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(),
     "symmetric": TrainConfig(symmetry="odd"),
     "robust": TrainConfig(x_threshold=0.25, reward_x=1.0, reward_alpha=2.0, tap_rate=0.2,
-                          tap_angle=math.radians(14), threshold=1700.0, symmetry="odd"),
+                          tap_angle=math.radians(14), threshold=1700.0, symmetry="odd",
+                          randomize=dict(PLAUSIBLE_BOX)),
 }
 
 
