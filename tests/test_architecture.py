@@ -40,6 +40,7 @@ LAYERS: list[list[str]] = [
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
      "pendulab.virtual_lab", "pendulab.baselines"],
     ["pendulab.robustness"],
+    ["pendulab.compare"],
     ["pendulab.study", "pendulab.export"],
     ["pendulab.cli pendulab.__main__", "pendulab"],
 ]

@@ -283,5 +283,5 @@ def test_plausible_balance_finds_the_worst_corner():
     assert good.worst == 1.0 and good.corners == 4
     bad = plausible_balance(constant(0.0), corners=2, starts=8, duration=3.0)
     assert bad.worst == 0.0 and bad.mean == 0.0
-    with pytest.raises(PendulabError, match="^plausible_balance: corners = -1"):
+    with pytest.raises(PendulabError, match=r"^plausible_balance: corners = -1"):
         plausible_balance(constant(0.0), corners=-1)

@@ -18,6 +18,7 @@ from typer.exceptions import TyperException
 
 from pendulab._internal.version import VERSION
 from pendulab.cli.atlas import atlas_cmd
+from pendulab.cli.compare import compare_cmd
 from pendulab.cli.evaluate import evaluate_cmd
 from pendulab.cli.export import export_cmd, import_torch_cmd
 from pendulab.cli.lab import lab_cmd
@@ -62,6 +63,7 @@ app.command("evaluate")(evaluate_cmd)
 app.command("lab")(lab_cmd)
 app.command("atlas")(atlas_cmd)
 app.command("margins")(margins_cmd)
+app.command("compare")(compare_cmd)
 app.command("roa")(roa_cmd)
 app.command("reproduce")(reproduce_cmd)
 app.command("export")(export_cmd)

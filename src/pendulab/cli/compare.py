@@ -1,0 +1,73 @@
+"""``pendulab compare``: training recipes compared on the rig's protocol
+(``docs/compare.md``).
+
+:func:`compare_cmd` parses the options into a
+:class:`~pendulab.compare.config.CompareConfig` (every bad option is one line, before
+anything runs) and calls :func:`pendulab.compare.compare`, which trains, judges and
+reports into ``--out``; rerun the same command to resume an interrupted comparison.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+__all__ = ["compare_cmd"]
+
+_RECIPE_HELP = ("Recipe, repeatable: a REINFORCE preset (paper, robust, symmetric, ...), "
+                "ppo (the sb3 extra), lqr, lqr-taps. Default: paper, ppo, lqr.")
+_MODEL_HELP = ("Model the recipes are trained (or the LQRs designed) on, repeatable; "
+               "default lab. Every controller is evaluated on lab, lti and these.")
+
+
+def compare_cmd(
+    recipe: Annotated[list[str] | None, typer.Option("--recipe", help=_RECIPE_HELP)] = None,
+    model: Annotated[list[str] | None, typer.Option("--model", help=_MODEL_HELP)] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="Seeds of the seeded recipes: 0-7, 0,3,5 or 0-3,8; default 0-7 (--quick: "
+             "0-1).")] = None,
+    out: Annotated[Path, typer.Option(help="Run folder (new, or one to resume).")
+                   ] = Path("compare"),
+    quick: Annotated[bool, typer.Option(
+        "--quick", help="Cheap settings: a smoke run whose numbers are coarse "
+                        "(docs/compare.md).")] = False,
+    episodes: Annotated[int | None, typer.Option(
+        help="REINFORCE's episode limit per seed (default: the preset's; --quick 8000).")
+                        ] = None,
+    ppo_timesteps: Annotated[int | None, typer.Option(
+        help="PPO's timestep limit per seed (default: the baseline's; --quick 50000).")
+                             ] = None,
+    progress: Annotated[bool, typer.Option(help="Training progress bars on stderr.")
+                        ] = False,
+) -> None:
+    """Train every recipe on every model for every seed, judge each controller on the
+    virtual lab's +/-14 deg tap protocol (both calibrations), the cross-evaluation,
+    margins and the atlas, and aggregate over seeds (IQM, stratified bootstrap,
+    probability of improvement).
+
+    Writes report.md, results.json, results.csv and figures into --out.
+    """
+    from pendulab.compare import CompareConfig, compare
+    from pendulab.compare.config import parse_seeds
+    from pendulab.errors import PendulabError
+
+    if out.exists() and not out.is_dir():
+        raise PendulabError(f"--out {out}: exists and is not a folder")
+    chosen = parse_seeds(seeds) if seeds is not None else (
+        (0, 1) if quick else tuple(range(8)))
+    cfg = CompareConfig(recipes=tuple(recipe or ("paper", "ppo", "lqr")),
+                        models=tuple(model or ("lab",)), seeds=chosen, quick=quick,
+                        max_episodes=episodes, ppo_timesteps=ppo_timesteps).resolved()
+    result = compare(cfg, out, progress=progress,
+                     log=lambda line: print(f"compare: {line}", file=sys.stderr, flush=True))
+    agg = result.aggregate
+    for r in agg["recipes"]:
+        e = agg["table"][r]["energy_survived"]["all"]
+        c = agg["table"][r]["closed_survived"]["all"]
+        typer.echo(f"{r}: +/-14 deg protocol survived (IQM over seeds) energy "
+                   f"{e['iqm']:.2f}, closed-loop {c['iqm']:.2f}")
+    typer.echo(f"wrote {len(result.files)} files into {out} (report.md, results.csv, ...) "
+               f"in {result.wall_time_s:.0f} s")

@@ -1,0 +1,195 @@
+"""The comparison (pendulab.compare): its statistics against a direct computation, a
+real judgement of the LQR on a short tap protocol, a resumable run folder with a tiny
+REINFORCE recipe (judgements stubbed), and one-line errors for bad input."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+import pendulab.compare.run as run_module
+from pendulab import lqr
+from pendulab.cli.compare import compare_cmd
+from pendulab.compare import (
+    CompareConfig,
+    JudgeSettings,
+    compare,
+    interval_estimate,
+    iqm,
+    probability_of_improvement,
+)
+from pendulab.compare import recipes as recipes_module
+from pendulab.compare.aggregate import stratified_bootstrap
+from pendulab.compare.judge import failed_judgement, judge, metric_names
+from pendulab.controllers import Policy
+from pendulab.errors import PendulabError
+from pendulab.train.config import PRESETS, TrainConfig
+from pendulab.virtual_lab.config import load_config
+
+
+# -- statistics --------------------------------------------------------------------------
+def _direct_iqm(x):
+    x = np.sort(np.asarray(x, float))
+    cut = len(x) // 4
+    return float(x[cut:len(x) - cut].mean())
+
+
+def _direct_poi(x, y):
+    return float(np.mean([[1.0 if a > b else 0.5 if a == b else 0.0 for b in y]
+                          for a in x]))
+
+
+def test_iqm_and_probability_of_improvement_match_a_direct_computation():
+    rng = np.random.default_rng(3)
+    for n in (1, 4, 7, 8, 13):
+        x = rng.normal(size=n)
+        assert iqm(x) == pytest.approx(_direct_iqm(x), abs=1e-12)
+    x, y = [0.2, 0.4, 0.4, 0.9], [0.1, 0.4, 0.5]
+    assert probability_of_improvement({"lab": x}, {"lab": y})["p"] == pytest.approx(
+        _direct_poi(x, y))
+    # strata are averaged; lower-is-better reverses the inequality
+    z = {"lab": x, "lti": [1.0, 2.0]}
+    w = {"lab": y, "lti": [3.0]}
+    p = probability_of_improvement(z, w)
+    assert p["p"] == pytest.approx((_direct_poi(x, y) + 0.0) / 2)
+    assert p["strata"] == ["lab", "lti"]
+    assert probability_of_improvement(z, w, higher_is_better=False)["p"] == pytest.approx(
+        (_direct_poi([-v for v in x], [-v for v in y]) + 1.0) / 2)
+    assert 0.0 <= p["low"] <= p["p"] <= p["high"] <= 1.0
+
+
+def test_the_stratified_bootstrap_matches_a_direct_resampling():
+    rng = np.random.default_rng(7)
+    a, b = rng.normal(0, 1, 8), rng.normal(3, 2, 6)
+    lo, hi = stratified_bootstrap([a, b], lambda *s, axis=-1: iqm(
+        np.concatenate(s, axis=axis), axis=axis), resamples=4000, seed=1)
+    # the same estimator written out: resample within each stratum, pool, IQM
+    draws = np.random.default_rng(2)
+    stats = [_direct_iqm(np.concatenate([draws.choice(a, a.size), draws.choice(b, b.size)]))
+             for _ in range(4000)]
+    want = np.percentile(stats, [2.5, 97.5])
+    assert lo == pytest.approx(want[0], abs=0.12) and hi == pytest.approx(want[1], abs=0.12)
+    # stratified: strata that are constant inside leave nothing to resample
+    e = interval_estimate([[0.0] * 4, [1.0] * 4])
+    assert (e["iqm"], e["low"], e["high"], e["n"]) == (0.5, 0.5, 0.5, 8)
+    # NaN scores are left out and counted; a single score is its own interval
+    e = interval_estimate([[1.0, math.nan], [2.0]])
+    assert (e["n"], e["missing"]) == (2, 1)
+    assert interval_estimate([[0.7]])["low"] == 0.7
+
+
+# -- one real judgement ------------------------------------------------------------------
+def test_the_lqr_survives_energy_taps_and_not_closed_loop_ones():
+    lab = load_config("quanser-ip02").replace("test", protocol={"runs": 2, "duration": 9.0})
+    s = JudgeSettings(eval_episodes=8, preset=lab, taps="3:+14deg,6:-14deg",
+                      tap_iterations=2, atlas_runs=0, tap_bound=False)
+    out = judge(lqr.design("lab"), "lqr", s.check(), ("lab", "lti"))
+    assert out["eval_lab"] == out["eval_lti"] == 1.0
+    # docs/virtual-lab.md: the lab LQR catches an energy 14 deg tap in about 1 s, and
+    # the cart passes the watchdog to show a closed-loop one
+    assert out["energy_survived"] == 1.0 and out["closed_survived"] == 0.0
+    assert 0.5 < out["energy_recovery_ccw_s"] < 1.5 and 0.5 < out["energy_recovery_cw_s"] < 1.5
+    # two bisection steps: a coarse bracket, but on the right side of 14 deg
+    assert out["energy_first_failing_tap_deg"] > 14.0 > out["closed_first_failing_tap_deg"]
+    assert out["energy_largest_tap_deg"] > out["closed_largest_tap_deg"]
+    assert out["margin_disk"] > 0.3 and out["margin_delay_ms"] > 5
+    assert set(metric_names(("lab", "lti"))) - {"reached_threshold", "train_wall_s"} <= set(
+        out) | {"atlas_breaks_plausible", "atlas_joint_breaks"}
+
+
+# -- the run folder -----------------------------------------------------------------------
+#: A REINFORCE recipe that trains in a second and never reaches its threshold.
+TINY = TrainConfig(hidden=(4,), horizon=20, max_episodes=40, window=10, threshold=1e9,
+                   updates_per_call=10, checkpoint_every=20)
+
+
+def _fake_judge(calls):
+    def fake(policy, name, settings, eval_models):
+        assert isinstance(policy, Policy)
+        calls.append(name)
+        if name == "tiny/lab/seed1" and calls.count(name) == 1:
+            raise KeyboardInterrupt          # the first run is interrupted here
+        out = failed_judgement(eval_models)
+        k = float(sum(map(ord, name)) % 5)
+        out.update(energy_survived=k / 5, closed_survived=0.0, energy_largest_tap_deg=k,
+                   notes=[])
+        return out
+    return fake
+
+
+@pytest.fixture
+def tiny(monkeypatch):
+    monkeypatch.setitem(PRESETS, "tiny", TINY)
+    calls: list[str] = []
+    monkeypatch.setattr(run_module, "judge", _fake_judge(calls))
+    return calls
+
+
+def test_a_comparison_resumes_and_judges_each_unit_once(tiny, tmp_path):
+    cfg = CompareConfig(recipes=("tiny", "lqr"), models=("lab",), seeds=(0, 1),
+                        judge=JudgeSettings(tap_bound=False))
+    out = tmp_path / "cmp"
+    with pytest.raises(KeyboardInterrupt):
+        compare(cfg, out)
+    assert (out / "judge" / "tiny-lab-seed0.json").exists()
+    res = compare(cfg, out)
+    assert tiny == ["tiny/lab/seed0", "tiny/lab/seed1", "tiny/lab/seed1", "lqr/lab"]
+    units = {u["unit"]: u for u in res.units}
+    assert list(units) == ["tiny/lab/seed0", "tiny/lab/seed1", "lqr/lab"]
+    # a seed short of its threshold is judged on its last checkpoint's network
+    seed0 = units["tiny/lab/seed0"]
+    assert seed0["reached_threshold"] is False and seed0["policy"].endswith("-final.json")
+    assert Policy.load(seed0["policy"]).metadata["converged"] is False
+    again = compare(cfg, out)                                   # nothing left to judge
+    assert len(tiny) == 4 and again.aggregate["table"] == res.aggregate["table"]
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["unit"] for r in rows] == list(units)
+    data = json.loads((out / "results.json").read_text())
+    assert data["aggregate"]["poi"]["energy_survived"]["tiny > lqr"]["strata"] == ["lab"]
+    report = (out / "report.md").read_text()
+    assert "## Probability of improvement" in report and "tiny" in report
+    for name in ("aggregate.png", "taps.png", "recovery.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(PendulabError, match=r"other settings \(seeds differ\)"):
+        compare(dataclasses.replace(cfg, seeds=(0,)), out)
+
+
+def test_recipes_that_cannot_run_here_are_skipped_in_one_line(monkeypatch, tmp_path):
+    monkeypatch.setattr(recipes_module, "ppo_available", lambda: "train_ppo needs SB3")
+    monkeypatch.setattr(recipes_module, "TAP_LQR_MODULE", "pendulab.robustness.no_such")
+    seen: list[str] = []
+    for recipe in ("ppo", "lqr-taps"):
+        assert recipes_module.train_recipe(recipe, "lab", (0,), tmp_path,
+                                           skip=seen.append) == []
+    assert seen[0] == "compare: recipe ppo skipped: train_ppo needs SB3"
+    assert seen[1].startswith("compare: recipe lqr-taps skipped: pendulab.robustness.no_such")
+    assert recipes_module.recipe_models("lqr-taps", ("lti",)) == ("lab",)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"recipes": ("nope",)}, "compare: --recipe = 'nope' is out of range: allowed one of "
+                             "paper"),
+    ({"models": ("lab", "nope")}, "compare: --model = 'nope' is out of range"),
+    ({"recipes": ("lqr", "lqr")}, "compare: --recipe lqr: given twice"),
+    ({"seeds": ()}, "compare: --seeds = () is out of range"),
+    ({"seeds": (1, 1)}, "compare: --seeds = [1, 1] is out of range: allowed distinct"),
+    ({"judge": JudgeSettings(taps="")}, "compare judge: taps = '' is out of range"),
+])
+def test_bad_input_is_one_line(kwargs, message):
+    with pytest.raises(PendulabError) as err:
+        CompareConfig(**kwargs).resolved()
+    assert str(err.value).startswith(message) and "\n" not in str(err.value)
+
+
+def test_the_command_checks_its_options_before_running(tmp_path):
+    with pytest.raises(PendulabError, match="--seeds"):
+        compare_cmd(recipe=["lqr"], seeds="3-x", out=tmp_path / "c")
+    with pytest.raises(PendulabError, match="--recipe = 'nope'"):
+        compare_cmd(recipe=["nope"], out=tmp_path / "c")
+    assert not (tmp_path / "c").exists()
