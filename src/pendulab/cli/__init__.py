@@ -28,6 +28,7 @@ from pendulab.cli.reproduce import reproduce_cmd
 from pendulab.cli.roa import roa_cmd
 from pendulab.cli.sensitivity import sensitivity_app
 from pendulab.cli.simulate import linearize_cmd, lqr_cmd, simulate_cmd
+from pendulab.cli.tap_bound import tap_bound_cmd
 from pendulab.cli.train import train_cmd
 from pendulab.errors import PendulabError, PendulabWarning
 
@@ -64,6 +65,7 @@ app.command("lab")(lab_cmd)
 app.command("atlas")(atlas_cmd)
 app.command("margins")(margins_cmd)
 app.command("compare")(compare_cmd)
+app.command("tap-bound")(tap_bound_cmd)
 app.command("roa")(roa_cmd)
 app.command("reproduce")(reproduce_cmd)
 app.command("export")(export_cmd)

@@ -11,15 +11,13 @@ controller produces one), RK4 with step ``h``. *Recovered*: ``|x_k| <= X`` (0.3 
 (``max dv``: the energy calibration, :func:`energy_angle`),
 :func:`largest_recoverable_deflection` (``max alpha_{k*}``) and
 :func:`min_travel_for_deflection` (``min max|x|`` with ``alpha_{k*} >= theta``): the
-closed-loop calibration, whose deflection is the tap's own swing, so ``alpha`` rises from
-the tap to the peak node, ``alpha_dot_k >= 0`` for ``k <= k*``, ``t_{k*} <= window``
-(2 s, :data:`pendulab.virtual_lab.taps.CALIBRATION_WINDOW`; without it an optimum may
-swing the pendulum the other way first and reach ``theta`` on the back swing). A
-closed-loop-calibrated ``theta`` tap is survivable by some controller iff the least
-travel is ``<= X``; any recovered trajectory is realisable by a feedback law that tracks
-it. Every objective carries a small total-variation term ``w_TV sum_k |V_k - V_(k-1)|``
-(``BoundSettings.tv_weight``): where no constraint binds the optimal voltages are not
-unique, and it picks the least chattering ones without moving the bound's value.
+closed-loop calibration, whose deflection is the tap's own swing: ``alpha_dot_k >= 0`` for
+``k <= k*``, ``t_{k*} <= window`` (2 s, :data:`pendulab.virtual_lab.taps.
+CALIBRATION_WINDOW`; else an optimum swings the pendulum the other way first and reaches
+``theta`` on the back swing). A closed-loop ``theta`` tap is survivable by some controller
+iff the least travel is ``<= X`` (a feedback law can track any recovered trajectory).
+Every objective carries ``w_TV sum_k |V_k - V_(k-1)|`` (``BoundSettings.tv_weight``): it
+picks the least chattering of the tied optima where no constraint binds.
 
 Solved first on the linearisation at upright, where each problem is one linear program
 (HiGHS) with a *global* optimum, then on the nonlinear plant by sequential linear
@@ -42,6 +40,7 @@ Checks: :func:`pendulab.robustness.tap_lqr.verify` (diffrax replay, LQR hand-ove
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 from dataclasses import dataclass, field, replace
 from functools import cache
 
@@ -79,10 +78,8 @@ class BoundSettings:
     ``x_limit`` (m), ``alpha_limit`` (rad), ``voltage_limit`` (V), ``control_period`` (s,
     a whole number of plant steps ``h``), ``horizon`` (s, whole periods), ``window`` (s,
     the peak's latest time), ``terminal_tol`` (rest at the horizon), ``iterations`` (SLP),
-    ``tv_weight`` (objective units per volt: the weight of the voltages' total variation
-    ``sum_k |V_k - V_(k-1)|`` added to every objective; it picks, among the voltage
-    sequences that tie on the bound, the least chattering one, and is small enough to
-    move the bound's value by well under 1 %; 0: none).
+    ``tv_weight`` (objective units per volt of the total variation added to every
+    objective: the least chattering of tied optima, the value moved by << 1 %; 0: none).
     """
 
     x_limit: float = 0.3
@@ -181,12 +178,6 @@ class _Problem:
     peak: int | None = None   # k* of the deflection constraint / objective
     theta: float | None = None  # travel with alpha_{k*} >= theta
 
-    @property
-    def rising(self) -> int:
-        """Nodes ``0..k*`` where ``alpha_dot >= 0`` (the deflection problems: the tap's own
-        swing, alpha rising in the kick's direction up to the peak; 0: none)."""
-        return 0 if self.peak is None else self.peak + 1
-
 
 def energy_angle(dv: float, p: Params | None = None) -> float:
     r"""The energy-calibrated angle of a kick, the inverse of
@@ -252,8 +243,8 @@ def _violation(pr: _Problem, s: BoundSettings, Z: np.ndarray) -> float:
         v.append(np.max(np.abs(Z[:, 0])) - s.x_limit)
     if pr.theta is not None:
         v.append(pr.theta - Z[pr.peak, 2])
-    if pr.rising:
-        v.append(np.max(-Z[:pr.rising, 3]))
+    if pr.peak is not None:  # the tap's own swing: alpha rises up to the peak
+        v.append(np.max(-Z[:pr.peak + 1, 3]))
     worst = float(max(v))
     return max(0.0, worst) if math.isfinite(worst) else math.inf  # max(0, nan) is 0
 
@@ -282,52 +273,18 @@ def _defect(step, Z: np.ndarray, U: np.ndarray, dv: float) -> tuple[np.ndarray, 
 
 
 def _rows(n_var: int, entries: list[tuple[np.ndarray, np.ndarray, np.ndarray]], n_rows: int):
-    r = np.concatenate([e[0] for e in entries])
-    c = np.concatenate([e[1] for e in entries])
-    v = np.concatenate([e[2] for e in entries])
+    r, c, v = (np.concatenate([e[i] for e in entries]) for i in range(3))
     return scipy.sparse.csr_matrix((v, (r, c)), shape=(n_rows, n_var))
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """Offsets of ``dz`` ((N+1) x 4), ``du`` (N), ``ddv``, ``s`` (the travel bound),
-    ``sigma`` (the penalised violation) and ``w`` (``nw``: ``w_k >= |V_k - V_(k-1)|``,
-    the total variation's epigraph; none without its weight) in the LP's variables."""
-
-    N: int
-    nw: int
-
-    @property
-    def iz(self) -> int:
-        return 0
-
-    @property
-    def iu(self) -> int:
-        return 4 * (self.N + 1)
-
-    @property
-    def idv(self) -> int:
-        return self.iu + self.N
-
-    @property
-    def i_s(self) -> int:
-        return self.idv + 1
-
-    @property
-    def isg(self) -> int:
-        return self.idv + 2
-
-    @property
-    def iw(self) -> int:
-        return self.idv + 3
-
-    @property
-    def n_var(self) -> int:
-        return self.iw + self.nw
+#: Offsets of ``dz`` ((N+1) x 4), ``du`` (N), ``ddv``, ``s`` (travel), ``sigma`` (violation)
+#: and ``w`` (``nw`` of them, ``w_k >= |V_k - V_(k-1)|``) in the LP's variables.
+_Layout = namedtuple("_Layout", "N nw iz iu idv i_s isg iw n_var")
 
 
 def _layout(s: BoundSettings) -> _Layout:
-    return _Layout(s.n, s.n - 1 if s.tv_weight > 0 else 0)
+    N, nw, idv = s.n, (s.n - 1 if s.tv_weight > 0 else 0), 5 * s.n + 4
+    return _Layout(N, nw, 0, 4 * (N + 1), idv, idv + 1, idv + 2, idv + 3, idv + 3 + nw)
 
 
 def _equalities(L: _Layout, Z, dv, A, B, d):
@@ -370,9 +327,9 @@ def _inequalities(pr: _Problem, s: BoundSettings, L: _Layout, Z, U):
     if pr.theta is not None:
         add(np.array([iz + 4 * pr.peak + 2]), -np.ones(1), isg,
             np.array([Z[pr.peak, 2] - pr.theta]))
-    if pr.rising:
-        k = np.arange(pr.rising)
-        add(iz + 4 * k + 3, -np.ones(pr.rising), isg, Z[k, 3])
+    if pr.peak is not None:
+        k = np.arange(pr.peak + 1)
+        add(iz + 4 * k + 3, -np.ones(len(k)), isg, Z[k, 3])
     if L.nw:
         # sign (du_k - du_{k-1}) - w_k <= -sign (U_k - U_{k-1}); two columns per row
         k = np.arange(1, N)
@@ -499,9 +456,8 @@ def largest_survivable_kick(settings: BoundSettings | None = None) -> TapTraject
 
 
 def _scan_peaks(pr: _Problem, s: BoundSettings) -> int:
-    """``k*`` of the best linear optimum over peak times on a grid within the window, the
-    earliest of ties (with no kick the problem is invariant to waiting at rest, so every
-    late enough ``k*`` ties; the earliest leaves the most time to recover)."""
+    """``k*`` of the best linear optimum on a grid of peak times within the window, the
+    earliest of ties (with no kick, waiting at rest first ties: leave time to recover)."""
     last = round(s.window / s.control_period)
     grid = np.unique(np.linspace(1, last, min(last, 21)).round().astype(int))
     best, best_k = None, int(grid[-1])
@@ -517,17 +473,14 @@ def _scan_peaks(pr: _Problem, s: BoundSettings) -> int:
 
 
 def _kick(where: str, dv: float | None) -> float | None:
-    return None if dv is None else check_number(where, "dv", dv, low=0.0, high=100.0,
-                                                unit="rad/s")
+    return None if dv is None else check_number(where, "dv", dv, low=0.0, high=1e2, unit="rad/s")
 
 
 def largest_recoverable_deflection(settings: BoundSettings | None = None,
                                    dv: float | None = None) -> TapTrajectory:
-    r"""``max alpha_{k*}`` over recovered trajectories whose ``alpha`` rises from the tap
-    to the peak node ``k*`` (``alpha_dot_k >= 0``, ``k <= k*``, ``t_{k*} <= window``),
-    after the kick ``dv`` (rad/s; None: any ``dv >= 0``): ``value`` (rad), the largest
-    closed-loop deflection (the tap's own swing) that some controller recovers. Capped
-    by ``alpha_limit`` (the watchdog); below it the track binds."""
+    r"""``max alpha_{k*}`` (``value``, rad) over recovered trajectories whose ``alpha``
+    rises from the kick ``dv`` (rad/s; None: any ``dv >= 0``) to the peak node ``k*``
+    within ``window``: the largest closed-loop deflection some controller recovers."""
     s = (settings or BoundSettings())
     pr = _Problem("deflection", _kick("largest_recoverable_deflection", dv))
     return _solve(replace(pr, peak=_scan_peaks(pr, s)), s, "max-deflection")
@@ -536,11 +489,9 @@ def largest_recoverable_deflection(settings: BoundSettings | None = None,
 def min_travel_for_deflection(theta: float, dv: float | None = None,
                               settings: BoundSettings | None = None) -> TapTrajectory:
     r"""The least peak travel (``value``, m) of a recovered trajectory whose ``alpha``
-    rises from the tap to ``theta`` (rad) at a node ``k*`` within ``window``
-    (``alpha_dot_k >= 0`` for ``k <= k*``: the tap's own swing, as the closed-loop
-    calibration measures it), after the kick ``dv`` (None: any ``dv >= 0``). A
-    closed-loop-calibrated ``theta`` tap is survivable by some controller iff
-    ``recovered`` and ``value <= x_limit``."""
+    rises from the kick ``dv`` (None: any ``dv >= 0``) to ``theta`` (rad) at a node
+    ``k*`` within ``window``: a closed-loop ``theta`` tap is survivable by some
+    controller iff ``recovered`` and ``value <= x_limit``."""
     s = (settings or BoundSettings())
     theta = check_number("min_travel_for_deflection", "theta", theta, low=0.0,
                          high=math.pi, low_open=True, unit="rad")

@@ -351,7 +351,7 @@ def plot_tap_trajectory(trajs: TapTrajectory | list[TapTrajectory], path,
     axes[1].set_ylabel("alpha (deg)")
     axes[2].set_ylabel("V (V)")
     axes[2].set_xlabel("time after the tap (s)")
-    axes[0].legend(fontsize=8, loc="lower right")
+    axes[0].legend(fontsize=8, loc="best")
     axes[0].set_title("Tap trajectories at the bound (lab model, nominal parameters)")
     for ax in axes:
         ax.grid(alpha=0.3)
