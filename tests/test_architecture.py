@@ -174,7 +174,8 @@ def _changed_by_editing(root: Path, module_path: str) -> set[str]:
     return {k for k in before if before[k] != after[k]}
 
 
-ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "report"}
+ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "transfer",
+              "report"}
 
 
 @pytest.mark.parametrize(("module_path", "expected"), [
@@ -182,14 +183,14 @@ ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustn
     # redone, and with it every stage that reads the trained controllers
     ("_internal/vecmath.py", ALL_STAGES),
     ("train/log.py", ALL_STAGES),
-    # the batched rollout: cross-evaluation, the region of attraction and the atlas, not
-    # training
-    ("batch.py", {"evaluate", "roa", "robustness", "report"}),
-    ("evaluate/core.py", {"evaluate", "robustness", "report"}),   # the atlas's criterion
+    # the batched rollout: cross-evaluation, the region of attraction, the atlas and the
+    # comparison of recipes (which cross-evaluates and runs the atlas), not training
+    ("batch.py", {"evaluate", "roa", "robustness", "transfer", "report"}),
+    ("evaluate/core.py", {"evaluate", "robustness", "transfer", "report"}),  # atlas criterion
     ("sensitivity/dgsm.py", {"dgsm", "report"}),
     ("sensitivity/local.py", {"sensitivity", "report"}),
-    ("virtual_lab/sensors.py", {"lab", "robustness", "report"}),
-    ("robustness/margins.py", {"robustness", "report"}),
+    ("virtual_lab/sensors.py", {"lab", "robustness", "transfer", "report"}),
+    ("robustness/margins.py", {"robustness", "transfer", "report"}),
     ("roa/plot.py", {"roa", "report"}),
     ("models.py", ALL_STAGES),           # the physics: everything
     ("cli/roa.py", set()),               # the command line runs no stage

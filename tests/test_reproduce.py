@@ -24,7 +24,8 @@ from pendulab.study.report.write import environment
 
 pytestmark = pytest.mark.slow
 
-STAGES = ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "report")
+STAGES = ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "transfer",
+          "report")
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def test_every_section_and_claim_is_filled(study):
     report = json.loads((run / "report.json").read_text())
     ids = [c["id"] for c in report["claims"]]
     assert ids == ["training", "lti_on_lab", "lab_protocol", "uncontrolled_sensitivity",
-                   "complex_step", "dgsm_ranking", "mismatch", "roa"]
+                   "complex_step", "dgsm_ranking", "mismatch", "transfer", "roa"]
     for c in report["claims"]:
         assert c["verdict"] in ("reproduced", "not reproduced", "differs")
         assert c["measured"] and c["reason"] and c["paper"]
@@ -103,7 +104,7 @@ def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     redone = run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
     # (its key is unchanged, so the stages after it are still valid and reused)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
-        "[5/8] region of attraction"]
+        "[5/9] region of attraction"]
     assert redone["roa"]["summary"] == results["roa"]["summary"]
     # a changed size: only the stages that depend on it
     lines.clear()
@@ -245,7 +246,7 @@ def test_a_damaged_file_is_named_with_the_redo_that_repairs_it(study, tmp_path, 
     lines: list[str] = []
     run_study(run, cfg, redo=["dgsm"], log=lines.append)
     assert measures.read_bytes() == good
-    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/8] DGSM rankings"]
+    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/9] DGSM rankings"]
     with pytest.raises(PendulabError, match="redo = 'trian' is out of range"):
         run_study(run, cfg, redo=["trian"])
 
@@ -263,4 +264,4 @@ def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):
     lines: list[str] = []
     run_study(run, cfg, log=lines.append)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
-        "[4/8] DGSM rankings", "[8/8] report"]
+        "[4/9] DGSM rankings", "[9/9] report"]

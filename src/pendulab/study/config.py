@@ -9,6 +9,7 @@ from typing import Any
 
 from pendulab._internal.validate import (
     check_bool,
+    check_choice,
     check_integer,
     check_keys,
     check_number,
@@ -16,6 +17,7 @@ from pendulab._internal.validate import (
     check_seed,
     out_of_range,
 )
+from pendulab.compare.config import recipe_names
 from pendulab.train.config import parse_seeds
 from pendulab.virtual_lab.config import load_config, parse_taps
 
@@ -47,6 +49,9 @@ class StudyConfig:
     gif: bool = True
     atlas_runs: int = 32                # mismatch atlas: starts per bisection point
     atlas_iterations: int = 6           # bisection steps per parameter direction
+    transfer_recipes: str = "paper,robust,lqr"   # recipes compared (pendulab compare)
+    transfer_quick: bool = True         # the comparison's quick settings
+    transfer_seeds: int = 2             # the first N of `seeds` it trains (0: all)
 
     def replace(self, **changes: Any) -> StudyConfig:
         """A copy with some settings changed (names checked; values by :meth:`validate`)."""
@@ -74,6 +79,14 @@ class StudyConfig:
         # the success test looks at the final second of each run
         check_number(where, "roa_duration", self.roa_duration, low=1.0, unit="s")
         check_bool(where, "gif", self.gif)
+        check_bool(where, "transfer_quick", self.transfer_quick)
+        check_integer(where, "transfer_seeds", self.transfer_seeds, low=0, high=4096)
+        recipes = [r.strip() for r in str(self.transfer_recipes).split(",") if r.strip()]
+        if not recipes:
+            raise out_of_range(where, "transfer_recipes", self.transfer_recipes,
+                               "comma-separated recipes of pendulab compare")
+        for r in recipes:
+            check_choice(where, "transfer_recipes", r, recipe_names())
         # an unknown preset or bad taps fail now, not after the training stage
         load_config(self.lab_preset, field="lab_preset", where=where)
         parse_taps(self.lab_taps, "lab_taps")
@@ -119,7 +132,9 @@ PRESETS: dict[str, StudyConfig] = {
     "quick": StudyConfig(),
     "full": StudyConfig(seeds=tuple(range(8)), eval_episodes=200, dgsm_samples=1024,
                         sobol_samples=256, roa_samples=80_979, roa_adaptive_samples=80_979,
-                        atlas_runs=64, atlas_iterations=8),
+                        atlas_runs=64, atlas_iterations=8,
+                        transfer_recipes="paper,robust,symmetric,ppo,lqr,lqr-taps",
+                        transfer_quick=False, transfer_seeds=0),
     "smoke": StudyConfig(seeds=(0, 1), eval_episodes=40, dgsm_samples=64, sobol_samples=16,
                          timing_horizon=10.0, roa_samples=2048, roa_adaptive_samples=2048,
                          lab_runs=3, gif=True, atlas_runs=16, atlas_iterations=4),

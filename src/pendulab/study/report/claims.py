@@ -23,7 +23,7 @@ from pendulab.study.report.values import (
 
 __all__ = [
     "CLAIMS", "PAPER", "claim_complex_step", "claim_dgsm_ranking", "claim_lab_protocol",
-    "claim_lti_on_lab", "claim_mismatch", "claim_roa", "claim_training",
+    "claim_lti_on_lab", "claim_mismatch", "claim_roa", "claim_training", "claim_transfer",
     "claim_uncontrolled_sensitivity", "claims",
 ]
 
@@ -65,6 +65,12 @@ PAPER: dict[str, tuple[str, str]] = {
         "From the DGSM ranking, the paper suggests that the cart damping B_c (and K_m) "
         "explain why the LTI-trained controller failed on the rig while the lab-trained "
         "one did not (section 4.2)."),
+    "transfer": (
+        "A trained controller rejects 14 deg taps; robust, symmetric training as the remedy",
+        "On the rig the lab-trained controller rejects taps of up to about 14 deg, "
+        "recovering faster from counter-clockwise than from clockwise ones (section 3.3); "
+        "the conclusion names distributionally robust training and symmetry-aware "
+        "networks for controllers that transfer."),
     "roa": (
         "Region of attraction: 33 % / 20 % / 57 % for (a) / (b) / (c)",
         "With adaptive sampling (80,979 samples) the stable fractions are 33 % (LTI-trained "
@@ -356,9 +362,52 @@ def claim_mismatch(results: Results) -> Claim:
 
 
 #: The claims in the order of the report.
+def claim_transfer(results: Results) -> Claim:
+    """The paper's tapped lab runs against the recipes: how many seeds of each survive
+    every run of the +/-14 deg (energy-calibrated) protocol, the recovery times by
+    direction, and the largest survivable tap beside the bound."""
+    c = _new("transfer")
+    per, bound = c.read(results, {"per_recipe": "transfer:per_recipe",
+                                  "bound": "transfer:bound"})
+
+    def n_of(recipe: str) -> str:
+        r = per[recipe]
+        return f"{r['survived_all_energy']}/{r['units']}"
+
+    def iqm(recipe: str, metric: str, unit: str) -> str:
+        v = per[recipe][metric]["iqm"]
+        return "none" if v is None else f"{v:.3g}{unit}"
+
+    parts = [f"{name} {n_of(name)} (largest tap {iqm(name, 'energy_largest_tap_deg', ' deg')}, "
+             f"recovery ccw {iqm(name, 'energy_recovery_ccw_s', ' s')} / cw "
+             f"{iqm(name, 'energy_recovery_cw_s', ' s')})" for name in per]
+    bnd = (f"; no controller survives a push above {bound['bound_energy_deg']:.3g} deg, nor "
+           f"a closed-loop-calibrated tap above {bound['bound_closed_deg']:.3g} deg "
+           "(the tap bound)" if bound.get("available") and bound.get("bound_energy_deg")
+           else "")
+    c.measured = ("controllers surviving every run of the +/-14 deg protocol (energy "
+                  "calibration, quanser-ip02): " + "; ".join(parts) + bnd + ".")
+    frac = {r: per[r]["survived_all_energy"] / max(per[r]["units"], 1) for r in per}
+    robust, paper = frac.get("robust"), frac.get("paper")
+    if robust is None:
+        c.verdict, c.reason = NOT_REPRODUCED, "the robust recipe was not compared"
+    elif robust >= 7 / 8 and (paper is None or robust > paper):
+        c.verdict, c.reason = REPRODUCED, (
+            "trained with taps, a centring reward, randomized plants and an odd policy, "
+            "the controllers reject the 14 deg taps" + (
+                " that every paper-recipe controller fails" if paper == 0 else ""))
+    elif robust > (paper or 0):
+        c.verdict, c.reason = DIFFERS, (
+            "the robust recipe survives the taps more often than the paper's, but fewer "
+            "than 7 in 8 of its seeds")
+    else:
+        c.verdict, c.reason = NOT_REPRODUCED, "the robust recipe does not reject the taps"
+    return c
+
+
 CLAIMS: tuple[Callable[[Results], Claim], ...] = (
     claim_training, claim_lti_on_lab, claim_lab_protocol, claim_uncontrolled_sensitivity,
-    claim_complex_step, claim_dgsm_ranking, claim_mismatch, claim_roa)
+    claim_complex_step, claim_dgsm_ranking, claim_mismatch, claim_transfer, claim_roa)
 
 
 def claims(results: Results) -> list[Claim]:

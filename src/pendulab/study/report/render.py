@@ -8,7 +8,7 @@ import html
 import json
 import re
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -16,15 +16,29 @@ from pendulab.params import NAMES
 from pendulab.study.report.values import Claim, dist, fixed, num, pct
 
 __all__ = [
-    "SECTIONS", "figure", "markdown", "section_claims", "section_dgsm",
-    "section_environment", "section_errata", "section_evaluate", "section_lab",
-    "section_roa", "section_robustness", "section_sensitivity", "section_stages",
-    "section_training", "slug", "table", "to_html",
+    "SECTIONS",
+    "figure",
+    "markdown",
+    "section_claims",
+    "section_dgsm",
+    "section_environment",
+    "section_errata",
+    "section_evaluate",
+    "section_lab",
+    "section_roa",
+    "section_robustness",
+    "section_sensitivity",
+    "section_stages",
+    "section_training",
+    "section_transfer",
+    "slug",
+    "table",
+    "to_html",
 ]
 
 SECTIONS = ("Environment", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
             "Global sensitivity (DGSM)", "Region of attraction", "Virtual lab",
-            "Robustness", "Model errata", "Stages")
+            "Robustness", "Training that transfers", "Model errata", "Stages")
 #: The paper's stable fractions (adaptive sampling), beside this run's.
 PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
              "lab-trained on lab": "57 %"}
@@ -278,6 +292,58 @@ def section_robustness(results: Results) -> list[str]:
     ]
 
 
+def _interval(cell: Mapping[str, Any], fmt: Callable[[float], str]) -> str:
+    """An IQM cell as ``v [low, high]``, ``-`` where nothing was measured."""
+    if cell.get("iqm") is None:
+        return "-"
+    if cell.get("low") is None or cell["low"] == cell["high"]:
+        return fmt(cell["iqm"])
+    return f"{fmt(cell['iqm'])} [{fmt(cell['low'])}, {fmt(cell['high'])}]"
+
+
+def section_transfer(results: Results) -> list[str]:
+    tr = results["transfer"]
+    f2, f1 = fixed(2), fixed(1)
+    rows = [[name, f"{r['survived_all_energy']}/{r['units']}",
+             _interval(r["energy_survived"], f2),
+             _interval(r["energy_recovery_ccw_s"], f2), _interval(r["energy_recovery_cw_s"], f2),
+             _interval(r["energy_largest_tap_deg"], f1), _interval(r["closed_survived"], f2),
+             _interval(r["closed_largest_tap_deg"], f1), _interval(r["train_wall_s"], f1),
+             _interval(r["eval_lab"], f2)]
+            for name, r in tr["per_recipe"].items()]
+    b = tr["bound"]
+    bound = (f"The tap bound (any voltage sequence, exact state, nominal lab model; "
+             f"docs/robustness.md): no controller survives a push above "
+             f"{num(b['bound_energy_deg'])} deg (energy), nor a closed-loop-calibrated tap "
+             f"above {num(b['bound_closed_deg'])} deg.\n" if b.get("available")
+             else "The tap bound was not available in this run.\n")
+    poi = tr.get("poi_robust_over_paper")
+    poi_line = ("" if not poi or poi.get("p") is None else
+                f"Probability that a robust seed survives more of the protocol than a paper "
+                f"seed: {poi['p']:.2f} [{num(poi['low'], '.2f')}, {num(poi['high'], '.2f')}]."
+                "\n")
+    md = [
+        "## Training that transfers\n",
+        f"Recipes {', '.join(tr['recipes'])} trained on the lab model (seeds "
+        f"{', '.join(map(str, tr['seeds']))}; {'quick' if tr['quick'] else 'full'} "
+        "settings of `pendulab compare`, docs/compare.md and docs/training.md), each "
+        "controller through the virtual lab's quanser-ip02 protocol with +/-14 deg taps. "
+        "Cells: interquartile mean over seeds [95 % stratified-bootstrap interval].\n",
+        table(["recipe", "seeds surviving every run (energy)", "runs survived (energy)",
+               "recovery ccw [s]", "recovery cw [s]", "largest tap, energy [deg]",
+               "runs survived (closed-loop)", "largest tap, closed-loop [deg]",
+               "training wall time [s]", "success on lab"], rows),
+        bound + poi_line,
+    ]
+    for name, caption in (("taps", "Largest survivable tap per controller, both "
+                                   "calibrations, and the bound"),
+                          ("aggregate", "The recipes' aggregates over seeds")):
+        if name in tr["figures"]:
+            md.append(figure(tr["figures"][name], caption))
+    md.append(f"Every controller's numbers: `{tr['report_md']}`.\n")
+    return md
+
+
 def section_errata(errata: Mapping[str, Any]) -> list[str]:
     return [
         "## Model errata\n",
@@ -327,7 +393,7 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
     md += section_environment(results, env)
     md += section_claims(cl)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
-                    section_roa, section_lab, section_robustness):
+                    section_roa, section_lab, section_robustness, section_transfer):
         md += section(results)
     md += section_errata(errata)
     md += section_stages(results)
