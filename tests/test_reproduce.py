@@ -162,12 +162,14 @@ def test_report_tables_are_rendered_from_the_results(study):
     changed["robustness"]["margins"]["summary"]["LTI-trained"]["pm_deg"]["median"] = 42.42
     entry = changed["lab"]["per_seed"][first]["balance"]["lab-trained"]
     entry["voltage_tv_per_s"][0] = 12345.0
+    changed["transfer"]["per_recipe"]["robust"]["train_wall_s"].update(
+        iqm=987.6, low=None, high=None)
     key = next(iter(errata["cases"]))
     errata = copy.deepcopy(errata)
     errata["cases"][key]["max_abs_dalpha"] = 0.000777
     md = markdown(changed, claims(changed), env, errata)
     for text in ("4321.0 s", "31.4 %", "98.77", "7.8", "55.5 %", "12345", "0.000777",
-                 "11.25", "42.4"):
+                 "11.25", "42.4", "987.6"):
         assert text in md, text
 
 
@@ -195,6 +197,13 @@ def test_verdicts_are_read_against_the_measurements(study):
                                  (["g", "l_p", "m_p"], [], "not reproduced")):
         atlas["top3"]["LTI-trained"], atlas["breaks_at_plausible"]["LTI-trained"] = top, broken
         assert next(c for c in claims(changed) if c.id == "mismatch").verdict == verdict
+    per = changed["transfer"]["per_recipe"]
+    per["paper"].update(units=8, survived_all_energy=0)
+    for survived, verdict in ((8, "reproduced"), (7, "reproduced"), (3, "differs"),
+                              (0, "not reproduced")):
+        per["robust"].update(units=8, survived_all_energy=survived)
+        got = next(c for c in claims(changed) if c.id == "transfer")
+        assert got.verdict == verdict and f"robust {survived}/8" in got.measured
     lab = next(c for c in claims(stage) if c.id == "lab_protocol").measured
     assert "sized by energy" in lab and "peak deflection after a tap" in lab
     assert "RMS distance from the centre" in lab and "30 cm watchdog" in lab
