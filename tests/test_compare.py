@@ -24,10 +24,10 @@ from pendulab.compare import (
     probability_of_improvement,
 )
 from pendulab.compare import recipes as recipes_module
-from pendulab.compare.aggregate import stratified_bootstrap
 from pendulab.compare.judge import failed_judgement, judge, metric_names
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.stats import stratified_bootstrap
 from pendulab.train.config import PRESETS, TrainConfig
 from pendulab.virtual_lab.config import load_config
 

@@ -32,7 +32,6 @@ from typing import Any
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.jsonfile import read_json
 from pendulab._internal.lock import RunLock
-from pendulab.compare.aggregate import interval_estimate, probability_of_improvement
 from pendulab.compare.config import CompareConfig
 from pendulab.compare.judge import failed_judgement, judge, metric_names, tap_bound_summary
 from pendulab.compare.recipes import Trained, recipe_models, train_recipe
@@ -40,6 +39,7 @@ from pendulab.compare.report import write_report
 from pendulab.compare.result import CompareResult, plain
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.stats import interval_estimate, probability_of_improvement
 from pendulab.train.config import PRESETS
 from pendulab.virtual_lab.config import parse_taps
 
