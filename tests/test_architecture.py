@@ -38,7 +38,7 @@ LAYERS: list[list[str]] = [
      "pendulab.sensing"],
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
-     "pendulab.virtual_lab", "pendulab.baselines"],
+     "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid"],
     ["pendulab.robustness"],
     ["pendulab.compare"],
     ["pendulab.study", "pendulab.export"],

@@ -1,0 +1,99 @@
+"""The recorded-run format pendulab.log/1 (pendulab.sysid.log, docs/log-format.md): a
+round trip is exact, raw counts are scaled, every bad log is one line naming the row and
+column."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pendulab.errors import PendulabError
+from pendulab.sysid import FORMAT, RunLog, read_log, write_log
+
+
+def _log(n: int = 50, rate: float = 500.0, dots: bool = True) -> RunLog:
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / rate
+    extra = {"x_dot": rng.normal(size=n), "alpha_dot": rng.normal(size=n)} if dots else {}
+    return RunLog(t, 0.01 * rng.normal(size=n), 0.02 * rng.normal(size=n),
+                  rng.uniform(-10, 10, n), **extra,
+                  meta={"rate_hz": rate, "mounting": "upright", "notes": "a test\nrun"})
+
+
+def test_round_trip_is_exact(tmp_path):
+    log = _log()
+    path = write_log(log, tmp_path / "run.csv")
+    text = path.read_text()
+    assert text.startswith(f"# format: {FORMAT}\n# rate_hz: 500.0\n# mounting: upright\n")
+    assert "# notes: a test run\n" in text           # one line, whitespace folded
+    back = read_log(path)
+    for name in ("t", "x", "alpha", "V", "x_dot", "alpha_dot"):
+        assert np.array_equal(getattr(back, name), getattr(log, name)), name
+    assert back.rate_hz == 500.0 and back.mounting == "upright"
+
+
+def test_counts_with_resolutions_and_no_velocities(tmp_path):
+    q_x, q_a = 2.27485e-05, 2 * math.pi / 4096
+    rows = "\n".join(f"{k / 100:.2f},{k},{-2 * k},{0.5 * k}" for k in range(5))
+    (tmp_path / "c.csv").write_text(f"# x_resolution: {q_x!r}\n# alpha_resolution: {q_a!r}\n"
+                                    f"# mounting: hanging\nt,x_counts,alpha_counts,V\n{rows}\n")
+    log = read_log(tmp_path / "c.csv")
+    assert log.x_dot is None and log.mounting == "hanging"
+    np.testing.assert_allclose(log.x, np.arange(5) * q_x, rtol=1e-15)
+    np.testing.assert_allclose(log.alpha, -2 * np.arange(5) * q_a, rtol=1e-15)
+    assert log.rate_hz == pytest.approx(100.0)
+
+
+HEAD = "t,x,alpha,V\n"
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    (HEAD + "0,0,0,0\n0.01,0,nan,0\n", "row 3, column alpha: 'nan' is out of range"),
+    (HEAD + "0,0,0,0\n0.01,0,abc,0\n", "row 3, column alpha: 'abc' is out of range"),
+    (HEAD + "0,0,0,0\n0.01,0,0\n", "row 3: 3 values, the header has 4"),
+    (HEAD + "0,0,0,0\n0.01,0,0,0\n0.01,0,0,0\n", "row 4, column t: 0.01 s is not after"),
+    (HEAD + "0,0,0,0\n0.01,0,0,0\n0.02,0,0,0\n0.05,0,0,0\n",
+     "row 5, column t: the interval 0.03 s differs from the sample period 0.01 s"),
+    ("# rate_hz: 200\n" + HEAD + "0,0,0,0\n0.01,0,0,0\n",
+     "row 4, column t: the interval 0.01 s differs from the sample period 0.005 s"),
+    ("t,x,alpha\n0,0,0\n0.01,0,0\n", "missing column V"),
+    ("t,x,alpha,V,theta\n0,0,0,0,0\n", "unknown column 'theta'"),
+    ("t,x,x_counts,alpha,V\n0,0,0,0,0\n", "give exactly one of the columns x or x_counts"),
+    ("t,x_counts,alpha,V\n0,1,0,0\n0.01,1,0,0\n", "column x_counts needs the metadata"),
+    ("# rate: 500\n" + HEAD, "line 1: unknown metadata key 'rate'"),
+    ("# mounting: sideways\n" + HEAD, "mounting = 'sideways' is out of range"),
+    ("# rate_hz: -5\n" + HEAD, "rate_hz = '-5' is out of range: allowed a number > 0"),
+    ("# format: other/2\n" + HEAD, "format = 'other/2' is out of range"),
+    ("# just a comment\n" + HEAD, "line 1: a comment line must be '# key: value'"),
+    ("# notes: only metadata\n", "no header row"),
+    (HEAD + "0,0,0,0\n", "at least 2 rows"),
+])
+def test_bad_logs_are_one_line(tmp_path, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(PendulabError) as err:
+        read_log(path)
+    assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+    assert str(err.value).startswith(f"log {path}")
+
+
+def test_unreadable_files_are_one_line(tmp_path):
+    with pytest.raises(PendulabError, match="not found"):
+        read_log(tmp_path / "missing.csv")
+    (tmp_path / "bin.csv").write_bytes(b"t,x\n\xff\xfe")
+    with pytest.raises(PendulabError, match=r"not a text file \(byte 4"):
+        read_log(tmp_path / "bin.csv")
+
+
+def test_write_refuses_non_finite_and_ragged_columns(tmp_path):
+    log = _log(dots=False)
+    log.V[3] = math.inf
+    with pytest.raises(PendulabError, match="write_log: a column holds NaN or inf"):
+        write_log(log, tmp_path / "a.csv")
+    log = _log(dots=False)
+    log.x = log.x[:-1]
+    with pytest.raises(PendulabError, match="the same length"):
+        write_log(log, tmp_path / "b.csv")
+    assert not (tmp_path / "a.csv").exists() and not (tmp_path / "b.csv").exists()
