@@ -67,8 +67,8 @@ from pendulab.sensing import (
     warm_filter,
 )
 
-__all__ = ["VELOCITIES", "Extras", "Sensed", "Transfer", "draw_extras", "odd_layers",
-           "reward", "sense", "sense_start", "transfer_spec"]
+__all__ = ["HISTORY_S", "VELOCITIES", "Extras", "Sensed", "Transfer", "actuate",
+           "draw_extras", "odd_layers", "reward", "sense", "sense_start", "transfer_spec"]
 
 #: How the policy gets velocities with the sensors in the loop (as the virtual lab).
 VELOCITIES = ("exact", "filter", "difference")
@@ -229,7 +229,7 @@ def _measure(tr: Transfer, z: Any, noise_t: Any, dtype: Any) -> Any:
     return quantize(pos, q) if any(tr.q) else pos
 
 
-def _observation(tr: Transfer, y: Any, v: Any) -> Any:
+def _observation(y: Any, v: Any) -> Any:
     return jnp.stack([y[0], v[0], y[1], v[1]])
 
 
@@ -247,11 +247,11 @@ def sense_start(tr: Transfer, z0: Any, noise0: Any, h: float) -> tuple[Any, Sens
         filt, rest = _filter_arrays(tr, dt)
         w, _ = warm_filter(pos0, vel0, q, rest, filt, tr.n_hist, h)
         w, v = filter_step(w, y, *filt)
-        return _observation(tr, y, v), Sensed(w, None, fifo)
+        return _observation(y, v), Sensed(w, None, fifo)
     if tr.velocity == "difference":
         y_prev = quantize(pos0 - vel0 * h, q)
-        return _observation(tr, y, (y - y_prev) / h), Sensed(None, y, fifo)
-    return _observation(tr, y, vel0), Sensed(None, None, fifo)
+        return _observation(y, (y - y_prev) / h), Sensed(None, y, fifo)
+    return _observation(y, vel0), Sensed(None, None, fifo)
 
 
 def sense(tr: Transfer, z: Any, noise_t: Any, st: Sensed, h: float) -> tuple[Any, Sensed]:
@@ -261,10 +261,10 @@ def sense(tr: Transfer, z: Any, noise_t: Any, st: Sensed, h: float) -> tuple[Any
     if tr.velocity == "filter":
         filt, _ = _filter_arrays(tr, dt)
         w, v = filter_step(st.w, y, *filt)
-        return _observation(tr, y, v), st._replace(w=w)
+        return _observation(y, v), st._replace(w=w)
     if tr.velocity == "difference":
-        return _observation(tr, y, (y - st.y_prev) / h), st._replace(y_prev=y)
-    return _observation(tr, y, jnp.stack([z[1], z[3]])), st
+        return _observation(y, (y - st.y_prev) / h), st._replace(y_prev=y)
+    return _observation(y, jnp.stack([z[1], z[3]])), st
 
 
 def actuate(st: Sensed, V: Any) -> tuple[Any, Sensed]:
