@@ -35,7 +35,7 @@ LAYERS: list[list[str]] = [
     ["pendulab.errors pendulab._internal"],
     ["pendulab.params pendulab.models pendulab.integrators pendulab.controllers "
      "pendulab.simulation pendulab.batch pendulab.lqr pendulab.stats pendulab.plotting "
-     "pendulab.sensing"],
+     "pendulab.sensing pendulab.runlog"],
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
      "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid"],

@@ -1,6 +1,6 @@
-"""The recorded-run format pendulab.log/1 (pendulab.sysid.log, docs/log-format.md): a
-round trip is exact, raw counts are scaled, every bad log is one line naming the row and
-column."""
+"""The recorded-run format pendulab.log/1 (pendulab.runlog, docs/log-format.md): a
+round trip is exact (the optional V_cmd and true-state columns too), raw counts are scaled,
+every bad log is one line naming the row and column."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from pendulab.errors import PendulabError
+from pendulab.runlog import EXTRA_COLUMNS, format_log
 from pendulab.sysid import FORMAT, RunLog, read_log, write_log
 
 
@@ -32,6 +33,33 @@ def test_round_trip_is_exact(tmp_path):
     for name in ("t", "x", "alpha", "V", "x_dot", "alpha_dot"):
         assert np.array_equal(getattr(back, name), getattr(log, name)), name
     assert back.rate_hz == 500.0 and back.mounting == "upright"
+
+
+def test_extra_columns_round_trip_exactly_in_their_order(tmp_path):
+    log = _log()
+    rng = np.random.default_rng(1)
+    # given in another order: written in EXTRA_COLUMNS order, after the velocities
+    log.extra = {n: rng.normal(size=len(log.t)) * 10.0 ** rng.integers(-8, 3)
+                 for n in reversed(EXTRA_COLUMNS)}
+    path = write_log(log, tmp_path / "run.csv")
+    header = next(ln for ln in path.read_text().splitlines() if not ln.startswith("#"))
+    assert header == "t,x,alpha,V,x_dot,alpha_dot," + ",".join(EXTRA_COLUMNS)
+    assert path.read_text() == format_log(log)
+    back = read_log(path)
+    assert list(back.extra) == list(EXTRA_COLUMNS)
+    for name in EXTRA_COLUMNS:
+        assert np.array_equal(back.extra[name], log.extra[name]), name
+    assert read_log(write_log(_log(), tmp_path / "plain.csv")).extra == {}
+
+
+def test_some_extra_columns_with_counts(tmp_path):
+    (tmp_path / "e.csv").write_text("# x_resolution: 0.5\nt,x_counts,alpha,V,true_alpha,V_cmd\n"
+                                    "0,2,0.1,1,0.11,1.5\n0.01,4,0.2,2,0.21,2.5\n")
+    log = read_log(tmp_path / "e.csv")
+    assert sorted(log.extra) == ["V_cmd", "true_alpha"] and log.x_dot is None
+    np.testing.assert_array_equal(log.x, [1.0, 2.0])
+    np.testing.assert_array_equal(log.extra["true_alpha"], [0.11, 0.21])
+    np.testing.assert_array_equal(log.extra["V_cmd"], [1.5, 2.5])
 
 
 def test_counts_with_resolutions_and_no_velocities(tmp_path):
@@ -60,6 +88,8 @@ HEAD = "t,x,alpha,V\n"
      "row 4, column t: the interval 0.01 s differs from the sample period 0.005 s"),
     ("t,x,alpha\n0,0,0\n0.01,0,0\n", "missing column V"),
     ("t,x,alpha,V,theta\n0,0,0,0,0\n", "unknown column 'theta'"),
+    ("t,x,alpha,V,true_theta\n0,0,0,0,0\n", "unknown column 'true_theta': allowed t, x"),
+    ("t,x,alpha,V,V_cmd,V_cmd\n0,0,0,0,0,0\n", "a column is given twice"),
     ("t,x,x_counts,alpha,V\n0,0,0,0,0\n", "give exactly one of the columns x or x_counts"),
     ("t,x_counts,alpha,V\n0,1,0,0\n0.01,1,0,0\n", "column x_counts needs the metadata"),
     ("# rate: 500\n" + HEAD, "line 1: unknown metadata key 'rate'"),
@@ -96,4 +126,15 @@ def test_write_refuses_non_finite_and_ragged_columns(tmp_path):
     log.x = log.x[:-1]
     with pytest.raises(PendulabError, match="the same length"):
         write_log(log, tmp_path / "b.csv")
-    assert not (tmp_path / "a.csv").exists() and not (tmp_path / "b.csv").exists()
+    log = _log()
+    log.extra = {"V_cmd": log.V[:-1]}
+    with pytest.raises(PendulabError, match="the same length"):
+        write_log(log, tmp_path / "c.csv")
+    log.extra = {"V_cmd": np.full(len(log.t), np.nan)}
+    with pytest.raises(PendulabError, match="NaN or inf"):
+        write_log(log, tmp_path / "c.csv")
+    log.extra = {"theta": log.V}
+    with pytest.raises(PendulabError, match=r"^write_log: unknown extra column 'theta': "
+                                            r"allowed V_cmd, true_x, "):
+        write_log(log, tmp_path / "c.csv")
+    assert not any((tmp_path / f).exists() for f in ("a.csv", "b.csv", "c.csv"))

@@ -33,6 +33,7 @@ from pendulab.errors import PendulabError
 from pendulab.integrators import semi_implicit_euler
 from pendulab.models import lab, motor_force
 from pendulab.params import Params
+from pendulab.runlog import read_log
 from pendulab.simulation import simulate
 from pendulab.virtual_lab.config import LabConfig, load_config, preset
 from pendulab.virtual_lab.draws import initial_states, true_params
@@ -445,10 +446,15 @@ def test_cli_end_to_end(tmp_path, capsys, K):
     assert {r["survived"] for r in rows if r["controller"] == "zero"} == {"0"}
     assert {r["reason"] for r in rows if r["controller"] == "zero"} == {"watchdog alpha"}
     assert "tap1_recovery" in rows[0]
-    run1 = np.loadtxt(out / "lab-lqr" / "run-1.csv", delimiter=",", skiprows=1)
-    assert open(out / "lab-lqr" / "run-1.csv").readline().strip() == ",".join(RUN_COLUMNS)
-    assert run1.shape == (round(DURATION * 100), len(RUN_COLUMNS)) and np.all(np.isfinite(run1))
-    assert len(np.loadtxt(out / "zero" / "run-1.csv", delimiter=",", skiprows=1)) < len(run1)
+    # the run CSVs are pendulab.log/1 logs: measured signals, V, the estimates, V_cmd and
+    # the true state, read back exactly by read_log
+    run1 = read_log(out / "lab-lqr" / "run-1.csv")
+    header = next(ln for ln in open(out / "lab-lqr" / "run-1.csv") if not ln.startswith("#"))
+    assert header.strip() == ",".join(RUN_COLUMNS)
+    assert len(run1.t) == round(DURATION * 100) and run1.rate_hz == 100.0
+    assert run1.mounting == "upright" and "controller lab-lqr, run 1 of 3" in run1.meta["notes"]
+    assert set(run1.extra) == set(RUN_COLUMNS[6:])
+    assert len(read_log(out / "zero" / "run-1.csv").t) < len(run1.t)
     for name in ("lab-lqr/runs.png", "lab-lqr/overlay.png", "zero/runs.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| lab-lqr | 3/3 |" in (out / "summary.md").read_text()

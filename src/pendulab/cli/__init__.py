@@ -21,6 +21,7 @@ from pendulab.cli.atlas import atlas_cmd
 from pendulab.cli.compare import compare_cmd
 from pendulab.cli.evaluate import evaluate_cmd
 from pendulab.cli.export import export_cmd, import_torch_cmd
+from pendulab.cli.identify import identify_cmd
 from pendulab.cli.lab import lab_cmd
 from pendulab.cli.margins import margins_cmd
 from pendulab.cli.params import models_list, params_app
@@ -66,6 +67,7 @@ app.command("atlas")(atlas_cmd)
 app.command("margins")(margins_cmd)
 app.command("compare")(compare_cmd)
 app.command("tap-bound")(tap_bound_cmd)
+app.command("identify")(identify_cmd)
 app.command("roa")(roa_cmd)
 app.command("reproduce")(reproduce_cmd)
 app.command("export")(export_cmd)

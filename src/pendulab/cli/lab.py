@@ -3,13 +3,16 @@
 :func:`lab_cmd` is registered on the main app in :mod:`pendulab.cli`. It parses options,
 loads the preset and the controllers, and calls :func:`pendulab.virtual_lab.lab.run_protocol`
 and :func:`pendulab.virtual_lab.report.write_report` (or, with ``--sweep``,
-:func:`pendulab.virtual_lab.lab.sweep` and :func:`~pendulab.virtual_lab.report.write_sweep`),
-so the API and the command give the same numbers. Every bad option raises one
-:class:`~pendulab.errors.PendulabError` line (exit code 2).
+:func:`pendulab.virtual_lab.lab.sweep` and :func:`~pendulab.virtual_lab.report.write_sweep`;
+with ``--excite``, :func:`pendulab.virtual_lab.excite.run_experiment` and
+:func:`~pendulab.virtual_lab.report.write_experiment`), so the API and the command give
+the same numbers. Every bad option raises one :class:`~pendulab.errors.PendulabError`
+line (exit code 2).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -19,11 +22,12 @@ from pendulab._internal.validate import out_of_range, parse_floats
 from pendulab.cli.common import ParamsOption, load_params, named_controllers
 from pendulab.errors import PendulabError
 
-__all__ = ["lab_cmd", "parse_sweep"]
+__all__ = ["lab_cmd", "parse_sweep", "parse_true_offset"]
 
 _POLICY_HELP = ("Controller: a policy file (pendulab.policy/1), lqr (designed on the lab "
                 "model with the nominal parameters), zero or constant:VOLTS; repeat for "
-                "several.")
+                "several. With --excite --mounting upright: the one balancing controller "
+                "(default lqr).")
 _SWEEP_HELP = ("KNOB=V1,V2,...: instead of the protocol report, survival against one "
                "imperfection (delay [samples], cutoff [Hz], friction [N], rate [Hz], "
                "x_noise [m], alpha_noise [rad], or a parameter name such as B_c: relative "
@@ -46,13 +50,45 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
     return knob, values
 
 
+_EXCITE_HELP = ("chirp | prbs | steps | free-swing: instead of the protocol, an "
+                "identification experiment; writes pendulab.log/1 logs "
+                "<signal>-<mounting>-<i>.csv, truth.toml and config.toml into --out.")
+_AMPLITUDE_HELP = ("With --excite: the cart reference's amplitude [m] hanging (0.05), the "
+                   "added voltage's [V] upright (1), the release angle [rad] of a hanging "
+                   "free swing (0.349).")
+
+
+def parse_true_offset(text: str) -> dict[str, float]:
+    """``B_c=0.3,B_p=-0.4`` -> ``{"B_c": 0.3, "B_p": -0.4}`` (relative offsets of the true
+    parameters, ``[plant] param_offset``); names from the parameter table."""
+    from pendulab.params import NAMES
+
+    out: dict[str, float] = {}
+    for item in (i for i in str(text).split(",") if i.strip()):
+        name, sep, value = (part.strip() for part in item.partition("="))
+        if not sep or name not in NAMES or name in out:
+            raise out_of_range("", "--true-offset", text, "NAME=REL,... with each NAME once, "
+                               f"one of {', '.join(NAMES)} (e.g. B_c=0.3,J_m=-0.2)")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            out[name] = math.nan
+        if not math.isfinite(out[name]):
+            raise out_of_range("", f"--true-offset {name}", value, "a finite number "
+                               "(relative: 0.3 is +30 %)")
+    if not out:
+        raise out_of_range("", "--true-offset", text, "NAME=REL,... (e.g. B_c=0.3)")
+    return out
+
+
 def lab_cmd(
     policy: Annotated[list[str] | None, typer.Option("--policy", help=_POLICY_HELP)] = None,
     preset: Annotated[str, typer.Option(
         help="ideal | quanser-ip02 | a TOML file with the same schema.")] = "quanser-ip02",
     runs: Annotated[int | None, typer.Option(help="Runs per controller (preset: 5).")] = None,
     duration: Annotated[float | None, typer.Option(
-        help="Seconds per run after engagement (preset: 40).")] = None,
+        help="Seconds per run after engagement (preset: 40; with --excite: 30 for chirp, "
+             "20 for the others).")] = None,
     seed: Annotated[int | None, typer.Option(
         help="Seed of the runs' initial states, parameters and noise (preset: 0).")] = None,
     taps: Annotated[str | None, typer.Option(
@@ -68,35 +104,102 @@ def lab_cmd(
         help="Loop delay in controller samples (preset: 1).")] = None,
     params: ParamsOption = None,
     sweep: Annotated[list[str] | None, typer.Option("--sweep", help=_SWEEP_HELP)] = None,
+    excite: Annotated[str | None, typer.Option(help=_EXCITE_HELP)] = None,
+    mounting: Annotated[str | None, typer.Option(
+        help="With --excite: hanging (position loop, default) | upright (balancing).")] = None,
+    amplitude: Annotated[float | None, typer.Option(help=_AMPLITUDE_HELP)] = None,
+    true_offset: Annotated[str | None, typer.Option(
+        help="NAME=REL,...: the true parameters' relative offsets ([plant] param_offset), "
+             "e.g. B_c=0.3,B_p=-0.4,J_m=0.2 (0.3: +30 %).")] = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("lab"),
     plots: Annotated[bool, typer.Option(help="Draw the figures.")] = True,
 ) -> None:
     """Run controllers through the virtual lab: the paper's protocol on a realistic rig.
 
     Writes a CSV per run, summary.csv, summary.md and figures (x and alpha per run, as in
-    the paper's appendix) into --out; with --sweep, survival against one imperfection.
+    the paper's appendix) into --out; with --sweep, survival against one imperfection;
+    with --excite, the logs of an identification experiment.
     """
-    from pendulab.virtual_lab.config import check_resources, load_config, parse_taps
+    from pendulab.virtual_lab.config import load_config, parse_taps
 
-    if not policy:
-        raise PendulabError("--policy: give at least one controller (e.g. --policy lqr "
-                            "--policy lab.json)")
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
+    given = {"--sweep": sweep, "--taps": taps, "--tap-calibration": tap_calibration,
+             "--mounting": mounting, "--amplitude": amplitude}
     cfg = _with_option_names(load_config(preset, "--preset", ""), {
         "protocol": _given(runs=runs, duration=duration, seed=seed,
                            tap_calibration=tap_calibration,
                            taps=None if taps is None else parse_taps(taps)),
-        "loop": _given(rate=rate, delay=delay)})
+        "loop": _given(rate=rate, delay=delay),
+        "plant": {} if true_offset is None else {
+            "param_offset": parse_true_offset(true_offset)}})
+    p = None if params is None else load_params(params)
+    if excite is not None:
+        _run_excite(excite, mounting, amplitude, policy, cfg, p, out, given,
+                    _given(duration=duration, seed=seed, runs=runs))
+        return
+    for flag in ("--mounting", "--amplitude"):
+        if given[flag] is not None:
+            raise PendulabError(f"{flag}: only with --excite (an identification experiment)")
+    _run_protocol_cmd(policy, cfg, sweep, p, out, plots)
+
+
+def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool) -> None:
+    """The command without --excite: the protocol report, or --sweep."""
+    from pendulab.virtual_lab.config import check_resources
+
+    if not policy:
+        raise PendulabError("--policy: give at least one controller (e.g. --policy lqr "
+                            "--policy lab.json)")
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
     # a sweep keeps one value's records at a time and writes no run CSV
     check_resources(cfg, len(policy), None if sweeps else out)
-    p = None if params is None else load_params(params)
     controllers = named_controllers(list(policy), "lab", p, "--policy")
     if sweeps:
         _run_sweeps(controllers, cfg, sweeps, p, out, plots)
     else:
         _run_report(controllers, cfg, p, out, plots)
+
+
+def _run_excite(signal: str, mounting: str | None, amplitude: float | None, policy, cfg, p,
+                out: Path, given: dict, options: dict) -> None:
+    """``--excite``: one experiment's logs, truth and config, and a line per log."""
+    from pendulab._internal.validate import check_choice
+    from pendulab.virtual_lab.config import check_resources
+    from pendulab.virtual_lab.excite import MOUNTINGS, SIGNALS, run_experiment
+    from pendulab.virtual_lab.report import write_experiment
+
+    check_choice("", "--excite", signal, SIGNALS)
+    mounting = check_choice("", "--mounting", "hanging" if mounting is None else mounting,
+                            MOUNTINGS)
+    for flag in ("--sweep", "--taps", "--tap-calibration"):
+        if given[flag]:
+            raise PendulabError(f"{flag}: not with --excite (an experiment runs one "
+                                "signal, without taps)")
+    controller, name = None, None
+    if mounting == "hanging" and policy:
+        raise PendulabError("--policy: not with --mounting hanging (the cart is "
+                            "position-controlled); give it with --mounting upright")
+    if mounting == "upright":
+        if policy and len(policy) > 1:
+            raise PendulabError("--policy: give one balancing controller with --excite")
+        ((name, controller),) = named_controllers(policy or ["lqr"], "lab", p,
+                                                  "--policy").items()
+    try:
+        res, logs = run_experiment(signal, cfg, p, mounting=mounting, controller=controller,
+                                   amplitude=amplitude, name=name, **options)
+    except PendulabError as err:
+        text = str(err)
+        if text.startswith("run_experiment: amplitude"):
+            raise PendulabError("--" + text.removeprefix("run_experiment: ")) from None
+        raise
+    check_resources(res.config, 1, out)  # the logs' disk, before anything is written
+    written = write_experiment(res, out, f"{signal}-{mounting}")
+    for path, log, m in zip(written, logs, res.metrics, strict=False):
+        end = "ran to the end" if m.survived else f"stopped at {m.fail_time:.2f} s ({m.reason})"
+        typer.echo(f"{path}: {len(log.t)} samples at {log.rate_hz:g} Hz, {end}")
+    typer.echo(f"wrote {len(written)} files into {out} "
+               f"({', '.join(p.name for p in written[len(logs):])})")
 
 
 def _given(**values) -> dict:
@@ -140,7 +243,8 @@ def _run_report(controllers, cfg, p, out: Path, plots: bool) -> None:
 #: The prefix of a LabConfig error about a field -> the option that sets it.
 _OPTIONS = {"[protocol]: runs": "--runs", "[protocol]: duration": "--duration",
             "[protocol]: seed": "--seed", "[protocol]: tap_calibration": "--tap-calibration",
-            "[protocol]: taps": "--taps", "[loop]: rate": "--rate", "[loop]: delay": "--delay"}
+            "[protocol]: taps": "--taps", "[loop]: rate": "--rate", "[loop]: delay": "--delay",
+            "[plant]: param_offset.": "--true-offset "}
 
 
 def _with_option_names(cfg, changes):

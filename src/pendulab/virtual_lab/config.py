@@ -58,8 +58,9 @@ __all__ = [
 #: measured positions, estimated velocities, two voltages: 10 x 8 B, and a flag), the
 #: noise draws (2 x 8 B), and the copies made on the way out of the compiled loop (x2).
 RECORD_BYTES = 2 * (10 * 8 + 1 + 2 * 8)
-#: Bytes of one row of a run CSV (11 columns at 10 significant digits).
-CSV_ROW_BYTES = 180
+#: Bytes of one row of a run CSV (a pendulab.log/1 file: 11 columns, each number the
+#: shortest text that reads back exactly, at most 24 characters; about 200 measured).
+CSV_ROW_BYTES = 270
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,11 @@ class LoopStatic:
     #: ring buffer of ``ring + 1`` samples, so one compiled program serves every delay
     #: (the mismatch atlas bisects over it); the same applied voltages either way.
     ring: int = 0
+    #: Add a per-run, per-sample voltage ``e_k`` to the controller's output,
+    #: ``u_k = controller(measured) + e_k``, before the delay, DAC and saturation (the
+    #: identification experiments of :mod:`pendulab.virtual_lab.excite`). False: the
+    #: program has no such input at all, so every other program is unchanged bit for bit.
+    excite: bool = False
 
 
 def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
@@ -155,14 +160,17 @@ def _plant(z, V, status, fail_t, k, params: Params, shared: dict, s: LoopStatic)
 
 
 def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, carry, xs):
-    """Controller period ``k``: tap, sample, estimate, watchdog, controller, plant."""
+    """Controller period ``k``: tap, sample, estimate, watchdog, controller (plus the
+    excitation ``e_k`` where ``s.excite``), plant."""
     z, w, y_prev, buf, status, fail_t = carry
-    k, noise, kick = xs
+    k, noise, kick = xs[:3]
     z = (z[0], z[1], z[2], z[3] + jnp.where(status == 0, kick, 0.0))
     y = quantize(jnp.stack([z[0], z[2]]) + noise, shared["q"])
     w, v = _estimate(w, y, y_prev, z, shared, s)
     status, fail_t = _watchdog(y, status, fail_t, k * s.T, shared["watchdog"])
     u = controller(jnp.stack([y[0], v[0], y[1], v[1]]))
+    if s.excite:
+        u = u + xs[3]
     engaged = status == 0
     V, buf = _actuate(u, buf, k, engaged, shared, s)
     V_in = (V, shared["coulomb"], shared["smoothing"]) if s.friction else V
@@ -170,24 +178,31 @@ def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, c
     return (z_next, w, y, buf, status, fail_t), (jnp.stack(z), y, v, u, V, engaged)
 
 
-def _run_one(controller, shared, params, z0, key, *, s: LoopStatic):
-    """One run: the per-sample record and the final status and failure time."""
+def _run_one(controller, shared, params, z0, key, e=None, *, s: LoopStatic):
+    """One run: the per-sample record and the final status and failure time; ``e`` the
+    run's excitation ``(n,)`` (V) where ``s.excite``."""
     w0, y_prev0 = _warm_filter(z0, shared, s)
     noise = jax.random.normal(key, (s.n, 2)) * shared["noise"]
     carry0 = (tuple(z0[i] for i in range(4)), w0, y_prev0,
               jnp.zeros(s.ring + 1 if s.ring else s.delay),
               jnp.asarray(0), jnp.asarray(jnp.nan))
+    xs = (jnp.arange(s.n), noise, shared["kicks"])
     (_, _, _, _, status, fail_t), rec = jax.lax.scan(
         partial(_period, controller, params, shared, s), carry0,
-        (jnp.arange(s.n), noise, shared["kicks"]))
+        (*xs, e) if s.excite else xs)
     return rec, status, fail_t
 
 
 @partial(jax.jit, static_argnames=("s",))
 def run_kernel(controller: Callable, shared: dict, params: Params, z0: jax.Array,
-               keys: jax.Array, *, s: LoopStatic):
+               keys: jax.Array, e: jax.Array | None = None, *, s: LoopStatic):
     """All runs at once: ``(record, status, fail_time)`` with a leading axis of runs;
     ``record`` = (true state, measured positions, velocity estimates, controller output,
-    applied voltage, engaged) per controller sample."""
-    return jax.vmap(partial(_run_one, controller, shared, s=s))(params, z0, keys)
+    applied voltage, engaged) per controller sample. ``e``: ``(runs, n)`` volts added to
+    the controller's output, required with ``s.excite`` and ignored without (the record's
+    controller output is then the sum)."""
+    run = partial(_run_one, controller, shared, s=s)
+    if s.excite:
+        return jax.vmap(run)(params, z0, keys, e)
+    return jax.vmap(run)(params, z0, keys)
 

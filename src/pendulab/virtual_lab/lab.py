@@ -49,8 +49,9 @@ import numpy as np
 from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
-from pendulab.models import get_model
+from pendulab.models import STATE_NAMES, get_model
 from pendulab.params import Params
+from pendulab.runlog import RunLog
 from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import LabConfig, check_resources, load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
@@ -69,7 +70,10 @@ class LabRun:
     estimated velocities ``v`` (x_dot, alpha_dot), controller output ``V_cmd`` and applied
     voltage ``V`` (after delay, DAC and saturation; held over ``[t_k, t_{k+1})``), and
     ``active`` (False from the sample where the run stopped). ``kicks``: the alpha_dot jump
-    of each tap (rad/s)."""
+    of each tap (rad/s). An identification experiment
+    (:func:`pendulab.virtual_lab.excite.run_experiment`) also sets ``experiment`` (its
+    description), ``mounting`` (``hanging`` or ``upright``) and ``excitation``, the volts
+    added to the controller's output per run and sample (``V_cmd`` includes them)."""
 
     name: str
     config: LabConfig
@@ -87,6 +91,9 @@ class LabRun:
     fail_time: np.ndarray
     kicks: tuple[float, ...]
     metrics: tuple[RunMetrics, ...]
+    experiment: str = ""
+    mounting: str = "upright"
+    excitation: np.ndarray | None = None
 
     @property
     def survived(self) -> int:
@@ -97,6 +104,28 @@ class LabRun:
         """Samples recorded for run ``i``: up to and including the one where it stopped."""
         act = self.active[i]
         return len(act) if act.all() else int(np.argmin(act)) + 1
+
+    def log(self, i: int) -> RunLog:
+        """Run ``i`` as a ``pendulab.log/1`` record (:mod:`pendulab.runlog`), rows up to
+        and including the sample where it stopped: ``x``, ``alpha`` measured (the
+        encoders), ``V`` applied, ``x_dot``, ``alpha_dot`` the estimates the controller
+        saw, and the extra columns ``V_cmd`` and ``true_x ... true_alpha_dot``. Metadata:
+        the loop rate, the mounting, the encoder resolutions (where not 0: exact) and
+        notes naming the experiment, preset, controller, run and seed."""
+        k = self.rows(i)
+        cfg, pr = self.config, self.config.protocol
+        meta: dict[str, Any] = {"rate_hz": cfg.loop.rate, "mounting": self.mounting}
+        for key in ("x_resolution", "alpha_resolution"):
+            if getattr(cfg.sensors, key) > 0:
+                meta[key] = getattr(cfg.sensors, key)
+        what = (f"virtual lab experiment: {self.experiment}" if self.experiment
+                else "virtual lab protocol")
+        meta["notes"] = (f"{what}; preset {cfg.name}, controller {self.name}, run {i + 1} "
+                         f"of {pr.runs}, seed {pr.seed}")
+        extra = {"V_cmd": self.V_cmd[i, :k]}
+        extra.update({f"true_{n}": self.z[i, :k, j] for j, n in enumerate(STATE_NAMES)})
+        return RunLog(self.t[:k], self.y[i, :k, 0], self.y[i, :k, 1], self.V[i, :k],
+                      self.v[i, :k, 0], self.v[i, :k, 1], meta, "", extra)
 
 
 def check_friction_step(cfg: LabConfig, p: Params) -> None:
@@ -125,12 +154,26 @@ def _initial_states(cfg: LabConfig, z0: Any) -> np.ndarray:
     return z0
 
 
-def loop_static(cfg: LabConfig, friction: bool | None = None) -> LoopStatic:
+def _excitation(cfg: LabConfig, e: Any) -> np.ndarray | None:
+    """``e`` checked against the runs and samples of ``cfg`` (None: no excitation)."""
+    if e is None:
+        return None
+    shape = (cfg.protocol.runs, cfg.n_samples)
+    e = np.asarray(e, dtype=float)
+    if e.shape != shape or not np.all(np.isfinite(e)):
+        raise PendulabError(f"virtual lab: excitation must be finite with shape {shape} "
+                            f"(runs, samples), got shape {e.shape}")
+    return e
+
+
+def loop_static(cfg: LabConfig, friction: bool | None = None, excite: bool = False
+                ) -> LoopStatic:
     """The static part of ``cfg``'s compiled loop (what a change recompiles).
 
     ``friction``: give the plant the Coulomb-friction input (None: where ``cfg`` has
     friction). With it always on, a zero force adds exactly 0 V, so configurations with
     and without friction share one compiled program (the mismatch atlas does that).
+    ``excite``: the loop takes a per-sample voltage added to the controller's output.
     """
     model = get_model(cfg.plant.model)
     if friction is None:
@@ -138,12 +181,12 @@ def loop_static(cfg: LabConfig, friction: bool | None = None) -> LoopStatic:
     return LoopStatic(with_coulomb_friction(model) if friction else model,
                       cfg.plant.integrator, cfg.plant.h, cfg.period, cfg.substeps,
                       cfg.n_samples, steps_in(cfg.protocol.history, cfg.period),
-                      cfg.loop.delay, cfg.sensors.velocity, friction)
+                      cfg.loop.delay, cfg.sensors.velocity, friction, excite=excite)
 
 
 def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
             params: Params | None = None, *, name: str = "controller",
-            z0: Any = None) -> LabRun:
+            z0: Any = None, excitation: Any = None) -> LabRun:
     """Run the protocol of ``config`` with one controller.
 
     Parameters
@@ -160,6 +203,9 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
         The controller's name in the result.
     z0
         ``(runs, 4)`` initial states, instead of the drawn ones.
+    excitation
+        ``(runs, samples)`` volts added to the controller's output at each sample, before
+        the delay, DAC and saturation (None: none, the protocol's compiled program).
 
     Returns
     -------
@@ -176,17 +222,20 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
     p_true = true_params(cfg, nominal)
     check_friction_step(cfg, p_true)
     z0 = _initial_states(cfg, z0)
+    e = _excitation(cfg, excitation)
     keys = jnp.stack([k[2] for k in run_keys(cfg.protocol.seed, cfg.protocol.runs)])
     kicks = tap_velocities(cfg, nominal, controller)
     rec, status, fail_t = run_kernel(controller, shared_inputs(cfg, kicks), p_true,
-                                     jnp.asarray(z0), keys, s=loop_static(cfg))
+                                     jnp.asarray(z0), keys,
+                                     None if e is None else jnp.asarray(e),
+                                     s=loop_static(cfg, excite=e is not None))
     z, y, v, V_cmd, V, active = (np.asarray(a) for a in rec)
     t = np.arange(cfg.n_samples) * cfg.period
     status, fail_t = np.asarray(status), np.asarray(fail_t, dtype=float)
     metrics = tuple(run_metrics(cfg, i, t, z[i], V[i], active[i], int(status[i]),
                                 float(fail_t[i])) for i in range(cfg.protocol.runs))
     return LabRun(name, cfg, nominal, p_true, t, z0, z, y, v, V_cmd, V, active, status,
-                  fail_t, kicks, metrics)
+                  fail_t, kicks, metrics, excitation=e)
 
 
 def run_protocol(controllers: Mapping[str, Policy], config: LabConfig | str = "quanser-ip02",

@@ -4,9 +4,17 @@
 
     OUT/config.toml                 the configuration that ran (reload it with --preset)
     OUT/summary.csv, summary.md     one row per controller and run; per-controller totals
-    OUT/<controller>/run-<i>.csv    t, true state, V, measured and estimated signals
+    OUT/<controller>/run-<i>.csv    pendulab.log/1: measured, V, estimates, V_cmd, true state
     OUT/<controller>/runs.png       x and alpha against time, one row per run
     OUT/<controller>/overlay.png    all runs overlaid (the paper's appendix figures)
+
+:func:`write_experiment` writes, for an identification experiment
+(:func:`pendulab.virtual_lab.excite.run_experiment`)::
+
+    OUT/<signal>-<mounting>-<i>.csv one pendulab.log/1 log per run
+    OUT/truth.toml                  the runs' true parameters ([params]; truth-<i>.toml
+                                    per run where they differ)
+    OUT/config.toml                 the configuration that ran
 
 :func:`write_sweep` writes, for a :class:`~pendulab.virtual_lab.sweeps.SweepResult`,
 ``sweep-<knob>.csv`` and ``sweep-<knob>.png`` (survival rate against the swept value, one
@@ -29,6 +37,7 @@ import numpy as np
 
 from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
+from pendulab.runlog import EXTRA_COLUMNS, format_log
 from pendulab.virtual_lab.config import LabConfig, Tap
 from pendulab.virtual_lab.lab import LabRun
 from pendulab.virtual_lab.metrics import REASONS
@@ -36,14 +45,14 @@ from pendulab.virtual_lab.sweeps import SweepResult, knob_label
 
 __all__ = [
     "RUN_COLUMNS", "plot_overlay", "plot_runs", "plot_sweep", "run_csv", "slug", "summary_columns",
-    "summary_csv", "summary_markdown", "sweep_csv", "write_report", "write_sweep",
+    "summary_csv", "summary_markdown", "sweep_csv", "write_experiment", "write_report",
+    "write_sweep",
 ]
 
-#: Columns of a run CSV, in order (SI units; angles in rad; V in volts).
-RUN_COLUMNS: tuple[str, ...] = (
-    "t", "x", "x_dot", "alpha", "alpha_dot", "V", "x_meas", "alpha_meas", "x_dot_est",
-    "alpha_dot_est", "V_cmd",
-)
+#: Columns of a run CSV (a ``pendulab.log/1`` file), in order (SI units; angles in rad;
+#: volts): measured positions, applied voltage, estimated velocities, the controller's
+#: output before the delay, the true state.
+RUN_COLUMNS: tuple[str, ...] = ("t", "x", "alpha", "V", "x_dot", "alpha_dot", *EXTRA_COLUMNS)
 
 
 def slug(name: str) -> str:
@@ -52,15 +61,11 @@ def slug(name: str) -> str:
 
 
 def run_csv(res: LabRun, i: int) -> str:
-    """Run ``i`` as CSV, rows up to and including the sample where it stopped. ``V`` is the
-    applied voltage, ``V_cmd`` the controller's output at that sample (before the delay)."""
-    k = res.rows(i)
-    table = np.column_stack([res.t[:k], res.z[i, :k], res.V[i, :k], res.y[i, :k, 0],
-                             res.y[i, :k, 1], res.v[i, :k, 0], res.v[i, :k, 1],
-                             res.V_cmd[i, :k]])
-    lines = [",".join(RUN_COLUMNS)]
-    lines += [",".join(f"{v:.10g}" for v in row) for row in table]
-    return "\n".join(lines) + "\n"
+    """Run ``i`` as a ``pendulab.log/1`` file (:meth:`LabRun.log
+    <pendulab.virtual_lab.lab.LabRun.log>`, :func:`pendulab.runlog.format_log`), rows up
+    to and including the sample where it stopped: :func:`pendulab.runlog.read_log` reads
+    it back exactly."""
+    return format_log(res.log(i))
 
 
 def summary_columns(n_taps: int) -> list[str]:
@@ -315,6 +320,30 @@ def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
     atomic_write_text(out / "summary.csv", summary_csv(results))
     atomic_write_text(out / "summary.md", summary_markdown(results, figures))
     return [out / "config.toml", out / "summary.csv", out / "summary.md", *written]
+
+
+def write_experiment(res: LabRun, out_dir: str | Path, stem: str) -> list[Path]:
+    """An experiment's files (module docstring): ``<stem>-<i>.csv`` per run (``i`` from
+    1), ``truth.toml`` where every run has the same true parameters (else
+    ``truth-<i>.toml`` per run; :func:`pendulab.params.read_toml_params` reads either),
+    and ``config.toml``. Returns the paths, the logs first."""
+    from pendulab.params import NAMES, Params
+
+    out = _out_dir(out_dir)
+    runs = len(res.metrics)
+    written = []
+    for i in range(runs):
+        p = out / f"{slug(stem)}-{i + 1}.csv"
+        atomic_write_text(p, run_csv(res, i))
+        written.append(p)
+    table = np.broadcast_to(res.true_params.as_array(), (runs, len(NAMES)))
+    shared = bool(np.all(table == table[0]))
+    for i in range(1 if shared else runs):
+        p = out / ("truth.toml" if shared else f"truth-{i + 1}.toml")
+        Params(**{n: float(v) for n, v in zip(NAMES, table[i], strict=True)}).to_toml(p)
+        written.append(p)
+    res.config.to_toml(out / "config.toml")
+    return [*written, out / "config.toml"]
 
 
 # -- sweeps ------------------------------------------------------------------------------

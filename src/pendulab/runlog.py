@@ -16,7 +16,10 @@ row, then one row per sample::
 Columns: ``t`` (s), ``x`` (m), ``alpha`` (rad, 0 upright, counter-clockwise positive),
 ``V`` (the applied volts), optionally ``x_dot`` and ``alpha_dot`` (the rig's filtered
 estimates). Raw encoders instead of positions: ``x_counts`` and ``alpha_counts`` with
-``x_resolution`` and ``alpha_resolution`` (per count) in the metadata. Every problem is
+``x_resolution`` and ``alpha_resolution`` (per count) in the metadata. Further optional
+columns, known by name (:data:`EXTRA_COLUMNS`, kept in :attr:`RunLog.extra`): ``V_cmd``
+(the controller's output before the loop delay, DAC and saturation) and the virtual lab's
+true state ``true_x, true_x_dot, true_alpha, true_alpha_dot``. Every problem is
 one :class:`~pendulab.errors.PendulabError` line naming the file, and the row (its line
 number in the file, as an editor shows it) and column where there is one.
 """
@@ -35,8 +38,8 @@ import numpy as np
 from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
 
-__all__ = ["FORMAT", "MAX_LOG_BYTES", "METADATA", "MOUNTINGS", "RunLog", "read_log",
-           "write_log"]
+__all__ = ["COLUMNS", "EXTRA_COLUMNS", "FORMAT", "MAX_LOG_BYTES", "METADATA", "MOUNTINGS",
+           "RunLog", "format_log", "read_log", "write_log"]
 
 FORMAT = "pendulab.log/1"
 #: The metadata keys a log may carry (``# key: value``), and what each must be.
@@ -45,10 +48,17 @@ METADATA = {"format": FORMAT, "rate_hz": "a number > 0 (Hz)",
             "x_resolution": "a number > 0 (m per count)",
             "alpha_resolution": "a number > 0 (rad per count)", "notes": "free text"}
 MOUNTINGS = ("upright", "hanging")
-#: A log is read whole; 500 Hz for an hour of six columns is about 200 MB.
+#: A log is read whole; 500 Hz for an hour of the eleven columns the virtual lab writes is
+#: about 450 MB.
 MAX_LOG_BYTES = 512 * 2**20
 _REQUIRED = ("t", "V")
 _OPTIONAL = ("x_dot", "alpha_dot")
+#: The optional columns kept in :attr:`RunLog.extra`, in the order :func:`write_log`
+#: writes them: the controller's output before the loop delay, DAC and saturation (V),
+#: and the true state of a simulated run (SI units).
+EXTRA_COLUMNS = ("V_cmd", "true_x", "true_x_dot", "true_alpha", "true_alpha_dot")
+#: Every column a log may have.
+COLUMNS = ("t", "x", "alpha", "V", *_OPTIONAL, *EXTRA_COLUMNS, "x_counts", "alpha_counts")
 #: A sample interval may differ from the median by this fraction (jitter of a real-time
 #: loop) before the rate counts as inconsistent.
 RATE_TOLERANCE = 0.05
@@ -59,7 +69,8 @@ class RunLog:
     """One recorded run in SI units (arrays of one length, time strictly increasing).
 
     ``x_dot`` and ``alpha_dot`` are None where the log has none; ``meta`` holds the
-    metadata (``rate_hz``, ``mounting``, resolutions, ``notes``)."""
+    metadata (``rate_hz``, ``mounting``, resolutions, ``notes``); ``extra`` the optional
+    columns of :data:`EXTRA_COLUMNS` the log has (name -> array)."""
 
     t: np.ndarray
     x: np.ndarray
@@ -69,6 +80,7 @@ class RunLog:
     alpha_dot: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     source: str = ""
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def mounting(self) -> str:
@@ -134,11 +146,10 @@ def _split(text: str, where: str) -> tuple[dict[str, Any], list[str], int]:
 def _columns(header: list[str], where: str) -> dict[str, str]:
     """Column name -> the quantity it gives (positions or counts)."""
     names = [h.strip() for h in header]
-    allowed = {"t", "x", "alpha", "V", "x_dot", "alpha_dot", "x_counts", "alpha_counts"}
     for n in names:
-        if n not in allowed:
+        if n not in COLUMNS:
             raise PendulabError(f"{where}: unknown column {n!r}: allowed "
-                                + ", ".join(sorted(allowed)))
+                                + ", ".join(COLUMNS))
     if len(set(names)) != len(names):
         raise PendulabError(f"{where}: a column is given twice: {', '.join(names)}")
     for base in ("x", "alpha"):
@@ -233,18 +244,34 @@ def read_log(path: str | Path) -> RunLog:
                                     f"'# {key}: ...' ({METADATA[key]})")
             col[base] = col[f"{base}_counts"] * meta[key]
     return RunLog(col["t"], col["x"], col["alpha"], col["V"], col.get("x_dot"),
-                  col.get("alpha_dot"), meta, str(path))
+                  col.get("alpha_dot"), meta, str(path),
+                  {n: col[n] for n in EXTRA_COLUMNS if n in col})
 
 
-def write_log(log: RunLog, path: str | Path) -> Path:
-    """Write ``log`` as ``pendulab.log/1`` (positions in SI units), atomically; every
-    number with 17 significant digits, so :func:`read_log` gives it back exactly."""
+def _write_columns(log: RunLog) -> tuple[list[str], list[np.ndarray]]:
+    """(names, arrays) of the columns to write, checked: known, 1-D, one length, finite."""
+    extra = dict(log.extra or {})
+    unknown = [n for n in extra if n not in EXTRA_COLUMNS]
+    if unknown:
+        raise PendulabError(f"write_log: unknown extra column {unknown[0]!r}: allowed "
+                            + ", ".join(EXTRA_COLUMNS))
     names = ["t", "x", "alpha", "V"] + [n for n in _OPTIONAL if getattr(log, n) is not None]
     cols = [np.asarray(getattr(log, n), float) for n in names]
+    names += [n for n in EXTRA_COLUMNS if n in extra]
+    cols += [np.asarray(extra[n], float) for n in EXTRA_COLUMNS if n in extra]
     if len({c.shape for c in cols}) != 1 or cols[0].ndim != 1:
         raise PendulabError("write_log: every column must be one array of the same length")
     if not all(np.isfinite(c).all() for c in cols):
         raise PendulabError("write_log: a column holds NaN or inf")
+    return names, cols
+
+
+def format_log(log: RunLog) -> str:
+    """``log`` as the text of a ``pendulab.log/1`` file (what :func:`write_log` writes):
+    the metadata in :data:`METADATA` order, then ``t, x, alpha, V``, the velocities and
+    the :data:`EXTRA_COLUMNS` the log has, every number as the shortest text that reads
+    back as the same double (Python's ``repr``)."""
+    names, cols = _write_columns(log)
     buf = io.StringIO()
     buf.write(f"# format: {FORMAT}\n")
     for key in ("rate_hz", "mounting", "x_resolution", "alpha_resolution", "notes"):
@@ -252,7 +279,14 @@ def write_log(log: RunLog, path: str | Path) -> Path:
             value = " ".join(str(log.meta[key]).split())
             buf.write(f"# {key}: {value}\n")
     buf.write(",".join(names) + "\n")
-    for row in np.stack(cols, axis=1):
-        buf.write(",".join(repr(float(v)) for v in row) + "\n")
-    atomic_write_text(path, buf.getvalue())
+    for row in np.stack(cols, axis=1).tolist():
+        buf.write(",".join(map(repr, row)) + "\n")
+    return buf.getvalue()
+
+
+def write_log(log: RunLog, path: str | Path) -> Path:
+    """Write ``log`` as ``pendulab.log/1`` (positions in SI units), atomically, as
+    :func:`format_log` formats it, so :func:`read_log` gives every array back exactly.
+    Nothing is written when a column is unknown, ragged or not finite."""
+    atomic_write_text(path, format_log(log))
     return Path(path)

@@ -1,0 +1,168 @@
+"""System identification (pendulab.sysid, ``pendulab identify``): the fit recovers a known
+plant from clean logs to 1e-6, finds the structural ties K_t/R_m and K_g/r_mp from the
+sensitivity matrix, writes usable outputs, and refuses bad input in one line.
+
+The statistical check (95 % intervals covering the truth in >= 90 % of 20 noisy
+virtual-lab repetitions) takes minutes and lives in ``benchmarks/bench_sysid.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pendulab.cli import main
+from pendulab.params import NAMES, Params, read_toml_params
+from pendulab.runlog import RunLog, write_log
+from pendulab.sysid.identify import identify
+from pendulab.sysid.problem import build_problem, jacobian_blocks, predict, residuals
+
+RATE = 250.0
+TRUTH = Params(B_c=5.4 * 1.3, B_p=0.0024 * 0.6, J_m=3.9e-7 * 1.2)
+
+
+def _hanging_log(seed: int, seconds: float = 6.0) -> RunLog:
+    """A clean hanging run of the lab model with TRUTH: a sum of sines on the motor."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * RATE)) / RATE
+    f, ph = rng.uniform(0.4, 4.0, 3), rng.uniform(0, 2 * math.pi, 3)
+    V = sum(a * np.sin(2 * math.pi * fi * t + p)
+            for a, fi, p in zip((1.5, 1.0, 0.5), f, ph, strict=True))
+    meta = {"rate_hz": RATE, "mounting": "hanging"}
+    blank = RunLog(t, 0 * t, 0 * t, V, meta=meta, source=f"log{seed}")
+    z0 = np.array([0.0, 0.0, math.pi + rng.uniform(-0.4, 0.4), 0.0])
+    pos = predict(build_problem([blank], (), TRUTH, segment=seconds), np.zeros(0), z0[None])[0]
+    return RunLog(t, pos[:, 0], pos[:, 1], V, meta=meta, source=f"log{seed}")
+
+
+@pytest.fixture(scope="module")
+def logs():
+    return [_hanging_log(1), _hanging_log(2)]
+
+
+@pytest.fixture(scope="module")
+def fit_all(logs):
+    return identify(logs, "all", bootstrap=2, validation=[_hanging_log(3)])
+
+
+def test_the_jacobian_is_the_derivative_of_the_residuals(logs):
+    prob = build_problem(logs[:1], ("B_c", "l_p"), segment=2.0)
+    phi, z0 = np.array([0.1, -0.05]), prob.z0 + 0.01
+    j_phi, j_z = jacobian_blocks(prob, phi, z0)
+    eps = 1e-6
+    for i in range(2):
+        d = np.eye(2)[i] * eps
+        fd = (residuals(prob, phi + d, z0) - residuals(prob, phi - d, z0)) / (2 * eps)
+        assert np.allclose(j_phi[..., i], fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+    dz = np.zeros_like(z0)
+    dz[:, 3] = eps
+    fd = (residuals(prob, phi, z0 + dz) - residuals(prob, phi, z0 - dz)) / (2 * eps)
+    assert np.allclose(j_z[..., 3], fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_clean_logs_give_back_the_true_plant_to_1e_6(fit_all):
+    assert fit_all.converged
+    assert set(fit_all.names) >= {"B_c", "B_p", "J_m"}
+    for name, value in zip(fit_all.names, fit_all.value, strict=True):
+        truth = getattr(TRUTH, name)
+        assert abs(value - truth) <= 1e-6 * truth, name
+
+
+def test_the_structural_ties_are_found_not_assumed(fit_all):
+    an = fit_all.analysis
+    assert an.rank == 6 and len(an.names) == 12
+    assert an.singular_values[5] > 1e-4 > 1e-9 > an.singular_values[6]
+    ties = {frozenset((a, b)): k for a, b, k in an.ties}
+    assert ties[frozenset(("K_t", "R_m"))] == pytest.approx(-1.0, abs=1e-6)
+    assert ties[frozenset(("K_g", "r_mp"))] == pytest.approx(-1.0, abs=1e-6)
+    # R_m is fitted and estimates R_m / K_t: K_t looks exactly like 1 / R_m
+    assert fit_all.selection.absorbed["K_t"] == {"R_m": pytest.approx(-1.0, abs=1e-6)}
+    assert "K_t" not in fit_all.names and "r_mp" not in fit_all.names
+    combos = {n: (text, exact) for n, text, exact in fit_all.combinations()}
+    assert "/ K_t" in combos["R_m"][0] and combos["R_m"][1]
+
+
+def test_the_bootstrap_and_validation_are_reported(fit_all):
+    assert fit_all.bootstrap_runs == 2 and np.all(np.isfinite(fit_all.bootstrap_sigma))
+    (row,) = fit_all.validation
+    assert row["nrmse_x_fitted"] < 1e-6 < row["nrmse_x_nominal"]
+    assert row["nrmse_alpha_fitted"] < 1e-6 < row["nrmse_alpha_nominal"]
+
+
+def test_identify_writes_params_usable_by_every_command(logs, tmp_path, capsys):
+    paths = [str(write_log(log, tmp_path / f"{log.source}.csv")) for log in logs]
+    args = [a for p in paths for a in ("--log", p)]
+    code = main(["identify", *args, "--fit", "all",
+                 "--bootstrap", "0", "--no-progress", "--out", str(tmp_path / "fit")])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "B_c   = 7.02" in out and "identifies" in out
+    fitted, given = read_toml_params(tmp_path / "fit" / "params.toml")
+    assert given == frozenset(NAMES)
+    assert fitted.B_c == pytest.approx(TRUTH.B_c, rel=1e-6)
+    doc = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert doc["format"] == "pendulab.fit/1" and doc["converged"]
+    ties = {frozenset((t["a"], t["b"])): t["combination"]
+            for t in doc["identifiability"]["ties"]}
+    assert ties[frozenset(("K_t", "R_m"))] in ("K_t / R_m", "R_m / K_t")
+    assert ties[frozenset(("K_g", "r_mp"))] in ("K_g / r_mp", "r_mp / K_g")
+    for name in ("fit.md", "fit-0.png", "fit-1.png", "residuals.png", "correlation.png"):
+        assert (tmp_path / "fit" / name).stat().st_size > 0
+    # the fitted plant drives the other commands
+    code = main(["lqr", "--params", str(tmp_path / "fit" / "params.toml")])
+    assert code == 0
+
+
+def test_a_fit_that_does_not_converge_exits_3_without_params(logs, tmp_path, capsys):
+    path = write_log(logs[0], tmp_path / "a.csv")
+    out = tmp_path / "fit"
+    out.mkdir()
+    (out / "params.toml").write_text("[params]\nB_c = 1.0\n")  # a stale earlier fit
+    code = main(["identify", "--log", str(path), "--fit", "all", "--max-iterations", "1",
+                 "--bootstrap", "0", "--no-plots", "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "did not converge" in err and "no params.toml" in err
+    assert not (out / "params.toml").exists()
+    assert json.loads((out / "fit.json").read_text())["converged"] is False
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--fit", "B_x"], "--fit = 'B_x' is out of range"),
+    (["--fix", "m_q"], "--fix = 'm_q' is out of range"),
+    (["--fit", "B_c", "--fix", "B_c"], "leave no parameter to fit"),
+    (["--segment", "0.001"], "--segment = 0.001 is out of range"),
+    (["--bootstrap", "-1"], "--bootstrap = -1 is out of range"),
+    (["--bootstrap", "1"], "--bootstrap = 1 is out of range: allowed 0 (none) or >= 2"),
+    (["--max-iterations", "0"], "--max-iterations = 0 is out of range"),
+    (["--model", "nope"], "model"),
+])
+def test_bad_options_are_one_line_errors(logs, tmp_path, capsys, args, message):
+    path = write_log(logs[0], tmp_path / "a.csv")
+    code = main(["identify", "--log", str(path), *args, "--out", str(tmp_path / "f")])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_bad_inputs_are_one_line_errors(logs, tmp_path, capsys):
+    a = write_log(logs[0], tmp_path / "a.csv")
+    other = RunLog(logs[0].t * 2, logs[0].x, logs[0].alpha, logs[0].V,
+                   meta={"rate_hz": RATE / 2, "mounting": "hanging"})
+    b = write_log(other, tmp_path / "b.csv")
+    zero = tmp_path / "zero.toml"
+    zero.write_text("[params]\nJ_m = 0.0\n")
+    (tmp_path / "file").write_text("")
+    cases = [
+        (["--log", str(a), "--log", str(b)], "different sample rates"),
+        (["--log", str(a), "--fit", "J_m", "--params", str(zero)], "J_m = 0 is out of range"),
+        (["--log", str(a), "--out", str(tmp_path / "file")], "is not a folder"),
+        (["--log", str(tmp_path / "missing.csv")], "not found"),
+        ([], "--log: give at least one"),
+    ]
+    for args, message in cases:
+        code = main(["identify", *args])
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
