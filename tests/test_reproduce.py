@@ -53,6 +53,8 @@ def test_every_section_and_claim_is_filled(study):
     for c in report["claims"]:
         assert c["verdict"] in ("reproduced", "not reproduced", "differs")
         assert c["measured"] and c["reason"] and c["paper"]
+    assert "The study's nominal plant: the paper's table (Table TableOfParam)." in md
+    assert "plant is not the paper's" not in md
     html = (run / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 10
     assert "data:image/gif;base64," in html
@@ -274,3 +276,34 @@ def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):
     run_study(run, cfg, log=lines.append)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
         "[4/9] DGSM rankings", "[9/9] report"]
+
+
+def test_on_another_plant_the_report_says_what_each_claim_was_judged_on(study):
+    """The smoke study's results as if on a fitted plant: the claim against the paper's
+    printed ranking table is not comparable, the others are judged on the plant (their
+    reason says so) and the transfer claim, measured on the paper's table, says that."""
+    run, _, _ = study
+    stage = _stage_results(run)
+    fitted = copy.deepcopy(stage)
+    for name in STAGES:
+        if name != "transfer" and "params" in fitted[name]:
+            fitted[name]["params"] = {"B_c": 4.2}
+    fitted["study_config"] = reproduce.PRESETS["smoke"].replace(
+        params={"B_c": 4.2}, params_source="fit/params.toml").as_dict()
+    paper = {c.id: c for c in claims(stage)}
+    on_fit = {c.id: c for c in claims(fitted)}
+    assert on_fit["dgsm_ranking"].verdict == "not comparable"
+    assert f"compared with it regardless: {paper['dgsm_ranking'].verdict}" in (
+        on_fit["dgsm_ranking"].reason)
+    for cid in ("training", "lti_on_lab", "lab_protocol", "roa", "mismatch"):
+        assert on_fit[cid].verdict == paper[cid].verdict, cid
+        assert on_fit[cid].reason.endswith("judged on this study's plant, not the paper's "
+                                           "(see Plant)"), cid
+    assert "measured on the paper's table, not on this study's plant (transfer stage" in (
+        on_fit["transfer"].reason)
+    md = markdown(fitted, list(on_fit.values()), environment(), stage["report"]["errata"])
+    assert ("**This study's plant is not the paper's:** `fit/params.toml`, which differs "
+            "from the paper's table in B_c = 4.2 N s/m (paper 5.4)") in md
+    assert "| B_c | 4.2 | 5.4 | N s/m | x 0.778 |" in md and "**not comparable**" in md
+    transfer = md.split("## Training that transfers")[1]
+    assert "this stage ran on the paper's table, not on this study's plant" in transfer

@@ -17,8 +17,8 @@ import pytest
 from pendulab.cli import main
 from pendulab.params import NAMES, Params, read_toml_params
 from pendulab.runlog import RunLog, write_log
-from pendulab.sysid.identify import identify
 from pendulab.sysid.problem import build_problem, jacobian_blocks, predict, residuals
+from pendulab.sysid.run import identify
 
 RATE = 250.0
 TRUTH = Params(B_c=5.4 * 1.3, B_p=0.0024 * 0.6, J_m=3.9e-7 * 1.2)
@@ -112,7 +112,8 @@ def test_identify_writes_params_usable_by_every_command(logs, tmp_path, capsys):
     for name in ("fit.md", "fit-0.png", "fit-1.png", "residuals.png", "correlation.png"):
         assert (tmp_path / "fit" / name).stat().st_size > 0
     # the fitted plant drives the other commands
-    code = main(["lqr", "--params", str(tmp_path / "fit" / "params.toml")])
+    code = main(["lqr", "--params", str(tmp_path / "fit" / "params.toml"),
+                 "--out", str(tmp_path / "lqr.json")])
     assert code == 0
 
 
@@ -139,6 +140,7 @@ def test_a_fit_that_does_not_converge_exits_3_without_params(logs, tmp_path, cap
     (["--bootstrap", "1"], "--bootstrap = 1 is out of range: allowed 0 (none) or >= 2"),
     (["--max-iterations", "0"], "--max-iterations = 0 is out of range"),
     (["--model", "nope"], "model"),
+    (["--model", "lti"], "cannot predict a hanging run"),
 ])
 def test_bad_options_are_one_line_errors(logs, tmp_path, capsys, args, message):
     path = write_log(logs[0], tmp_path / "a.csv")

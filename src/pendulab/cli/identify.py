@@ -1,7 +1,7 @@
 """``pendulab identify``: fit the model's parameters to recorded runs (docs/sysid.md).
 
 Reads every ``--log`` (and ``--validate``) with :func:`pendulab.runlog.read_log`, runs
-:func:`pendulab.sysid.identify.identify` and writes
+:func:`pendulab.sysid.run.identify` and writes
 :func:`pendulab.sysid.report.write_fit`'s files. A fit that does not converge writes its
 ``fit.json`` and ``fit.md`` (no ``params.toml``), says so and exits with code 3.
 """
@@ -64,8 +64,8 @@ def identify_cmd(
     """
     from pendulab._internal.progress import ProgressRows
     from pendulab.runlog import read_log
-    from pendulab.sysid.identify import identify
     from pendulab.sysid.report import write_fit
+    from pendulab.sysid.run import identify
 
     if not log:
         raise PendulabError("--log: give at least one recorded run (pendulab.log/1 CSV)")

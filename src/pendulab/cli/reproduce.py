@@ -1,20 +1,46 @@
 """``pendulab reproduce``: the whole study in one command (:mod:`pendulab.study.pipeline`).
 
 Rerunning with the same ``--out`` reuses the finished stages and resumes an interrupted
-one; changing a size redoes the stages that depend on it.
+one; changing a size, or the plant (``--params FILE``), redoes the stages that depend on
+it.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from pendulab._internal.validate import check_choice
+from pendulab.cli.common import ParamsOption, load_params
 from pendulab.errors import PendulabError
 
-__all__ = ["reproduce_cmd"]
+__all__ = ["reproduce_cmd", "study_settings"]
+
+
+def study_settings(params: Path | None, sets: list[str]) -> dict[str, Any]:
+    """``--params FILE`` and every ``--set KEY=VALUE`` as study settings: ``params`` (the
+    file's values that differ from the paper's table, so that a file of its values is the
+    paper's study; ``--set params.NAME=VALUE`` changes one more) and ``params_source``
+    (the file, then each ``--set params.NAME=VALUE``, joined by ``+``), then the other
+    settings of ``--set``."""
+    from pendulab.study.config import parse_setting
+    from pendulab.study.stages.common import changed_params
+
+    changes: dict[str, Any] = {} if params is None else {
+        "params": changed_params(load_params(params).as_dict()), "params_source": str(params)}
+    sources = [str(params)] if params is not None else []
+    for item in sets:
+        key, value = parse_setting(item)
+        if key == "params":
+            changes[key] = {**changes.get("params", {}), **value}
+            sources.append(f"--set {item.strip()}")   # the report names where each came from
+        else:
+            changes[key] = value
+    if sources:
+        changes["params_source"] = " + ".join(sources)
+    return changes
 
 
 def reproduce_cmd(
@@ -40,12 +66,14 @@ def reproduce_cmd(
         help="Adaptive (the paper's scheme) samples per seed; 0 = skip.")] = None,
     lab_runs: Annotated[int | None, typer.Option(help="Virtual lab runs per controller.")
                         ] = None,
+    params: ParamsOption = None,
     set_: Annotated[list[str] | None, typer.Option(
         "--set", help="Any study setting as KEY=VALUE (e.g. roa_duration=20, "
-                      "lab_taps=10:+10deg, gif=false); see docs/reproduce.md.")] = None,
+                      "lab_taps=10:+10deg, gif=false, params.B_c=4.2); see "
+                      "docs/reproduce.md.")] = None,
     only: Annotated[list[str] | None, typer.Option(
         "--only", help="Run up to this stage (train, evaluate, sensitivity, dgsm, roa, "
-                       "lab, report).")] = None,
+                       "lab, robustness, transfer, report).")] = None,
     redo: Annotated[list[str] | None, typer.Option(
         "--redo", help="Redo this stage from scratch (its folder removed first), e.g. after "
                        "a file in it was damaged; repeatable.")] = None,
@@ -54,8 +82,8 @@ def reproduce_cmd(
 ) -> None:
     """Reproduce the paper's study: train, cross-evaluate, sensitivity, DGSM, region of
     attraction, virtual lab, and a report (report.html, report.md) beside the paper's
-    numbers."""
-    from pendulab.study.config import PRESETS, parse_setting
+    numbers; on the paper's table, or on your rig's plant with --params FILE."""
+    from pendulab.study.config import PRESETS
     from pendulab.study.pipeline import run_study
     from pendulab.train.config import parse_seeds
 
@@ -70,9 +98,7 @@ def reproduce_cmd(
         if v is not None}
     if seeds is not None:
         changes["seeds"] = parse_seeds(seeds)
-    for item in set_ or []:
-        key, value = parse_setting(item)
-        changes[key] = value
+    changes.update(study_settings(params, set_ or []))
     cfg = PRESETS[name].replace(**changes)
     results = run_study(out, cfg, only=only, redo=redo or (), progress=progress, log=typer.echo)
     if "report" in results:

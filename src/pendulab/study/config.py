@@ -1,10 +1,18 @@
 """The study's settings (:class:`StudyConfig`) and its presets ``quick``, ``full``,
-``smoke``; ``--set KEY=VALUE`` parsing."""
+``smoke``; ``--set KEY=VALUE`` parsing.
+
+The plant: ``params`` holds the physical parameters in which the study's nominal plant
+differs from the paper's table (``pendulab reproduce --params FILE``, e.g. the fit of
+``pendulab identify``; ``--set params.B_c=4.2``). Empty (every preset) is the paper's
+table; the stages' inputs, hence their keys, then do not mention the plant at all, and a
+value equal to the paper's changes no key.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 from pendulab._internal.validate import (
@@ -18,6 +26,7 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 from pendulab.compare.config import recipe_names
+from pendulab.params import NAMES, Params
 from pendulab.train.config import parse_seeds
 from pendulab.virtual_lab.config import load_config, parse_taps
 
@@ -28,8 +37,11 @@ FORMAT = "pendulab.reproduce/1"
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """The sizes of every stage. :data:`PRESETS` holds ``quick`` (README's default),
-    ``full`` (the paper's sizes) and ``smoke`` (CI's end-to-end check)."""
+    """The sizes of every stage and the plant. :data:`PRESETS` holds ``quick`` (README's
+    default), ``full`` (the paper's sizes) and ``smoke`` (CI's end-to-end check), all on
+    the paper's table; ``params`` (name -> value, the parameters of
+    :mod:`pendulab.params` that differ from the paper's table) sets another nominal
+    plant, ``params_source`` says where it came from (the report names it)."""
 
     seeds: tuple[int, ...] = (0, 1, 2, 3)
     max_episodes: int = 20_000          # training gives up (not converged) after this
@@ -52,6 +64,8 @@ class StudyConfig:
     transfer_recipes: str = "paper,robust,lqr"   # recipes compared (pendulab compare)
     transfer_quick: bool = True         # the comparison's quick settings
     transfer_seeds: int = 2             # the first N of `seeds` it trains (0: all)
+    params: dict[str, float] = field(default_factory=dict)  # the plant: paper's table + these
+    params_source: str = ""             # the parameter file of `params` ("" : none)
 
     def replace(self, **changes: Any) -> StudyConfig:
         """A copy with some settings changed (names checked; values by :meth:`validate`)."""
@@ -90,27 +104,52 @@ class StudyConfig:
         # an unknown preset or bad taps fail now, not after the training stage
         load_config(self.lab_preset, field="lab_preset", where=where)
         parse_taps(self.lab_taps, "lab_taps")
+        self._validate_plant()
         return self
+
+    def _validate_plant(self) -> None:
+        where = "StudyConfig params"
+        if not isinstance(self.params, Mapping):
+            raise out_of_range("StudyConfig", "params", self.params,
+                               "a table of parameter values (name -> number)")
+        check_keys(where, self.params, NAMES)   # a nested [params] table is a typo here
+        Params.from_mapping(self.params, source=where)
+        if not isinstance(self.params_source, str):
+            raise out_of_range("StudyConfig", "params_source", self.params_source,
+                               "a file name or an empty string")
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["seeds"] = list(self.seeds)
+        d["params"] = {k: float(v) for k, v in self.params.items()}
         return d
 
 
 def parse_setting(item: str) -> tuple[str, Any]:
     """``KEY=VALUE`` for one :class:`StudyConfig` field, VALUE read as the field's type
-    (``seeds`` as ``0-3`` or ``0,2``; booleans as true/false).
+    (``seeds`` as ``0-3`` or ``0,2``; booleans as true/false); ``params.NAME=VALUE``
+    for one parameter of the plant (returned as ``("params", {NAME: VALUE})``, to merge).
 
     >>> parse_setting("roa_samples=4096")
     ('roa_samples', 4096)
+    >>> parse_setting("params.B_c=4.2")
+    ('params', {'B_c': 4.2})
     """
     key, sep, text = item.partition("=")
     key, text = key.strip().replace("-", "_"), text.strip()
-    fields = [f.name for f in dataclasses.fields(StudyConfig)]
+    if sep and key.startswith("params."):
+        name = check_choice("--set", "params.NAME", key.removeprefix("params."), NAMES)
+        try:
+            return "params", {name: float(text)}
+        except ValueError:
+            raise out_of_range("--set", key, text, "a float") from None
+    # the plant as a whole comes from --params FILE, one parameter from params.NAME
+    fields = [f.name for f in dataclasses.fields(StudyConfig)
+              if f.name not in ("params", "params_source")]
     if not sep or key not in fields:
         raise out_of_range("--set", "KEY", key if sep else item,
-                           "KEY=VALUE with KEY one of " + ", ".join(fields))
+                           "KEY=VALUE with KEY one of " + ", ".join(fields)
+                           + " or params.NAME (one parameter of the plant, e.g. params.B_c)")
     default = getattr(StudyConfig(), key)
     if key == "seeds":
         return key, tuple(parse_seeds(text))

@@ -3,7 +3,8 @@
 A stage's key is a hash of
 
 * the part of the :class:`~pendulab.study.config.StudyConfig` it depends on
-  (``stage.inputs(cfg)``),
+  (``stage.inputs(cfg)``; with the plant's parameters where they differ from the
+  paper's table, :func:`pendulab.study.stages.common.plant_inputs`),
 * the keys of the stages whose results it reads (``stage.needs``),
 * pendulab's version, and
 * the source of every pendulab module its code can run: the import closure of the
@@ -93,10 +94,11 @@ def code_digest(modules: Iterable[str], root: str | Path = PACKAGE_ROOT,
     return h.hexdigest()[:16]
 
 
-def stage_keys(cfg: StudyConfig, stages: Sequence[Stage],
-               root: str | Path = PACKAGE_ROOT) -> dict[str, str]:
-    """Every stage's key, in order (a stage's key covers the keys of its ``needs``)."""
-    graph = import_graph(root)
+def stage_keys(cfg: StudyConfig, stages: Sequence[Stage], root: str | Path = PACKAGE_ROOT,
+               graph: Mapping[str, Any] | None = None) -> dict[str, str]:
+    """Every stage's key, in order (a stage's key covers the keys of its ``needs``);
+    ``graph``: the import graph of ``root`` when already read (it is the slow part)."""
+    graph = import_graph(root) if graph is None else graph
     keys: dict[str, str] = {}
     for stage in stages:
         body = {"stage": stage.name, "inputs": stage.inputs(cfg), "version": VERSION,

@@ -15,7 +15,8 @@ Jacobian supplied exactly by JAX). The steps:
 4. the weights set to the residuals' own RMS per log and channel (an unknown noise
    level), and the fit repeated from there; the residuals are then of unit variance;
 5. the covariance of ``phi`` from the Fisher information of the reduced sensitivity,
-   ``Cov = s^2 (\tilde J^T \tilde J)^{-1}`` with ``s^2 = RSS / (N - n)``; 95 % intervals
+   ``Cov = s^2 (\tilde J^T \tilde J)^{-1}`` with ``s^2 = RSS / (N - n)``, and the
+   cluster-robust one with the segments as clusters (:func:`covariance`); 95 % intervals
    ``p exp(+/- 1.96 sigma_phi)`` (positive, as the parameters);
 6. optionally, refits on segments drawn with replacement (a block bootstrap: correlated
    errors within a segment stay together), whose spread checks the Fisher intervals.
@@ -71,7 +72,7 @@ def _solver_options(prob: Problem, with_params: bool) -> dict:
 
 def least_squares(prob: Problem, phi0: np.ndarray, z0: np.ndarray, *,
                   with_params: bool = True, max_iterations: int = 100,
-                  tol: float = 1e-10, callback: Callable[[int, float], None] | None = None,
+                  tol: float = 1e-8, callback: Callable[[int, float], None] | None = None,
                   jac: str = "exact") -> Solution:
     """Minimise the weighted squared residuals over ``phi`` (unless ``with_params`` is
     False) and every segment's initial state.
@@ -142,15 +143,26 @@ def noise_weights(prob: Problem, phi: np.ndarray, z0: np.ndarray) -> np.ndarray:
 
 def covariance(prob: Problem, phi: np.ndarray, z0: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, float]:
-    """``(Cov(phi), reduced sensitivity, s^2)`` at the optimum (step 5)."""
+    """``(Fisher Cov(phi), cluster-robust Cov(phi), s^2)`` at the optimum (step 5).
+
+    Fisher: ``s^2 (J~^T J~)^{-1}``, exact for independent errors of equal variance.
+    Cluster-robust (the sandwich with the segments as clusters, Liang and Zeger 1986):
+    ``A^{-1} (sum_s g_s g_s^T) A^{-1} S / (S - 1)`` with ``A = J~^T J~`` and ``g_s =
+    J~_s^T r_s``, which stays honest when the errors are correlated within a segment, as
+    an encoder's quantization error is while the signal moves by less than a count a
+    sample."""
     j_phi, j_z = jacobian_blocks(prob, phi, z0)
     red = reduced_sensitivity(j_phi, j_z)
     r = residuals(prob, phi, z0)
-    dof = max(prob.n_residuals - prob.n_params - 4 * prob.n_segments, 1)
+    S = prob.n_segments
+    dof = max(prob.n_residuals - prob.n_params - 4 * S, 1)
     s2 = float((r**2).sum() / dof)
     _, R = np.linalg.qr(red)
     Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
-    return s2 * Rinv @ Rinv.T, red, s2
+    a_inv = Rinv @ Rinv.T
+    g = np.einsum("snp,sn->sp", red.reshape(S, -1, red.shape[1]), r.reshape(S, -1))
+    robust = a_inv @ (g.T @ g) @ a_inv * (S / max(S - 1, 1))
+    return s2 * a_inv, robust, s2
 
 
 def reweighted(prob: Problem, sol: Solution) -> Problem:

@@ -15,7 +15,7 @@ every closed loop). The residual is the weighted position error
 ``r_{s,k,c} = w_{s,c} (\hat y_{k,c} - y_{k,c})``: measured positions, never differentiated
 velocities. Parameters are fitted as ``phi_i = log(p_i / p0_i)``: positive by construction,
 and a tie such as ``K_t / R_m`` is then a straight line in ``phi`` that the singular value
-decomposition of the sensitivity matrix shows exactly (:mod:`pendulab.sysid.identify`).
+decomposition of the sensitivity matrix shows exactly (:mod:`pendulab.sysid.identifiability`).
 
 The Jacobian is exact: forward-mode JAX through the segment's simulation, ``P + 4``
 tangents per segment (``P`` parameters, its own four initial states), vmapped over
@@ -178,7 +178,8 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
     model
         The model to fit (``lab`` by default; ``simplified`` and ``lti`` too).
     segment
-        Seconds per segment (default :data:`DEFAULT_SEGMENT` by the first log's mounting).
+        Seconds per segment (default :data:`DEFAULT_SEGMENT` of the logs' mountings: 0.5 s
+        if any log is upright, else 2 s).
     integrator, max_step
         The prediction: ``T / h`` steps of ``integrator`` per sample, ``h <= max_step``.
     """
@@ -193,12 +194,18 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
                                f"fitted as a factor on its starting value; allowed "
                                f"{SPECS[n].allowed})")
     check_choice(where, "integrator", integrator, INTEGRATORS)
+    hanging = [log.source or "a log" for log in logs if log.mounting == "hanging"]
+    if get_model(model).name == "lti" and hanging:
+        raise PendulabError(f"{where}: --model lti is linearised about upright and cannot "
+                            f"predict a hanging run ({hanging[0]}); use lab or simplified")
     rates = [log.rate_hz for log in logs]
     if max(rates) > min(rates) * 1.001:
         raise PendulabError(f"{where}: the logs have different sample rates "
                             f"({', '.join(f'{r:g}' for r in rates)} Hz); fit them separately")
     T = 1.0 / rates[0]
-    seg_s = DEFAULT_SEGMENT[logs[0].mounting] if segment is None else segment
+    # one length for all (the segments are stacked): the shortest any log needs
+    seg_s = (min(DEFAULT_SEGMENT[log.mounting] for log in logs) if segment is None
+             else segment)
     length = round(seg_s / T)
     if not length >= 2:
         raise out_of_range(where, "--segment", seg_s, f">= {2 * T:g} s (two samples)")

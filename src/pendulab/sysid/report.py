@@ -24,8 +24,8 @@ from pendulab._internal.figures import pyplot, save_figure
 from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, SPECS
-from pendulab.sysid.identify import FitResult
 from pendulab.sysid.problem import predict
+from pendulab.sysid.run import FitResult
 
 __all__ = ["FIT_FORMAT", "fit_document", "fit_markdown", "params_toml", "plot_correlation",
            "plot_logs", "plot_residuals", "write_fit"]

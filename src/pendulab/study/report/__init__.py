@@ -11,7 +11,9 @@ directory (``RUN/<stage>/result.json``) and the figures the stages drew. It writ
 
 Verdicts: ``reproduced`` (the measurement supports the paper's statement), ``not
 reproduced`` (it contradicts it) and ``differs`` (same direction, different size, or a
-statement that depends on the paper's particular controllers), always with the reason.
+statement that depends on the paper's particular controllers), always with the reason;
+on a study of another plant, ``not comparable`` for a claim resting on a number printed
+for the paper's plant.
 
 The modules:
 
@@ -19,6 +21,8 @@ The modules:
   formats;
 - :mod:`~pendulab.study.report.claims`: one function per claim of the paper;
 - :mod:`~pendulab.study.report.render`: the markdown, one function per section, and HTML;
+- :mod:`~pendulab.study.report.plant`: the plant the study ran on (the ``Plant``
+  section) and what another plant than the paper's table means for each claim;
 - :mod:`~pendulab.study.report.errata`: the printed vs. corrected lab model figure;
 - :mod:`~pendulab.study.report.animation`: the GIF of a virtual-lab run (the ``lab`` stage
   draws it);

@@ -3,7 +3,9 @@ value read from the stage results with its source) and the verdict with its reas
 
 Verdicts: ``reproduced`` (the measurement supports the paper's statement), ``not
 reproduced`` (it contradicts it) and ``differs`` (same direction, different size, or a
-statement that depends on the paper's particular controllers).
+statement that depends on the paper's particular controllers); on a study of another
+plant than the paper's table, ``not comparable`` for a claim resting on a number printed
+for the paper's plant (:func:`pendulab.study.report.plant.qualify`).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from pendulab.study.report.plant import on_paper_plant, qualify
 from pendulab.study.report.values import (
     DIFFERS,
     NOT_REPRODUCED,
@@ -299,9 +302,10 @@ def claim_roa(results: Results) -> Claim:
     else:
         c.verdict, c.reason = NOT_REPRODUCED, (
             "the paper's order c > a > b holds in no seed" +
+            # the paper's fractions are of its plant: no yardstick for another one
             (" and the paper's adaptive fractions lie outside this run's ranges"
-             if ada and not _paper_inside(ada, c.add(results, "paper", "roa:paper"))
-             else ""))
+             if ada and on_paper_plant(results)
+             and not _paper_inside(ada, c.add(results, "paper", "roa:paper")) else ""))
     return c
 
 
@@ -361,7 +365,6 @@ def claim_mismatch(results: Results) -> Claim:
     return c
 
 
-#: The claims in the order of the report.
 def claim_transfer(results: Results) -> Claim:
     """The paper's tapped lab runs against the recipes: how many seeds of each survive
     every run of the +/-14 deg (energy-calibrated) protocol, the recovery times by
@@ -405,6 +408,7 @@ def claim_transfer(results: Results) -> Claim:
     return c
 
 
+#: The claims in the order of the report.
 CLAIMS: tuple[Callable[[Results], Claim], ...] = (
     claim_training, claim_lti_on_lab, claim_lab_protocol, claim_uncontrolled_sensitivity,
     claim_complex_step, claim_dgsm_ranking, claim_mismatch, claim_transfer, claim_roa)
@@ -421,6 +425,8 @@ def claims(results: Results) -> list[Claim]:
     Returns
     -------
     list of Claim
-        Each with its measured text, verdict, reason and the values with their sources.
+        Each with its measured text, verdict, reason and the values with their sources;
+        on another plant than the paper's table, each reason says what it was judged on
+        (:func:`~pendulab.study.report.plant.qualify`).
     """
-    return [claim(results) for claim in CLAIMS]
+    return qualify(results, [claim(results) for claim in CLAIMS])

@@ -1,5 +1,6 @@
 """The errata figure: the paper's lab model as printed beside the corrected
-(Lagrangian-consistent) one, and how far their trajectories part (``ERRATA.md``)."""
+(Lagrangian-consistent) one, on the study's plant, and how far their trajectories part
+(``ERRATA.md``)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 from pendulab._internal.figures import pyplot, save_figure
 from pendulab.controllers import Policy, zero
 from pendulab.simulation import simulate
+from pendulab.study.report.plant import plant_params
 
 __all__ = ["errata_cases", "errata_comparison"]
 
@@ -44,12 +46,13 @@ def errata_comparison(run_dir: Path, out_png: Path, results: Mapping[str, Any]
         differences between the two models' trajectories; the figure goes to ``out_png``.
     """
     cases = errata_cases(run_dir, results)
+    p = plant_params(results)
     plt = pyplot()
     fig, axes = plt.subplots(2, len(cases), figsize=(6 * len(cases), 6), squeeze=False,
                              sharex="col")
     diffs = {}
     for j, (title, ctrl, z0, T) in enumerate(cases):
-        trajs = {m: simulate(m, ctrl, z0, T, check_finite=False) for m in _MODELS}
+        trajs = {m: simulate(m, ctrl, z0, T, p, check_finite=False) for m in _MODELS}
         for m, tr in trajs.items():
             style, label = _MODELS[m]
             axes[0, j].plot(tr.t, tr.z[:, 0], style, label=label)

@@ -13,6 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from pendulab.params import NAMES
+from pendulab.study.report.plant import (
+    OTHER_PLANT,
+    describe_plant,
+    off_plant_note,
+    on_paper_plant,
+    plant_rows,
+    stage_plant_note,
+)
 from pendulab.study.report.values import Claim, dist, fixed, num, pct
 
 __all__ = [
@@ -25,6 +33,7 @@ __all__ = [
     "section_errata",
     "section_evaluate",
     "section_lab",
+    "section_plant",
     "section_roa",
     "section_robustness",
     "section_sensitivity",
@@ -36,7 +45,7 @@ __all__ = [
     "to_html",
 ]
 
-SECTIONS = ("Environment", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
+SECTIONS = ("Environment", "Plant", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
             "Global sensitivity (DGSM)", "Region of attraction", "Virtual lab",
             "Robustness", "Training that transfers", "Model errata", "Stages")
 #: The paper's stable fractions (adaptive sampling), beside this run's.
@@ -90,6 +99,17 @@ def section_environment(results: Results, env: Mapping[str, Any]) -> list[str]:
             ["created", env["created"]], ["study settings", f"`{cfg}`"]]
     rows += [[p, v or "not installed"] for p, v in env["packages"].items()]
     return ["## Environment\n", table(["", ""], rows)]
+
+
+def section_plant(results: Results) -> list[str]:
+    """The plant every stage ran on; when not the paper's table, every parameter beside
+    the paper's and what that means for the claims (:mod:`pendulab.study.report.plant`)."""
+    md = ["## Plant\n", f"The study's nominal plant: {describe_plant(results)}.\n"]
+    if not on_paper_plant(results):
+        md += [table(["parameter", "this study", "paper", "unit", "ratio"],
+                     plant_rows(results)), OTHER_PLANT]
+    note = off_plant_note(results)
+    return md + ([note] if note else [])
 
 
 def section_claims(cl: Sequence[Claim]) -> list[str]:
@@ -328,7 +348,8 @@ def section_transfer(results: Results) -> list[str]:
         f"{', '.join(map(str, tr['seeds']))}; {'quick' if tr['quick'] else 'full'} "
         "settings of `pendulab compare`, docs/compare.md and docs/training.md), each "
         "controller through the virtual lab's quanser-ip02 protocol with +/-14 deg taps. "
-        "Cells: interquartile mean over seeds [95 % stratified-bootstrap interval].\n",
+        "Cells: interquartile mean over seeds [95 % stratified-bootstrap interval].\n"
+        + stage_plant_note(results, "transfer"),
         table(["recipe", "seeds surviving every run (energy)", "runs survived (energy)",
                "recovery ccw [s]", "recovery cw [s]", "largest tap, energy [deg]",
                "runs survived (closed-loop)", "largest tap, closed-loop [deg]",
@@ -389,8 +410,12 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
           "measurement and a verdict. Every number below was measured in this run "
           "(`report.json` says where each one came from); numbers labelled *paper* are "
           "the paper's.\n"]
+    if not on_paper_plant(results):
+        md.append(f"**This study's plant is not the paper's:** {describe_plant(results)} "
+                  "(see [Plant](#plant)).\n")
     md += contents()
     md += section_environment(results, env)
+    md += section_plant(results)
     md += section_claims(cl)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
                     section_roa, section_lab, section_robustness, section_transfer):

@@ -8,10 +8,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
-    "DIFFERS", "NOT_REPRODUCED", "REPRODUCED", "Claim", "dist", "fixed", "lookup", "num", "pct",
+    "DIFFERS", "NOT_COMPARABLE", "NOT_REPRODUCED", "REPRODUCED", "Claim", "dist", "fixed",
+    "lookup", "num", "pct",
 ]
 
 REPRODUCED, NOT_REPRODUCED, DIFFERS = "reproduced", "not reproduced", "differs"
+#: A claim resting on a number printed for the paper's plant, on a study of another plant
+#: (:mod:`pendulab.study.report.plant`): measured and shown, not judged.
+NOT_COMPARABLE = "not comparable"
 
 
 def lookup(results: Mapping[str, Any], source: str) -> Any:

@@ -16,6 +16,7 @@ from pendulab._internal.io import atomic_write_text
 from pendulab._internal.version import VERSION
 from pendulab.study.report.claims import claims
 from pendulab.study.report.errata import errata_comparison
+from pendulab.study.report.plant import plant_of
 from pendulab.study.report.render import SECTIONS, markdown, to_html
 
 __all__ = ["PACKAGES", "REPORT_FILES", "environment", "git_commit", "write_report"]
@@ -70,7 +71,8 @@ def write_report(ctx: Any) -> dict[str, Any]:
     -------
     dict
         The stage's result: the verdict of each claim, the environment, the errata
-        numbers and the files written.
+        numbers, the plant (``params`` that differ from the paper's table, ``source``)
+        and the files written.
     """
     run = ctx.run_dir
     results = dict(ctx.results)
@@ -82,8 +84,10 @@ def write_report(ctx: Any) -> dict[str, Any]:
     md = markdown(results, cl, env, errata)
     atomic_write_text(run / "report.md", md)
     atomic_write_text(run / "report.html", to_html(md, run))
+    changes, source = plant_of(results)
+    plant = {"params": changes, "source": source if changes else ""}
     atomic_write_text(run / "report.json", json.dumps(
         {"claims": [vars(c) for c in cl], "environment": env, "errata": errata,
-         "sections": list(SECTIONS)}, indent=1, default=str) + "\n")
+         "plant": plant, "sections": list(SECTIONS)}, indent=1, default=str) + "\n")
     return {"claims": {c.id: c.verdict for c in cl}, "environment": env,
-            "errata": errata, "files": list(REPORT_FILES)}
+            "errata": errata, "plant": plant, "files": list(REPORT_FILES)}

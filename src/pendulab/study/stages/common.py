@@ -1,12 +1,21 @@
-"""What the stages share: the paper's initial states, the trained policies by seed."""
+"""What the stages share: the paper's initial states, the trained policies by seed, and
+the study's nominal plant (the paper's table, or ``StudyConfig.params`` on it)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.params import DEFAULTS, NAMES, Params
 from pendulab.study.stage import StageContext
 
-__all__ = ["FIGURE_X0", "MODELS", "SENS_X0", "need_pairs", "paired_seeds", "policy"]
+if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
+    from pendulab.study.config import StudyConfig
+
+__all__ = ["FIGURE_X0", "MODELS", "SENS_X0", "changed_params", "need_pairs", "paired_seeds",
+           "plant", "plant_changes", "plant_inputs", "policy"]
 
 #: The models the study trains on, and compares.
 MODELS = ("lti", "lab")
@@ -37,3 +46,33 @@ def need_pairs(ctx: StageContext) -> list[int]:
     return seeds
 
 
+def changed_params(values: Mapping[str, Any]) -> dict[str, float]:
+    """The entries of ``values`` (name -> number) that differ from the paper's table, as
+    floats in the table's order: a value equal to the paper's is no change.
+
+    >>> changed_params({"K_m": 0.008, "B_c": 5.4, "g": 9.81})
+    {'g': 9.81, 'K_m': 0.008}
+    """
+    return {n: float(values[n]) for n in NAMES
+            if n in values and float(values[n]) != DEFAULTS[n]}
+
+
+def plant_changes(c: StudyConfig) -> dict[str, float]:
+    """Where the study's plant differs from the paper's table (empty: it is the table)."""
+    return changed_params(c.params)
+
+
+def plant(c: StudyConfig) -> Params | None:
+    """The study's nominal plant: the paper's table with :func:`plant_changes` applied;
+    None for the paper's table itself, every API's default, so that a study on it makes
+    exactly the calls it made before the study had a plant."""
+    changes = plant_changes(c)
+    return Params(**changes) if changes else None
+
+
+def plant_inputs(c: StudyConfig) -> dict[str, Any]:
+    """The plant's part of a stage's inputs: nothing for the paper's table (a study on it
+    has the inputs, hence the keys, of one that never heard of a plant), else
+    ``{"params": changes}``, so that another plant redoes the stage."""
+    changes = plant_changes(c)
+    return {"params": changes} if changes else {}

@@ -1,5 +1,6 @@
 """Stage ``dgsm``: DGSM bounds and rankings of the uncontrolled, LTI-trained and
-lab-trained loops on the lab model, beside the paper's ranking table."""
+lab-trained loops on the lab model, in the +/-10 % box around the study's nominal plant,
+beside the paper's ranking table (which is of the paper's plant)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,14 @@ from pendulab.params import NAMES
 from pendulab.sensitivity import dgsm
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext, finite_or_none
-from pendulab.study.stages.common import SENS_X0, need_pairs, policy
+from pendulab.study.stages.common import (
+    SENS_X0,
+    need_pairs,
+    plant,
+    plant_changes,
+    plant_inputs,
+    policy,
+)
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
@@ -37,13 +45,14 @@ def rank_position(label: str) -> float:
 
 
 def _dgsm_inputs(c: StudyConfig) -> dict[str, Any]:
-    return {"samples": c.dgsm_samples, "sobol": c.sobol_samples, "horizon": c.dgsm_horizon}
+    return ({"samples": c.dgsm_samples, "sobol": c.sobol_samples, "horizon": c.dgsm_horizon}
+            | plant_inputs(c))
 
 
 def run_dgsm(ctx: StageContext) -> dict[str, Any]:
     c = ctx.config
     seeds = need_pairs(ctx)
-    box = dgsm.ParameterBox.around()
+    box = dgsm.ParameterBox.around(plant(c))
 
     def measure(label: str, ctrl) -> tuple[Any, Any]:
         sys = dgsm.closed_loop("lab", ctrl, SENS_X0, c.dgsm_horizon)
@@ -85,7 +94,7 @@ def run_dgsm(ctx: StageContext) -> dict[str, Any]:
     unc = per_seed[str(seeds[0])]["uncontrolled"]
     top2 = sorted(NAMES, key=lambda n: rank_position(unc[n]))[:2]
     return {"seeds": seeds, "per_seed": per_seed, "summary": summary, "first": first,
-            "uncontrolled_top2": top2, "paper": PAPER_RANKS,
+            "uncontrolled_top2": top2, "paper": PAPER_RANKS, "params": plant_changes(c),
             "samples": c.dgsm_samples, "sobol_samples": c.sobol_samples}
 
 

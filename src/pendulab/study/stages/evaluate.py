@@ -1,5 +1,6 @@
-"""Stage ``evaluate``: every trained controller on both models (cross-evaluation), and
-the paper's single-trajectory claim (the LTI-trained controller's cart excursion)."""
+"""Stage ``evaluate``: every trained controller on both models of the study's plant
+(cross-evaluation), and the paper's single-trajectory claim (the LTI-trained
+controller's cart excursion)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,15 @@ from pendulab.errors import PendulabError
 from pendulab.simulation import simulate
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext, finite_or_none
-from pendulab.study.stages.common import FIGURE_X0, MODELS, need_pairs, policy
+from pendulab.study.stages.common import (
+    FIGURE_X0,
+    MODELS,
+    need_pairs,
+    plant,
+    plant_changes,
+    plant_inputs,
+    policy,
+)
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
@@ -20,11 +29,12 @@ if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's 
 __all__ = ["STAGE", "run_evaluate"]
 
 def _eval_inputs(c: StudyConfig) -> dict[str, Any]:
-    return {"episodes": c.eval_episodes, "duration": c.eval_duration}
+    return {"episodes": c.eval_episodes, "duration": c.eval_duration} | plant_inputs(c)
 
 
 def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     c = ctx.config
+    p = plant(c)
     controllers = {}
     for model in MODELS:
         for seed in c.seeds:
@@ -34,7 +44,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     if not controllers:
         raise PendulabError("no trained controller to evaluate (no seed converged)")
     results = E.evaluate(controllers, MODELS, episodes=c.eval_episodes,
-                         duration=c.eval_duration, seed=0)
+                         duration=c.eval_duration, seed=0, params=p)
     E.write_report(results, ctx.dir, plots=False)
     first = need_pairs(ctx)[0]
     subset = [r for r in results if r.controller in (f"lti-seed{first}", f"lab-seed{first}")]
@@ -52,7 +62,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
         if pol is None:
             continue
         for model in x_excursion:
-            traj = simulate(model, pol, FIGURE_X0, c.eval_duration, check_finite=False)
+            traj = simulate(model, pol, FIGURE_X0, c.eval_duration, p, check_finite=False)
             x = np.abs(np.asarray(traj.z)[:, 0])
             # a diverged run counts as far away, not as NaN
             x_excursion[model][str(seed)] = float(np.max(np.where(np.isfinite(x), x, 1e9)))
@@ -66,7 +76,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
                          "max_abs_x": stat(cm, "max_abs_x"),
                          "voltage_tv_per_s": stat(cm, "voltage_tv_per_s")}
                for cm in ("lti@lti", "lti@lab", "lab@lab", "lab@lti")}
-    return {"rows": rows, "summary": summary, "figure_seed": first,
+    return {"rows": rows, "summary": summary, "figure_seed": first, "params": plant_changes(c),
             "figure_x0": list(FIGURE_X0),
             "lti_on_lab_max_x_from_figure_x0": x_excursion["lab"],
             "lti_on_printed_lab_max_x_from_figure_x0": x_excursion["lab-as-printed"],

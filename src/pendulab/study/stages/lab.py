@@ -1,5 +1,6 @@
 """Stage ``lab``: the paper's lab protocol (balancing runs, tapped runs) on the virtual
-rig, and the GIFs of the first seed."""
+rig, whose true plants are drawn around the study's nominal plant, and the GIFs of the
+first seed."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pendulab.params import Params
 from pendulab.stats import over_seeds
 from pendulab.study.report.animation import lab_animation
 from pendulab.study.stage import Stage, StageContext, finite_or_none
-from pendulab.study.stages.common import need_pairs, policy
+from pendulab.study.stages.common import need_pairs, plant, plant_changes, plant_inputs, policy
 from pendulab.virtual_lab import config as VC
 from pendulab.virtual_lab import lab as VL
 from pendulab.virtual_lab import report as VR
@@ -30,7 +31,7 @@ PAPER_LAB = {"lti_failures": 3, "lab_failures": 0, "runs": 5, "tap_deg": 14}
 def _lab_inputs(c: StudyConfig) -> dict[str, Any]:
     # the preset's content, not its name: an edited TOML file redoes the stage
     return {"runs": c.lab_runs, "preset": VC.load_config(c.lab_preset).to_dict(),
-            "taps": c.lab_taps, "gif": c.gif}
+            "taps": c.lab_taps, "gif": c.gif} | plant_inputs(c)
 
 
 def _lab_entry(res: Any) -> dict[str, Any]:
@@ -50,11 +51,13 @@ def _median_or_none(values: list[float | None]) -> float | None:
     return float(np.median(xs)) if xs else None
 
 
-def _tap_facts(cfg: VC.LabConfig) -> dict[str, Any]:
-    """How the taps are sized: the calibration and, by energy, each tap's alpha_dot jump
-    (the same push for every controller; closed-loop kicks differ per controller)."""
+def _tap_facts(cfg: VC.LabConfig, p: Params | None) -> dict[str, Any]:
+    """How the taps are sized on the nominal plant ``p`` (None: the paper's table): the
+    calibration and, by energy, each tap's alpha_dot jump (the same push for every
+    controller; closed-loop kicks differ per controller)."""
     how = cfg.protocol.tap_calibration
-    kicks = list(tap_velocities(cfg, Params())) if how == "energy" else None
+    nominal = Params() if p is None else p
+    kicks = list(tap_velocities(cfg, nominal)) if how == "energy" else None
     return {"calibration": how, "kicks_rad_s": kicks,
             "angles_deg": [math.degrees(t.angle) for t in cfg.protocol.taps]}
 
@@ -97,11 +100,12 @@ def run_lab(ctx: StageContext) -> dict[str, Any]:
         "balance": base.replace("reproduce", protocol={"runs": c.lab_runs, "taps": ()}),
         "taps": base.replace("reproduce", protocol={"runs": c.lab_runs,
                                                     "taps": VC.parse_taps(c.lab_taps)})}
+    p = plant(c)
     out: dict[str, Any] = {"preset": c.lab_preset, "runs": c.lab_runs, "taps": c.lab_taps,
                            "paper": PAPER_LAB, "per_seed": {}, "figures": [], "gifs": {},
-                           "tap_facts": _tap_facts(protocols["taps"]),
-                           "watchdog_x": base.safety.x_limit}
-    lqr_pol = lqr.design("lab")
+                           "tap_facts": _tap_facts(protocols["taps"], p),
+                           "watchdog_x": base.safety.x_limit, "params": plant_changes(c)}
+    lqr_pol = lqr.design("lab", p)
     for seed in seeds:
         ctrls = {"LTI-trained": policy(ctx, "lti", seed),
                  "lab-trained": policy(ctx, "lab", seed)}
@@ -109,7 +113,7 @@ def run_lab(ctx: StageContext) -> dict[str, Any]:
             ctrls["LQR (lab model)"] = lqr_pol
         entry: dict[str, Any] = {}
         for proto, cfg in protocols.items():
-            results = VL.run_protocol(ctrls, cfg)
+            results = VL.run_protocol(ctrls, cfg, p)
             d = ctx.dir / f"seed{seed}-{proto}"
             written = VR.write_report(results, d, plots=(seed == seeds[0]))
             entry[proto] = {name: _lab_entry(res) for name, res in results.items()}

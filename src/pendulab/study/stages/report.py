@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 from pendulab.study.report.write import write_report
 from pendulab.study.stage import Stage, StageContext
+from pendulab.study.stages.common import plant_changes
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
@@ -18,7 +19,10 @@ def run_report(ctx: StageContext) -> dict[str, Any]:
 
 
 def _report_inputs(c: StudyConfig) -> dict[str, Any]:
-    return {"format": 1}
+    # the report names the plant's file: another file with the same values rewrites it
+    changes = plant_changes(c)
+    return {"format": 1} | ({"plant": {"params": changes, "source": c.params_source}}
+                            if changes else {})
 
 
 STAGE = Stage("report", "report", run_report, _report_inputs,

@@ -1,5 +1,5 @@
 """Stage ``roa``: the region of attraction of the paper's three systems and an LQR
-reference, uniform and adaptive, per seed."""
+reference (designed on the study's plant), uniform and adaptive, per seed."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 from pendulab import lqr, roa
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext
-from pendulab.study.stages.common import need_pairs, policy
+from pendulab.study.stages.common import need_pairs, plant, plant_changes, plant_inputs, policy
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
@@ -25,22 +25,24 @@ ROA_SYSTEMS = (("a", "LTI-trained on LTI", "lti", "lti"),
 
 def _roa_inputs(c: StudyConfig) -> dict[str, Any]:
     return {"samples": c.roa_samples, "adaptive": c.roa_adaptive_samples,
-            "duration": c.roa_duration}
+            "duration": c.roa_duration} | plant_inputs(c)
 
 
 def run_roa(ctx: StageContext) -> dict[str, Any]:
     c = ctx.config
     seeds = need_pairs(ctx)
-    ref = roa.System(label="LQR on lab", model="lab", controller=lqr.design("lab"),
-                     source="lqr")
-    out: dict[str, Any] = {"seeds": seeds, "paper": PAPER_ROA, "per_seed": {}}
+    p = plant(c)
+    ref = roa.System(label="LQR on lab", model="lab", controller=lqr.design("lab", p),
+                     params=p, source="lqr")
+    out: dict[str, Any] = {"seeds": seeds, "paper": PAPER_ROA, "per_seed": {},
+                           "params": plant_changes(c)}
     methods = [("uniform", c.roa_samples)]
     if c.roa_adaptive_samples:
         methods.append(("adaptive", c.roa_adaptive_samples))
     for seed in seeds:
         systems = (*(roa.System(label=label, model=model,
                                 controller=policy(ctx, trained, seed),
-                                source=f"{trained}-seed{seed}")
+                                params=p, source=f"{trained}-seed{seed}")
                      for _, label, trained, model in ROA_SYSTEMS), ref)
         entry = {}
         for method, n in methods:

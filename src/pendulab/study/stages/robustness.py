@@ -1,6 +1,7 @@
 """Stage ``robustness``: the linear margins of every trained controller on the rig's loop,
 and the mismatch atlas of the first seed pair over the 12 parameters (the test of the
-paper's guess that ``B_c`` and ``K_m`` explain the LTI-trained controller's failure)."""
+paper's guess that ``B_c`` and ``K_m`` explain the LTI-trained controller's failure),
+both around the study's nominal plant."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from pendulab.robustness.atlas_report import margin_factor, write_atlas
 from pendulab.robustness.margins_study import controller_margins
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext, finite_or_none
-from pendulab.study.stages.common import need_pairs, policy
+from pendulab.study.stages.common import need_pairs, plant, plant_changes, plant_inputs, policy
 from pendulab.virtual_lab import config as VC
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
@@ -30,7 +31,7 @@ TRAINED = ("LTI-trained", "lab-trained")
 
 def _rob_inputs(c: StudyConfig) -> dict[str, Any]:
     return {"preset": VC.load_config(c.lab_preset).to_dict(), "runs": c.atlas_runs,
-            "iterations": c.atlas_iterations}
+            "iterations": c.atlas_iterations} | plant_inputs(c)
 
 
 def fragility_ranks(factors: dict[str, float]) -> dict[str, float]:
@@ -55,7 +56,7 @@ def _margins(ctx: StageContext, seeds: list[int], cfg: VC.LabConfig) -> dict[str
     for seed in seeds:
         ctrls = {name: policy(ctx, model, seed) for name, model in zip(
             TRAINED, ("lti", "lab"), strict=True)}
-        rows = controller_margins(ctrls, "lab", None, cfg, discrete=True,
+        rows = controller_margins(ctrls, "lab", plant(ctx.config), cfg, discrete=True,
                                   delay=cfg.loop.delay,
                                   velocity_filter=cfg.sensors.velocity == "filter")
         rig = [r for r in rows if r.margins.variant not in ("continuous", "discrete")]
@@ -72,7 +73,7 @@ def _atlas(ctx: StageContext, seed: int, cfg: VC.LabConfig) -> dict[str, Any]:
     c = ctx.config
     ctrls = {name: policy(ctx, model, seed) for name, model in zip(
         TRAINED, ("lti", "lab"), strict=True)}
-    atlas = run_atlas(ctrls, cfg, runs=c.atlas_runs, iterations=c.atlas_iterations,
+    atlas = run_atlas(ctrls, cfg, plant(c), runs=c.atlas_runs, iterations=c.atlas_iterations,
                       knobs=list(NAMES), joint=False, tap=False, progress=ctx.progress)
     write_atlas(atlas, ctx.dir / "atlas")
     factors: dict[str, dict[str, float]] = {n: {} for n in TRAINED}
@@ -103,7 +104,8 @@ def run_robustness(ctx: StageContext) -> dict[str, Any]:
     atlas = _atlas(ctx, seeds[0], cfg)
     ctx.log("    atlas, most fragile parameters: " + "; ".join(
         f"{n} {', '.join(atlas['top3'][n])}" for n in TRAINED))
-    return {"preset": ctx.config.lab_preset, "margins": margins, "atlas": atlas}
+    return {"preset": ctx.config.lab_preset, "margins": margins, "atlas": atlas,
+            "params": plant_changes(ctx.config)}
 
 
 STAGE = Stage("robustness", "robustness (margins, mismatch atlas)", run_robustness,

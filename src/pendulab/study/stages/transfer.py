@@ -3,7 +3,12 @@ robust one, the LQR, ...) trained on the lab model and judged on the rig's proto
 :func:`pendulab.compare.compare` (its quick settings unless ``transfer_quick`` is off):
 the +/-14 deg tap protocol in both calibrations, the largest survivable tap beside the
 tap bound, cross-evaluation and margins, aggregated over seeds (IQM, bootstrap
-intervals, probability of improvement)."""
+intervals, probability of improvement).
+
+The one stage on the paper's table whatever the study's plant: :func:`pendulab.compare.compare`
+takes no plant parameters (its recipes train, and the rig is drawn, around the paper's
+table). Its result says so (``params``: ``{}``, the paper's table) and the report
+labels the claim; its key does not follow the plant, as its results do not either."""
 
 from __future__ import annotations
 
@@ -76,6 +81,7 @@ def run_transfer(ctx: StageContext) -> dict[str, Any]:
                     for name in ("taps", "aggregate", "recovery")
                     if (ctx.dir / "compare" / f"{name}.png").exists()},
         "report_md": ctx.rel(ctx.dir / "compare" / "report.md"),
+        "params": {},                   # the plant it ran on: the paper's table (above)
     }
 
 

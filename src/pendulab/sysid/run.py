@@ -69,6 +69,7 @@ class FitResult:
     estimate: Params
     phi: np.ndarray
     cov: np.ndarray
+    cov_robust: np.ndarray
     s2: float
     analysis: Identifiability
     selection: Selection
@@ -227,14 +228,14 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
     prob = reweighted(prob, first)
     sol = least_squares(prob, first.phi, first.z0, max_iterations=max_iterations,
                         callback=progress("refit"))
-    cov, _, s2 = covariance(prob, sol.phi, sol.z0)
+    cov, robust, s2 = covariance(prob, sol.phi, sol.z0)
     estimate = params_at(sol.phi, nominal, prob.static.free)
     estimate = Params(**{n: float(getattr(estimate, n)) for n in NAMES})
     at_opt = with_weights(prob_c, prob.weight, sol.z0, nominal=estimate)
     analysis = analyse(reduced_sensitivity(*jacobian_blocks(at_opt, zeros, sol.z0)), names)
     boot = _bootstrap(prob, sol, bootstrap, seed) if bootstrap else None
     return FitResult(
-        model, sel.fitted, nominal, estimate, sol.phi, cov, s2, analysis, sel,
+        model, sel.fitted, nominal, estimate, sol.phi, cov, robust, s2, analysis, sel,
         first.converged and sol.converged, sol.message, first.iterations + sol.iterations,
         first.evaluations + sol.evaluations, sol.cost, _channel_stats(prob, sol.phi, sol.z0),
         prob, sol.z0, boot, bootstrap if boot is not None else 0,
