@@ -21,7 +21,7 @@ Jacobian buy against finite differences?
 3. **Identifiability by differences**: the rank and singular values the analysis finds
    for all 12 parameters from the exact Jacobian and from forward differences.
 
-Run: ``python benchmarks/bench_sysid.py`` (about 10 minutes on 2 cores); ``--reps 5``
+Run: ``python benchmarks/bench_sysid.py`` (about 5 minutes on 2 cores); ``--reps 5``
 for a shorter coverage run. Exits with status 1 on a FAIL of the coverage target.
 """
 

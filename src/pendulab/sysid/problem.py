@@ -178,8 +178,8 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
     model
         The model to fit (``lab`` by default; ``simplified`` and ``lti`` too).
     segment
-        Seconds per segment (default :data:`DEFAULT_SEGMENT` of the logs' mountings: 0.5 s
-        if any log is upright, else 2 s).
+        Seconds per segment (default :data:`DEFAULT_SEGMENT` by each log's mounting:
+        0.5 s upright, 2 s hanging).
     integrator, max_step
         The prediction: ``T / h`` steps of ``integrator`` per sample, ``h <= max_step``.
     """
@@ -203,12 +203,13 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
         raise PendulabError(f"{where}: the logs have different sample rates "
                             f"({', '.join(f'{r:g}' for r in rates)} Hz); fit them separately")
     T = 1.0 / rates[0]
-    # one length for all (the segments are stacked): the shortest any log needs
-    seg_s = (min(DEFAULT_SEGMENT[log.mounting] for log in logs) if segment is None
-             else segment)
-    length = round(seg_s / T)
-    if not length >= 2:
-        raise out_of_range(where, "--segment", seg_s, f">= {2 * T:g} s (two samples)")
+    if segment is not None and not round(segment / T) >= 2:
+        raise out_of_range(where, "--segment", segment, f">= {2 * T:g} s (two samples)")
+    # each log's own length: short segments cost precision (more initial states to
+    # estimate, and a bias of order 1 / length that more segments do not remove), so a
+    # hanging log keeps its 2 s beside an upright one (stacked, the shorter are padded)
+    length = [round((DEFAULT_SEGMENT[log.mounting] if segment is None else segment) / T)
+              for log in logs]
     substeps = max(1, math.ceil(T / max_step - 1e-9))
     static = Static(get_model(model), integrator, T / substeps, substeps,
                     tuple(NAMES.index(n) for n in names))
@@ -219,9 +220,9 @@ def _stack(logs, length, static, nominal, names) -> Problem:
     V, y, mask, weight, z0, li, start = [], [], [], [], [], [], []
     for i, log in enumerate(logs):
         sigma = _noise_scale(log)
-        for a, b in _segments(log, length):
+        for a, b in _segments(log, length[i]):
             n = b - a
-            pad = max(length, n) - n
+            pad = max(length[i], n) - n
             V.append(np.pad(log.V[a:b], (0, pad)))
             y.append(np.pad(np.stack([log.x[a:b], log.alpha[a:b]], 1), ((0, pad), (0, 0))))
             mask.append(np.pad(np.ones(n), (0, pad)))
