@@ -1,6 +1,7 @@
 """The comparison (pendulab.compare): its statistics against a direct computation, a
 real judgement of the LQR on a short tap protocol, a resumable run folder with a tiny
-REINFORCE recipe (judgements stubbed), and one-line errors for bad input."""
+REINFORCE recipe (judgements stubbed), the nominal plant (``params``) reaching every
+training and judgement, and one-line errors for bad input."""
 
 from __future__ import annotations
 
@@ -12,8 +13,11 @@ import math
 import numpy as np
 import pytest
 
+import pendulab.compare.judge as judge_module
 import pendulab.compare.run as run_module
+import pendulab.robustness.tap_bound as tap_bound_module
 from pendulab import lqr
+from pendulab.cli import main
 from pendulab.cli.compare import compare_cmd
 from pendulab.compare import (
     CompareConfig,
@@ -24,10 +28,12 @@ from pendulab.compare import (
     probability_of_improvement,
 )
 from pendulab.compare import recipes as recipes_module
-from pendulab.compare.judge import failed_judgement, judge, metric_names
+from pendulab.compare.judge import failed_judgement, judge, metric_names, tap_bound_summary
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.params import Params
 from pendulab.stats import stratified_bootstrap
+from pendulab.train import load_config as load_train_config
 from pendulab.train.config import PRESETS, TrainConfig
 from pendulab.virtual_lab.config import load_config
 
@@ -108,10 +114,12 @@ TINY = TrainConfig(hidden=(4,), horizon=20, max_episodes=40, window=10, threshol
                    updates_per_call=10, checkpoint_every=20)
 
 
-def _fake_judge(calls):
-    def fake(policy, name, settings, eval_models):
+def _fake_judge(calls, plants=None):
+    def fake(policy, name, settings, eval_models, *, params=None):
         assert isinstance(policy, Policy)
         calls.append(name)
+        if plants is not None:
+            plants.append(params)
         if name == "tiny/lab/seed1" and calls.count(name) == 1:
             raise KeyboardInterrupt          # the first run is interrupted here
         out = failed_judgement(eval_models)
@@ -180,6 +188,10 @@ def test_recipes_that_cannot_run_here_are_skipped_in_one_line(monkeypatch, tmp_p
     ({"seeds": ()}, "compare: --seeds = () is out of range"),
     ({"seeds": (1, 1)}, "compare: --seeds = [1, 1] is out of range: allowed distinct"),
     ({"judge": JudgeSettings(taps="")}, "compare judge: taps = '' is out of range"),
+    ({"params": {"B_c": -1.0}}, "compare params: B_c = -1 is out of range: allowed [0, "),
+    ({"params": {"B_x": 1.0}}, "compare params: unknown key B_x"),
+    ({"params": {"params": {"B_c": 4.2}}}, "compare params: unknown key params"),
+    ({"params": 4.2}, "compare: params = 4.2 is out of range"),
 ])
 def test_bad_input_is_one_line(kwargs, message):
     with pytest.raises(PendulabError) as err:
@@ -193,3 +205,119 @@ def test_the_command_checks_its_options_before_running(tmp_path):
     with pytest.raises(PendulabError, match="--recipe = 'nope'"):
         compare_cmd(recipe=["nope"], out=tmp_path / "c")
     assert not (tmp_path / "c").exists()
+
+
+# -- the nominal plant -----------------------------------------------------------------------
+def test_the_paper_plant_leaves_the_comparison_as_it_was():
+    default = CompareConfig().resolved()
+    assert default.params == {} and default.plant is None
+    # compare.json of a comparison on the paper's table: the keys it had before plants
+    assert list(default.to_dict()) == [
+        "recipes", "models", "seeds", "quick", "max_episodes", "ppo_timesteps",
+        "eval_models", "judge", "bootstrap_resamples", "bootstrap_seed"]
+    # the paper's values, given explicitly, are the paper's plant
+    same = CompareConfig(params={"B_c": 5.4, "g": 9.8}).resolved()
+    assert same.params == {} and same.to_dict() == default.to_dict()
+    fitted = CompareConfig(params={"K_m": 0.0081, "B_c": 4.2, "g": 9.8}).resolved()
+    assert fitted.params == {"B_c": 4.2, "K_m": 0.0081}          # the table's order
+    assert fitted.to_dict() == default.to_dict() | {"params": {"B_c": 4.2, "K_m": 0.0081}}
+    assert fitted.plant == Params(B_c=4.2, K_m=0.0081)
+
+
+def test_the_plant_reaches_every_training_and_judgement_and_the_folder(tiny, monkeypatch,
+                                                                      tmp_path):
+    plants: list = []
+    monkeypatch.setattr(run_module, "judge", _fake_judge([], plants))
+    designed: list = []
+    real_design = lqr.design
+    monkeypatch.setattr(lqr, "design", lambda model, params=None, **kw: designed.append(
+        params) or real_design(model, params, **kw))
+    cfg = CompareConfig(recipes=("tiny", "lqr"), models=("lab",), seeds=(0,),
+                        judge=JudgeSettings(tap_bound=False), params={"B_c": 4.2})
+    out = tmp_path / "cmp"
+    compare(cfg, out)
+    assert load_train_config(out / "train" / "tiny-lab").params == {"B_c": 4.2}
+    assert designed == [Params(B_c=4.2)]
+    assert plants == [Params(B_c=4.2)] * 2                      # tiny/lab/seed0, lqr/lab
+    assert json.loads((out / "compare.json").read_text())["params"] == {"B_c": 4.2}
+    assert "B_c = 4.2 (paper 5.4)" in (out / "report.md").read_text()
+    # nothing of one plant is reused for another, the paper's table included
+    for other in ({}, {"B_c": 4.3}):
+        with pytest.raises(PendulabError, match=r"other settings \(params differ\)"):
+            compare(dataclasses.replace(cfg, params=other), out)
+
+
+def test_the_judgement_runs_on_the_plant(monkeypatch):
+    p = Params(B_c=4.2)
+    seen: dict[str, list] = {}
+
+    def record(what, result=None, error=None):
+        def fake(*args, **kwargs):
+            params = kwargs.get("params", args[2] if len(args) > 2 else None)
+            seen.setdefault(what, []).append(params)
+            if error is not None:
+                raise error
+            return result
+        return fake
+
+    # the analyses stubbed: each records the plant it is given, none computes
+    monkeypatch.setattr(judge_module, "evaluate", record("evaluate", [
+        dataclasses.make_dataclass("Row", ["model", "success_rate"])("lab", 1.0)]))
+    monkeypatch.setattr(judge_module, "run_lab", record(
+        "run_lab", error=PendulabError("compare: tap calibration failed")))
+    monkeypatch.setattr(judge_module, "controller_margins", record(
+        "margins", error=PendulabError("margins: refused")))
+    monkeypatch.setattr(judge_module, "run_atlas", record(
+        "atlas", error=PendulabError("atlas: refused")))
+    s = JudgeSettings(eval_episodes=1, tap_iterations=1, atlas_runs=1, tap_bound=False)
+    out = judge(lqr.design("lab"), "lqr", s.check(), ("lab",), params=p)
+    assert set(seen) == {"evaluate", "run_lab", "margins", "atlas"}
+    assert all(v == [p] * len(v) for v in seen.values()), seen
+    assert len(seen["run_lab"]) > 2        # both protocols and the bisection's points
+    assert out["eval_lab"] == 1.0 and "margins: margins: refused" in out["notes"]
+
+    def kick(settings):
+        seen["bound"] = [settings.params]
+        raise ValueError("stubbed")
+    monkeypatch.setattr(tap_bound_module, "largest_survivable_kick", kick)
+    monkeypatch.setattr(tap_bound_module, "largest_recoverable_deflection", kick)
+    monkeypatch.setattr(tap_bound_module, "min_travel_for_deflection",
+                        lambda theta, settings=None: kick(settings))
+    assert tap_bound_summary("quanser-ip02", 2.0, 14.0, p)["available"] is False
+    assert seen["bound"] == [p]
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[params]\nB_c = -1\n", "B_c = -1 is out of range: allowed [0, 5400] N s/m"),
+    ("[params]\nB_x = 1.0\n", "unknown key B_x"),
+    (None, "bad.toml: not found"),
+])
+def test_a_bad_parameter_file_is_a_one_line_error(tmp_path, capsys, text, message):
+    bad = tmp_path / "bad.toml"
+    if text is not None:
+        bad.write_text(text)
+    assert main(["compare", "--recipe", "lqr", "--out", str(tmp_path / "c"),
+                 "--params", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pendulab: error: ") and message in err, err
+    assert err.count("\n") == 1, err
+    assert not (tmp_path / "c").exists()
+
+
+def test_the_command_passes_the_files_plant(tmp_path, monkeypatch):
+    import pendulab.compare as compare_package
+
+    seen = {}
+
+    def fake(cfg, out, **_):
+        seen["cfg"] = cfg
+        return dataclasses.make_dataclass("R", ["aggregate", "files", "wall_time_s"])(
+            {"recipes": []}, [], 0.0)
+    monkeypatch.setattr(compare_package, "compare", fake)
+    fit = tmp_path / "params.toml"
+    fit.write_text("[params]\nB_c = 4.2\ng = 9.8\n")            # g is the paper's
+    assert main(["compare", "--recipe", "lqr", "--out", str(tmp_path / "c"),
+                 "--params", str(fit)]) == 0
+    assert seen["cfg"].params == {"B_c": 4.2}
+    assert main(["compare", "--recipe", "lqr", "--out", str(tmp_path / "c")]) == 0
+    assert seen["cfg"].params == {}

@@ -281,7 +281,8 @@ def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):
 def test_on_another_plant_the_report_says_what_each_claim_was_judged_on(study):
     """The smoke study's results as if on a fitted plant: the claim against the paper's
     printed ranking table is not comparable, the others are judged on the plant (their
-    reason says so) and the transfer claim, measured on the paper's table, says that."""
+    reason says so); a transfer result recorded on the paper's table (an older pendulab's,
+    before the comparison took a plant) says that, and one on the plant is judged on it."""
     run, _, _ = study
     stage = _stage_results(run)
     fitted = copy.deepcopy(stage)
@@ -307,3 +308,8 @@ def test_on_another_plant_the_report_says_what_each_claim_was_judged_on(study):
     assert "| B_c | 4.2 | 5.4 | N s/m | x 0.778 |" in md and "**not comparable**" in md
     transfer = md.split("## Training that transfers")[1]
     assert "this stage ran on the paper's table, not on this study's plant" in transfer
+    fitted["transfer"]["params"] = {"B_c": 4.2}
+    on_fit = {c.id: c for c in claims(fitted)}
+    assert on_fit["transfer"].verdict == paper["transfer"].verdict
+    assert on_fit["transfer"].reason.endswith("judged on this study's plant, not the "
+                                              "paper's (see Plant)")

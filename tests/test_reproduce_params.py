@@ -2,28 +2,32 @@
 
 The paper's table (every preset) leaves the stage inputs as they were, a file of the
 paper's values is the same study, another plant changes the keys of exactly the stages
-that use it, a bad file is one line, the trained plant is the file's, and the report
-names the plant (the claims judged on it: tests/test_reproduce.py, on the smoke study).
+that use it (every one: the transfer stage's comparison takes it too), a bad file is one
+line, the trained plant is the file's, and the report names the plant (the claims judged
+on it: tests/test_reproduce.py, on the smoke study).
 """
 
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import pytest
 
 from pendulab._internal.imports import import_graph
 from pendulab.cli import main
 from pendulab.errors import PendulabError
+from pendulab.params import Params
 from pendulab.study.config import PRESETS, parse_setting
 from pendulab.study.pipeline import STAGES
 from pendulab.study.report.plant import describe_plant, off_plant_stages
 from pendulab.study.report.render import section_plant
-from pendulab.study.stage import PACKAGE_ROOT, stage_keys
+from pendulab.study.stage import PACKAGE_ROOT, StageContext, stage_keys
 from pendulab.study.stages.common import plant
 from pendulab.train import load_config
 
-USES_PLANT = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "report"}
+USES_PLANT = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness",
+              "transfer", "report"}
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +56,7 @@ def test_another_plant_changes_the_keys_of_the_stages_that_use_it(keys):
     # the paper's values, given explicitly (a file of them), are the paper's plant
     assert keys(smoke.replace(params={"B_c": 5.4, "g": 9.8}, params_source="a.toml")) == paper
     fitted = keys(smoke.replace(params={"B_c": 4.2}, params_source="fit/params.toml"))
-    assert {k for k in paper if paper[k] != fitted[k]} == USES_PLANT   # not transfer
+    assert {k for k in paper if paper[k] != fitted[k]} == USES_PLANT
     other = keys(smoke.replace(params={"B_c": 4.3}, params_source="fit/params.toml"))
     assert {k for k in fitted if fitted[k] != other[k]} == USES_PLANT
     # the same values from another file: only the report, which names the file
@@ -104,9 +108,32 @@ def test_the_file_and_set_make_the_plant(tmp_path, monkeypatch):
     assert plant(cfg).B_c == 4.2 and plant(cfg).m_c == 0.94
 
 
-def test_the_report_names_the_plant_and_the_stage_that_is_not_on_it():
+def test_the_transfer_stage_compares_on_the_plant(tmp_path, monkeypatch):
+    import pendulab.study.stages.transfer as transfer
+
+    smoke = PRESETS["smoke"]
+    stage = next(s for s in STAGES if s.name == "transfer")
+    assert stage.inputs(smoke.replace(params={"B_c": 4.2})) == stage.inputs(smoke) | {
+        "params": {"B_c": 4.2}}
+    seen = {}
+
+    def fake(cfg, out, **_):
+        seen["cfg"] = cfg
+        return SimpleNamespace(aggregate={"recipes": [], "table": {}, "poi": {}}, units=[],
+                               bound={}, skipped=[])
+    monkeypatch.setattr(transfer, "compare", fake)
+    for params, want in (({"B_c": 4.2, "g": 9.8}, {"B_c": 4.2}), ({}, {})):
+        ctx = StageContext(tmp_path, tmp_path, smoke.replace(params=params), {}, False,
+                           lambda _: None)
+        assert transfer.run_transfer(ctx)["params"] == want
+        assert seen["cfg"].params == want
+        assert seen["cfg"].resolved().plant == (Params(**want) if want else None)
+
+
+def test_the_report_names_the_plant_and_a_stage_that_is_not_on_it():
     paper = {"study_config": PRESETS["smoke"].as_dict()}
     assert describe_plant(paper) == "the paper's table (Table TableOfParam)"
+    # a transfer result of the paper's table: one of a pendulab before compare had a plant
     fitted = {"study_config": PRESETS["smoke"].replace(
         params={"B_c": 4.2}, params_source="fit/params.toml").as_dict(),
         "train": {"params": {"B_c": 4.2}}, "transfer": {"params": {}}}
@@ -115,7 +142,11 @@ def test_the_report_names_the_plant_and_the_stage_that_is_not_on_it():
            "(paper 5.4)" in text
     assert "| B_c | 4.2 | 5.4 | N s/m | x 0.778 |" in text
     assert off_plant_stages(fitted) == ["transfer"]
-    assert "The transfer stage ran on the paper's table instead" in text
+    assert "The transfer stage ran on the paper's table instead (its result was computed " \
+           "by an older pendulab" in text
+    fitted["transfer"] = {"params": {"B_c": 4.2}}           # today's transfer stage
+    assert off_plant_stages(fitted) == []
+    assert "instead" not in "\n".join(section_plant(fitted))
     assert "| m_c | 0.94 | 0.94 | kg |  |" in text              # every parameter is shown
     assert section_plant(paper) == [
         "## Plant\n", "The study's nominal plant: the paper's table (Table TableOfParam).\n"]

@@ -168,3 +168,14 @@ def test_bad_inputs_are_one_line_errors(logs, tmp_path, capsys):
         code = main(["identify", *args])
         err = capsys.readouterr().err
         assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_fit_too_large_for_the_memory_is_refused_before_it_starts(logs, tmp_path, capsys,
+                                                                    monkeypatch):
+    path = write_log(logs[0], tmp_path / "a.csv")
+    monkeypatch.setenv("PENDULAB_MEMORY_BYTES", str(2**20))  # a machine with 1 MiB free
+    code = main(["identify", "--log", str(path), "--no-progress", "--out",
+                 str(tmp_path / "f")])
+    err = capsys.readouterr().err
+    assert code == 2 and "needs about" in err and "fit fewer or shorter logs" in err, err
+    assert not (tmp_path / "f").exists()

@@ -90,7 +90,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )
 
 __all__ = ["DEFAULTS", "NAMES", "PARAMETERS", "RANGE_FACTOR", "SPECS", "ParamSpec", "Params",
-           "as_params", "read_toml_params", "stack", "table_rows"]
+           "as_params", "changed_params", "read_toml_params", "stack", "table_rows"]
 
 NAMES: tuple[str, ...] = tuple(s.name for s in PARAMETERS)
 SPECS: dict[str, ParamSpec] = {s.name: s for s in PARAMETERS}
@@ -243,6 +243,19 @@ class Params:
         units = "\n".join(f"# {s.name:5s} [{s.unit}] {s.description}" for s in PARAMETERS)
         atomic_write_text(path, f"# pendulab parameter set (SI units)\n{units}\n\n"
                           + tomli_w.dumps(body))
+
+
+def changed_params(values: Mapping[str, Any]) -> dict[str, float]:
+    """The entries of ``values`` (name -> number) that differ from the paper's table, as
+    floats in the table's order: a value equal to the paper's is no change, so a parameter
+    file that repeats the table is the paper's plant (the study and the comparison key
+    their runs on this).
+
+    >>> changed_params({"K_m": 0.008, "B_c": 5.4, "g": 9.81})
+    {'g': 9.81, 'K_m': 0.008}
+    """
+    return {n: float(values[n]) for n in NAMES
+            if n in values and float(values[n]) != DEFAULTS[n]}
 
 
 def read_toml_params(path: str | Path) -> tuple[Params, frozenset[str]]:

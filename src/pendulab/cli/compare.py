@@ -5,6 +5,8 @@
 :class:`~pendulab.compare.config.CompareConfig` (every bad option is one line, before
 anything runs) and calls :func:`pendulab.compare.compare`, which trains, judges and
 reports into ``--out``; rerun the same command to resume an interrupted comparison.
+``--params FILE`` is the nominal plant (the values that differ from the paper's table):
+every recipe trains on it and every controller is judged on it.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from pendulab.cli.common import ParamsOption, load_params
 
 __all__ = ["compare_cmd"]
 
@@ -42,25 +46,30 @@ def compare_cmd(
                              ] = None,
     progress: Annotated[bool, typer.Option(help="Training progress bars on stderr.")
                         ] = False,
+    params: ParamsOption = None,
 ) -> None:
     """Train every recipe on every model for every seed, judge each controller on the
     virtual lab's +/-14 deg tap protocol (both calibrations), the cross-evaluation,
     margins and the atlas, and aggregate over seeds (IQM, stratified bootstrap,
     probability of improvement).
 
-    Writes report.md, results.json, results.csv and figures into --out.
+    Writes report.md, results.json, results.csv and figures into --out. With --params,
+    the recipes train and the controllers are judged on that plant.
     """
     from pendulab.compare import CompareConfig, compare
-    from pendulab.compare.config import parse_seeds
+    from pendulab.compare.config import changed_params, parse_seeds
     from pendulab.errors import PendulabError
 
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     chosen = parse_seeds(seeds) if seeds is not None else (
         (0, 1) if quick else tuple(range(8)))
+    # only the differences: a file of the paper's values is the paper's comparison
+    plant = {} if params is None else changed_params(load_params(params).as_dict())
     cfg = CompareConfig(recipes=tuple(recipe or ("paper", "ppo", "lqr")),
                         models=tuple(model or ("lab",)), seeds=chosen, quick=quick,
-                        max_episodes=episodes, ppo_timesteps=ppo_timesteps).resolved()
+                        max_episodes=episodes, ppo_timesteps=ppo_timesteps,
+                        params=plant).resolved()
     result = compare(cfg, out, progress=progress,
                      log=lambda line: print(f"compare: {line}", file=sys.stderr, flush=True))
     agg = result.aggregate

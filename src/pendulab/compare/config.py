@@ -18,6 +18,12 @@ one "seed"). The recipes:
 grid); the cross-evaluation runs every controller on :attr:`CompareConfig.eval_models`,
 ``lab`` and ``lti`` and any other model given.
 
+``params`` is the nominal plant: the parameters of :mod:`pendulab.params` that differ
+from the paper's table (``pendulab compare --params FILE``, e.g. a fit of ``pendulab
+identify``). Every recipe trains or is designed on it and every judgement runs on it (the
+virtual lab draws its true plants around it). Empty, the default, is the paper's table:
+such a comparison records, and so resumes, exactly as one from before the plant existed.
+
 >>> cfg = CompareConfig(recipes=("paper", "lqr"), seeds=(0, 1)).resolved()
 >>> [u for u in cfg.unit_names("lab")]
 ['paper/lab/seed0', 'paper/lab/seed1', 'lqr/lab']
@@ -30,24 +36,27 @@ pendulab.errors.PendulabError: compare: --recipe = 'nope' is out of range: allow
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 from pendulab._internal.validate import (
     check_bool,
     check_choice,
     check_integer,
+    check_keys,
     check_number,
     out_of_range,
 )
 from pendulab.errors import PendulabError
 from pendulab.models import MODELS
+from pendulab.params import NAMES, Params, changed_params
 from pendulab.train.config import PRESETS, parse_seeds
 from pendulab.virtual_lab.config import load_config, parse_taps
 
 __all__ = ["BASELINES", "CALIBRATIONS", "DETERMINISTIC", "EVAL_MODELS", "CompareConfig",
-           "JudgeSettings", "parse_seeds", "quick_settings", "recipe_names",
-           "unit_name"]
+           "JudgeSettings", "changed_params", "parse_seeds", "quick_settings",
+           "recipe_names", "unit_name"]
 
 #: Recipes that are not REINFORCE presets.
 BASELINES = ("ppo", "lqr", "lqr-taps")
@@ -136,7 +145,9 @@ class CompareConfig:
     training limits and :func:`quick_settings`), ``max_episodes`` (REINFORCE's episode
     limit per seed, default the preset's; ``--quick``: 8000), ``ppo_timesteps`` (PPO's
     limit per seed, default the baseline's; ``--quick``: 50000), ``judge``
-    (:class:`JudgeSettings`; ``--quick`` replaces the defaults by :func:`quick_settings`).
+    (:class:`JudgeSettings`; ``--quick`` replaces the defaults by :func:`quick_settings`),
+    ``params`` (the nominal plant: name -> value where it differs from the paper's table,
+    as ``TrainConfig.params``; empty: the table; module docstring).
     """
 
     recipes: tuple[str, ...] = ("paper", "ppo", "lqr")
@@ -148,6 +159,15 @@ class CompareConfig:
     judge: JudgeSettings | None = None
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
+    params: dict[str, float] = field(default_factory=dict)  # the plant: table + these
+
+    @property
+    def plant(self) -> Params | None:
+        """The nominal plant as :class:`~pendulab.params.Params`; None for the paper's
+        table, every API's default (so a comparison on it makes the calls it always
+        made)."""
+        changes = changed_params(self.params)
+        return Params(**changes) if changes else None
 
     @property
     def eval_models(self) -> tuple[str, ...]:
@@ -206,16 +226,33 @@ class CompareConfig:
         if judge is None:
             self.settings.check()
         return dataclasses.replace(self, recipes=recipes, models=models,
-                                   seeds=tuple(int(s) for s in seeds), judge=judge)
+                                   seeds=tuple(int(s) for s in seeds), judge=judge,
+                                   params=_checked_params(self.params))
 
     def to_dict(self) -> dict[str, Any]:
-        """The settings a run folder records (``compare.json``); a rerun must match."""
-        return {"recipes": list(self.recipes), "models": list(self.models),
-                "seeds": list(self.seeds), "quick": self.quick,
-                "max_episodes": self.episode_limit, "ppo_timesteps": self.timestep_limit,
-                "eval_models": list(self.eval_models), "judge": self.settings.to_dict(),
-                "bootstrap_resamples": self.bootstrap_resamples,
-                "bootstrap_seed": self.bootstrap_seed}
+        """The settings a run folder records (``compare.json``); a rerun must match.
+        ``params`` is there only for a plant other than the paper's table, so the
+        record of a comparison on the table is the one it had before plants existed
+        (its folder resumes), and one on another plant never matches it."""
+        out = {"recipes": list(self.recipes), "models": list(self.models),
+               "seeds": list(self.seeds), "quick": self.quick,
+               "max_episodes": self.episode_limit, "ppo_timesteps": self.timestep_limit,
+               "eval_models": list(self.eval_models), "judge": self.settings.to_dict(),
+               "bootstrap_resamples": self.bootstrap_resamples,
+               "bootstrap_seed": self.bootstrap_seed}
+        changes = changed_params(self.params)
+        return (out | {"params": changes}) if changes else out
+
+
+def _checked_params(values: Any) -> dict[str, float]:
+    """``params`` validated (one line naming the parameter) and reduced to its changes."""
+    where = f"{_WHERE} params"
+    if not isinstance(values, Mapping):
+        raise out_of_range(_WHERE, "params", values, "a table of parameter values, e.g. "
+                           "{'B_c': 4.2}")
+    check_keys(where, values, NAMES)     # a nested [params] table is a mistake here
+    Params.from_mapping(values, source=where)
+    return changed_params(values)
 
 
 def _distinct(flag: str, values: Any, allowed: Any) -> tuple[str, ...]:

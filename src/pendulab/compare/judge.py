@@ -26,6 +26,11 @@ one row of ``results.csv``:
   knob coordinate up to ``tap_end_deg``. In the closed-loop calibration, an angle that
   cannot be calibrated (the controller lets the pendulum drift past it without a tap, or
   no push up to 4096 energy taps reaches it) counts as not survived.
+
+Every judgement takes the nominal plant ``params`` (:class:`~pendulab.params.Params`;
+None, the default: the paper's table): the cross-evaluation's models, the virtual lab's
+true plants (drawn around it, and the energy calibration's push sized on it), the
+margins' linearization, the atlas's changes of its parameters and the tap bound's model.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ import numpy as np
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.evaluate.core import evaluate
+from pendulab.params import Params
 from pendulab.robustness.atlas import run_atlas
 from pendulab.robustness.bisect import bisect_lockstep
 from pendulab.robustness.knobs import select_knobs
@@ -112,10 +118,12 @@ def _mean(values: Sequence[float]) -> float:
     return float(xs.mean()) if xs.size else math.nan
 
 
-def _run(policy: Policy, cfg_of, angle: float | None, name: str) -> LabRun | None:
-    """``run_lab`` of the protocol at ``angle``, None where it cannot be calibrated."""
+def _run(policy: Policy, cfg_of, angle: float | None, name: str,
+         params: Params | None = None) -> LabRun | None:
+    """``run_lab`` of the protocol at ``angle`` on the nominal plant ``params``, None
+    where it cannot be calibrated."""
     try:
-        return run_lab(policy, cfg_of(angle), name=name)
+        return run_lab(policy, cfg_of(angle), params, name=name)
     except PendulabError as err:
         if "tap calibration" in str(err):
             return None
@@ -124,12 +132,15 @@ def _run(policy: Policy, cfg_of, angle: float | None, name: str) -> LabRun | Non
 
 def largest_tap(policy: Policy, preset: str | LabConfig, taps: str, calibration: str, *,
                 iterations: int = 7, end_deg: float = 60.0, name: str = "controller",
-                known: LabRun | None = None) -> dict[str, float]:
+                known: LabRun | None = None, params: Params | None = None
+                ) -> dict[str, float]:
     """The largest ``theta`` (deg) at which every run of the protocol with its taps at
     ``+/-theta`` survives (module docstring), the first failing angle, and the largest
     peak deflection at the largest (deg). ``known``: the protocol itself, already run;
     where it survived at an angle between the bisection's bracket, that angle is the
-    answer (the bracket's lower end is only the largest *evaluated* survivor)."""
+    answer (the bracket's lower end is only the largest *evaluated* survivor).
+    ``params``: the nominal plant the protocol's runs are drawn around (None: the
+    paper's table)."""
     knob = select_knobs(load_config(preset), [f"tap={end_deg:g}"])[0]
     cfg_of = lambda a: protocol_config(preset, taps, calibration, a)  # noqa: E731
     runs: dict[float, LabRun | None] = {}
@@ -138,7 +149,7 @@ def largest_tap(policy: Policy, preset: str | LabConfig, taps: str, calibration:
         out = []
         for _, angle in points:
             if angle not in runs:
-                runs[angle] = _run(policy, cfg_of, angle, name)
+                runs[angle] = _run(policy, cfg_of, angle, name, params)
             out.append(0 if runs[angle] is None else runs[angle].survived)
         return out
 
@@ -161,10 +172,12 @@ def largest_tap(policy: Policy, preset: str | LabConfig, taps: str, calibration:
 
 
 # -- margins and the atlas -------------------------------------------------------------------
-def margins_summary(policy: Policy, name: str, preset: str | LabConfig) -> dict[str, float]:
-    """The margins of the rig's loop (sampled, the preset's delay and filter)."""
+def margins_summary(policy: Policy, name: str, preset: str | LabConfig,
+                    params: Params | None = None) -> dict[str, float]:
+    """The margins of the rig's loop (sampled, the preset's delay and filter) on the lab
+    model of ``params`` (None: the paper's table)."""
     cfg = load_config(preset)
-    rows = controller_margins({name: policy}, "lab", None, cfg, delay=cfg.loop.delay,
+    rows = controller_margins({name: policy}, "lab", params, cfg, delay=cfg.loop.delay,
                               velocity_filter=True)
     m = rows[-1].margins
     return {"margin_disk": float(m.disk_alpha), "margin_delay_ms": 1e3 * float(m.delay_s),
@@ -173,10 +186,11 @@ def margins_summary(policy: Policy, name: str, preset: str | LabConfig) -> dict[
 
 
 def atlas_summary(policy: Policy, name: str, preset: str | LabConfig, *, runs: int,
-                  iterations: int, knobs: Sequence[str] | None, joint: bool
-                  ) -> dict[str, Any]:
-    """Knobs broken within their plausible size, and the joint worst case."""
-    atlas = run_atlas({name: policy}, preset, runs=runs, iterations=iterations,
+                  iterations: int, knobs: Sequence[str] | None, joint: bool,
+                  params: Params | None = None) -> dict[str, Any]:
+    """Knobs broken within their plausible size, and the joint worst case, around the
+    nominal plant ``params`` (None: the paper's table)."""
+    atlas = run_atlas({name: policy}, preset, params, runs=runs, iterations=iterations,
                       knobs=None if knobs is None else list(knobs), joint=joint, tap=False)
     broken = [r.knob.label for r in atlas.rows if r.breaks_at_plausible]
     nominal = [r.knob.label for r in atlas.rows if r.status == "broken at nominal"]
@@ -200,34 +214,36 @@ def failed_judgement(eval_models: Sequence[str]) -> dict[str, Any]:
     return out
 
 
-def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str]
-          ) -> dict[str, Any]:
+def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str], *,
+          params: Params | None = None) -> dict[str, Any]:
     """Every judgement of one controller (module docstring); ``settings`` a
-    :class:`~pendulab.compare.config.JudgeSettings`. Warnings (ReLU kinks, ...) and
-    analyses that cannot run on this controller are recorded in ``notes``."""
+    :class:`~pendulab.compare.config.JudgeSettings`, ``params`` the nominal plant (None:
+    the paper's table). Warnings (ReLU kinks, ...) and analyses that cannot run on this
+    controller are recorded in ``notes``."""
     s = settings
     out: dict[str, Any] = {}
     notes: list[str] = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        ev = evaluate({name: policy}, tuple(eval_models), episodes=s.eval_episodes)
+        ev = evaluate({name: policy}, tuple(eval_models), episodes=s.eval_episodes,
+                      params=params)
         out.update({f"eval_{r.model}": float(r.success_rate) for r in ev})
         for cal, key in CAL_KEYS.items():
             cfg_of = lambda a, c=cal: protocol_config(s.preset, s.taps, c, a)  # noqa: E731
-            run = _run(policy, cfg_of, None, name)
+            run = _run(policy, cfg_of, None, name, params)
             summary = protocol_summary(run) if run is not None else {"survived": 0.0}
             if run is None:
                 notes.append(f"{cal}: the protocol's taps cannot be calibrated")
             out.update({f"{key}_{k}": v for k, v in summary.items()})
             out.update({f"{key}_{k}": v for k, v in largest_tap(
                 policy, s.preset, s.taps, cal, iterations=s.tap_iterations,
-                end_deg=s.tap_end_deg, name=name, known=run).items()})
-        out.update(_guarded("margins", notes, lambda: margins_summary(policy, name, s.preset),
-                            _MARGINS))
+                end_deg=s.tap_end_deg, name=name, known=run, params=params).items()})
+        out.update(_guarded("margins", notes, lambda: margins_summary(
+            policy, name, s.preset, params), _MARGINS))
         if s.atlas_runs > 0:
             out.update(_guarded("atlas", notes, lambda: atlas_summary(
                 policy, name, s.preset, runs=s.atlas_runs, iterations=s.atlas_iterations,
-                knobs=s.atlas_knobs, joint=s.atlas_joint), _ATLAS))
+                knobs=s.atlas_knobs, joint=s.atlas_joint, params=params), _ATLAS))
     notes += sorted({" ".join(str(w.message).split()) for w in caught})
     out["notes"] = notes
     return out
@@ -244,10 +260,11 @@ def _guarded(what: str, notes: list[str], fn, keys) -> dict[str, Any]:
 
 
 # -- the bound over every controller -----------------------------------------------------------
-def tap_bound_summary(preset: str | LabConfig, horizon: float, angle_deg: float
-                      ) -> dict[str, Any]:
+def tap_bound_summary(preset: str | LabConfig, horizon: float, angle_deg: float,
+                      params: Params | None = None) -> dict[str, Any]:
     """What any controller could do against a tap (``pendulab.robustness.tap_bound``,
-    trajectory optimisation over admissible voltages on the nominal lab model, with the
+    trajectory optimisation over admissible voltages on the nominal lab model, that of
+    ``params``, None: the paper's table, with the
     preset's watchdog and voltage limit): the largest survivable push as its
     energy-calibrated angle (``bound_energy_deg``), the largest deflection some
     controller still recovers (``bound_closed_deg``, the closed-loop calibration's
@@ -265,13 +282,15 @@ def tap_bound_summary(preset: str | LabConfig, horizon: float, angle_deg: float
         return out
     cfg = load_config(preset)
     try:
+        plant = {} if params is None else {"params": params}
         s = tb.BoundSettings(x_limit=cfg.safety.x_limit, alpha_limit=cfg.safety.alpha_limit,
-                             voltage_limit=cfg.actuator.voltage_limit, horizon=horizon)
+                             voltage_limit=cfg.actuator.voltage_limit, horizon=horizon,
+                             **plant)
     except (PendulabError, TypeError, AttributeError) as err:
         out["notes"].append(f"tap bound settings: {err}")
         return out
     steps = {"bound_energy_deg": lambda: math.degrees(tb.energy_angle(
-                 tb.largest_survivable_kick(s).kick)),
+                 tb.largest_survivable_kick(s).kick, params)),
              "bound_closed_deg": lambda: math.degrees(
                  tb.largest_recoverable_deflection(s).value),
              "bound_travel_m": lambda: float(tb.min_travel_for_deflection(

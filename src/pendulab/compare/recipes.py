@@ -18,6 +18,11 @@ counts as a failure on every judgement.
 episode in its run (the seeds train side by side, as ``pendulab train`` does, so the
 seeds share the machine), PPO's time to the threshold (or to its limit), LQR's design
 time.
+
+Every recipe trains, or is designed, on the comparison's nominal plant (``params``: the
+parameters that differ from the paper's table, :attr:`CompareConfig.params
+<pendulab.compare.config.CompareConfig.params>`): REINFORCE's and PPO's ``params``, the
+LQR's linearization, the tap-tuned LQR's virtual lab.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from pendulab._internal.io import atomic_write_text
 from pendulab._internal.jsonfile import read_json
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError, warn
+from pendulab.params import Params
 from pendulab.train import (
     PRESETS,
     TrainingDiverged,
@@ -97,8 +103,10 @@ def _summary(folder: Path) -> dict[str, Any] | None:
 
 # -- REINFORCE -------------------------------------------------------------------------
 def _reinforce_config(recipe: str, model: str, seeds: tuple[int, ...],
-                      episode_limit: int | None):
+                      episode_limit: int | None, params: dict[str, float]):
     cfg = PRESETS[recipe].replace(model=model, seeds=tuple(seeds))
+    if params:         # the plant on the table; a preset's own overrides would be kept
+        cfg = cfg.replace(params={**cfg.params, **params})
     if episode_limit is not None:
         cfg = cfg.replace(max_episodes=episode_limit,
                           window=min(cfg.window, episode_limit))
@@ -119,8 +127,9 @@ def _final_policy(folder: Path, cfg, index: int, seed: int) -> Path:
 
 
 def _train_reinforce(recipe: str, model: str, seeds: tuple[int, ...], folder: Path,
-                     episode_limit: int | None, progress: bool) -> list[Trained]:
-    cfg = _reinforce_config(recipe, model, seeds, episode_limit)
+                     episode_limit: int | None, progress: bool, params: dict[str, float]
+                     ) -> list[Trained]:
+    cfg = _reinforce_config(recipe, model, seeds, episode_limit, params)
     summary = _summary(folder)
     status = None if summary is None else summary.get("status")
     if status == "diverged":
@@ -164,7 +173,7 @@ def ppo_available() -> str | None:
 
 
 def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | None,
-               progress: bool) -> list[Trained]:
+               progress: bool, params: dict[str, float]) -> list[Trained]:
     from pendulab.baselines import PPOConfig, train_ppo
 
     out = []
@@ -175,7 +184,8 @@ def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | No
             if sub.exists():     # a seed interrupted mid-way: PPO cannot resume it
                 shutil.rmtree(sub)
             extra = {} if limit is None else {"total_timesteps": limit}
-            train_ppo(PPOConfig(model=model, seeds=(seed,), **extra), sub, progress=progress)
+            train_ppo(PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra),
+                      sub, progress=progress)
             summary = _summary(sub) or {}
         e = summary["seeds"][0]
         conv = bool(e["converged"])
@@ -187,10 +197,12 @@ def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | No
 
 
 # -- LQR -------------------------------------------------------------------------------
-def tap_lqr_policy(preset: str = "quanser-ip02", quick: bool = False) -> Policy | None:
+def tap_lqr_policy(preset: str = "quanser-ip02", quick: bool = False,
+                   params: Params | None = None) -> Policy | None:
     """The LQR tuned for the tap protocol: :func:`pendulab.robustness.tap_lqr.tune_tap_lqr`
-    on the virtual lab ``preset`` (whose plant, the lab model, it is designed on); with
-    ``quick`` one compass round of 4 bisection steps instead of 6 rounds of 10.
+    on the virtual lab ``preset`` (whose plant, the lab model with the nominal parameters
+    ``params``, None: the paper's table, it is designed on); with ``quick`` one compass
+    round of 4 bisection steps instead of 6 rounds of 10.
 
     HOOK: None where :data:`TAP_LQR_MODULE` or its ``tune_tap_lqr`` does not exist (the
     recipe is then skipped with one warning line).
@@ -201,18 +213,21 @@ def tap_lqr_policy(preset: str = "quanser-ip02", quick: bool = False) -> Policy 
     if not callable(tune):
         return None
     options = {"rounds": 1, "iterations": 4} if quick else {}
-    policy = getattr(tune(preset, **options), "policy", None)
+    policy = getattr(tune(preset, params, **options), "policy", None)
     return policy if isinstance(policy, Policy) else None
 
 
-def _design(recipe: str, model: str, folder: Path, preset: str, quick: bool
-            ) -> list[Trained]:
+def _design(recipe: str, model: str, folder: Path, preset: str, quick: bool,
+            params: dict[str, float]) -> list[Trained]:
     from pendulab import lqr
+
+    plant = Params(**params) if params else None
 
     path, timing = folder / f"{recipe}-{model}.json", folder / "design.json"
     if not (path.exists() and timing.exists()):
         t0 = time.perf_counter()
-        policy = lqr.design(model) if recipe == "lqr" else tap_lqr_policy(preset, quick)
+        policy = (lqr.design(model, plant) if recipe == "lqr"
+                  else tap_lqr_policy(preset, quick, plant))
         wall = time.perf_counter() - t0
         if policy is None:
             return []
@@ -228,7 +243,8 @@ def _design(recipe: str, model: str, folder: Path, preset: str, quick: bool
 def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Path, *,
                  episode_limit: int | None = None, timestep_limit: int | None = None,
                  progress: bool = False, preset: str = "quanser-ip02", quick: bool = False,
-                 skip: Callable[[str], None] | None = None) -> list[Trained]:
+                 skip: Callable[[str], None] | None = None,
+                 params: dict[str, float] | None = None) -> list[Trained]:
     """The controllers of ``recipe`` on ``model`` (every seed; one for a design).
 
     Parameters
@@ -251,6 +267,9 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
     skip
         Called with a one-line reason when the recipe cannot run here (PPO without the
         ``sb3`` extra, ``lqr-taps`` without its module); default: a warning.
+    params
+        The nominal plant: name -> value where it differs from the paper's table (None
+        or empty: the table), for every recipe.
 
     Returns
     -------
@@ -259,17 +278,18 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
     """
     skip = skip or (lambda m: warn(m, stacklevel=4))
     folder = train_dir / f"{recipe}-{model}"
+    params = dict(params or {})
     if recipe in PRESETS:
         return _train_reinforce(recipe, model, tuple(seeds), folder, episode_limit,
-                                progress)
+                                progress, params)
     if recipe == "ppo":
         reason = ppo_available()
         if reason is not None:
             skip(f"compare: recipe ppo skipped: {reason}")
             return []
-        return _train_ppo(model, tuple(seeds), folder, timestep_limit, progress)
+        return _train_ppo(model, tuple(seeds), folder, timestep_limit, progress, params)
     folder.mkdir(parents=True, exist_ok=True)
-    out = _design(recipe, model, folder, preset, quick)
+    out = _design(recipe, model, folder, preset, quick, params)
     if not out:
         skip(f"compare: recipe {recipe} skipped: {TAP_LQR_MODULE}.tune_tap_lqr is not "
              "available (hook: pendulab.compare.recipes.tap_lqr_policy)")

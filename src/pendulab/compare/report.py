@@ -23,6 +23,7 @@ import numpy as np
 from pendulab._internal.figures import pyplot, save_figure
 from pendulab._internal.io import atomic_write_text
 from pendulab.compare.result import CompareResult, plain
+from pendulab.params import DEFAULTS
 from pendulab.virtual_lab.config import parse_taps
 
 __all__ = ["KEY_METRICS", "LABELS", "csv_text", "markdown", "write_report"]
@@ -178,6 +179,18 @@ def _unit_lines(result: CompareResult) -> list[str]:
     return lines
 
 
+def _plant_sentence(params: dict[str, float]) -> str:
+    """The nominal plant where it is not the paper's table (``""`` on the table).
+
+    >>> _plant_sentence({"B_c": 4.2})
+    "Nominal plant: the paper's table with B_c = 4.2 (paper 5.4). "
+    """
+    if not params:
+        return ""
+    values = ", ".join(f"{n} = {v:.6g} (paper {DEFAULTS[n]:g})" for n, v in params.items())
+    return f"Nominal plant: the paper's table with {values}. "
+
+
 def markdown(result: CompareResult, figures: Sequence[str]) -> str:
     """``report.md``: settings, the aggregate tables, the probability of improvement,
     the tap bound against the largest taps, every unit, notes."""
@@ -187,6 +200,7 @@ def markdown(result: CompareResult, figures: Sequence[str]) -> str:
              f"{', '.join(map(str, cfg.seeds))}{' (quick settings)' if cfg.quick else ''}; "
              f"evaluated on {', '.join(cfg.eval_models)} ({s.eval_episodes} starts); "
              f"virtual lab `{s.preset}` with taps `{s.taps}` in both calibrations. "
+             f"{_plant_sentence(cfg.params)}"
              f"Wall time of this session: {result.wall_time_s:.0f} s.", "",
              "Each cell: interquartile mean over seeds (all models pooled, strata = models) "
              "[95 % stratified-bootstrap interval]; survival is the fraction of the "

@@ -5,8 +5,10 @@ The folder (``--out``), written as the run goes, so that a rerun with the same s
 resumes where it stopped (an interrupted training continues from its checkpoint, a
 judged unit is not judged again):
 
-* ``compare.json``: the settings (:meth:`CompareConfig.to_dict`); a rerun with other
-  settings is refused in one line;
+* ``compare.json``: the settings (:meth:`CompareConfig.to_dict`, the plant among them
+  when it is not the paper's table); a rerun with other settings, another plant
+  included, is refused in one line, so that no training, judgement or bound of one plant
+  is reused for another;
 * ``train/``: the recipes' run folders (:mod:`pendulab.compare.recipes`);
 * ``judge/<unit>.json``: one per unit, its controller's origin, the SHA-256 of its
   policy file (a retrained controller is judged again) and its judgement
@@ -97,7 +99,8 @@ def _judged(out: Path, t: Trained, cfg: CompareConfig, log: Log) -> dict[str, An
         judgement = failed_judgement(cfg.eval_models)
         judgement["notes"] = [t.note]
     else:
-        judgement = judge(Policy.load(t.policy), t.unit, cfg.settings, cfg.eval_models)
+        judgement = judge(Policy.load(t.policy), t.unit, cfg.settings, cfg.eval_models,
+                          params=cfg.plant)
     wall = time.perf_counter() - t0
     _write_json(path, {"unit": t.to_dict(), "policy_sha256": digest,
                        "judgement": judgement, "judge_wall_s": wall})
@@ -115,7 +118,7 @@ def _bound(out: Path, cfg: CompareConfig, log: Log) -> dict[str, Any]:
         return _read(path)
     angle = max(abs(t.angle) for t in parse_taps(s.taps, "taps", "compare"))
     t0 = time.perf_counter()
-    bound = tap_bound_summary(s.preset, s.bound_horizon, math.degrees(angle))
+    bound = tap_bound_summary(s.preset, s.bound_horizon, math.degrees(angle), cfg.plant)
     bound["wall_s"] = time.perf_counter() - t0
     _write_json(path, bound)
     log(f"tap bound in {bound['wall_s']:.1f} s"
@@ -152,7 +155,8 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
     Parameters
     ----------
     cfg : CompareConfig
-        Recipes, models, seeds and the judgement's settings (validated here).
+        Recipes, models, seeds, the judgement's settings and the nominal plant
+        (validated here).
     out_dir : str or Path
         The run folder: new, or one of a comparison with the same settings (resumed).
     progress : bool
@@ -184,7 +188,7 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
                                        episode_limit=cfg.episode_limit,
                                        timestep_limit=cfg.timestep_limit,
                                        progress=progress, preset=cfg.settings.preset,
-                                       quick=cfg.quick, skip=skip)
+                                       quick=cfg.quick, skip=skip, params=cfg.params)
                 say(f"{recipe} on {model}: {len(trained)} controller(s)")
                 units += [_judged(out, t, cfg, say) for t in trained]
                 if not trained and recipe not in PRESETS:

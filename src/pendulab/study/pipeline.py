@@ -21,9 +21,9 @@ after it) when they did. An interrupted stage resumes: training from its checkpo
 region of attraction from its finished chunks; the other stages are short and rerun.
 
 The plant: every stage that builds a model runs on the study's nominal plant,
-``StudyConfig.params`` on the paper's table (``pendulab reproduce --params FILE``); the
-``transfer`` stage alone runs on the paper's table, as :func:`pendulab.compare.compare`
-takes no plant, and the report says so (:mod:`pendulab.study.report.plant`).
+``StudyConfig.params`` on the paper's table (``pendulab reproduce --params FILE``),
+``transfer`` included (it passes the plant to :func:`pendulab.compare.compare`); the
+report names the plant (:mod:`pendulab.study.report.plant`).
 
 Statistics over seeds: the paper trained one controller per model. Here every seed gives
 one LTI-trained and one lab-trained controller; the systems that need both pair them by

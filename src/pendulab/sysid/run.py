@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pendulab._internal.budget import check_memory
 from pendulab._internal.validate import check_choice, check_integer, out_of_range
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
@@ -43,7 +44,8 @@ from pendulab.sysid.problem import (
     with_weights,
 )
 
-__all__ = ["ChannelStats", "FitResult", "candidates", "identify", "prediction_error"]
+__all__ = ["JACOBIAN_COPIES", "ChannelStats", "FitResult", "candidates", "fit_bytes", "identify",
+           "prediction_error"]
 
 
 @dataclass(frozen=True)
@@ -129,6 +131,18 @@ def candidates(fit: str | Sequence[str], fix: Sequence[str], nominal: Params
     return out
 
 
+#: Float64 copies of the Jacobian a solve holds at its peak: the JAX blocks, their NumPy
+#: copy, the sparse matrix (values and column indices) and the solver's scaled copy.
+JACOBIAN_COPIES = 6
+
+
+def fit_bytes(prob: Problem) -> float:
+    """The memory a fit of ``prob`` needs at its peak (bytes): the Jacobian's rows (every
+    padded sample, two channels) times its ``P + 4`` nonzeros, :data:`JACOBIAN_COPIES`
+    times."""
+    return float(prob.V.size * 2 * (prob.n_params + 4) * 8 * JACOBIAN_COPIES)
+
+
 def _channel_stats(prob: Problem, phi: np.ndarray, z0: np.ndarray) -> tuple[ChannelStats, ...]:
     r = residuals(prob, phi, z0) / prob.weight[:, None, :]
     out = []
@@ -212,6 +226,8 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
         raise out_of_range("identify", "--bootstrap", 1, "0 (none) or >= 2 refits")
     names = candidates(fit, fix, nominal)
     prob_c = build_problem(logs, names, nominal, model=model, segment=segment)
+    check_memory("identify", "--log", f"{len(logs)} logs", fit_bytes(prob_c),
+                 "fit fewer or shorter logs (or several fits of a few logs each)")
     zeros = np.zeros(len(names))
     states = fit_states(prob_c, zeros)
     sel = select(reduced_sensitivity(*jacobian_blocks(prob_c, zeros, states.z0)), names)

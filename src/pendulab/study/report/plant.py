@@ -5,10 +5,11 @@ The paper's numbers are of the paper's plant (its Table ``TableOfParam``). A stu
 another plant (``pendulab reproduce --params FILE``, e.g. a rig's fit by ``pendulab
 identify``) judges each claim on that plant, and says so in the claim's reason; a claim
 that rests on a number printed for the paper's plant (:data:`PAPER_PLANT_ONLY`) is then
-``not comparable``: measured and shown, not judged. A stage that could not run on the
-study's plant (its result's ``params`` differ from the study's; today the ``transfer``
-stage, :mod:`pendulab.study.stages.transfer`) is named, and so is every claim that
-reads it.
+``not comparable``: measured and shown, not judged. A stage whose result was not computed
+on the study's plant (its result's ``params`` differ from the study's: every stage runs
+on it today, so this is a result of an older pendulab, e.g. a ``transfer`` stage from
+before :func:`pendulab.compare.compare` took a plant, read back by the report) is named,
+and so is every claim that reads it.
 
 The study's plant is read from ``results["study_config"]`` (missing: the paper's table),
 each stage's from its result's ``params`` (missing: the paper's table).
@@ -83,23 +84,35 @@ def off_plant_stages(results: Results) -> list[str]:
             and changed_params(r["params"]) != study]
 
 
+def _ran_on(results: Results, stage: str) -> str:
+    """The plant a stage's result records, in words."""
+    return ("the paper's table" if not changed_params(results[stage]["params"])
+            else "another plant")
+
+
+#: Why a stage can be off the study's plant: every stage runs on it since the transfer
+#: stage does, so only a result computed by an older pendulab is.
+_WHY_OFF = ("its result was computed by an older pendulab; `pendulab reproduce` on this "
+            "run folder redoes it on this plant")
+
+
 def off_plant_note(results: Results) -> str:
-    """The ``Plant`` section's sentence on the stages that ran on the paper's table
-    instead of the study's plant, ``""`` when there are none."""
+    """The ``Plant`` section's sentence on the stages whose results are not of the
+    study's plant, ``""`` when there are none."""
     off = off_plant_stages(results)
     if not off:
         return ""
-    return (f"The {', '.join(off)} stage ran on the paper's table instead (`pendulab "
-            "compare` takes no plant parameters): see its section.\n")
+    return "".join(f"The {name} stage ran on {_ran_on(results, name)} instead "
+                   f"({_WHY_OFF}): see its section.\n" for name in off)
 
 
 def stage_plant_note(results: Results, stage: str) -> str:
-    """A sentence for a section whose stage ran on another plant than the study's (the
-    paper's table, the only other one today), else ``""``."""
+    """A sentence for a section whose stage ran on another plant than the study's, else
+    ``""``."""
     if stage not in off_plant_stages(results):
         return ""
-    return ("**Plant:** this stage ran on the paper's table, not on this study's plant "
-            "(`pendulab compare` takes no plant parameters).\n")
+    return (f"**Plant:** this stage ran on {_ran_on(results, stage)}, not on this study's "
+            f"plant ({_WHY_OFF}).\n")
 
 
 def qualify(results: Results, claims: Sequence[Claim]) -> list[Claim]:

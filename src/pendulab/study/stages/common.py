@@ -3,12 +3,11 @@ the study's nominal plant (the paper's table, or ``StudyConfig.params`` on it)."
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
-from pendulab.params import DEFAULTS, NAMES, Params
+from pendulab.params import Params, changed_params
 from pendulab.study.stage import StageContext
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
@@ -44,17 +43,6 @@ def need_pairs(ctx: StageContext) -> list[int]:
         raise PendulabError("no seed converged on both models: nothing to compare; raise "
                             "--max-episodes or add seeds")
     return seeds
-
-
-def changed_params(values: Mapping[str, Any]) -> dict[str, float]:
-    """The entries of ``values`` (name -> number) that differ from the paper's table, as
-    floats in the table's order: a value equal to the paper's is no change.
-
-    >>> changed_params({"K_m": 0.008, "B_c": 5.4, "g": 9.81})
-    {'g': 9.81, 'K_m': 0.008}
-    """
-    return {n: float(values[n]) for n in NAMES
-            if n in values and float(values[n]) != DEFAULTS[n]}
 
 
 def plant_changes(c: StudyConfig) -> dict[str, float]:

@@ -5,10 +5,11 @@ the +/-14 deg tap protocol in both calibrations, the largest survivable tap besi
 tap bound, cross-evaluation and margins, aggregated over seeds (IQM, bootstrap
 intervals, probability of improvement).
 
-The one stage on the paper's table whatever the study's plant: :func:`pendulab.compare.compare`
-takes no plant parameters (its recipes train, and the rig is drawn, around the paper's
-table). Its result says so (``params``: ``{}``, the paper's table) and the report
-labels the claim; its key does not follow the plant, as its results do not either."""
+On the study's nominal plant, as every other stage: the comparison is given its
+changes from the paper's table (:attr:`pendulab.compare.CompareConfig.params`), so its
+recipes train, its rig is drawn and its bound is computed around it. The plant is part
+of the stage's inputs (another plant redoes it; on the paper's table the key is the one
+it always had) and its result records it (``params``)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from pendulab.compare import CompareConfig, compare
 from pendulab.study.stage import Stage, StageContext, finite_or_none
+from pendulab.study.stages.common import plant_changes, plant_inputs
 from pendulab.virtual_lab import config as VC
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
@@ -41,7 +43,8 @@ def seeds_of(c: StudyConfig) -> tuple[int, ...]:
 
 def _inputs(c: StudyConfig) -> dict[str, Any]:
     return {"recipes": list(recipes_of(c)), "seeds": list(seeds_of(c)),
-            "quick": c.transfer_quick, "preset": VC.load_config("quanser-ip02").to_dict()}
+            "quick": c.transfer_quick, "preset": VC.load_config("quanser-ip02").to_dict()
+            } | plant_inputs(c)
 
 
 def _num(x: Any) -> float | None:
@@ -57,7 +60,7 @@ def _cell(entry: dict[str, Any] | None) -> dict[str, Any]:
 def run_transfer(ctx: StageContext) -> dict[str, Any]:
     c = ctx.config
     cfg = CompareConfig(recipes=recipes_of(c), models=("lab",), seeds=seeds_of(c),
-                        quick=c.transfer_quick)
+                        quick=c.transfer_quick, params=plant_changes(c))
     res = compare(cfg, ctx.dir / "compare", log=lambda line: ctx.log("    " + line))
     table = res.aggregate["table"]
     per_recipe: dict[str, Any] = {}
@@ -81,7 +84,7 @@ def run_transfer(ctx: StageContext) -> dict[str, Any]:
                     for name in ("taps", "aggregate", "recovery")
                     if (ctx.dir / "compare" / f"{name}.png").exists()},
         "report_md": ctx.rel(ctx.dir / "compare" / "report.md"),
-        "params": {},                   # the plant it ran on: the paper's table (above)
+        "params": plant_changes(c),     # the plant it ran on (the report checks it)
     }
 
 
