@@ -39,7 +39,7 @@ LAYERS: list[list[str]] = [
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
      "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid"],
-    ["pendulab.robustness"],
+    ["pendulab.robustness", "pendulab.rig"],
     ["pendulab.compare"],
     ["pendulab.study", "pendulab.export"],
     ["pendulab.cli pendulab.__main__", "pendulab"],

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 
 from pendulab.cli import main
+from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params, read_toml_params
-from pendulab.runlog import RunLog, write_log
-from pendulab.sysid.problem import build_problem, jacobian_blocks, predict, residuals
+from pendulab.runlog import RunLog, read_log, write_log
+from pendulab.sysid.problem import applied, build_problem, jacobian_blocks, predict, residuals
 from pendulab.sysid.run import identify
 
 RATE = 250.0
@@ -179,3 +180,17 @@ def test_a_fit_too_large_for_the_memory_is_refused_before_it_starts(logs, tmp_pa
     err = capsys.readouterr().err
     assert code == 2 and "needs about" in err and "fit fewer or shorter logs" in err, err
     assert not (tmp_path / "f").exists()
+
+
+def test_a_logged_voltage_delay_moves_the_voltage_to_where_it_acted(tmp_path):
+    t = np.arange(6) / RATE
+    log = RunLog(t, t * 1.0, t * 2.0, np.arange(6.0),
+                 meta={"rate_hz": RATE, "voltage_delay": 2}, source="d")
+    back = read_log(write_log(log, tmp_path / "d.csv"))
+    assert back.voltage_delay == 2
+    shifted = applied(back)
+    assert np.array_equal(shifted.t, t[2:]) and np.array_equal(shifted.x, t[2:])
+    assert np.array_equal(shifted.V, [0.0, 1.0, 2.0, 3.0])  # row k was driven by V[k - 2]
+    (tmp_path / "bad.csv").write_text("# voltage_delay: 1.5\nt,x,alpha,V\n0,0,0,0\n1,0,0,0\n")
+    with pytest.raises(PendulabError, match=r"voltage_delay = '1\.5' is out of range"):
+        read_log(tmp_path / "bad.csv")

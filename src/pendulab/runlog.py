@@ -46,7 +46,10 @@ FORMAT = "pendulab.log/1"
 METADATA = {"format": FORMAT, "rate_hz": "a number > 0 (Hz)",
             "mounting": "upright or hanging",
             "x_resolution": "a number > 0 (m per count)",
-            "alpha_resolution": "a number > 0 (rad per count)", "notes": "free text"}
+            "alpha_resolution": "a number > 0 (rad per count)",
+            "voltage_delay": "a whole number >= 0 (samples after its row that a V reaches "
+                             "the motor)",
+            "notes": "free text"}
 MOUNTINGS = ("upright", "hanging")
 #: A log is read whole; 500 Hz for an hour of the eleven columns the virtual lab writes is
 #: about 450 MB.
@@ -88,6 +91,13 @@ class RunLog:
         return self.meta.get("mounting", "upright")
 
     @property
+    def voltage_delay(self) -> int:
+        """Samples after its row that a row's ``V`` reaches the motor (0: during the row's
+        own interval, as the virtual lab's applied voltages; a rig that logs what it wrote
+        through a one-sample loop delay says 1)."""
+        return int(self.meta.get("voltage_delay", 0))
+
+    @property
     def rate_hz(self) -> float:
         """The sample rate: the metadata's, else from the median sample interval."""
         if "rate_hz" in self.meta:
@@ -111,6 +121,11 @@ def _meta_value(where: str, key: str, text: str) -> Any:
             raise PendulabError(f"{where}: mounting = {text!r} is out of range: allowed "
                                 "upright or hanging")
         return text
+    if key == "voltage_delay":
+        if not (text.isdigit() and int(text) < 2**31):
+            raise PendulabError(f"{where}: voltage_delay = {text!r} is out of range: "
+                                f"allowed {METADATA[key]}")
+        return int(text)
     try:
         value = float(text)
     except ValueError:
@@ -274,7 +289,8 @@ def format_log(log: RunLog) -> str:
     names, cols = _write_columns(log)
     buf = io.StringIO()
     buf.write(f"# format: {FORMAT}\n")
-    for key in ("rate_hz", "mounting", "x_resolution", "alpha_resolution", "notes"):
+    for key in ("rate_hz", "mounting", "x_resolution", "alpha_resolution", "voltage_delay",
+                "notes"):
         if key in log.meta:
             value = " ".join(str(log.meta[key]).split())
             buf.write(f"# {key}: {value}\n")

@@ -26,6 +26,7 @@ from pendulab.cli.lab import lab_cmd
 from pendulab.cli.margins import margins_cmd
 from pendulab.cli.params import models_list, params_app
 from pendulab.cli.reproduce import reproduce_cmd
+from pendulab.cli.rig import rig_cmd
 from pendulab.cli.roa import roa_cmd
 from pendulab.cli.sensitivity import sensitivity_app
 from pendulab.cli.simulate import linearize_cmd, lqr_cmd, simulate_cmd
@@ -68,6 +69,7 @@ app.command("margins")(margins_cmd)
 app.command("compare")(compare_cmd)
 app.command("tap-bound")(tap_bound_cmd)
 app.command("identify")(identify_cmd)
+app.command("rig")(rig_cmd)
 app.command("roa")(roa_cmd)
 app.command("reproduce")(reproduce_cmd)
 app.command("export")(export_cmd)

@@ -43,7 +43,7 @@ from pendulab.params import NAMES, SPECS, Params
 from pendulab.runlog import RunLog
 from pendulab.simulation import integrate_held
 
-__all__ = ["DEFAULT_SEGMENT", "MAX_PLANT_STEP", "Problem", "Static", "build_problem",
+__all__ = ["DEFAULT_SEGMENT", "MAX_PLANT_STEP", "Problem", "Static", "applied", "build_problem",
            "jacobian_blocks", "jacobian_matrix", "params_at", "predict", "residuals",
            "sparsity", "with_weights"]
 
@@ -216,8 +216,28 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
     return _stack(logs, length, static, nominal, names)
 
 
+def applied(log: RunLog) -> RunLog:
+    """``log`` with each sample's voltage the one the motor had during its interval: with
+    ``voltage_delay = d`` the first ``d`` samples go (what drove them is not in the log)
+    and ``V`` moves ``d`` rows down."""
+    d = log.voltage_delay
+    if d == 0:
+        return log
+    if d >= len(log.t) - 1:
+        raise out_of_range(f"identify: log {log.source}", "voltage_delay", d,
+                           f"< {len(log.t) - 1} (the log's samples less one)")
+
+    def cut(a):
+        return None if a is None else a[d:]
+
+    return replace(log, t=log.t[d:], x=log.x[d:], alpha=log.alpha[d:], V=log.V[:-d],
+                   x_dot=cut(log.x_dot), alpha_dot=cut(log.alpha_dot),
+                   extra={k: v[d:] for k, v in log.extra.items()})
+
+
 def _stack(logs, length, static, nominal, names) -> Problem:
     V, y, mask, weight, z0, li, start = [], [], [], [], [], [], []
+    logs = [applied(log) for log in logs]
     for i, log in enumerate(logs):
         sigma = _noise_scale(log)
         for a, b in _segments(log, length[i]):

@@ -1,0 +1,141 @@
+"""The rig file: what pendulab must know about the rig at hand (a TOML file, every key
+optional; the defaults are the facts of ``docs/rig.md``).
+
+::
+
+    [channels]
+    analog_out = 0          # DAC channel driving the amplifier
+    cart_encoder = 0
+    pendulum_encoder = 1
+    [encoders]
+    x_resolution = 2.27485e-05          # m per count
+    alpha_resolution = 0.0015339807878856412   # rad per count (2 pi / 4096)
+    x_sign = 1              # +1 or -1: which way a count is positive on this rig
+    alpha_sign = 1
+    [amplifier]
+    gain = 1.0              # motor volts per DAC volt (VoltPAQ-X1: 1)
+    [loop]
+    rate = 500.0            # Hz, the board's hardware clock
+    [filter]
+    cutoff_hz = 10.0
+    damping = 0.9
+    [safety]
+    voltage_limit = 10.0    # motor volts; the DAC's +/-10 V divided by nothing else
+    x_limit = 0.3           # m, watchdog
+    alpha_limit = 0.3490658503988659   # rad (20 deg), watchdog
+    engage_angle = 0.05     # rad: the controller takes over within this of upright
+    engage_timeout = 120.0  # s to wait for the pendulum to be raised
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pendulab._internal.validate import (
+    check_integer,
+    check_keys,
+    check_number,
+    check_positive,
+    out_of_range,
+)
+
+__all__ = ["DAC_LIMIT", "SECTIONS", "RigConfig", "load_rig"]
+
+#: The board's analog output range (V), Q2-USB and Q8-USB alike.
+DAC_LIMIT = 10.0
+
+#: Rig-file section -> its keys (the :class:`RigConfig` field names).
+SECTIONS = {
+    "channels": ("analog_out", "cart_encoder", "pendulum_encoder"),
+    "encoders": ("x_resolution", "alpha_resolution", "x_sign", "alpha_sign"),
+    "amplifier": ("gain",),
+    "loop": ("rate",),
+    "filter": ("cutoff_hz", "damping"),
+    "safety": ("voltage_limit", "x_limit", "alpha_limit", "engage_angle", "engage_timeout"),
+}
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """The rig file's values (SI units; defaults: ``docs/rig.md``)."""
+
+    analog_out: int = 0
+    cart_encoder: int = 0
+    pendulum_encoder: int = 1
+    x_resolution: float = 2.27485e-05
+    alpha_resolution: float = 2 * math.pi / 4096
+    x_sign: int = 1
+    alpha_sign: int = 1
+    gain: float = 1.0
+    rate: float = 500.0
+    cutoff_hz: float = 10.0
+    damping: float = 0.9
+    voltage_limit: float = 10.0
+    x_limit: float = 0.3
+    alpha_limit: float = math.radians(20.0)
+    engage_angle: float = 0.05
+    engage_timeout: float = 120.0
+    source: str = "default rig"
+
+    @property
+    def period(self) -> float:
+        """The controller period T = 1 / rate (s)."""
+        return 1.0 / self.rate
+
+    def validated(self) -> RigConfig:
+        """This config with every value checked (one-line errors naming the file, the
+        section and the key)."""
+        out: dict[str, Any] = {}
+        for section, keys in SECTIONS.items():
+            where = f"{self.source} [{section}]"
+            for key in keys:
+                out[key] = _check(where, key, getattr(self, key))
+        cfg = dataclasses.replace(self, **out)
+        if cfg.voltage_limit / cfg.gain > DAC_LIMIT * (1 + 1e-12):
+            raise out_of_range(f"{self.source} [safety]", "voltage_limit", cfg.voltage_limit,
+                               f"(0, {DAC_LIMIT * cfg.gain:g}] V: the DAC's +/-{DAC_LIMIT:g} V "
+                               f"times [amplifier] gain = {cfg.gain:g}")
+        return cfg
+
+
+def _check(where: str, key: str, value: Any) -> Any:
+    """One rig-file value checked and normalised."""
+    if key in ("analog_out", "cart_encoder", "pendulum_encoder"):
+        return check_integer(where, key, value, low=0)
+    if key in ("x_sign", "alpha_sign"):
+        sign = check_integer(where, key, value)
+        if sign not in (1, -1):
+            raise out_of_range(where, key, value, "1 or -1")
+        return sign
+    if key == "rate":
+        return check_number(where, key, value, low=0.0, high=1000.0, low_open=True, unit="Hz")
+    if key == "alpha_limit" or key == "engage_angle":
+        return check_number(where, key, value, low=0.0, high=math.pi / 2, low_open=True,
+                            unit="rad")
+    return check_positive(where, key, value)
+
+
+def load_rig(path: str | Path | None = None) -> RigConfig:
+    """The rig file at ``path``, validated (None: the defaults of ``docs/rig.md``).
+
+    >>> load_rig().rate
+    500.0
+    """
+    if path is None:
+        return RigConfig().validated()
+    from pendulab._internal.io import read_toml
+
+    text = str(path)
+    data = read_toml(path, text, missing_hint=" (a rig file, docs/rig.md)")
+    check_keys(text, data, tuple(SECTIONS))
+    values: dict[str, Any] = {}
+    for section, table in data.items():
+        if not isinstance(table, dict):
+            raise out_of_range(text, section, table, "a table of " + ", ".join(SECTIONS[section]))
+        check_keys(f"{text} [{section}]", table, SECTIONS[section])
+        values.update(table)
+    return RigConfig(**values, source=text).validated()

@@ -1,0 +1,75 @@
+"""The rig's log, written as it runs: a ``pendulab.log/1`` file (:mod:`pendulab.runlog`)
+whose header goes out first and whose rows are appended and flushed to disk at least once
+a second, so a crash or a pulled plug loses at most the last second.
+
+Columns: ``t, x, alpha, V, x_dot, alpha_dot, V_cmd`` (measured positions, the voltage
+written, the filter's velocity estimates, the controller's output before the clamp),
+every number as :func:`pendulab.runlog.format_log` writes it (``repr``: the shortest text
+that reads back as the same double).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pendulab.runlog import RunLog, format_log
+
+__all__ = ["COLUMNS", "LogWriter"]
+
+#: The columns, in order.
+COLUMNS = ("t", "x", "alpha", "V", "x_dot", "alpha_dot", "V_cmd")
+
+
+class LogWriter:
+    """Append-only ``pendulab.log/1`` writer; a context manager that closes the file.
+
+    Parameters
+    ----------
+    path
+        The CSV file (replaced if it exists).
+    meta
+        The metadata (``rate_hz``, ``mounting``, resolutions, ``notes``).
+    flush_every
+        Seconds of wall time between flushes to disk (at most 1).
+    """
+
+    def __init__(self, path: str | Path, meta: dict[str, Any], flush_every: float = 1.0):
+        self.path = Path(path)
+        self.rows = 0
+        self._every = min(float(flush_every), 1.0)
+        empty = np.zeros(0)
+        header = format_log(RunLog(empty, empty, empty, empty, empty, empty, dict(meta), "",
+                                   {"V_cmd": empty}))
+        self._file = open(self.path, "w", encoding="utf-8", newline="\n")
+        self._file.write(header)
+        self.flush()
+
+    def append(self, *values: float) -> None:
+        """One row, in :data:`COLUMNS` order."""
+        self._file.write(",".join(repr(float(v)) for v in values) + "\n")
+        self.rows += 1
+        if time.monotonic() - self._flushed >= self._every:
+            self.flush()
+
+    def flush(self) -> None:
+        """Everything written so far onto the disk."""
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._flushed = time.monotonic()
+
+    def close(self) -> None:
+        """Flush and close (again: nothing)."""
+        if not self._file.closed:
+            self.flush()
+            self._file.close()
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

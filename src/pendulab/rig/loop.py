@@ -1,0 +1,284 @@
+r"""The rig loop: one implementation for every backend (:mod:`pendulab.rig.backend`).
+
+Each controller period ``k`` (``T = 1 / rate``, the backend's clock):
+
+1. **wait** for the sample instant (the board's clock; the virtual plant's period);
+2. **read** the encoders and calibrate: :math:`x = s_x q_x c_x`,
+   :math:`\alpha = \pi + s_\alpha q_\alpha c_\alpha` (counts zeroed with the cart centred
+   and the pendulum hanging, so upright is 0; computed as
+   :math:`q_\alpha (s_\alpha c_\alpha + \pi / q_\alpha)` where a half turn is a whole
+   number of counts, so the angle lies exactly on the encoder's grid);
+3. **estimate** the velocities with the rig's filter
+   (:func:`pendulab.sensing.velocity_filter`, :func:`~pendulab.sensing.filter_step`),
+   run on every sample from the first, so it is warm when the controller engages;
+4. **engage** once :math:`|\alpha|` is within ``engage_angle`` of upright (plus half an
+   encoder count, the measurement's own error); until then 0 V, nothing logged;
+5. **watchdog** (armed from engagement): :math:`|x| > x_{lim}` or
+   :math:`|\alpha| > \alpha_{lim}` cuts the motor and ends the run;
+6. **policy** ``u = pi(x, x_dot, alpha, alpha_dot)``, **clamp** to +/-``voltage_limit``,
+   **write** (0 V in a dry run, at a trip, or when ``u`` is not finite), log the row.
+
+:func:`motor_guard` writes 0 V on every way out (the end, the watchdog, an exception in
+the policy, Ctrl-C, SIGTERM) before the board is closed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pendulab._internal.io import atomic_write_text
+from pendulab._internal.validate import check_positive
+from pendulab.controllers import Policy
+from pendulab.rig.backend import Backend
+from pendulab.rig.config import RigConfig
+from pendulab.rig.logfile import LogWriter
+from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
+from pendulab.simulation import steps_in
+
+__all__ = ["REASONS", "RigResult", "Terminated", "motor_guard", "run_rig"]
+
+#: How a run ends.
+REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "not-engaged",
+           "interrupted", "terminated")
+#: A period longer than this many T counts as a missed deadline.
+_LATE = 1.5
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (raised in the loop by :func:`motor_guard`'s handler; a
+    BaseException so that no ``except Exception`` in a policy swallows it)."""
+
+
+@dataclass(frozen=True)
+class RigResult:
+    """How a rig run went: ``reason`` (:data:`REASONS`), ``rows`` logged, ``engaged_at``
+    (s after the first sample; None: never), the engaged time ``duration`` (s), the
+    ``log`` and ``summary`` files, ``dry_run``, and the loop timing measured between
+    successive samples (``period_max`` s, ``period_p99`` s, ``missed``: periods over 1.5
+    T; on the virtual backend these measure the computer, not a clock)."""
+
+    reason: str
+    rows: int
+    engaged_at: float | None
+    duration: float
+    log: str
+    summary: str
+    dry_run: bool
+    period_max: float
+    period_p99: float
+    missed: int
+
+    @property
+    def survived(self) -> bool:
+        """The whole duration balanced, motor never cut."""
+        return self.reason == "completed"
+
+
+@contextmanager
+def motor_guard(backend: Backend, *, handle_sigterm: bool = True) -> Iterator[Backend]:
+    """Open ``backend``; on every exit write 0 V, then close it.
+
+    SIGTERM (in the main thread) raises :class:`Terminated` inside the block, so it takes
+    the same way out as Ctrl-C's KeyboardInterrupt; the previous handler is restored.
+    A backend whose :meth:`~Backend.open` fails is closed without a write (nothing was
+    driven)."""
+    previous = None
+    if handle_sigterm and threading.current_thread() is threading.main_thread():
+        def _term(signum: int, frame: Any) -> None:
+            raise Terminated
+
+        previous = signal.signal(signal.SIGTERM, _term)
+    try:
+        try:
+            backend.open()
+        except BaseException:
+            backend.close()
+            raise
+        try:
+            yield backend
+        finally:
+            try:
+                backend.write(0.0)
+            finally:
+                backend.close()
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class _Estimator:
+    """Counts -> calibrated positions -> filtered velocities (one state per channel)."""
+
+    def __init__(self, backend: Backend, rig: RigConfig) -> None:
+        T = 1.0 / backend.rate
+        self.filt = velocity_filter(2 * math.pi * rig.cutoff_hz, rig.damping, T)
+        self.arrays = tuple(jnp.asarray(a) for a in self.filt.arrays())
+        q = backend.resolutions
+        self.scale = np.array([rig.x_sign * q[0], rig.alpha_sign * q[1]])
+        # With a whole number of counts per half turn (4096 per turn: 2048), count from
+        # upright, q (s c + 2048): one rounding, the encoder grid itself, where
+        # pi + q s c would round twice and sit an ulp off the grid.
+        half = math.pi / q[1]
+        self.half_turn = float(round(half)) if abs(half - round(half)) < 1e-9 else None
+        self.w: Any = None
+        if backend.approach is not None:
+            pos, vel, n_hist, q = backend.approach
+            self.w = warm_filter(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(q),
+                                 jnp.asarray(filter_rest_state(self.filt, 1.0)),
+                                 self.arrays, n_hist, T)[0]
+
+    def __call__(self, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (x, alpha), velocity estimates (x_dot, alpha_dot))."""
+        if self.half_turn is None:
+            y = self.scale * counts + np.array([0.0, math.pi])
+        else:
+            signs = np.sign(self.scale)
+            y = np.abs(self.scale) * (signs * counts + np.array([0.0, self.half_turn]))
+        if self.w is None:
+            self.w = jnp.asarray(y[:, None] * filter_rest_state(self.filt, 1.0)[None])
+        self.w, v = _filter_step(self.w, jnp.asarray(y), *self.arrays)
+        return y, np.asarray(v)
+
+
+#: Compiled once per process (a Policy is a pytree: one program per network shape).
+_filter_step = jax.jit(filter_step)
+_apply_policy = jax.jit(lambda policy, s: policy(s))
+
+
+def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
+    """The policy as state (4,) -> volts: a :class:`Policy` compiled, else called as is."""
+    if isinstance(policy, Policy):
+        return lambda s: float(np.asarray(_apply_policy(policy, jnp.asarray(s))).reshape(()))
+    return lambda s: float(np.asarray(policy(jnp.asarray(s))).reshape(()))
+
+
+class _Timing:
+    """Intervals between successive samples (wall clock)."""
+
+    def __init__(self) -> None:
+        self.last: float | None = None
+        self.periods: list[float] = []
+
+    def tick(self) -> None:
+        now = time.perf_counter()
+        if self.last is not None:
+            self.periods.append(now - self.last)
+        self.last = now
+
+    def stats(self, T: float) -> tuple[float, float, int]:
+        p = np.asarray(self.periods) if self.periods else np.zeros(1)
+        return float(p.max()), float(np.percentile(p, 99)), int(np.sum(p > _LATE * T))
+
+
+def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: int,
+          dry_run: bool, state: dict, timing: _Timing) -> None:
+    """The periods (module docstring) until the duration, a trip or a timeout."""
+    T = 1.0 / backend.rate
+    est = _Estimator(backend, rig)
+    engage = rig.engage_angle + 0.5 * backend.resolutions[1]
+    k = 0
+    while True:
+        backend.wait()
+        timing.tick()
+        y, v = est(backend.read())
+        if state["engaged_k"] is None:
+            if abs(y[1]) <= engage:
+                state["engaged_k"] = k
+            elif k * T >= rig.engage_timeout:
+                state["reason"] = "not-engaged"
+                return
+            else:
+                backend.write(0.0)
+                k += 1
+                continue
+        j = k - state["engaged_k"]
+        trip = ("watchdog-x" if abs(y[0]) > rig.x_limit else
+                "watchdog-alpha" if abs(y[1]) > rig.alpha_limit else None)
+        u = act(np.array([y[0], v[0], y[1], v[1]]))
+        if trip is None and not math.isfinite(u):
+            trip = "non-finite-voltage"
+        V = 0.0 if (trip or dry_run) else min(max(u, -rig.voltage_limit), rig.voltage_limit)
+        backend.write(V)
+        log.append(j * T, y[0], y[1], V, v[0], v[1], u if math.isfinite(u) else 0.0)
+        state["rows"] = j + 1
+        if trip is not None or j + 1 >= n:
+            state["reason"] = trip or "completed"
+            return
+        k += 1
+
+
+def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path, *,
+            duration: float, dry_run: bool = False, notes: str = "") -> RigResult:
+    """Run ``policy`` on ``backend`` for ``duration`` seconds after engagement.
+
+    Parameters
+    ----------
+    policy
+        A :class:`~pendulab.controllers.Policy` (or any callable state (4,) -> volts),
+        evaluated on ``(x, x_dot_est, alpha, alpha_dot_est)`` once per period.
+    backend
+        The rig (:func:`pendulab.rig.backend.open_backend`), not yet opened.
+    rig
+        The rig file (limits, engage angle, filter, signs).
+    out
+        Folder for ``rig.csv`` (``pendulab.log/1``, written as the run goes) and
+        ``rig.json`` (this result).
+    duration
+        Seconds of balancing after engagement (s).
+    dry_run
+        Read and compute everything, write 0 V.
+    notes
+        Appended to the log's notes.
+
+    Returns
+    -------
+    RigResult
+        Ctrl-C and SIGTERM end the run with reason ``interrupted`` / ``terminated``;
+        any other exception propagates, after 0 V was written and the log closed.
+    """
+    duration = check_positive("rig", "duration", duration, "s")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    T = 1.0 / backend.rate
+    n = steps_in(duration, T)
+    # exact encoders (a virtual ideal board, resolution 0) have no resolution to state
+    meta = {**{f"{c}_resolution": q for c, q in zip(("x", "alpha"), backend.resolutions,
+                                                   strict=True) if q > 0},
+            "rate_hz": backend.rate, "mounting": "upright",
+            "voltage_delay": backend.voltage_delay,
+            "notes": f"pendulab rig on {backend.name}" + (" (dry run: 0 V written)"
+                                                          if dry_run else "")
+            + (f"; {notes}" if notes else "")}
+    state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error"}
+    timing = _Timing()
+    act = _policy_fn(policy)
+    log_path, summary = out / "rig.csv", out / "rig.json"
+    try:
+        with LogWriter(log_path, meta) as log, motor_guard(backend):
+            _loop(backend, rig, act, log, n, dry_run, state, timing)
+    except KeyboardInterrupt:
+        state["reason"] = "interrupted"
+    except Terminated:
+        state["reason"] = "terminated"
+    finally:
+        pmax, p99, missed = timing.stats(T)
+        k_e = state["engaged_k"]
+        result = RigResult(state["reason"], state["rows"], None if k_e is None else k_e * T,
+                           state["rows"] * T, str(log_path), str(summary), dry_run, pmax,
+                           p99, missed)
+        atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
+                                              indent=2) + "\n")
+    return result

@@ -1,0 +1,260 @@
+"""The rig bridge (pendulab.rig, ``pendulab rig``): a fake ``quanser.hardware`` backed by
+the virtual plant drives the Quanser backend end to end; every exit writes 0 V last; the
+virtual backend reproduces the virtual lab's run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import types
+from typing import ClassVar
+
+import numpy as np
+import pytest
+
+from pendulab import lqr
+from pendulab.cli import main
+from pendulab.errors import PendulabError
+from pendulab.params import Params, read_toml_params
+from pendulab.rig import load_rig, open_backend, run_rig
+from pendulab.rig.config import RigConfig
+from pendulab.rig.virtual import VirtualBackend
+from pendulab.runlog import read_log
+from pendulab.virtual_lab import load_config, run_lab
+
+
+class FakeHILError(Exception):
+    def get_error_message(self):
+        return str(self)
+
+
+class FakeHIL:
+    """The calls of Quanser's examples (``HIL.open``, ``write_analog``, the encoder
+    reader task), backed by the virtual plant; every call is recorded in ``calls``."""
+
+    instances: ClassVar[list[FakeHIL]] = []
+    interrupt_at: ClassVar[int | None] = None
+
+    def __init__(self):
+        self.calls: list[tuple] = []
+        # a board's write drives the motor within its own period: no loop delay
+        no_delay = load_config("quanser-ip02").replace(loop={"delay": 0})
+        self.plant = VirtualBackend(no_delay, RigConfig(), duration=2.0)
+        self.samples = 0
+        FakeHIL.instances.append(self)
+
+    def open(self, board_type, identifier):
+        assert (board_type, identifier) == ("q2_usb", "0")
+        self.calls.append(("open",))
+        self.plant.open()
+
+    def set_encoder_counts(self, channels, n, counts):
+        assert list(channels) == [0, 1] and n == 2 and list(counts) == [0, 0]
+
+    def write_analog(self, channels, n, voltages):
+        assert list(channels) == [0] and n == 1
+        self.calls.append(("write", voltages[0]))
+        self.plant.write(voltages[0])
+
+    def task_create_encoder_reader(self, samples_in_buffer, channels, n):
+        assert samples_in_buffer >= 1 and list(channels) == [0, 1] and n == 2
+        return "task"
+
+    def task_start(self, task, clock, frequency, samples):
+        assert clock == FakeClock.HARDWARE_CLOCK_0 and frequency == 500.0
+        self.calls.append(("start",))
+
+    def task_read_encoder(self, task, samples, counts):
+        assert samples == 1
+        if FakeHIL.interrupt_at is not None and self.samples == FakeHIL.interrupt_at:
+            raise KeyboardInterrupt
+        self.samples += 1
+        self.plant.wait()
+        counts[0], counts[1] = (int(c) for c in self.plant.read())
+
+    def task_stop(self, task):
+        self.calls.append(("stop",))
+
+    def task_delete(self, task):
+        self.calls.append(("delete",))
+
+    def close(self):
+        self.calls.append(("close",))
+
+
+class FakeClock:
+    HARDWARE_CLOCK_0 = 0
+
+
+@pytest.fixture
+def fake_hil(monkeypatch):
+    hardware = types.ModuleType("quanser.hardware")
+    hardware.HIL, hardware.HILError, hardware.Clock = FakeHIL, FakeHILError, FakeClock
+    package = types.ModuleType("quanser")
+    package.hardware = hardware
+    monkeypatch.setitem(sys.modules, "quanser", package)
+    monkeypatch.setitem(sys.modules, "quanser.hardware", hardware)
+    FakeHIL.instances, FakeHIL.interrupt_at = [], None
+    yield FakeHIL
+    FakeHIL.interrupt_at = None
+
+
+def _writes_zero_last(card: FakeHIL) -> None:
+    """0 V is the last voltage written, and the board is closed after it."""
+    writes = [c for c in card.calls if c[0] == "write"]
+    assert writes[-1] == ("write", 0.0)
+    assert card.calls[-1] == ("close",)
+    assert card.calls.index(writes[-1]) < len(card.calls) - 1
+
+
+def test_quanser_board_balances_end_to_end_and_the_log_reads_back(fake_hil, tmp_path,
+                                                                   capsys):
+    code = main(["rig", "--board", "q2_usb:0", "--policy", "lqr", "--duration", "2",
+                 "--out", str(tmp_path)])
+    assert code == 0, capsys.readouterr().err
+    assert "completed after 2.000 s" in capsys.readouterr().out
+    (card,) = fake_hil.instances
+    _writes_zero_last(card)
+    assert card.calls[:2] == [("open",), ("write", 0.0)]
+    assert ("stop",) in card.calls and ("delete",) in card.calls
+    log = read_log(tmp_path / "rig.csv")
+    assert len(log.t) == 1000 and log.rate_hz == 500.0
+    assert np.max(np.abs(log.alpha)) < 0.06 and np.max(np.abs(log.x)) < 0.1
+    assert np.any(np.abs(log.V) > 0.1)
+    assert np.array_equal(log.extra["V_cmd"].clip(-10, 10), log.V)
+
+
+def test_a_rig_log_is_fitted_by_pendulab_identify(fake_hil, tmp_path, capsys):
+    """The rig's log is what system identification reads: the plant behind the fake
+    board (the virtual lab's quanser-ip02, the paper's table) comes back from it."""
+    assert main(["rig", "--board", "q2_usb:0", "--policy", "lqr", "--duration", "2",
+                 "--out", str(tmp_path / "run")]) == 0
+    code = main(["identify", "--log", str(tmp_path / "run" / "rig.csv"), "--fit", "l_p,B_c",
+                 "--bootstrap", "0", "--no-plots", "--no-progress",
+                 "--out", str(tmp_path / "fit")])
+    assert code == 0, capsys.readouterr().err
+    fitted, _ = read_toml_params(tmp_path / "fit" / "params.toml")
+    assert fitted.l_p == pytest.approx(Params().l_p, rel=0.01)
+    assert fitted.B_c == pytest.approx(Params().B_c, rel=0.2)
+
+
+def test_an_exception_in_the_policy_writes_zero_volts_last(fake_hil, tmp_path):
+    design = lqr.design("lab")
+    calls = []
+
+    def failing(s):
+        calls.append(1)
+        if len(calls) == 200:
+            raise RuntimeError("policy bug")
+        return design(s)
+
+    backend = open_backend("q2_usb:0", load_rig(), duration=2.0)
+    with pytest.raises(RuntimeError, match="policy bug"):
+        run_rig(failing, backend, load_rig(), tmp_path, duration=2.0)
+    _writes_zero_last(fake_hil.instances[0])
+    assert len(read_log(tmp_path / "rig.csv").t) == 199  # the rows before, on disk
+
+
+def test_ctrl_c_writes_zero_volts_last_and_keeps_the_log(fake_hil, tmp_path, capsys):
+    fake_hil.interrupt_at = 300
+    code = main(["rig", "--board", "q2_usb:0", "--duration", "2", "--out", str(tmp_path)])
+    assert code == 130
+    assert "interrupted" in capsys.readouterr().out
+    _writes_zero_last(fake_hil.instances[0])
+    assert len(read_log(tmp_path / "rig.csv").t) == 300
+
+
+def test_sigterm_writes_zero_volts_last(fake_hil, tmp_path):
+    design = lqr.design("lab")
+    calls = []
+
+    def terminated_midway(s):
+        calls.append(1)
+        if len(calls) == 100:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return design(s)
+
+    before = signal.getsignal(signal.SIGTERM)
+    backend = open_backend("q2_usb:0", load_rig(), duration=2.0)
+    result = run_rig(terminated_midway, backend, load_rig(), tmp_path, duration=2.0)
+    assert result.reason == "terminated" and 99 <= result.rows <= 101
+    assert signal.getsignal(signal.SIGTERM) is before
+    _writes_zero_last(fake_hil.instances[0])
+
+
+def test_the_watchdog_cuts_the_motor_and_ends_the_run(fake_hil, tmp_path):
+    backend = open_backend("q2_usb:0", load_rig(), duration=2.0)
+    result = run_rig(lambda s: 5.0, backend, load_rig(), tmp_path, duration=2.0)
+    assert result.reason in ("watchdog-x", "watchdog-alpha") and not result.survived
+    log = read_log(tmp_path / "rig.csv")
+    assert log.V[-1] == 0.0 and np.all(log.V[:-1] == 5.0)
+    assert abs(log.x[-1]) > 0.3 or abs(log.alpha[-1]) > np.radians(20)
+    _writes_zero_last(fake_hil.instances[0])
+
+
+def test_a_dry_run_writes_only_zero_volts(fake_hil, tmp_path):
+    code = main(["rig", "--board", "q2_usb:0", "--duration", "0.5", "--dry-run",
+                 "--out", str(tmp_path)])
+    assert code == 0
+    writes = [c[1] for c in fake_hil.instances[0].calls if c[0] == "write"]
+    assert set(writes) == {0.0}
+    log = read_log(tmp_path / "rig.csv")
+    assert np.all(log.V == 0.0) and np.any(log.extra["V_cmd"] != 0.0)
+
+
+def test_without_quanser_hardware_the_error_is_one_line(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "quanser", None)
+    monkeypatch.setitem(sys.modules, "quanser.hardware", None)
+    code = main(["rig", "--board", "q2_usb:0", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "quanser.hardware" in err and "Quanser SDK and QUARC" in err and "PyPI" in err
+
+
+def test_the_virtual_board_gives_the_virtual_labs_run(tmp_path, capsys):
+    code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr",
+                 "--duration", "5", "--seed", "3", "--out", str(tmp_path)])
+    assert code == 0, capsys.readouterr().err
+    rig = read_log(tmp_path / "rig.csv")
+    cfg = load_config("quanser-ip02").replace(protocol={"duration": 5.0, "seed": 3})
+    lab = run_lab(lqr.design("lab"), cfg)
+    assert lab.metrics[0].survived
+    ref = lab.log(0)
+    assert len(rig.t) == len(ref.t) == 2500
+    np.testing.assert_array_equal(rig.t, ref.t)
+    # bit for bit: the same draws, plant steps, encoder grid, filter and policy
+    for name in ("x", "alpha", "x_dot", "alpha_dot"):
+        np.testing.assert_array_equal(getattr(rig, name), getattr(ref, name), err_msg=name)
+    np.testing.assert_array_equal(rig.extra["V_cmd"], ref.extra["V_cmd"])
+    # the rig logs the voltage it wrote; the lab the voltage the plant got, one sample later
+    np.testing.assert_array_equal(rig.V[:-1], ref.V[1:])
+    assert ref.V[0] == 0.0
+
+
+@pytest.mark.parametrize(("board", "text"), [
+    ("q9_usb:0", "--board = 'q9_usb:0' is out of range"),
+    ("virtual:", "--board = 'virtual:' is out of range"),
+    ("virtual:nope", "--board virtual:PRESET = 'nope' is out of range"),
+])
+def test_bad_boards_are_one_line_errors(board, text, tmp_path, capsys):
+    assert main(["rig", "--board", board, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert text in err and err.count("\n") == 1
+
+
+def test_the_rig_file_is_checked_and_its_signs_are_undone(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[safety]\nvoltage_limit = 12.0\n")
+    with pytest.raises(PendulabError, match=r"\[safety\]: voltage_limit = 12"):
+        load_rig(bad)
+    bad.write_text("[encoders]\nalpha_sign = 2\n")
+    with pytest.raises(PendulabError, match="alpha_sign = 2 is out of range: allowed 1 or -1"):
+        load_rig(bad)
+    good = tmp_path / "rig.toml"
+    good.write_text("[encoders]\nx_sign = -1\nalpha_sign = -1\n")
+    rig = load_rig(good)
+    backend = open_backend("virtual:quanser-ip02", rig, duration=1.0)
+    result = run_rig(lqr.design("lab"), backend, rig, tmp_path / "run", duration=1.0)
+    assert result.survived and result.rows == 500
+    assert backend.writes[-1] == 0.0
