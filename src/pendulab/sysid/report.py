@@ -202,19 +202,27 @@ def plot_logs(res: FitResult, out: Path) -> list[Path]:
 
 
 def plot_residuals(res: FitResult, out: Path) -> Path:
-    """``residuals.png``: prediction minus measurement, per log and channel."""
+    """``residuals.png``: prediction minus measurement, a row per log, x and alpha side by
+    side; the raw residual in grey and its RMS over 0.1 s windows in colour (noise is a
+    flat band, a model error a bump)."""
     plt = pyplot()
     T = res.problem.static.h * res.problem.static.substeps
-    fig, axes = plt.subplots(2, 1, figsize=(9, 4.5), sharex=True)
-    for i, s in enumerate(_series(res)):
-        for c, (ax, scale) in enumerate(zip(axes, (1e3, 180 / math.pi), strict=True)):
-            e = (s["fit"][:, c] - s["meas"][:, c]) * scale
-            ax.plot(s["k"] * T, e, lw=0.3, alpha=0.6,
-                    label=f"{Path(res.problem.sources[i]).name} (RMS {np.std(e):.3g})")
-    axes[0].set_ylabel("x residual [mm]")
-    axes[1].set_ylabel("alpha residual [deg]")
-    axes[1].set_xlabel("t [s]")
-    axes[0].legend(loc="upper right", fontsize=7)
+    series = _series(res)
+    fig, axes = plt.subplots(len(series), 2, figsize=(10, 1.0 + 1.6 * len(series)),
+                             sharex=True, squeeze=False)
+    window = max(1, round(0.1 / T))
+    for i, s in enumerate(series):
+        for c, (label, scale) in enumerate((("x [mm]", 1e3), ("alpha [deg]", 180 / math.pi))):
+            ax, e = axes[i, c], (s["fit"][:, c] - s["meas"][:, c]) * scale
+            rms = np.sqrt(np.convolve(e**2, np.ones(window) / window, mode="same"))
+            ax.plot(s["k"] * T, e, color="0.75", lw=0.3)
+            ax.plot(s["k"] * T, rms, color="tab:blue", lw=0.9)
+            ax.set_ylabel(label, fontsize=8)
+            ax.set_title(f"{Path(res.problem.sources[i]).name}: RMS {np.std(e):.3g}",
+                         fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle("residuals (prediction - measurement); blue: RMS over 0.1 s", fontsize=9)
     path = out / "residuals.png"
     save_figure(fig, path)
     plt.close(fig)
