@@ -21,7 +21,7 @@ from pendulab.rig import load_rig, open_backend, run_rig
 from pendulab.rig.config import RigConfig
 from pendulab.rig.virtual import VirtualBackend
 from pendulab.runlog import read_log
-from pendulab.virtual_lab import load_config, run_lab
+from pendulab.virtual_lab import load_config, parse_taps, run_lab
 
 
 class FakeHILError(Exception):
@@ -190,7 +190,19 @@ def test_the_watchdog_cuts_the_motor_and_ends_the_run(fake_hil, tmp_path):
     log = read_log(tmp_path / "rig.csv")
     assert log.V[-1] == 0.0 and np.all(log.V[:-1] == 5.0)
     assert abs(log.x[-1]) > 0.3 or abs(log.alpha[-1]) > np.radians(20)
+    assert log.extra["watchdog"][-1] == {"watchdog-x": 1, "watchdog-alpha": 2}[result.reason]
+    assert np.all(log.extra["watchdog"][:-1] == 0)
     _writes_zero_last(fake_hil.instances[0])
+
+
+def test_a_real_boards_taps_are_announced_and_marked(fake_hil, tmp_path, capsys):
+    code = main(["rig", "--board", "q2_usb:0", "--duration", "1", "--taps", "0.5:+10deg",
+                 "--out", str(tmp_path)])
+    assert code == 0
+    assert "pendulab rig: tap now (t = 0.50 s)" in capsys.readouterr().err
+    log = read_log(tmp_path / "rig.csv")
+    assert list(np.flatnonzero(log.extra["mark"])) == [250]
+    assert np.max(np.abs(log.alpha)) < np.radians(5)  # nobody tapped: the fake has no hand
 
 
 def test_a_dry_run_writes_only_zero_volts(fake_hil, tmp_path):
@@ -212,13 +224,23 @@ def test_without_quanser_hardware_the_error_is_one_line(monkeypatch, tmp_path, c
     assert "quanser.hardware" in err and "Quanser SDK and QUARC" in err and "PyPI" in err
 
 
-def test_the_virtual_board_gives_the_virtual_labs_run(tmp_path, capsys):
+@pytest.mark.parametrize("taps", [None, "2.5:+6deg"])
+def test_the_virtual_board_gives_the_virtual_labs_run(tmp_path, capsys, taps):
     code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr",
-                 "--duration", "5", "--seed", "3", "--out", str(tmp_path)])
+                 "--duration", "5", "--seed", "3", "--out", str(tmp_path),
+                 *(["--taps", taps] if taps else [])])
     assert code == 0, capsys.readouterr().err
     rig = read_log(tmp_path / "rig.csv")
-    cfg = load_config("quanser-ip02").replace(protocol={"duration": 5.0, "seed": 3})
+    cfg = load_config("quanser-ip02").replace(protocol={
+        "duration": 5.0, "seed": 3, "taps": parse_taps(taps) if taps else []})
     lab = run_lab(lqr.design("lab"), cfg)
+    # the log's own record: the tap marked where it landed, the watchdog quiet, periods
+    marks = np.flatnonzero(rig.extra["mark"])
+    assert list(marks) == ([1250] if taps else [])
+    assert np.all(rig.extra["watchdog"] == 0) and rig.extra["period"][0] == 0.0
+    assert np.all(rig.extra["period"][1:] > 0)
+    if taps:
+        assert np.ptp(rig.alpha[1250:1500]) > np.radians(3)  # the tap swung the pendulum
     assert lab.metrics[0].survived
     ref = lab.log(0)
     assert len(rig.t) == len(ref.t) == 2500

@@ -39,18 +39,32 @@ def rig_cmd(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Virtual board: the lab "
                                       "protocol's seed (its run 1's draws).")] = 0,
     params: ParamsOption = None,
+    taps: Annotated[str | None, typer.Option(
+        "--taps", help="Taps TIME:ANGLE<deg|rad> after engagement, comma-separated (e.g. "
+                       "10:+14deg,20:-14deg): on a virtual board they land on the plant as "
+                       "in pendulab lab (energy-sized); on a real board they are announced "
+                       "for the operator to tap. Both mark the log's mark column.")] = None,
+    keys: Annotated[bool, typer.Option(
+        "--keys/--no-keys", help="Mark the log (mark = 2) when Enter is pressed, on a "
+                                 "terminal.")] = True,
 ) -> None:
     """Run a controller on the rig, 0 V on every way out; logs rig.csv as it runs."""
     from pendulab.rig.backend import open_backend
     from pendulab.rig.config import load_rig
     from pendulab.rig.loop import run_rig
+    from pendulab.virtual_lab.config import parse_taps
 
     rig_cfg = load_rig(rig)
     p = load_params(params)
+    schedule = None if taps is None else parse_taps(taps)
     controller = resolve_controller(policy, "lab", p)
-    backend = open_backend(board, rig_cfg, duration=duration, seed=seed, params=p)
+    backend = open_backend(board, rig_cfg, duration=duration, seed=seed, params=p,
+                           taps=schedule)
+    # the taps that happen: those given, else a virtual preset's own
+    times = [t.time for t in (schedule if schedule is not None
+                              else getattr(backend, "taps", ()))]
     result = run_rig(controller, backend, rig_cfg, out, duration=duration, dry_run=dry_run,
-                     notes=f"controller {policy}")
+                     notes=f"controller {policy}", taps=times, keys=keys)
     engaged = ("never engaged" if result.engaged_at is None
                else f"engaged at {result.engaged_at:.3f} s")
     typer.echo(f"{backend.name}: {result.reason} after {result.duration:.3f} s ({engaged}); "

@@ -77,7 +77,7 @@ def parse_board(text: str) -> tuple[str, str]:
 
 
 def open_backend(board: str, rig: RigConfig, *, duration: float, seed: int = 0,
-                 run: int = 0, params: Any = None) -> Backend:
+                 run: int = 0, params: Any = None, taps: Any = None) -> Backend:
     """The backend ``--board`` names (not yet opened).
 
     Parameters
@@ -91,12 +91,17 @@ def open_backend(board: str, rig: RigConfig, *, duration: float, seed: int = 0,
         runs to stand in for (the same draws as :func:`pendulab.virtual_lab.run_lab`).
     params
         The virtual plant's nominal parameters (default: the paper's table).
+    taps
+        For the virtual backend: :class:`~pendulab.virtual_lab.config.Tap` s that land on
+        its plant (None: the preset's). A real board's taps are the operator's: the loop
+        marks and announces them (:func:`pendulab.rig.loop.run_rig`).
     """
     kind, rest = parse_board(board)
     if kind == "virtual":
         from pendulab.rig.virtual import VirtualBackend
 
-        return VirtualBackend(rest, rig, duration=duration, seed=seed, run=run, params=params)
+        return VirtualBackend(rest, rig, duration=duration, seed=seed, run=run, params=params,
+                              taps=taps)
     from pendulab.rig.quanser import QuanserBackend
 
     return QuanserBackend(kind, rest, rig)

@@ -2,8 +2,10 @@
 whose header goes out first and whose rows are appended and flushed to disk at least once
 a second, so a crash or a pulled plug loses at most the last second.
 
-Columns: ``t, x, alpha, V, x_dot, alpha_dot, V_cmd`` (measured positions, the voltage
-written, the filter's velocity estimates, the controller's output before the clamp),
+Columns: ``t, x, alpha, V, x_dot, alpha_dot, V_cmd, watchdog, period, mark`` (measured
+positions, the voltage written, the filter's velocity estimates, the controller's output
+before the clamp, the watchdog's state, the measured period and the marks: the meaning of
+each in :data:`pendulab.runlog.EXTRA_COLUMNS`),
 every number as :func:`pendulab.runlog.format_log` writes it (``repr``: the shortest text
 that reads back as the same double).
 """
@@ -22,7 +24,8 @@ from pendulab.runlog import RunLog, format_log
 __all__ = ["COLUMNS", "LogWriter"]
 
 #: The columns, in order.
-COLUMNS = ("t", "x", "alpha", "V", "x_dot", "alpha_dot", "V_cmd")
+COLUMNS = ("t", "x", "alpha", "V", "x_dot", "alpha_dot", "V_cmd", "watchdog", "period",
+           "mark")
 
 
 class LogWriter:
@@ -44,7 +47,7 @@ class LogWriter:
         self._every = min(float(flush_every), 1.0)
         empty = np.zeros(0)
         header = format_log(RunLog(empty, empty, empty, empty, empty, empty, dict(meta), "",
-                                   {"V_cmd": empty}))
+                                   {n: empty for n in COLUMNS[6:]}))
         self._file = open(self.path, "w", encoding="utf-8", newline="\n")
         self._file.write(header)
         self.flush()

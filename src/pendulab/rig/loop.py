@@ -27,9 +27,10 @@ from __future__ import annotations
 import json
 import math
 import signal
+import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -48,7 +49,7 @@ from pendulab.rig.logfile import LogWriter
 from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
 from pendulab.simulation import steps_in
 
-__all__ = ["REASONS", "RigResult", "Terminated", "motor_guard", "run_rig"]
+__all__ = ["REASONS", "TRIP_CODES", "Marks", "RigResult", "Terminated", "motor_guard", "run_rig"]
 
 #: How a run ends.
 REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "not-engaged",
@@ -172,19 +173,53 @@ class _Timing:
         self.last: float | None = None
         self.periods: list[float] = []
 
-    def tick(self) -> None:
+    def tick(self) -> float:
+        """Count a sample; the seconds since the one before (0 for the first)."""
         now = time.perf_counter()
+        period = 0.0 if self.last is None else now - self.last
         if self.last is not None:
-            self.periods.append(now - self.last)
+            self.periods.append(period)
         self.last = now
+        return period
 
     def stats(self, T: float) -> tuple[float, float, int]:
         p = np.asarray(self.periods) if self.periods else np.zeros(1)
         return float(p.max()), float(np.percentile(p, 99)), int(np.sum(p > _LATE * T))
 
 
+#: The log's ``watchdog`` code of each way a run is cut (0: armed, quiet).
+TRIP_CODES = {"watchdog-x": 1, "watchdog-alpha": 2, "non-finite-voltage": 3}
+
+
+class Marks:
+    """The log's ``mark`` column: 1 at the first engaged sample at or after each
+    scheduled tap (``times``, s after engagement; on a real board the loop also announces
+    it on stderr, the operator taps), 2 at the sample after the operator pressed Enter
+    (``keys``: a reader thread on a terminal's stdin)."""
+
+    def __init__(self, times: Sequence[float], T: float, keys: bool = False) -> None:
+        self._due = sorted(math.ceil(t / T - 1e-9) for t in times)
+        self._pressed = threading.Event()
+        if keys and sys.stdin is not None and sys.stdin.isatty():
+            threading.Thread(target=self._read_keys, daemon=True).start()
+
+    def _read_keys(self) -> None:
+        for _ in sys.stdin:
+            self._pressed.set()
+
+    def at(self, j: int) -> tuple[int, bool]:
+        """``(mark, scheduled)`` of engaged sample ``j`` (a key press wins the column)."""
+        scheduled = bool(self._due) and j >= self._due[0]
+        if scheduled:
+            self._due.pop(0)
+        if self._pressed.is_set():
+            self._pressed.clear()
+            return 2, scheduled
+        return (1 if scheduled else 0), scheduled
+
+
 def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: int,
-          dry_run: bool, state: dict, timing: _Timing) -> None:
+          dry_run: bool, state: dict, timing: _Timing, marks: Marks) -> None:
     """The periods (module docstring) until the duration, a trip or a timeout."""
     T = 1.0 / backend.rate
     est = _Estimator(backend, rig)
@@ -192,7 +227,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: in
     k = 0
     while True:
         backend.wait()
-        timing.tick()
+        period = timing.tick()
         y, v = est(backend.read())
         if state["engaged_k"] is None:
             if abs(y[1]) <= engage:
@@ -212,7 +247,11 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: in
             trip = "non-finite-voltage"
         V = 0.0 if (trip or dry_run) else min(max(u, -rig.voltage_limit), rig.voltage_limit)
         backend.write(V)
-        log.append(j * T, y[0], y[1], V, v[0], v[1], u if math.isfinite(u) else 0.0)
+        mark, scheduled = marks.at(j)
+        if scheduled and backend.approach is None:  # a real rig: the operator's cue
+            print(f"pendulab rig: tap now (t = {j * T:.2f} s)", file=sys.stderr, flush=True)
+        log.append(j * T, y[0], y[1], V, v[0], v[1], u if math.isfinite(u) else 0.0,
+                   TRIP_CODES.get(trip, 0), period, mark)
         state["rows"] = j + 1
         if trip is not None or j + 1 >= n:
             state["reason"] = trip or "completed"
@@ -221,7 +260,8 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: in
 
 
 def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path, *,
-            duration: float, dry_run: bool = False, notes: str = "") -> RigResult:
+            duration: float, dry_run: bool = False, notes: str = "",
+            taps: Sequence[float] = (), keys: bool = False) -> RigResult:
     """Run ``policy`` on ``backend`` for ``duration`` seconds after engagement.
 
     Parameters
@@ -242,6 +282,9 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         Read and compute everything, write 0 V.
     notes
         Appended to the log's notes.
+    taps, keys
+        Tap times (s after engagement) marked in the log's ``mark`` column (and announced
+        on a real board), and whether the operator's Enter marks a sample (:class:`Marks`).
 
     Returns
     -------
@@ -268,7 +311,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     log_path, summary = out / "rig.csv", out / "rig.json"
     try:
         with LogWriter(log_path, meta) as log, motor_guard(backend):
-            _loop(backend, rig, act, log, n, dry_run, state, timing)
+            _loop(backend, rig, act, log, n, dry_run, state, timing, Marks(taps, T, keys))
     except KeyboardInterrupt:
         state["reason"] = "interrupted"
     except Terminated:

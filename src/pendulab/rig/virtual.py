@@ -14,8 +14,10 @@ The encoders count
 
 zero with the pendulum hanging, as a rig's encoders zeroed at start (``s`` the rig
 file's signs, undone by the loop). A preset with exact sensors (resolution 0) counts at
-the rig file's resolutions without rounding. The protocol's taps are not applied yet (a
-preset with taps is refused).
+the rig file's resolutions without rounding. The protocol's taps (the preset's, or
+``--taps``) land as the lab's do: an ``alpha_dot`` jump at the first sample at or after
+each tap's time, sized by energy (the closed-loop calibration needs the controller and is
+refused).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from pendulab.simulation import integrate_held, steps_in
 from pendulab.virtual_lab.config import load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
 from pendulab.virtual_lab.lab import check_friction_step, loop_static
+from pendulab.virtual_lab.taps import tap_impulses, tap_velocities
 
 __all__ = ["VirtualBackend"]
 
@@ -74,13 +77,18 @@ class VirtualBackend:
     """
 
     def __init__(self, preset: str, rig: RigConfig, *, duration: float, seed: int = 0,
-                 run: int = 0, params: Params | None = None) -> None:
+                 run: int = 0, params: Params | None = None, taps: Any = None) -> None:
         base = load_config(preset, "--board virtual:PRESET", "rig")
-        if base.protocol.taps:
-            raise PendulabError(f"rig --board virtual:{preset}: the preset has [protocol] "
-                                "taps, which the virtual rig does not apply yet; remove them")
-        cfg = base.replace("--board", protocol={"duration": duration, "seed": seed,
-                                                "runs": max(base.protocol.runs, run + 1)})
+        changes = {"duration": duration, "seed": seed,
+                   "runs": max(base.protocol.runs, run + 1)}
+        if taps is not None:
+            changes["taps"] = taps
+        cfg = base.replace("--board", protocol=changes)
+        if cfg.protocol.taps and cfg.protocol.tap_calibration != "energy":
+            raise PendulabError(f"rig --board virtual:{preset}: [protocol] tap_calibration = "
+                                f"{cfg.protocol.tap_calibration!r} needs the controller; the "
+                                "virtual rig sizes taps by energy (the same push for every "
+                                "controller): set tap_calibration = \"energy\"")
         self.config, self.run, self.rig = cfg, run, rig
         self.name = f"virtual lab preset {cfg.name}, run {run + 1}, seed {seed}"
         self.rate = cfg.loop.rate
@@ -98,6 +106,12 @@ class VirtualBackend:
         key = run_keys(seed, run + 1)[run][2]
         self._noise = np.asarray(jax.random.normal(key, (cfg.n_samples, 2))) * np.array(
             [se.x_noise, se.alpha_noise])
+        nominal = Params() if params is None else params
+        # the lab's tap schedule: an alpha_dot jump at the first sample at or after each
+        # tap, sized by energy on the nominal plant (tap_velocities without a controller)
+        self.taps = cfg.protocol.taps
+        self.kicks = tap_impulses(cfg, tap_velocities(cfg, nominal)) if cfg.protocol.taps \
+            else np.zeros(cfg.n_samples)
         self.approach = (self.z0[[0, 2]], self.z0[[1, 3]],
                          steps_in(cfg.protocol.history, cfg.period), self._q)
         s = loop_static(cfg)
@@ -129,6 +143,9 @@ class VirtualBackend:
                                          jnp.asarray(self.config.safety.track_limit))
             self.stopped = bool(stopped)
         self.k += 1
+        # as the lab's period: the tap lands before the sample, on a plant still running
+        if 0 <= self.k < len(self.kicks) and self.kicks[self.k] != 0 and not self.stopped:
+            self.z = (*self.z[:3], self.z[3] + self.kicks[self.k])
 
     def read(self) -> np.ndarray:
         """Encoder counts at the current sample (noise row ``k``; none past the draws)."""
