@@ -151,12 +151,15 @@ def _power(name: str, e: float) -> str:
 def combination(fitted: str, sel: Selection) -> tuple[str, dict[str, float], bool]:
     """What the fitted ``p_f`` estimates: ``p_f prod_u p_u^kappa_u`` over the fixed ``u``
     that it absorbs; ``(text, exponents, exact)``, exact when every exponent is a whole
-    number (a structural monomial tie such as ``R_m / K_t``; else a local, linearised one,
-    as ``B_c`` absorbing the back-EMF's ``K_m``)."""
+    number (a structural monomial tie such as ``R_m / K_t``). Otherwise the tie is local
+    and linearised (``B_c`` absorbing the back-EMF's ``K_m``), and the text names what the
+    estimate is conditional on: ``B_c given K_m, K_g, ...``."""
     exps = {u: k[fitted] for u, k in sel.absorbed.items() if fitted in k}
     if not exps:
         return fitted, {}, True
     exact = all(abs(e - round(e)) < 1e-3 for e in exps.values())
+    if not exact:  # a local tie (the exponents are in fit.json): say what it leans on
+        return f"{fitted} given {', '.join(exps)}", exps, False
     num = [_power(fitted, 1.0)] + [_power(u, e) for u, e in exps.items() if e > 0]
     den = [_power(u, -e) for u, e in exps.items() if e < 0]
     text = " ".join(num) + (" / " + " ".join(den) if den else "")

@@ -103,9 +103,9 @@ def params_toml(res: FitResult) -> str:
     lines = ["# pendulab parameters fitted by `pendulab identify` (docs/sysid.md)",
              f"# model {res.model}; logs: {', '.join(res.problem.sources)}",
              "# fitted (95 % interval; what the data identify):"]
-    for i, (name, text, exact) in enumerate(res.combinations()):
+    for i, (name, text, _) in enumerate(res.combinations()):
         lo, hi = res.interval[i]
-        note = "" if text == name else f"; identifies {text}" + ("" if exact else " (local)")
+        note = "" if text == name else f"; identifies {text}"
         lines.append(f"#   {name} = {res.value[i]:.6g} [{lo:.6g}, {hi:.6g}] "
                      f"{SPECS[name].unit}{note}")
     lines += ["", "[params]"]
@@ -128,7 +128,7 @@ def fit_markdown(res: FitResult) -> str:
         out.append(f"| {name} | {row['value']:.6g} {row['unit']} | [{row['ci95'][0]:.6g}, "
                    f"{row['ci95'][1]:.6g}] | {row['nominal']:.6g} | "
                    f"{row['relative_sigma']:.2e} | {'-' if boot is None else f'{boot:.2e}'} |"
-                   f" {row['estimates']}{'' if row['exact_combination'] else ' (local)'} |")
+                   f" {row['estimates']} |")
     out += ["", "## Identifiability", "",
             f"Candidates {', '.join(an.names)}: rank {an.rank} of {len(an.names)}. "
             "Singular values of the scaled sensitivity (relative): "
