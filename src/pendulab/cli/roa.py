@@ -8,7 +8,9 @@ command on the same ``--out`` resumes from the finished chunks. Every bad option
 one :class:`~pendulab.errors.PendulabError` line that names it
 (``--samples = 0 is out of range: allowed an integer in [1, 1000000000]``); a study that
 would not fit in this machine's memory or disk is refused before it starts, and a long
-one prints its estimated time. What the study repairs on the way (a damaged chunk file
+one prints its estimated time. ``--executor`` runs the chunks on a process pool, a Dask
+cluster or SLURM (:mod:`pendulab._internal.executor`, docs/scale-out.md) with the same
+result. What the study repairs on the way (a damaged chunk file
 recomputed, float32 overflow recomputed in float64) is one ``pendulab: warning:`` line.
 """
 
@@ -187,6 +189,10 @@ _ParamsFile = Annotated[Path | None, typer.Option(
 _Progress = Annotated[bool, typer.Option(
     "--progress/--no-progress", help="Show a live progress bar.")]
 _Plot = Annotated[bool, typer.Option("--plot/--no-plot", help="Draw roa.png.")]
+_Executor = Annotated[str, typer.Option(
+    help="Where the chunks run: local (here, in order) | processes:N | dask:ADDRESS | "
+         "dask:local[:N] | slurm:local | slurm:partition=P,time=MIN,mem=GB,cpus=C. Same "
+         "result on every one; not for --method adaptive. See docs/scale-out.md.")]
 
 
 def roa_cmd(
@@ -200,12 +206,18 @@ def roa_cmd(
     adaptive_initial: _AdaptiveInitial = 5000, adaptive_round: _AdaptiveRound = 5000,
     adaptive_radius: _AdaptiveRadius = 0.05, adaptive_growth: _AdaptiveGrowth = 1.25,
     params: _ParamsFile = None, progress: _Progress = True, plot: _Plot = True,
+    executor: _Executor = "local",
 ) -> None:
     """Estimate the region of attraction of each system: the stabilised fraction of the
     box with a confidence interval, paired differences, and the paper's pairplot."""
+    from pendulab._internal.executor import parse_executor
     from pendulab.params import Params
-    from pendulab.roa import run_study
 
+    spec = parse_executor(executor)
+    if spec.kind != "local" and method == "adaptive":
+        raise PendulabError(f"--executor {spec.text}: --method adaptive runs its rounds in "
+                            "order (each depends on the rounds before it); use --executor "
+                            "local")
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     p = None if params is None else Params.from_toml(params)
@@ -221,16 +233,25 @@ def roa_cmd(
     except PendulabError as err:
         raise _as_option(err) from None
     _check_size(config, out)
+    result = _run(config, seed, out, spec, progress, plot)
+    _report(result)
+
+
+def _run(config, seed: int, out: Path, spec, progress: bool, plot: bool):
+    from pendulab._internal.executor import open_executor
+    from pendulab.roa import run_study
+
     bar = _Bar(config, progress)
     try:
-        # the folder's lock before the progress rows: a refused run draws nothing
-        with RunLock(out, "region-of-attraction study"), bar:
-            result = run_study(config, seed, out, callback=bar.update, plot=plot)
+        # the folder's lock before the workers and the progress rows: a refused run
+        # starts and draws nothing
+        with (RunLock(out, "region-of-attraction study"),
+              open_executor(spec, log_dir=out / "submitit") as ex, bar):
+            return run_study(config, seed, out, callback=bar.update, plot=plot, executor=ex)
     except KeyboardInterrupt:
         typer.echo(f"interrupted; finished chunks are in {out / 'chunks'}: rerun the same "
                    "command to resume", err=True)
         raise typer.Exit(130) from None
-    _report(result)
 
 
 def _check_size(config, out: Path) -> None:

@@ -14,10 +14,18 @@ memory and disk the study needs are checked against the machine
 (:func:`~pendulab.roa.resources.check_resources`). Adaptive rounds are the chunks of the
 adaptive method; round ``k`` also depends on the labels of the rounds before it, so those
 are resumed in order.
+
+With an ``executor`` other than ``local`` (:mod:`pendulab._internal.executor`), the
+missing chunks of a uniform or sobol study run as units on its workers, each written as
+soon as it arrives; the result is assembled in chunk order, so it is byte-identical to
+the in-process run. A chunk that fails on every retry is reported, after the others have
+finished and been written, by one line (:class:`~pendulab._internal.executor.
+UnitsFailed`); a rerun computes only what is missing.
 """
 
 from __future__ import annotations
 
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,11 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pendulab._internal.executor import UnitExecutor, UnitsFailed, map_units
 from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_integer, check_seed
+from pendulab.errors import PendulabError
 from pendulab.roa.config import ROAConfig, fingerprint, warn
 from pendulab.roa.estimates import paired_differences, system_estimates
-from pendulab.roa.labels import evaluate_samples
+from pendulab.roa.labels import evaluate_samples, run_chunk
 from pendulab.roa.outputs import load_chunk, prepare_out, save_chunk, write_outputs
 from pendulab.roa.resources import check_resources
 from pendulab.roa.result import ROAResult, StudyProgress
@@ -93,7 +103,8 @@ def _result(config: ROAConfig, seed: int, fp: str, done: _Done, chunks_total: in
 
 def run_study(config: ROAConfig, seed: int = 0, out_dir: str | Path | None = None, *,
               callback: Callable[[StudyProgress], None] | None = None,
-              max_chunks: int | None = None, plot: bool = True) -> ROAResult:
+              max_chunks: int | None = None, plot: bool = True,
+              executor: UnitExecutor | None = None, retries: int = 2) -> ROAResult:
     """Run (or resume) a study.
 
     Parameters
@@ -110,6 +121,12 @@ def run_study(config: ROAConfig, seed: int = 0, out_dir: str | Path | None = Non
     max_chunks : int, optional
         Compute at most this many chunks in this call, then return an incomplete result
         (the way tests and schedulers stop a run early).
+    executor : UnitExecutor, optional
+        Where the chunks run (:func:`pendulab._internal.executor.open_executor`);
+        default: here, in order. Not for ``method = "adaptive"``, whose rounds depend on
+        the rounds before them. The result is the same whatever the executor.
+    retries : int
+        Resubmissions of a chunk that raised on a worker before it is reported (>= 0).
 
     Returns
     -------
@@ -123,11 +140,32 @@ def run_study(config: ROAConfig, seed: int = 0, out_dir: str | Path | None = Non
     fp = fingerprint(config, seed)
     out = None if out_dir is None else Path(out_dir)
     check_resources(config, out)
+    if executor is not None and executor.spec.kind == "local":
+        executor = None  # today's in-process path, chunk by chunk
+    _check_executor(config, executor, retries)
     _warn_without_rounds(config)
+    run = _run if executor is None else _Parallel(executor, retries).run
     if out is None:
-        return _run(config, seed, fp, None, callback, max_chunks, plot)
+        return run(config, seed, fp, None, callback, max_chunks, plot)
     with RunLock(out, "region-of-attraction study"):   # two runs would write chunks twice
-        return _run(config, seed, fp, out, callback, max_chunks, plot)
+        return run(config, seed, fp, out, callback, max_chunks, plot)
+
+
+def _check_executor(config: ROAConfig, executor: UnitExecutor | None, retries: int) -> None:
+    check_integer("run_study", "retries", retries, low=0)
+    if executor is None:
+        return
+    if config.method == "adaptive":
+        raise PendulabError(f"roa: executor {executor.spec.text} needs independent chunks, "
+                            "but method adaptive runs its rounds in order (each depends on "
+                            "the rounds before it): use the local executor")
+    for s in config.systems:
+        try:
+            pickle.dumps(s)
+        except Exception as err:  # what a lambda, a local function or a device raises
+            raise PendulabError(f"roa: system {s.label!r} cannot be sent to the workers of "
+                                f"{executor.spec.text} ({type(err).__name__}); give a Policy "
+                                "or a module-level controller") from None
 
 
 def _warn_without_rounds(config: ROAConfig) -> None:
@@ -167,3 +205,69 @@ def _run(config: ROAConfig, seed: int, fp: str, out: Path | None,
     if out is not None and result.complete:
         result.written = write_outputs(result, out, plot=plot)
     return result
+
+
+@dataclass
+class _Parallel:
+    """The missing chunks of a uniform or sobol study as units of ``executor``."""
+
+    executor: UnitExecutor
+    retries: int
+
+    def run(self, config: ROAConfig, seed: int, fp: str, out: Path | None,
+            callback: Callable[[StudyProgress], None] | None, max_chunks: int | None,
+            plot: bool) -> ROAResult:
+        if out is not None:
+            prepare_out(out, config, seed, fp)
+        sizes, n_sys, t0 = config.chunk_sizes(), len(config.systems), time.perf_counter()
+        z0 = [chunk_samples(config, seed, k) for k in range(len(sizes))]
+        labels = [None if out is None else load_chunk(out, fp, k, z0[k], n_sys)
+                  for k in range(len(sizes))]
+        loaded = sum(lab is not None for lab in labels)
+        todo = [k for k, lab in enumerate(labels) if lab is None][:max_chunks]
+        new = [0]
+
+        def done(i: int, lab: np.ndarray) -> None:
+            k = todo[i]
+            labels[k], new[0] = lab, new[0] + sizes[k]
+            if out is not None:
+                save_chunk(out, k, z0[k], lab, fp)
+            if callback is not None:
+                callback(_unordered_progress(config, z0, labels, new[0], t0))
+
+        if callback is not None and loaded:
+            callback(_unordered_progress(config, z0, labels, 0, t0))
+        try:
+            map_units(self.executor, run_chunk, [(config, seed, k) for k in todo],
+                      retries=self.retries, on_done=done, name=lambda i: f"chunk {todo[i]}")
+        except UnitsFailed as err:
+            kept = f"; the others are in {out / 'chunks'}: rerun to resume" if out else ""
+            raise UnitsFailed(f"roa: {err}{kept}", err.results, err.failures) from None
+        return self._assemble(config, seed, fp, out, z0, labels, loaded, new[0], plot)
+
+    @staticmethod
+    def _assemble(config: ROAConfig, seed: int, fp: str, out: Path | None,
+                  z0: list[np.ndarray], labels: list, loaded: int, new: int, plot: bool
+                  ) -> ROAResult:
+        done = _Done(len(config.systems), loaded=loaded, new=new)
+        for z, lab in zip(z0, labels, strict=True):
+            if lab is None:  # max_chunks: the result is the complete prefix, as in order
+                break
+            done.add(z, lab)
+        result = _result(config, seed, fp, done, len(z0), out)
+        if out is not None and result.complete:
+            result.written = write_outputs(result, out, plot=plot)
+        return result
+
+
+def _unordered_progress(config: ROAConfig, z0: list[np.ndarray], labels: list, new: int,
+                        t0: float) -> StudyProgress:
+    """Progress over the chunks finished so far, in whatever order they finished."""
+    have = [k for k, lab in enumerate(labels) if lab is not None]
+    return StudyProgress(
+        chunks_done=len(have), chunks_total=len(z0),
+        samples_done=sum(len(z0[k]) for k in have), samples_total=config.samples,
+        new_samples=new, elapsed_s=time.perf_counter() - t0,
+        successes=tuple(int(sum(labels[k][i].sum() for k in have))
+                        for i in range(len(config.systems))),
+        labels=tuple(s.label for s in config.systems))

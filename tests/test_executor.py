@@ -1,0 +1,248 @@
+"""pendulab._internal.executor and ``pendulab roa --executor``: the same study on one
+process, a spawn process pool and a Dask LocalCluster gives byte-identical files; a unit
+that fails once is retried to the same result; one that always fails is reported with
+its error while the others' results (and chunk files) are kept; every bad --executor is
+one line. Worker processes import JAX (seconds each), so each engine is started once per
+module; the Dask tests are skipped when dask/distributed are not installed."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pendulab  # noqa: F401  (enables float64)
+from pendulab import lqr, roa
+from pendulab._internal.executor import (
+    ExecutorSpec,
+    UnitExecutor,
+    UnitsFailed,
+    map_units,
+    open_executor,
+    parse_executor,
+)
+from pendulab.cli import main
+from pendulab.errors import PendulabError
+
+BOX = "-0.2,-1,-0.2,-1,0.2,1,0.2,1"
+#: A tiny study: 3 chunks (the last partial), 1.5 s runs of the LTI LQR.
+ROA_ARGS = ["roa", "--controller", "lqr", "--model", "lti", "--samples", "300",
+            "--chunk-size", "128", "--duration", "1.5", f"--box={BOX}", "--no-plot",
+            "--no-progress"]
+
+
+def _square(i: int) -> int:
+    return i * i
+
+
+def _flaky(folder: str, i: int) -> int:
+    """Unit 1 fails on its first attempt (a marker file remembers it across processes)."""
+    marker = Path(folder) / f"tried-{i}"
+    if i == 1 and not marker.exists():
+        marker.touch()
+        raise RuntimeError("worker lost on the first attempt")
+    return i * i
+
+
+def _exit_on_3(i: int) -> int:
+    if i == 3:
+        os._exit(1)  # the worker process dies mid-unit
+    return i * i
+
+
+def _broken(i: int) -> int:
+    if i == 2:
+        raise ValueError("unit 2 is broken")
+    return i * i
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with open_executor("processes:2") as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def dask_ex():
+    pytest.importorskip("distributed")
+    with open_executor("dask:local") as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def config():
+    systems = (roa.System("lqr on lti", "lti", lqr.design("lti"), source="lqr"),)
+    box = ((-0.2, -1.0, -0.2, -1.0), (0.2, 1.0, 0.2, 1.0))
+    return roa.ROAConfig(systems, samples=300, box=box, duration=1.5, chunk_size=128)
+
+
+# -- parsing ------------------------------------------------------------------------------
+def test_parse_executor_forms():
+    assert parse_executor("local") == ExecutorSpec("local", 1, text="local")
+    assert parse_executor("processes:4").workers == 4
+    assert parse_executor("dask:local") == ExecutorSpec("dask", 2, "local", text="dask:local")
+    assert parse_executor("dask:local:3").workers == 3
+    assert parse_executor("dask:tcp://10.0.0.1:8786").address == "tcp://10.0.0.1:8786"
+    assert parse_executor("slurm:local").address == "local"
+    assert parse_executor("slurm:partition=cpu,time=30,mem=8G,cpus=2").slurm == (
+        ("partition", "cpu"), ("time", 30), ("mem", 8), ("cpus", 2))
+
+
+@pytest.mark.parametrize("text", ["", "threads", "processes", "processes:0",
+                                  "processes:two", "dask:", "dask:local:0", "slurm:",
+                                  "slurm:queue=x", "slurm:time=soon", "slurm:partition"])
+def test_parse_executor_errors_are_one_line_naming_the_forms(text):
+    with pytest.raises(PendulabError) as e:
+        parse_executor(text)
+    msg = str(e.value)
+    assert msg.startswith(f"--executor = {text!r} is out of range")
+    assert "processes:N, dask:ADDRESS" in msg and "\n" not in msg
+
+
+def test_cli_refuses_a_bad_executor_and_adaptive_on_workers(capsys, tmp_path):
+    assert main([*ROA_ARGS, "--out", str(tmp_path / "a"), "--executor", "gpu"]) == 2
+    assert "--executor = 'gpu' is out of range" in capsys.readouterr().err
+    assert main([*ROA_ARGS, "--out", str(tmp_path / "b"), "--executor", "processes:2",
+                 "--method", "adaptive"]) == 2
+    assert "--method adaptive runs its rounds in order" in capsys.readouterr().err
+
+
+def test_a_missing_extra_is_named(monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_submitit(name, *args, **kwargs):
+        if name == "submitit":
+            raise ImportError(name)
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_submitit)
+    with pytest.raises(PendulabError, match=r'pip install -e "\.\[slurm\]"'), \
+            open_executor("slurm:local"):
+        pass
+
+
+# -- map_units: order, retries, failures --------------------------------------------------
+@pytest.mark.parametrize("engine", ["local", "pool", "dask_ex"])
+def test_map_units_keeps_unit_order_retries_and_reports(engine, request, tmp_path):
+    if engine == "local":
+        ctx = open_executor("local")
+        ex = ctx.__enter__()
+    else:
+        ex = request.getfixturevalue(engine)
+    assert map_units(ex, _square, [(i,) for i in range(7)]) == [i * i for i in range(7)]
+    assert map_units(ex, _flaky, [(str(tmp_path), i) for i in range(4)]) == [0, 1, 4, 9]
+    seen = {}
+    with pytest.raises(UnitsFailed) as e:
+        map_units(ex, _broken, [(i,) for i in range(5)], retries=1, on_done=seen.__setitem__)
+    assert str(e.value) == ("1 of 5 units failed after 2 attempts: unit 2 (ValueError: "
+                            "unit 2 is broken)")
+    assert e.value.results == seen == {0: 0, 1: 1, 3: 9, 4: 16}
+    assert e.value.failures == {2: "ValueError: unit 2 is broken"}
+
+
+def test_a_dead_pool_worker_is_one_line_and_keeps_the_finished_units():
+    seen = {}
+    with open_executor("processes:1") as ex, pytest.raises(UnitsFailed) as e:
+        map_units(ex, _exit_on_3, [(i,) for i in range(6)], on_done=seen.__setitem__)
+    assert str(e.value).startswith("processes:1: the executor broke (BrokenProcessPool: ")
+    assert "units unfinished" in str(e.value) and "\n" not in str(e.value)
+    assert e.value.results == seen == {0: 0, 1: 1, 2: 4}
+    assert set(e.value.failures) == {3, 4, 5}
+
+
+# -- the ROA study on every engine --------------------------------------------------------
+def _files(out: Path) -> dict[str, bytes]:
+    return {name: (out / name).read_bytes() for name in ("summary.json", "samples.npz")}
+
+
+def test_roa_files_are_byte_identical_on_every_executor(config, tmp_path, capsys,
+                                                         request):
+    files = {}
+    for e in ("local", "processes:2"):
+        out = tmp_path / e.replace(":", "-")
+        assert main([*ROA_ARGS, "--out", str(out), "--executor", e]) == 0, \
+            capsys.readouterr().err
+        files[e] = _files(out)
+    assert files["processes:2"] == files["local"]
+    pytest.importorskip("distributed")
+    # the module's cluster, through the API: the same study as the command's
+    roa.run_study(config, out_dir=tmp_path / "dask", executor=request.getfixturevalue(
+        "dask_ex"), plot=False)
+    assert _files(tmp_path / "dask") == files["local"]
+
+
+def test_roa_on_dask_matches_local_and_resumes_without_recomputing(config, dask_ex,
+                                                                    tmp_path):
+    ref = roa.run_study(config, seed=3, plot=False)
+    out = tmp_path / "run"
+    part = roa.run_study(config, seed=3, out_dir=out, executor=dask_ex, max_chunks=2,
+                         plot=False)
+    assert not part.complete and part.chunks_done == 2
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "chunks").iterdir()}
+    full = roa.run_study(config, seed=3, out_dir=out, executor=dask_ex, plot=False)
+    assert full.complete and full.chunks_loaded == 2
+    assert np.array_equal(full.labels, ref.labels) and np.array_equal(full.z0, ref.z0)
+    assert full.summary() == ref.summary()
+    assert all((out / "chunks" / n).stat().st_mtime_ns == t for n, t in stamps.items())
+
+
+class _FailingChunks(cf.ThreadPoolExecutor):
+    """Threads whose unit for chunk ``bad`` raises ``times`` times (a worker lost)."""
+
+    def __init__(self, bad: int, times: int) -> None:
+        super().__init__(2)
+        self.bad, self.left, self.lock = bad, times, threading.Lock()
+
+    def submit(self, fn, /, *args, **kwargs):
+        with self.lock:
+            fail = args[2] == self.bad and self.left > 0
+            self.left -= fail
+        if fail:
+            future = cf.Future()
+            future.set_exception(OSError(f"worker died on chunk {self.bad}"))
+            return future
+        return super().submit(fn, *args, **kwargs)
+
+
+def test_roa_chunk_failing_once_is_retried_to_the_same_result(config, tmp_path):
+    ref = roa.run_study(config, seed=5, plot=False)
+    ex = UnitExecutor(_FailingChunks(bad=1, times=1), parse_executor("processes:2"), 2)
+    with ex:
+        got = roa.run_study(config, seed=5, out_dir=tmp_path / "run", executor=ex,
+                            plot=False)
+    assert got.summary() == ref.summary() and np.array_equal(got.labels, ref.labels)
+
+
+def test_roa_chunk_failing_always_is_reported_and_the_others_are_kept(config, tmp_path):
+    out = tmp_path / "run"
+    ex = UnitExecutor(_FailingChunks(bad=1, times=99), parse_executor("processes:2"), 2)
+    with ex, pytest.raises(UnitsFailed) as e:
+        roa.run_study(config, seed=5, out_dir=out, executor=ex, plot=False)
+    assert str(e.value) == (f"roa: 1 of 3 units failed after 3 attempts: chunk 1 (OSError: "
+                            f"worker died on chunk 1); the others are in {out / 'chunks'}: "
+                            "rerun to resume")
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == [
+        "chunk-000000.npz", "chunk-000002.npz"]
+    assert not (out / "summary.json").exists()
+    again = roa.run_study(config, seed=5, out_dir=out, plot=False)  # resumes the rest
+    assert again.complete and again.chunks_loaded == 2
+    assert again.summary() == roa.run_study(config, seed=5, plot=False).summary()
+
+
+def test_roa_on_submitit_local_matches_local_and_reports_a_job_error(config, tmp_path):
+    pytest.importorskip("submitit")
+    import math
+
+    ref = roa.run_study(config, seed=2, plot=False)
+    with open_executor("slurm:local", log_dir=tmp_path / "jobs") as ex:
+        got = roa.run_study(config, seed=2, executor=ex, plot=False)
+        with pytest.raises(UnitsFailed, match=r"unit 0 \(RuntimeError: job \S+: "
+                                              r"ValueError: math domain error\)$"):
+            map_units(ex, math.sqrt, [(-1.0,), (4.0,)], retries=0)
+    assert got.summary() == ref.summary() and np.array_equal(got.labels, ref.labels)
