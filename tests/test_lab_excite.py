@@ -28,7 +28,7 @@ from pendulab import lqr
 from pendulab.cli import main
 from pendulab.errors import PendulabError
 from pendulab.params import Params, read_toml_params
-from pendulab.runlog import EXTRA_COLUMNS, read_log, write_log
+from pendulab.runlog import read_log, write_log
 from pendulab.virtual_lab.config import load_config, preset
 from pendulab.virtual_lab.draws import initial_states
 from pendulab.virtual_lab.excite import (
@@ -43,6 +43,7 @@ from pendulab.virtual_lab.excite import (
     waveform,
 )
 from pendulab.virtual_lab.lab import run_lab
+from pendulab.virtual_lab.report import RUN_COLUMNS
 
 T_SIG = np.arange(3000) / 100.0  # 30 s at 100 Hz
 
@@ -126,7 +127,7 @@ def test_the_logs_read_back_exactly(hanging_steps, tmp_path):
     back = read_log(write_log(logs[1], tmp_path / "run.csv"))
     for name in ("t", "x", "alpha", "V", "x_dot", "alpha_dot"):
         assert np.array_equal(getattr(back, name), getattr(logs[1], name)), name
-    assert list(back.extra) == list(EXTRA_COLUMNS)
+    assert list(back.extra) == list(RUN_COLUMNS[6:])  # V_cmd and the true state
     np.testing.assert_array_equal(back.extra["true_alpha"], res.z[1, :, 2])
     np.testing.assert_array_equal(back.extra["V_cmd"], res.V_cmd[1])
     np.testing.assert_array_equal(back.alpha, res.y[1, :, 1])

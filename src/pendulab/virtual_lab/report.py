@@ -52,7 +52,9 @@ __all__ = [
 #: Columns of a run CSV (a ``pendulab.log/1`` file), in order (SI units; angles in rad;
 #: volts): measured positions, applied voltage, estimated velocities, the controller's
 #: output before the delay, the true state.
-RUN_COLUMNS: tuple[str, ...] = ("t", "x", "alpha", "V", "x_dot", "alpha_dot", *EXTRA_COLUMNS)
+RUN_COLUMNS: tuple[str, ...] = ("t", "x", "alpha", "V", "x_dot", "alpha_dot",
+                                *(c for c in EXTRA_COLUMNS if c == "V_cmd" or
+                                  c.startswith("true_")))
 
 
 def slug(name: str) -> str:
