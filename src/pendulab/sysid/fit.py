@@ -36,6 +36,7 @@ from pendulab.sysid.problem import (
     jacobian_blocks,
     jacobian_matrix,
     residuals,
+    sparsity,
     with_weights,
 )
 
@@ -96,11 +97,9 @@ def least_squares(prob: Problem, phi0: np.ndarray, z0: np.ndarray, *,
         return m.toarray() if opts["dense"] else m
 
     if jac == "exact":
-        jac_arg, sparsity = jacobian, None
+        jac_arg, pattern = jacobian, None
     else:
-        from pendulab.sysid.problem import sparsity as pattern
-
-        jac_arg, sparsity = jac, pattern(prob, with_params)
+        jac_arg, pattern = jac, sparsity(prob, with_params)
     count = [0]
 
     def report(intermediate_result):
@@ -110,8 +109,8 @@ def least_squares(prob: Problem, phi0: np.ndarray, z0: np.ndarray, *,
 
     v0 = np.concatenate([phi0, z0.ravel()]) if with_params else z0.ravel()
     res = scipy.optimize.least_squares(
-        fun, v0, jac=jac_arg, jac_sparsity=sparsity, method="trf",
-        tr_solver="lsmr" if sparsity is not None else opts["tr_solver"], x_scale="jac",
+        fun, v0, jac=jac_arg, jac_sparsity=pattern, method="trf",
+        tr_solver="lsmr" if pattern is not None else opts["tr_solver"], x_scale="jac",
         ftol=tol, xtol=tol, gtol=tol, max_nfev=max_iterations, callback=report)
     phi, z = split(res.x)
     return Solution(np.array(phi, float), np.array(z, float), float(res.cost),

@@ -337,18 +337,24 @@ def jacobian_blocks(prob: Problem, phi: np.ndarray, z0: np.ndarray, with_params:
     return np.asarray(j_phi), np.asarray(j_z)
 
 
+def _block_csr(data: np.ndarray, S: int, L: int, P: int) -> scipy.sparse.csr_matrix:
+    """Rows ``(segment, sample, channel)`` with ``data`` (rows, P + 4) in the columns of
+    the ``P`` parameters and of the row's segment's four initial states."""
+    rows = S * L * 2
+    seg = np.repeat(np.arange(S), L * 2)
+    cols = np.concatenate([np.tile(np.arange(P), (rows, 1)),
+                           P + 4 * seg[:, None] + np.arange(4)], axis=1)
+    indptr = np.arange(0, cols.size + 1, P + 4)
+    return scipy.sparse.csr_matrix((data.ravel(), cols.ravel(), indptr),
+                                   shape=(rows, P + 4 * S))
+
+
 def sparsity(prob: Problem, with_params: bool = True) -> scipy.sparse.csr_matrix:
     """The Jacobian's pattern: each residual row depends on the parameters and on its
     segment's four initial states (for a finite-difference fit's column grouping)."""
     S, L = prob.V.shape
     P = prob.n_params if with_params else 0
-    rows_per = L * 2
-    seg = np.repeat(np.arange(S), rows_per)
-    cols = np.concatenate([np.tile(np.arange(P), (S * rows_per, 1)),
-                           P + 4 * seg[:, None] + np.arange(4)], axis=1)
-    data = np.ones(cols.size)
-    indptr = np.arange(0, cols.size + 1, P + 4)
-    return scipy.sparse.csr_matrix((data, cols.ravel(), indptr), shape=(S * rows_per, P + 4 * S))
+    return _block_csr(np.ones((S * L * 2, P + 4)), S, L, P)
 
 
 def jacobian_matrix(j_phi: np.ndarray, j_z: np.ndarray, with_params: bool = True
@@ -359,10 +365,4 @@ def jacobian_matrix(j_phi: np.ndarray, j_z: np.ndarray, with_params: bool = True
     P = P if with_params else 0
     rows = S * L * 2
     blocks = [j_phi.reshape(rows, -1)] if P else []
-    data = np.concatenate([*blocks, j_z.reshape(rows, 4)], axis=1)
-    seg = np.repeat(np.arange(S), L * 2)
-    cols = np.concatenate([np.tile(np.arange(P), (rows, 1)),
-                           P + 4 * seg[:, None] + np.arange(4)], axis=1)
-    indptr = np.arange(0, data.size + 1, P + 4)
-    return scipy.sparse.csr_matrix((data.ravel(), cols.ravel(), indptr),
-                                   shape=(rows, P + 4 * S))
+    return _block_csr(np.concatenate([*blocks, j_z.reshape(rows, 4)], axis=1), S, L, P)
