@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import os
+import signal
 import threading
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +55,21 @@ def _exit_on_3(i: int) -> int:
     if i == 3:
         os._exit(1)  # the worker process dies mid-unit
     return i * i
+
+
+def _killed_once(folder: str, i: int) -> int:
+    """Unit 1 waits, on its first attempt, for the test to kill its worker process."""
+    pid_file = Path(folder) / "pid"
+    if i == 1 and not pid_file.exists():
+        pid_file.write_text(str(os.getpid()))
+        time.sleep(120)
+        raise AssertionError("the worker was not killed")
+    return i * i
+
+
+def _warns(i: int) -> int:
+    warnings.warn("float32 overflowed: recomputed in float64", UserWarning, stacklevel=1)
+    return i
 
 
 def _broken(i: int) -> int:
@@ -146,14 +164,88 @@ def test_map_units_keeps_unit_order_retries_and_reports(engine, request, tmp_pat
     assert e.value.failures == {2: "ValueError: unit 2 is broken"}
 
 
-def test_a_dead_pool_worker_is_one_line_and_keeps_the_finished_units():
-    seen = {}
-    with open_executor("processes:1") as ex, pytest.raises(UnitsFailed) as e:
-        map_units(ex, _exit_on_3, [(i,) for i in range(6)], on_done=seen.__setitem__)
-    assert str(e.value).startswith("processes:1: the executor broke (BrokenProcessPool: ")
-    assert "units unfinished" in str(e.value) and "\n" not in str(e.value)
-    assert e.value.results == seen == {0: 0, 1: 1, 2: 4}
-    assert set(e.value.failures) == {3, 4, 5}
+def _exit_once(folder: str, i: int) -> int:
+    """Unit 2's worker process dies on its first attempt."""
+    marker = Path(folder) / f"died-{i}"
+    if i == 2 and not marker.exists():
+        marker.touch()
+        os._exit(1)
+    return i * i
+
+
+def test_a_dead_pool_worker_is_replaced_and_its_unit_retried(tmp_path):
+    with open_executor("processes:1") as ex:
+        assert map_units(ex, _exit_once, [(str(tmp_path), i) for i in range(5)]) == \
+            [0, 1, 4, 9, 16]
+        seen = {}
+        with pytest.raises(UnitsFailed) as e:
+            map_units(ex, _exit_on_3, [(i,) for i in range(6)], on_done=seen.__setitem__)
+        # the pool is renewed after each death; the other units all finish
+        assert map_units(ex, _square, [(3,)]) == [9]
+    assert str(e.value).startswith("1 of 6 units failed after 3 attempts: unit 3 "
+                                   "(BrokenProcessPool: ")
+    assert "\n" not in str(e.value)
+    assert e.value.results == seen == {0: 0, 1: 1, 2: 4, 4: 16, 5: 25}
+    assert set(e.value.failures) == {3}
+
+
+def test_a_dask_worker_killed_mid_unit_is_retried_to_the_same_result(dask_ex, tmp_path):
+    killed = []
+
+    def kill_when_started() -> None:
+        pid_file = tmp_path / "pid"
+        for _ in range(600):
+            if pid_file.exists() and pid_file.read_text():
+                os.kill(int(pid_file.read_text()), signal.SIGKILL)
+                killed.append(int(pid_file.read_text()))
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_when_started)
+    killer.start()
+    got = map_units(dask_ex, _killed_once, [(str(tmp_path), i) for i in range(4)])
+    killer.join()
+    assert killed and got == [0, 1, 4, 9]
+    # the nanny restarted the worker: the cluster still runs units on 2 workers
+    assert map_units(dask_ex, _square, [(i,) for i in range(4)]) == [0, 1, 4, 9]
+
+
+@pytest.mark.parametrize("engine", ["local", "pool"])
+def test_worker_warnings_are_raised_here_once_and_progress_counts_units(engine, request):
+    seen = []
+    ctx = open_executor("local") if engine == "local" else None
+    ex = ctx.__enter__() if ctx else request.getfixturevalue(engine)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert map_units(ex, _warns, [(i,) for i in range(3)], progress=seen.append) == \
+            [0, 1, 2]
+    texts = [str(w.message) for w in caught]
+    assert texts.count("float32 overflowed: recomputed in float64") == \
+        (3 if engine == "local" else 1)
+    assert [p.done for p in seen] == [1, 2, 3] and all(p.total == 3 for p in seen)
+    assert seen[-1].eta == 0 and seen[-1].rate > 0 and seen[-1].unit_seconds >= 0
+    assert "s/unit" in seen[-1].text()
+
+
+def test_slurm_settings_come_from_a_file_and_inline_keys_win(tmp_path):
+    from pendulab._internal.slurm import slurm_settings
+
+    f = tmp_path / "cluster.toml"
+    f.write_text('[slurm]\npartition = "cpu"\ntime = 30\nmem = "8G"\naccount = "lab"\n'
+                 'setup = ["module load python"]\n')
+    got = slurm_settings(parse_executor(f"slurm:file={f},time=90"))
+    assert got == {"slurm_partition": "cpu", "timeout_min": 90, "mem_gb": 8,
+                   "slurm_account": "lab", "slurm_setup": ["module load python"]}
+    f.write_text('[slurm]\nqueue = "cpu"\n')
+    with pytest.raises(PendulabError, match=r"\[slurm\] queue is not a setting: allowed "
+                                            r"partition, time"):
+        slurm_settings(parse_executor(f"slurm:file={f}"))
+    f.write_text("[slurm]\ncpus = 0\n")
+    with pytest.raises(PendulabError, match=r"\[slurm\]: cpus = 0 is out of range: "
+                                            r"allowed a whole number >= 1$"):
+        slurm_settings(parse_executor(f"slurm:file={f}"))
+    with pytest.raises(PendulabError, match=r"missing\.toml"):
+        slurm_settings(parse_executor(f"slurm:file={tmp_path / 'missing.toml'}"))
 
 
 # -- the ROA study on every engine --------------------------------------------------------

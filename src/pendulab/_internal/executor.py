@@ -10,8 +10,10 @@ depend on where or when it runs. :func:`parse_executor` reads the ``--executor``
 * ``dask:ADDRESS`` (a running scheduler, ``tcp://host:8786``) or ``dask:local[:N]``
   (a ``LocalCluster`` of ``N`` = 2 single-threaded worker processes); extra ``dask``;
 * ``slurm:KEY=VALUE,...`` (submitit job arrays; keys ``partition``, ``time`` in
-  minutes, ``mem`` in GB, ``cpus``) or ``slurm:local`` (submitit's local executor, the
-  same code path without a cluster); extra ``slurm``.
+  minutes, ``mem`` in GB, ``cpus``, ``file`` a TOML file of these and more, see
+  :mod:`pendulab._internal.slurm`) or ``slurm:local`` (submitit's local executor, the
+  same code path without a cluster); extra ``slurm``. The units of one wave are
+  submitted as one job array.
 
 :func:`open_executor` gives a :class:`UnitExecutor` (a
 :class:`concurrent.futures.Executor`) and closes the pool or cluster after it.
@@ -22,6 +24,10 @@ that still fails is reported, after every other unit has finished, by one
 units) that carries the results of the others (``.results``) and the
 errors (``.failures``): a caller that stores results as they come (``on_done``) loses
 none.
+
+Each unit's result comes back with its run time, so :class:`UnitsProgress` gives the
+rate per worker and the time left (``map_units(..., progress=...)``). Warnings a unit
+raises in a worker are collected there and raised again here, each distinct one once.
 
 In a worker process (not ``local``) each unit runs after a one-time setup: ``XLA_FLAGS``
 of the submitting process (its device-count flag removed) and ``cpu_devices`` CPU devices
@@ -38,7 +44,8 @@ import contextlib
 import multiprocessing
 import os
 import re
-import threading
+import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,14 +53,14 @@ from typing import Any
 
 from pendulab.errors import PendulabError
 
-__all__ = ["FORMS", "ExecutorSpec", "UnitExecutor", "UnitsFailed", "map_units",
-           "open_executor", "parse_executor"]
+__all__ = ["FORMS", "ExecutorSpec", "UnitExecutor", "UnitsFailed", "UnitsProgress",
+           "map_units", "open_executor", "parse_executor"]
 
 #: The accepted ``--executor`` forms, as error messages list them.
 FORMS = ("local, processes:N, dask:ADDRESS, dask:local[:N], slurm:local or "
-         "slurm:KEY=VALUE,... (keys partition, time, mem, cpus)")
+         "slurm:KEY=VALUE,... (keys partition, time, mem, cpus, file)")
 _MAX_WORKERS = 1024
-_SLURM_KEYS = {"partition": str, "time": int, "mem": int, "cpus": int}
+_SLURM_KEYS = {"partition": str, "time": int, "mem": int, "cpus": int, "file": str}
 _DEVICE_FLAG = re.compile(r"--xla_force_host_platform_device_count=\S*")
 
 
@@ -136,16 +143,33 @@ class _WorkerSetup:
 
 
 @dataclass(frozen=True)
+class _Outcome:
+    """A unit's result as it comes back: the value, its run time [s] where it ran, and
+    the warnings it raised there (category, text) when that was a worker."""
+
+    value: Any
+    seconds: float
+    warned: tuple[tuple[type[Warning], str], ...] = ()
+
+
+@dataclass(frozen=True)
 class _Unit:
     """``fn(*args)`` after the worker's setup: what is sent to a worker."""
 
     fn: Callable[..., Any]
     setup: _WorkerSetup | None
 
-    def __call__(self, *args: Any) -> Any:
-        if self.setup is not None:
-            self.setup.apply()
-        return self.fn(*args)
+    def __call__(self, *args: Any) -> _Outcome:
+        t0 = time.perf_counter()
+        if self.setup is None:  # in this process: warnings reach the caller as usual
+            value = self.fn(*args)
+            return _Outcome(value, time.perf_counter() - t0)
+        self.setup.apply()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            value = self.fn(*args)
+        warned = tuple(dict.fromkeys((w.category, str(w.message)) for w in caught))
+        return _Outcome(value, time.perf_counter() - t0, warned)
 
 
 class _InProcess(cf.Executor):
@@ -160,63 +184,38 @@ class _InProcess(cf.Executor):
         return future
 
 
-def _job_error(job: Any, err: Exception) -> Exception:
-    """submitit's error carries the job's whole traceback; its last line is the job's
-    own error (``ValueError: ...``), which is what a report of the unit should show."""
-    # "... with trace:\n-----\n<traceback>\n-----\nYou can check full logs ..."
-    blocks = re.split(r"^-{5,}$", str(err), flags=re.M)
-    lines = [line.strip() for line in blocks[1].splitlines() if line.strip()] \
-        if len(blocks) >= 3 else []
-    if not lines:
-        return err
-    return RuntimeError(f"job {getattr(job, 'job_id', '?')}: {lines[-1]}")
-
-
-class _Submitit(cf.Executor):
-    """submitit's executor behind ``submit``: one poller thread turns its jobs into
-    :class:`concurrent.futures.Future` objects."""
-
-    def __init__(self, executor: Any, poll_s: float = 0.5) -> None:
-        self._ex, self._poll_s = executor, poll_s
-        self._jobs: list[tuple[Any, cf.Future]] = []
-        self._lock, self._stop = threading.Lock(), threading.Event()
-        self._thread = threading.Thread(target=self._poll, daemon=True)
-        self._thread.start()
-
-    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future:
-        future: cf.Future = cf.Future()
-        job = self._ex.submit(fn, *args, **kwargs)
-        with self._lock:
-            self._jobs.append((job, future))
-        return future
-
-    def _poll(self) -> None:
-        while not self._stop.wait(self._poll_s):
-            with self._lock:
-                finished = [(j, f) for j, f in self._jobs if j.done()]
-                self._jobs = [(j, f) for j, f in self._jobs if not j.done()]
-            for job, future in finished:
-                try:
-                    future.set_result(job.result())
-                except Exception as err:  # submitit re-raises the job's error
-                    future.set_exception(_job_error(job, err))
-
-    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
-        self._stop.set()
-        self._thread.join()
-
-
 class UnitExecutor(cf.Executor):
     """An executor of units: ``inner`` (any :class:`concurrent.futures.Executor`), the
     ``spec`` it came from, ``slots`` (how many units to keep in flight) and ``setup``
     (the worker setup sent with every unit; None in this process)."""
 
     def __init__(self, inner: cf.Executor, spec: ExecutorSpec, slots: int,
-                 setup: _WorkerSetup | None = None) -> None:
+                 setup: _WorkerSetup | None = None,
+                 renew: Callable[[], cf.Executor] | None = None) -> None:
         self.inner, self.spec, self.slots, self.setup = inner, spec, max(1, slots), setup
+        self._renew = renew
+
+    def renew(self) -> bool:
+        """Replace a broken pool (a worker died: it takes no more units) by a new one;
+        False where the engine replaces its own workers (Dask, SLURM) or cannot."""
+        if self._renew is None:
+            return False
+        self.inner.shutdown(wait=False, cancel_futures=True)
+        self.inner = self._renew()
+        return True
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future:
+        """``fn(*args)`` as a unit: its future's result is an outcome (value, run time,
+        warnings), which :func:`map_units` unpacks."""
         return self.inner.submit(_Unit(fn, self.setup), *args, **kwargs)
+
+    def submit_many(self, fn: Callable[..., Any], arg_lists: Sequence[tuple]
+                    ) -> list[cf.Future]:
+        """:meth:`submit` of each argument tuple; on SLURM one job array for them all."""
+        unit = _Unit(fn, self.setup)
+        if hasattr(self.inner, "submit_many"):  # submitit: one job array
+            return self.inner.submit_many(unit, arg_lists)
+        return [self.inner.submit(unit, *args) for args in arg_lists]
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
         self.inner.shutdown(wait, cancel_futures=cancel_futures)
@@ -256,23 +255,6 @@ def _dask(spec: ExecutorSpec) -> Iterator[tuple[cf.Executor, int]]:
 
 
 @contextlib.contextmanager
-def _slurm(spec: ExecutorSpec, log_dir: Path) -> Iterator[tuple[cf.Executor, int]]:
-    submitit = _need("submitit", "slurm", spec)
-    if spec.address == "local":
-        ex = submitit.AutoExecutor(folder=str(log_dir), cluster="local")
-    else:
-        ex = submitit.AutoExecutor(folder=str(log_dir), cluster="slurm")
-        names = {"partition": "slurm_partition", "time": "timeout_min", "mem": "mem_gb",
-                 "cpus": "cpus_per_task"}
-        ex.update_parameters(**{names[k]: v for k, v in spec.slurm})
-    inner = _Submitit(ex)
-    try:
-        yield inner, 64  # the queue decides; bounded so a huge study is not one burst
-    finally:
-        inner.shutdown()
-
-
-@contextlib.contextmanager
 def open_executor(spec: ExecutorSpec | str, *, log_dir: str | Path = "submitit-logs"
                   ) -> Iterator[UnitExecutor]:
     """A :class:`UnitExecutor` for ``spec`` (a spec or its ``--executor`` text); the
@@ -285,11 +267,22 @@ def open_executor(spec: ExecutorSpec | str, *, log_dir: str | Path = "submitit-l
         return
     setup = _worker_setup()
     if spec.kind == "processes":
-        with cf.ProcessPoolExecutor(spec.workers,
-                                    mp_context=multiprocessing.get_context("spawn")) as pool:
-            yield UnitExecutor(pool, spec, spec.workers, setup)
+        def pool() -> cf.Executor:
+            return cf.ProcessPoolExecutor(spec.workers,
+                                          mp_context=multiprocessing.get_context("spawn"))
+
+        ex = UnitExecutor(pool(), spec, spec.workers, setup, renew=pool)
+        try:
+            yield ex
+        finally:
+            ex.shutdown()
         return
-    engine = _dask(spec) if spec.kind == "dask" else _slurm(spec, Path(log_dir))
+    if spec.kind == "dask":
+        engine = _dask(spec)
+    else:
+        from pendulab._internal.slurm import open_slurm
+
+        engine = open_slurm(spec, Path(log_dir), _need("submitit", "slurm", spec))
     with engine as (inner, slots):
         yield UnitExecutor(inner, spec, slots, setup)
 
@@ -307,52 +300,138 @@ def _one_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {' '.join(str(err).split()) or 'no detail'}"
 
 
-def _submit(executor: UnitExecutor, fn: Callable[..., Any], units: Sequence[tuple], i: int,
-            results: dict[int, Any]) -> cf.Future:
-    try:
-        return executor.submit(fn, *units[i])
-    except cf.BrokenExecutor as err:  # a pool whose worker died takes no more units
-        left = {j: _one_line(err) for j in range(len(units)) if j not in results}
-        raise UnitsFailed(f"{executor.spec.text}: the executor broke ({_one_line(err)}) "
-                          f"with {len(left)} of {len(units)} units unfinished", results,
-                          left) from None
+@dataclass(frozen=True)
+class UnitsProgress:
+    """Where a :func:`map_units` run stands, after each finished unit: ``done`` of
+    ``total`` units, ``running`` in flight, ``elapsed`` [s] since the first submission,
+    ``unit_seconds`` the mean run time of a unit where it ran (the workers' own clocks,
+    so queueing and transfer are not in it) and ``workers`` (the executor's slots)."""
+
+    done: int
+    total: int
+    running: int
+    elapsed: float
+    unit_seconds: float
+    workers: int
+
+    @property
+    def rate(self) -> float:
+        """Units finished per second so far, across all workers."""
+        return self.done / self.elapsed if self.elapsed > 0 else 0.0
+
+    @property
+    def eta(self) -> float | None:
+        """Seconds left at the rate so far (None before the first unit)."""
+        return (self.total - self.done) / self.rate if self.rate > 0 else None
+
+    def text(self) -> str:
+        """``"2 running · 3.1 s/unit · 0.6 units/s"``: a progress row's info field."""
+        return (f"{self.running} running · {self.unit_seconds:.3g} s/unit · "
+                f"{self.rate:.3g} units/s")
+
+
+def _rewarn(warned: dict[tuple[type[Warning], str], None]) -> None:
+    for category, text in warned:
+        warnings.warn(text, category, stacklevel=3)
+
+
+class _Run:
+    """One :func:`map_units` call: the units' attempts, results and failures."""
+
+    def __init__(self, executor: UnitExecutor, fn: Callable[..., Any],
+                 units: Sequence[tuple], retries: int,
+                 on_done: Callable[[int, Any], None] | None,
+                 progress: Callable[[UnitsProgress], None] | None) -> None:
+        self.ex, self.fn, self.units, self.retries = executor, fn, units, retries
+        self.on_done, self.on_progress = on_done, progress
+        self.results: dict[int, Any] = {}
+        self.failures: dict[int, str] = {}
+        self.warned: dict[tuple[type[Warning], str], None] = {}
+        self.attempts = [0] * len(units)
+        self.todo = list(range(len(units)))[::-1]  # popped from the end: unit order
+        self.running: dict[cf.Future, int] = {}
+        self.t0, self.busy, self.broken = time.perf_counter(), 0.0, False
+
+    def fill(self) -> None:
+        """Submit the next wave: as many units as there are free slots."""
+        if self.broken:  # a dead worker broke the pool: drain it, then start a new one
+            for future in cf.wait(self.running).done:
+                self.finish(future)
+            if not self.ex.renew():
+                self.fail_all()
+            self.broken = False
+        free = self.ex.slots - len(self.running)
+        batch = [self.todo.pop() for _ in range(min(len(self.todo), free))]
+        if not batch:
+            return
+        for i in batch:
+            self.attempts[i] += 1
+        try:
+            futures = self.ex.submit_many(self.fn, [self.units[i] for i in batch])
+        except cf.BrokenExecutor as err:
+            self.todo.extend(batch[::-1])
+            self.fail_all(err)
+        self.running.update(zip(futures, batch, strict=True))
+
+    def finish(self, future: cf.Future) -> None:
+        """Take a finished future's result (``on_done``, ``progress``) or error."""
+        i = self.running.pop(future)
+        err = future.exception()
+        if err is None:
+            outcome = future.result()
+            self.results[i], self.busy = outcome.value, self.busy + outcome.seconds
+            self.warned.update(dict.fromkeys(outcome.warned))
+            if self.on_done is not None:
+                self.on_done(i, outcome.value)
+            if self.on_progress is not None:
+                self.on_progress(self.progress())
+            return
+        self.broken |= isinstance(err, cf.BrokenExecutor)
+        if self.attempts[i] <= self.retries:
+            self.todo.append(i)
+        else:
+            self.failures[i] = _one_line(err)
+
+    def fail_all(self, err: BaseException | None = None) -> None:
+        """The engine cannot run more units: every unfinished one is reported."""
+        why = f" ({_one_line(err)})" if err is not None else ""
+        left = {j: _one_line(err) if err else "the pool broke"
+                for j in range(len(self.units)) if j not in self.results}
+        raise UnitsFailed(f"{self.ex.spec.text}: the executor broke{why} with {len(left)} "
+                          f"of {len(self.units)} units unfinished", self.results, left)
+
+    def progress(self) -> UnitsProgress:
+        return UnitsProgress(len(self.results), len(self.units), len(self.running),
+                             time.perf_counter() - self.t0,
+                             self.busy / max(len(self.results), 1), self.ex.slots)
 
 
 def map_units(executor: UnitExecutor, fn: Callable[..., Any], units: Sequence[tuple],
               *, retries: int = 2, on_done: Callable[[int, Any], None] | None = None,
-              name: Callable[[int], str] = lambda i: f"unit {i}") -> list[Any]:
+              name: Callable[[int], str] = lambda i: f"unit {i}",
+              progress: Callable[[UnitsProgress], None] | None = None) -> list[Any]:
     """``[fn(*units[0]), fn(*units[1]), ...]`` run on ``executor``, in unit order.
 
-    At most ``executor.slots`` units are in flight at once. ``on_done(i, result)`` runs
-    here, in completion order, as each unit finishes (to store it at once). A unit that
-    raises is resubmitted up to ``retries`` times; if any still fails, every other unit
-    is finished first and then :class:`UnitsFailed` is raised: one line naming the
-    failed units (``name(i)``) with their last error.
+    At most ``executor.slots`` units are in flight at once; each wave of submissions is
+    one call (one job array on SLURM). ``on_done(i, result)`` runs here, in completion
+    order, as each unit finishes (to store it at once); so does ``progress`` (a
+    :class:`UnitsProgress`). A unit that raises is resubmitted up to ``retries`` times.
+    A unit whose worker process died counts an attempt too (so does every unit in
+    flight on a process pool at that moment), and the pool is replaced by a new one.
+    If any unit still fails, every other unit is finished first and then
+    :class:`UnitsFailed` is raised: one line naming the failed units (``name(i)``) with
+    their last error. Warnings raised in workers are raised here, each distinct one
+    once, after the units are done.
     """
-    results: dict[int, Any] = {}
-    failures: dict[int, str] = {}
-    attempts = [0] * len(units)
-    todo = list(range(len(units)))[::-1]  # popped from the end: unit order
-    running: dict[cf.Future, int] = {}
-    while todo or running:
-        while todo and len(running) < executor.slots:
-            i = todo.pop()
-            attempts[i] += 1
-            running[_submit(executor, fn, units, i, results)] = i
-        finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+    run = _Run(executor, fn, units, retries, on_done, progress)
+    while run.todo or run.running:
+        run.fill()
+        finished, _ = cf.wait(run.running, return_when=cf.FIRST_COMPLETED)
         for future in finished:
-            i = running.pop(future)
-            err = future.exception()
-            if err is None:
-                results[i] = future.result()
-                if on_done is not None:
-                    on_done(i, results[i])
-            elif attempts[i] <= retries:
-                todo.append(i)
-            else:
-                failures[i] = _one_line(err)
-    if failures:
-        listed = "; ".join(f"{name(i)} ({failures[i]})" for i in sorted(failures))
-        raise UnitsFailed(f"{len(failures)} of {len(units)} units failed after "
-                          f"{retries + 1} attempts: {listed}", results, failures)
-    return [results[i] for i in range(len(units))]
+            run.finish(future)
+    _rewarn(run.warned)
+    if run.failures:
+        listed = "; ".join(f"{name(i)} ({run.failures[i]})" for i in sorted(run.failures))
+        raise UnitsFailed(f"{len(run.failures)} of {len(units)} units failed after "
+                          f"{retries + 1} attempts: {listed}", run.results, run.failures)
+    return [run.results[i] for i in range(len(units))]
