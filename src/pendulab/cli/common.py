@@ -13,11 +13,17 @@ import typer
 
 from pendulab._internal.validate import parse_floats
 
-__all__ = ["ParamsOption", "load_params", "named_controllers", "parse_floats",
-           "resolve_controller"]
+__all__ = ["EXECUTOR_HELP", "ExecutorOption", "ParamsOption", "load_params",
+           "named_controllers", "parse_floats", "resolve_controller"]
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
                                                     "(default: the paper's table).")]
+#: ``--executor``'s help: where a command's independent units run (docs/scale-out.md).
+EXECUTOR_HELP = ("Where the independent units run: local (here, in order) | processes:N | "
+                 "dask:ADDRESS | dask:local[:N] | slurm:local | "
+                 "slurm:partition=P,time=MIN,mem=GB,cpus=C,file=F.toml. The same result on "
+                 "every one. See docs/scale-out.md.")
+ExecutorOption = Annotated[str, typer.Option("--executor", help=EXECUTOR_HELP)]
 
 
 def load_params(path: Path | None):

@@ -20,12 +20,14 @@ from typing import Annotated, Any
 
 import typer
 
+from pendulab.cli.common import EXECUTOR_HELP
+
 __all__ = ["NOT_CONVERGED_EXIT", "OPTION_NAMES", "RESUME_OPTIONS", "parse_angle",
            "parse_randomize", "train_cmd"]
 
 #: Options that --resume accepts besides the folder (all others come from config.toml).
 RESUME_OPTIONS = ("--episodes", "--progress/--no-progress", "--devices",
-                  "--require-converged")
+                  "--require-converged", "--executor")
 #: Exit code of ``--require-converged`` when a seed did not converge.
 NOT_CONVERGED_EXIT = 3
 
@@ -73,6 +75,9 @@ _Devices = Annotated[int | None, typer.Option(
                    ]
 _Progress = Annotated[bool, typer.Option(
     "--progress/--no-progress", help="Show a live progress bar per seed.")]
+_Executor = Annotated[str, typer.Option(
+    help=EXECUTOR_HELP + " Here a unit is a part of the seeds (about seeds / workers of "
+    "them); an interrupted run continues with --resume FOLDER --executor ...")]
 _RequireConverged = Annotated[bool, typer.Option(
     "--require-converged",
     help="For scripts: exit with code 3 (after writing every output) if a seed did "
@@ -133,6 +138,7 @@ def train_cmd(
     devices: _Devices = None,
     progress: _Progress = True,
     require_converged: _RequireConverged = False,
+    executor: _Executor = "local",
 ) -> None:
     """Train controllers with REINFORCE (paper Algorithm 1) and export them as policy files.
 
@@ -148,20 +154,35 @@ def train_cmd(
                 "tap_rate": tap_rate, "tap_angle": tap_angle, "reward_x": reward_x,
                 "reward_alpha": reward_alpha,
                 "reward_voltage": reward_voltage, "symmetry": symmetry}
+    from pendulab._internal.executor import parse_executor
+    from pendulab.errors import PendulabError
+
+    spec = parse_executor(executor)
+    if spec.kind != "local" and devices is not None:
+        raise PendulabError(f"--devices = {devices} is out of range with --executor "
+                            f"{spec.text}: allowed none (each worker trains its part on "
+                            "one CPU device)")
     if resume is not None:
         folder, run = resume, _resumed(resume, preset, settings, out, devices)
     else:
         folder, run = _new_run(preset, settings, out, devices)
-    _run(folder, partial(run, progress=progress, devices=devices), require_converged)
+    _run(folder, partial(run, progress=progress, devices=devices), require_converged, spec)
 
 
-def _run(folder: Path, run, require_converged: bool) -> None:
+def _run(folder: Path, run, require_converged: bool, spec) -> None:
     """Run, report, and exit 3 if a seed did not converge with --require-converged."""
+    from pendulab._internal.executor import open_executor
+
     try:
-        result = run()
+        if spec.kind == "local":
+            result = run()
+        else:
+            with open_executor(spec, log_dir=folder / "submitit") as ex:
+                result = run(executor=ex)
     except KeyboardInterrupt:
         typer.echo(f"interrupted; the last checkpoint is in {folder}: continue with "
-                   f"pendulab train --resume {folder}", err=True)
+                   f"pendulab train --resume {folder}"
+                   + ("" if spec.kind == "local" else f" --executor {spec.text}"), err=True)
         raise typer.Exit(130) from None
     _report(result)
     if require_converged and result.not_converged:
