@@ -9,6 +9,7 @@ import csv
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,6 +167,33 @@ def test_a_comparison_resumes_and_judges_each_unit_once(tiny, tmp_path):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(PendulabError, match=r"other settings \(seeds differ\)"):
         compare(dataclasses.replace(cfg, seeds=(0,)), out)
+
+
+def test_a_comparison_on_an_executor_gives_the_same_results(tiny, tmp_path, here_executor):
+    """REINFORCE seeds as parts, judgements as units after every recipe is trained; the
+    units, aggregate and tables are those of the one-process run (times aside)."""
+    cfg = CompareConfig(recipes=("tiny", "lqr"), models=("lab",), seeds=(0, 1),
+                        judge=JudgeSettings(tap_bound=False))
+    tiny.append("tiny/lab/seed1")  # the fake judge interrupts only its first call
+    ref = compare(cfg, tmp_path / "local")
+    got = compare(cfg, tmp_path / "units", executor=here_executor())
+    assert tiny[1:] == ["tiny/lab/seed0", "tiny/lab/seed1", "lqr/lab"] * 2
+
+    def timeless(x):
+        """JSON text without the measured times and the folders (NaN == NaN there)."""
+        def strip(v):
+            if isinstance(v, dict):
+                return {k: strip(w) for k, w in v.items() if "wall" not in k
+                        and k != "policy"}
+            return [strip(w) for w in v] if isinstance(v, list) else v
+        return json.dumps(strip(x), sort_keys=True)
+
+    assert timeless(got.units) == timeless(ref.units)
+    assert timeless(got.aggregate) == timeless(ref.aggregate)
+    for u, v in zip(ref.units, got.units, strict=True):
+        assert Path(u["policy"]).read_bytes() == Path(v["policy"]).read_bytes()
+    again = compare(cfg, tmp_path / "units", executor=here_executor())  # all stored
+    assert len(tiny) == 7 and timeless(again.aggregate) == timeless(ref.aggregate)
 
 
 def test_recipes_that_cannot_run_here_are_skipped_in_one_line(monkeypatch, tmp_path):

@@ -9,35 +9,19 @@ parts path in this process (a fake executor), so they cost no worker start-up.""
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 from pathlib import Path
 
 import pytest
 
 import pendulab.train as T
-from pendulab._internal.executor import ExecutorSpec, UnitExecutor, UnitsFailed, open_executor
+from pendulab._internal.executor import UnitsFailed, open_executor
 from pendulab.cli import main
 from pendulab.errors import PendulabError
 from pendulab.train import distributed as D
 
 CFG = T.TrainConfig(model="lab", seeds=(0, 2, 5), horizon=200, window=20, threshold=120.0,
                     max_episodes=300, lr=5e-3, checkpoint_every=100)
-
-
-class _Here(cf.Executor):
-    def submit(self, fn, /, *args, **kwargs):
-        future = cf.Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except Exception as err:
-            future.set_exception(err)
-        return future
-
-
-def _fake(slots: int = 2) -> UnitExecutor:
-    """The parts path (a non-local kind) run in this process."""
-    return UnitExecutor(_Here(), ExecutorSpec("processes", slots, text="here:2"), slots)
 
 
 def _rows(out: Path) -> list[list[str]]:
@@ -84,7 +68,8 @@ def test_parts_on_a_spawn_pool_give_the_one_process_run(ref, tmp_path):
     assert T.resume(tmp_path / "pool").status == "complete"
 
 
-def test_a_failed_part_is_kept_out_and_the_rerun_trains_only_it(ref, tmp_path, monkeypatch):
+def test_a_failed_part_is_kept_out_and_the_rerun_trains_only_it(ref, tmp_path, monkeypatch,
+                                                                here_executor):
     real, calls = D.train_part, []
 
     def failing(cfg, state):
@@ -96,46 +81,47 @@ def test_a_failed_part_is_kept_out_and_the_rerun_trains_only_it(ref, tmp_path, m
     out = tmp_path / "run"
     with pytest.raises(UnitsFailed, match=r"^1 of 2 units failed after 3 attempts: seeds 5 "
                                           r"\(RuntimeError: node lost\)$"):
-        T.train(CFG, out, executor=_fake())
+        T.train(CFG, out, executor=here_executor())
     assert [p.name for p in (out / D.PARTS).iterdir()] == ["part-000.npz"]
     with pytest.raises(PendulabError, match="already holds a training run"):
-        T.train(CFG, out, executor=_fake())
+        T.train(CFG, out, executor=here_executor())
 
     def counting(cfg, state):
         calls.append(cfg.seeds)
         return real(cfg, state)
 
     monkeypatch.setattr(D, "train_part", counting)
-    T.resume(out, executor=_fake())
+    T.resume(out, executor=here_executor())
     assert calls == [(5,)]
     _same_run(ref, out)
 
 
-def test_a_truncated_part_is_reported_and_trained_again(ref, tmp_path, monkeypatch):
+def test_a_truncated_part_is_reported_and_trained_again(ref, tmp_path, monkeypatch,
+                                                        here_executor):
     out = tmp_path / "run"
     monkeypatch.setattr(D, "_merge", lambda *a: pytest.skip("unreachable"))
     with pytest.raises(pytest.skip.Exception):
-        T.train(CFG, out, executor=_fake())
+        T.train(CFG, out, executor=here_executor())
     monkeypatch.undo()
     part = out / D.PARTS / "part-001.npz"
     part.write_bytes(part.read_bytes()[: part.stat().st_size // 2])  # a truncated copy
     with pytest.warns(UserWarning, match=r"part-001\.npz: .*training that part again"):
-        T.resume(out, executor=_fake())
+        T.resume(out, executor=here_executor())
     _same_run(ref, out)
 
 
-def test_a_diverging_part_stops_the_run_without_policies(tmp_path):
+def test_a_diverging_part_stops_the_run_without_policies(tmp_path, here_executor):
     out = tmp_path / "lr"
     with pytest.raises(T.TrainingDiverged, match=r"non-finite .* in seed 0 at episode \d+"):
-        T.train(CFG.replace(lr=1e10), out, executor=_fake())
+        T.train(CFG.replace(lr=1e10), out, executor=here_executor())
     assert json.loads((out / "summary.json").read_text())["status"] == "diverged"
     assert not list(out.glob("policy-*"))
 
 
-def test_executor_options_are_checked(tmp_path, capsys):
+def test_executor_options_are_checked(tmp_path, capsys, here_executor):
     with pytest.raises(PendulabError, match=r"^train: devices = 2 is out of range with "
                                             r"executor here:2: allowed None"):
-        T.train(CFG, tmp_path / "a", executor=_fake(), devices=2)
+        T.train(CFG, tmp_path / "a", executor=here_executor(), devices=2)
     assert main(["train", "--executor", "threads", "--out", str(tmp_path / "b")]) == 2
     assert "--executor = 'threads' is out of range" in capsys.readouterr().err
     assert main(["train", "--executor", "processes:2", "--devices", "2", "--out",

@@ -17,7 +17,7 @@ from typing import Annotated
 
 import typer
 
-from pendulab.cli.common import ParamsOption, load_params
+from pendulab.cli.common import ExecutorOption, ParamsOption, load_params
 
 __all__ = ["compare_cmd"]
 
@@ -47,6 +47,7 @@ def compare_cmd(
     progress: Annotated[bool, typer.Option(help="Training progress bars on stderr.")
                         ] = False,
     params: ParamsOption = None,
+    executor: ExecutorOption = "local",
 ) -> None:
     """Train every recipe on every model for every seed, judge each controller on the
     virtual lab's +/-14 deg tap protocol (both calibrations), the cross-evaluation,
@@ -54,7 +55,8 @@ def compare_cmd(
     probability of improvement).
 
     Writes report.md, results.json, results.csv and figures into --out. With --params,
-    the recipes train and the controllers are judged on that plant.
+    the recipes train and the controllers are judged on that plant. With --executor,
+    the REINFORCE seeds and the judgements run on its workers (the same results).
     """
     from pendulab.compare import CompareConfig, compare
     from pendulab.compare.config import changed_params, parse_seeds
@@ -70,8 +72,12 @@ def compare_cmd(
                         models=tuple(model or ("lab",)), seeds=chosen, quick=quick,
                         max_episodes=episodes, ppo_timesteps=ppo_timesteps,
                         params=plant).resolved()
-    result = compare(cfg, out, progress=progress,
-                     log=lambda line: print(f"compare: {line}", file=sys.stderr, flush=True))
+    from pendulab._internal.executor import open_executor, parse_executor
+
+    spec = parse_executor(executor)
+    with open_executor(spec, log_dir=out / "submitit") as ex:
+        result = compare(cfg, out, progress=progress, executor=ex, log=lambda line: print(
+            f"compare: {line}", file=sys.stderr, flush=True))
     agg = result.aggregate
     for r in agg["recipes"]:
         e = agg["table"][r]["energy_survived"]["all"]

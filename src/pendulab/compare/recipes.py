@@ -127,8 +127,8 @@ def _final_policy(folder: Path, cfg, index: int, seed: int) -> Path:
 
 
 def _train_reinforce(recipe: str, model: str, seeds: tuple[int, ...], folder: Path,
-                     episode_limit: int | None, progress: bool, params: dict[str, float]
-                     ) -> list[Trained]:
+                     episode_limit: int | None, progress: bool, params: dict[str, float],
+                     executor: Any = None) -> list[Trained]:
     cfg = _reinforce_config(recipe, model, seeds, episode_limit, params)
     summary = _summary(folder)
     status = None if summary is None else summary.get("status")
@@ -141,9 +141,9 @@ def _train_reinforce(recipe: str, model: str, seeds: tuple[int, ...], folder: Pa
                 if load_config(folder) != cfg:
                     raise PendulabError(f"compare: {folder} holds a training run of other "
                                         "settings (the recipe changed?); use another --out")
-                resume(folder, progress=progress)
+                resume(folder, progress=progress, executor=executor)
             else:
-                train(cfg, folder, progress=progress)
+                train(cfg, folder, progress=progress, executor=executor)
         except TrainingDiverged as err:
             return [Trained(_name(recipe, model, s), recipe, model, s, "reinforce", None,
                             False, None, None, str(err)) for s in seeds]
@@ -244,7 +244,8 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
                  episode_limit: int | None = None, timestep_limit: int | None = None,
                  progress: bool = False, preset: str = "quanser-ip02", quick: bool = False,
                  skip: Callable[[str], None] | None = None,
-                 params: dict[str, float] | None = None) -> list[Trained]:
+                 params: dict[str, float] | None = None, executor: Any = None
+                 ) -> list[Trained]:
     """The controllers of ``recipe`` on ``model`` (every seed; one for a design).
 
     Parameters
@@ -270,6 +271,9 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
     params
         The nominal plant: name -> value where it differs from the paper's table (None
         or empty: the table), for every recipe.
+    executor
+        A :class:`~pendulab._internal.executor.UnitExecutor` the REINFORCE seeds train
+        on (:mod:`pendulab.train.distributed`); None: in this process.
 
     Returns
     -------
@@ -281,7 +285,7 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
     params = dict(params or {})
     if recipe in PRESETS:
         return _train_reinforce(recipe, model, tuple(seeds), folder, episode_limit,
-                                progress, params)
+                                progress, params, executor)
     if recipe == "ppo":
         reason = ppo_available()
         if reason is not None:

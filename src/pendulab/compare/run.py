@@ -29,8 +29,9 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from pendulab._internal.executor import map_units
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.jsonfile import read_json
 from pendulab._internal.lock import RunLock
@@ -45,7 +46,10 @@ from pendulab.stats import interval_estimate, probability_of_improvement
 from pendulab.train.config import PRESETS
 from pendulab.virtual_lab.config import parse_taps
 
-__all__ = ["aggregate_units", "compare", "unit_metrics"]
+if TYPE_CHECKING:
+    from pendulab._internal.executor import UnitExecutor
+
+__all__ = ["aggregate_units", "compare", "judge_unit", "unit_metrics"]
 
 _MAX_JSON = 64 * 2**20
 Log = Callable[[str], None]
@@ -85,28 +89,71 @@ def unit_metrics(t: Trained, judgement: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _judged(out: Path, t: Trained, cfg: CompareConfig, log: Log) -> dict[str, Any]:
-    """The unit's judgement: from ``judge/<unit>.json`` when its policy is unchanged."""
-    path = out / "judge" / (t.unit.replace("/", "-") + ".json")
-    digest = _digest(t.policy)
+def _judge_path(out: Path, t: Trained) -> Path:
+    return out / "judge" / (t.unit.replace("/", "-") + ".json")
+
+
+def _stored(out: Path, t: Trained) -> dict[str, Any] | None:
+    """The unit's row from ``judge/<unit>.json`` when its policy is unchanged."""
+    path = _judge_path(out, t)
     if path.exists():
         stored = _read(path)
-        if stored.get("policy_sha256") == digest:
+        if stored.get("policy_sha256") == _digest(t.policy):
             return {**t.to_dict(), "metrics": unit_metrics(t, stored["judgement"]),
                     "judge_wall_s": stored.get("judge_wall_s")}
+    return None
+
+
+def judge_unit(policy: Policy | None, unit: str, note: str, cfg: CompareConfig
+               ) -> tuple[dict[str, Any], float]:
+    """One controller's judgement and its time [s] (a unit of an executor; ``policy``
+    None: training failed, ``note`` says why)."""
     t0 = time.perf_counter()
-    if t.policy is None:
+    if policy is None:
         judgement = failed_judgement(cfg.eval_models)
-        judgement["notes"] = [t.note]
+        judgement["notes"] = [note]
     else:
-        judgement = judge(Policy.load(t.policy), t.unit, cfg.settings, cfg.eval_models,
-                          params=cfg.plant)
-    wall = time.perf_counter() - t0
-    _write_json(path, {"unit": t.to_dict(), "policy_sha256": digest,
-                       "judgement": judgement, "judge_wall_s": wall})
+        judgement = judge(policy, unit, cfg.settings, cfg.eval_models, params=cfg.plant)
+    return judgement, time.perf_counter() - t0
+
+
+def _keep(out: Path, t: Trained, judgement: dict[str, Any], wall: float, log: Log
+          ) -> dict[str, Any]:
+    _write_json(_judge_path(out, t), {"unit": t.to_dict(), "policy_sha256": _digest(t.policy),
+                                      "judgement": judgement, "judge_wall_s": wall})
     log(f"judged {t.unit} in {wall:.1f} s")
     return {**t.to_dict(), "metrics": unit_metrics(t, plain(judgement)),
             "judge_wall_s": wall}
+
+
+def _judge_args(t: Trained, cfg: CompareConfig) -> tuple:
+    return (None if t.policy is None else Policy.load(t.policy), t.unit, t.note, cfg)
+
+
+def _judged(out: Path, t: Trained, cfg: CompareConfig, log: Log) -> dict[str, Any]:
+    """The unit's judgement: from ``judge/<unit>.json`` when its policy is unchanged."""
+    stored = _stored(out, t)
+    if stored is not None:
+        return stored
+    return _keep(out, t, *judge_unit(*_judge_args(t, cfg)), log)
+
+
+def _judged_on(executor: UnitExecutor, out: Path, trained: list[Trained],
+               cfg: CompareConfig, log: Log) -> list[dict[str, Any]]:
+    """Every unit's judgement, those not stored run on ``executor`` (each kept as it
+    arrives), in unit order."""
+    rows: dict[int, dict[str, Any]] = {}
+    for i, t in enumerate(trained):
+        if (stored := _stored(out, t)) is not None:
+            rows[i] = stored
+    todo = [i for i in range(len(trained)) if i not in rows]
+
+    def keep(j: int, result: tuple[dict[str, Any], float]) -> None:
+        rows[todo[j]] = _keep(out, trained[todo[j]], *result, log)
+
+    map_units(executor, judge_unit, [_judge_args(trained[i], cfg) for i in todo],
+              on_done=keep, name=lambda j: f"judging {trained[todo[j]].unit}")
+    return [rows[i] for i in range(len(trained))]
 
 
 def _bound(out: Path, cfg: CompareConfig, log: Log) -> dict[str, Any]:
@@ -149,7 +196,7 @@ def aggregate_units(units: list[dict[str, Any]], cfg: CompareConfig) -> dict[str
 
 
 def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
-            log: Log | None = None) -> CompareResult:
+            log: Log | None = None, executor: UnitExecutor | None = None) -> CompareResult:
     """Train, judge, aggregate and report every recipe of ``cfg`` into ``out_dir``.
 
     Parameters
@@ -163,6 +210,12 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
         Training progress rows on stderr.
     log : callable, optional
         ``log(line)`` after each step (a judged unit, a recipe skipped).
+    executor : UnitExecutor, optional
+        Where the independent work runs (:mod:`pendulab._internal.executor`): other
+        than ``local``, each REINFORCE recipe's seeds train as parts on it
+        (:mod:`pendulab.train.distributed`), and, once every recipe is trained, every
+        controller not yet judged is one unit. PPO seeds and the LQR designs run here.
+        The results are those of the one-process run.
 
     Returns
     -------
@@ -181,18 +234,25 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
     with RunLock(out, "comparison"):
         _check_settings(out, cfg)
         bound = _bound(out, cfg, say)
-        units = []
+        if executor is not None and executor.spec.kind == "local":
+            executor = None  # today's path: each recipe judged as soon as it is trained
+        units, pending = [], []
         for recipe in cfg.recipes:
             for model in recipe_models(recipe, cfg.models):
                 trained = train_recipe(recipe, model, cfg.seeds, out / "train",
                                        episode_limit=cfg.episode_limit,
                                        timestep_limit=cfg.timestep_limit,
                                        progress=progress, preset=cfg.settings.preset,
-                                       quick=cfg.quick, skip=skip, params=cfg.params)
+                                       quick=cfg.quick, skip=skip, params=cfg.params,
+                                       executor=executor)
                 say(f"{recipe} on {model}: {len(trained)} controller(s)")
-                units += [_judged(out, t, cfg, say) for t in trained]
+                if executor is None:
+                    units += [_judged(out, t, cfg, say) for t in trained]
+                pending += trained
                 if not trained and recipe not in PRESETS:
                     break          # skipped (no sb3, no module): on every model alike
+        if executor is not None:
+            units = _judged_on(executor, out, pending, cfg, say)
         result = CompareResult(out, cfg, units, aggregate_units(units, cfg), bound,
                                skipped)
         result.wall_time_s = time.perf_counter() - t0
