@@ -23,6 +23,7 @@ import typer
 
 from pendulab._internal.lock import RunLock
 from pendulab._internal.progress import ProgressRows
+from pendulab.cli.common import EXECUTOR_HELP
 from pendulab.errors import PendulabError
 from pendulab.stats import interval
 
@@ -190,9 +191,7 @@ _Progress = Annotated[bool, typer.Option(
     "--progress/--no-progress", help="Show a live progress bar.")]
 _Plot = Annotated[bool, typer.Option("--plot/--no-plot", help="Draw roa.png.")]
 _Executor = Annotated[str, typer.Option(
-    help="Where the chunks run: local (here, in order) | processes:N | dask:ADDRESS | "
-         "dask:local[:N] | slurm:local | slurm:partition=P,time=MIN,mem=GB,cpus=C. Same "
-         "result on every one; not for --method adaptive. See docs/scale-out.md.")]
+    help=EXECUTOR_HELP + " Here a unit is one chunk; not for --method adaptive.")]
 
 
 def roa_cmd(

@@ -5,7 +5,9 @@
 the methods (relative mean square errors and timings) and draws the grid of all 12
 parameters. ``global`` ranks the parameters of one or more closed loops by their DGSM
 bound on the total Sobol index (:mod:`pendulab.sensitivity.dgsm`), validated by SALib's
-total indices.
+total indices. Its ``--executor`` runs the closed-loop runs on a process pool, a Dask
+cluster or SLURM (:mod:`pendulab._internal.executor`, docs/scale-out.md), in units of
+1024 points of the one sample, with the same files as in this process.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Annotated, Any
 
 import typer
 
+from pendulab.cli.common import EXECUTOR_HELP
 from pendulab.errors import PendulabError
 
 __all__ = ["global_cmd", "local_cmd", "sensitivity_app"]
@@ -149,6 +152,11 @@ def _write_npz(result: Any, path: Path) -> None:
                                        method=np.array(result.method)))
 
 
+_Executor = Annotated[str, typer.Option(
+    help=EXECUTOR_HELP + " Here a unit is 1024 points of the one sample (every system's "
+    "at once).")]
+
+
 @sensitivity_app.command("global")
 def global_cmd(
     controller: Annotated[list[str] | None, typer.Option(
@@ -184,13 +192,14 @@ def global_cmd(
     progress: Annotated[bool, typer.Option("--progress/--no-progress",
                                            help="Show a progress bar.")] = True,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("sensitivity-global"),
+    executor: _Executor = "local",
 ) -> None:
     """DGSM ranking of the 12 parameters (paper section 4.2, Table tab:sensitivity_rankings)."""
     from pendulab.cli.common import load_params, parse_floats
     from pendulab.sensitivity import dgsm
 
-    controllers, models = _check_global(controller, model, label, samples, sobol_samples,
-                                        bootstrap, relative, rank_by, seed)
+    spec, controllers, models = _check_global(executor, controller, model, label, samples,
+                                              sobol_samples, bootstrap, relative, rank_by, seed)
     _check_out(out)
     _plan_global(len(controllers), horizon, h, samples, sobol_samples, bootstrap)
     p = load_params(params)
@@ -198,7 +207,7 @@ def global_cmd(
                                        where="--box")
     z0 = parse_floats(x0, "--x0", (4,))
     systems = _systems(controllers, models, label, p, z0, horizon, h)
-    results, sobols = _run_systems(systems, the_box, samples=samples,
+    results, sobols = _run_systems(systems, the_box, spec, out, samples=samples,
                                    sobol_samples=sobol_samples, bootstrap=bootstrap,
                                    seed=seed, progress=progress)
     settings = {"x0": z0, "horizon": horizon, "h": h, "samples": samples,
@@ -212,16 +221,19 @@ def global_cmd(
                f"({len(rankings)} systems)")
 
 
-def _check_global(controller: list[str] | None, model: list[str] | None,
+def _check_global(executor: str, controller: list[str] | None, model: list[str] | None,
                   label: list[str] | None, samples: int, sobol_samples: int, bootstrap: int,
-                  relative: float, rank_by: str, seed: int) -> tuple[list[str], list[str]]:
+                  relative: float, rank_by: str, seed: int
+                  ) -> tuple[Any, list[str], list[str]]:
     """Every option of ``global`` that can be checked before any run; returns the
-    controllers and one model per controller."""
+    executor's spec, the controllers and one model per controller."""
+    from pendulab._internal.executor import parse_executor
     from pendulab._internal.validate import check_choice, check_integer, check_number, check_seed
     from pendulab.models import STATE_NAMES
     from pendulab.sensitivity.limits import MAX_BOOTSTRAP, MAX_SAMPLES
     from pendulab.sensitivity.sobol import check_base_sample
 
+    spec = parse_executor(executor)
     controllers = controller or ["zero"]
     models = model or ["lab"]
     if len(models) not in (1, len(controllers)):
@@ -236,7 +248,7 @@ def _check_global(controller: list[str] | None, model: list[str] | None,
     check_integer("", "--bootstrap", bootstrap, low=1, high=MAX_BOOTSTRAP)
     check_number("", "--relative", relative, low=0.0, high=1.0, high_open=True)
     check_seed("", seed, "--seed")
-    return controllers, models * len(controllers) if len(models) == 1 else models
+    return spec, controllers, models * len(controllers) if len(models) == 1 else models
 
 
 def _plan_global(systems: int, horizon: float, h: float, samples: int, sobol_samples: int,
@@ -272,15 +284,19 @@ def _systems(controllers: list[str], models: list[str], label: list[str] | None,
     return systems
 
 
-def _run_systems(systems: list[tuple[str, Any]], box: Any, *, samples: int,
-                 sobol_samples: int, bootstrap: int, seed: int, progress: bool
+def _run_systems(systems: list[tuple[str, Any]], box: Any, spec: Any, out: Path, *,
+                 samples: int, sobol_samples: int, bootstrap: int, seed: int, progress: bool
                  ) -> tuple[list[Any], list[Any]]:
     """The DGSM (and SALib's indices, unless ``sobol_samples`` is 0) of every system,
-    under one progress bar per system."""
+    under one progress bar per system; here, one system after the other, unless the
+    executor ``spec`` is not ``local`` (:func:`_run_on`)."""
     from pendulab._internal.progress import ProgressRows
     from pendulab.params import NAMES
     from pendulab.sensitivity import dgsm
 
+    if spec.kind != "local":
+        return _run_on(spec, out, systems, box, samples=samples, sobol_samples=sobol_samples,
+                       bootstrap=bootstrap, seed=seed, progress=progress)
     per_system = samples + sobol_samples * (len(NAMES) + 2)
     results, sobols = [], []
     with ProgressRows(progress, label_width=24, transient=True) as bar:
@@ -292,4 +308,28 @@ def _run_systems(systems: list[tuple[str, Any]], box: Any, *, samples: int,
                                                    progress=step))
             sobols.append(dgsm.sobol_total(sys, box, sobol_samples, seed=seed,
                                            progress=step) if sobol_samples else None)
+    return results, sobols
+
+
+def _run_on(spec: Any, out: Path, systems: list[tuple[str, Any]], box: Any, *, samples: int,
+            sobol_samples: int, bootstrap: int, seed: int, progress: bool
+            ) -> tuple[list[Any], list[Any]]:
+    """:func:`_run_systems` on the executor ``spec``: the DGSM blocks of every system are
+    its units at once, then SALib's runs system by system (their samples are large:
+    one at a time in memory, as in process)."""
+    from pendulab._internal.executor import open_executor
+    from pendulab._internal.progress import ProgressRows
+    from pendulab.params import NAMES
+    from pendulab.sensitivity import dgsm
+
+    per_system = samples + sobol_samples * (len(NAMES) + 2)
+    with (open_executor(spec, log_dir=out / "submitit") as ex,
+          ProgressRows(progress, label_width=24, transient=True) as bar):
+        tasks = [bar.add(name[:24], per_system, "runs") for name, _ in systems]
+        results = dgsm.global_sensitivities(
+            systems, box, samples=samples, seed=seed, n_bootstrap=bootstrap, executor=ex,
+            progress=lambda i, k: bar.advance(tasks[i], k))
+        sobols = [dgsm.sobol_total(sys, box, sobol_samples, seed=seed, executor=ex,
+                                   progress=lambda k, t=t: bar.advance(t, k))
+                  if sobol_samples else None for (_, sys), t in zip(systems, tasks, strict=True)]
     return results, sobols

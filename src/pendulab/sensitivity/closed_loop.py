@@ -8,11 +8,19 @@ trajectory from a fixed initial condition (the paper's "l2 cost"),
 simulated exactly as :func:`pendulab.simulation.simulate` (same ``control_step``,
 integrator and step). The derivatives ``dY_j/dp_k`` are exact: forward-mode AD through
 the simulation, 12 tangents.
+
+With an ``executor`` (:mod:`pendulab._internal.executor`) the sample is cut into units
+of :data:`CHUNK` points, exactly the batches :meth:`ClosedLoop.evaluate` compiles (the
+last padded the same way): XLA's numbers change in the last bits with the batch shape,
+so a smaller unit would not reproduce the in-process results. The sample is drawn once,
+here; each unit gets its slice, and the slices come back in block order
+(:func:`evaluate_on`, :func:`global_sensitivities`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import pickle
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
@@ -22,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pendulab._internal.budget import check_memory
+from pendulab._internal.executor import UnitExecutor, UnitsFailed, map_units
 from pendulab._internal.validate import check_integer, check_positive, check_state
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
@@ -40,7 +49,12 @@ from pendulab.sensitivity.estimator import (
 from pendulab.sensitivity.limits import MAX_SAMPLES, check_horizon, global_bytes
 from pendulab.simulation import DEFAULT_H, DEFAULT_VOLTAGE_LIMIT, control_step
 
-__all__ = ["ClosedLoop", "GlobalSensitivity", "closed_loop", "global_sensitivity"]
+__all__ = ["CHUNK", "ClosedLoop", "GlobalSensitivity", "closed_loop", "evaluate_block",
+           "evaluate_on", "global_sensitivities", "global_sensitivity"]
+
+#: Parameter sets per compiled call of :meth:`ClosedLoop.evaluate`, and per unit of an
+#: executor: the same batches, so a unit gives the in-process numbers bit for bit.
+CHUNK = 1024
 
 
 def _l2_norms(model, controller, p_vec, z0, *, n, substeps, h, integrator, limit):
@@ -86,6 +100,22 @@ def _padded(P: np.ndarray, chunk: int):
         yield block, block.shape[0] - pad
 
 
+def _block_values(kernel, block: np.ndarray, keep: int, z0, controller: Policy,
+                  with_grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """``Y`` (and ``dY/dp``) of the first ``keep`` rows of one padded block."""
+    out = kernel(jnp.asarray(block), z0, controller)
+    y, g = (out if with_grad else (out, None))
+    return np.asarray(y)[:keep], (np.asarray(g)[:keep] if with_grad else None)
+
+
+def _parameter_sets(where: str, P: Any) -> np.ndarray:
+    P = np.asarray(P, dtype=float)
+    if P.ndim != 2 or P.shape[1] != len(NAMES):
+        raise PendulabError(f"{where}: P must be (N, {len(NAMES)}) parameter "
+                            f"sets, got shape {P.shape}")
+    return P
+
+
 def _check_finite(P: np.ndarray, Y: np.ndarray, G: np.ndarray | None) -> None:
     bad = ~np.all(np.isfinite(Y), axis=1)
     if G is not None:
@@ -116,24 +146,20 @@ class ClosedLoop:
         return _qoi_kernel(self.model, n, substeps, float(self.h), self.integrator,
                            float(self.voltage_limit), with_grad)
 
-    def evaluate(self, P: np.ndarray, *, with_grad: bool = False, chunk: int = 1024,
+    def evaluate(self, P: np.ndarray, *, with_grad: bool = False, chunk: int = CHUNK,
                  progress: Callable[[int], None] | None = None):
         """``Y`` (N, 4) at the parameter sets ``P`` (N, 12); with ``with_grad`` also
         ``dY/dp`` (N, 4, 12). ``progress(k)`` is called after each chunk of k points."""
-        P = np.asarray(P, dtype=float)
-        if P.ndim != 2 or P.shape[1] != len(NAMES):
-            raise PendulabError(f"ClosedLoop.evaluate: P must be (N, {len(NAMES)}) parameter "
-                                f"sets, got shape {P.shape}")
+        P = _parameter_sets("ClosedLoop.evaluate", P)
         chunk = check_integer("ClosedLoop.evaluate", "chunk", chunk, low=1)
         kernel = self._kernel(with_grad)
         z0 = jnp.asarray(self.z0, dtype=float)
         ys, gs = [], []
         for block, keep in _padded(P, chunk):
-            out = kernel(jnp.asarray(block), z0, self.controller)
-            y, g = (out if with_grad else (out, None))
-            ys.append(np.asarray(y)[:keep])
+            y, g = _block_values(kernel, block, keep, z0, self.controller, with_grad)
+            ys.append(y)
             if with_grad:
-                gs.append(np.asarray(g)[:keep])
+                gs.append(g)
             if progress is not None:
                 progress(keep)
         Y = np.concatenate(ys)
@@ -182,7 +208,8 @@ class GlobalSensitivity:
 def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
                        samples: int = 1024, seed: int = 0, n_bootstrap: int = 1000,
                        confidence: float = CONFIDENCE, label: str = "",
-                       progress: Callable[[int], None] | None = None) -> GlobalSensitivity:
+                       progress: Callable[[int], None] | None = None,
+                       executor: UnitExecutor | None = None) -> GlobalSensitivity:
     """DGSM of the four l2 norms of ``system`` over ``box``.
 
     Parameters
@@ -201,6 +228,10 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
         The system's name in tables and figures.
     progress : callable, optional
         Called with the number of points done after each chunk.
+    executor : UnitExecutor, optional
+        Where the runs go (:func:`pendulab._internal.executor.open_executor`), one unit
+        per :data:`CHUNK` points (:func:`evaluate_on`); default (or ``local``): here, in
+        order. The result is the same, bit for bit, whatever the executor.
 
     Returns
     -------
@@ -208,6 +239,67 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
         ``nu_k = E[(dY_j/dp_k)^2]`` and the bound
         ``S_k^tot <= (b_k - a_k)^2 nu_k / (pi^2 Var Y_j)`` for every state ``j``.
     """
+    plan = _plan(system, box, samples, seed, n_bootstrap, confidence, label)
+    if executor is None or executor.spec.kind == "local":
+        Y, G = system.evaluate(plan.samples, with_grad=True, progress=progress)
+    else:
+        step = None if progress is None else lambda _j, k: progress(k)
+        (Y, G), = evaluate_on(executor, [(system, plan.samples, True)], labels=[label],
+                              progress=step, where="global_sensitivity")
+    return plan.finish(Y, G)
+
+
+def global_sensitivities(systems: Sequence[tuple[str, ClosedLoop]],
+                         box: ParameterBox | None = None, *, samples: int = 1024,
+                         seed: int = 0, n_bootstrap: int = 1000,
+                         confidence: float = CONFIDENCE,
+                         progress: Callable[[int, int], None] | None = None,
+                         executor: UnitExecutor | None = None) -> list[GlobalSensitivity]:
+    """:func:`global_sensitivity` of every ``(label, system)``, all on the same sample of
+    ``box``; ``progress(i, k)``: k more points of system ``i`` are done.
+
+    Without an executor (or ``local``) the systems run one after the other, as that many
+    calls of :func:`global_sensitivity`; with one, the blocks of every system are the
+    units of one :func:`evaluate_on`, so the workers are kept busy across systems. Each
+    system's sample is drawn (and its memory checked) before any run.
+    """
+    if executor is None or executor.spec.kind == "local":
+        return [global_sensitivity(
+            sys, box, samples=samples, seed=seed, n_bootstrap=n_bootstrap,
+            confidence=confidence, label=name,
+            progress=None if progress is None else lambda k, i=i: progress(i, k))
+            for i, (name, sys) in enumerate(systems)]
+    plans = [_plan(sys, box, samples, seed, n_bootstrap, confidence, name)
+             for name, sys in systems]
+    values = evaluate_on(executor, [(sys, plan.samples, True) for (_, sys), plan
+                                    in zip(systems, plans, strict=True)],
+                         labels=[name for name, _ in systems], progress=progress,
+                         where="global_sensitivity")
+    return [plan.finish(Y, G) for plan, (Y, G) in zip(plans, values, strict=True)]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The checked settings of one global analysis and its sample, before any run."""
+
+    label: str
+    box: ParameterBox
+    samples: np.ndarray
+    n_bootstrap: int
+    confidence: float
+    seed: int
+
+    def finish(self, Y: np.ndarray, G: np.ndarray) -> GlobalSensitivity:
+        measures = dgsm(Y, G, self.box.width, inputs=NAMES, outputs=STATE_NAMES,
+                        n_bootstrap=self.n_bootstrap, confidence=self.confidence,
+                        seed=self.seed)
+        return GlobalSensitivity(label=self.label, measures=measures, box=self.box,
+                                 samples=self.samples, values=Y, grads=G,
+                                 ties=structural_ties(self.samples, G))
+
+
+def _plan(system: ClosedLoop, box: ParameterBox | None, samples: int, seed: int,
+          n_bootstrap: int, confidence: float, label: str) -> _Plan:
     where = "global_sensitivity"
     box = ParameterBox.around() if box is None else box
     n = check_integer(where, "samples", samples, low=2, high=MAX_SAMPLES)
@@ -215,9 +307,62 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
     # the count as given: check_memory shows numbers as %g (4.1943e+06)
     check_memory(where, "samples", str(n), global_bytes(n, 0, n_bootstrap),
                  "lower samples (or n_bootstrap)")
-    P = box.sample(n, seed)
-    Y, G = system.evaluate(P, with_grad=True, progress=progress)
-    measures = dgsm(Y, G, box.width, inputs=NAMES, outputs=STATE_NAMES,
-                    n_bootstrap=n_bootstrap, confidence=confidence, seed=seed)
-    return GlobalSensitivity(label=label, measures=measures, box=box, samples=P, values=Y,
-                             grads=G, ties=structural_ties(P, G))
+    return _Plan(label, box, box.sample(n, seed), n_bootstrap, confidence, seed)
+
+
+def evaluate_block(system: ClosedLoop, block: np.ndarray, keep: int, with_grad: bool
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """One unit: ``Y`` (and ``dY/dp``, else None) of the first ``keep`` rows of ``block``,
+    one padded batch of :meth:`ClosedLoop.evaluate` (the same compiled kernel). Not
+    checked for finiteness: :func:`evaluate_on` checks the whole sample, so a divergence
+    names the same parameter set as in process."""
+    kernel = system._kernel(with_grad)
+    return _block_values(kernel, np.asarray(block, dtype=float), int(keep),
+                         jnp.asarray(system.z0, dtype=float), system.controller, with_grad)
+
+
+def evaluate_on(executor: UnitExecutor, jobs: Sequence[tuple[ClosedLoop, np.ndarray, bool]],
+                *, labels: Sequence[str] | None = None,
+                progress: Callable[[int, int], None] | None = None,
+                where: str = "evaluate_on", retries: int = 2) -> list[Any]:
+    """``[system.evaluate(P, with_grad=with_grad) for system, P, with_grad in jobs]``,
+    computed on ``executor``.
+
+    The units are the :data:`CHUNK`-point blocks of every job, padded as
+    :meth:`ClosedLoop.evaluate` pads them, so the numbers are those of the in-process
+    loop bit for bit; the blocks are put back together in block order, whatever order
+    they finished in. ``progress(j, k)``: k more points of job ``j`` are done. A unit
+    that still fails after ``retries`` resubmissions ends in one
+    :class:`~pendulab._internal.executor.UnitsFailed` line naming its points.
+    """
+    names = list(labels) if labels is not None else [f"job {j}" for j in range(len(jobs))]
+    units, owner, spans = [], [], []
+    for j, (system, P, with_grad) in enumerate(jobs):
+        _sendable(where, executor, names[j], system)
+        P = _parameter_sets(where, P)
+        for b, (block, keep) in enumerate(_padded(P, CHUNK)):
+            units.append((system, block, keep, bool(with_grad)))
+            owner.append(j)
+            spans.append(f"{names[j] or f'job {j}'}: points {b * CHUNK}-{b * CHUNK + keep - 1}")
+    done = None if progress is None else lambda i, _: progress(owner[i], units[i][2])
+    try:
+        parts = map_units(executor, evaluate_block, units, retries=retries, on_done=done,
+                          name=spans.__getitem__)
+    except UnitsFailed as err:
+        raise UnitsFailed(f"{where}: {err}", err.results, err.failures) from None
+    out = []
+    for j, (_, P, with_grad) in enumerate(jobs):
+        mine = [part for part, o in zip(parts, owner, strict=True) if o == j]
+        Y = np.concatenate([y for y, _ in mine])
+        G = np.concatenate([g for _, g in mine]) if with_grad else None
+        _check_finite(np.asarray(P, dtype=float), Y, G)
+        out.append((Y, G) if with_grad else Y)
+    return out
+
+
+def _sendable(where: str, executor: UnitExecutor, label: str, system: ClosedLoop) -> None:
+    try:
+        pickle.dumps(system)
+    except Exception as err:  # what a lambda, a local function or a device raises
+        raise PendulabError(f"{where}: system {label!r} cannot be sent to the workers of "
+                            f"{executor.spec.text} ({type(err).__name__})") from None

@@ -24,6 +24,12 @@ Validation (:func:`sobol_total`, :mod:`~pendulab.sensitivity.sobol`): total Sobo
 indices by SALib's Saltelli/Sobol estimator on the same quantities; the bound must lie
 above them up to the estimator's noise.
 
+Scale-out: ``global_sensitivity``, :func:`global_sensitivities` (several systems, their
+runs interleaved) and ``sobol_total`` take an ``executor``
+(:mod:`pendulab._internal.executor`); the runs become units of
+:data:`~pendulab.sensitivity.closed_loop.CHUNK` points of the one sample, and the
+results are the in-process ones bit for bit.
+
 Rankings (:func:`rank`, :mod:`~pendulab.sensitivity.ranking`): parameters ordered by the
 bound averaged over the four states (or one state); two parameters tie when their
 bootstrap intervals overlap, or when they enter the model only as a product or ratio
@@ -50,6 +56,7 @@ from pendulab.sensitivity.closed_loop import (
     ClosedLoop,
     GlobalSensitivity,
     closed_loop,
+    global_sensitivities,
     global_sensitivity,
 )
 from pendulab.sensitivity.estimator import CONFIDENCE, DGSM, dgsm, structural_ties
@@ -59,7 +66,8 @@ from pendulab.sensitivity.sobol import SobolTotal, sobol_total, sobol_total_indi
 
 __all__ = [
     "CONFIDENCE", "DEFAULT_RELATIVE", "DGSM", "ClosedLoop", "GlobalSensitivity",
-    "ParameterBox", "Ranking", "SobolTotal", "closed_loop", "dgsm", "global_sensitivity",
+    "ParameterBox", "Ranking", "SobolTotal", "closed_loop", "dgsm", "global_sensitivities",
+    "global_sensitivity",
     "measures_csv", "parse_box_overrides", "plot_bounds", "rank", "ranking_csv",
     "ranking_table", "sobol_total", "sobol_total_indices", "structural_ties",
     "write_outputs",

@@ -1,6 +1,11 @@
 """Validation of the DGSM bounds by a second method: total Sobol indices from SALib's
 Saltelli sampling and Jansen estimator, on the same quantities. The bound must lie above
-them, up to the estimator's noise."""
+them, up to the estimator's noise.
+
+With an ``executor`` the closed-loop runs of SALib's sample (drawn once, here) are cut
+into the same :data:`~pendulab.sensitivity.closed_loop.CHUNK`-point units as the DGSM's
+(:func:`~pendulab.sensitivity.closed_loop.evaluate_on`); SALib's estimator then runs
+here on the values put back in order, so the indices are those of the in-process run."""
 
 from __future__ import annotations
 
@@ -11,11 +16,12 @@ from typing import Any
 import numpy as np
 
 from pendulab._internal.budget import check_memory
+from pendulab._internal.executor import UnitExecutor
 from pendulab._internal.validate import check_integer, check_number, check_seed, out_of_range
 from pendulab.models import STATE_NAMES
 from pendulab.params import NAMES
 from pendulab.sensitivity.box import ParameterBox
-from pendulab.sensitivity.closed_loop import ClosedLoop
+from pendulab.sensitivity.closed_loop import ClosedLoop, evaluate_on
 from pendulab.sensitivity.estimator import CONFIDENCE
 from pendulab.sensitivity.limits import MAX_SOBOL_BASE, global_bytes
 
@@ -103,9 +109,19 @@ def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high:
 
 
 def sobol_total(system: ClosedLoop, box: ParameterBox, n_base: int = 256, *,
-                seed: int = 0, progress: Callable[[int], None] | None = None) -> SobolTotal:
+                seed: int = 0, progress: Callable[[int], None] | None = None,
+                executor: UnitExecutor | None = None) -> SobolTotal:
     """:func:`sobol_total_indices` of the four l2 norms of ``system`` over ``box``
-    (``n_base * 14`` closed-loop runs)."""
-    return sobol_total_indices(lambda X: system.evaluate(X, progress=progress), box.low,
-                               box.high, n_base, inputs=NAMES, outputs=STATE_NAMES,
-                               seed=seed)
+    (``n_base * 14`` closed-loop runs); with an ``executor`` other than ``local``
+    the runs are its units (the same indices, bit for bit)."""
+    if executor is None or executor.spec.kind == "local":
+        def fun(X: np.ndarray) -> np.ndarray:
+            return system.evaluate(X, progress=progress)
+    else:
+        step = None if progress is None else lambda _j, k: progress(k)
+
+        def fun(X: np.ndarray) -> np.ndarray:
+            return evaluate_on(executor, [(system, X, False)], labels=["sobol"],
+                               progress=step, where="sobol_total")[0]
+    return sobol_total_indices(fun, box.low, box.high, n_base, inputs=NAMES,
+                               outputs=STATE_NAMES, seed=seed)
