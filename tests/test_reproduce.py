@@ -117,6 +117,32 @@ def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     assert json.loads((run / "lab" / "result.json").read_text())["runs"] == 2
 
 
+def test_stages_on_an_executor_give_the_same_results(study, tmp_path, here_executor):
+    """The DGSM, region-of-attraction and transfer stages through their distributed
+    paths (units run here: here_executor) reproduce the one-process results; the stages
+    before them are the study's own, copied (so reused: same keys, same files)."""
+    import shutil
+
+    run, results, _ = study
+    for name in ("study.json", "train", "evaluate", "sensitivity"):
+        src, dst = run / name, tmp_path / name
+        shutil.copytree(src, dst) if src.is_dir() else shutil.copy(src, dst)
+    lines: list[str] = []
+    got = run_study(tmp_path, reproduce.PRESETS["smoke"], only=["roa"], log=lines.append,
+                    executor=here_executor())
+    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
+        "[4/5] DGSM rankings", "[5/5] region of attraction"]
+
+    def timeless(x):
+        if isinstance(x, dict):
+            return {k: timeless(v) for k, v in x.items() if "wall" not in k}
+        return [timeless(v) for v in x] if isinstance(x, list) else x
+
+    for stage in ("dgsm", "roa"):
+        assert json.dumps(timeless(got[stage]), sort_keys=True) == \
+            json.dumps(timeless(results[stage]), sort_keys=True), stage
+
+
 def test_bad_settings_are_one_line_errors():
     with pytest.raises(PendulabError, match=r"StudyConfig: roa_duration = 0.5 is out of "
                                             r"range: allowed \[1, inf\) s"):

@@ -194,6 +194,9 @@ class UnitExecutor(cf.Executor):
                  renew: Callable[[], cf.Executor] | None = None) -> None:
         self.inner, self.spec, self.slots, self.setup = inner, spec, max(1, slots), setup
         self._renew = renew
+        #: The run time [s] of every unit finished so far, on its worker's clock (what a
+        #: scaling model needs: the time a unit costs a worker, queueing left out).
+        self.timings: list[float] = []
 
     def renew(self) -> bool:
         """Replace a broken pool (a worker died: it takes no more units) by a new one;
@@ -380,6 +383,7 @@ class _Run:
         if err is None:
             outcome = future.result()
             self.results[i], self.busy = outcome.value, self.busy + outcome.seconds
+            self.ex.timings.append(outcome.seconds)
             self.warned.update(dict.fromkeys(outcome.warned))
             if self.on_done is not None:
                 self.on_done(i, outcome.value)

@@ -4,7 +4,11 @@
 command: ``lqr``, ``zero``, ``constant:VOLTS`` or a policy file), and calls
 :func:`pendulab.robustness.atlas.run_atlas` and
 :func:`pendulab.robustness.atlas_report.write_atlas` inside a
-:class:`~pendulab._internal.lock.RunLock` on ``--out``. Every bad option is one line.
+:class:`~pendulab._internal.lock.RunLock` on ``--out``. ``--executor`` runs the atlas's
+units (per controller: its parameter searches, its imperfection searches, its joint worst
+case, its largest tap) on a process pool, a Dask cluster or SLURM
+(:mod:`pendulab._internal.executor`, docs/scale-out.md) with the same files. Every bad
+option is one line.
 """
 
 from __future__ import annotations
@@ -24,6 +28,13 @@ _CONTROLLER_HELP = ("Controller: a policy file, lqr (designed on the lab model w
 _KNOB_HELP = ("Only these knobs: a parameter name (both directions), NAME+ / NAME-, or "
               "delay, cutoff, encoder, noise, friction, dac, rate, tap; =LIMIT sets the "
               "search end (e.g. B_c+=4, delay=80). Repeatable; default all.")
+
+_EXECUTOR_HELP = ("Where the atlas runs: local (here, every point of an iteration in one "
+                  "batched call) | processes:N | dask:ADDRESS | dask:local[:N] | "
+                  "slurm:local | slurm:partition=P,time=MIN,mem=GB,cpus=C (units: per "
+                  "controller, its parameter and its imperfection searches, its joint "
+                  "worst case and its largest tap). Same files on every one; see "
+                  "docs/scale-out.md.")
 
 
 def atlas_cmd(
@@ -48,11 +59,13 @@ def atlas_cmd(
     params: ParamsOption = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("atlas"),
     progress: Annotated[bool, typer.Option(help="Progress bars on stderr.")] = True,
+    executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
 ) -> None:
     """The mismatch atlas: per controller and knob, the smallest change that breaks it.
 
     Writes atlas.csv, atlas.md, atlas.json and tornado charts into --out.
     """
+    from pendulab._internal.executor import open_executor, parse_executor
     from pendulab._internal.lock import RunLock
     from pendulab.robustness.atlas import run_atlas
     from pendulab.robustness.atlas_report import write_atlas
@@ -60,6 +73,7 @@ def atlas_cmd(
     from pendulab.robustness.uncertainty import load_uncertainty
     from pendulab.virtual_lab.config import load_config
 
+    spec = parse_executor(executor)
     if not controller:
         raise PendulabError("--controller: give at least one controller (e.g. --controller "
                             "lqr --controller lab.json)")
@@ -70,10 +84,11 @@ def atlas_cmd(
     unc = load_uncertainty(uncertainty)
     p = None if params is None else load_params(params)
     ctrls = named_controllers(list(controller), "lab", p)
-    with RunLock(out, "atlas"):
-        atlas = run_atlas(ctrls, cfg, p, level=level, runs=runs, success=success,
-                          iterations=iterations, seed=seed, uncertainty=unc, knobs=knob,
-                          joint=joint, tap=tap, progress=progress)
+    with RunLock(out, "atlas"):  # before the workers: a refused run starts nothing
+        with open_executor(spec, log_dir=out / "submitit") as ex:
+            atlas = run_atlas(ctrls, cfg, p, level=level, runs=runs, success=success,
+                              iterations=iterations, seed=seed, uncertainty=unc, knobs=knob,
+                              joint=joint, tap=tap, progress=progress, executor=ex)
         written = write_atlas(atlas, out)
     broken = [f"{r.controller} {r.knob.label}" for r in atlas.rows if r.breaks_at_plausible]
     typer.echo(f"breaks at plausible size: {', '.join(broken) or 'none'}")

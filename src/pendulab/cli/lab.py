@@ -6,8 +6,9 @@ and :func:`pendulab.virtual_lab.report.write_report` (or, with ``--sweep``,
 :func:`pendulab.virtual_lab.lab.sweep` and :func:`~pendulab.virtual_lab.report.write_sweep`;
 with ``--excite``, :func:`pendulab.virtual_lab.excite.run_experiment` and
 :func:`~pendulab.virtual_lab.report.write_experiment`), so the API and the command give
-the same numbers. Every bad option raises one :class:`~pendulab.errors.PendulabError`
-line (exit code 2).
+the same numbers. ``--executor`` runs a sweep's values on a process pool, a Dask cluster
+or SLURM (:mod:`pendulab._internal.executor`, docs/scale-out.md) with the same files.
+Every bad option raises one :class:`~pendulab.errors.PendulabError` line (exit code 2).
 """
 
 from __future__ import annotations
@@ -50,6 +51,10 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
     return knob, values
 
 
+_EXECUTOR_HELP = ("With --sweep: where the values run, one unit each: local (here, in "
+                  "order) | processes:N | dask:ADDRESS | dask:local[:N] | slurm:local | "
+                  "slurm:partition=P,time=MIN,mem=GB,cpus=C. Same files on every one; "
+                  "see docs/scale-out.md.")
 _EXCITE_HELP = ("chirp | prbs | steps | free-swing: instead of the protocol, an "
                 "identification experiment; writes pendulab.log/1 logs "
                 "<signal>-<mounting>-<i>.csv, truth.toml and config.toml into --out.")
@@ -113,6 +118,7 @@ def lab_cmd(
              "e.g. B_c=0.3,B_p=-0.4,J_m=0.2 (0.3: +30 %).")] = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("lab"),
     plots: Annotated[bool, typer.Option(help="Draw the figures.")] = True,
+    executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
 ) -> None:
     """Run controllers through the virtual lab: the paper's protocol on a realistic rig.
 
@@ -122,6 +128,7 @@ def lab_cmd(
     """
     from pendulab.virtual_lab.config import load_config, parse_taps
 
+    spec = _executor(executor, bool(sweep) and excite is None)
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     given = {"--sweep": sweep, "--taps": taps, "--tap-calibration": tap_calibration,
@@ -141,10 +148,22 @@ def lab_cmd(
     for flag in ("--mounting", "--amplitude"):
         if given[flag] is not None:
             raise PendulabError(f"{flag}: only with --excite (an identification experiment)")
-    _run_protocol_cmd(policy, cfg, sweep, p, out, plots)
+    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec)
 
 
-def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool) -> None:
+def _executor(text: str, sweeps: bool):
+    """``--executor``: its spec; anything but ``local`` only for sweeps."""
+    from pendulab._internal.executor import parse_executor
+
+    spec = parse_executor(text)
+    if spec.kind != "local" and not sweeps:
+        raise PendulabError(f"--executor {spec.text}: only with --sweep (each value is one "
+                            "unit); the protocol report and --excite run here, with "
+                            "--executor local")
+    return spec
+
+
+def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec) -> None:
     """The command without --excite: the protocol report, or --sweep."""
     from pendulab.virtual_lab.config import check_resources
 
@@ -156,7 +175,7 @@ def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool) -> None:
     check_resources(cfg, len(policy), None if sweeps else out)
     controllers = named_controllers(list(policy), "lab", p, "--policy")
     if sweeps:
-        _run_sweeps(controllers, cfg, sweeps, p, out, plots)
+        _run_sweeps(controllers, cfg, sweeps, p, out, plots, spec)
     else:
         _run_report(controllers, cfg, p, out, plots)
 
@@ -207,19 +226,22 @@ def _given(**values) -> dict:
     return {k: v for k, v in values.items() if v is not None}
 
 
-def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool) -> None:
+def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool, spec) -> None:
     """``--sweep``: survival per knob value, printed and written with the config."""
+    from pendulab._internal.executor import open_executor
     from pendulab.virtual_lab.report import write_sweep
     from pendulab.virtual_lab.sweeps import sweep as run_sweep
 
     written = []
-    for knob, values in sweeps:
-        res = run_sweep(controllers, cfg, knob, values, p)
-        for name in res.survived:
-            pairs = ", ".join(f"{v:g}: {k}/{res.runs}"
-                              for v, k in zip(res.values, res.survived[name], strict=True))
-            typer.echo(f"{name:16s} {knob} -> survived {pairs}")
-        written += write_sweep(res, out, plots=plots)
+    # one pool or cluster for every sweep: its workers compile the lab's loop once
+    with open_executor(spec, log_dir=out / "submitit") as ex:
+        for knob, values in sweeps:
+            res = run_sweep(controllers, cfg, knob, values, p, executor=ex)
+            for name in res.survived:
+                pairs = ", ".join(f"{v:g}: {k}/{res.runs}" for v, k in
+                                  zip(res.values, res.survived[name], strict=True))
+                typer.echo(f"{name:16s} {knob} -> survived {pairs}")
+            written += write_sweep(res, out, plots=plots)
     cfg.to_toml(out / "config.toml")
     typer.echo(f"wrote {', '.join(str(w) for w in [*written, out / 'config.toml'])}")
 

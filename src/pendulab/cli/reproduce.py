@@ -13,7 +13,7 @@ from typing import Annotated, Any
 import typer
 
 from pendulab._internal.validate import check_choice
-from pendulab.cli.common import ParamsOption, load_params
+from pendulab.cli.common import ExecutorOption, ParamsOption, load_params
 from pendulab.errors import PendulabError
 
 __all__ = ["reproduce_cmd", "study_settings"]
@@ -79,12 +79,12 @@ def reproduce_cmd(
                        "a file in it was damaged; repeatable.")] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress",
                                            help="Progress bars while training.")] = True,
+    executor: ExecutorOption = "local",
 ) -> None:
     """Reproduce the paper's study: train, cross-evaluate, sensitivity, DGSM, region of
     attraction, virtual lab, and a report (report.html, report.md) beside the paper's
     numbers; on the paper's table, or on your rig's plant with --params FILE."""
     from pendulab.study.config import PRESETS
-    from pendulab.study.pipeline import run_study
     from pendulab.train.config import parse_seeds
 
     if full and quick:
@@ -100,8 +100,19 @@ def reproduce_cmd(
         changes["seeds"] = parse_seeds(seeds)
     changes.update(study_settings(params, set_ or []))
     cfg = PRESETS[name].replace(**changes)
-    results = run_study(out, cfg, only=only, redo=redo or (), progress=progress, log=typer.echo)
+    results = _run(out, cfg, executor, only=only, redo=redo or (), progress=progress)
     if "report" in results:
         verdicts = results["report"]["claims"]
         typer.echo("\n".join(f"  {k}: {v}" for k, v in verdicts.items()))
         typer.echo(f"wrote {out / 'report.html'} and {out / 'report.md'}")
+
+
+def _run(out: Path, cfg: Any, executor: str, **options: Any) -> dict[str, Any]:
+    """:func:`pendulab.study.pipeline.run_study` with its units on ``executor``."""
+    from pendulab._internal.executor import open_executor, parse_executor
+    from pendulab.study.pipeline import run_study
+
+    spec = parse_executor(executor)
+    with open_executor(spec, log_dir=out / "submitit") as ex:
+        return run_study(out, cfg, log=typer.echo,
+                         executor=None if spec.kind == "local" else ex, **options)

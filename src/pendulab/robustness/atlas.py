@@ -30,6 +30,14 @@ of the plausible parameter box (every corner screened with the criterion on 16 s
 float32, ranked by successes then by the mean peak ``|x|``; the worst corner then checked
 with the chosen success and all runs), and finds the largest tap every protocol run survives
 (bisection with "broken" = any run fails; the peak deflection from the lab's metrics).
+
+Controllers never share a point, so the atlas cuts into independent units for an
+executor (:mod:`pendulab._internal.executor`): per controller, its searches of each kind
+of knob (nominal, lock-step bisection and plausible points of its parameter knobs, or of
+its imperfection knobs: one batched call per iteration, as here), its joint worst case
+and its largest tap. Every unit draws the starts, true parameters and noise from the
+seed alone, and the atlas is assembled in unit order, so its files are the same on
+every executor. With none (or ``local``) it runs here as one batch of all controllers.
 """
 
 from __future__ import annotations
@@ -41,27 +49,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
+from pendulab._internal.executor import UnitExecutor, UnitsFailed, map_units
 from pendulab._internal.progress import ProgressRows
 from pendulab._internal.validate import check_choice, check_integer, check_number, check_seed
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
-from pendulab.evaluate.core import DEFAULT_BOX, eval_settings, initial_states
 from pendulab.params import Params
-from pendulab.robustness.atlas_runs import (
-    criterion_successes,
-    lab_base,
-    lab_point,
-    lab_successes,
-)
+from pendulab.robustness.atlas_points import PointRunner, imperfection_config
+from pendulab.robustness.atlas_runs import criterion_successes, lab_point, lab_successes
 from pendulab.robustness.bisect import bisect_lockstep
 from pendulab.robustness.knobs import Knob, select_knobs
 from pendulab.robustness.uncertainty import Uncertainty, load_uncertainty
 from pendulab.stats import clopper_pearson
-from pendulab.virtual_lab.config import CART_COUNT, PENDULUM_COUNT, LabConfig, load_config
-from pendulab.virtual_lab.draws import initial_states as lab_initial_states
+from pendulab.virtual_lab.config import LabConfig, load_config
 from pendulab.virtual_lab.lab import run_lab
 from pendulab.virtual_lab.sections import Tap
 
@@ -128,109 +130,6 @@ class Atlas:
     uncertainty: Uncertainty = field(repr=False)
 
 
-def imperfection_config(cfg: LabConfig, knob: Knob, value: float) -> tuple[LabConfig, float]:
-    """``cfg`` with one imperfection at ``value``, and the extra tap (deg) it asks for."""
-    src = f"atlas {knob.label}={value:g}"
-    name = knob.name
-    if name == "delay":
-        return cfg.replace(src, loop={"delay": int(value)}), 0.0
-    if name == "cutoff":
-        return cfg.replace(src, sensors={"velocity": "filter", "filter_cutoff_hz": value}), 0.0
-    if name in ("encoder", "noise"):
-        keys = ("x_resolution", "alpha_resolution") if name == "encoder" else (
-            "x_noise", "alpha_noise")
-        return cfg.replace(src, sensors={keys[0]: value * CART_COUNT,
-                                         keys[1]: value * PENDULUM_COUNT}), 0.0
-    if name == "friction":
-        return cfg.replace(src, plant={"coulomb_friction": value}), 0.0
-    if name == "dac":
-        return cfg.replace(src, actuator={"dac_resolution": value}), 0.0
-    if name == "rate":  # the run: the whole periods that fit in the duration (and history)
-        T = int(value) * cfg.plant.h
-        pr = cfg.protocol
-        return cfg.replace(src, loop={"rate": 1.0 / T}, protocol={
-            "duration": max(1, math.floor(pr.duration / T + 1e-9)) * T,
-            "history": math.floor(pr.history / T + 1e-9) * T}), 0.0
-    if name == "tap":
-        return cfg, value
-    raise PendulabError(f"atlas: {knob.label} is not an imperfection")
-
-
-class _Runner:
-    """Evaluates (controller, knob, value) points, batched by plant."""
-
-    def __init__(self, controllers: list[Policy], cfg: LabConfig, nominal: Params,
-                 runs: int, seed: int, success: str) -> None:
-        self.controllers, self.nominal, self.success = controllers, nominal, success
-        self.settings = eval_settings(episodes=runs, seed=seed, params=nominal)
-        self.z0 = initial_states(runs, DEFAULT_BOX, seed)
-        s = self.settings
-        pcfg = cfg.replace("atlas", protocol={"runs": runs, "seed": seed})
-        if success == "criterion":
-            ccfg = cfg.replace("atlas", protocol={"runs": runs, "seed": seed, "taps": (),
-                                                  "duration": s.duration},
-                               safety={"watchdog": True, "x_limit": s.x_bound,
-                                       "alpha_limit": s.alpha_bound})
-            self.lab = lab_base(ccfg, nominal, self.z0, controllers)
-        else:
-            self.lab = lab_base(pcfg, nominal, lab_initial_states(pcfg), controllers)
-        self.protocol = lab_base(pcfg, nominal, lab_initial_states(pcfg), controllers)
-        self.widths: dict = {}
-
-    def __call__(self, points: list[tuple[int, Knob | None, float]],
-                 base: Any = None) -> np.ndarray:
-        """Successes per point; ``knob=None``: the nominal point of the knob's plant."""
-        base = base or self.lab
-        out = np.zeros(len(points), dtype=np.int64)
-        crit, lab = [], []
-        for j, (ci, knob, value) in enumerate(points):
-            if (self.success == "criterion" and base is self.lab and knob is not None
-                    and knob.kind == "parameter"):
-                crit.append((j, (ci, {knob.name: value})))
-            elif knob is None or knob.kind == "parameter":
-                deltas = {} if knob is None else {knob.name: value}
-                lab.append((j, lab_point(base, ci, deltas=deltas)))
-            else:
-                cfg, tap = imperfection_config(base.config, knob, value)
-                lab.append((j, lab_point(base, ci, cfg, tap_deg=tap)))
-        if crit:
-            k, _ = criterion_successes(self.controllers, self.nominal, self.z0,
-                                       self.settings, [c for _, c in crit],
-                                       widths=self.widths)
-            out[[j for j, _ in crit]] = k
-        if lab:
-            out[[j for j, _ in lab]] = lab_successes(base, [p for _, p in lab],
-                                                     self.widths)
-        return out
-
-    def reserve(self, knobs: list[Knob]) -> None:
-        """Size the batched calls for the first (largest) iteration, so that the nominal
-        and later, smaller calls reuse their compilations."""
-        n = len(self.controllers)
-        n_par = sum(k.kind == "parameter" for k in knobs)
-        if self.success == "criterion":
-            for ci in range(n):
-                self.widths[(ci, len(self.z0))] = max(n_par, 1)
-        traced = n_par * (self.success == "protocol") + sum(
-            k.kind == "imperfection" and k.name not in ("delay", "rate") for k in knobs)
-        s = lab_point(self.lab, 0).static
-        n_dev = len(jax.local_devices())
-        for ci in range(n):
-            self.widths[(s, (ci,))] = n_dev * math.ceil(max(traced, 1) / n_dev)
-
-    def nominal_successes(self) -> list[dict[str, int]]:
-        """Per controller, successes with no change: ``parameter`` and ``imperfection``
-        plants (the same in protocol mode)."""
-        n = len(self.controllers)
-        lab = self([(ci, None, 0.0) for ci in range(n)])
-        if self.success == "protocol":
-            return [{"parameter": int(k), "imperfection": int(k)} for k in lab]
-        k, _ = criterion_successes(self.controllers, self.nominal, self.z0, self.settings,
-                                   [(ci, {}) for ci in range(n)], widths=self.widths)
-        return [{"parameter": int(a), "imperfection": int(b)} for a, b in zip(k, lab,
-                                                                              strict=True)]
-
-
 def _plausible(knob: Knob, unc: Uncertainty) -> float:
     """The knob's value at its plausible size (its start when the table allows none)."""
     if knob.kind == "parameter":
@@ -279,7 +178,7 @@ def _rows(names: list[str], searches: list[tuple[int, Knob]], results: list, nom
     return rows
 
 
-def _joint(runner: _Runner, names: list[str], unc: Uncertainty, level: float,
+def _joint(runner: PointRunner, names: list[str], unc: Uncertainty, level: float,
            rows: ProgressRows) -> list[JointWorst]:
     """Worst corner of the plausible parameter box, per controller (module docstring)."""
     box = unc.box()
@@ -306,7 +205,7 @@ def _joint(runner: _Runner, names: list[str], unc: Uncertainty, level: float,
     return out
 
 
-def _taps(runner: _Runner, names: list[str], knob: Knob, iterations: int,
+def _taps(runner: PointRunner, names: list[str], knob: Knob, iterations: int,
           rows: ProgressRows) -> list[TapLimit]:
     """The largest tap every protocol run survives, and its peak deflection."""
     base = runner.protocol
@@ -335,12 +234,34 @@ def _taps(runner: _Runner, names: list[str], knob: Knob, iterations: int,
     return out
 
 
+@dataclass(frozen=True)
+class _Study:
+    """What every unit of one atlas shares; sent with each unit."""
+
+    config: LabConfig
+    nominal: Params
+    level: float
+    runs: int
+    success: str
+    iterations: int
+    seed: int
+    uncertainty: Uncertainty
+
+    def broken(self, k: int, n: int) -> bool:
+        return k / n < self.level
+
+    def runner(self, ctrl: Policy) -> PointRunner:
+        """A runner of one controller: the draws are the study's, whatever the others."""
+        return PointRunner([ctrl], self.config, self.nominal, self.runs, self.seed,
+                           self.success)
+
+
 def run_atlas(controllers: Mapping[str, Policy], config: LabConfig | str | Path = "quanser-ip02",
               params: Params | None = None, *, level: float = 0.5, runs: int = 64,
               success: str = "criterion", iterations: int = 8, seed: int = 0,
               uncertainty: Uncertainty | str | Path | None = None,
               knobs: list[str] | None = None, joint: bool = True, tap: bool = True,
-              progress: bool = False) -> Atlas:
+              progress: bool = False, executor: UnitExecutor | None = None) -> Atlas:
     """The atlas of every controller over every knob.
 
     Parameters
@@ -369,6 +290,11 @@ def run_atlas(controllers: Mapping[str, Policy], config: LabConfig | str | Path 
         Also the joint worst case and the largest survivable tap.
     progress
         Progress rows on stderr.
+    executor
+        Where the atlas runs (:func:`pendulab._internal.executor.open_executor`); default
+        here, every controller's points batched together. On another executor each
+        controller's searches of one kind (parameters, imperfections), its joint worst
+        case and its largest tap are units (module docstring); the atlas is the same.
 
     Returns
     -------
@@ -382,10 +308,29 @@ def run_atlas(controllers: Mapping[str, Policy], config: LabConfig | str | Path 
     unc = uncertainty if isinstance(uncertainty, Uncertainty) else load_uncertainty(uncertainty)
     chosen = select_knobs(cfg, knobs)
     names, ctrls = list(controllers), list(controllers.values())
-    nominal = Params() if params is None else params
-    runner = _Runner(ctrls, cfg, nominal, runs, seed, success)
+    study = _Study(cfg, Params() if params is None else params, level, runs, success,
+                   iterations, seed, unc)
+    searches = [(ci, k) for ci in range(len(ctrls)) for k in chosen]
+    joint = joint and bool(unc.box())
+    if executor is None or executor.spec.kind == "local":
+        found = _here(study, names, ctrls, chosen, joint, tap, progress)
+    else:
+        found = _on_executor(executor, study, names, ctrls, chosen, joint, tap, progress)
+    nom, results, plaus, worst, taps = found
+    settings = {"level": level, "runs": runs, "success": success, "iterations": iterations,
+                "seed": seed, "preset": cfg.name, "uncertainty": unc.source}
+    return Atlas(_rows(names, searches, results, nom, plaus, runs, study.broken), worst, taps,
+                 settings, cfg, unc)
+
+
+def _here(study: _Study, names: list[str], ctrls: list[Policy], chosen: list[Knob],
+          joint: bool, tap: bool, progress: bool) -> tuple:
+    """The atlas in this process: every controller's and knob's points of an iteration in
+    one batched call (per compiled group)."""
+    cfg, unc, runs, iterations = study.config, study.uncertainty, study.runs, study.iterations
+    runner = PointRunner(ctrls, cfg, study.nominal, runs, study.seed, study.success)
     runner.reserve(chosen)
-    broken = lambda k, n: k / n < level  # noqa: E731
+    broken = study.broken
     searches = [(ci, k) for ci in range(len(ctrls)) for k in chosen]
     with ProgressRows(progress) as rows:
         task = rows.add("nominal", 1)
@@ -410,10 +355,90 @@ def run_atlas(controllers: Mapping[str, Policy], config: LabConfig | str | Path 
         counts = runner(todo) if todo else []
         plaus = {(ci, k.label): (v, int(c)) for (ci, k, v), c in zip(todo, counts, strict=True)}
         rows.advance(task)
-        worst = _joint(runner, names, unc, level, rows) if joint and unc.box() else []
+        worst = _joint(runner, names, unc, study.level, rows) if joint else []
         tap_knob = next((k for k in select_knobs(cfg, ["tap"])), None)
         taps = _taps(runner, names, tap_knob, iterations, rows) if tap else []
-    settings = {"level": level, "runs": runs, "success": success, "iterations": iterations,
-                "seed": seed, "preset": cfg.name, "uncertainty": unc.source}
-    return Atlas(_rows(names, searches, results, nom, plaus, runs, broken), worst, taps,
-                 settings, cfg, unc)
+    return nom, results, plaus, worst, taps
+
+
+def _search_unit(study: _Study, runner: PointRunner, knobs: tuple[Knob, ...]) -> tuple:
+    """One controller's searches of one kind: its nominal successes on that kind's plant,
+    the lock-step bisection of its knobs (all of them in each batched call) and their
+    plausible points -> ``(nominal, results or None where broken at nominal, {label:
+    (plausible value, successes)})``."""
+    runs, broken = study.runs, study.broken
+    runner.reserve(list(knobs))
+    if study.success == "criterion" and knobs[0].kind == "parameter":
+        k0 = int(criterion_successes(runner.controllers, runner.nominal, runner.z0,
+                                     runner.settings, [(0, {})], widths=runner.widths)[0][0])
+    else:
+        k0 = int(runner([(0, None, 0.0)])[0])
+    results: list[Any] = [None] * len(knobs)
+    if not broken(k0, runs):
+        results = bisect_lockstep(list(knobs), lambda pts: runner([(0, knobs[i], v)
+                                                                   for i, v in pts]),
+                                  runs, broken, iterations=study.iterations)
+    todo = [(0, k, _plausible(k, study.uncertainty)) for k in knobs]
+    todo = [t for t in todo if t[2] != t[1].start]
+    counts = runner(todo) if todo else []
+    return k0, results, {k.label: (v, int(c)) for (_, k, v), c in zip(todo, counts,
+                                                                      strict=True)}
+
+
+def _unit(study: _Study, what: str, ctrl: Policy, name: str, knobs: tuple[Knob, ...]) -> Any:
+    """One unit of :func:`_on_executor` on a runner of its controller alone. An error
+    of the input (a batch too large for the memory) comes back as its value, so it is
+    reported once, as in this process, instead of being retried."""
+    try:
+        runner = study.runner(ctrl)
+        if what == "search":
+            return _search_unit(study, runner, knobs)
+        off = ProgressRows(False)
+        if what == "joint":
+            return _joint(runner, [name], study.uncertainty, study.level, off)[0]
+        return _taps(runner, [name], knobs[0], study.iterations, off)[0]
+    except PendulabError as err:
+        return err
+
+
+def _on_executor(executor: UnitExecutor, study: _Study, names: list[str],
+                 ctrls: list[Policy], chosen: list[Knob], joint: bool, tap: bool,
+                 progress: bool) -> tuple:
+    """The atlas as units of ``executor``. Controllers never share a point, and a
+    search, the joint worst case and the tap bisection of one controller share nothing
+    but the draws, which every runner makes from the study's seed; so the units are one
+    per controller and kind of knob (its nominal, its lock-step bisection and its
+    plausible points: the batching of this process, over that controller's knobs), its
+    joint worst case, and its largest tap, assembled here in unit order."""
+    kinds = list(dict.fromkeys(k.kind for k in chosen))
+    by_kind = {kind: tuple(k for k in chosen if k.kind == kind) for kind in kinds}
+    units = [(study, "search", c, n, by_kind[kind]) for c, n in zip(ctrls, names, strict=True)
+             for kind in kinds]
+    if joint:
+        units += [(study, "joint", c, n, ()) for c, n in zip(ctrls, names, strict=True)]
+    tap_knob = next((k for k in select_knobs(study.config, ["tap"])), None)
+    if tap:
+        units += [(study, "tap", c, n, (tap_knob,)) for c, n in zip(ctrls, names, strict=True)]
+    label = lambda i: f"{units[i][1]} of {units[i][3]}" + (  # noqa: E731
+        f" ({units[i][4][0].kind} knobs)" if units[i][1] == "search" else "")
+    with ProgressRows(progress) as rows:
+        task = rows.add(f"units ({executor.slots} w)", len(units))
+        try:
+            out = map_units(executor, _unit, units, name=label,
+                            progress=lambda p: rows.update(task, p.done, p.text()))
+        except UnitsFailed as err:
+            raise UnitsFailed(f"atlas: {err}", err.results, err.failures) from None
+    for r in out:  # the first bad input, in unit order
+        if isinstance(r, PendulabError):
+            raise r
+    nom: list[dict[str, int]] = [{} for _ in ctrls]
+    found: dict[tuple[int, str], Any] = {}
+    plaus: dict[tuple[int, str], tuple[float, int]] = {}
+    for i, (ci, kind) in enumerate((ci, kind) for ci in range(len(ctrls)) for kind in kinds):
+        nom[ci][kind], res, pl = out[i]
+        found.update({(ci, k.label): r for k, r in zip(by_kind[kind], res, strict=True)})
+        plaus.update({(ci, lab): v for lab, v in pl.items()})
+    results = [found[(ci, k.label)] for ci in range(len(ctrls)) for k in chosen]
+    rest = out[len(ctrls) * len(kinds):]
+    worst, taps = (rest[:len(ctrls)], rest[len(ctrls):]) if joint else ([], rest)
+    return nom, results, plaus, list(worst), list(taps)

@@ -77,13 +77,18 @@ STAGES: tuple[Stage, ...] = (train.STAGE, evaluate.STAGE, sensitivity.STAGE, dgs
 def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,
               only: Sequence[str] | None = None, redo: Sequence[str] = (),
               progress: bool = False,
-              log: Callable[[str], None] = print) -> dict[str, dict[str, Any]]:
+              log: Callable[[str], None] = print,
+              executor: Any = None) -> dict[str, dict[str, Any]]:
     """Run (or resume) every stage into ``run_dir``; return each stage's result.
 
     ``only``: stop after the last of these stages (the ones before run as needed).
     ``redo``: stages to redo from scratch (their folders removed first), the way out when
     a finished stage's files were damaged: a reuse checks every file a stage wrote
     against the sha256 it recorded, and refuses, naming the file and the ``--redo``.
+    ``executor``: a :class:`~pendulab._internal.executor.UnitExecutor` on which the
+    stages run their independent units (training seeds, ROA chunks, DGSM blocks, the
+    lab's and the atlas's runs, the comparison's judgements); the results, and so the
+    stage keys, are those of the one-process run.
     """
     cfg = (config or PRESETS["quick"]).validate()
     names = [s.name for s in STAGES]
@@ -93,7 +98,7 @@ def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,
     if run.exists() and not run.is_dir():
         raise PendulabError(f"run directory {run} exists and is not a folder")
     with RunLock(run, "study"):          # two studies in one folder would mix stages
-        return _run_locked(run, cfg, only, tuple(redo), progress, log)
+        return _run_locked(run, cfg, only, tuple(redo), progress, log, executor)
 
 
 def _reused(stage: Stage, d: Path, key: str) -> dict[str, Any] | None:
@@ -116,7 +121,8 @@ def _reused(stage: Stage, d: Path, key: str) -> dict[str, Any] | None:
 
 def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None,
                 redo: tuple[str, ...], progress: bool,
-                log: Callable[[str], None]) -> dict[str, dict[str, Any]]:
+                log: Callable[[str], None], executor: Any = None
+                ) -> dict[str, dict[str, Any]]:
     atomic_write_text(run / "study.json", json.dumps(
         {"format": FORMAT, "config": cfg.as_dict()}, indent=1) + "\n")
     names = [s.name for s in STAGES]
@@ -141,7 +147,7 @@ def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None,
         log(f"{head} ...")
         t0 = time.perf_counter()
         ctx = StageContext(dir=d, run_dir=run, config=cfg, results=results,
-                           progress=progress, log=log)
+                           progress=progress, log=log, executor=executor)
         result = stage.run(ctx)
         wall = time.perf_counter() - t0
         result = json.loads(json.dumps(result, default=json_default))

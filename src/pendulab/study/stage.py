@@ -70,6 +70,9 @@ class StageContext:
     results: dict[str, dict[str, Any]]
     progress: bool
     log: Callable[[str], None]
+    #: Where the stages' independent units run (:mod:`pendulab._internal.executor`);
+    #: None: in this process. Not in any key: the results are the same on every one.
+    executor: Any = None
 
     def rel(self, path: Path) -> str:
         """A path relative to the run directory, as results store them."""

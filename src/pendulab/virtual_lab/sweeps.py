@@ -2,6 +2,11 @@
 
 Every value runs the same runs (initial states, true parameters, noise) for every
 controller, so the survival counts are paired across values and controllers.
+
+On an executor other than ``local`` (:mod:`pendulab._internal.executor`), each value is
+one unit: the protocol of every controller on ``sweep_config(cfg, knob, value)``, whose
+runs are drawn from the configuration's seed alone, so a unit's counts do not depend on
+where it runs; the counts are combined in value order.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pendulab._internal.executor import UnitExecutor, UnitsFailed, map_units
 from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
@@ -83,7 +89,8 @@ class SweepResult:
 
 
 def sweep(controllers: Mapping[str, Policy], config: LabConfig | str, knob: str,
-          values: Sequence[float], params: Params | None = None) -> SweepResult:
+          values: Sequence[float], params: Params | None = None, *,
+          executor: UnitExecutor | None = None) -> SweepResult:
     """Survival of every controller at each value of one imperfection.
 
     Parameters
@@ -99,6 +106,9 @@ def sweep(controllers: Mapping[str, Policy], config: LabConfig | str, knob: str,
         The knob's values; all are checked before anything runs.
     params
         The nominal parameters (default: the paper's table).
+    executor
+        Where the values run, one unit each (:func:`pendulab._internal.executor.
+        open_executor`); default: here, in order. The result is the same on every one.
 
     Returns
     -------
@@ -109,8 +119,40 @@ def sweep(controllers: Mapping[str, Policy], config: LabConfig | str, knob: str,
     cfg = load_config(config)
     configs = [sweep_config(cfg, knob, float(v)) for v in values]  # all checked up front
     survived: dict[str, list[int]] = {name: [] for name in controllers}
-    for c in configs:
-        for name, res in run_protocol(controllers, c, params).items():
-            survived[name].append(res.survived)
+    if executor is None or executor.spec.kind == "local":
+        for c in configs:
+            for name, res in run_protocol(controllers, c, params).items():
+                survived[name].append(res.survived)
+    else:
+        for counts in _remote_counts(dict(controllers), configs, params, executor, knob,
+                                     values):
+            for name, k in zip(controllers, counts, strict=True):
+                survived[name].append(k)
     return SweepResult(knob, tuple(float(v) for v in values), cfg.protocol.runs,
                        {k: tuple(v) for k, v in survived.items()}, cfg)
+
+
+def _value_counts(controllers: dict[str, Policy], cfg: LabConfig, params: Params | None
+                  ) -> tuple[int, ...] | PendulabError:
+    """One unit: survivors per controller at one value. A bad configuration (a friction
+    too stiff for the step, a run too large for memory) comes back as its error, so it
+    is reported once, as here, instead of being retried."""
+    try:
+        return tuple(res.survived for res in run_protocol(controllers, cfg, params).values())
+    except PendulabError as err:
+        return err
+
+
+def _remote_counts(controllers: dict[str, Policy], configs: list[LabConfig],
+                   params: Params | None, executor: UnitExecutor, knob: str,
+                   values: Sequence[float]) -> list[tuple[int, ...]]:
+    units = [(controllers, c, params) for c in configs]
+    try:
+        out = map_units(executor, _value_counts, units,
+                        name=lambda i: f"value {float(values[i]):g}")
+    except UnitsFailed as err:
+        raise UnitsFailed(f"--sweep {knob}: {err}", err.results, err.failures) from None
+    for r in out:  # the first bad value, as the in-order run would stop at it
+        if isinstance(r, PendulabError):
+            raise r
+    return out

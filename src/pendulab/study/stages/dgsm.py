@@ -56,8 +56,10 @@ def run_dgsm(ctx: StageContext) -> dict[str, Any]:
 
     def measure(label: str, ctrl) -> tuple[Any, Any]:
         sys = dgsm.closed_loop("lab", ctrl, SENS_X0, c.dgsm_horizon)
-        r = dgsm.global_sensitivity(sys, box, samples=c.dgsm_samples, label=label)
-        st = dgsm.sobol_total(sys, box, c.sobol_samples) if c.sobol_samples else None
+        r = dgsm.global_sensitivity(sys, box, samples=c.dgsm_samples, label=label,
+                                    executor=ctx.executor)
+        st = dgsm.sobol_total(sys, box, c.sobol_samples, executor=ctx.executor) \
+            if c.sobol_samples else None
         return r, st
 
     base = measure("uncontrolled", controllers.zero())

@@ -53,7 +53,9 @@ def run_roa(ctx: StageContext) -> dict[str, Any]:
             cfg = roa.ROAConfig(systems=systems, samples=n, method=method,
                                 duration=c.roa_duration, adaptive=rounds)
             d = ctx.dir / f"seed{seed}-{method}"
-            res = roa.run_study(cfg, seed=seed, out_dir=d, plot=(seed == seeds[0]))
+            # the adaptive rounds depend on each other: they run here
+            res = roa.run_study(cfg, seed=seed, out_dir=d, plot=(seed == seeds[0]),
+                                executor=ctx.executor if method == "uniform" else None)
             entry[method] = {
                 "systems": {e.label: {"n": e.n, "successes": e.successes,
                                       "fraction": e.fraction, "ci_low": e.ci_low,

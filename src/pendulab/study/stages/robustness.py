@@ -74,7 +74,8 @@ def _atlas(ctx: StageContext, seed: int, cfg: VC.LabConfig) -> dict[str, Any]:
     ctrls = {name: policy(ctx, model, seed) for name, model in zip(
         TRAINED, ("lti", "lab"), strict=True)}
     atlas = run_atlas(ctrls, cfg, plant(c), runs=c.atlas_runs, iterations=c.atlas_iterations,
-                      knobs=list(NAMES), joint=False, tap=False, progress=ctx.progress)
+                      knobs=list(NAMES), joint=False, tap=False, progress=ctx.progress,
+                      executor=ctx.executor)
     write_atlas(atlas, ctx.dir / "atlas")
     factors: dict[str, dict[str, float]] = {n: {} for n in TRAINED}
     broken: dict[str, list[str]] = {n: [] for n in TRAINED}

@@ -24,12 +24,13 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     for model in MODELS:
         d = ctx.dir / model
         if (d / "config.toml").exists():
-            res = T.resume(d, progress=ctx.progress)   # interrupted earlier: continue
+            # interrupted earlier: continue
+            res = T.resume(d, progress=ctx.progress, executor=ctx.executor)
         else:
             cfg = T.preset("paper").replace(model=model, seeds=tuple(ctx.config.seeds),
                                             max_episodes=ctx.config.max_episodes,
                                             params=plant_changes(ctx.config))
-            res = T.train(cfg, d, progress=ctx.progress)
+            res = T.train(cfg, d, progress=ctx.progress, executor=ctx.executor)
         seeds = []
         for s in res.seeds:
             seeds.append({"seed": s.seed, "converged": s.converged, "episodes": s.episodes,

@@ -61,7 +61,8 @@ def run_transfer(ctx: StageContext) -> dict[str, Any]:
     c = ctx.config
     cfg = CompareConfig(recipes=recipes_of(c), models=("lab",), seeds=seeds_of(c),
                         quick=c.transfer_quick, params=plant_changes(c))
-    res = compare(cfg, ctx.dir / "compare", log=lambda line: ctx.log("    " + line))
+    res = compare(cfg, ctx.dir / "compare", log=lambda line: ctx.log("    " + line),
+                  executor=ctx.executor)
     table = res.aggregate["table"]
     per_recipe: dict[str, Any] = {}
     for recipe in res.aggregate["recipes"]:
