@@ -180,9 +180,11 @@ def _run(folder: Path, run, require_converged: bool, spec) -> None:
             with open_executor(spec, log_dir=folder / "submitit") as ex:
                 result = run(executor=ex)
     except KeyboardInterrupt:
-        typer.echo(f"interrupted; the last checkpoint is in {folder}: continue with "
-                   f"pendulab train --resume {folder}"
-                   + ("" if spec.kind == "local" else f" --executor {spec.text}"), err=True)
+        kept = "the last checkpoint is in" if spec.kind == "local" else \
+            "the finished parts are in"
+        typer.echo(f"interrupted; {kept} {folder}: continue with pendulab train --resume "
+                   f"{folder}" + ("" if spec.kind == "local" else f" --executor {spec.text}"),
+                   err=True)
         raise typer.Exit(130) from None
     _report(result)
     if require_converged and result.not_converged:
