@@ -196,6 +196,34 @@ def test_a_comparison_on_an_executor_gives_the_same_results(tiny, tmp_path, here
     assert len(tiny) == 7 and timeless(again.aggregate) == timeless(ref.aggregate)
 
 
+def _fake_train_ppo(cfg, out, progress=False):
+    """A PPO run folder as train_ppo writes it (one seed), without training."""
+    out.mkdir(parents=True)
+    seed = cfg.seeds[0]
+    lqr.design("lab").save(out / f"policy-seed{seed}.json")
+    (out / "summary.json").write_text(json.dumps({"status": "complete", "seeds": [
+        {"seed": seed, "converged": False, "wall_time_s": 1.0 + seed,
+         "wall_time_to_threshold_s": None, "episodes": 3 + seed,
+         "policy": f"policy-seed{seed}.json"}]}))
+
+
+def test_ppo_seeds_are_units_whose_folders_come_back(tiny, tmp_path, here_executor,
+                                                      monkeypatch):
+    import pendulab.baselines as baselines
+
+    monkeypatch.setattr(recipes_module, "ppo_available", lambda: None)
+    monkeypatch.setattr(baselines, "train_ppo", _fake_train_ppo)
+    cfg = CompareConfig(recipes=("ppo",), models=("lab",), seeds=(0, 1),
+                        judge=JudgeSettings(tap_bound=False))
+    ref = compare(cfg, tmp_path / "local")
+    got = compare(cfg, tmp_path / "units", executor=here_executor())
+    for seed in (0, 1):
+        a, b = (tmp_path / d / "train" / "ppo-lab" / f"seed{seed}" for d in ("local", "units"))
+        assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+        assert all((a / p.name).read_bytes() == (b / p.name).read_bytes() for p in a.iterdir())
+    assert [u["episodes"] for u in got.units] == [u["episodes"] for u in ref.units] == [3, 4]
+
+
 def test_recipes_that_cannot_run_here_are_skipped_in_one_line(monkeypatch, tmp_path):
     monkeypatch.setattr(recipes_module, "ppo_available", lambda: "train_ppo needs SB3")
     monkeypatch.setattr(recipes_module, "TAP_LQR_MODULE", "pendulab.robustness.no_such")

@@ -54,8 +54,8 @@ from pendulab.train import (
     train,
 )
 
-__all__ = ["TAP_LQR_MODULE", "Trained", "ppo_available", "recipe_models", "tap_lqr_policy",
-           "train_recipe"]
+__all__ = ["TAP_LQR_MODULE", "Trained", "ppo_available", "ppo_seed_files", "recipe_models",
+           "tap_lqr_policy", "train_recipe"]
 
 #: The module of the LQR tuned for the tap protocol (written beside this comparison).
 TAP_LQR_MODULE = "pendulab.robustness.tap_lqr"
@@ -172,22 +172,61 @@ def ppo_available() -> str | None:
     return None
 
 
-def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | None,
-               progress: bool, params: dict[str, float]) -> list[Trained]:
+def ppo_seed_files(model: str, seed: int, limit: int | None, params: dict[str, float]
+                   ) -> dict[str, bytes]:
+    """A unit of an executor: one PPO seed trained in a temporary folder of the worker;
+    its run folder's files, name -> bytes (the submitter writes them)."""
+    import tempfile
+
     from pendulab.baselines import PPOConfig, train_ppo
 
-    out = []
+    extra = {} if limit is None else {"total_timesteps": limit}
+    with tempfile.TemporaryDirectory(prefix="pendulab-ppo-") as tmp:
+        sub = Path(tmp) / "run"
+        train_ppo(PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra), sub)
+        return {p.name: p.read_bytes() for p in sorted(sub.iterdir())
+                if p.is_file() and not p.name.startswith(".")}
+
+
+def _ppo_on(executor: Any, model: str, seeds: list[int], folder: Path, limit: int | None,
+            params: dict[str, float]) -> None:
+    """The PPO seeds ``seeds`` trained on ``executor``, each folder written as its unit
+    arrives (``summary.json`` last: a folder without it is an interrupted seed)."""
+    from pendulab._internal.executor import map_units
+    from pendulab._internal.io import atomic_write_bytes
+
+    def keep(i: int, files: dict[str, bytes]) -> None:
+        sub = folder / f"seed{seeds[i]}"
+        for name in sorted(files, key=lambda n: n == "summary.json"):
+            atomic_write_bytes(sub / name, files[name])
+
+    map_units(executor, ppo_seed_files, [(model, s, limit, dict(params)) for s in seeds],
+              on_done=keep, name=lambda i: f"ppo on {model} seed {seeds[i]}")
+
+
+def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | None,
+               progress: bool, params: dict[str, float], executor: Any = None
+               ) -> list[Trained]:
+    from pendulab.baselines import PPOConfig, train_ppo
+
+    todo = []
     for seed in seeds:
         sub = folder / f"seed{seed}"
         summary = _summary(sub)
         if summary is None or summary.get("status") != "complete":
             if sub.exists():     # a seed interrupted mid-way: PPO cannot resume it
                 shutil.rmtree(sub)
-            extra = {} if limit is None else {"total_timesteps": limit}
-            train_ppo(PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra),
-                      sub, progress=progress)
-            summary = _summary(sub) or {}
-        e = summary["seeds"][0]
+            todo.append(seed)
+    if executor is not None and todo:
+        _ppo_on(executor, model, todo, folder, limit, params)
+    for seed in todo if executor is None else ():
+        extra = {} if limit is None else {"total_timesteps": limit}
+        train_ppo(PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra),
+                  folder / f"seed{seed}", progress=progress)
+    out = []
+    for seed in seeds:
+        sub = folder / f"seed{seed}"
+        e = (_summary(sub) or {})["seeds"][0]
         conv = bool(e["converged"])
         wall = e["wall_time_to_threshold_s"] if conv else e["wall_time_s"]
         out.append(Trained(_name("ppo", model, seed), "ppo", model, seed, "ppo",
@@ -272,8 +311,9 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
         The nominal plant: name -> value where it differs from the paper's table (None
         or empty: the table), for every recipe.
     executor
-        A :class:`~pendulab._internal.executor.UnitExecutor` the REINFORCE seeds train
-        on (:mod:`pendulab.train.distributed`); None: in this process.
+        A :class:`~pendulab._internal.executor.UnitExecutor` the seeds train on: the
+        REINFORCE seeds as parts (:mod:`pendulab.train.distributed`), each PPO seed as
+        one unit (:func:`ppo_seed_files`); None: in this process.
 
     Returns
     -------
@@ -291,7 +331,8 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
         if reason is not None:
             skip(f"compare: recipe ppo skipped: {reason}")
             return []
-        return _train_ppo(model, tuple(seeds), folder, timestep_limit, progress, params)
+        return _train_ppo(model, tuple(seeds), folder, timestep_limit, progress, params,
+                          executor)
     folder.mkdir(parents=True, exist_ok=True)
     out = _design(recipe, model, folder, preset, quick, params)
     if not out:
