@@ -3,11 +3,11 @@ rig loop, one controller period per :meth:`VirtualBackend.wait`.
 
 It is run ``run`` of the lab's protocol with the same seed (:mod:`pendulab.virtual_lab.draws`):
 the same initial state, true parameters and sensor-noise draws, the same model, integrator
-and plant step ``h`` (:func:`pendulab.simulation.integrate_held`, one plant step at a
-time, a step that reaches a track end or a non-finite state freezing the cart there, as
-the lab stops its run), the preset's loop delay (the voltage written at sample ``k`` is
-held from sample ``k + delay``), DAC quantization and output limit, and Coulomb friction.
-The encoders count
+and plant step ``h`` (the lab kernel's own plant period,
+:func:`pendulab.virtual_lab.kernel.plant_period`: a step that reaches a track end or a
+non-finite state freezes the cart there, as the lab stops its run), the preset's loop
+delay (the voltage written at sample ``k`` is held from sample ``k + delay``), DAC
+quantization and output limit, and Coulomb friction. The encoders count
 
 .. math:: c_x = s_x\\,\\mathrm{round}((x + n_x) / q_x), \\qquad
           c_\\alpha = s_\\alpha\\,\\mathrm{round}((\\alpha + n_\\alpha - \\pi) / q_\\alpha),
@@ -23,7 +23,6 @@ refused).
 from __future__ import annotations
 
 import math
-from functools import partial
 from typing import Any
 
 import jax
@@ -34,31 +33,18 @@ from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.rig.config import RigConfig
 from pendulab.sensing import quantize
-from pendulab.simulation import integrate_held, steps_in
+from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
+from pendulab.virtual_lab.kernel import plant_period
 from pendulab.virtual_lab.lab import check_friction_step, loop_static
 from pendulab.virtual_lab.taps import tap_impulses, tap_velocities
 
 __all__ = ["VirtualBackend"]
 
 
-@partial(jax.jit, static_argnames=("model", "integrator", "h", "substeps"))
-def _period(z, V, params, track, *, model, integrator, h, substeps):
-    """``substeps`` plant steps with ``V`` held; ``(z, stopped)``: a step at a track end
-    or non-finite keeps the last finite state and stops the plant (the lab's layout)."""
-
-    def step(carry, V):
-        z, stopped = carry
-        z_new = integrate_held(model, params, z, V, h=h, integrator=integrator)[0]
-        finite = jnp.all(jnp.isfinite(jnp.stack(z_new)))
-        hit = jnp.abs(z_new[0]) >= track
-        keep = ~stopped & finite
-        z = tuple(jnp.where(keep, a, b) for a, b in zip(z_new, z, strict=True))
-        return (z, stopped | ~finite | hit), None
-
-    held = jax.tree.map(lambda a: jnp.broadcast_to(a, (substeps,)), V)
-    return jax.lax.scan(step, (z, jnp.asarray(False)), held)[0]
+#: The lab's plant period compiled once per loop structure (a period per call).
+_plant_period = jax.jit(plant_period, static_argnames=("s",))
 
 
 class VirtualBackend:
@@ -114,10 +100,8 @@ class VirtualBackend:
             else np.zeros(cfg.n_samples)
         self.approach = (self.z0[[0, 2]], self.z0[[1, 3]],
                          steps_in(cfg.protocol.history, cfg.period), self._q)
-        s = loop_static(cfg)
-        self._step = partial(_period, model=s.model, integrator=s.integrator, h=s.h,
-                             substeps=s.substeps)
-        self._friction = s.friction
+        self._static = loop_static(cfg)
+        self._friction = self._static.friction
         self.z: tuple = ()
         self.k = -1
         self.stopped = False
@@ -139,9 +123,12 @@ class VirtualBackend:
             if self._friction:
                 pl = self.config.plant
                 V = (V, jnp.asarray(pl.coulomb_friction), jnp.asarray(pl.friction_smoothing))
-            self.z, stopped = self._step(self.z, V, self.true_params,
-                                         jnp.asarray(self.config.safety.track_limit))
-            self.stopped = bool(stopped)
+            # the lab kernel's own plant period: a step at a track end or non-finite
+            # keeps the last finite state and stops the plant
+            self.z, status, _ = _plant_period(
+                self.z, V, jnp.asarray(0), jnp.asarray(jnp.nan), self.k, self.true_params,
+                {"track": jnp.asarray(self.config.safety.track_limit)}, s=self._static)
+            self.stopped = bool(status != 0)
         self.k += 1
         # as the lab's period: the tap lands before the sample, on a plant still running
         if 0 <= self.k < len(self.kicks) and self.kicks[self.k] != 0 and not self.stopped:

@@ -35,8 +35,8 @@ from pendulab.simulation import integrate_held
 from pendulab.virtual_lab.config import LabConfig
 from pendulab.virtual_lab.taps import tap_impulses
 
-__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic", "run_kernel",
-           "shared_inputs"]
+__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic", "plant_period",
+           "run_kernel", "shared_inputs"]
 
 #: Status codes of a run (see :data:`pendulab.virtual_lab.metrics.REASONS`).
 WATCHDOG_X, WATCHDOG_ALPHA, TRACK_END, DIVERGED = 1, 2, 3, 4
@@ -128,8 +128,11 @@ def _actuate(u, buf, k, engaged, shared: dict, s: LoopStatic):
     return jnp.where(engaged, V, 0.0), buf
 
 
-def _plant(z, V, status, fail_t, k, params: Params, shared: dict, s: LoopStatic):
-    """One controller period of the true plant: ``T / h`` plant steps with ``V`` held.
+def plant_period(z, V, status, fail_t, k, params: Params, shared: dict, s: LoopStatic):
+    """One controller period of the true plant: ``T / h`` plant steps with ``V`` held;
+    ``(z, status, fail_t)``. The one plant period of the lab's kernel and of the rig's
+    virtual board (:mod:`pendulab.rig.virtual`), which gives the lab's runs bit for bit.
+    ``shared["track"]`` is the track's half-length; ``k`` the period's index.
 
     Each step is :func:`pendulab.simulation.integrate_held` (one step), inside a
     ``jax.lax.scan`` over the period's steps rather than one held call of ``T / h`` steps:
@@ -174,7 +177,7 @@ def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, c
     engaged = status == 0
     V, buf = _actuate(u, buf, k, engaged, shared, s)
     V_in = (V, shared["coulomb"], shared["smoothing"]) if s.friction else V
-    z_next, status, fail_t = _plant(z, V_in, status, fail_t, k, params, shared, s)
+    z_next, status, fail_t = plant_period(z, V_in, status, fail_t, k, params, shared, s)
     return (z_next, w, y, buf, status, fail_t), (jnp.stack(z), y, v, u, V, engaged)
 
 
