@@ -105,3 +105,41 @@ def test_a_bad_executor_is_one_line_before_any_work(tmp_path, capsys, monkeypatc
     assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert err.startswith(f"pendulab: error: --executor = {text!r} is out of range")
     assert not Path(tmp_path / "x").exists()
+
+
+def test_stored_blocks_are_not_computed_again(systems, tmp_path, here_executor, monkeypatch):
+    """``store``: each finished block kept as it arrives; a rerun computes only the
+    missing ones (a failed one, a truncated file), to the same arrays."""
+    import pendulab.sensitivity.closed_loop as CL
+    from pendulab._internal.executor import UnitsFailed
+
+    real, calls, failing = CL.evaluate_block, [], [systems[1][1]]
+
+    def counting(system, block, keep, with_grad):
+        calls.append((system is systems[1][1], int(keep)))
+        if system in failing and keep == SAMPLES - CHUNK:
+            raise RuntimeError("node lost")
+        return real(system, block, keep, with_grad)
+
+    monkeypatch.setattr(CL, "evaluate_block", counting)
+    box, kw = dgsm.ParameterBox.around(), dict(samples=SAMPLES, seed=3, n_bootstrap=20)
+    store = tmp_path / "blocks"
+    with pytest.raises(UnitsFailed, match=r"lqr: points 1024-1099 \(RuntimeError: node lost"
+                                          r"\); the finished blocks are in .*blocks: rerun"):
+        dgsm.global_sensitivities(systems, box, executor=here_executor(), store=store, **kw)
+    kept = sorted(store.iterdir())
+    assert len(kept) == 3                              # 2 systems x 2 blocks, one failed
+    failing.clear()
+    calls.clear()
+    first = dgsm.global_sensitivities(systems, box, executor=here_executor(), store=store, **kw)
+    assert calls == [(True, SAMPLES - CHUNK)]          # only the failed block
+    kept[0].write_bytes(kept[0].read_bytes()[:100])    # a truncated block
+    calls.clear()
+    with pytest.warns(UserWarning, match=r"sensitivity block .*: damaged .*computing it again"):
+        again = dgsm.global_sensitivities(systems, box, executor=here_executor(),
+                                          store=store, **kw)
+    assert len(calls) == 1
+    here = [dgsm.global_sensitivity(s, box, label=n, **kw) for n, s in systems]
+    for a, b, c in zip(here, first, again, strict=True):
+        _same(a, b)
+        _same(a, c)

@@ -326,10 +326,12 @@ def _run_on(spec: Any, out: Path, systems: list[tuple[str, Any]], box: Any, *, s
     with (open_executor(spec, log_dir=out / "submitit") as ex,
           ProgressRows(progress, label_width=24, transient=True) as bar):
         tasks = [bar.add(name[:24], per_system, "runs") for name, _ in systems]
+        # every finished block kept in --out/blocks: a rerun computes only the missing
         results = dgsm.global_sensitivities(
             systems, box, samples=samples, seed=seed, n_bootstrap=bootstrap, executor=ex,
-            progress=lambda i, k: bar.advance(tasks[i], k))
+            progress=lambda i, k: bar.advance(tasks[i], k), store=out / "blocks")
         sobols = [dgsm.sobol_total(sys, box, sobol_samples, seed=seed, executor=ex,
-                                   progress=lambda k, t=t: bar.advance(t, k))
+                                   progress=lambda k, t=t: bar.advance(t, k),
+                                   store=out / "blocks")
                   if sobol_samples else None for (_, sys), t in zip(systems, tasks, strict=True)]
     return results, sobols

@@ -23,6 +23,7 @@ import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -37,6 +38,7 @@ from pendulab.errors import PendulabError
 from pendulab.integrators import get_integrator
 from pendulab.models import STATE_NAMES, Model, get_model
 from pendulab.params import NAMES, Params
+from pendulab.sensitivity.blocks import BlockStore
 from pendulab.sensitivity.box import ParameterBox
 from pendulab.sensitivity.checks import check_policy
 from pendulab.sensitivity.estimator import (
@@ -209,7 +211,8 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
                        samples: int = 1024, seed: int = 0, n_bootstrap: int = 1000,
                        confidence: float = CONFIDENCE, label: str = "",
                        progress: Callable[[int], None] | None = None,
-                       executor: UnitExecutor | None = None) -> GlobalSensitivity:
+                       executor: UnitExecutor | None = None,
+                       store: str | Path | None = None) -> GlobalSensitivity:
     """DGSM of the four l2 norms of ``system`` over ``box``.
 
     Parameters
@@ -245,7 +248,7 @@ def global_sensitivity(system: ClosedLoop, box: ParameterBox | None = None, *,
     else:
         step = None if progress is None else lambda _j, k: progress(k)
         (Y, G), = evaluate_on(executor, [(system, plan.samples, True)], labels=[label],
-                              progress=step, where="global_sensitivity")
+                              progress=step, where="global_sensitivity", store=store)
     return plan.finish(Y, G)
 
 
@@ -254,7 +257,8 @@ def global_sensitivities(systems: Sequence[tuple[str, ClosedLoop]],
                          seed: int = 0, n_bootstrap: int = 1000,
                          confidence: float = CONFIDENCE,
                          progress: Callable[[int, int], None] | None = None,
-                         executor: UnitExecutor | None = None) -> list[GlobalSensitivity]:
+                         executor: UnitExecutor | None = None,
+                         store: str | Path | None = None) -> list[GlobalSensitivity]:
     """:func:`global_sensitivity` of every ``(label, system)``, all on the same sample of
     ``box``; ``progress(i, k)``: k more points of system ``i`` are done.
 
@@ -274,7 +278,7 @@ def global_sensitivities(systems: Sequence[tuple[str, ClosedLoop]],
     values = evaluate_on(executor, [(sys, plan.samples, True) for (_, sys), plan
                                     in zip(systems, plans, strict=True)],
                          labels=[name for name, _ in systems], progress=progress,
-                         where="global_sensitivity")
+                         where="global_sensitivity", store=store)
     return [plan.finish(Y, G) for plan, (Y, G) in zip(plans, values, strict=True)]
 
 
@@ -324,7 +328,8 @@ def evaluate_block(system: ClosedLoop, block: np.ndarray, keep: int, with_grad: 
 def evaluate_on(executor: UnitExecutor, jobs: Sequence[tuple[ClosedLoop, np.ndarray, bool]],
                 *, labels: Sequence[str] | None = None,
                 progress: Callable[[int, int], None] | None = None,
-                where: str = "evaluate_on", retries: int = 2) -> list[Any]:
+                where: str = "evaluate_on", retries: int = 2,
+                store: str | Path | None = None) -> list[Any]:
     """``[system.evaluate(P, with_grad=with_grad) for system, P, with_grad in jobs]``,
     computed on ``executor``.
 
@@ -334,6 +339,9 @@ def evaluate_on(executor: UnitExecutor, jobs: Sequence[tuple[ClosedLoop, np.ndar
     they finished in. ``progress(j, k)``: k more points of job ``j`` are done. A unit
     that still fails after ``retries`` resubmissions ends in one
     :class:`~pendulab._internal.executor.UnitsFailed` line naming its points.
+    ``store``: a folder where each finished block is kept as it arrives
+    (:class:`~pendulab.sensitivity.blocks.BlockStore`); the blocks found there are not
+    computed again.
     """
     names = list(labels) if labels is not None else [f"job {j}" for j in range(len(jobs))]
     units, owner, spans = [], [], []
@@ -344,12 +352,31 @@ def evaluate_on(executor: UnitExecutor, jobs: Sequence[tuple[ClosedLoop, np.ndar
             units.append((system, block, keep, bool(with_grad)))
             owner.append(j)
             spans.append(f"{names[j] or f'job {j}'}: points {b * CHUNK}-{b * CHUNK + keep - 1}")
-    done = None if progress is None else lambda i, _: progress(owner[i], units[i][2])
+    blocks = None if store is None else BlockStore(store)
+    keys = [] if blocks is None else [blocks.key(u) for u in units]
+    found = {} if blocks is None else {
+        i: v for i, key in enumerate(keys) if (v := blocks.load(key)) is not None}
+    todo = [i for i in range(len(units)) if i not in found]
+    for i in found:
+        if progress is not None:
+            progress(owner[i], units[i][2])
+
+    def done(j: int, value: Any) -> None:
+        i = todo[j]
+        if blocks is not None:
+            blocks.save(keys[i], value)
+        if progress is not None:
+            progress(owner[i], units[i][2])
+
     try:
-        parts = map_units(executor, evaluate_block, units, retries=retries, on_done=done,
-                          name=spans.__getitem__)
+        new = map_units(executor, evaluate_block, [units[i] for i in todo], retries=retries,
+                        on_done=done, name=lambda j: spans[todo[j]])
     except UnitsFailed as err:
-        raise UnitsFailed(f"{where}: {err}", err.results, err.failures) from None
+        kept = f"; the finished blocks are in {blocks.folder}: rerun to resume" \
+            if blocks is not None else ""
+        raise UnitsFailed(f"{where}: {err}{kept}", err.results, err.failures) from None
+    found.update(zip(todo, new, strict=True))
+    parts = [found[i] for i in range(len(units))]
     out = []
     for j, (_, P, with_grad) in enumerate(jobs):
         mine = [part for part, o in zip(parts, owner, strict=True) if o == j]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -110,10 +111,12 @@ def sobol_total_indices(fun: Callable[[np.ndarray], np.ndarray], low: Any, high:
 
 def sobol_total(system: ClosedLoop, box: ParameterBox, n_base: int = 256, *,
                 seed: int = 0, progress: Callable[[int], None] | None = None,
-                executor: UnitExecutor | None = None) -> SobolTotal:
+                executor: UnitExecutor | None = None,
+                store: str | Path | None = None) -> SobolTotal:
     """:func:`sobol_total_indices` of the four l2 norms of ``system`` over ``box``
     (``n_base * 14`` closed-loop runs); with an ``executor`` other than ``local``
-    the runs are its units (the same indices, bit for bit)."""
+    the runs are its units (the same indices, bit for bit), the finished ones kept in
+    ``store`` if given (:func:`~pendulab.sensitivity.closed_loop.evaluate_on`)."""
     if executor is None or executor.spec.kind == "local":
         def fun(X: np.ndarray) -> np.ndarray:
             return system.evaluate(X, progress=progress)
@@ -122,6 +125,6 @@ def sobol_total(system: ClosedLoop, box: ParameterBox, n_base: int = 256, *,
 
         def fun(X: np.ndarray) -> np.ndarray:
             return evaluate_on(executor, [(system, X, False)], labels=["sobol"],
-                               progress=step, where="sobol_total")[0]
+                               progress=step, where="sobol_total", store=store)[0]
     return sobol_total_indices(fun, box.low, box.high, n_base, inputs=NAMES,
                                outputs=STATE_NAMES, seed=seed)
