@@ -2,23 +2,9 @@
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-
 import pytest
 
-from pendulab._internal.executor import ExecutorSpec, UnitExecutor
-
-
-class _Here(cf.Executor):
-    """Runs each unit when it is submitted, in this process (monkeypatches reach it)."""
-
-    def submit(self, fn, /, *args, **kwargs):
-        future = cf.Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except Exception as err:
-            future.set_exception(err)
-        return future
+from pendulab._internal.executor import ExecutorSpec, InProcess, UnitExecutor
 
 
 @pytest.fixture
@@ -27,7 +13,7 @@ def here_executor():
     distributed path: parts, units, stored results) whose units run in this process,
     without worker start-up."""
     def make(slots: int = 2) -> UnitExecutor:
-        return UnitExecutor(_Here(), ExecutorSpec("processes", slots, text=f"here:{slots}"),
+        return UnitExecutor(InProcess(), ExecutorSpec("processes", slots, text=f"here:{slots}"),
                             slots)
 
     return make

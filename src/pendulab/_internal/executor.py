@@ -20,10 +20,10 @@ depend on where or when it runs. :func:`parse_executor` reads the ``--executor``
 :func:`map_units` runs units on it and returns their results **in unit order**, whatever
 the completion order. A unit that raises is resubmitted up to ``retries`` times; one
 that still fails is reported, after every other unit has finished, by one
-:class:`UnitsFailed` line (so is a process pool whose worker died, which takes no more
-units) that carries the results of the others (``.results``) and the
+:class:`UnitsFailed` line that carries the results of the others (``.results``) and the
 errors (``.failures``): a caller that stores results as they come (``on_done``) loses
-none.
+none. A process pool whose worker died (it takes no more units) is replaced by a new
+one, and the units it held are retried.
 
 Each unit's result comes back with its run time, so :class:`UnitsProgress` gives the
 rate per worker and the time left (``map_units(..., progress=...)``). Warnings a unit
@@ -53,8 +53,8 @@ from typing import Any
 
 from pendulab.errors import PendulabError
 
-__all__ = ["FORMS", "ExecutorSpec", "UnitExecutor", "UnitsFailed", "UnitsProgress",
-           "map_units", "open_executor", "parse_executor"]
+__all__ = ["FORMS", "ExecutorSpec", "InProcess", "UnitExecutor", "UnitsFailed",
+           "UnitsProgress", "map_units", "open_executor", "parse_executor"]
 
 #: The accepted ``--executor`` forms, as error messages list them.
 FORMS = ("local, processes:N, dask:ADDRESS, dask:local[:N], slurm:local or "
@@ -172,7 +172,7 @@ class _Unit:
         return _Outcome(value, time.perf_counter() - t0, warned)
 
 
-class _InProcess(cf.Executor):
+class InProcess(cf.Executor):
     """``local``: each unit runs when it is submitted, in this process."""
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> cf.Future:
@@ -266,7 +266,7 @@ def open_executor(spec: ExecutorSpec | str, *, log_dir: str | Path = "submitit-l
     if isinstance(spec, str):
         spec = parse_executor(spec)
     if spec.kind == "local":
-        yield UnitExecutor(_InProcess(), spec, 1)
+        yield UnitExecutor(InProcess(), spec, 1)
         return
     setup = _worker_setup()
     if spec.kind == "processes":

@@ -160,5 +160,3 @@ def open_slurm(spec: ExecutorSpec, log_dir: Path, submitit: Any
         yield inner, slots
     finally:
         inner.shutdown()
-
-

@@ -172,18 +172,25 @@ def ppo_available() -> str | None:
     return None
 
 
+def _ppo_config(model: str, seed: int, limit: int | None, params: dict[str, float]):
+    """One PPO seed's configuration (``limit``: its timesteps; None: the baseline's)."""
+    from pendulab.baselines import PPOConfig
+
+    extra = {} if limit is None else {"total_timesteps": limit}
+    return PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra)
+
+
 def ppo_seed_files(model: str, seed: int, limit: int | None, params: dict[str, float]
                    ) -> dict[str, bytes]:
     """A unit of an executor: one PPO seed trained in a temporary folder of the worker;
     its run folder's files, name -> bytes (the submitter writes them)."""
     import tempfile
 
-    from pendulab.baselines import PPOConfig, train_ppo
+    from pendulab.baselines import train_ppo
 
-    extra = {} if limit is None else {"total_timesteps": limit}
     with tempfile.TemporaryDirectory(prefix="pendulab-ppo-") as tmp:
         sub = Path(tmp) / "run"
-        train_ppo(PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra), sub)
+        train_ppo(_ppo_config(model, seed, limit, params), sub)
         return {p.name: p.read_bytes() for p in sorted(sub.iterdir())
                 if p.is_file() and not p.name.startswith(".")}
 
@@ -207,7 +214,7 @@ def _ppo_on(executor: Any, model: str, seeds: list[int], folder: Path, limit: in
 def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | None,
                progress: bool, params: dict[str, float], executor: Any = None
                ) -> list[Trained]:
-    from pendulab.baselines import PPOConfig, train_ppo
+    from pendulab.baselines import train_ppo
 
     todo = []
     for seed in seeds:
@@ -220,9 +227,8 @@ def _train_ppo(model: str, seeds: tuple[int, ...], folder: Path, limit: int | No
     if executor is not None and todo:
         _ppo_on(executor, model, todo, folder, limit, params)
     for seed in todo if executor is None else ():
-        extra = {} if limit is None else {"total_timesteps": limit}
-        train_ppo(PPOConfig(model=model, params=dict(params), seeds=(seed,), **extra),
-                  folder / f"seed{seed}", progress=progress)
+        train_ppo(_ppo_config(model, seed, limit, params), folder / f"seed{seed}",
+                  progress=progress)
     out = []
     for seed in seeds:
         sub = folder / f"seed{seed}"

@@ -176,7 +176,7 @@ def train_parts(executor: UnitExecutor, session: Session, *, progress: bool = Fa
         atomic_write_text(out / "summary.json", json.dumps({"status": "diverged",
                                                             "error": msg}, indent=1) + "\n")
         raise TrainingDiverged(msg)
-    return _merge(session, slices, done, folder)
+    return _merge(session, [st for _, st in parts], done, folder)
 
 
 def _seeds(cfg: TrainConfig) -> str:
@@ -184,11 +184,11 @@ def _seeds(cfg: TrainConfig) -> str:
     return f"{s[0]}-{s[-1]}" if len(s) > 1 else str(s[0])
 
 
-def _merge(session: Session, slices: list[slice], done: dict[int, Any], folder: Path
+def _merge(session: Session, starts: list[R.TrainState], done: dict[int, Any], folder: Path
            ) -> TrainResult:
+    """``starts``: each part's state when this session began (kept where it was done)."""
     cfg, out = session.cfg, session.out
-    pieces = [done[k].state if k in done else jax.tree.map(
-        lambda x, sl=sl: np.asarray(x)[sl], session.state) for k, sl in enumerate(slices)]
+    pieces = [done[k].state if k in done else start for k, start in enumerate(starts)]
     state = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *pieces)
     text = _ordered_rows([done[k].metrics or b"" for k in sorted(done)], cfg)
     if text:
