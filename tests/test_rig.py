@@ -280,3 +280,40 @@ def test_the_rig_file_is_checked_and_its_signs_are_undone(tmp_path):
     result = run_rig(lqr.design("lab"), backend, rig, tmp_path / "run", duration=1.0)
     assert result.survived and result.rows == 500
     assert backend.writes[-1] == 0.0
+
+
+@pytest.mark.parametrize(("board", "signal", "mounting"), [
+    ("quanser-ip02", "chirp", "hanging"), ("unknown:3", "free-swing", "hanging"),
+    ("quanser-ip02", "prbs", "upright")])
+def test_an_experiment_on_the_virtual_board_gives_the_labs_log(tmp_path, capsys, board,
+                                                                signal, mounting):
+    """pendulab rig --excite: the same signal, start and plant as pendulab lab --excite,
+    so the same log bit for bit (the written V one sample ahead, as for balancing)."""
+    from pendulab.virtual_lab.excite import run_experiment
+
+    code = main(["rig", "--board", f"virtual:{board}", "--excite", signal, "--mounting",
+                 mounting, "--duration", "3", "--seed", "4", "--out", str(tmp_path)])
+    assert code == 0, capsys.readouterr().err
+    rig = read_log(tmp_path / "rig.csv")
+    _, (ref,) = run_experiment(signal, load_config(board), mounting=mounting, duration=3.0,
+                               seed=4, runs=1)
+    assert rig.mounting == ref.mounting == mounting and len(rig.t) == len(ref.t) == 1500
+    for name in ("x", "alpha", "x_dot", "alpha_dot"):
+        np.testing.assert_array_equal(getattr(rig, name), getattr(ref, name), err_msg=name)
+    np.testing.assert_array_equal(rig.extra["V_cmd"], ref.extra["V_cmd"])
+    np.testing.assert_array_equal(rig.V[:-1], ref.V[1:])
+    if mounting == "hanging":
+        assert np.all(np.abs(rig.alpha - np.pi) < 1.0)  # hanging, and no alpha watchdog trip
+    assert "experiment:" in rig.meta["notes"]
+
+
+def test_experiment_options_are_checked_in_one_line(tmp_path, capsys):
+    for args, text in [
+        (["--excite", "chirp", "--amplitude", "0.2"], "--amplitude = 0.2 is out of range"),
+        (["--excite", "sine"], "--excite = 'sine' is out of range"),
+        (["--excite", "chirp", "--taps", "1:+5deg"], "--taps: not with --excite"),
+        (["--excite", "chirp", "--mounting", "sideways"], "--mounting = 'sideways'"),
+    ]:
+        code = main(["rig", "--board", "virtual:quanser-ip02", "--out", str(tmp_path), *args])
+        err = capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1 and text in err, (args, err)

@@ -384,7 +384,8 @@ def test_bad_fields_give_one_line_errors(tmp_path, toml, words):
 
 def test_unknown_preset():
     with pytest.raises(PendulabError, match=r"^load_config: preset = 'lab9' is out of range: "
-                       r"allowed one of ideal, quanser-ip02 or a TOML file$"):
+                       r"allowed one of ideal, quanser-ip02, unknown:SEED \(a hidden rig\) "
+                       r"or a TOML file$"):
         load_config("lab9")
     with pytest.raises(PendulabError, match=r"^preset: name = 'lab9' is out of range"):
         preset("lab9")

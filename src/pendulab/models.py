@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 from typing import Any
 
 import jax
@@ -44,6 +45,7 @@ __all__ = [
     "Accelerations",
     "Model",
     "check_state_shape",
+    "friction_voltage",
     "get_model",
     "lab",
     "lab_accelerations",
@@ -59,6 +61,7 @@ __all__ = [
     "register_model",
     "simplified",
     "simplified_accelerations",
+    "with_coulomb_friction",
 ]
 
 #: (x, x_dot, alpha, alpha_dot, V, params, xp) -> (x_ddot, alpha_ddot)
@@ -336,3 +339,49 @@ def lagrangian_energy(model: str | Model, z: Any, params: Params | None = None) 
     T = 0.5 * (M * x_dot**2 - 2.0 * p.m_p * p.l_p * jnp.cos(alpha) * x_dot * alpha_dot
                + J * alpha_dot**2)
     return T + p.m_p * p.g * p.l_p * jnp.cos(alpha)
+
+
+def friction_voltage(x_dot: Any, coulomb: Any, smoothing: Any, p: Params, xp=jnp) -> Any:
+    r"""Voltage equivalent of the cart's Coulomb friction ``F = -F_c tanh(x_dot / v_eps)``.
+
+    Every force on the cart enters the lab model as the motor force does (generalized force
+    on x), and at a given speed the motor force is affine in V with slope
+    ``dF/dV = K_g K_t / (R_m r_mp)`` (:func:`pendulab.models.motor_force`). So the friction
+    is exactly ``Delta V = F / (dF/dV)`` added to the motor voltage, downstream of the DAC
+    (friction does not saturate). tanh rather than sign: a smooth band of width ``v_eps``
+    keeps the fixed-step integrator stable (stiffness ``F_c / (v_eps m)``).
+
+    Parameters
+    ----------
+    x_dot
+        Cart velocity (m/s).
+    coulomb, smoothing
+        ``F_c`` (N) and ``v_eps`` (m/s).
+    p
+        The parameters of the motor-force relation.
+    xp
+        The array namespace.
+
+    Returns
+    -------
+    array
+        The equivalent voltage ``Delta V`` (V).
+    """
+    per_volt = motor_force(0.0, 1.0, p) - motor_force(0.0, 0.0, p)
+    return -coulomb * xp.tanh(x_dot / smoothing) / per_volt
+
+
+@cache
+def with_coulomb_friction(model: Model) -> Model:
+    """``model`` driven by ``V = (volts, F_c, v_eps)``: its own accelerations at the voltage
+    plus :func:`friction_voltage`. No new dynamics; cached, so the compiled loop sees one
+    object per base model."""
+    base = model.accelerations
+
+    def accelerations(x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
+        volts, coulomb, smoothing = V
+        dv = friction_voltage(x_dot, coulomb, smoothing, p, xp)
+        return base(x, x_dot, alpha, alpha_dot, volts + dv, p, xp)
+
+    return Model(f"{model.name}+coulomb", accelerations,
+                 f"{model.name} with Coulomb friction on the cart (virtual lab)")

@@ -63,6 +63,10 @@ _AMPLITUDE_HELP = ("With --excite: the cart reference's amplitude [m] hanging (0
                    "free swing (0.349).")
 
 
+_REVEAL_HELP = ("With a hidden rig (--preset unknown:SEED): write its truth too "
+                "(config.toml in full, truth.toml, the logs' true-state columns).")
+
+
 def parse_true_offset(text: str) -> dict[str, float]:
     """``B_c=0.3,B_p=-0.4`` -> ``{"B_c": 0.3, "B_p": -0.4}`` (relative offsets of the true
     parameters, ``[plant] param_offset``); names from the parameter table."""
@@ -89,7 +93,9 @@ def parse_true_offset(text: str) -> dict[str, float]:
 def lab_cmd(
     policy: Annotated[list[str] | None, typer.Option("--policy", help=_POLICY_HELP)] = None,
     preset: Annotated[str, typer.Option(
-        help="ideal | quanser-ip02 | a TOML file with the same schema.")] = "quanser-ip02",
+        help="ideal | quanser-ip02 | unknown:SEED (a hidden rig: parameters and unmodelled "
+             "effects drawn from a documented distribution, kept secret) | a TOML file "
+             "with the same schema.")] = "quanser-ip02",
     runs: Annotated[int | None, typer.Option(help="Runs per controller (preset: 5).")] = None,
     duration: Annotated[float | None, typer.Option(
         help="Seconds per run after engagement (preset: 40; with --excite: 30 for chirp, "
@@ -119,6 +125,7 @@ def lab_cmd(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("lab"),
     plots: Annotated[bool, typer.Option(help="Draw the figures.")] = True,
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
+    reveal: Annotated[bool, typer.Option("--reveal", help=_REVEAL_HELP)] = False,
 ) -> None:
     """Run controllers through the virtual lab: the paper's protocol on a realistic rig.
 
@@ -126,14 +133,14 @@ def lab_cmd(
     the paper's appendix) into --out; with --sweep, survival against one imperfection;
     with --excite, the logs of an identification experiment.
     """
-    from pendulab.virtual_lab.config import load_config, parse_taps
+    from pendulab.virtual_lab.config import parse_taps
 
     spec = _executor(executor, bool(sweep) and excite is None)
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     given = {"--sweep": sweep, "--taps": taps, "--tap-calibration": tap_calibration,
              "--mounting": mounting, "--amplitude": amplitude}
-    cfg = _with_option_names(load_config(preset, "--preset", ""), {
+    cfg = _config(preset, reveal, {
         "protocol": _given(runs=runs, duration=duration, seed=seed,
                            tap_calibration=tap_calibration,
                            taps=None if taps is None else parse_taps(taps)),
@@ -143,12 +150,23 @@ def lab_cmd(
     p = None if params is None else load_params(params)
     if excite is not None:
         _run_excite(excite, mounting, amplitude, policy, cfg, p, out, given,
-                    _given(duration=duration, seed=seed, runs=runs))
+                    _given(duration=duration, seed=seed, runs=runs), reveal)
         return
     for flag in ("--mounting", "--amplitude"):
         if given[flag] is not None:
             raise PendulabError(f"{flag}: only with --excite (an identification experiment)")
-    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec)
+    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec, reveal)
+
+
+def _config(preset: str, reveal: bool, changes: dict):
+    """``--preset`` with the options' changes; ``--reveal`` only for a hidden rig."""
+    from pendulab.virtual_lab.config import load_config
+
+    cfg = _with_option_names(load_config(preset, "--preset", ""), changes)
+    if reveal and not cfg.hidden:
+        raise PendulabError(f"--reveal: only with a hidden rig (--preset unknown:SEED); "
+                            f"{cfg.name} shows its values in config.toml anyway")
+    return cfg
 
 
 def _executor(text: str, sweeps: bool):
@@ -163,7 +181,8 @@ def _executor(text: str, sweeps: bool):
     return spec
 
 
-def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec) -> None:
+def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
+                      reveal: bool) -> None:
     """The command without --excite: the protocol report, or --sweep."""
     from pendulab.virtual_lab.config import check_resources
 
@@ -175,13 +194,13 @@ def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec) -> No
     check_resources(cfg, len(policy), None if sweeps else out)
     controllers = named_controllers(list(policy), "lab", p, "--policy")
     if sweeps:
-        _run_sweeps(controllers, cfg, sweeps, p, out, plots, spec)
+        _run_sweeps(controllers, cfg, sweeps, p, out, plots, spec, reveal)
     else:
-        _run_report(controllers, cfg, p, out, plots)
+        _run_report(controllers, cfg, p, out, plots, reveal)
 
 
 def _run_excite(signal: str, mounting: str | None, amplitude: float | None, policy, cfg, p,
-                out: Path, given: dict, options: dict) -> None:
+                out: Path, given: dict, options: dict, reveal: bool) -> None:
     """``--excite``: one experiment's logs, truth and config, and a line per log."""
     from pendulab._internal.validate import check_choice
     from pendulab.virtual_lab.config import check_resources
@@ -213,7 +232,7 @@ def _run_excite(signal: str, mounting: str | None, amplitude: float | None, poli
             raise PendulabError("--" + text.removeprefix("run_experiment: ")) from None
         raise
     check_resources(res.config, 1, out)  # the logs' disk, before anything is written
-    written = write_experiment(res, out, f"{signal}-{mounting}")
+    written = write_experiment(res, out, f"{signal}-{mounting}", reveal=reveal)
     for path, log, m in zip(written, logs, res.metrics, strict=False):
         end = "ran to the end" if m.survived else f"stopped at {m.fail_time:.2f} s ({m.reason})"
         typer.echo(f"{path}: {len(log.t)} samples at {log.rate_hz:g} Hz, {end}")
@@ -226,7 +245,8 @@ def _given(**values) -> dict:
     return {k: v for k, v in values.items() if v is not None}
 
 
-def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool, spec) -> None:
+def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool, spec,
+                reveal: bool) -> None:
     """``--sweep``: survival per knob value, printed and written with the config."""
     from pendulab._internal.executor import open_executor
     from pendulab.virtual_lab.report import write_sweep
@@ -242,17 +262,17 @@ def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool, spec) -> No
                                   zip(res.values, res.survived[name], strict=True))
                 typer.echo(f"{name:16s} {knob} -> survived {pairs}")
             written += write_sweep(res, out, plots=plots)
-    cfg.to_toml(out / "config.toml")
+    cfg.to_toml(out / "config.toml", reveal)
     typer.echo(f"wrote {', '.join(str(w) for w in [*written, out / 'config.toml'])}")
 
 
-def _run_report(controllers, cfg, p, out: Path, plots: bool) -> None:
+def _run_report(controllers, cfg, p, out: Path, plots: bool, reveal: bool) -> None:
     """The protocol report: every run of every controller, and a line per controller."""
     from pendulab.virtual_lab.lab import run_protocol
     from pendulab.virtual_lab.report import write_report
 
     results = run_protocol(controllers, cfg, p)
-    written = write_report(results, out, plots=plots)
+    written = write_report(results, out, plots=plots, reveal=reveal)
     for name, res in results.items():
         fails = ", ".join(f"#{m.run} {m.reason} at {m.fail_time:.2f} s" for m in res.metrics
                           if not m.survived) or "no failures"

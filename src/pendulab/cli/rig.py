@@ -14,12 +14,23 @@ from typing import Annotated
 import typer
 
 from pendulab.cli.common import ParamsOption, load_params, resolve_controller
+from pendulab.errors import PendulabError
 
 __all__ = ["rig_cmd"]
 
-_BOARD_HELP = ("virtual:PRESET (virtual:quanser-ip02, virtual:ideal or virtual:lab.toml: "
-               "the virtual lab's true plant) or BOARD:ID of a Quanser board (q2_usb:0, "
-               "q8_usb:0, ...; needs quanser.hardware from the Quanser SDK / QUARC).")
+_REVEAL_HELP = ("With a hidden virtual board (virtual:unknown:SEED): write its truth into "
+                "--out (board.toml, the rig in full; truth.toml, its parameters).")
+_MOUNTING_HELP = ("With --excite: hanging (the cart position-controlled, the pendulum "
+                  "free) | upright (added to --policy's voltage).")
+_EXCITE_HELP = ("chirp | prbs | steps | free-swing: instead of balancing, an identification "
+                "experiment (as pendulab lab --excite: the same signal and, on a virtual "
+                "board, the same log); hanging, the cart's watchdog and the clamp hold and "
+                "the pendulum's is off.")
+
+_BOARD_HELP = ("virtual:PRESET (virtual:quanser-ip02, virtual:ideal, virtual:unknown:SEED "
+               "(a hidden rig) or virtual:lab.toml: the virtual lab's true plant) or "
+               "BOARD:ID of a Quanser board (q2_usb:0, q8_usb:0, ...; needs "
+               "quanser.hardware from the Quanser SDK / QUARC).")
 
 
 def rig_cmd(
@@ -29,8 +40,9 @@ def rig_cmd(
     policy: Annotated[str, typer.Option("--policy", help="A policy file (pendulab.policy/1), "
                                         "lqr (designed on the lab model with --params), "
                                         "zero or constant:VOLTS.")] = "lqr",
-    duration: Annotated[float, typer.Option("--duration", help="Seconds of balancing "
-                                            "after engagement.")] = 40.0,
+    duration: Annotated[float | None, typer.Option(
+        "--duration", help="Seconds of balancing after engagement (40; with --excite the "
+                           "experiment's: 30 for chirp, 20 for the others).")] = None,
     rig: Annotated[Path | None, typer.Option("--rig", help="Rig file (TOML: channels, "
                                              "encoders, amplifier, limits; docs/rig.md). "
                                              "Default: the IP02 of docs/rig.md.")] = None,
@@ -47,9 +59,14 @@ def rig_cmd(
     keys: Annotated[bool, typer.Option(
         "--keys/--no-keys", help="Mark the log (mark = 2) when Enter is pressed, on a "
                                  "terminal.")] = True,
+    reveal: Annotated[bool, typer.Option("--reveal", help=_REVEAL_HELP)] = False,
+    excite: Annotated[str | None, typer.Option("--excite", help=_EXCITE_HELP)] = None,
+    mounting: Annotated[str, typer.Option("--mounting", help=_MOUNTING_HELP)] = "hanging",
+    amplitude: Annotated[float | None, typer.Option(
+        "--amplitude", help="With --excite: as for pendulab lab --excite.")] = None,
 ) -> None:
-    """Run a controller on the rig, 0 V on every way out; logs rig.csv as it runs."""
-    from pendulab.rig.backend import open_backend
+    """Run a controller on the rig, 0 V on every way out; logs rig.csv as it runs. With
+    --excite, an identification experiment (the log for pendulab identify)."""
     from pendulab.rig.config import load_rig
     from pendulab.rig.loop import run_rig
     from pendulab.virtual_lab.config import parse_taps
@@ -58,16 +75,78 @@ def rig_cmd(
     p = load_params(params)
     schedule = None if taps is None else parse_taps(taps)
     controller = resolve_controller(policy, "lab", p)
-    backend = open_backend(board, rig_cfg, duration=duration, seed=seed, params=p,
-                           taps=schedule)
+    backend, controller, duration, excitation = _open(
+        board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting, amplitude)
+    if reveal and not getattr(getattr(backend, "config", None), "hidden", False):
+        raise PendulabError(f"--reveal: only with a hidden virtual board "
+                            f"(--board virtual:unknown:SEED), not {board}")
     # the taps that happen: those given, else a virtual preset's own
     times = [t.time for t in (schedule if schedule is not None
                               else getattr(backend, "taps", ()))]
     result = run_rig(controller, backend, rig_cfg, out, duration=duration, dry_run=dry_run,
-                     notes=f"controller {policy}", taps=times, keys=keys)
+                     notes="" if excite and mounting == "hanging" else f"controller {policy}",
+                     taps=times, keys=keys, excitation=excitation)
+    if reveal:
+        _reveal(backend, out)
     engaged = ("never engaged" if result.engaged_at is None
                else f"engaged at {result.engaged_at:.3f} s")
     typer.echo(f"{backend.name}: {result.reason} after {result.duration:.3f} s ({engaged}); "
                f"{result.rows} rows in {result.log}; missed deadlines {result.missed}")
     if result.reason in ("interrupted", "terminated"):
         raise typer.Exit(130)
+
+
+def _open(board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting,
+          amplitude):
+    """``(backend, controller, duration, excitation)``: the board, and with ``--excite``
+    the experiment planned as ``pendulab lab --excite`` plans it
+    (:func:`pendulab.virtual_lab.excite.plan_experiment`; on a virtual board its start is
+    the plant's, so the log equals the lab's)."""
+    from pendulab.rig.backend import open_backend, parse_board
+    from pendulab.rig.loop import Excitation
+    from pendulab.virtual_lab.config import load_config
+
+    if excite is None:
+        duration = 40.0 if duration is None else duration
+        return (open_backend(board, rig_cfg, duration=duration, seed=seed, params=p,
+                             taps=schedule), controller, duration, None)
+    from pendulab.virtual_lab.excite import plan_experiment
+
+    if schedule is not None:
+        raise PendulabError("--taps: not with --excite (an experiment runs one signal, "
+                            "without taps)")
+    kind, rest = parse_board(board)
+    base = (load_config(rest, "--board virtual:PRESET", "rig") if kind == "virtual"
+            else load_config("quanser-ip02").replace("rig file", loop={"rate": rig_cfg.rate}))
+    if mounting == "hanging" and amplitude is not None and excite != "free-swing" \
+            and amplitude > rig_cfg.x_limit / 2:
+        raise PendulabError(f"--amplitude = {amplitude!r} is out of range: allowed (0, "
+                            f"{rig_cfg.x_limit / 2:g}] m (half the rig file's x_limit, "
+                            "inside the cart's watchdog)")
+    try:
+        plan = plan_experiment(excite, base, p, mounting=mounting, amplitude=amplitude,
+                               duration=duration, seed=seed, runs=1,
+                               controller=None if mounting == "hanging" else controller)
+    except PendulabError as err:
+        text = "--" + str(err).removeprefix("run_experiment: ")
+        raise PendulabError(text.replace("--signal =", "--excite =", 1)) from None
+    cfg = plan.config
+    backend = open_backend(board, rig_cfg, duration=cfg.protocol.duration, seed=seed,
+                           params=p, preset=cfg if kind == "virtual" else None,
+                           z0=plan.z0[0])
+    if kind != "virtual" and excite == "free-swing" and mounting == "hanging":
+        typer.echo("pendulab rig: hold the pendulum about 20 deg from hanging, and let it go "
+                   "when the run starts", err=True)
+    return (backend, plan.controller, cfg.protocol.duration,
+            Excitation(plan.volts[0], mounting, f"experiment: {plan.description}"))
+
+
+def _reveal(backend, out: Path) -> None:
+    """A hidden virtual board's truth: ``board.toml`` (the rig in full) and
+    ``truth.toml`` (its parameters, as ``--params`` reads them)."""
+    from pendulab.params import Params
+
+    backend.config.to_toml(out / "board.toml", reveal=True)
+    Params(**{k: float(v) for k, v in backend.true_params.as_dict().items()}).to_toml(
+        out / "truth.toml")
+    typer.echo(f"revealed: {out / 'board.toml'}, {out / 'truth.toml'}")

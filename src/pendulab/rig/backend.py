@@ -77,7 +77,8 @@ def parse_board(text: str) -> tuple[str, str]:
 
 
 def open_backend(board: str, rig: RigConfig, *, duration: float, seed: int = 0,
-                 run: int = 0, params: Any = None, taps: Any = None) -> Backend:
+                 run: int = 0, params: Any = None, taps: Any = None, preset: Any = None,
+                 z0: Any = None) -> Backend:
     """The backend ``--board`` names (not yet opened).
 
     Parameters
@@ -95,13 +96,17 @@ def open_backend(board: str, rig: RigConfig, *, duration: float, seed: int = 0,
         For the virtual backend: :class:`~pendulab.virtual_lab.config.Tap` s that land on
         its plant (None: the preset's). A real board's taps are the operator's: the loop
         marks and announces them (:func:`pendulab.rig.loop.run_rig`).
+    preset, z0
+        For the virtual backend: a lab configuration to use instead of the one the board
+        names (an identification experiment's, built from it), and the plant's state at
+        the first sample (None: the protocol's draw).
     """
     kind, rest = parse_board(board)
     if kind == "virtual":
         from pendulab.rig.virtual import VirtualBackend
 
-        return VirtualBackend(rest, rig, duration=duration, seed=seed, run=run, params=params,
-                              taps=taps)
+        return VirtualBackend(rest if preset is None else preset, rig, duration=duration,
+                              seed=seed, run=run, params=params, taps=taps, z0=z0)
     from pendulab.rig.quanser import QuanserBackend
 
     return QuanserBackend(kind, rest, rig)

@@ -15,8 +15,13 @@ Each controller period ``k`` (``T = 1 / rate``, the backend's clock):
    encoder count, the measurement's own error); until then 0 V, nothing logged;
 5. **watchdog** (armed from engagement): :math:`|x| > x_{lim}` or
    :math:`|\alpha| > \alpha_{lim}` cuts the motor and ends the run;
-6. **policy** ``u = pi(x, x_dot, alpha, alpha_dot)``, **clamp** to +/-``voltage_limit``,
+6. **policy** ``u = pi(x, x_dot, alpha, alpha_dot)`` (plus an identification
+   experiment's ``e_j``, :class:`Excitation`), **clamp** to +/-``voltage_limit``,
    **write** (0 V in a dry run, at a trip, or when ``u`` is not finite), log the row.
+
+An experiment with the pendulum hanging (:class:`Excitation`, ``mounting = "hanging"``)
+engages at the first sample and arms only the cart's watchdog (the pendulum swings
+freely); the track limit and the clamp hold as for balancing.
 
 :func:`motor_guard` writes 0 V on every way out (the end, the watchdog, an exception in
 the policy, Ctrl-C, SIGTERM) before the board is closed.
@@ -49,7 +54,8 @@ from pendulab.rig.logfile import LogWriter
 from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
 from pendulab.simulation import steps_in
 
-__all__ = ["REASONS", "TRIP_CODES", "Marks", "RigResult", "Terminated", "motor_guard", "run_rig"]
+__all__ = ["REASONS", "TRIP_CODES", "Excitation", "Marks", "RigResult", "Terminated",
+           "motor_guard", "run_rig"]
 
 #: How a run ends.
 REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "not-engaged",
@@ -187,6 +193,18 @@ class _Timing:
         return float(p.max()), float(np.percentile(p, 99)), int(np.sum(p > _LATE * T))
 
 
+@dataclass(frozen=True)
+class Excitation:
+    """An identification experiment on the rig (:mod:`pendulab.virtual_lab.excite`):
+    ``volts[j]`` added to the controller's output at engaged sample ``j`` (0 past its
+    end), the ``mounting`` (``hanging``: engaged from the first sample, the pendulum
+    watchdog off) and a description for the log's notes."""
+
+    volts: np.ndarray
+    mounting: str = "upright"
+    description: str = ""
+
+
 #: The log's ``watchdog`` code of each way a run is cut (0: armed, quiet).
 TRIP_CODES = {"watchdog-x": 1, "watchdog-alpha": 2, "non-finite-voltage": 3}
 
@@ -219,11 +237,17 @@ class Marks:
 
 
 def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: int,
-          dry_run: bool, state: dict, timing: _Timing, marks: Marks) -> None:
+          dry_run: bool, state: dict, timing: _Timing, marks: Marks,
+          excitation: Excitation | None = None) -> None:
     """The periods (module docstring) until the duration, a trip or a timeout."""
     T = 1.0 / backend.rate
     est = _Estimator(backend, rig)
     engage = rig.engage_angle + 0.5 * backend.resolutions[1]
+    hanging = excitation is not None and excitation.mounting == "hanging"
+    extra = np.zeros(0) if excitation is None else np.asarray(excitation.volts, float)
+    alpha_limit = math.inf if hanging else rig.alpha_limit
+    if hanging:
+        state["engaged_k"] = 0
     k = 0
     while True:
         backend.wait()
@@ -241,8 +265,10 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: in
                 continue
         j = k - state["engaged_k"]
         trip = ("watchdog-x" if abs(y[0]) > rig.x_limit else
-                "watchdog-alpha" if abs(y[1]) > rig.alpha_limit else None)
+                "watchdog-alpha" if abs(y[1]) > alpha_limit else None)
         u = act(np.array([y[0], v[0], y[1], v[1]]))
+        if j < len(extra):
+            u = u + float(extra[j])
         if trip is None and not math.isfinite(u):
             trip = "non-finite-voltage"
         V = 0.0 if (trip or dry_run) else min(max(u, -rig.voltage_limit), rig.voltage_limit)
@@ -261,7 +287,8 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: in
 
 def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path, *,
             duration: float, dry_run: bool = False, notes: str = "",
-            taps: Sequence[float] = (), keys: bool = False) -> RigResult:
+            taps: Sequence[float] = (), keys: bool = False,
+            excitation: Excitation | None = None) -> RigResult:
     """Run ``policy`` on ``backend`` for ``duration`` seconds after engagement.
 
     Parameters
@@ -285,6 +312,10 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     taps, keys
         Tap times (s after engagement) marked in the log's ``mark`` column (and announced
         on a real board), and whether the operator's Enter marks a sample (:class:`Marks`).
+    excitation
+        An identification experiment (:class:`Excitation`): its volts added to the
+        policy's output, its mounting in the log (hanging: engaged at once, the pendulum
+        watchdog off).
 
     Returns
     -------
@@ -300,18 +331,21 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     # exact encoders (a virtual ideal board, resolution 0) have no resolution to state
     meta = {**{f"{c}_resolution": q for c, q in zip(("x", "alpha"), backend.resolutions,
                                                    strict=True) if q > 0},
-            "rate_hz": backend.rate, "mounting": "upright",
+            "rate_hz": backend.rate,
+            "mounting": "upright" if excitation is None else excitation.mounting,
             "voltage_delay": backend.voltage_delay,
             "notes": f"pendulab rig on {backend.name}" + (" (dry run: 0 V written)"
                                                           if dry_run else "")
-            + (f"; {notes}" if notes else "")}
+            + (f"; {excitation.description}" if excitation and excitation.description
+               else "") + (f"; {notes}" if notes else "")}
     state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error"}
     timing = _Timing()
     act = _policy_fn(policy)
     log_path, summary = out / "rig.csv", out / "rig.json"
     try:
         with LogWriter(log_path, meta) as log, motor_guard(backend):
-            _loop(backend, rig, act, log, n, dry_run, state, timing, Marks(taps, T, keys))
+            _loop(backend, rig, act, log, n, dry_run, state, timing, Marks(taps, T, keys),
+                  excitation)
     except KeyboardInterrupt:
         state["reason"] = "interrupted"
     except Terminated:

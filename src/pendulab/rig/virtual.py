@@ -7,7 +7,10 @@ and plant step ``h`` (the lab kernel's own plant period,
 :func:`pendulab.virtual_lab.kernel.plant_period`: a step that reaches a track end or a
 non-finite state freezes the cart there, as the lab stops its run), the preset's loop
 delay (the voltage written at sample ``k`` is held from sample ``k + delay``), DAC
-quantization and output limit, and Coulomb friction. The encoders count
+quantization and output limit, Coulomb friction, and the preset's unmodelled effects
+(:mod:`pendulab.virtual_lab.effects`: the plant's in its plant period, the encoders'
+play, scale and zero errors here, the timing jitter from the lab's draws). The encoders
+count
 
 .. math:: c_x = s_x\\,\\mathrm{round}((x + n_x) / q_x), \\qquad
           c_\\alpha = s_\\alpha\\,\\mathrm{round}((\\alpha + n_\\alpha - \\pi) / q_\\alpha),
@@ -36,7 +39,8 @@ from pendulab.sensing import quantize
 from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
-from pendulab.virtual_lab.kernel import plant_period
+from pendulab.virtual_lab.effects import late_draws, measure, plant_inputs, sensor_inputs
+from pendulab.virtual_lab.kernel import approach_seen, plant_period
 from pendulab.virtual_lab.lab import check_friction_step, loop_static
 from pendulab.virtual_lab.taps import tap_impulses, tap_velocities
 
@@ -60,10 +64,17 @@ class VirtualBackend:
         The protocol's duration (s; the noise draws depend on it) and seed, and the run.
     params
         Nominal parameters (default: the paper's table).
+    taps
+        The taps that land on the plant (None: the preset's).
+    z0
+        The plant's state at the first sample instead of the protocol's draw (an
+        identification experiment's start, :func:`pendulab.virtual_lab.excite.
+        plan_experiment`).
     """
 
-    def __init__(self, preset: str, rig: RigConfig, *, duration: float, seed: int = 0,
-                 run: int = 0, params: Params | None = None, taps: Any = None) -> None:
+    def __init__(self, preset: Any, rig: RigConfig, *, duration: float, seed: int = 0,
+                 run: int = 0, params: Params | None = None, taps: Any = None,
+                 z0: Any = None) -> None:
         base = load_config(preset, "--board virtual:PRESET", "rig")
         changes = {"duration": duration, "seed": seed,
                    "runs": max(base.protocol.runs, run + 1)}
@@ -88,7 +99,7 @@ class VirtualBackend:
         p_all = true_params(cfg, Params() if params is None else params)
         check_friction_step(cfg, p_all)
         self.true_params = jax.tree.map(lambda a: a[run], p_all)
-        self.z0 = initial_states(cfg)[run]
+        self.z0 = initial_states(cfg)[run] if z0 is None else np.asarray(z0, dtype=float)
         key = run_keys(seed, run + 1)[run][2]
         self._noise = np.asarray(jax.random.normal(key, (cfg.n_samples, 2))) * np.array(
             [se.x_noise, se.alpha_noise])
@@ -98,21 +109,33 @@ class VirtualBackend:
         self.taps = cfg.protocol.taps
         self.kicks = tap_impulses(cfg, tap_velocities(cfg, nominal)) if cfg.protocol.taps \
             else np.zeros(cfg.n_samples)
-        self.approach = (self.z0[[0, 2]], self.z0[[1, 3]],
-                         steps_in(cfg.protocol.history, cfg.period), self._q)
         self._static = loop_static(cfg)
         self._friction = self._static.friction
+        self._effects = self._static.effects
+        seen = (self.z0[[0, 2]], self.z0[[1, 3]])
+        if self._effects:
+            # the lab kernel's inputs, as floats: the same IEEE operations in NumPy
+            self._sensing = {k: float(v) for k, v in sensor_inputs(cfg.effects).items()}
+            self._inputs = plant_inputs(cfg)
+            self._late = np.asarray(late_draws(key, cfg.n_samples, cfg.effects.jitter,
+                                               cfg.period))
+            seen = approach_seen(self.z0, self._sensing, xp=np)
+        self.approach = (*seen, steps_in(cfg.protocol.history, cfg.period), self._q)
         self.z: tuple = ()
         self.k = -1
         self.stopped = False
         self.writes: list[float] = []
         self._fifo: list[float] = []
         self._held = 0.0
+        self._prev = 0.0
+        self._play = float(self.z0[0])
+        self._seen = np.zeros(2)
 
     def open(self) -> None:
         """Put the plant at the run's initial state (the lab's protocol start)."""
         self.z = tuple(jnp.asarray(v) for v in self.z0)
-        self.k, self.stopped, self._held = -1, False, 0.0
+        self.k, self.stopped, self._held, self._prev = -1, False, 0.0, 0.0
+        self._play = float(self.z0[0])
         self._fifo = [0.0] * self.config.loop.delay
 
     def wait(self) -> None:
@@ -120,7 +143,10 @@ class VirtualBackend:
         held voltage (nothing before the first sample)."""
         if self.k >= 0 and not self.stopped:
             V: Any = jnp.asarray(self._held)
-            if self._friction:
+            if self._effects:
+                late = self._late[self.k] if self.k < len(self._late) else 0.0
+                V = (V, jnp.asarray(self._prev), jnp.asarray(late), self._inputs)
+            elif self._friction:
                 pl = self.config.plant
                 V = (V, jnp.asarray(pl.coulomb_friction), jnp.asarray(pl.friction_smoothing))
             # the lab kernel's own plant period: a step at a track end or non-finite
@@ -129,14 +155,19 @@ class VirtualBackend:
                 self.z, V, jnp.asarray(0), jnp.asarray(jnp.nan), self.k, self.true_params,
                 {"track": jnp.asarray(self.config.safety.track_limit)}, s=self._static)
             self.stopped = bool(status != 0)
+            self._prev = self._held
         self.k += 1
         # as the lab's period: the tap lands before the sample, on a plant still running
         if 0 <= self.k < len(self.kicks) and self.kicks[self.k] != 0 and not self.stopped:
             self.z = (*self.z[:3], self.z[3] + self.kicks[self.k])
+        x, alpha = float(self.z[0]), float(self.z[2])
+        if self._effects:
+            x, alpha, self._play = measure(x, alpha, self._play, self._sensing, xp=np)
+        self._seen = np.array([x, alpha])
 
     def read(self) -> np.ndarray:
         """Encoder counts at the current sample (noise row ``k``; none past the draws)."""
-        pos = np.array([float(self.z[0]), float(self.z[2])])
+        pos = self._seen
         noise = self._noise[self.k] if self.k < len(self._noise) else np.zeros(2)
         measured = np.asarray(quantize(pos + noise, self._q, xp=np))
         counts = np.array([measured[0] / self.resolutions[0],

@@ -38,6 +38,7 @@ from pendulab.virtual_lab.sections import (
     TAP_CALIBRATIONS,
     VELOCITY_MODES,
     ActuatorConfig,
+    EffectsConfig,
     LoopConfig,
     PlantConfig,
     ProtocolConfig,
@@ -48,8 +49,9 @@ from pendulab.virtual_lab.sections import (
 )
 
 __all__ = [
-    "check_actuator", "check_loop", "check_plant", "check_protocol", "check_safety",
-    "check_section", "check_sections", "check_sensors", "check_taps",
+    "PIVOT_MODELS", "check_actuator", "check_effects", "check_loop", "check_plant",
+    "check_protocol", "check_safety", "check_section", "check_sections", "check_sensors",
+    "check_taps",
 ]
 
 
@@ -214,6 +216,42 @@ def check_protocol(pr: ProtocolConfig, rate: float, alpha_limit: float, where: s
                      unit="s"))
 
 
+#: Models whose pivot has the hinge damping ``B_p`` that pivot friction rides on.
+PIVOT_MODELS = ("lab", "lab-as-printed")
+
+
+def check_effects(e: EffectsConfig, plant: PlantConfig, rate: float, where: str
+                  ) -> EffectsConfig:
+    """``[effects]``: each effect within a physical range; ``stiction`` 0 or at least the
+    cart's Coulomb friction; pivot friction only on a model with hinge damping; a mean
+    timing jitter of at most one controller period."""
+    def num(key: str, low: float, high: float, unit: str, **kw: Any) -> float:
+        return check_number(where, key, getattr(e, key), low=low, high=high, unit=unit, **kw)
+
+    stiction = num("stiction", 0.0, 100.0, "N")
+    if 0 < stiction < plant.coulomb_friction:
+        raise out_of_range(where, "stiction", stiction, f"0 (none) or [coulomb_friction = "
+                           f"{plant.coulomb_friction:g}, 100] N: the breakaway force is at "
+                           "least the sliding one")
+    pivot = num("pivot_friction", 0.0, 1.0, "N m")
+    if pivot > 0 and plant.model not in PIVOT_MODELS:
+        raise out_of_range(where, "pivot_friction", pivot, f"0 with [plant] model = "
+                           f"{plant.model!r} (it has no hinge damping B_p to carry it; "
+                           f"models with one: {', '.join(PIVOT_MODELS)})")
+    period = 1.0 / rate
+    return EffectsConfig(
+        stiction, num("stribeck_velocity", 0.0, 1.0, "m/s", low_open=True), pivot,
+        num("pivot_smoothing", 0.0, 10.0, "rad/s", low_open=True),
+        num("amplifier_gain", 0.0, 10.0, "(motor V per DAC V)", low_open=True),
+        num("amplifier_offset", -5.0, 5.0, "V"), num("dead_zone", 0.0, 10.0, "V"),
+        num("cable_stiffness", 0.0, 1000.0, "N/m"), num("cable_bias", -100.0, 100.0, "N"),
+        num("cable_drag", 0.0, 100.0, "N s/m"), num("backlash", 0.0, 0.01, "m"),
+        num("x_scale_error", -0.5, 0.5, "(relative)"),
+        num("alpha_offset", -0.1, 0.1, "rad"),
+        num("jitter", 0.0, period * (1 + 1e-12),
+            f"s (the mean lateness, at most the controller period {period:g} s)"))
+
+
 def check_sections(cfg: Any, source: str) -> dict[str, Any]:
     """Every section of a :class:`~pendulab.virtual_lab.config.LabConfig` checked and
     normalised (floats, tuples, sorted taps): section name -> its checked dataclass.
@@ -232,4 +270,5 @@ def check_sections(cfg: Any, source: str) -> dict[str, Any]:
             "sensors": check_sensors(cfg.sensors, loop.rate, where("sensors")),
             "actuator": check_actuator(cfg.actuator, where("actuator")), "safety": safety,
             "protocol": check_protocol(cfg.protocol, loop.rate, safety.alpha_limit,
-                                       where("protocol"))}
+                                       where("protocol")),
+            "effects": check_effects(cfg.effects, plant, loop.rate, where("effects"))}

@@ -1,11 +1,12 @@
 """Configuration of the virtual lab: :class:`LabConfig`, its TOML presets and files.
 
-A :class:`LabConfig` has six sections, one per part of the rig
-(:mod:`pendulab.virtual_lab.sections`: plant, loop, sensors, actuator, safety, protocol);
-``LabConfig()`` is the ``quanser-ip02`` preset.
+A :class:`LabConfig` has seven sections, one per part of the rig
+(:mod:`pendulab.virtual_lab.sections`: plant, loop, sensors, actuator, safety, protocol,
+and the unmodelled effects); ``LabConfig()`` is the ``quanser-ip02`` preset.
 
-Presets are TOML files in ``pendulab/virtual_lab/presets`` (``ideal``, ``quanser-ip02``); a
-user file has the same schema. Any key left out of a user file takes the value of its
+Presets are TOML files in ``pendulab/virtual_lab/presets`` (``ideal``, ``quanser-ip02``),
+and the hidden rigs ``unknown:SEED`` (:mod:`pendulab.virtual_lab.unknown`); a user file
+has the same schema. Any key left out of a user file takes the value of its
 ``base`` preset (``base = "ideal"``; default ``quanser-ip02``). Every value is validated
 when a config is built (:meth:`LabConfig.validated`, :mod:`pendulab.virtual_lab.checks`);
 a bad one is a single-line :class:`~pendulab.errors.PendulabError` naming the file or
@@ -37,6 +38,7 @@ from pendulab.virtual_lab.sections import (
     PRESETS,
     SECTIONS,
     ActuatorConfig,
+    EffectsConfig,
     LoopConfig,
     PlantConfig,
     ProtocolConfig,
@@ -46,10 +48,11 @@ from pendulab.virtual_lab.sections import (
     parse_tap,
     parse_taps,
 )
+from pendulab.virtual_lab.unknown import is_unknown, parse_unknown, unknown_sections
 
 __all__ = [
     "CART_COUNT", "CSV_ROW_BYTES", "PENDULUM_COUNT", "PRESETS", "RECORD_BYTES", "SECTIONS",
-    "ActuatorConfig", "LabConfig", "LoopConfig", "PlantConfig", "ProtocolConfig",
+    "ActuatorConfig", "EffectsConfig", "LabConfig", "LoopConfig", "PlantConfig", "ProtocolConfig",
     "SafetyConfig", "SensorConfig", "Tap", "check_resources", "from_mapping", "load_config",
     "parse_tap", "parse_taps", "preset",
 ]
@@ -75,6 +78,7 @@ class LabConfig:
     actuator: ActuatorConfig = dataclasses.field(default_factory=ActuatorConfig)
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     protocol: ProtocolConfig = dataclasses.field(default_factory=ProtocolConfig)
+    effects: EffectsConfig = dataclasses.field(default_factory=EffectsConfig)
 
     @property
     def period(self) -> float:
@@ -111,9 +115,31 @@ class LabConfig:
                                f"{MAX_PLANT_STEPS:.0e} plant steps of [plant] h = {h:g} s")
         return cfg
 
-    def to_dict(self) -> dict[str, Any]:
-        """The TOML layout: name, description and one table per section."""
-        out: dict[str, Any] = {"name": self.name, "description": self.description}
+    @property
+    def hidden(self) -> bool:
+        """Whether this is a hidden rig (``unknown:SEED``), whose files do not show it."""
+        if not is_unknown(self.name):
+            return False
+        try:
+            parse_unknown(self.name)
+        except PendulabError:
+            return False
+        return True
+
+    def to_dict(self, reveal: bool = True) -> dict[str, Any]:
+        """The TOML layout: name, description and one table per section. A hidden rig
+        without ``reveal``: ``base = "unknown:SEED"`` and only the keys that differ from
+        it (what the user changed), so the file reloads equal and shows nothing hidden."""
+        if self.hidden and not reveal:
+            full, base = self.to_dict(), preset(self.name).to_dict()
+            out: dict[str, Any] = {"name": self.name, "description": self.description,
+                                   "base": self.name}
+            for name in SECTIONS:
+                diff = {k: v for k, v in full[name].items() if v != base[name][k]}
+                if diff:
+                    out[name] = diff
+            return out
+        out = {"name": self.name, "description": self.description}
         for name in SECTIONS:
             sec = dataclasses.asdict(getattr(self, name))
             if name == "protocol":
@@ -125,15 +151,16 @@ class LabConfig:
             out[name] = sec
         return out
 
-    def to_toml(self, path: str | Path) -> None:
-        """Write atomically, as a preset file that :func:`load_config` reads back equal."""
+    def to_toml(self, path: str | Path, reveal: bool = False) -> None:
+        """Write atomically, as a preset file that :func:`load_config` reads back equal
+        (a hidden rig as its name and the changes to it, unless ``reveal``)."""
         import tomli_w
 
         from pendulab._internal.io import atomic_write_text
 
         header = ("# pendulab virtual-lab configuration (SI units: m, rad, s, V, N; rates "
                   "in Hz)\n# schema: docs/virtual-lab.md\n\n")
-        atomic_write_text(path, header + tomli_w.dumps(self.to_dict()))
+        atomic_write_text(path, header + tomli_w.dumps(self.to_dict(reveal)))
 
 
 def check_resources(cfg: LabConfig, controllers: int = 1, out: str | Path | None = None, *,
@@ -155,7 +182,11 @@ def from_mapping(data: Mapping[str, Any], source: str = "LabConfig") -> LabConfi
     if not isinstance(data, Mapping):
         raise PendulabError(f"{source}: expected a table")
     check_keys(source, data, ("name", "description", "base", *SECTIONS))
-    base_name = check_choice(source, "base", data.get("base", "quanser-ip02"), PRESETS)
+    base_name = data.get("base", "quanser-ip02")
+    if is_unknown(base_name):
+        parse_unknown(base_name, "base", source)
+    else:
+        check_choice(source, "base", base_name, PRESETS)
     # LabConfig() *is* quanser-ip02 (a test checks the shipped file against it); the
     # shipped presets spell out every key and name no base.
     base = preset(base_name) if "base" in data else LabConfig()
@@ -165,9 +196,14 @@ def from_mapping(data: Mapping[str, Any], source: str = "LabConfig") -> LabConfi
 
 
 def preset(name: str) -> LabConfig:
-    """A shipped preset by name: ``ideal`` or ``quanser-ip02``."""
+    """A shipped preset by name: ``ideal``, ``quanser-ip02`` or a hidden rig
+    ``unknown:SEED`` (:func:`pendulab.virtual_lab.unknown.unknown_sections` on
+    ``quanser-ip02``)."""
     import tomllib
 
+    if is_unknown(name):
+        return from_mapping(unknown_sections(parse_unknown(name, "name", "preset")),
+                            f"preset {name}")
     check_choice("preset", "name", name, PRESETS)
     text = resources.files("pendulab.virtual_lab").joinpath("presets", f"{name}.toml").read_text()
     return from_mapping(tomllib.loads(text), f"preset {name}")
@@ -180,8 +216,9 @@ def load_config(spec: str | Path | LabConfig, field: str = "preset",
     Parameters
     ----------
     spec
-        ``"ideal"``, ``"quanser-ip02"``, the path of a TOML file with the preset schema
-        (``docs/virtual-lab.md``), or a :class:`LabConfig` (validated again).
+        ``"ideal"``, ``"quanser-ip02"``, a hidden rig ``"unknown:SEED"``, the path of a
+        TOML file with the preset schema (``docs/virtual-lab.md``), or a
+        :class:`LabConfig` (validated again).
     field, where
         The option or key that gave ``spec`` and where, for the error of an unknown name.
 
@@ -198,9 +235,13 @@ def load_config(spec: str | Path | LabConfig, field: str = "preset",
     text = str(spec)
     if text in PRESETS:
         return preset(text)
+    if is_unknown(text):
+        parse_unknown(text, field, where)
+        return preset(text)
     path = Path(text)
     if path.suffix != ".toml" and not path.exists():
-        raise out_of_range(where, field, text, f"one of {', '.join(PRESETS)} or a TOML file")
+        raise out_of_range(where, field, text, f"one of {', '.join(PRESETS)}, unknown:SEED "
+                           "(a hidden rig) or a TOML file")
     from pendulab._internal.io import read_toml
 
     data = read_toml(path, text, missing_hint=f" (a lab config: one of {', '.join(PRESETS)} "

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -73,9 +74,9 @@ from pendulab.virtual_lab.lab import LabRun, run_lab
 
 __all__ = [
     "CHIRP_BAND", "DEFAULT_AMPLITUDE", "DEFAULT_DURATION", "MOUNTINGS", "POSITION_GAIN",
-    "PRBS_BIT", "PRBS_REGISTER", "RELEASE_ANGLE", "SIGNALS", "STEP_HOLD", "chirp",
-    "chirp_frequency", "hanging_states", "position_loop", "prbs", "prbs_bits",
-    "run_experiment", "steps", "waveform",
+    "PRBS_BIT", "PRBS_REGISTER", "RELEASE_ANGLE", "SIGNALS", "STEP_HOLD", "Experiment",
+    "chirp", "chirp_frequency", "hanging_states", "plan_experiment", "position_loop", "prbs",
+    "prbs_bits", "run_experiment", "steps", "waveform",
 ]
 
 SIGNALS = ("chirp", "prbs", "steps", "free-swing")
@@ -359,6 +360,38 @@ def run_experiment(signal: str, config: LabConfig | str = "quanser-ip02",
         ``excitation`` set) and one :class:`~pendulab.runlog.RunLog` per run, rows up to
         where the run stopped (:meth:`~pendulab.virtual_lab.lab.LabRun.log`).
     """
+    plan = plan_experiment(signal, config, params, mounting=mounting, controller=controller,
+                           amplitude=amplitude, duration=duration, seed=seed, runs=runs,
+                           name=name)
+    res = run_lab(plan.controller, plan.config, plan.nominal, name=plan.name, z0=plan.z0,
+                  excitation=plan.volts)
+    res = dataclasses.replace(res, mounting=mounting, experiment=plan.description)
+    return res, [res.log(i) for i in range(plan.config.protocol.runs)]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """An experiment's inputs, as :func:`run_experiment` runs them in the virtual lab and
+    ``pendulab rig --excite`` on a board: the configuration (duration, runs, seed; taps
+    dropped; watchdog off hanging), the checked amplitude, the loop's controller and its
+    name, each run's initial state ``z0`` (runs, 4) and added volts (runs, samples)."""
+
+    config: LabConfig
+    nominal: Params
+    amplitude: float
+    controller: Policy
+    name: str
+    z0: np.ndarray
+    volts: np.ndarray
+    description: str
+
+
+def plan_experiment(signal: str, config: LabConfig | str = "quanser-ip02",
+                    params: Params | None = None, *, mounting: str = "hanging",
+                    controller: Policy | None = None, amplitude: float | None = None,
+                    duration: float | None = None, seed: int | None = None,
+                    runs: int | None = None, name: str | None = None) -> Experiment:
+    """The inputs of :func:`run_experiment` (same arguments), checked."""
     where = "run_experiment"
     check_choice(where, "signal", signal, SIGNALS)
     check_choice(where, "mounting", mounting, MOUNTINGS)
@@ -380,7 +413,5 @@ def run_experiment(signal: str, config: LabConfig | str = "quanser-ip02",
     t = np.arange(cfg.n_samples) * cfg.period
     e = np.stack([scale * waveform(signal, t, 0.0 if signal == "free-swing" else amp,
                                    pr.seed, i, duration=pr.duration) for i in range(pr.runs)])
-    res = run_lab(ctrl, cfg, nominal, name=name, z0=z0, excitation=e)
-    res = dataclasses.replace(res, mounting=mounting,
-                              experiment=_describe(signal, mounting, amp, cfg, name))
-    return res, [res.log(i) for i in range(pr.runs)]
+    return Experiment(cfg, nominal, amp, ctrl, name, z0, e,
+                      _describe(signal, mounting, amp, cfg, name))

@@ -33,10 +33,18 @@ from pendulab.sensing import (
 )
 from pendulab.simulation import integrate_held
 from pendulab.virtual_lab.config import LabConfig
+from pendulab.virtual_lab.effects import (
+    has_effects,
+    held_volts,
+    late_draws,
+    measure,
+    plant_inputs,
+    sensor_inputs,
+)
 from pendulab.virtual_lab.taps import tap_impulses
 
-__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic", "plant_period",
-           "run_kernel", "shared_inputs"]
+__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic",
+           "approach_seen", "plant_period", "run_kernel", "shared_inputs"]
 
 #: Status codes of a run (see :data:`pendulab.virtual_lab.metrics.REASONS`).
 WATCHDOG_X, WATCHDOG_ALPHA, TRACK_END, DIVERGED = 1, 2, 3, 4
@@ -66,14 +74,23 @@ class LoopStatic:
     #: identification experiments of :mod:`pendulab.virtual_lab.excite`). False: the
     #: program has no such input at all, so every other program is unchanged bit for bit.
     excite: bool = False
+    #: The rig's unmodelled effects (:mod:`pendulab.virtual_lab.effects`): the plant is
+    #: ``with_rig_effects(model)`` driven by ``(volts, shared["effects"])``, the encoders
+    #: read through :func:`~pendulab.virtual_lab.effects.measure`, each voltage update is
+    #: late by the run's jitter draws. False: none of it is in the program.
+    effects: bool = False
 
 
 def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
-    """The arrays every run of ``cfg`` shares: filter matrices, resolutions, limits, taps."""
+    """The arrays every run of ``cfg`` shares: filter matrices, resolutions, limits, taps,
+    and (where ``cfg`` has any) the unmodelled effects' values."""
     se, sa = cfg.sensors, cfg.safety
     filt = velocity_filter(2 * math.pi * se.filter_cutoff_hz, se.filter_damping, cfg.period,
                            se.filter_method)
     off = math.inf
+    extra = {} if not has_effects(cfg.effects) else {
+        "effects": plant_inputs(cfg), "sensing": sensor_inputs(cfg.effects),
+        "jitter": jnp.asarray(cfg.effects.jitter)}
     return {
         "filter": tuple(jnp.asarray(a) for a in filt.arrays()),
         "rest": jnp.asarray(filter_rest_state(filt, 1.0)),
@@ -86,14 +103,27 @@ def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
         "coulomb": jnp.asarray(cfg.plant.coulomb_friction),
         "smoothing": jnp.asarray(cfg.plant.friction_smoothing),
         "kicks": jnp.asarray(tap_impulses(cfg, kicks)),
+        **extra,
     }
 
 
 def _warm_filter(z0: jax.Array, shared: dict, s: LoopStatic) -> tuple[jax.Array, jax.Array]:
     """(filter state, last measurement) after the approach before engagement: the
-    estimator sees the hand's linear motion to ``z0``, encoder-quantized."""
-    return warm_filter(jnp.stack([z0[0], z0[2]]), jnp.stack([z0[1], z0[3]]), shared["q"],
-                       shared["rest"], shared["filter"], s.n_hist, s.T)
+    estimator sees the hand's linear motion to ``z0``, encoder-quantized (through the
+    encoders' scale and zero errors where ``s.effects``)."""
+    pos, vel = jnp.stack([z0[0], z0[2]]), jnp.stack([z0[1], z0[3]])
+    if s.effects:
+        pos, vel = approach_seen(z0, shared["sensing"])
+    return warm_filter(pos, vel, shared["q"], shared["rest"], shared["filter"], s.n_hist, s.T)
+
+
+def approach_seen(z0: Any, sensing: dict, xp=jnp) -> tuple[Any, Any]:
+    """The encoders' view of the hand's approach to ``z0``: positions and velocities
+    ``(x (1 + e), alpha + alpha_0)``, ``(x_dot (1 + e), alpha_dot)`` (no play: the cart is
+    at rest, the encoder pinion centred in its gap)."""
+    scale = 1.0 + sensing["x_scale_error"]
+    return (xp.stack([z0[0] * scale, z0[2] + sensing["alpha_offset"]]),
+            xp.stack([z0[1] * scale, z0[3]]))
 
 
 def _estimate(w, y, y_prev, z, shared: dict, s: LoopStatic):
@@ -140,7 +170,11 @@ def plant_period(z, V, status, fail_t, k, params: Params, shared: dict, s: LoopS
     its time and freezes the state, the last finite one, so no NaN enters the record), and
     an unrolled period would compile in time growing with ``T / h`` (20 RK4 steps: 3x).
     ``tests/test_virtual_lab.py`` checks the result against
-    :func:`pendulab.simulation.simulate` with several plant steps per period."""
+    :func:`pendulab.simulation.simulate` with several plant steps per period.
+
+    With ``s.effects``, ``V`` is ``(V_now, V_prev, late, inputs)``: the plant steps hold
+    :func:`~pendulab.virtual_lab.effects.held_volts` (the update ``late`` s into the
+    period) and drive the effects' model with ``inputs``."""
 
     def plant_step(carry, xs):
         z, status, fail_t = carry
@@ -157,18 +191,32 @@ def plant_period(z, V, status, fail_t, k, params: Params, shared: dict, s: LoopS
 
     # V rides along as a scanned input (one copy per step), not as a closed-over constant,
     # which XLA fuses differently: the last bit of the records would change.
-    held = jax.tree.map(lambda a: jnp.broadcast_to(a, (s.substeps,)), V)
+    def along(tree):
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (s.substeps,)), tree)
+
+    if s.effects:
+        V_now, V_prev, late, inputs = V
+        held = (held_volts(V_now, V_prev, late, s.h, s.substeps), along(inputs))
+    else:
+        held = along(V)
     js = k * s.substeps + jnp.arange(s.substeps)
     return jax.lax.scan(plant_step, (z, status, fail_t), (js, held))[0]
 
 
 def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, carry, xs):
     """Controller period ``k``: tap, sample, estimate, watchdog, controller (plus the
-    excitation ``e_k`` where ``s.excite``), plant."""
-    z, w, y_prev, buf, status, fail_t = carry
+    excitation ``e_k`` where ``s.excite``), plant. With ``s.effects`` the carry also
+    holds the encoder pinion's play and the voltage held in the previous period, and the
+    last input is the period's lateness."""
+    z, w, y_prev, buf, status, fail_t, *rig = carry
     k, noise, kick = xs[:3]
     z = (z[0], z[1], z[2], z[3] + jnp.where(status == 0, kick, 0.0))
-    y = quantize(jnp.stack([z[0], z[2]]) + noise, shared["q"])
+    if s.effects:
+        play, V_prev = rig
+        x_seen, alpha_seen, play = measure(z[0], z[2], play, shared["sensing"])
+        y = quantize(jnp.stack([x_seen, alpha_seen]) + noise, shared["q"])
+    else:
+        y = quantize(jnp.stack([z[0], z[2]]) + noise, shared["q"])
     w, v = _estimate(w, y, y_prev, z, shared, s)
     status, fail_t = _watchdog(y, status, fail_t, k * s.T, shared["watchdog"])
     u = controller(jnp.stack([y[0], v[0], y[1], v[1]]))
@@ -176,9 +224,15 @@ def _period(controller: Callable, params: Params, shared: dict, s: LoopStatic, c
         u = u + xs[3]
     engaged = status == 0
     V, buf = _actuate(u, buf, k, engaged, shared, s)
-    V_in = (V, shared["coulomb"], shared["smoothing"]) if s.friction else V
+    if s.effects:
+        V_in = (V, V_prev, xs[-1], shared["effects"])
+    elif s.friction:
+        V_in = (V, shared["coulomb"], shared["smoothing"])
+    else:
+        V_in = V
     z_next, status, fail_t = plant_period(z, V_in, status, fail_t, k, params, shared, s)
-    return (z_next, w, y, buf, status, fail_t), (jnp.stack(z), y, v, u, V, engaged)
+    carry = (z_next, w, y, buf, status, fail_t) + ((play, V) if s.effects else ())
+    return carry, (jnp.stack(z), y, v, u, V, engaged)
 
 
 def _run_one(controller, shared, params, z0, key, e=None, *, s: LoopStatic):
@@ -189,11 +243,13 @@ def _run_one(controller, shared, params, z0, key, e=None, *, s: LoopStatic):
     carry0 = (tuple(z0[i] for i in range(4)), w0, y_prev0,
               jnp.zeros(s.ring + 1 if s.ring else s.delay),
               jnp.asarray(0), jnp.asarray(jnp.nan))
-    xs = (jnp.arange(s.n), noise, shared["kicks"])
-    (_, _, _, _, status, fail_t), rec = jax.lax.scan(
-        partial(_period, controller, params, shared, s), carry0,
-        (*xs, e) if s.excite else xs)
-    return rec, status, fail_t
+    xs = (jnp.arange(s.n), noise, shared["kicks"], *((e,) if s.excite else ()))
+    if s.effects:
+        # the pinion starts centred on the cart; 0 V held before the first period
+        carry0 = (*carry0, z0[0], jnp.zeros_like(z0[0]))
+        xs = (*xs, late_draws(key, s.n, shared["jitter"], s.T))
+    carry, rec = jax.lax.scan(partial(_period, controller, params, shared, s), carry0, xs)
+    return rec, carry[4], carry[5]
 
 
 @partial(jax.jit, static_argnames=("s",))

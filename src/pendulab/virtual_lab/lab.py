@@ -55,6 +55,7 @@ from pendulab.runlog import RunLog
 from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import LabConfig, check_resources, load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
+from pendulab.virtual_lab.effects import has_effects, with_rig_effects
 from pendulab.virtual_lab.kernel import LoopStatic, run_kernel, shared_inputs
 from pendulab.virtual_lab.metrics import RunMetrics, run_metrics
 from pendulab.virtual_lab.sensors import with_coulomb_friction
@@ -105,13 +106,14 @@ class LabRun:
         act = self.active[i]
         return len(act) if act.all() else int(np.argmin(act)) + 1
 
-    def log(self, i: int) -> RunLog:
+    def log(self, i: int, reveal: bool = False) -> RunLog:
         """Run ``i`` as a ``pendulab.log/1`` record (:mod:`pendulab.runlog`), rows up to
         and including the sample where it stopped: ``x``, ``alpha`` measured (the
         encoders), ``V`` applied, ``x_dot``, ``alpha_dot`` the estimates the controller
-        saw, and the extra columns ``V_cmd`` and ``true_x ... true_alpha_dot``. Metadata:
-        the loop rate, the mounting, the encoder resolutions (where not 0: exact) and
-        notes naming the experiment, preset, controller, run and seed."""
+        saw, and the extra columns ``V_cmd`` and ``true_x ... true_alpha_dot`` (not for a
+        hidden rig, ``unknown:SEED``, unless ``reveal``: a real rig's log has no true
+        state). Metadata: the loop rate, the mounting, the encoder resolutions (where not
+        0: exact) and notes naming the experiment, preset, controller, run and seed."""
         k = self.rows(i)
         cfg, pr = self.config, self.config.protocol
         meta: dict[str, Any] = {"rate_hz": cfg.loop.rate, "mounting": self.mounting}
@@ -123,25 +125,37 @@ class LabRun:
         meta["notes"] = (f"{what}; preset {cfg.name}, controller {self.name}, run {i + 1} "
                          f"of {pr.runs}, seed {pr.seed}")
         extra = {"V_cmd": self.V_cmd[i, :k]}
-        extra.update({f"true_{n}": self.z[i, :k, j] for j, n in enumerate(STATE_NAMES)})
+        if reveal or not cfg.hidden:
+            extra.update({f"true_{n}": self.z[i, :k, j] for j, n in enumerate(STATE_NAMES)})
         return RunLog(self.t[:k], self.y[i, :k, 0], self.y[i, :k, 1], self.V[i, :k],
                       self.v[i, :k, 0], self.v[i, :k, 1], meta, "", extra)
 
 
 def check_friction_step(cfg: LabConfig, p: Params) -> None:
-    """Coulomb friction's tanh band is stiff: ``F_c / (v_eps m)`` (1/s) times ``h`` must stay
+    """Friction's tanh bands are stiff: on the cart ``F / (v_eps m)`` (1/s, ``F`` the larger
+    of the Coulomb and breakaway forces), at the pivot ``T_c / (w_eps J)`` (``J`` at least
+    the pendulum's inertia about its centre, ``m_p l_p^2 / 3``), times ``h``, must stay
     well inside the integrator's stability region (RK4: 2.8 on the real axis)."""
-    pl = cfg.plant
-    if pl.coulomb_friction == 0:
-        return
-    D0 = (4 * p.m_c + p.m_p) * p.r_mp**2 + 4 * p.J_m * p.K_g**2
-    m_eff = float(np.min(D0 / (4 * p.r_mp**2)))  # cart + reflected motor inertia
-    stiff = pl.h * pl.coulomb_friction / (pl.friction_smoothing * m_eff)
-    if stiff > 1.0:
-        raise out_of_range("virtual lab [plant]", "friction_smoothing", pl.friction_smoothing,
-                           f">= {pl.h * pl.coulomb_friction / m_eff:.3g} m/s for h = "
-                           f"{pl.h:g} s and coulomb_friction = {pl.coulomb_friction:g} N "
-                           f"(h F_c / (v_eps m) <= 1; here {stiff:.3g})")
+    pl, ef = cfg.plant, cfg.effects
+    force = max(pl.coulomb_friction, ef.stiction)
+    if force > 0:
+        D0 = (4 * p.m_c + p.m_p) * p.r_mp**2 + 4 * p.J_m * p.K_g**2
+        m_eff = float(np.min(D0 / (4 * p.r_mp**2)))  # cart + reflected motor inertia
+        stiff = pl.h * force / (pl.friction_smoothing * m_eff)
+        if stiff > 1.0:
+            raise out_of_range("virtual lab [plant]", "friction_smoothing",
+                               pl.friction_smoothing,
+                               f">= {pl.h * force / m_eff:.3g} m/s for h = {pl.h:g} s and "
+                               f"a friction force of {force:g} N (h F / (v_eps m) <= 1; "
+                               f"here {stiff:.3g})")
+    if ef.pivot_friction > 0:
+        J = float(np.min(p.m_p * p.l_p**2 / 3.0))
+        stiff = pl.h * ef.pivot_friction / (ef.pivot_smoothing * J)
+        if stiff > 1.0:
+            raise out_of_range("virtual lab [effects]", "pivot_smoothing", ef.pivot_smoothing,
+                               f">= {pl.h * ef.pivot_friction / J:.3g} rad/s for h = "
+                               f"{pl.h:g} s and pivot_friction = {ef.pivot_friction:g} N m "
+                               f"(h T_c / (w_eps J) <= 1; here {stiff:.3g})")
 
 
 def _initial_states(cfg: LabConfig, z0: Any) -> np.ndarray:
@@ -174,14 +188,22 @@ def loop_static(cfg: LabConfig, friction: bool | None = None, excite: bool = Fal
     friction). With it always on, a zero force adds exactly 0 V, so configurations with
     and without friction share one compiled program (the mismatch atlas does that).
     ``excite``: the loop takes a per-sample voltage added to the controller's output.
+    A configuration with unmodelled effects (``[effects]``) runs the effects' program,
+    which carries the Coulomb friction too.
     """
     model = get_model(cfg.plant.model)
+    effects = has_effects(cfg.effects)
     if friction is None:
         friction = cfg.plant.coulomb_friction > 0
-    return LoopStatic(with_coulomb_friction(model) if friction else model,
-                      cfg.plant.integrator, cfg.plant.h, cfg.period, cfg.substeps,
+    friction = friction and not effects
+    if effects:
+        model = with_rig_effects(model)
+    elif friction:
+        model = with_coulomb_friction(model)
+    return LoopStatic(model, cfg.plant.integrator, cfg.plant.h, cfg.period, cfg.substeps,
                       cfg.n_samples, steps_in(cfg.protocol.history, cfg.period),
-                      cfg.loop.delay, cfg.sensors.velocity, friction, excite=excite)
+                      cfg.loop.delay, cfg.sensors.velocity, friction, excite=excite,
+                      effects=effects)
 
 
 def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",

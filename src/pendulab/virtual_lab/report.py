@@ -5,6 +5,7 @@
     OUT/config.toml                 the configuration that ran (reload it with --preset)
     OUT/summary.csv, summary.md     one row per controller and run; per-controller totals
     OUT/<controller>/run-<i>.csv    pendulab.log/1: measured, V, estimates, V_cmd, true state
+    OUT/truth.toml                  a hidden rig's true parameters, only with reveal
     OUT/<controller>/runs.png       x and alpha against time, one row per run
     OUT/<controller>/overlay.png    all runs overlaid (the paper's appendix figures)
 
@@ -13,8 +14,14 @@
 
     OUT/<signal>-<mounting>-<i>.csv one pendulab.log/1 log per run
     OUT/truth.toml                  the runs' true parameters ([params]; truth-<i>.toml
-                                    per run where they differ)
+                                    per run where they differ; a hidden rig's only with
+                                    reveal)
     OUT/config.toml                 the configuration that ran
+
+A hidden rig (``unknown:SEED``, :mod:`pendulab.virtual_lab.unknown`) keeps its secret in
+every file unless ``reveal``: ``config.toml`` names it and what the user changed, the run
+logs have no true-state columns, and no ``truth.toml`` is written. With ``reveal`` the
+``config.toml`` is the rig in full (every effect) and ``truth.toml`` its parameters.
 
 :func:`write_sweep` writes, for a :class:`~pendulab.virtual_lab.sweeps.SweepResult`,
 ``sweep-<knob>.csv`` and ``sweep-<knob>.png`` (survival rate against the swept value, one
@@ -46,7 +53,7 @@ from pendulab.virtual_lab.sweeps import SweepResult, knob_label
 __all__ = [
     "RUN_COLUMNS", "plot_overlay", "plot_runs", "plot_sweep", "run_csv", "slug", "summary_columns",
     "summary_csv", "summary_markdown", "sweep_csv", "write_experiment", "write_report",
-    "write_sweep",
+    "write_sweep", "write_truth",
 ]
 
 #: Columns of a run CSV (a ``pendulab.log/1`` file), in order (SI units; angles in rad;
@@ -62,12 +69,12 @@ def slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "controller"
 
 
-def run_csv(res: LabRun, i: int) -> str:
+def run_csv(res: LabRun, i: int, reveal: bool = False) -> str:
     """Run ``i`` as a ``pendulab.log/1`` file (:meth:`LabRun.log
     <pendulab.virtual_lab.lab.LabRun.log>`, :func:`pendulab.runlog.format_log`), rows up
     to and including the sample where it stopped: :func:`pendulab.runlog.read_log` reads
     it back exactly."""
-    return format_log(res.log(i))
+    return format_log(res.log(i, reveal))
 
 
 def summary_columns(n_taps: int) -> list[str]:
@@ -294,8 +301,9 @@ def _title(res: LabRun) -> str:
 
 
 def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
-                 plots: bool = True) -> list[Path]:
-    """Write every output listed in the module docstring; return the paths written."""
+                 plots: bool = True, reveal: bool = False) -> list[Path]:
+    """Write every output listed in the module docstring; return the paths written
+    (``reveal``: a hidden rig's truth too)."""
     if not results:
         raise PendulabError("virtual lab report: no results")
     out = _out_dir(out_dir)
@@ -309,7 +317,7 @@ def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
         used.add(s)
         for i in range(len(res.metrics)):
             p = out / s / f"run-{i + 1}.csv"
-            atomic_write_text(p, run_csv(res, i))
+            atomic_write_text(p, run_csv(res, i, reveal))
             written.append(p)
         if plots:
             for fig_name, fn in (("runs.png", plot_runs), ("overlay.png", plot_overlay)):
@@ -318,33 +326,43 @@ def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
                 written.append(p)
                 figures.append(f"{s}/{fig_name}")
     first = next(iter(results.values()))
-    first.config.to_toml(out / "config.toml")
+    first.config.to_toml(out / "config.toml", reveal)
     atomic_write_text(out / "summary.csv", summary_csv(results))
     atomic_write_text(out / "summary.md", summary_markdown(results, figures))
-    return [out / "config.toml", out / "summary.csv", out / "summary.md", *written]
+    truth = write_truth(first, out) if first.config.hidden and reveal else []
+    return [out / "config.toml", out / "summary.csv", out / "summary.md", *written, *truth]
 
 
-def write_experiment(res: LabRun, out_dir: str | Path, stem: str) -> list[Path]:
-    """An experiment's files (module docstring): ``<stem>-<i>.csv`` per run (``i`` from
-    1), ``truth.toml`` where every run has the same true parameters (else
-    ``truth-<i>.toml`` per run; :func:`pendulab.params.read_toml_params` reads either),
-    and ``config.toml``. Returns the paths, the logs first."""
+def write_truth(res: LabRun, out: Path) -> list[Path]:
+    """``truth.toml``: the true parameters where every run has the same (else
+    ``truth-<i>.toml`` per run; :func:`pendulab.params.read_toml_params` reads either)."""
     from pendulab.params import NAMES, Params
 
-    out = _out_dir(out_dir)
     runs = len(res.metrics)
-    written = []
-    for i in range(runs):
-        p = out / f"{slug(stem)}-{i + 1}.csv"
-        atomic_write_text(p, run_csv(res, i))
-        written.append(p)
     table = np.broadcast_to(res.true_params.as_array(), (runs, len(NAMES)))
     shared = bool(np.all(table == table[0]))
+    written = []
     for i in range(1 if shared else runs):
         p = out / ("truth.toml" if shared else f"truth-{i + 1}.toml")
         Params(**{n: float(v) for n, v in zip(NAMES, table[i], strict=True)}).to_toml(p)
         written.append(p)
-    res.config.to_toml(out / "config.toml")
+    return written
+
+
+def write_experiment(res: LabRun, out_dir: str | Path, stem: str, *,
+                     reveal: bool = False) -> list[Path]:
+    """An experiment's files (module docstring): ``<stem>-<i>.csv`` per run (``i`` from
+    1), the truth (:func:`write_truth`; a hidden rig's only with ``reveal``) and
+    ``config.toml``. Returns the paths, the logs first."""
+    out = _out_dir(out_dir)
+    written = []
+    for i in range(len(res.metrics)):
+        p = out / f"{slug(stem)}-{i + 1}.csv"
+        atomic_write_text(p, run_csv(res, i, reveal))
+        written.append(p)
+    if reveal or not res.config.hidden:
+        written += write_truth(res, out)
+    res.config.to_toml(out / "config.toml", reveal)
     return [*written, out / "config.toml"]
 
 

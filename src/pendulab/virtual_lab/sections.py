@@ -9,7 +9,10 @@ shipped ``quanser-ip02`` preset and ``LabConfig()`` are the same thing (a test c
 * :class:`SensorConfig` - encoder resolutions, velocity estimation, additive noise;
 * :class:`ActuatorConfig` - voltage saturation and DAC resolution;
 * :class:`SafetyConfig` - watchdog limits and the track ends;
-* :class:`ProtocolConfig` - the experiment: duration, runs, seed, start, taps, recovery.
+* :class:`ProtocolConfig` - the experiment: duration, runs, seed, start, taps, recovery;
+* :class:`EffectsConfig` - what a real rig has and the training models leave out:
+  stiction, pivot friction, amplifier error, dead zone, encoder backlash and scale error,
+  a cable, loop timing jitter (:mod:`pendulab.virtual_lab.effects`; all off by default).
 
 :func:`parse_tap` reads the ``TIME:ANGLE<deg|rad>`` text of a :class:`Tap`. The values are
 checked by :mod:`pendulab.virtual_lab.checks` when a
@@ -27,7 +30,8 @@ from pendulab._internal.validate import out_of_range
 
 __all__ = [
     "CART_COUNT", "FILTER_METHODS", "PENDULUM_COUNT", "PRESETS", "SECTIONS", "STARTS",
-    "TAP_CALIBRATIONS", "VELOCITY_MODES", "ActuatorConfig", "LoopConfig", "PlantConfig",
+    "TAP_CALIBRATIONS", "VELOCITY_MODES", "ActuatorConfig", "EffectsConfig", "LoopConfig",
+    "PlantConfig",
     "ProtocolConfig", "SafetyConfig", "SensorConfig", "Tap", "parse_tap", "parse_taps",
 ]
 
@@ -127,10 +131,52 @@ class ProtocolConfig:
     recovery_hold: float = 0.5
 
 
+@dataclass(frozen=True)
+class EffectsConfig:
+    """What a real rig has and the training models leave out (``docs/virtual-lab.md``,
+    "Unmodelled effects"; the equations in :mod:`pendulab.virtual_lab.effects`). Every
+    default is "off"; Coulomb friction on the cart itself is ``[plant] coulomb_friction``.
+
+    * ``stiction`` (N): the cart's breakaway force ``F_s`` of the Stribeck curve
+      ``F = -(F_c + (F_s - F_c) exp(-(v / v_s)^2)) tanh(v / v_eps)``; 0: none (the curve is
+      plain Coulomb), else at least ``[plant] coulomb_friction``; ``stribeck_velocity``
+      ``v_s`` (m/s).
+    * ``pivot_friction`` (N m): Coulomb torque at the pendulum's pivot,
+      ``-T_c tanh(alpha_dot / pivot_smoothing)`` (``pivot_smoothing`` in rad/s).
+    * ``amplifier_gain`` (motor V per DAC V), ``amplifier_offset`` (V): the power
+      amplifier's error, ``V_motor = gain V + offset``; ``dead_zone`` (V): no motor force
+      for ``|V_motor| <= dead_zone`` (brush and gearbox friction), linear beyond.
+    * ``cable_stiffness`` (N/m), ``cable_bias`` (N), ``cable_drag`` (N s/m): the cable
+      that trails the cart, ``F = -k x + F_b - d x_dot``.
+    * ``backlash`` (m): play of the cart encoder's pinion on the rack (the encoder follows
+      the cart only once the gap is closed); ``x_scale_error`` (relative): the cart
+      encoder's metres per count off by this; ``alpha_offset`` (rad): the pendulum
+      encoder's zero error (the pendulum not quite at rest, hanging, when zeroed).
+    * ``jitter`` (s): mean lateness of each voltage update (exponential, at most one
+      controller period), the loop's timing on a computer that does not keep time exactly.
+    """
+
+    stiction: float = 0.0
+    stribeck_velocity: float = 0.01
+    pivot_friction: float = 0.0
+    pivot_smoothing: float = 0.01
+    amplifier_gain: float = 1.0
+    amplifier_offset: float = 0.0
+    dead_zone: float = 0.0
+    cable_stiffness: float = 0.0
+    cable_bias: float = 0.0
+    cable_drag: float = 0.0
+    backlash: float = 0.0
+    x_scale_error: float = 0.0
+    alpha_offset: float = 0.0
+    jitter: float = 0.0
+
+
 #: TOML table name -> its dataclass, in file order.
 SECTIONS: dict[str, type] = {
     "plant": PlantConfig, "loop": LoopConfig, "sensors": SensorConfig,
     "actuator": ActuatorConfig, "safety": SafetyConfig, "protocol": ProtocolConfig,
+    "effects": EffectsConfig,
 }
 
 
