@@ -194,3 +194,77 @@ def test_a_logged_voltage_delay_moves_the_voltage_to_where_it_acted(tmp_path):
     (tmp_path / "bad.csv").write_text("# voltage_delay: 1.5\nt,x,alpha,V\n0,0,0,0\n1,0,0,0\n")
     with pytest.raises(PendulabError, match=r"voltage_delay = '1\.5' is out of range"):
         read_log(tmp_path / "bad.csv")
+
+
+def test_coulomb_friction_is_fitted_beside_the_table(tmp_path, capsys):
+    """A rig with Coulomb friction (the fit's own law): F_c, B_c and K_t come back, the
+    friction is reported as an effect (fit.json, params.toml's comment), not a parameter;
+    and the Jacobian column of F_c is the derivative of the residuals."""
+    from pendulab.sysid.problem import build_problem, jacobian_blocks, residuals
+    from pendulab.sysid.report import fit_document, params_toml
+    from pendulab.sysid.run import identify
+    from pendulab.virtual_lab import load_config
+    from pendulab.virtual_lab.excite import run_experiment
+
+    cfg = load_config("quanser-ip02").replace(plant={
+        "coulomb_friction": 0.8, "friction_smoothing": 0.005,
+        "param_offset": {"B_c": 0.2, "K_t": -0.05}})
+    _, logs = run_experiment("chirp", cfg, mounting="hanging", runs=1, seed=1, duration=10.0)
+    prob = build_problem(logs, ["B_c", "F_c"])
+    assert prob.static.friction and prob.extras == {"F_c": 0.3}
+    phi, z0 = np.array([0.05, 0.4]), prob.z0
+    j_phi, _ = jacobian_blocks(prob, phi, z0)
+    step = np.array([0.0, 1e-6])
+    num = (residuals(prob, phi + step, z0) - residuals(prob, phi - step, z0)) / 2e-6
+    np.testing.assert_allclose(j_phi[..., 1], num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+    res = identify(logs, ["B_c", "K_t", "F_c"])
+    assert res.converged
+    want = {"B_c": 5.4 * 1.2, "K_t": 7.67e-3 * 0.95, "F_c": 0.8}
+    for name, value in want.items():
+        assert res.get(name) == pytest.approx(value, rel=1e-3), name
+    doc = fit_document(res)
+    assert doc["effects"]["F_c"]["fitted"] and doc["fitted"]["F_c"]["unit"] == "N"
+    assert "F_c" not in params_toml(res).split("[params]")[1]
+    # a fit without friction on these logs explains them worse
+    plain = identify(logs, ["B_c", "K_t"])
+    assert plain.residuals[0].rms > 10 * res.residuals[0].rms
+
+
+def test_adequacy_widens_by_the_ar1_factor_and_warns():
+    from pendulab.sysid.adequacy import FAR_NRMSE, judge
+    from pendulab.sysid.run import ChannelStats
+
+    white = [ChannelStats("a", "x", 1e-5, 1e-3, 0.02), ChannelStats("a", "alpha", 1e-4, 2e-3,
+                                                                     0.1)]
+    ok = judge(white, [{"nrmse_x_fitted": 1e-3, "nrmse_alpha_fitted": 2e-3}])
+    assert ok.adequate and ok.inflation == pytest.approx(np.sqrt(1.1 / 0.9))
+    red = [*white, ChannelStats("b", "x", 1e-3, 0.2, 0.99)]
+    bad = judge(red, [{"nrmse_x_fitted": 0.4, "nrmse_alpha_fitted": 0.01}])
+    assert bad.inflation == pytest.approx(np.sqrt(1.99 / 0.01) * 0.4 / 0.2)
+    assert len(bad.warnings) == 2 and "x of b" in bad.warnings[0]
+    assert f"above {FAR_NRMSE:g}" in bad.warnings[1]
+
+
+def test_a_rig_the_model_does_not_explain_is_not_fitted_silently():
+    """The amplifier 40 % low, strong stiction and a dead zone: the fit warns, and its
+    widened intervals are many times the Fisher ones."""
+    from pendulab.errors import PendulabWarning
+    from pendulab.sysid.run import identify
+    from pendulab.virtual_lab import load_config
+    from pendulab.virtual_lab.excite import run_experiment
+
+    cfg = load_config("quanser-ip02").replace(
+        plant={"coulomb_friction": 1.0, "friction_smoothing": 0.005},
+        effects={"amplifier_gain": 0.6, "stiction": 3.0, "dead_zone": 0.3})
+    _, logs = run_experiment("chirp", cfg, mounting="hanging", runs=2, seed=1, duration=8.0,
+                             amplitude=0.1)
+    with pytest.warns(PendulabWarning, match="the residuals are not white"):
+        res = identify(logs[:1], ["B_c", "K_t", "F_c"], validation=logs[1:])
+    assert not res.adequacy.adequate and res.adequacy.inflation > 5
+    assert any("validation log" in w for w in res.adequacy.warnings)
+    np.testing.assert_allclose(res.sigma_widened, res.sigma * res.adequacy.inflation)
+    # a smaller chirp barely moves the cart: B_c runs off to 0, said in one line
+    _, small = run_experiment("chirp", cfg, mounting="hanging", runs=1, seed=1, duration=8.0)
+    with pytest.raises(PendulabError, match=r"^identify: B_c ran off toward 0 .* the model "
+                       r"does not explain the logs"):
+        identify(small, ["B_c", "K_t", "F_c"])

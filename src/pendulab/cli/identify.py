@@ -21,9 +21,10 @@ __all__ = ["NOT_CONVERGED_EXIT", "identify_cmd", "parse_names"]
 #: The exit code of a fit that did not converge (as ``pendulab train``'s).
 NOT_CONVERGED_EXIT = 3
 
-_FIT_HELP = ("Parameters to fit, comma-separated (paper notation, e.g. B_c,B_p,J_m), or "
-             "all: every parameter the logs identify, chosen by the identifiability "
-             "analysis (the least certain first).")
+_FIT_HELP = ("Parameters to fit, comma-separated (paper notation, e.g. B_c,B_p,J_m; F_c "
+             "adds the cart's Coulomb friction to the model), or all: every parameter of "
+             "the table the logs identify, chosen by the identifiability analysis (the "
+             "least certain first).")
 
 
 def parse_names(text: str, flag: str) -> list[str]:
@@ -87,14 +88,24 @@ def identify_cmd(
                        segment=segment, bootstrap=bootstrap, seed=seed, validation=checks,
                        max_iterations=max_iterations, callback=show)
     written = write_fit(res, out, plots=plots)
-    for name, text, _ in res.combinations():
-        i = res.names.index(name)
-        lo, hi = res.interval[i]
-        note = "" if text == name else f"  (identifies {text})"
-        typer.echo(f"{name:5s} = {res.value[i]:.6g}  95% [{lo:.6g}, {hi:.6g}]{note}")
+    _print_estimates(res)
     typer.echo(f"wrote {', '.join(p.name for p in written)} into {out}")
     if not res.converged:
         typer.echo(f"pendulab: error: identify: the fit did not converge in "
                    f"{max_iterations} iterations per solve ({res.message}); no params.toml "
                    "written (raise --max-iterations, or fit fewer parameters)", err=True)
         raise typer.Exit(NOT_CONVERGED_EXIT)
+
+
+def _print_estimates(res) -> None:
+    """A line per fitted parameter: the estimate, its interval (and the widened one after
+    an adequacy warning), what it identifies."""
+    widened = res.adequacy is not None and not res.adequacy.adequate
+    for name, text, _ in res.combinations():
+        i = res.names.index(name)
+        lo, hi = res.interval[i]
+        note = "" if text == name else f"  (identifies {text})"
+        if widened:
+            wlo, whi = res.interval_widened[i]
+            note = f"  widened [{wlo:.6g}, {whi:.6g}]" + note
+        typer.echo(f"{name:5s} = {res.value[i]:.6g}  95% [{lo:.6g}, {hi:.6g}]{note}")

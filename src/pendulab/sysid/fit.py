@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
+from pendulab.errors import PendulabError
 from pendulab.sysid.identifiability import reduced_sensitivity
 from pendulab.sysid.problem import (
     Problem,
@@ -157,7 +158,12 @@ def covariance(prob: Problem, phi: np.ndarray, z0: np.ndarray
     dof = max(prob.n_residuals - prob.n_params - 4 * S, 1)
     s2 = float((r**2).sum() / dof)
     _, R = np.linalg.qr(red)
-    Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
+    try:
+        Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
+    except np.linalg.LinAlgError:
+        raise PendulabError(f"identify: the fitted parameters ({', '.join(prob.names)}) are "
+                            "not separable at the optimum (singular information): fit "
+                            "fewer (--fix)") from None
     a_inv = Rinv @ Rinv.T
     g = np.einsum("snp,sn->sp", red.reshape(S, -1, red.shape[1]), r.reshape(S, -1))
     robust = a_inv @ (g.T @ g) @ a_inv * (S / max(S - 1, 1))

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 
 import jax
@@ -38,12 +38,13 @@ import scipy.sparse
 from pendulab._internal.validate import check_choice, out_of_range
 from pendulab.errors import PendulabError
 from pendulab.integrators import INTEGRATORS
-from pendulab.models import Model, get_model
+from pendulab.models import Model, get_model, with_coulomb_friction
 from pendulab.params import NAMES, SPECS, Params
 from pendulab.runlog import RunLog
 from pendulab.simulation import integrate_held
 
-__all__ = ["DEFAULT_SEGMENT", "MAX_PLANT_STEP", "Problem", "Static", "applied", "build_problem",
+__all__ = ["DEFAULT_SEGMENT", "EXTRAS", "FIT_NAMES", "FRICTION_SMOOTHING", "MAX_PLANT_STEP",
+           "Extra", "Problem", "Static", "applied", "build_problem", "effects_at", "extra_start",
            "jacobian_blocks", "jacobian_matrix", "params_at", "predict", "residuals",
            "sparsity", "with_weights"]
 
@@ -57,6 +58,33 @@ _DEFAULT_SIGMA = (1e-4, 1e-3)
 
 
 @dataclass(frozen=True)
+class Extra:
+    """An effect beyond the parameter table that identification can fit (fitted, as a
+    table parameter, as a factor on a positive starting value)."""
+
+    start: float
+    unit: str
+    description: str
+
+
+#: The effects a fit can add to the model (``--fit B_c,K_t,F_c``): a real rig's cart has
+#: Coulomb friction, ``F = -F_c tanh(x_dot / v_eps)``, entering as its equivalent voltage
+#: (:func:`pendulab.models.with_coulomb_friction`).
+EXTRAS = {"F_c": Extra(0.3, "N", "Coulomb friction on the cart")}
+#: Every name a fit takes: the table's, then the extras.
+FIT_NAMES = (*NAMES, *EXTRAS)
+#: ``v_eps`` (m/s) of the fitted friction law: narrow enough that the friction is 96 % of
+#: its level at 1 cm/s, wide enough for the prediction's 1 ms RK4 step.
+FRICTION_SMOOTHING = 0.005
+
+
+def extra_start(name: str, extras: dict[str, float] | None = None) -> float:
+    """An extra's value in ``extras`` (a fixed or fitted one's starting value), else its
+    default starting value."""
+    return float((extras or {}).get(name, EXTRAS[name].start))
+
+
+@dataclass(frozen=True)
 class Static:
     """What changes the compiled program: the model, integrator, step and sizes."""
 
@@ -64,7 +92,10 @@ class Static:
     integrator: str
     h: float
     substeps: int
-    free: tuple[int, ...]  # indices into NAMES of the fitted parameters
+    free: tuple[int, ...]  # indices into FIT_NAMES of the fitted parameters
+    #: The model has the cart's Coulomb friction (the extra ``F_c``): ``model`` is then
+    #: :func:`~pendulab.models.with_coulomb_friction` of the named one.
+    friction: bool = False
 
 
 @dataclass(frozen=True)
@@ -75,7 +106,8 @@ class Problem:
     ``V`` (S, L) applied volts, ``y`` (S, L, 2) measured positions, ``weight`` (S, 2) the
     inverse noise scale of each channel, ``z0`` (S, 4) initial-state guesses, ``log`` and
     ``start`` (S,) each segment's log index and first sample, ``nominal`` the parameters
-    that ``phi = 0`` means (and the value of every fixed one)."""
+    that ``phi = 0`` means (and the value of every fixed one), ``extras`` the same for
+    the effects of :data:`EXTRAS` the model has (name -> value)."""
 
     static: Static
     nominal: Params
@@ -88,6 +120,7 @@ class Problem:
     log: np.ndarray
     start: np.ndarray
     sources: tuple[str, ...]
+    extras: dict = field(default_factory=dict)
 
     @property
     def n_params(self) -> int:
@@ -112,16 +145,18 @@ class Problem:
     def with_names(self, names: Sequence[str]) -> Problem:
         """The same data with another set of fitted parameters."""
         names = tuple(names)
-        static = replace(self.static, free=tuple(NAMES.index(n) for n in names))
+        static = replace(self.static, free=tuple(FIT_NAMES.index(n) for n in names))
         return replace(self, names=names, static=static)
 
 
 def with_weights(prob: Problem, weight: np.ndarray, z0: np.ndarray | None = None,
-                 nominal: Params | None = None) -> Problem:
-    """The problem with new channel weights (and initial states, nominal parameters)."""
+                 nominal: Params | None = None, extras: dict | None = None) -> Problem:
+    """The problem with new channel weights (and initial states, nominal parameters and
+    extras' values)."""
     return replace(prob, weight=np.asarray(weight, float),
                    z0=prob.z0 if z0 is None else np.asarray(z0, float),
-                   nominal=prob.nominal if nominal is None else nominal)
+                   nominal=prob.nominal if nominal is None else nominal,
+                   extras=prob.extras if extras is None else dict(extras))
 
 
 def _noise_scale(log: RunLog) -> np.ndarray:
@@ -155,7 +190,7 @@ def _segments(log: RunLog, length: int) -> list[tuple[int, int]]:
 def _check_names(names: Sequence[str], where: str) -> tuple[str, ...]:
     out = []
     for n in names:
-        check_choice(where, "--fit", n, NAMES)
+        check_choice(where, "--fit", n, FIT_NAMES)
         if n not in out:
             out.append(n)
     return tuple(out)
@@ -163,7 +198,8 @@ def _check_names(names: Sequence[str], where: str) -> tuple[str, ...]:
 
 def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params | None = None,
                   *, model: str = "lab", segment: float | None = None,
-                  integrator: str = "rk4", max_step: float = MAX_PLANT_STEP) -> Problem:
+                  integrator: str = "rk4", max_step: float = MAX_PLANT_STEP,
+                  extras: dict[str, float] | None = None) -> Problem:
     """Cut ``logs`` into shooting segments for fitting ``names``.
 
     Parameters
@@ -171,7 +207,8 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
     logs
         Recorded runs (:func:`pendulab.runlog.read_log`), all at one sample rate.
     names
-        The parameters to fit (paper notation); the others stay at ``nominal``.
+        The parameters to fit (paper notation, or an effect of :data:`EXTRAS` such as
+        ``F_c``); the others stay at ``nominal``.
     nominal
         The starting values (default: the paper's table). A fitted parameter must be > 0
         there (it is fitted as a factor on it).
@@ -182,17 +219,22 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
         0.5 s upright, 2 s hanging).
     integrator, max_step
         The prediction: ``T / h`` steps of ``integrator`` per sample, ``h <= max_step``.
+    extras
+        Values of the effects of :data:`EXTRAS` (a fitted one's start; default: none
+        but the fitted ones, each at its :attr:`Extra.start`).
     """
     where = "identify"
     if not logs:
         raise PendulabError(f"{where}: give at least one log")
     nominal = Params() if nominal is None else nominal
     names = _check_names(names, where)
+    values = {n: extra_start(n, extras) for n in EXTRAS if n in names or n in (extras or {})}
     for n in names:
-        if not float(getattr(nominal, n)) > 0:
-            raise out_of_range(where, n, getattr(nominal, n), f"> 0 to be fitted (it is "
-                               f"fitted as a factor on its starting value; allowed "
-                               f"{SPECS[n].allowed})")
+        start = values[n] if n in EXTRAS else float(getattr(nominal, n))
+        if not start > 0:
+            allowed = f"> 0 {EXTRAS[n].unit}" if n in EXTRAS else SPECS[n].allowed
+            raise out_of_range(where, n, start, f"> 0 to be fitted (it is fitted as a "
+                               f"factor on its starting value; allowed {allowed})")
     check_choice(where, "integrator", integrator, INTEGRATORS)
     hanging = [log.source or "a log" for log in logs if log.mounting == "hanging"]
     if get_model(model).name == "lti" and hanging:
@@ -211,9 +253,12 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
     length = [round((DEFAULT_SEGMENT[log.mounting] if segment is None else segment) / T)
               for log in logs]
     substeps = max(1, math.ceil(T / max_step - 1e-9))
-    static = Static(get_model(model), integrator, T / substeps, substeps,
-                    tuple(NAMES.index(n) for n in names))
-    return _stack(logs, length, static, nominal, names)
+    friction = "F_c" in values
+    base = get_model(model)
+    static = Static(with_coulomb_friction(base) if friction else base, integrator,
+                    T / substeps, substeps, tuple(FIT_NAMES.index(n) for n in names),
+                    friction)
+    return replace(_stack(logs, length, static, nominal, names), extras=values)
 
 
 def applied(log: RunLog) -> RunLog:
@@ -261,19 +306,34 @@ def _stack(logs, length, static, nominal, names) -> Problem:
 
 
 def params_at(phi: jax.Array, nominal: Params, free: Sequence[int]) -> Params:
-    """The parameters at ``phi``: ``p_i = p0_i exp(phi_i)`` for the fitted ones."""
+    """The parameters at ``phi``: ``p_i = p0_i exp(phi_i)`` for the fitted ones (the
+    extras among ``free`` are :func:`effects_at`'s)."""
     leaves, treedef = jax.tree_util.tree_flatten(nominal)
     leaves = [jnp.asarray(v, dtype=jnp.float64) for v in leaves]
     for j, i in enumerate(free):
-        leaves[i] = leaves[i] * jnp.exp(phi[j])
+        if i < len(NAMES):
+            leaves[i] = leaves[i] * jnp.exp(phi[j])
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-def _segment_positions(phi, z0, V, nominal, s: Static):
+def effects_at(phi: jax.Array, extras: dict, free: Sequence[int]) -> dict:
+    """The extras' values at ``phi``: ``e = e0 exp(phi_j)`` for the fitted ones."""
+    out = {k: jnp.asarray(v, dtype=jnp.float64) for k, v in extras.items()}
+    for j, i in enumerate(free):
+        if i >= len(NAMES):
+            name = FIT_NAMES[i]
+            out[name] = out[name] * jnp.exp(phi[j])
+    return out
+
+
+def _segment_positions(phi, z0, V, nominal, extras, s: Static):
     """Predicted (x, alpha) at each sample of one segment."""
     p = params_at(phi, nominal, s.free)
+    e = effects_at(phi, extras, s.free)
 
     def plant_step(z, v):
+        if s.friction:
+            v = (v, e["F_c"], FRICTION_SMOOTHING)
         return integrate_held(s.model, p, z, v, h=s.h, integrator=s.integrator)[0], None
 
     def step(z, v):
@@ -286,32 +346,34 @@ def _segment_positions(phi, z0, V, nominal, s: Static):
 
 
 @partial(jax.jit, static_argnames=("s",))
-def _predict(phi, z0, V, nominal, *, s: Static):
-    return jax.vmap(_segment_positions, (None, 0, 0, None, None))(phi, z0, V, nominal, s)
+def _predict(phi, z0, V, nominal, extras, *, s: Static):
+    return jax.vmap(_segment_positions, (None, 0, 0, None, None, None))(phi, z0, V, nominal,
+                                                                        extras, s)
 
 
-def _segment_residuals(phi, z0, V, y, mask, w, nominal, s: Static):
-    pos = _segment_positions(phi, z0, V, nominal, s)
+def _segment_residuals(phi, z0, V, y, mask, w, nominal, extras, s: Static):
+    pos = _segment_positions(phi, z0, V, nominal, extras, s)
     return (pos - y) * w * mask[:, None]
 
 
 @partial(jax.jit, static_argnames=("s",))
-def _residuals(phi, z0, V, y, mask, w, nominal, *, s: Static):
-    return jax.vmap(_segment_residuals, (None, 0, 0, 0, 0, 0, None, None))(
-        phi, z0, V, y, mask, w, nominal, s)
+def _residuals(phi, z0, V, y, mask, w, nominal, extras, *, s: Static):
+    return jax.vmap(_segment_residuals, (None, 0, 0, 0, 0, 0, None, None, None))(
+        phi, z0, V, y, mask, w, nominal, extras, s)
 
 
 @partial(jax.jit, static_argnames=("s", "argnums"))
-def _jacobians(phi, z0, V, y, mask, w, nominal, *, s: Static, argnums: tuple[int, ...]):
+def _jacobians(phi, z0, V, y, mask, w, nominal, extras, *, s: Static,
+               argnums: tuple[int, ...]):
     jac = jax.jacfwd(_segment_residuals, argnums=argnums)
-    return jax.vmap(jac, (None, 0, 0, 0, 0, 0, None, None))(phi, z0, V, y, mask, w,
-                                                             nominal, s)
+    return jax.vmap(jac, (None, 0, 0, 0, 0, 0, None, None, None))(phi, z0, V, y, mask, w,
+                                                                   nominal, extras, s)
 
 
 def predict(prob: Problem, phi: np.ndarray, z0: np.ndarray) -> np.ndarray:
     """Predicted positions (S, L, 2) at ``phi`` from the segments' initial states."""
     return np.asarray(_predict(jnp.asarray(phi, float), jnp.asarray(z0), jnp.asarray(prob.V),
-                               prob.nominal, s=prob.static))
+                               prob.nominal, prob.extras, s=prob.static))
 
 
 def residuals(prob: Problem, phi: np.ndarray, z0: np.ndarray) -> np.ndarray:
@@ -319,7 +381,7 @@ def residuals(prob: Problem, phi: np.ndarray, z0: np.ndarray) -> np.ndarray:
     return np.asarray(_residuals(jnp.asarray(phi, float), jnp.asarray(z0),
                                  jnp.asarray(prob.V), jnp.asarray(prob.y),
                                  jnp.asarray(prob.mask), jnp.asarray(prob.weight),
-                                 prob.nominal, s=prob.static))
+                                 prob.nominal, prob.extras, s=prob.static))
 
 
 def jacobian_blocks(prob: Problem, phi: np.ndarray, z0: np.ndarray, with_params: bool = True
@@ -331,9 +393,9 @@ def jacobian_blocks(prob: Problem, phi: np.ndarray, z0: np.ndarray, with_params:
     args = (jnp.asarray(phi, float), jnp.asarray(z0), jnp.asarray(prob.V),
             jnp.asarray(prob.y), jnp.asarray(prob.mask), jnp.asarray(prob.weight))
     if not with_params:
-        j_z = _jacobians(*args, prob.nominal, s=prob.static, argnums=(1,))[0]
+        j_z = _jacobians(*args, prob.nominal, prob.extras, s=prob.static, argnums=(1,))[0]
         return np.zeros((*j_z.shape[:3], 0)), np.asarray(j_z)
-    j_phi, j_z = _jacobians(*args, prob.nominal, s=prob.static, argnums=(0, 1))
+    j_phi, j_z = _jacobians(*args, prob.nominal, prob.extras, s=prob.static, argnums=(0, 1))
     return np.asarray(j_phi), np.asarray(j_z)
 
 

@@ -24,7 +24,7 @@ from pendulab._internal.figures import pyplot, save_figure
 from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, SPECS
-from pendulab.sysid.problem import predict
+from pendulab.sysid.problem import EXTRAS, predict
 from pendulab.sysid.run import FitResult
 
 __all__ = ["FIT_FORMAT", "fit_document", "fit_markdown", "params_toml", "plot_correlation",
@@ -47,15 +47,21 @@ def _finite(value: Any, where: str) -> Any:
     return value
 
 
+def _unit(name: str) -> str:
+    return EXTRAS[name].unit if name in EXTRAS else SPECS[name].unit
+
+
 def _fitted_rows(res: FitResult) -> dict[str, dict[str, Any]]:
     rows = {}
     boot = res.bootstrap_sigma
     for i, (name, text, exact) in enumerate(res.combinations()):
         lo, hi = res.interval[i]
+        wlo, whi = res.interval_widened[i]
         rows[name] = {
-            "value": float(res.value[i]), "nominal": float(getattr(res.nominal, name)),
-            "unit": SPECS[name].unit, "relative_sigma": float(res.sigma[i]),
-            "ci95": [float(lo), float(hi)], "estimates": text, "exact_combination": exact,
+            "value": float(res.value[i]), "nominal": res.start(name),
+            "unit": _unit(name), "relative_sigma": float(res.sigma[i]),
+            "ci95": [float(lo), float(hi)], "ci95_widened": [float(wlo), float(whi)],
+            "estimates": text, "exact_combination": exact,
             "bootstrap_relative_sigma": None if boot is None else float(boot[i]),
         }
     return rows
@@ -72,6 +78,9 @@ def fit_document(res: FitResult) -> dict[str, Any]:
         "segment_samples": int(res.problem.V.shape[1]),
         "fitted": _fitted_rows(res),
         "fixed": {n: float(getattr(res.estimate, n)) for n in NAMES if n not in res.names},
+        "effects": {n: {"value": float(v), "unit": EXTRAS[n].unit,
+                        "description": EXTRAS[n].description, "fitted": n in res.names}
+                    for n, v in res.extras.items()},
         "correlation": {"names": list(res.names),
                         "matrix": [[float(v) for v in row] for row in res.correlation]},
         "identifiability": {
@@ -85,6 +94,11 @@ def fit_document(res: FitResult) -> dict[str, Any]:
         "residuals": [vars(s) for s in res.residuals],
         "bootstrap_runs": res.bootstrap_runs,
         "validation": list(res.validation),
+        "adequacy": None if res.adequacy is None else {
+            "adequate": res.adequacy.adequate, "lag1": res.adequacy.lag1,
+            "lag1_where": res.adequacy.lag1_where, "nrmse_fit": res.adequacy.nrmse_fit,
+            "nrmse_validation": res.adequacy.nrmse_validation,
+            "inflation": res.adequacy.inflation, "warnings": list(res.adequacy.warnings)},
     }
     return _finite(doc, "fit")
 
@@ -107,7 +121,10 @@ def params_toml(res: FitResult) -> str:
         lo, hi = res.interval[i]
         note = "" if text == name else f"; identifies {text}"
         lines.append(f"#   {name} = {res.value[i]:.6g} [{lo:.6g}, {hi:.6g}] "
-                     f"{SPECS[name].unit}{note}")
+                     f"{_unit(name)}{note}")
+    for n, v in res.extras.items():
+        lines.append(f"# effect beyond the table (fit.json \"effects\"; not a parameter): "
+                     f"{n} = {v:.6g} {EXTRAS[n].unit}, {EXTRAS[n].description}")
     lines += ["", "[params]"]
     lines += [f"{n} = {float(getattr(res.estimate, n))!r}" for n in NAMES]
     return "\n".join(lines) + "\n"
@@ -121,14 +138,29 @@ def fit_markdown(res: FitResult) -> str:
            f"{'Converged' if res.converged else 'NOT converged'}: {res.message} "
            f"({res.iterations} iterations). Logs: {', '.join(res.problem.sources)}; "
            f"{res.problem.n_segments} segments of {res.problem.V.shape[1]} samples.", "",
-           "| parameter | estimate | 95 % interval | nominal | rel. sigma | bootstrap | "
-           "identifies |", "|---|---|---|---|---|---|---|"]
+           "| parameter | estimate | 95 % interval | widened (adequacy) | nominal | "
+           "rel. sigma | bootstrap | identifies |", "|---|---|---|---|---|---|---|---|"]
     for name, row in doc["fitted"].items():
         boot = row["bootstrap_relative_sigma"]
+        w = row["ci95_widened"]
         out.append(f"| {name} | {row['value']:.6g} {row['unit']} | [{row['ci95'][0]:.6g}, "
-                   f"{row['ci95'][1]:.6g}] | {row['nominal']:.6g} | "
-                   f"{row['relative_sigma']:.2e} | {'-' if boot is None else f'{boot:.2e}'} |"
+                   f"{row['ci95'][1]:.6g}] | [{w[0]:.6g}, {w[1]:.6g}] | {row['nominal']:.6g} |"
+                   f" {row['relative_sigma']:.2e} | {'-' if boot is None else f'{boot:.2e}'} |"
                    f" {row['estimates']} |")
+    ad = res.adequacy
+    if ad is not None:
+        out += ["", "## Does the model explain the data?", "",
+                f"Largest lag-1 autocorrelation of the residuals {ad.lag1:.3f} "
+                f"({ad.lag1_where}); largest fit NRMSE {ad.nrmse_fit:.3g}; "
+                + ("no validation log" if ad.nrmse_validation is None
+                   else f"largest validation NRMSE {ad.nrmse_validation:.3g}")
+                + f". Intervals widened {ad.inflation:.3g}x (docs/sysid.md)."]
+        out += [""] + [f"- **Warning**: {w}." for w in ad.warnings] if ad.warnings else [
+            "", "No warning: the residuals look like the sensors' noise."]
+    fixed = [f"{n} = {v:.6g} {EXTRAS[n].unit} ({EXTRAS[n].description})"
+             for n, v in res.extras.items() if n not in res.names]
+    if fixed:
+        out += ["", "Effects beyond the table held at their values: " + "; ".join(fixed) + "."]
     out += ["", "## Identifiability", "",
             f"Candidates {', '.join(an.names)}: rank {an.rank} of {len(an.names)}. "
             "Singular values of the scaled sensitivity (relative): "

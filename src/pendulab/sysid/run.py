@@ -8,6 +8,7 @@ a bootstrap check, and the prediction error on validation logs not used in the f
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -15,9 +16,10 @@ import numpy as np
 
 from pendulab._internal.budget import check_memory
 from pendulab._internal.validate import check_choice, check_integer, out_of_range
-from pendulab.errors import PendulabError
+from pendulab.errors import PendulabError, warn
 from pendulab.params import NAMES, Params
 from pendulab.runlog import RunLog
+from pendulab.sysid.adequacy import Adequacy, judge
 from pendulab.sysid.fit import (
     Z95,
     Solution,
@@ -36,8 +38,11 @@ from pendulab.sysid.identifiability import (
     select,
 )
 from pendulab.sysid.problem import (
+    EXTRAS,
+    FIT_NAMES,
     Problem,
     build_problem,
+    effects_at,
     jacobian_blocks,
     params_at,
     residuals,
@@ -86,6 +91,12 @@ class FitResult:
     bootstrap_sigma: np.ndarray | None = None
     bootstrap_runs: int = 0
     validation: tuple[dict, ...] = field(default_factory=tuple)
+    #: The effects of :data:`~pendulab.sysid.problem.EXTRAS` the model has (fitted or
+    #: fixed), name -> value, and their starting values.
+    extras: dict = field(default_factory=dict)
+    extras_start: dict = field(default_factory=dict)
+    #: Whether the model explains the data (:mod:`pendulab.sysid.adequacy`).
+    adequacy: Adequacy | None = None
 
     @property
     def sigma(self) -> np.ndarray:
@@ -93,8 +104,28 @@ class FitResult:
         return np.sqrt(np.diag(self.cov))
 
     @property
+    def sigma_widened(self) -> np.ndarray:
+        """:attr:`sigma` times the adequacy's inflation (itself where none was judged)."""
+        return self.sigma * (1.0 if self.adequacy is None else self.adequacy.inflation)
+
+    @property
+    def interval_widened(self) -> np.ndarray:
+        """(P, 2): the 95 % interval ``p exp(+/- 1.96 sigma_widened)``."""
+        v, s = self.value, self.sigma_widened
+        return np.stack([v * np.exp(-Z95 * s), v * np.exp(Z95 * s)], axis=1)
+
+    def get(self, name: str) -> float:
+        """A fitted or fixed parameter's (or extra's) estimate."""
+        return float(self.extras[name] if name in EXTRAS else getattr(self.estimate, name))
+
+    def start(self, name: str) -> float:
+        """Its starting value."""
+        return float(self.extras_start[name] if name in EXTRAS
+                     else getattr(self.nominal, name))
+
+    @property
     def value(self) -> np.ndarray:
-        return np.array([float(getattr(self.estimate, n)) for n in self.names])
+        return np.array([self.get(n) for n in self.names])
 
     @property
     def interval(self) -> np.ndarray:
@@ -115,8 +146,9 @@ class FitResult:
 def candidates(fit: str | Sequence[str], fix: Sequence[str], nominal: Params
                ) -> tuple[str, ...]:
     """The candidate parameters in admission order: ``fit`` (a list, or ``all``: every
-    parameter in :data:`PREFERENCE` order) less ``fix``; with ``all``, parameters that
-    are 0 at the start (a removed effect, such as ``J_m = 0``) stay out."""
+    parameter of the table in :data:`PREFERENCE` order) less ``fix``; with ``all``,
+    parameters that are 0 at the start (a removed effect, such as ``J_m = 0``) stay out.
+    A list may name the effects of :data:`~pendulab.sysid.problem.EXTRAS` (``F_c``)."""
     for n in fix:
         check_choice("identify", "--fix", n, NAMES)
     if isinstance(fit, str) and fit == "all":
@@ -124,7 +156,7 @@ def candidates(fit: str | Sequence[str], fix: Sequence[str], nominal: Params
     else:
         names = [fit] if isinstance(fit, str) else list(fit)
         for n in names:
-            check_choice("identify", "--fit", n, (*NAMES, "all"))
+            check_choice("identify", "--fit", n, (*FIT_NAMES, "all"))
     out = tuple(dict.fromkeys(n for n in names if n not in fix))
     if not out:
         raise PendulabError("identify: --fit and --fix leave no parameter to fit")
@@ -160,15 +192,16 @@ def _channel_stats(prob: Problem, phi: np.ndarray, z0: np.ndarray) -> tuple[Chan
 
 
 def prediction_error(logs: Sequence[RunLog], estimate: Params, nominal: Params, *,
-                     model: str, segment: float | None) -> tuple[dict, ...]:
+                     model: str, segment: float | None, extras: dict | None = None,
+                     extras_start: dict | None = None) -> tuple[dict, ...]:
     """Per validation log and channel, the NRMSE of the prediction with the fitted and
-    with the starting parameters. Each segment's initial state is estimated from the
-    segment (four numbers against hundreds of samples), the parameters are not."""
+    with the starting parameters (and extras). Each segment's initial state is estimated
+    from the segment (four numbers against hundreds of samples), the parameters are not."""
     out = []
     for log in logs:
         row = {"log": log.source}
-        for label, p in (("fitted", estimate), ("nominal", nominal)):
-            prob = build_problem([log], (), p, model=model, segment=segment)
+        for label, p, e in (("fitted", estimate, extras), ("nominal", nominal, extras_start)):
+            prob = build_problem([log], (), p, model=model, segment=segment, extras=e)
             sol = fit_states(prob, np.zeros(0))
             for st in _channel_stats(prob, sol.phi, sol.z0):
                 row[f"nrmse_{st.channel}_{label}"] = st.nrmse
@@ -185,6 +218,33 @@ def _bootstrap(prob: Problem, sol: Solution, runs: int, seed: int) -> np.ndarray
         sub = prob.subset(idx)
         phis.append(least_squares(sub, sol.phi, sol.z0[idx], max_iterations=50).phi)
     return np.std(np.asarray(phis), axis=0, ddof=1)
+
+
+#: ``|log(p / p0)|`` beyond which a fitted parameter has run off (a factor of 1e6 on its
+#: start: toward 0, or away): the optimum is at the domain's edge, not a plant.
+RUN_OFF = math.log(1e6)
+
+
+def _check_run_off(names: Sequence[str], phi: np.ndarray) -> None:
+    """A parameter that ran off toward 0 or infinity has no interval: one line saying so."""
+    for name, v in zip(names, phi, strict=True):
+        if not abs(v) <= RUN_OFF:
+            way = "0" if v < 0 else "infinity"
+            raise PendulabError(
+                f"identify: {name} ran off toward {way} (a factor exp({v:.3g}) on its start): "
+                "the model does not explain the logs; fix it (--fix), add the cart's Coulomb "
+                "friction (F_c), or record an experiment that moves the cart more")
+
+
+def _estimate(p: Params) -> Params:
+    """The fitted parameters checked into their domains: a fit that leaves one has not
+    found a plant (the model does not explain the logs)."""
+    try:
+        return Params(**{n: float(getattr(p, n)) for n in NAMES})
+    except PendulabError as err:
+        raise PendulabError(f"identify: the fit diverged ({str(err).removeprefix('Params: ')}"
+                            "): the model does not explain the logs; fit fewer parameters "
+                            "(--fix), or add the cart's Coulomb friction (F_c)") from None
 
 
 def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
@@ -244,15 +304,22 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
     prob = reweighted(prob, first)
     sol = least_squares(prob, first.phi, first.z0, max_iterations=max_iterations,
                         callback=progress("refit"))
+    _check_run_off(sel.fitted, sol.phi)
     cov, robust, s2 = covariance(prob, sol.phi, sol.z0)
-    estimate = params_at(sol.phi, nominal, prob.static.free)
-    estimate = Params(**{n: float(getattr(estimate, n)) for n in NAMES})
-    at_opt = with_weights(prob_c, prob.weight, sol.z0, nominal=estimate)
+    estimate = _estimate(params_at(sol.phi, nominal, prob.static.free))
+    extras = {k: float(v) for k, v in effects_at(sol.phi, prob.extras, prob.static.free).items()}
+    at_opt = with_weights(prob_c, prob.weight, sol.z0, nominal=estimate, extras=extras)
     analysis = analyse(reduced_sensitivity(*jacobian_blocks(at_opt, zeros, sol.z0)), names)
     boot = _bootstrap(prob, sol, bootstrap, seed) if bootstrap else None
+    stats = _channel_stats(prob, sol.phi, sol.z0)
+    checked = prediction_error(validation, estimate, nominal, model=model, segment=segment,
+                               extras=extras, extras_start=prob_c.extras)
+    adequacy = judge(stats, checked)
+    for text in adequacy.warnings:
+        warn(f"identify: {text}")
     return FitResult(
         model, sel.fitted, nominal, estimate, sol.phi, cov, robust, s2, analysis, sel,
         first.converged and sol.converged, sol.message, first.iterations + sol.iterations,
-        first.evaluations + sol.evaluations, sol.cost, _channel_stats(prob, sol.phi, sol.z0),
-        prob, sol.z0, boot, bootstrap if boot is not None else 0,
-        prediction_error(validation, estimate, nominal, model=model, segment=segment))
+        first.evaluations + sol.evaluations, sol.cost, stats, prob, sol.z0, boot,
+        bootstrap if boot is not None else 0, checked, extras, dict(prob_c.extras),
+        adequacy)
