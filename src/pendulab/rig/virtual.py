@@ -39,8 +39,14 @@ from pendulab.sensing import quantize
 from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
-from pendulab.virtual_lab.effects import late_draws, measure, plant_inputs, sensor_inputs
-from pendulab.virtual_lab.kernel import approach_seen, plant_period
+from pendulab.virtual_lab.effects import (
+    approach_seen,
+    late_draws,
+    measure,
+    plant_inputs,
+    sensor_inputs,
+)
+from pendulab.virtual_lab.kernel import plant_period
 from pendulab.virtual_lab.lab import check_friction_step, loop_static
 from pendulab.virtual_lab.taps import tap_impulses, tap_velocities
 

@@ -52,7 +52,8 @@ from pendulab.models import Model
 from pendulab.params import Params
 from pendulab.virtual_lab.sections import EffectsConfig
 
-__all__ = ["JITTER_STREAM", "MAGNITUDES", "PLANT_INPUTS", "SENSOR_INPUTS", "cart_force",
+__all__ = ["JITTER_STREAM", "MAGNITUDES", "PLANT_INPUTS", "SENSOR_INPUTS", "approach_seen",
+           "cart_force",
            "force_voltage", "has_effects", "held_volts", "late_draws", "measure",
            "motor_voltage", "pivot_damping", "plant_inputs", "sensor_inputs",
            "with_rig_effects"]
@@ -158,6 +159,15 @@ def measure(x: Any, alpha: Any, play: Any, s: dict, xp=jnp) -> tuple[Any, Any, A
     half = 0.5 * s["backlash"]
     play = xp.clip(play, x - half, x + half)
     return play * (1.0 + s["x_scale_error"]), alpha + s["alpha_offset"], play
+
+
+def approach_seen(z0: Any, sensing: dict, xp=jnp) -> tuple[Any, Any]:
+    """The encoders' view of the hand's approach to ``z0``: positions and velocities
+    ``(x (1 + e), alpha + alpha_0)``, ``(x_dot (1 + e), alpha_dot)`` (no play: the cart is
+    at rest, the encoder pinion centred in its gap)."""
+    scale = 1.0 + sensing["x_scale_error"]
+    return (xp.stack([z0[0] * scale, z0[2] + sensing["alpha_offset"]]),
+            xp.stack([z0[1] * scale, z0[3]]))
 
 
 def late_draws(key: jax.Array, n: int, jitter: float, T: float) -> jax.Array:

@@ -34,6 +34,7 @@ from pendulab.sensing import (
 from pendulab.simulation import integrate_held
 from pendulab.virtual_lab.config import LabConfig
 from pendulab.virtual_lab.effects import (
+    approach_seen,
     has_effects,
     held_volts,
     late_draws,
@@ -43,8 +44,8 @@ from pendulab.virtual_lab.effects import (
 )
 from pendulab.virtual_lab.taps import tap_impulses
 
-__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic",
-           "approach_seen", "plant_period", "run_kernel", "shared_inputs"]
+__all__ = ["DIVERGED", "TRACK_END", "WATCHDOG_ALPHA", "WATCHDOG_X", "LoopStatic", "plant_period",
+           "run_kernel", "shared_inputs"]
 
 #: Status codes of a run (see :data:`pendulab.virtual_lab.metrics.REASONS`).
 WATCHDOG_X, WATCHDOG_ALPHA, TRACK_END, DIVERGED = 1, 2, 3, 4
@@ -115,15 +116,6 @@ def _warm_filter(z0: jax.Array, shared: dict, s: LoopStatic) -> tuple[jax.Array,
     if s.effects:
         pos, vel = approach_seen(z0, shared["sensing"])
     return warm_filter(pos, vel, shared["q"], shared["rest"], shared["filter"], s.n_hist, s.T)
-
-
-def approach_seen(z0: Any, sensing: dict, xp=jnp) -> tuple[Any, Any]:
-    """The encoders' view of the hand's approach to ``z0``: positions and velocities
-    ``(x (1 + e), alpha + alpha_0)``, ``(x_dot (1 + e), alpha_dot)`` (no play: the cart is
-    at rest, the encoder pinion centred in its gap)."""
-    scale = 1.0 + sensing["x_scale_error"]
-    return (xp.stack([z0[0] * scale, z0[2] + sensing["alpha_offset"]]),
-            xp.stack([z0[1] * scale, z0[3]]))
 
 
 def _estimate(w, y, y_prev, z, shared: dict, s: LoopStatic):
