@@ -286,6 +286,10 @@ def test_lab_on_a_hidden_rig_writes_no_truth_unless_revealed(tmp_path, capsys):
     assert p.m_c == pytest.approx(0.94 * (1 + cfg.plant.param_offset["m_c"]), rel=1e-12)
     log = read_log(tmp_path / "b" / "lqr" / "run-1.csv")
     assert "true_x" in log.extra
+    # a hidden rig's parameters are its own
+    code = main([*args, "--true-offset", "B_c=0.3", "--out", str(tmp_path / "d")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "--true-offset: not with a hidden rig" in err
     # --reveal on a rig that hides nothing is a mistake worth a line
     code = main(["lab", "--preset", "quanser-ip02", "--policy", "lqr", "--reveal",
                  "--out", str(tmp_path / "c")])

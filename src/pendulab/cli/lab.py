@@ -162,7 +162,11 @@ def _config(preset: str, reveal: bool, changes: dict):
     """``--preset`` with the options' changes; ``--reveal`` only for a hidden rig."""
     from pendulab.virtual_lab.config import load_config
 
-    cfg = _with_option_names(load_config(preset, "--preset", ""), changes)
+    base = load_config(preset, "--preset", "")
+    if base.hidden and changes.get("plant"):
+        raise PendulabError(f"--true-offset: not with a hidden rig ({base.name} has true "
+                            "parameters of its own); use quanser-ip02 or a TOML file")
+    cfg = _with_option_names(base, changes)
     if reveal and not cfg.hidden:
         raise PendulabError(f"--reveal: only with a hidden rig (--preset unknown:SEED); "
                             f"{cfg.name} shows its values in config.toml anyway")
