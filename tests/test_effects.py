@@ -189,7 +189,7 @@ def test_effects_change_the_run_and_off_leaves_it_alone():
 
 
 @pytest.mark.parametrize(("section", "change", "text"), [
-    ("effects", {"stiction": 0.5}, "stiction = 0.5 is out of range: allowed 0 (none) or"),
+    ("effects", {"stiction": -0.5}, "stiction = -0.5 is out of range: allowed [0, 100] N"),
     ("effects", {"jitter": 0.01}, "jitter = 0.01 is out of range"),
     ("effects", {"amplifier_gain": 0.0}, "amplifier_gain = 0 is out of range"),
     ("effects", {"backlash": math.nan}, "backlash = nan is out of range"),
@@ -206,6 +206,12 @@ def test_pivot_friction_needs_a_model_with_hinge_damping():
     cfg = load_config("quanser-ip02").replace(plant={"model": "lti"})
     with pytest.raises(PendulabError, match=r"pivot_friction = 0\.001 is out of range"):
         cfg.replace("x", effects={"pivot_friction": 1e-3})
+
+
+def test_a_stiction_below_the_coulomb_level_is_no_peak():
+    e = _inputs(coulomb=1.0, stiction=0.4, stribeck_velocity=0.02)
+    for v in (-0.05, 0.001, 0.3):
+        assert float(cart_force(0.0, v, e)) == pytest.approx(-math.tanh(v / 0.01), rel=1e-12)
 
 
 def test_a_too_narrow_friction_band_is_refused():

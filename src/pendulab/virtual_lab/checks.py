@@ -222,17 +222,13 @@ PIVOT_MODELS = ("lab", "lab-as-printed")
 
 def check_effects(e: EffectsConfig, plant: PlantConfig, rate: float, where: str
                   ) -> EffectsConfig:
-    """``[effects]``: each effect within a physical range; ``stiction`` 0 or at least the
-    cart's Coulomb friction; pivot friction only on a model with hinge damping; a mean
-    timing jitter of at most one controller period."""
+    """``[effects]``: each effect within a physical range (a ``stiction`` at or below the
+    cart's Coulomb friction is no Stribeck peak); pivot friction only on a model with
+    hinge damping; a mean timing jitter of at most one controller period."""
     def num(key: str, low: float, high: float, unit: str, **kw: Any) -> float:
         return check_number(where, key, getattr(e, key), low=low, high=high, unit=unit, **kw)
 
     stiction = num("stiction", 0.0, 100.0, "N")
-    if 0 < stiction < plant.coulomb_friction:
-        raise out_of_range(where, "stiction", stiction, f"0 (none) or [coulomb_friction = "
-                           f"{plant.coulomb_friction:g}, 100] N: the breakaway force is at "
-                           "least the sliding one")
     pivot = num("pivot_friction", 0.0, 1.0, "N m")
     if pivot > 0 and plant.model not in PIVOT_MODELS:
         raise out_of_range(where, "pivot_friction", pivot, f"0 with [plant] model = "

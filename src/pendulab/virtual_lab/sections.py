@@ -138,9 +138,9 @@ class EffectsConfig:
     default is "off"; Coulomb friction on the cart itself is ``[plant] coulomb_friction``.
 
     * ``stiction`` (N): the cart's breakaway force ``F_s`` of the Stribeck curve
-      ``F = -(F_c + (F_s - F_c) exp(-(v / v_s)^2)) tanh(v / v_eps)``; 0: none (the curve is
-      plain Coulomb), else at least ``[plant] coulomb_friction``; ``stribeck_velocity``
-      ``v_s`` (m/s).
+      ``F = -(F_c + (F_s - F_c)^+ exp(-(v / v_s)^2)) tanh(v / v_eps)``; at or below
+      ``[plant] coulomb_friction`` (0 by default): no peak, the curve is plain Coulomb;
+      ``stribeck_velocity`` ``v_s`` (m/s).
     * ``pivot_friction`` (N m): Coulomb torque at the pendulum's pivot,
       ``-T_c tanh(alpha_dot / pivot_smoothing)`` (``pivot_smoothing`` in rad/s).
     * ``amplifier_gain`` (motor V per DAC V), ``amplifier_offset`` (V): the power
