@@ -45,6 +45,7 @@ __all__ = [
     "Accelerations",
     "Model",
     "check_state_shape",
+    "force_voltage",
     "friction_voltage",
     "get_model",
     "lab",
@@ -367,8 +368,14 @@ def friction_voltage(x_dot: Any, coulomb: Any, smoothing: Any, p: Params, xp=jnp
     array
         The equivalent voltage ``Delta V`` (V).
     """
-    per_volt = motor_force(0.0, 1.0, p) - motor_force(0.0, 0.0, p)
-    return -coulomb * xp.tanh(x_dot / smoothing) / per_volt
+    return force_voltage(-coulomb * xp.tanh(x_dot / smoothing), p)
+
+
+def force_voltage(force: Any, p: Params) -> Any:
+    """The voltage whose motor force is ``force`` at any speed: ``F / (dF/dV)``, the motor
+    force being affine in V with slope ``dF/dV = K_g K_t / (R_m r_mp)``
+    (:func:`motor_force`). Every force on the cart that the models lack enters this way."""
+    return force / (motor_force(0.0, 1.0, p) - motor_force(0.0, 0.0, p))
 
 
 @cache

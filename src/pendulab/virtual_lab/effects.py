@@ -9,8 +9,9 @@ again:
 * **Forces on the cart** (Stribeck friction, the cable) enter as the motor force does:
   the lab model's force on ``x`` is affine in the voltage with slope
   ``dF/dV = K_g K_t / (R_m r_mp)`` (:func:`pendulab.models.motor_force`), so a force ``F``
-  is exactly the voltage ``F / (dF/dV)`` added at the motor (:func:`force_voltage`), as
-  :func:`~pendulab.virtual_lab.sensors.friction_voltage` does for Coulomb friction:
+  is exactly the voltage ``F / (dF/dV)`` added at the motor
+  (:func:`pendulab.models.force_voltage`), as :func:`pendulab.models.friction_voltage`
+  does for Coulomb friction:
 
   .. math:: F = -\big(F_c + (F_s - F_c)^+ e^{-(\dot x / v_s)^2}\big)
               \tanh(\dot x / v_\varepsilon) - k_c x + F_b - d_c \dot x .
@@ -48,13 +49,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from pendulab.models import Model
+from pendulab.models import Model, force_voltage
 from pendulab.params import Params
 from pendulab.virtual_lab.sections import EffectsConfig
 
 __all__ = ["JITTER_STREAM", "MAGNITUDES", "PLANT_INPUTS", "SENSOR_INPUTS", "approach_seen",
-           "cart_force",
-           "force_voltage", "has_effects", "held_volts", "late_draws", "measure",
+           "cart_force", "has_effects", "held_volts", "late_draws", "measure",
            "motor_voltage", "pivot_damping", "plant_inputs", "sensor_inputs",
            "with_rig_effects"]
 
@@ -109,12 +109,6 @@ def cart_force(x: Any, x_dot: Any, e: dict, xp=jnp) -> Any:
     return friction - e["cable_stiffness"] * x + e["cable_bias"] - e["cable_drag"] * x_dot
 
 
-def force_voltage(force: Any, p: Params) -> Any:
-    """The voltage whose motor force is ``force`` at any speed: ``F / (K_g K_t / (R_m
-    r_mp))`` (the motor force is affine in V with that slope)."""
-    return force / (p.K_g * p.K_t / (p.R_m * p.r_mp))
-
-
 def motor_voltage(V: Any, e: dict, xp=jnp) -> Any:
     """The motor's effective voltage from the DAC's ``V``: the amplifier's gain and offset,
     then the dead zone, ``u - clip(u, -V_dz, V_dz)`` with ``u = g V + V_0`` (``V``
@@ -138,8 +132,9 @@ def pivot_damping(alpha_dot: Any, e: dict, xp=jnp) -> Any:
 def with_rig_effects(model: Model) -> Model:
     """``model`` driven by ``V = (volts, inputs)`` (:func:`plant_inputs`): its own
     accelerations at the motor's voltage (:func:`motor_voltage`) plus the cart's forces
-    (:func:`cart_force`, :func:`force_voltage`), with the pivot's friction as extra hinge
-    damping (:func:`pivot_damping`). No new dynamics; cached, one object per base model."""
+    (:func:`cart_force`, :func:`~pendulab.models.force_voltage`), with the pivot's
+    friction as extra hinge damping (:func:`pivot_damping`). No new dynamics; cached, one
+    object per base model."""
     base = model.accelerations
 
     def accelerations(x, x_dot, alpha, alpha_dot, V, p: Params, xp=jnp):
