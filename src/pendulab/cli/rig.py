@@ -103,42 +103,21 @@ def _open(board, rig_cfg, controller, duration, seed, p, schedule, excite, mount
     (:func:`pendulab.virtual_lab.excite.plan_experiment`; on a virtual board its start is
     the plant's, so the log equals the lab's)."""
     from pendulab.rig.backend import open_backend, parse_board
-    from pendulab.rig.loop import Excitation
-    from pendulab.virtual_lab.config import load_config
 
     if excite is None:
         duration = 40.0 if duration is None else duration
         return (open_backend(board, rig_cfg, duration=duration, seed=seed, params=p,
                              taps=schedule), controller, duration, None)
-    from pendulab.virtual_lab.excite import plan_experiment
+    from pendulab.rig.experiment import RELEASE_HINT, open_experiment
 
     if schedule is not None:
         raise PendulabError("--taps: not with --excite (an experiment runs one signal, "
                             "without taps)")
-    kind, rest = parse_board(board)
-    base = (load_config(rest, "--board virtual:PRESET", "rig") if kind == "virtual"
-            else load_config("quanser-ip02").replace("rig file", loop={"rate": rig_cfg.rate}))
-    if mounting == "hanging" and amplitude is not None and excite != "free-swing" \
-            and amplitude > rig_cfg.x_limit / 2:
-        raise PendulabError(f"--amplitude = {amplitude!r} is out of range: allowed (0, "
-                            f"{rig_cfg.x_limit / 2:g}] m (half the rig file's x_limit, "
-                            "inside the cart's watchdog)")
-    try:
-        plan = plan_experiment(excite, base, p, mounting=mounting, amplitude=amplitude,
-                               duration=duration, seed=seed, runs=1,
-                               controller=None if mounting == "hanging" else controller)
-    except PendulabError as err:
-        text = "--" + str(err).removeprefix("run_experiment: ")
-        raise PendulabError(text.replace("--signal =", "--excite =", 1)) from None
-    cfg = plan.config
-    backend = open_backend(board, rig_cfg, duration=cfg.protocol.duration, seed=seed,
-                           params=p, preset=cfg if kind == "virtual" else None,
-                           z0=plan.z0[0])
-    if kind != "virtual" and excite == "free-swing" and mounting == "hanging":
-        typer.echo("pendulab rig: hold the pendulum about 20 deg from hanging, and let it go "
-                   "when the run starts", err=True)
-    return (backend, plan.controller, cfg.protocol.duration,
-            Excitation(plan.volts[0], mounting, f"experiment: {plan.description}"))
+    opened = open_experiment(board, rig_cfg, excite, mounting=mounting, amplitude=amplitude,
+                             duration=duration, seed=seed, params=p, controller=controller)
+    if parse_board(board)[0] != "virtual" and excite == "free-swing" and mounting == "hanging":
+        typer.echo(f"pendulab rig: {RELEASE_HINT}", err=True)
+    return opened
 
 
 def _reveal(backend, out: Path) -> None:

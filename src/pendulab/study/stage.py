@@ -18,17 +18,24 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from pendulab._internal.imports import closure, import_graph
+from pendulab._internal.imports import import_graph
+from pendulab._internal.stagefiles import (
+    BOOKKEEPING,
+    PACKAGE_ROOT,
+    check_finite,
+    code_digest,
+    damaged_files,
+    file_digests,
+    finite_or_none,
+    json_default,
+    read_json,
+)
 from pendulab._internal.version import VERSION
-from pendulab.errors import PendulabError
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
@@ -36,10 +43,6 @@ if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's 
 __all__ = ["BOOKKEEPING", "PACKAGE_ROOT", "Stage", "StageContext", "check_finite",
            "code_digest", "damaged_files", "file_digests", "finite_or_none", "json_default",
            "read_json", "stage_keys"]
-
-#: The source folder of the installed pendulab package (what the keys hash).
-PACKAGE_ROOT = Path(__file__).resolve().parents[1]
-
 
 @dataclass(frozen=True)
 class Stage:
@@ -79,24 +82,6 @@ class StageContext:
         return str(Path(path).resolve().relative_to(self.run_dir.resolve()))
 
 
-def code_digest(modules: Iterable[str], root: str | Path = PACKAGE_ROOT,
-                graph: Mapping[str, Any] | None = None) -> str:
-    """A hash of the source of every pendulab module that importing ``modules`` runs
-    (their import closure under ``root``, the package's source folder)."""
-    graph = import_graph(root) if graph is None else graph
-    mods = closure(graph, modules)
-    missing = sorted(set(modules) - mods)
-    if missing:
-        raise PendulabError(f"stage module(s) {', '.join(missing)} not found under {root}")
-    root = Path(root)
-    h = hashlib.sha256()
-    for name in sorted(mods):
-        rel = Path(*name.split(".")[1:])
-        path = root / rel / "__init__.py" if (root / rel).is_dir() else root / f"{rel}.py"
-        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
-
-
 def stage_keys(cfg: StudyConfig, stages: Sequence[Stage], root: str | Path = PACKAGE_ROOT,
                graph: Mapping[str, Any] | None = None) -> dict[str, str]:
     """Every stage's key, in order (a stage's key covers the keys of its ``needs``);
@@ -112,75 +97,3 @@ def stage_keys(cfg: StudyConfig, stages: Sequence[Stage], root: str | Path = PAC
     return keys
 
 
-#: A stage folder's own records, which are not among the outputs its digests cover.
-BOOKKEEPING = frozenset({"stage.json", "result.json", ".pendulab.lock"})
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def file_digests(folder: Path) -> dict[str, str]:
-    """The sha256 of every regular file a stage wrote into ``folder`` (relative paths,
-    sorted), so a reuse can tell a file that changed since the stage finished."""
-    return {str(p.relative_to(folder)): _sha256(p)
-            for p in sorted(folder.rglob("*"))
-            if p.is_file() and not p.is_symlink() and p.name not in BOOKKEEPING}
-
-
-def damaged_files(folder: Path, digests: Mapping[str, str]) -> list[str]:
-    """The files of ``digests`` that are missing from ``folder`` or no longer match
-    (truncated, bit-flipped, overwritten); empty when all are as the stage wrote them."""
-    bad = []
-    for rel, digest in digests.items():
-        path = folder / rel
-        try:
-            ok = path.is_file() and _sha256(path) == digest
-        except OSError:
-            ok = False
-        if not ok:
-            bad.append(rel)
-    return bad
-
-
-def read_json(path: Path) -> dict[str, Any] | None:
-    """A JSON file's content, or None if it is missing or unreadable."""
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def json_default(value: Any) -> Any:
-    """``json.dumps(default=...)`` for NumPy scalars and arrays and paths."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
-def check_finite(value: Any, where: str) -> None:
-    """NaN never enters a result silently: every float in a result must be finite or
-    explicitly None (``null``: "does not apply")."""
-    if isinstance(value, float) and not math.isfinite(value):
-        raise PendulabError(f"{where}: non-finite value {value!r} in a stage result "
-                            "(store None for 'does not apply')")
-    if isinstance(value, Mapping):
-        for k, v in value.items():
-            check_finite(v, f"{where}.{k}")
-    elif isinstance(value, list | tuple):
-        for i, v in enumerate(value):
-            check_finite(v, f"{where}[{i}]")
-
-
-def finite_or_none(x: Any) -> float | None:
-    """``float(x)``, or None where it is NaN or infinite."""
-    x = float(x)
-    return x if math.isfinite(x) else None

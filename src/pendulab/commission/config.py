@@ -1,0 +1,117 @@
+"""The settings of one commissioning (``pendulab commission``), checked once.
+
+Every field has the value ``docs/commission.md`` explains; the CLI's options set a few of
+them. :meth:`CommissionConfig.inputs` is what each step's key covers, so a changed
+setting redoes the steps that use it and nothing before them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from pendulab._internal.validate import (
+    check_bool,
+    check_choice,
+    check_integer,
+    check_number,
+    check_seed,
+    out_of_range,
+)
+from pendulab.errors import PendulabError
+
+__all__ = ["DEFAULT_CANDIDATES", "PROTOCOL_TAPS", "STEPS", "CommissionConfig",
+           "parse_threshold"]
+
+#: The steps, in order (each a folder ``N-name`` of the output).
+STEPS: tuple[str, ...] = ("experiments", "identify", "design", "certify", "deploy",
+                          "report")
+
+#: The protocol's taps after engagement, as the benchmark's (docs/commission.md).
+PROTOCOL_TAPS = "10:+14deg,25:-14deg"
+
+#: The LQR weights the design step chooses among, (q_x, q_x_dot, q_alpha, q_alpha_dot):
+#: pendulab's default (Quanser's) and heavier weights on the cart's position and speed,
+#: which keep the cart nearer the centre after a tap at the price of a larger voltage.
+DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float], ...] = (
+    (35.0, 0.1, 350.0, 0.1),
+    (105.0, 0.1, 350.0, 0.1),
+    (350.0, 0.1, 350.0, 0.1),
+    (350.0, 5.0, 350.0, 0.1),
+    (1000.0, 10.0, 350.0, 0.1),
+)
+
+_WHERE = "commission"
+
+
+def parse_threshold(value: Any, field: str = "--threshold") -> float:
+    """The least predicted probability of 5/5 that deploys, in (0, 1]."""
+    return check_number(_WHERE, field, value, low=0.0, high=1.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class CommissionConfig:
+    """One commissioning's settings.
+
+    ``chirp_amplitude`` (m) and ``swing_angle`` (rad): the hanging identification
+    experiments; ``fit``: the parameters (and extras) identified; ``design_scenarios`` and
+    ``scenarios``: plants drawn from the fit for the choice among ``candidates`` and for
+    the certification (each runs the 5-run protocol, so the certification is
+    ``5 scenarios`` protocol runs, at least 100); ``threshold``: the least predicted
+    probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
+
+    threshold: float = 0.9
+    scenarios: int = 24
+    design_scenarios: int = 12
+    seed: int = 0
+    chirp_amplitude: float = 0.1
+    swing_angle: float = math.radians(20.0)
+    fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c")
+    candidates: tuple[tuple[float, float, float, float], ...] = DEFAULT_CANDIDATES
+    runs: int = 5
+    duration: float = 40.0
+    taps: str = PROTOCOL_TAPS
+    deploy: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        parse_threshold(self.threshold, "threshold")
+        check_integer(_WHERE, "scenarios", self.scenarios, low=20, high=10_000)
+        check_integer(_WHERE, "design_scenarios", self.design_scenarios, low=1, high=10_000)
+        check_seed(_WHERE, self.seed)
+        check_number(_WHERE, "chirp_amplitude", self.chirp_amplitude, low=0.0, high=0.15,
+                     low_open=True)
+        check_number(_WHERE, "swing_angle", self.swing_angle, low=0.0, high=math.pi / 2,
+                     low_open=True)
+        check_integer(_WHERE, "runs", self.runs, low=1, high=100)
+        check_number(_WHERE, "duration", self.duration, low=26.0, high=600.0)
+        check_bool(_WHERE, "deploy", self.deploy)
+        if not self.fit:
+            raise out_of_range(_WHERE, "fit", "()", "one or more parameter names")
+        if not self.candidates:
+            raise out_of_range(_WHERE, "candidates", "()", "one or more LQR weights")
+        for q in self.candidates:
+            if len(q) != 4 or not all(isinstance(v, int | float) and math.isfinite(v)
+                                      and v >= 0 for v in q):
+                raise out_of_range(_WHERE, "candidates", list(q),
+                                   "4 finite non-negative LQR weights each")
+        if self.scenarios * self.runs < 100:
+            raise PendulabError(f"{_WHERE}: scenarios x runs = {self.scenarios * self.runs} "
+                                "is out of range: allowed at least 100 protocol runs")
+        check_choice(_WHERE, "taps", self.taps, (PROTOCOL_TAPS,))
+
+    def replace(self, **changes: Any) -> CommissionConfig:
+        return replace(self, **changes)
+
+    def inputs(self, step: str) -> dict[str, Any]:
+        """The settings ``step``'s key covers (steps after it cover theirs and its key)."""
+        d = asdict(self)
+        keys = {"experiments": ("chirp_amplitude", "swing_angle"),
+                "identify": ("fit",),
+                "design": ("candidates", "design_scenarios", "seed", "runs", "duration",
+                           "taps"),
+                "certify": ("scenarios", "seed", "runs", "duration", "taps", "threshold"),
+                "deploy": ("seed", "runs", "duration", "taps", "deploy"),
+                "report": ()}[step]
+        return {k: d[k] for k in keys}

@@ -1,0 +1,144 @@
+r"""Plants the fit cannot tell from the rig: the scenarios that design and certification
+run the protocol on.
+
+A scenario is one rig, as a lab configuration (:class:`~pendulab.virtual_lab.config.LabConfig`
+of the ``quanser-ip02`` preset with its own ``[plant]`` and ``[effects]``), drawn from what
+the commissioning knows:
+
+* a **fitted** parameter (or extra, ``F_c``) log-uniformly in its 95 % interval, the
+  widened one where the adequacy check found the model wanting
+  (:attr:`pendulab.sysid.run.FitResult.interval_widened`):
+  :math:`\log p \sim U(\log p_{lo}, \log p_{hi})`;
+* every **other** parameter uniformly in the plausible-uncertainty table's box around the
+  nominal value (``robustness/uncertainty.toml``, or the user's ``--uncertainty``);
+* every **unmodelled effect** that the fit does not cover uniformly in its documented
+  plausible range (:data:`pendulab.virtual_lab.unknown.EFFECTS`): stiction above the
+  fitted Coulomb level, the pivot's friction, the amplifier's gain and offset, the dead
+  zone, the cable, encoder play, scale and zero errors, timing jitter.
+
+The effect ranges are the ones the hidden rigs are drawn from, so on hidden rigs the
+scenarios cover the effects by construction; a real rig's effects may lie outside them
+(docs/commission.md says so). The parameters are the fit's and the table's, not the hidden
+rigs' distribution. Scenario ``i`` of a stream draws from
+``numpy.random.default_rng([STREAM, stream, seed, i])``: the same scenarios for every
+candidate (paired), independent between the design's and the certification's streams.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pendulab.params import NAMES, Params
+from pendulab.virtual_lab.config import LabConfig, load_config
+from pendulab.virtual_lab.sections import PENDULUM_COUNT
+from pendulab.virtual_lab.unknown import EFFECTS
+
+__all__ = [
+    "CERTIFY",
+    "DESIGN",
+    "STREAM",
+    "FitSummary",
+    "Scenario",
+    "draw_scenarios",
+    "protocol_config",
+]
+
+#: The first word of the scenarios' seeds ("com" in ASCII), apart from every other stream.
+STREAM = 0x636F6D
+#: The two streams: the design's choice and the certification's (fresh) plants.
+DESIGN, CERTIFY = 1, 2
+
+#: ``[plant] friction_smoothing`` of a scenario (m/s): the fit's friction law
+#: (:data:`pendulab.sysid.problem.FRICTION_SMOOTHING`).
+SMOOTHING = 0.005
+
+
+@dataclass(frozen=True)
+class FitSummary:
+    """What the design and the certification use of a fit: the nominal parameters with the
+    fitted ones in place, and each fitted name's interval (widened where judged wanting)."""
+
+    params: Params
+    intervals: Mapping[str, tuple[float, float]]
+    coulomb: float = 0.0
+
+    @classmethod
+    def from_fit_json(cls, doc: Mapping[str, Any], nominal: Params) -> FitSummary:
+        """From ``fit.json`` (:func:`pendulab.sysid.report.fit_document`)."""
+        fitted = doc["fitted"]
+        values = {n: float(r["value"]) for n, r in fitted.items() if n in NAMES}
+        intervals = {n: tuple(float(v) for v in (r.get("ci95_widened") or r["ci95"]))
+                     for n, r in fitted.items()}
+        coulomb = float(doc.get("effects", {}).get("F_c", {}).get("value", 0.0))
+        return cls(nominal.replace(**values), intervals, coulomb)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One drawn rig: relative parameter offsets from the nominal, Coulomb friction (N)
+    and ``[effects]`` values."""
+
+    offsets: Mapping[str, float]
+    coulomb: float
+    effects: Mapping[str, float]
+
+
+def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi)))) if lo > 0 else \
+        float(rng.uniform(lo, hi))
+
+
+def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
+          box: Mapping[str, tuple[float, float]]) -> Scenario:
+    offsets = {}
+    for name in NAMES:
+        base = float(getattr(nominal, name))
+        if name in fit.intervals:
+            value = _log_uniform(rng, *fit.intervals[name])
+        else:
+            lo, hi = box.get(name, (0.0, 0.0))
+            value = float(getattr(fit.params, name)) * (1.0 + float(rng.uniform(lo, hi)))
+        offsets[name] = value / base - 1.0
+    coulomb = (_log_uniform(rng, *fit.intervals["F_c"]) if "F_c" in fit.intervals
+               else fit.coulomb)
+    effects: dict[str, float] = {}
+    for r in EFFECTS:
+        if r.key == "coulomb_friction":
+            continue
+        value = float(rng.uniform(r.low, r.high))
+        if r.key == "stiction":
+            value *= coulomb
+        elif r.key == "alpha_offset":
+            value *= PENDULUM_COUNT
+        effects[r.key] = value
+    return Scenario(offsets, coulomb, effects)
+
+
+def draw_scenarios(fit: FitSummary, nominal: Params, box: Mapping[str, tuple[float, float]],
+                   n: int, seed: int, stream: int) -> list[Scenario]:
+    """``n`` scenarios of ``stream`` (:data:`DESIGN` or :data:`CERTIFY`) with ``seed``;
+    ``box``: the plausible relative range of every parameter the fit did not identify."""
+    return [_draw(np.random.default_rng([STREAM, stream, int(seed), i]), fit, nominal, box)
+            for i in range(n)]
+
+
+def protocol_config(scenario: Scenario | None, *, runs: int, duration: float,
+                    taps: Sequence[str], seed: int, base: str | LabConfig = "quanser-ip02"
+                    ) -> LabConfig:
+    """The protocol (hand-raise start, energy-calibrated taps) on ``scenario``'s rig, or on
+    ``base`` itself where ``scenario`` is None (the deployment on a virtual board)."""
+    cfg = load_config(base)
+    protocol = {"runs": runs, "duration": duration, "seed": seed, "taps": list(taps),
+                "tap_calibration": "energy", "start": "hand-raise"}
+    if scenario is None:
+        return cfg.replace("commission", protocol=protocol)
+    plant = {"param_offset": {k: v for k, v in scenario.offsets.items() if v != 0.0},
+             "param_spread": {}, "coulomb_friction": scenario.coulomb,
+             "friction_smoothing": SMOOTHING}
+    return cfg.replace("commission scenario", protocol=protocol, plant=plant,
+                       effects=dict(scenario.effects))

@@ -1,0 +1,337 @@
+"""The steps of a commissioning, each a function of its :class:`StepContext` that writes
+into its own folder and returns its JSON result (``docs/commission.md``).
+
+1. :func:`experiments`: the hanging chirp and free swing to fit, a hanging step sequence
+   to validate (voltage and travel limits of the rig file enforced);
+2. :func:`identify`: :func:`pendulab.sysid.run.identify` with Coulomb friction and the
+   motor gain, the held-out validation and the adequacy check;
+3. :func:`design`: the LQR candidates on the fitted plant, each run through the protocol
+   on scenarios drawn from the fit (:mod:`.scenarios`), the best kept;
+4. :func:`certify`: the kept controller's margins on the fitted plant and the protocol
+   on fresh scenarios: the predicted probability of 5/5 with its Clopper-Pearson
+   interval, and the decision;
+5. :func:`deploy`: the protocol on the board, after the operator's go-ahead;
+6. the report (:mod:`.report`).
+
+On a virtual board the experiments and the deployment run as the virtual lab's compiled
+program: the same logs as ``pendulab rig`` on that board, bit for bit (``test_rig.py``),
+in a fraction of the time. On a real board they run through :func:`pendulab.rig.run_rig`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pendulab._internal.jsonfile import read_json
+from pendulab.commission.config import CommissionConfig
+from pendulab.commission.scenarios import (
+    CERTIFY,
+    DESIGN,
+    FitSummary,
+    Scenario,
+    draw_scenarios,
+    protocol_config,
+)
+from pendulab.controllers import Policy
+from pendulab.errors import PendulabError
+from pendulab.params import Params
+from pendulab.stats import clopper_pearson
+
+__all__ = ["EXPERIMENTS", "StepContext", "certify", "deploy", "design", "experiments",
+           "identify", "judge_scenarios"]
+
+#: The identification experiments: (file stem, signal, role).
+EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
+    ("chirp-hanging", "chirp", "fit"),
+    ("free-swing-hanging", "free-swing", "fit"),
+    ("steps-hanging", "steps", "validation"),
+)
+
+
+@dataclass
+class StepContext:
+    """What a step sees: its folder, the board, the settings, the earlier results, the
+    nominal parameters and the plausible box of the parameters not fitted, the rig file,
+    the operator's go-ahead (``ask(question) -> bool``) and the progress display."""
+
+    dir: Path
+    out: Path
+    board: str
+    config: CommissionConfig
+    nominal: Params
+    box: dict[str, tuple[float, float]]
+    rig: Any
+    results: dict[str, dict[str, Any]]
+    ask: Callable[[str], bool]
+    progress: Any
+    log: Callable[[str], None] = print
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def virtual(self) -> bool:
+        return self.board.startswith("virtual:")
+
+    @property
+    def board_config(self) -> Any:
+        """A virtual board's lab configuration (a hidden rig stays hidden)."""
+        from pendulab.virtual_lab.config import load_config
+
+        return load_config(self.board.removeprefix("virtual:"), "--board virtual:PRESET",
+                           "commission")
+
+    def path(self, step: str) -> Path:
+        """The folder of an earlier step."""
+        return self.out / self.results[step]["folder"]
+
+
+def _go_ahead(ctx: StepContext, what: str) -> None:
+    if not ctx.virtual and not ctx.ask(f"{what} on {ctx.board}: start? [y/N] "):
+        raise PendulabError(f"commission: the operator declined: {what} (rerun the same "
+                            "command to resume here)")
+
+
+def experiments(ctx: StepContext) -> dict[str, Any]:
+    """The identification experiments' logs (``<stem>.csv``)."""
+    from pendulab.runlog import write_log
+    from pendulab.virtual_lab.excite import run_experiment
+
+    cfg = ctx.config
+    amplitude = {"chirp": cfg.chirp_amplitude, "free-swing": cfg.swing_angle, "steps": None}
+    task = ctx.progress.add("experiments", total=len(EXPERIMENTS))
+    logs = []
+    for k, (stem, signal, role) in enumerate(EXPERIMENTS):
+        path = ctx.dir / f"{stem}.csv"
+        if ctx.virtual:
+            _, (log,) = run_experiment(signal, ctx.board_config, ctx.nominal,
+                                       amplitude=amplitude[signal], seed=cfg.seed, runs=1)
+            write_log(log, path)
+        else:
+            _real_experiment(ctx, signal, amplitude[signal], path)
+        logs.append({"file": path.name, "signal": signal, "role": role})
+        ctx.progress.update(task, k + 1, signal)
+    return {"logs": logs}
+
+
+def _real_experiment(ctx: StepContext, signal: str, amplitude: Any, path: Path) -> None:
+    import shutil
+
+    from pendulab.rig.experiment import RELEASE_HINT, open_experiment
+    from pendulab.rig.loop import run_rig
+
+    _go_ahead(ctx, f"the {signal} experiment, pendulum hanging" +
+              (f" ({RELEASE_HINT})" if signal == "free-swing" else ""))
+    backend, controller, duration, excitation = open_experiment(
+        ctx.board, ctx.rig, signal, amplitude=amplitude, seed=ctx.config.seed,
+        params=ctx.nominal)
+    folder = ctx.dir / f"{path.stem}-rig"
+    res = run_rig(controller, backend, ctx.rig, folder, duration=duration,
+                  excitation=excitation)
+    if res.reason not in ("completed", "duration"):
+        raise PendulabError(f"commission: the {signal} experiment stopped: {res.reason} "
+                            "(see its log; rerun to retry)")
+    shutil.copyfile(res.log, path)
+
+
+def identify(ctx: StepContext) -> dict[str, Any]:
+    """The fit (``fit.json``, ``params.toml``, ``fit.md``, figures)."""
+    from pendulab.runlog import read_log
+    from pendulab.sysid.report import write_fit
+    from pendulab.sysid.run import identify as fit
+
+    folder = ctx.path("experiments")
+    logs = ctx.results["experiments"]["logs"]
+    train = [read_log(folder / e["file"]) for e in logs if e["role"] == "fit"]
+    check = [read_log(folder / e["file"]) for e in logs if e["role"] == "validation"]
+    task = ctx.progress.add("identify", total=100)
+
+    def show(stage: str, k: int, cost: float) -> None:
+        ctx.progress.update(task, min(k, 100), f"{stage}: cost {cost:.4g}")
+
+    res = fit(train, list(ctx.config.fit), nominal=ctx.nominal, validation=check,
+              bootstrap=0, seed=ctx.config.seed, callback=show)
+    write_fit(res, ctx.dir)
+    if not res.converged:
+        raise PendulabError(f"commission: the identification did not converge "
+                            f"({res.message}); see {ctx.dir / 'fit.md'}")
+    ad = res.adequacy
+    return {"fitted": {n: res.get(n) for n in res.names},
+            "adequate": None if ad is None else bool(ad.adequate),
+            "warnings": [] if ad is None else list(ad.warnings),
+            "inflation": None if ad is None else float(ad.inflation),
+            "nrmse_validation": None if ad is None else ad.nrmse_validation}
+
+
+def fit_summary(ctx: StepContext) -> FitSummary:
+    """The fit of step 2, read back from its ``fit.json``."""
+    doc = read_json(ctx.path("identify") / "fit.json", "commission: fit.json", 1 << 24)
+    return FitSummary.from_fit_json(doc, ctx.nominal)
+
+
+def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepContext,
+                    label: str) -> list[dict[str, Any]]:
+    """The protocol on every scenario: per scenario the runs survived and the largest
+    cart excursion (m) and pendulum angle (rad) of its runs."""
+    from pendulab.virtual_lab.lab import run_lab
+
+    cfg = ctx.config
+    task = ctx.progress.add(label, total=len(scenarios))
+    out = []
+    for i, sc in enumerate(scenarios):
+        lab = protocol_config(sc, runs=cfg.runs, duration=cfg.duration,
+                              taps=cfg.taps.split(","), seed=cfg.seed * 7919 + i)
+        res = run_lab(controller, lab, ctx.nominal)
+        out.append({"survived": int(res.survived),
+                    "max_abs_x": max(m.max_abs_x for m in res.metrics),
+                    "max_abs_alpha": max(m.max_abs_alpha for m in res.metrics),
+                    "reasons": sorted({m.reason for m in res.metrics if not m.survived})})
+        passed = sum(r["survived"] == cfg.runs for r in out)
+        ctx.progress.update(task, i + 1, f"{passed}/{i + 1} scenarios 5/5")
+    return out
+
+
+def _candidate(ctx: StepContext, fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
+    from pendulab import lqr
+
+    try:
+        return lqr.design("lab", fit.params, Q=q)
+    except PendulabError:
+        return None
+
+
+def design(ctx: StepContext) -> dict[str, Any]:
+    """Every LQR candidate on the fitted plant, judged on the design scenarios; the one
+    that passes most of them 5/5 (then: the smallest typical cart excursion) is kept as
+    ``controller.json``."""
+    cfg = ctx.config
+    fit = fit_summary(ctx)
+    scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.design_scenarios, cfg.seed,
+                               DESIGN)
+    rows, best, best_score = [], None, None
+    for k, q in enumerate(cfg.candidates):
+        policy = _candidate(ctx, fit, q)
+        if policy is None:
+            rows.append({"Q": list(q), "feasible": False})
+            continue
+        judged = judge_scenarios(policy, scenarios, ctx, f"design {k + 1}/{len(cfg.candidates)}")
+        passed = sum(r["survived"] == cfg.runs for r in judged)
+        x_typ = float(np.median([r["max_abs_x"] for r in judged]))
+        rows.append({"Q": list(q), "feasible": True, "passed": passed,
+                     "scenarios": len(judged), "median_max_abs_x": x_typ,
+                     "runs_survived": sum(r["survived"] for r in judged)})
+        score = (passed, -x_typ)
+        if best_score is None or score > best_score:
+            best, best_score = (k, policy), score
+    if best is None:
+        raise PendulabError("commission: no LQR candidate is stabilizing on the fitted plant "
+                            "(see design.json)")
+    best[1].save(ctx.dir / "controller.json")
+    return {"candidates": rows, "chosen": best[0], "Q": list(cfg.candidates[best[0]]),
+            "controller": "controller.json"}
+
+
+def certify(ctx: StepContext) -> dict[str, Any]:
+    """The kept controller's margins on the fitted plant, and the protocol on
+    ``scenarios`` fresh scenarios: ``p_hat`` (the fraction passed 5/5) with its 95 %
+    Clopper-Pearson interval; deployable where ``p_hat >= threshold``."""
+    cfg = ctx.config
+    fit = fit_summary(ctx)
+    policy = Policy.load(ctx.path("design") / "controller.json")
+    margins = _margins(policy, fit.params)
+    scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.scenarios, cfg.seed, CERTIFY)
+    judged = judge_scenarios(policy, scenarios, ctx, "certify")
+    passed = sum(r["survived"] == cfg.runs for r in judged)
+    runs = sum(r["survived"] for r in judged)
+    p_hat = passed / len(judged)
+    lo, hi = clopper_pearson(passed, len(judged))
+    run_lo, run_hi = clopper_pearson(runs, len(judged) * cfg.runs)
+    reasons = []
+    if p_hat < cfg.threshold:
+        reasons.append(f"the predicted probability of surviving the protocol 5/5 is "
+                       f"{p_hat:.2f} [{lo:.2f}, {hi:.2f}], below the threshold "
+                       f"{cfg.threshold:.2f}")
+    if margins["stable"] is False:
+        reasons.append("the controller does not stabilize the fitted plant's discrete loop")
+    return {"p_hat": p_hat, "ci95": [lo, hi], "passed": passed, "scenarios": len(judged),
+            "runs_survived": runs, "runs": len(judged) * cfg.runs,
+            "run_rate": runs / (len(judged) * cfg.runs), "run_ci95": [run_lo, run_hi],
+            "threshold": cfg.threshold, "deploy": not reasons, "reasons": reasons,
+            "margins": margins, "per_scenario": judged}
+
+
+def _margins(policy: Policy, params: Params) -> dict[str, Any]:
+    """Gain, phase, delay and disk margins of the rig's loop on the fitted plant: sampled
+    at 500 Hz with one sample of delay and the velocity filter
+    (:func:`pendulab.robustness.margins_study.loop_variants`)."""
+    from pendulab._internal.stagefiles import finite_or_none
+    from pendulab.robustness.loop import linearize_policy
+    from pendulab.robustness.margins import is_stable, margins
+    from pendulab.robustness.margins_study import loop_variants
+
+    K = linearize_policy(policy, name="controller").K
+    loop = loop_variants(K, "lab", params, "quanser-ip02", delay=1, velocity_filter=True)[-1]
+    stable = is_stable(loop)
+    g = margins(loop)
+    return {"loop": loop.variant, "stable": bool(stable),
+            "k_low": finite_or_none(g.k_low), "k_high": finite_or_none(g.k_high),
+            "pm_deg": finite_or_none(g.pm_deg), "delay_s": finite_or_none(g.delay_s),
+            "disk_alpha": finite_or_none(g.disk_alpha)}
+
+
+def deploy(ctx: StepContext) -> dict[str, Any]:
+    """The protocol on the board (5 runs of 40 s, the taps), after the operator's
+    go-ahead; nothing where the certification refused or ``deploy`` is off."""
+    cfg, cert = ctx.config, ctx.results["certify"]
+    if not cert["deploy"]:
+        return {"deployed": False, "why": "; ".join(cert["reasons"])}
+    if not cfg.deploy:
+        return {"deployed": False, "why": "--no-deploy"}
+    policy = Policy.load(ctx.path("design") / "controller.json")
+    if ctx.virtual:
+        return _deploy_virtual(ctx, policy)
+    return _deploy_real(ctx, policy)
+
+
+def _deploy_virtual(ctx: StepContext, policy: Policy) -> dict[str, Any]:
+    from pendulab.virtual_lab.lab import run_lab
+    from pendulab.virtual_lab.report import write_report
+
+    cfg = ctx.config
+    lab = protocol_config(None, runs=cfg.runs, duration=cfg.duration,
+                          taps=cfg.taps.split(","), seed=cfg.seed, base=ctx.board_config)
+    task = ctx.progress.add("deploy", total=1)
+    res = run_lab(policy, lab, ctx.nominal, name="commissioned")
+    write_report({"commissioned": res}, ctx.dir)
+    ctx.progress.update(task, 1, f"{res.survived}/{cfg.runs} survived")
+    return {"deployed": True, "survived": int(res.survived), "runs": cfg.runs,
+            "first_time_right": int(res.survived) == cfg.runs,
+            "failures": [m.reason for m in res.metrics if not m.survived]}
+
+
+def _deploy_real(ctx: StepContext, policy: Policy) -> dict[str, Any]:
+    from pendulab.rig.backend import open_backend
+    from pendulab.rig.loop import run_rig
+    from pendulab.virtual_lab.config import parse_taps
+
+    cfg = ctx.config
+    times = [t.time for t in parse_taps(cfg.taps)]
+    task = ctx.progress.add("deploy", total=cfg.runs)
+    survived, failures = 0, []
+    for i in range(cfg.runs):
+        _go_ahead(ctx, f"deployment run {i + 1}/{cfg.runs} (raise the pendulum by hand; "
+                       f"tap it at {cfg.taps})")
+        backend = open_backend(ctx.board, ctx.rig, duration=cfg.duration, seed=cfg.seed,
+                               params=ctx.nominal)
+        res = run_rig(policy, backend, ctx.rig, ctx.dir / f"run-{i + 1}",
+                      duration=cfg.duration, taps=times, notes="commissioned controller")
+        ok = res.reason in ("completed", "duration")
+        survived += ok
+        if not ok:
+            failures.append(res.reason)
+        ctx.progress.update(task, i + 1, f"{survived}/{i + 1} survived")
+    return {"deployed": True, "survived": survived, "runs": cfg.runs,
+            "first_time_right": survived == cfg.runs, "failures": failures}
