@@ -41,7 +41,7 @@ LAYERS: list[list[str]] = [
      "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid"],
     ["pendulab.robustness", "pendulab.rig"],
     ["pendulab.compare"],
-    ["pendulab.study", "pendulab.export"],
+    ["pendulab.study", "pendulab.export", "pendulab.commission"],
     ["pendulab.cli pendulab.__main__", "pendulab"],
 ]
 

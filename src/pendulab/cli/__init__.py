@@ -18,6 +18,7 @@ from typer.exceptions import TyperException
 
 from pendulab._internal.version import VERSION
 from pendulab.cli.atlas import atlas_cmd
+from pendulab.cli.commission import commission_cmd
 from pendulab.cli.compare import compare_cmd
 from pendulab.cli.evaluate import evaluate_cmd
 from pendulab.cli.export import export_cmd, import_torch_cmd
@@ -70,6 +71,7 @@ app.command("compare")(compare_cmd)
 app.command("tap-bound")(tap_bound_cmd)
 app.command("identify")(identify_cmd)
 app.command("rig")(rig_cmd)
+app.command("commission")(commission_cmd)
 app.command("roa")(roa_cmd)
 app.command("reproduce")(reproduce_cmd)
 app.command("export")(export_cmd)

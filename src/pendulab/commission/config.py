@@ -31,15 +31,16 @@ STEPS: tuple[str, ...] = ("experiments", "identify", "design", "certify", "deplo
 #: The protocol's taps after engagement, as the benchmark's (docs/commission.md).
 PROTOCOL_TAPS = "10:+14deg,25:-14deg"
 
-#: The LQR weights the design step chooses among, (q_x, q_x_dot, q_alpha, q_alpha_dot):
-#: pendulab's default (Quanser's) and heavier weights on the cart's position and speed,
-#: which keep the cart nearer the centre after a tap at the price of a larger voltage.
-DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float], ...] = (
-    (35.0, 0.1, 350.0, 0.1),
-    (105.0, 0.1, 350.0, 0.1),
-    (350.0, 0.1, 350.0, 0.1),
-    (350.0, 5.0, 350.0, 0.1),
-    (1000.0, 10.0, 350.0, 0.1),
+#: The LQR weights the design step chooses among, (q_x, q_x_dot, q_alpha, q_alpha_dot, R):
+#: pendulab's default (Quanser's) and cheaper voltage, which catches a tapped pendulum
+#: harder and, on the development rigs (unknown:0-11), with less cart travel; heavier
+#: weights on the cart's position did not reduce its travel there (docs/commission.md).
+DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float, float], ...] = (
+    (35.0, 0.1, 350.0, 0.1, 0.02),
+    (35.0, 0.1, 350.0, 0.1, 0.005),
+    (35.0, 0.1, 350.0, 0.1, 0.002),
+    (35.0, 0.1, 350.0, 0.1, 0.001),
+    (35.0, 5.0, 350.0, 0.1, 0.002),
 )
 
 _WHERE = "commission"
@@ -68,7 +69,7 @@ class CommissionConfig:
     chirp_amplitude: float = 0.1
     swing_angle: float = math.radians(20.0)
     fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c")
-    candidates: tuple[tuple[float, float, float, float], ...] = DEFAULT_CANDIDATES
+    candidates: tuple[tuple[float, float, float, float, float], ...] = DEFAULT_CANDIDATES
     runs: int = 5
     duration: float = 40.0
     taps: str = PROTOCOL_TAPS
@@ -92,10 +93,11 @@ class CommissionConfig:
         if not self.candidates:
             raise out_of_range(_WHERE, "candidates", "()", "one or more LQR weights")
         for q in self.candidates:
-            if len(q) != 4 or not all(isinstance(v, int | float) and math.isfinite(v)
-                                      and v >= 0 for v in q):
+            if len(q) != 5 or not all(isinstance(v, int | float) and math.isfinite(v)
+                                      and v >= 0 for v in q) or q[4] <= 0:
                 raise out_of_range(_WHERE, "candidates", list(q),
-                                   "4 finite non-negative LQR weights each")
+                                   "5 finite LQR weights each, (q_x, q_x_dot, q_alpha, "
+                                   "q_alpha_dot) >= 0 and R > 0")
         if self.scenarios * self.runs < 100:
             raise PendulabError(f"{_WHERE}: scenarios x runs = {self.scenarios * self.runs} "
                                 "is out of range: allowed at least 100 protocol runs")

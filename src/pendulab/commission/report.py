@@ -108,13 +108,13 @@ def _fit_section(out: Path, results: Mapping[str, Any]) -> str:
 
 def _design_section(results: Mapping[str, Any], runs: int) -> str:
     des = results["design"]
-    rows = [[str(c["Q"]), "yes" if k == des["chosen"] else "",
+    rows = [[str(c["Q"]), c["R"], "yes" if k == des["chosen"] else "",
              f"{c['passed']}/{c['scenarios']}" if c.get("feasible") else "not stabilizing",
              _num(c.get("median_max_abs_x"), ".3f")]
             for k, c in enumerate(des["candidates"])]
     return ("<h2>3. Design</h2><p>LQR candidates on the fitted plant, each run through the "
             f"protocol ({runs} runs) on the same design scenarios drawn from the fit.</p>"
-            + _table(["Q", "chosen", f"scenarios {runs}/{runs}", "median max |x| [m]"], rows))
+            + _table(["Q", "R", "chosen", f"scenarios {runs}/{runs}", "median max |x| [m]"], rows))
 
 
 def _certify_section(out: Path, results: Mapping[str, Any]) -> str:

@@ -10,7 +10,11 @@ the commissioning knows:
   (:attr:`pendulab.sysid.run.FitResult.interval_widened`):
   :math:`\log p \sim U(\log p_{lo}, \log p_{hi})`;
 * every **other** parameter uniformly in the plausible-uncertainty table's box around the
-  nominal value (``robustness/uncertainty.toml``, or the user's ``--uncertainty``);
+  nominal value (``robustness/uncertainty.toml``), except those a fitted one stands for
+  (:data:`ABSORBED`): the fitted ``K_t`` is the motor's force per volt
+  ``K_g K_t / (R_m r_mp)`` (and scales the back-EMF with it), the fitted ``B_c`` the
+  cart's whole viscous damping, back-EMF ``K_g^2 K_t K_m / (R_m r_mp^2)`` included; drawing
+  ``R_m`` or ``K_m`` again would count their uncertainty twice;
 * every **unmodelled effect** that the fit does not cover uniformly in its documented
   plausible range (:data:`pendulab.virtual_lab.unknown.EFFECTS`): stiction above the
   fitted Coulomb level, the pivot's friction, the amplifier's gain and offset, the dead
@@ -52,6 +56,10 @@ __all__ = [
 STREAM = 0x636F6D
 #: The two streams: the design's choice and the certification's (fresh) plants.
 DESIGN, CERTIFY = 1, 2
+
+#: The parameters a fitted one stands for (module docstring): kept at their nominal values
+#: when it is fitted.
+ABSORBED: dict[str, tuple[str, ...]] = {"K_t": ("R_m", "K_g", "r_mp"), "B_c": ("K_m",)}
 
 #: ``[plant] friction_smoothing`` of a scenario (m/s): the fit's friction law
 #: (:data:`pendulab.sysid.problem.FRICTION_SMOOTHING`).
@@ -96,12 +104,13 @@ def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
 def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
           box: Mapping[str, tuple[float, float]]) -> Scenario:
     offsets = {}
+    fixed = {a for name in fit.intervals for a in ABSORBED.get(name, ())}
     for name in NAMES:
         base = float(getattr(nominal, name))
         if name in fit.intervals:
             value = _log_uniform(rng, *fit.intervals[name])
         else:
-            lo, hi = box.get(name, (0.0, 0.0))
+            lo, hi = (0.0, 0.0) if name in fixed else box.get(name, (0.0, 0.0))
             value = float(getattr(fit.params, name)) * (1.0 + float(rng.uniform(lo, hi)))
         offsets[name] = value / base - 1.0
     coulomb = (_log_uniform(rng, *fit.intervals["F_c"]) if "F_c" in fit.intervals

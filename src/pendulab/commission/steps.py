@@ -194,11 +194,11 @@ def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepCont
     return out
 
 
-def _candidate(ctx: StepContext, fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
+def _candidate(fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
     from pendulab import lqr
 
     try:
-        return lqr.design("lab", fit.params, Q=q)
+        return lqr.design("lab", fit.params, Q=q[:4], R=q[4])
     except PendulabError:
         return None
 
@@ -213,14 +213,14 @@ def design(ctx: StepContext) -> dict[str, Any]:
                                DESIGN)
     rows, best, best_score = [], None, None
     for k, q in enumerate(cfg.candidates):
-        policy = _candidate(ctx, fit, q)
+        policy = _candidate(fit, q)
         if policy is None:
-            rows.append({"Q": list(q), "feasible": False})
+            rows.append({"Q": list(q[:4]), "R": q[4], "feasible": False})
             continue
         judged = judge_scenarios(policy, scenarios, ctx, f"design {k + 1}/{len(cfg.candidates)}")
         passed = sum(r["survived"] == cfg.runs for r in judged)
         x_typ = float(np.median([r["max_abs_x"] for r in judged]))
-        rows.append({"Q": list(q), "feasible": True, "passed": passed,
+        rows.append({"Q": list(q[:4]), "R": q[4], "feasible": True, "passed": passed,
                      "scenarios": len(judged), "median_max_abs_x": x_typ,
                      "runs_survived": sum(r["survived"] for r in judged)})
         score = (passed, -x_typ)
@@ -230,7 +230,8 @@ def design(ctx: StepContext) -> dict[str, Any]:
         raise PendulabError("commission: no LQR candidate is stabilizing on the fitted plant "
                             "(see design.json)")
     best[1].save(ctx.dir / "controller.json")
-    return {"candidates": rows, "chosen": best[0], "Q": list(cfg.candidates[best[0]]),
+    q = cfg.candidates[best[0]]
+    return {"candidates": rows, "chosen": best[0], "Q": list(q[:4]), "R": q[4],
             "controller": "controller.json"}
 
 

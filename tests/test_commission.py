@@ -1,0 +1,293 @@
+"""``pendulab commission``: settings, scenarios drawn from a fit, the resumable steps, the
+report and the command's one-line errors; one slow end-to-end run on a hidden
+development rig (docs/commission.md: the benchmark's seeds 1001-1024 are never used here).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from pendulab.cli import main
+from pendulab.commission import run as run_mod
+from pendulab.commission.config import DEFAULT_CANDIDATES, STEPS, CommissionConfig
+from pendulab.commission.report import write_report
+from pendulab.commission.scenarios import (
+    ABSORBED,
+    CERTIFY,
+    DESIGN,
+    FitSummary,
+    draw_scenarios,
+    protocol_config,
+)
+from pendulab.errors import PendulabError
+from pendulab.params import NAMES, Params
+from pendulab.robustness.uncertainty import default_uncertainty
+from pendulab.virtual_lab.unknown import EFFECTS
+
+BOX = {k: tuple(v) for k, v in default_uncertainty().parameters.items()}
+FIT = FitSummary(Params().replace(B_c=6.0, K_t=0.007),
+                 {"B_c": (5.0, 7.0), "K_t": (0.0065, 0.0075), "B_p": (0.001, 0.004),
+                  "F_c": (0.8, 1.2)}, coulomb=1.0)
+
+
+# -- settings ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("change", "text"), [
+    ({"threshold": 1.5}, "threshold = 1.5 is out of range: allowed (0, 1]"),
+    ({"threshold": 0.0}, "threshold = 0 is out of range"),
+    ({"scenarios": 10}, "scenarios = 10 is out of range"),
+    ({"chirp_amplitude": 0.3}, "chirp_amplitude = 0.3 is out of range"),
+    ({"candidates": ((1.0, 2.0),)}, "candidates = [1.0, 2.0] is out of range"),
+    ({"candidates": ((1.0, 1.0, 1.0, 1.0, 0.0),)}, "R > 0"),
+    ({"fit": ()}, "fit = '()' is out of range"),
+    ({"runs": 2, "scenarios": 20}, "at least 100 protocol runs"),
+    ({"taps": "10:+5deg"}, "taps = '10:+5deg' is out of range"),
+])
+def test_settings_are_checked_in_one_line(change, text):
+    with pytest.raises(PendulabError, match=None) as err:
+        CommissionConfig(**change)
+    assert text in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_setting_redoes_its_step_and_those_after_it_only():
+    base = run_mod.step_keys("virtual:unknown:7", CommissionConfig(), Params(), BOX)
+    assert list(base) == list(STEPS)
+    for change, first in [({"scenarios": 30}, "certify"), ({"chirp_amplitude": 0.05},
+                                                            "experiments"),
+                          ({"candidates": DEFAULT_CANDIDATES[:2]}, "design"),
+                          ({"deploy": False}, "deploy")]:
+        keys = run_mod.step_keys("virtual:unknown:7", CommissionConfig(**change), Params(),
+                                 BOX)
+        changed = [s for s in STEPS if keys[s] != base[s]]
+        assert changed == list(STEPS[STEPS.index(first):]), change
+    other = run_mod.step_keys("virtual:unknown:8", CommissionConfig(), Params(), BOX)
+    assert all(other[s] != base[s] for s in STEPS)
+
+
+# -- scenarios -----------------------------------------------------------------------
+
+
+def test_scenarios_are_drawn_from_the_fit_the_box_and_the_effect_ranges():
+    scen = draw_scenarios(FIT, Params(), BOX, 40, seed=3, stream=CERTIFY)
+    nominal = Params()
+    absorbed = {a for n in FIT.intervals for a in ABSORBED.get(n, ())}
+    assert absorbed == {"R_m", "K_g", "r_mp", "K_m"}
+    for s in scen:
+        for name in NAMES:
+            value = getattr(nominal, name) * (1 + s.offsets[name])
+            if name in FIT.intervals:
+                lo, hi = FIT.intervals[name]
+                assert lo * (1 - 1e-12) <= value <= hi * (1 + 1e-12), name
+            elif name in absorbed:
+                assert s.offsets[name] == 0.0, name
+            else:
+                lo, hi = BOX[name]
+                assert lo - 1e-12 <= s.offsets[name] <= hi + 1e-12, name
+        assert 0.8 <= s.coulomb <= 1.2
+        ranges = {r.key: r for r in EFFECTS}
+        assert ranges["stiction"].low * s.coulomb <= s.effects["stiction"] \
+            <= ranges["stiction"].high * s.coulomb
+        for key in ("dead_zone", "cable_stiffness", "amplifier_gain", "jitter"):
+            assert ranges[key].low <= s.effects[key] <= ranges[key].high, key
+    # the same draws again; the design's stream is another
+    assert draw_scenarios(FIT, Params(), BOX, 40, seed=3, stream=CERTIFY) == scen
+    design = draw_scenarios(FIT, Params(), BOX, 40, seed=3, stream=DESIGN)
+    assert all(a != b for a, b in zip(design, scen, strict=True))
+    # the fitted parameters spread over their intervals (log-uniform)
+    bc = np.log([6.0 * 0 + Params().B_c * (1 + s.offsets["B_c"]) for s in scen])
+    assert bc.min() < math.log(5.4) < bc.max()
+
+
+def test_a_scenario_is_a_valid_lab_protocol():
+    (s,) = draw_scenarios(FIT, Params(), BOX, 1, seed=0, stream=DESIGN)
+    cfg = protocol_config(s, runs=5, duration=40.0, taps=["10:+14deg", "25:-14deg"], seed=4)
+    assert cfg.protocol.runs == 5 and cfg.protocol.tap_calibration == "energy"
+    assert cfg.plant.coulomb_friction == pytest.approx(s.coulomb)
+    assert cfg.effects.dead_zone == pytest.approx(s.effects["dead_zone"])
+    assert [round(math.degrees(t.angle)) for t in cfg.protocol.taps] == [14, -14]
+
+
+def test_the_fit_summary_reads_fit_json():
+    doc = {"fitted": {"B_c": {"value": 6.0, "ci95": [5.9, 6.1], "ci95_widened": [5, 7]},
+                      "F_c": {"value": 1.0, "ci95": [0.99, 1.01], "ci95_widened": None}},
+           "effects": {"F_c": {"value": 1.0}}}
+    fit = FitSummary.from_fit_json(doc, Params())
+    assert fit.params.B_c == 6.0 and fit.coulomb == 1.0
+    assert fit.intervals == {"B_c": (5.0, 7.0), "F_c": (0.99, 1.01)}
+
+
+# -- the steps, resumable (cheap stand-ins for the real steps) -------------------------
+
+
+@pytest.fixture
+def steps(monkeypatch):
+    calls: list[str] = []
+    failing: set[str] = set()
+
+    def make(name):
+        def step(ctx):
+            calls.append(name)
+            if name in failing:
+                raise PendulabError(f"{name} failed")
+            (ctx.dir / f"{name}.txt").write_text(f"{name} of {ctx.board}")
+            earlier = {k: v.get("value") for k, v in ctx.results.items()}
+            return {"value": len(calls), "earlier": earlier}
+        return step
+
+    monkeypatch.setattr(run_mod, "_RUNNERS", {n: make(n) for n in STEPS[:-1]})
+    monkeypatch.setattr(run_mod, "_report", make("report"))
+    return calls, failing
+
+
+def _commission(out, cfg=None, **kw):
+    return run_mod.commission("virtual:unknown:7", out, cfg, progress=False,
+                              log=lambda _line: None, **kw)
+
+
+def test_a_rerun_reuses_every_step_and_gives_the_same_result(tmp_path, steps):
+    fake_steps = steps[0]
+    first = _commission(tmp_path)
+    assert fake_steps == list(STEPS)
+    again = _commission(tmp_path)
+    assert fake_steps == [*STEPS, "report"]        # the report is always written anew
+    assert {k: v for k, v in again.items() if k != "report"} == \
+        {k: v for k, v in first.items() if k != "report"}
+
+
+def test_a_damaged_file_redoes_its_step_and_those_after_it(tmp_path, steps):
+    fake_steps = steps[0]
+    _commission(tmp_path)
+    (tmp_path / "3-design" / "design.txt").write_text("flipped")
+    fake_steps.clear()
+    _commission(tmp_path)
+    assert fake_steps == ["design", "certify", "deploy", "report"]
+    (tmp_path / "2-identify" / "step.json").write_text('{"trunc')
+    fake_steps.clear()
+    _commission(tmp_path)
+    assert fake_steps == list(STEPS[1:])
+
+
+def test_an_interrupted_commissioning_resumes_where_it_stopped(tmp_path, steps):
+    calls, failing = steps
+    failing.add("certify")
+    with pytest.raises(PendulabError, match="certify failed"):
+        _commission(tmp_path)
+    assert not (tmp_path / "4-certify" / "step.json").exists()
+    failing.clear()
+    calls.clear()
+    res = _commission(tmp_path)
+    assert calls == ["certify", "deploy", "report"]
+    assert res["certify"]["earlier"]["design"] == 3
+
+
+def test_redo_and_a_changed_setting_redo_from_that_step(tmp_path, steps):
+    fake_steps = steps[0]
+    _commission(tmp_path)
+    fake_steps.clear()
+    _commission(tmp_path, redo=["identify"])
+    assert fake_steps == list(STEPS[1:])
+    fake_steps.clear()
+    _commission(tmp_path, CommissionConfig(threshold=0.5))
+    assert fake_steps == ["certify", "deploy", "report"]
+    with pytest.raises(PendulabError, match="redo = 'fit' is out of range"):
+        _commission(tmp_path, redo=["fit"])
+
+
+def test_bad_folders_and_boards_are_one_line(tmp_path, steps):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(PendulabError, match="exists and is not a folder"):
+        _commission(f)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "1-experiments").write_text("not a folder")
+    with pytest.raises(PendulabError, match="is not a folder"):
+        _commission(tmp_path / "run")
+    with pytest.raises(PendulabError, match="board"):
+        run_mod.commission("nonsense", tmp_path / "b", progress=False)
+
+
+def test_the_command_checks_its_options_in_one_line(tmp_path, capsys):
+    for args, text in [
+        (["--threshold", "1.5"], "--threshold = 1.5 is out of range: allowed (0, 1]"),
+        (["--scenarios", "5"], "scenarios = 5 is out of range"),
+        (["--redo", "fit"], "redo = 'fit' is out of range"),
+        (["--board", "virtual:unknown:x"], "unknown:SEED"),
+    ]:
+        argv = ["commission", "--board", "virtual:unknown:7", "--out", str(tmp_path / "o"),
+                "--no-progress", *args]
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1 and text in err, (args, err)
+
+
+# -- the report ----------------------------------------------------------------------
+
+
+def _results(deployed: bool) -> dict:
+    per = [{"survived": 5 if i % 4 else 3, "max_abs_x": 0.2 + 0.004 * i,
+            "max_abs_alpha": 0.1, "reasons": []} for i in range(24)]
+    cert = {"p_hat": 0.75, "ci95": [0.53, 0.90], "passed": 18, "scenarios": 24,
+            "runs_survived": 108, "runs": 120, "run_rate": 0.9, "run_ci95": [0.83, 0.95],
+            "threshold": 0.9, "deploy": deployed,
+            "reasons": [] if deployed else ["below the threshold 0.90"],
+            "margins": {"loop": "discrete+delay1+filter", "stable": True, "k_low": 0.2,
+                        "k_high": 2.7, "pm_deg": 33.0, "delay_s": 0.017, "disk_alpha": 0.5},
+            "per_scenario": per, "folder": "4-certify"}
+    dep = ({"deployed": True, "survived": 5, "runs": 5, "first_time_right": True,
+            "failures": [], "folder": "5-deploy"} if deployed else
+           {"deployed": False, "why": "below the threshold 0.90", "folder": "5-deploy"})
+    return {"experiments": {"logs": [{"file": "chirp-hanging.csv", "signal": "chirp",
+                                      "role": "fit"}], "folder": "1-experiments"},
+            "identify": {"folder": "2-identify"},
+            "design": {"candidates": [{"Q": [35, 0.1, 350, 0.1], "R": 0.02, "feasible": True,
+                                       "passed": 10, "scenarios": 12,
+                                       "median_max_abs_x": 0.25}],
+                       "chosen": 0, "folder": "3-design"},
+            "certify": cert, "deploy": dep}
+
+
+@pytest.mark.parametrize("deployed", [True, False])
+def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
+    (tmp_path / "2-identify").mkdir()
+    (tmp_path / "6-report").mkdir()
+    fit = {"fitted": {"B_c": {"value": 6.0, "nominal": 5.4, "unit": "N s/m",
+                              "ci95": [5.9, 6.1], "ci95_widened": [5.0, 7.0]}},
+           "adequacy": {"warnings": ["the residuals are not white <b>"]}}
+    (tmp_path / "2-identify" / "fit.json").write_text(json.dumps(fit))
+    path = write_report(tmp_path, _results(deployed), CommissionConfig(), "virtual:unknown:7")
+    page = path.read_text()
+    assert path.name == "commission.html" and (tmp_path / "6-report" / "scenarios.png").is_file()
+    assert "P(5/5) = 0.75" in page and "&lt;b&gt;" in page and "<script" not in page
+    assert ("survived 5/5" in page and "first time right" in page) if deployed else \
+        "Not deployed" in page
+
+
+# -- end to end on a hidden development rig --------------------------------------------
+
+
+@pytest.mark.slow
+def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
+    cfg = CommissionConfig(design_scenarios=2, scenarios=20, threshold=0.05,
+                           candidates=DEFAULT_CANDIDATES[:2])
+    out = tmp_path / "c"
+    res = run_mod.commission("virtual:unknown:77", out, cfg, progress=False,
+                             log=lambda _l: None)
+    assert res["certify"]["runs"] == 100 and 0.0 <= res["certify"]["p_hat"] <= 1.0
+    assert res["deploy"]["deployed"] and res["deploy"]["runs"] == 5
+    page = (out / "commission.html").read_text()
+    assert "unknown:77" in page
+    # the hidden rig stays hidden: no file holds its truth
+    for p in out.rglob("*"):
+        if p.is_file() and p.suffix in (".toml", ".csv", ".json"):
+            text = p.read_text()
+            assert "true_x" not in text and "param_offset" not in text, p
+    lines: list[str] = []
+    again = run_mod.commission("virtual:unknown:77", out, cfg, progress=False,
+                               log=lines.append)
+    assert [ln.endswith("reused") for ln in lines] == [True] * 5 + [False]
+    assert again["certify"]["p_hat"] == res["certify"]["p_hat"]
