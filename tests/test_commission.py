@@ -103,6 +103,15 @@ def test_scenarios_are_drawn_from_the_fit_the_box_and_the_effect_ranges():
     assert bc.min() < math.log(5.4) < bc.max()
 
 
+def test_a_widened_interval_past_the_labs_range_is_clipped():
+    wide = FitSummary(Params(), {"B_p": (0.0001, 0.05)})      # 50 x widened: to 20 x nominal
+    scen = draw_scenarios(wide, Params(), BOX, 50, seed=0, stream=CERTIFY)
+    top = max(s.offsets["B_p"] for s in scen)
+    assert 5.0 < top < 9.0 + 1e-9
+    protocol_config(max(scen, key=lambda s: s.offsets["B_p"]), runs=5, duration=40.0,
+                    taps=["10:+14deg"], seed=0)
+
+
 def test_a_scenario_is_a_valid_lab_protocol():
     (s,) = draw_scenarios(FIT, Params(), BOX, 1, seed=0, stream=DESIGN)
     cfg = protocol_config(s, runs=5, duration=40.0, taps=["10:+14deg", "25:-14deg"], seed=4)

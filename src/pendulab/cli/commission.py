@@ -69,9 +69,10 @@ def commission_cmd(
                          ask=(lambda _q: True) if yes else _ask,
                          log=lambda line: typer.echo(line, err=True))
     cert, dep = results["certify"], results["deploy"]
-    typer.echo(f"predicted P(5/5) = {cert['p_hat']:.2f} [{cert['ci95'][0]:.2f}, "
-               f"{cert['ci95'][1]:.2f}] on {cert['scenarios']} scenarios "
-               f"({cert['runs']} runs); threshold {cert['threshold']:.2f}")
+    if cert["p_hat"] is not None:
+        typer.echo(f"predicted P(5/5) = {cert['p_hat']:.2f} [{cert['ci95'][0]:.2f}, "
+                   f"{cert['ci95'][1]:.2f}] on {cert['scenarios']} scenarios "
+                   f"({cert['runs']} runs); threshold {cert['threshold']:.2f}")
     if dep["deployed"]:
         typer.echo(f"deployed on {board}: survived {dep['survived']}/{dep['runs']}"
                    + (" (first time right)" if dep["first_time_right"] else ""))

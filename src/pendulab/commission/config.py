@@ -33,14 +33,14 @@ PROTOCOL_TAPS = "10:+14deg,25:-14deg"
 
 #: The LQR weights the design step chooses among, (q_x, q_x_dot, q_alpha, q_alpha_dot, R):
 #: pendulab's default (Quanser's) and cheaper voltage, which catches a tapped pendulum
-#: harder and, on the development rigs (unknown:0-11), with less cart travel; heavier
-#: weights on the cart's position did not reduce its travel there (docs/commission.md).
+#: harder, with a little less cart travel on the development rigs (unknown:0-11); heavier
+#: weights on the cart's position did not reduce its travel there, and R below 0.005
+#: leaves no disk margin in the rig's loop (docs/commission.md).
 DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float, float], ...] = (
     (35.0, 0.1, 350.0, 0.1, 0.02),
+    (35.0, 0.1, 350.0, 0.1, 0.01),
     (35.0, 0.1, 350.0, 0.1, 0.005),
-    (35.0, 0.1, 350.0, 0.1, 0.002),
-    (35.0, 0.1, 350.0, 0.1, 0.001),
-    (35.0, 5.0, 350.0, 0.1, 0.002),
+    (35.0, 5.0, 350.0, 0.1, 0.01),
 )
 
 _WHERE = "commission"

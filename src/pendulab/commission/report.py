@@ -88,7 +88,8 @@ def _verdict(results: Mapping[str, Mapping[str, Any]]) -> str:
 def _fit_section(out: Path, results: Mapping[str, Any]) -> str:
     import json
 
-    folder = out / results["identify"]["folder"]
+    ident = results["identify"]
+    folder = out / ident["folder"]
     doc = json.loads((folder / "fit.json").read_text())
     rows = []
     for name, r in doc["fitted"].items():
@@ -101,6 +102,8 @@ def _fit_section(out: Path, results: Mapping[str, Any]) -> str:
                    for w in (doc.get("adequacy") or {}).get("warnings", []))
     figs = "".join(_img(out, f"{folder.name}/{p.name}", p.stem)
                    for p in sorted(folder.glob("*.png")))
+    if not ident.get("converged", True):
+        warn = f'<p class="warn">{_e(ident["why"])}</p>' + warn
     return ("<h2>2. Identification</h2>" + _table(
         ["parameter", "fitted", "nominal", "unit", "95 %", "95 % widened"], rows)
         + warn + figs)
@@ -108,17 +111,29 @@ def _fit_section(out: Path, results: Mapping[str, Any]) -> str:
 
 def _design_section(results: Mapping[str, Any], runs: int) -> str:
     des = results["design"]
-    rows = [[str(c["Q"]), c["R"], "yes" if k == des["chosen"] else "",
-             f"{c['passed']}/{c['scenarios']}" if c.get("feasible") else "not stabilizing",
-             _num(c.get("median_max_abs_x"), ".3f")]
-            for k, c in enumerate(des["candidates"])]
-    return ("<h2>3. Design</h2><p>LQR candidates on the fitted plant, each run through the "
-            f"protocol ({runs} runs) on the same design scenarios drawn from the fit.</p>"
-            + _table(["Q", "R", "chosen", f"scenarios {runs}/{runs}", "median max |x| [m]"], rows))
+    head = "<h2>3. Design</h2>"
+    if "skipped" in des and not des.get("candidates"):
+        return head + f"<p>Skipped: {_e(des['skipped'])}.</p>"
+    rows = []
+    for k, c in enumerate(des["candidates"]):
+        m = c.get("margins") or {}
+        rows.append([str(c["Q"]), c["R"], "yes" if k == des.get("chosen") else "",
+                     _num(m.get("disk_alpha"), ".3g"),
+                     f"{c['passed']}/{c['scenarios']}" if c.get("feasible")
+                     else "too little margin", _num(c.get("median_max_abs_x"), ".3f")])
+    note = f"<p>{_e(des['skipped'])}.</p>" if "skipped" in des else ""
+    return (head + "<p>LQR candidates on the fitted plant; those with a disk margin of at "
+            "least 0.2 in the rig's loop run through the protocol "
+            f"({runs} runs) on the same design scenarios drawn from the fit.</p>"
+            + _table(["Q", "R", "chosen", "disk margin", f"scenarios {runs}/{runs}",
+                      "median max |x| [m]"], rows) + note)
 
 
 def _certify_section(out: Path, results: Mapping[str, Any]) -> str:
     c = results["certify"]
+    if c.get("p_hat") is None:
+        return ("<h2>4. Certification</h2><p>Not certified: "
+                + _e("; ".join(c["reasons"])) + ".</p>")
     m = c["margins"]
     delay_ms = None if m["delay_s"] is None else 1e3 * m["delay_s"]
     rows = [["gain margin (low, high)",
@@ -152,7 +167,9 @@ def write_report(out: Path, results: Mapping[str, Mapping[str, Any]],
                  config: CommissionConfig, board: str) -> Path:
     """Write ``out/commission.html`` (and its figure) from the steps' results."""
     cert = results["certify"]
-    plot_scenarios(cert["per_scenario"], config.runs, 0.3, out / "6-report" / "scenarios.png")
+    if cert["per_scenario"]:
+        plot_scenarios(cert["per_scenario"], config.runs, 0.3,
+                       out / "6-report" / "scenarios.png")
     exp = results["experiments"]
     logs = _table(["log", "signal", "role"],
                   [[e["file"], e["signal"], e["role"]] for e in exp["logs"]])

@@ -61,6 +61,11 @@ DESIGN, CERTIFY = 1, 2
 #: when it is fitted.
 ABSORBED: dict[str, tuple[str, ...]] = {"K_t": ("R_m", "K_g", "r_mp"), "B_c": ("K_m",)}
 
+#: The largest true value a scenario takes, as a multiple of the nominal one (the virtual
+#: lab takes relative offsets below 10): a widened interval can reach past it where the
+#: data hardly tell a parameter (the hinge's damping, 50 x widened).
+MAX_FACTOR = 10.0
+
 #: ``[plant] friction_smoothing`` of a scenario (m/s): the fit's friction law
 #: (:data:`pendulab.sysid.problem.FRICTION_SMOOTHING`).
 SMOOTHING = 0.005
@@ -108,7 +113,8 @@ def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
     for name in NAMES:
         base = float(getattr(nominal, name))
         if name in fit.intervals:
-            value = _log_uniform(rng, *fit.intervals[name])
+            lo, hi = fit.intervals[name]
+            value = _log_uniform(rng, min(lo, MAX_FACTOR * base), min(hi, MAX_FACTOR * base))
         else:
             lo, hi = (0.0, 0.0) if name in fixed else box.get(name, (0.0, 0.0))
             value = float(getattr(fit.params, name)) * (1.0 + float(rng.uniform(lo, hi)))

@@ -42,8 +42,17 @@ from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.stats import clopper_pearson
 
-__all__ = ["EXPERIMENTS", "StepContext", "certify", "deploy", "design", "experiments",
-           "identify", "judge_scenarios"]
+__all__ = ["EXPERIMENTS", "MIN_DISK_MARGIN", "StepContext", "certify", "deploy", "design",
+           "experiments", "identify", "judge_scenarios", "loop_margins"]
+
+#: The least disk margin (symmetric, Seiler et al. 2020) of a deployable controller in the
+#: rig's sampled loop (one sample of delay, the velocity filter) on the fitted plant: the
+#: loop stays stable for simultaneous gain changes within [0.82, 1.22] and phase changes
+#: within +/-11 deg (the amplifier's and the fit's gain error, the timing jitter's lag).
+#: A controller the linear loop calls unstable can still pass the protocol in the lab,
+#: held in a limit cycle by the saturation and the friction: that is not a controller to
+#: deploy.
+MIN_DISK_MARGIN = 0.2
 
 #: The identification experiments: (file stem, signal, role).
 EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
@@ -155,11 +164,12 @@ def identify(ctx: StepContext) -> dict[str, Any]:
     res = fit(train, list(ctx.config.fit), nominal=ctx.nominal, validation=check,
               bootstrap=0, seed=ctx.config.seed, callback=show)
     write_fit(res, ctx.dir)
-    if not res.converged:
-        raise PendulabError(f"commission: the identification did not converge "
-                            f"({res.message}); see {ctx.dir / 'fit.md'}")
     ad = res.adequacy
-    return {"fitted": {n: res.get(n) for n in res.names},
+    return {"converged": bool(res.converged),
+            "why": None if res.converged else
+            f"the identification did not converge in {res.iterations} iterations: the "
+            "model does not fit this rig (see 2-identify/fit.md)",
+            "fitted": {n: res.get(n) for n in res.names},
             "adequate": None if ad is None else bool(ad.adequate),
             "warnings": [] if ad is None else list(ad.warnings),
             "inflation": None if ad is None else float(ad.inflation),
@@ -208,27 +218,32 @@ def design(ctx: StepContext) -> dict[str, Any]:
     that passes most of them 5/5 (then: the smallest typical cart excursion) is kept as
     ``controller.json``."""
     cfg = ctx.config
+    if not ctx.results["identify"]["converged"]:
+        return {"skipped": ctx.results["identify"]["why"]}
     fit = fit_summary(ctx)
     scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.design_scenarios, cfg.seed,
                                DESIGN)
     rows, best, best_score = [], None, None
     for k, q in enumerate(cfg.candidates):
         policy = _candidate(fit, q)
-        if policy is None:
-            rows.append({"Q": list(q[:4]), "R": q[4], "feasible": False})
+        margins = None if policy is None else loop_margins(policy, fit.params)
+        if policy is None or not margins["stable"] or \
+                (margins["disk_alpha"] or 0.0) < MIN_DISK_MARGIN:
+            rows.append({"Q": list(q[:4]), "R": q[4], "feasible": False, "margins": margins})
             continue
         judged = judge_scenarios(policy, scenarios, ctx, f"design {k + 1}/{len(cfg.candidates)}")
         passed = sum(r["survived"] == cfg.runs for r in judged)
         x_typ = float(np.median([r["max_abs_x"] for r in judged]))
-        rows.append({"Q": list(q[:4]), "R": q[4], "feasible": True, "passed": passed,
+        rows.append({"Q": list(q[:4]), "R": q[4], "feasible": True, "margins": margins,
+                     "passed": passed,
                      "scenarios": len(judged), "median_max_abs_x": x_typ,
                      "runs_survived": sum(r["survived"] for r in judged)})
         score = (passed, -x_typ)
         if best_score is None or score > best_score:
             best, best_score = (k, policy), score
     if best is None:
-        raise PendulabError("commission: no LQR candidate is stabilizing on the fitted plant "
-                            "(see design.json)")
+        return {"skipped": f"no LQR candidate has a disk margin of {MIN_DISK_MARGIN} in the "
+                           "rig's loop on the fitted plant", "candidates": rows}
     best[1].save(ctx.dir / "controller.json")
     q = cfg.candidates[best[0]]
     return {"candidates": rows, "chosen": best[0], "Q": list(q[:4]), "R": q[4],
@@ -240,9 +255,13 @@ def certify(ctx: StepContext) -> dict[str, Any]:
     ``scenarios`` fresh scenarios: ``p_hat`` (the fraction passed 5/5) with its 95 %
     Clopper-Pearson interval; deployable where ``p_hat >= threshold``."""
     cfg = ctx.config
+    if "skipped" in ctx.results["design"]:
+        return {"p_hat": None, "ci95": [None, None], "deploy": False,
+                "reasons": [ctx.results["design"]["skipped"]], "threshold": cfg.threshold,
+                "per_scenario": []}
     fit = fit_summary(ctx)
     policy = Policy.load(ctx.path("design") / "controller.json")
-    margins = _margins(policy, fit.params)
+    margins = loop_margins(policy, fit.params)
     scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.scenarios, cfg.seed, CERTIFY)
     judged = judge_scenarios(policy, scenarios, ctx, "certify")
     passed = sum(r["survived"] == cfg.runs for r in judged)
@@ -255,8 +274,9 @@ def certify(ctx: StepContext) -> dict[str, Any]:
         reasons.append(f"the predicted probability of surviving the protocol 5/5 is "
                        f"{p_hat:.2f} [{lo:.2f}, {hi:.2f}], below the threshold "
                        f"{cfg.threshold:.2f}")
-    if margins["stable"] is False:
-        reasons.append("the controller does not stabilize the fitted plant's discrete loop")
+    if not margins["stable"] or (margins["disk_alpha"] or 0.0) < MIN_DISK_MARGIN:
+        reasons.append(f"the controller's disk margin in the rig's loop on the fitted plant "
+                       f"is below {MIN_DISK_MARGIN}")
     return {"p_hat": p_hat, "ci95": [lo, hi], "passed": passed, "scenarios": len(judged),
             "runs_survived": runs, "runs": len(judged) * cfg.runs,
             "run_rate": runs / (len(judged) * cfg.runs), "run_ci95": [run_lo, run_hi],
@@ -264,7 +284,7 @@ def certify(ctx: StepContext) -> dict[str, Any]:
             "margins": margins, "per_scenario": judged}
 
 
-def _margins(policy: Policy, params: Params) -> dict[str, Any]:
+def loop_margins(policy: Policy, params: Params) -> dict[str, Any]:
     """Gain, phase, delay and disk margins of the rig's loop on the fitted plant: sampled
     at 500 Hz with one sample of delay and the velocity filter
     (:func:`pendulab.robustness.margins_study.loop_variants`)."""

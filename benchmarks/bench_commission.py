@@ -1,0 +1,146 @@
+"""First time right on rigs nobody has seen: ``pendulab commission`` from scratch on the
+hidden rigs ``unknown:1001`` ... ``unknown:1024``, against four baselines on the same
+rigs (docs/commission.md, "The benchmark, fixed before any result").
+
+Per rig: commissioning's wall time, its predicted probability of surviving the protocol
+5/5 and its decision; then the judgement, the benchmark's own protocol run, which no step
+of commissioning sees: ``pendulab lab --preset unknown:SEED --runs 5 --duration 40 --taps
+10:+14deg,25:-14deg --tap-calibration energy --seed 2026`` with the deployed controller.
+A refused rig is not first time right (the rate), and is reported apart; the prediction's
+calibration (Brier score) compares the predicted probability with the judged outcome of
+the controller commissioning certified, deployed or not.
+
+Baselines, judged the same way: the LQR designed on the paper's table; the LQR (default
+weights) designed on commissioning's fitted plant; the paper recipe and the robust recipe
+trained once on the table (REINFORCE, seed 0, the lab model) without identification.
+
+The rigs and the judging seed are fixed here and in docs/commission.md; never change them
+to make a number pass. Prints a line per rig and the totals with 95 % Clopper-Pearson
+intervals; ``--json FILE`` writes everything.
+
+    python benchmarks/bench_commission.py              # about 24 x 4 min + training
+    python benchmarks/bench_commission.py --rigs 4     # the first 4 rigs only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import load_note
+from pendulab import lqr
+from pendulab.commission import CommissionConfig, commission
+from pendulab.controllers import Policy
+from pendulab.params import Params
+from pendulab.stats import clopper_pearson
+from pendulab.virtual_lab import load_config, parse_taps, run_lab
+
+#: The hidden rigs of the benchmark (docs/commission.md): fixed before any result.
+SEEDS: tuple[int, ...] = tuple(range(1001, 1025))
+#: The judging protocol's seed (docs/commission.md).
+JUDGE_SEED = 2026
+TAPS = "10:+14deg,25:-14deg"
+BASELINES = ("lqr-table", "lqr-fit", "paper-table", "robust-table")
+
+
+def judge(controller: Policy, seed: int) -> int:
+    """Runs (of 5) ``controller`` survives on ``unknown:seed``: the benchmark's protocol."""
+    cfg = load_config(f"unknown:{seed}").replace(
+        "bench_commission", protocol={"runs": 5, "duration": 40.0, "seed": JUDGE_SEED,
+                                      "taps": parse_taps(TAPS), "tap_calibration": "energy",
+                                      "start": "hand-raise"})
+    return int(run_lab(controller, cfg).survived)
+
+
+def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
+    """The recipe's controller trained on the table (seed 0), and its training time."""
+    import pendulab.train as T
+
+    t0 = time.perf_counter()
+    res = T.train(T.preset(recipe).replace(seeds=(0,)), folder / recipe)
+    seed = res.seeds[0]
+    policy = Policy.load(seed.policy) if seed.policy is not None else None
+    return policy, time.perf_counter() - t0
+
+
+def commission_rig(seed: int, out: Path) -> dict:
+    """Commission ``unknown:seed`` from scratch into ``out``; its record."""
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    res = commission(f"virtual:unknown:{seed}", out, CommissionConfig(), progress=False,
+                     log=lambda _line: None)
+    wall = time.perf_counter() - t0
+    path = out / res["design"]["folder"] / "controller.json"
+    policy = Policy.load(path) if path.is_file() else None      # None: nothing certified
+    fitted = out / res["identify"]["folder"] / "params.toml"    # absent: no converged fit
+    p_hat = res["certify"]["p_hat"]
+    return {"seed": seed, "wall_s": wall, "p_hat": 0.0 if p_hat is None else p_hat,
+            "deployed": bool(res["deploy"]["deployed"]), "controller": policy,
+            "lqr_fit": lqr.design("lab", Params.from_toml(fitted)) if fitted.is_file()
+            else None,
+            "steps_s": {k: json.loads((out / v["folder"] / "step.json").read_text())["seconds"]
+                        for k, v in res.items()}}
+
+
+def _rate(k: int, n: int) -> str:
+    lo, hi = clopper_pearson(k, n)
+    return f"{k}/{n} = {k / n:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rigs", type=int, default=len(SEEDS))
+    parser.add_argument("--out", type=Path, default=None, help="keep the commissionings")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    seeds = SEEDS[:args.rigs]
+    print(f"bench_commission ({load_note()}); rigs {seeds[0]}-{seeds[-1]}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.out or Path(tmp)
+        table = {"lqr-table": lqr.design("lab", Params())}
+        for recipe in ("paper", "robust"):
+            policy, seconds = trained(recipe, work / "train")
+            table[f"{recipe}-table"] = policy
+            print(f"  trained {recipe} on the table in {seconds:.0f} s"
+                  + ("" if policy is not None else " (diverged: counts as failing)"))
+        for seed in seeds:
+            rec = commission_rig(seed, work / f"rig-{seed}")
+            certified, lqr_fit = rec.pop("controller"), rec.pop("lqr_fit")
+            survived = judge(certified, seed) if certified is not None else 0
+            base = {"lqr-fit": judge(lqr_fit, seed) if lqr_fit is not None else 0}
+            for name, policy in table.items():
+                base[name] = judge(policy, seed) if policy is not None else 0
+            rec.update(survived=survived, right=rec["deployed"] and survived == 5,
+                       baselines=base)
+            rows.append(rec)
+            print(f"  unknown:{seed}: {rec['wall_s']:.0f} s, P(5/5) {rec['p_hat']:.2f}, "
+                  f"{'deployed' if rec['deployed'] else 'refused'}, certified controller "
+                  f"{survived}/5; baselines " + ", ".join(f"{k} {v}/5" for k, v in base.items()),
+                  flush=True)
+    n = len(rows)
+    right = sum(r["right"] for r in rows)
+    refused = [r for r in rows if not r["deployed"]]
+    brier = statistics.fmean((r["p_hat"] - (r["survived"] == 5)) ** 2 for r in rows)
+    print(f"commission: first time right {_rate(right, n)}; refused {len(refused)} "
+          f"(of which the certified controller would have failed: "
+          f"{sum(r['survived'] < 5 for r in refused)}); Brier score {brier:.3f}; wall time "
+          f"median {statistics.median(r['wall_s'] for r in rows):.0f} s, max "
+          f"{max(r['wall_s'] for r in rows):.0f} s")
+    for name in BASELINES:
+        print(f"  baseline {name:13s} first time right "
+              f"{_rate(sum(r['baselines'][name] == 5 for r in rows), n)}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
