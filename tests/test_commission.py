@@ -122,7 +122,8 @@ def test_a_scenario_is_a_valid_lab_protocol():
 
 
 def test_the_fit_summary_reads_fit_json():
-    doc = {"fitted": {"B_c": {"value": 6.0, "ci95": [5.9, 6.1], "ci95_widened": [5, 7]},
+    doc = {"fitted": {"B_c": {"value": 6.0, "ci95": [5.9, 6.1], "ci95_widened": [4, 8],
+                              "ci95_robust": [5, 7]},
                       "F_c": {"value": 1.0, "ci95": [0.99, 1.01], "ci95_widened": None}},
            "effects": {"F_c": {"value": 1.0}}}
     fit = FitSummary.from_fit_json(doc, Params())

@@ -263,6 +263,10 @@ def test_a_rig_the_model_does_not_explain_is_not_fitted_silently():
     assert not res.adequacy.adequate and res.adequacy.inflation > 5
     assert any("validation log" in w for w in res.adequacy.warnings)
     np.testing.assert_allclose(res.sigma_widened, res.sigma * res.adequacy.inflation)
+    # the cluster-robust intervals: wider than Fisher's where the errors are correlated
+    assert np.all(res.sigma_robust > res.sigma)
+    np.testing.assert_allclose(np.log(res.interval_robust[:, 1] / res.value),
+                               1.959963984540054 * res.sigma_robust)
     # a smaller chirp barely moves the cart: B_c runs off to 0, said in one line
     _, small = run_experiment("chirp", cfg, mounting="hanging", runs=1, seed=1, duration=8.0)
     with pytest.raises(PendulabError, match=r"^identify: B_c ran off toward 0 .* the model "

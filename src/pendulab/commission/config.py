@@ -68,7 +68,7 @@ class CommissionConfig:
     seed: int = 0
     chirp_amplitude: float = 0.1
     swing_angle: float = math.radians(20.0)
-    fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c")
+    fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c", "l_p")
     candidates: tuple[tuple[float, float, float, float, float], ...] = DEFAULT_CANDIDATES
     runs: int = 5
     duration: float = 40.0

@@ -64,7 +64,7 @@ def plot_scenarios(per_scenario: list[Mapping[str, Any]], runs: int, x_limit: fl
     ax.axhline(x_limit, color="k", ls="--", lw=0.9, label="cart watchdog")
     ax.set_xlabel("certification scenario")
     ax.set_ylabel("largest |x| of its runs [m]")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="lower right", fontsize=8, framealpha=0.95)
     ax.set_ylim(0, 1.25 * max(x_limit, float(x.max(initial=0.0))))
     save_figure(fig, path)
     plt.close(fig)

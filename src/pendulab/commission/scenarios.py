@@ -5,20 +5,25 @@ A scenario is one rig, as a lab configuration (:class:`~pendulab.virtual_lab.con
 of the ``quanser-ip02`` preset with its own ``[plant]`` and ``[effects]``), drawn from what
 the commissioning knows:
 
-* a **fitted** parameter (or extra, ``F_c``) log-uniformly in its 95 % interval, the
-  widened one where the adequacy check found the model wanting
-  (:attr:`pendulab.sysid.run.FitResult.interval_widened`):
-  :math:`\log p \sim U(\log p_{lo}, \log p_{hi})`;
+* a **fitted** parameter (or extra, ``F_c``) log-uniformly in its cluster-robust 95 %
+  interval (:attr:`pendulab.sysid.run.FitResult.interval_robust`, the sandwich with the
+  segments as clusters): :math:`\log p \sim U(\log p_{lo}, \log p_{hi})`. Not the
+  adequacy check's widened interval: at its cap of 50 x on every hidden development rig,
+  it made the certification refuse rigs the controller survives (docs/commission.md);
 * every **other** parameter uniformly in the plausible-uncertainty table's box around the
   nominal value (``robustness/uncertainty.toml``), except those a fitted one stands for
   (:data:`ABSORBED`): the fitted ``K_t`` is the motor's force per volt
   ``K_g K_t / (R_m r_mp)`` (and scales the back-EMF with it), the fitted ``B_c`` the
   cart's whole viscous damping, back-EMF ``K_g^2 K_t K_m / (R_m r_mp^2)`` included; drawing
   ``R_m`` or ``K_m`` again would count their uncertainty twice;
-* every **unmodelled effect** that the fit does not cover uniformly in its documented
+* every **unmodelled effect** that the fit does not stand for uniformly in its documented
   plausible range (:data:`pendulab.virtual_lab.unknown.EFFECTS`): stiction above the
-  fitted Coulomb level, the pivot's friction, the amplifier's gain and offset, the dead
-  zone, the cable, encoder play, scale and zero errors, timing jitter.
+  fitted Coulomb level, the pivot's friction, the amplifier's offset, the cable's pull,
+  encoder play, scale and zero errors, timing jitter. Those a fitted value stands for
+  (:data:`ABSORBED_EFFECTS`) stay off: the fitted ``K_t`` is the force per volt the
+  amplifier's gain is part of, the fitted ``B_c`` the viscous drag the cable's is part
+  of, the fitted ``F_c`` the constant opposing force the motor's dead zone acts as while
+  the cart moves.
 
 The effect ranges are the ones the hidden rigs are drawn from, so on hidden rigs the
 scenarios cover the effects by construction; a real rig's effects may lie outside them
@@ -61,9 +66,13 @@ DESIGN, CERTIFY = 1, 2
 #: when it is fitted.
 ABSORBED: dict[str, tuple[str, ...]] = {"K_t": ("R_m", "K_g", "r_mp"), "B_c": ("K_m",)}
 
+#: The effects a fitted value stands for (module docstring), and their "off" value.
+ABSORBED_EFFECTS: dict[str, dict[str, float]] = {
+    "K_t": {"amplifier_gain": 1.0}, "B_c": {"cable_drag": 0.0}, "F_c": {"dead_zone": 0.0}}
+
 #: The largest true value a scenario takes, as a multiple of the nominal one (the virtual
-#: lab takes relative offsets below 10): a widened interval can reach past it where the
-#: data hardly tell a parameter (the hinge's damping, 50 x widened).
+#: lab takes relative offsets below 10): an interval can reach past it where the data
+#: hardly tell a parameter (the hinge's damping).
 MAX_FACTOR = 10.0
 
 #: ``[plant] friction_smoothing`` of a scenario (m/s): the fit's friction law
@@ -74,7 +83,7 @@ SMOOTHING = 0.005
 @dataclass(frozen=True)
 class FitSummary:
     """What the design and the certification use of a fit: the nominal parameters with the
-    fitted ones in place, and each fitted name's interval (widened where judged wanting)."""
+    fitted ones in place, and each fitted name's 95 % interval (cluster-robust)."""
 
     params: Params
     intervals: Mapping[str, tuple[float, float]]
@@ -85,7 +94,7 @@ class FitSummary:
         """From ``fit.json`` (:func:`pendulab.sysid.report.fit_document`)."""
         fitted = doc["fitted"]
         values = {n: float(r["value"]) for n, r in fitted.items() if n in NAMES}
-        intervals = {n: tuple(float(v) for v in (r.get("ci95_widened") or r["ci95"]))
+        intervals = {n: tuple(float(v) for v in (r.get("ci95_robust") or r["ci95"]))
                      for n, r in fitted.items()}
         coulomb = float(doc.get("effects", {}).get("F_c", {}).get("value", 0.0))
         return cls(nominal.replace(**values), intervals, coulomb)
@@ -122,10 +131,14 @@ def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
     coulomb = (_log_uniform(rng, *fit.intervals["F_c"]) if "F_c" in fit.intervals
                else fit.coulomb)
     effects: dict[str, float] = {}
+    off = {k: v for name in fit.intervals for k, v in ABSORBED_EFFECTS.get(name, {}).items()}
     for r in EFFECTS:
         if r.key == "coulomb_friction":
             continue
-        value = float(rng.uniform(r.low, r.high))
+        value = float(rng.uniform(r.low, r.high))   # drawn even when off: the same stream
+        if r.key in off:
+            effects[r.key] = off[r.key]
+            continue
         if r.key == "stiction":
             value *= coulomb
         elif r.key == "alpha_offset":

@@ -167,8 +167,8 @@ def identify(ctx: StepContext) -> dict[str, Any]:
     ad = res.adequacy
     return {"converged": bool(res.converged),
             "why": None if res.converged else
-            f"the identification did not converge in {res.iterations} iterations: the "
-            "model does not fit this rig (see 2-identify/fit.md)",
+            "the identification did not converge (a solve stopped at its iteration "
+            "limit): the model does not fit this rig (see 2-identify/fit.md)",
             "fitted": {n: res.get(n) for n in res.names},
             "adequate": None if ad is None else bool(ad.adequate),
             "warnings": [] if ad is None else list(ad.warnings),

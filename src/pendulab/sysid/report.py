@@ -54,6 +54,7 @@ def _unit(name: str) -> str:
 def _fitted_rows(res: FitResult) -> dict[str, dict[str, Any]]:
     rows = {}
     boot = res.bootstrap_sigma
+    robust = res.interval_robust
     for i, (name, text, exact) in enumerate(res.combinations()):
         lo, hi = res.interval[i]
         wlo, whi = res.interval_widened[i]
@@ -61,6 +62,8 @@ def _fitted_rows(res: FitResult) -> dict[str, dict[str, Any]]:
             "value": float(res.value[i]), "nominal": res.start(name),
             "unit": _unit(name), "relative_sigma": float(res.sigma[i]),
             "ci95": [float(lo), float(hi)], "ci95_widened": [float(wlo), float(whi)],
+            "robust_relative_sigma": float(res.sigma_robust[i]),
+            "ci95_robust": [float(v) for v in robust[i]],
             "estimates": text, "exact_combination": exact,
             "bootstrap_relative_sigma": None if boot is None else float(boot[i]),
         }

@@ -109,6 +109,17 @@ class FitResult:
         return self.sigma * (1.0 if self.adequacy is None else self.adequacy.inflation)
 
     @property
+    def sigma_robust(self) -> np.ndarray:
+        """Cluster-robust standard errors of ``log p`` (the segments as clusters)."""
+        return np.sqrt(np.diag(self.cov_robust))
+
+    @property
+    def interval_robust(self) -> np.ndarray:
+        """(P, 2): the cluster-robust 95 % interval ``p exp(+/- 1.96 sigma_robust)``."""
+        v, s = self.value, self.sigma_robust
+        return np.stack([v * np.exp(-Z95 * s), v * np.exp(Z95 * s)], axis=1)
+
+    @property
     def interval_widened(self) -> np.ndarray:
         """(P, 2): the 95 % interval ``p exp(+/- 1.96 sigma_widened)``."""
         v, s = self.value, self.sigma_widened
