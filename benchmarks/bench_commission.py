@@ -20,6 +20,11 @@ intervals; ``--json FILE`` writes everything.
 
     python benchmarks/bench_commission.py              # about 24 x 4 min + training
     python benchmarks/bench_commission.py --rigs 4     # the first 4 rigs only
+    python benchmarks/bench_commission.py --out DIR    # keep everything; rerun resumes
+
+With ``--out`` each judged rig's record is kept (``DIR/rig-SEED/bench.json``) and a rerun
+takes it as it is, so an interrupted benchmark resumes where it stopped (its wall times
+are those of the first, uninterrupted commissioning of each rig).
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import load_note
 from pendulab import lqr
+from pendulab._internal.io import atomic_write_text as write_atomic
 from pendulab.commission import CommissionConfig, commission
 from pendulab.controllers import Policy
 from pendulab.params import Params
@@ -64,7 +70,9 @@ def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
     import pendulab.train as T
 
     t0 = time.perf_counter()
-    res = T.train(T.preset(recipe).replace(seeds=(0,)), folder / recipe)
+    run = folder / recipe
+    res = (T.resume(run) if (run / "config.toml").is_file()     # an interrupted benchmark
+           else T.train(T.preset(recipe).replace(seeds=(0,)), run))
     seed = res.seeds[0]
     policy = Policy.load(seed.policy) if seed.policy is not None else None
     return policy, time.perf_counter() - t0
@@ -112,6 +120,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  trained {recipe} on the table in {seconds:.0f} s"
                   + ("" if policy is not None else " (diverged: counts as failing)"))
         for seed in seeds:
+            kept = work / f"rig-{seed}" / "bench.json"
+            if args.out is not None and kept.is_file():
+                rec = json.loads(kept.read_text())
+                rows.append(rec)
+                print(f"  unknown:{seed}: kept from {kept}", flush=True)
+                continue
             rec = commission_rig(seed, work / f"rig-{seed}")
             certified, lqr_fit = rec.pop("controller"), rec.pop("lqr_fit")
             survived = judge(certified, seed) if certified is not None else 0
@@ -121,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             rec.update(survived=survived, right=rec["deployed"] and survived == 5,
                        baselines=base)
             rows.append(rec)
+            write_atomic(kept, json.dumps(rec, indent=1, default=float))
             print(f"  unknown:{seed}: {rec['wall_s']:.0f} s, P(5/5) {rec['p_hat']:.2f}, "
                   f"{'deployed' if rec['deployed'] else 'refused'}, certified controller "
                   f"{survived}/5; baselines " + ", ".join(f"{k} {v}/5" for k, v in base.items()),
@@ -134,12 +149,19 @@ def main(argv: list[str] | None = None) -> int:
           f"{sum(r['survived'] < 5 for r in refused)}); Brier score {brier:.3f}; wall time "
           f"median {statistics.median(r['wall_s'] for r in rows):.0f} s, max "
           f"{max(r['wall_s'] for r in rows):.0f} s")
+    best_baseline = 0
     for name in BASELINES:
-        print(f"  baseline {name:13s} first time right "
-              f"{_rate(sum(r['baselines'][name] == 5 for r in rows), n)}")
+        k = sum(r["baselines"][name] == 5 for r in rows)
+        best_baseline = max(best_baseline, k)
+        print(f"  baseline {name:13s} first time right {_rate(k, n)}")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=1, default=float))
-    return 0
+        write_atomic(args.json, json.dumps(rows, indent=1, default=float))
+    # issue 24's targets: 95 % first time right, more often than every baseline, and one
+    # rig in at most 5 minutes
+    met = right >= 0.95 * n and right > best_baseline \
+        and max(r["wall_s"] for r in rows) <= 300.0
+    print("targets " + ("met" if met else "missed"))
+    return 0 if met else 1
 
 
 if __name__ == "__main__":

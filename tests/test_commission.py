@@ -22,6 +22,7 @@ from pendulab.commission.scenarios import (
     FitSummary,
     draw_scenarios,
     protocol_config,
+    training_randomization,
 )
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
@@ -47,6 +48,8 @@ FIT = FitSummary(Params().replace(B_c=6.0, K_t=0.007),
     ({"fit": ()}, "fit = '()' is out of range"),
     ({"runs": 2, "scenarios": 20}, "at least 100 protocol runs"),
     ({"taps": "10:+5deg"}, "taps = '10:+5deg' is out of range"),
+    ({"recipes": ("fast",)}, "recipes = 'fast' is out of range"),
+    ({"train_episodes": 10}, "train_episodes = 10 is out of range"),
 ])
 def test_settings_are_checked_in_one_line(change, text):
     with pytest.raises(PendulabError, match=None) as err:
@@ -60,6 +63,7 @@ def test_a_setting_redoes_its_step_and_those_after_it_only():
     for change, first in [({"scenarios": 30}, "certify"), ({"chirp_amplitude": 0.05},
                                                             "experiments"),
                           ({"candidates": DEFAULT_CANDIDATES[:2]}, "design"),
+                          ({"recipes": ("robust",)}, "design"), ({"train_episodes": 500}, "design"),
                           ({"deploy": False}, "deploy")]:
         keys = run_mod.step_keys("virtual:unknown:7", CommissionConfig(**change), Params(),
                                  BOX)
@@ -110,6 +114,27 @@ def test_a_widened_interval_past_the_labs_range_is_clipped():
     assert 5.0 < top < 9.0 + 1e-9
     protocol_config(max(scen, key=lambda s: s.offsets["B_p"]), runs=5, duration=40.0,
                     taps=["10:+14deg"], seed=0)
+
+
+def test_training_randomizes_what_the_fit_knows_as_the_scenarios_draw_it():
+    import pendulab.train as T
+
+    table = training_randomization(FIT, BOX)
+    absorbed = {a for n in FIT.intervals for a in ABSORBED.get(n, ())}
+    assert not absorbed & set(table) and "F_c" not in table      # F_c: not a parameter
+    for name, (lo, hi) in table.items():
+        value = getattr(FIT.params, name)
+        if name in FIT.intervals:
+            assert value * (1 + lo) == pytest.approx(FIT.intervals[name][0])
+            assert value * (1 + hi) == pytest.approx(FIT.intervals[name][1])
+        else:
+            assert (lo, hi) == BOX[name]
+    assert set(table) == ({"B_c", "K_t", "B_p"} | set(BOX)) - absorbed - \
+        {k for k, v in BOX.items() if v == (0.0, 0.0)}
+    # an interval past the training's bounds is cut to them, and the table is valid
+    wide = training_randomization(FitSummary(Params(), {"B_p": (1e-6, 1.0)}), BOX)
+    assert wide["B_p"] == [-0.95, 9.0]
+    T.preset("robust").replace(params={"B_c": 6.0}, randomize=wide).resolved()
 
 
 def test_a_scenario_is_a_valid_lab_protocol():
@@ -227,6 +252,7 @@ def test_the_command_checks_its_options_in_one_line(tmp_path, capsys):
         (["--scenarios", "5"], "scenarios = 5 is out of range"),
         (["--redo", "fit"], "redo = 'fit' is out of range"),
         (["--board", "virtual:unknown:x"], "unknown:SEED"),
+        (["--train", "robust,fast"], "recipes = 'fast' is out of range"),
     ]:
         argv = ["commission", "--board", "virtual:unknown:7", "--out", str(tmp_path / "o"),
                 "--no-progress", *args]
@@ -254,10 +280,13 @@ def _results(deployed: bool) -> dict:
     return {"experiments": {"logs": [{"file": "chirp-hanging.csv", "signal": "chirp",
                                       "role": "fit"}], "folder": "1-experiments"},
             "identify": {"folder": "2-identify"},
-            "design": {"candidates": [{"Q": [35, 0.1, 350, 0.1], "R": 0.02, "feasible": True,
-                                       "passed": 10, "scenarios": 12,
-                                       "median_max_abs_x": 0.25}],
-                       "chosen": 0, "folder": "3-design"},
+            "design": {"candidates": [
+                {"name": "LQR Q=[35, 0.1, 350, 0.1], R=0.02", "feasible": True,
+                 "passed": 10, "scenarios": 12, "median_max_abs_x": 0.25,
+                 "margins": {"disk_alpha": 0.5}},
+                {"name": "robust recipe trained on the fit", "feasible": False,
+                 "how": "did not reach its threshold in 300 episodes", "margins": None}],
+                "chosen": 0, "folder": "3-design"},
             "certify": cert, "deploy": dep}
 
 
@@ -273,6 +302,7 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
     page = path.read_text()
     assert path.name == "commission.html" and (tmp_path / "6-report" / "scenarios.png").is_file()
     assert "P(5/5) = 0.75" in page and "&lt;b&gt;" in page and "<script" not in page
+    assert "robust recipe trained on the fit" in page and "300 episodes" in page
     assert ("survived 5/5" in page and "first time right" in page) if deployed else \
         "Not deployed" in page
 
@@ -282,13 +312,17 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
 
 @pytest.mark.slow
 def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
+    # the recipe's training cut short: a candidate that is not made, and says why
     cfg = CommissionConfig(design_scenarios=2, scenarios=20, threshold=0.05,
-                           candidates=DEFAULT_CANDIDATES[:2])
+                           candidates=DEFAULT_CANDIDATES[:2], recipes=("robust",),
+                           train_episodes=200)
     out = tmp_path / "c"
     res = run_mod.commission("virtual:unknown:77", out, cfg, progress=False,
                              log=lambda _l: None)
     assert res["certify"]["runs"] == 100 and 0.0 <= res["certify"]["p_hat"] <= 1.0
     assert res["deploy"]["deployed"] and res["deploy"]["runs"] == 5
+    trained = res["design"]["candidates"][-1]
+    assert not trained["feasible"] and "did not reach its threshold" in trained["how"]
     page = (out / "commission.html").read_text()
     assert "unknown:77" in page
     # the hidden rig stays hidden: no file holds its truth

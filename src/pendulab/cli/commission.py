@@ -45,6 +45,9 @@ def commission_cmd(
         "--scenarios", help="Plants drawn from the fit for the certification (each runs "
                             "the 5-run protocol; at least 20).")] = 24,
     seed: Annotated[int, typer.Option("--seed", help="Seed of every draw.")] = 0,
+    train: Annotated[str, typer.Option(
+        "--train", help="Training recipes whose controllers, trained on the fitted plant, "
+                        "join the LQR candidates (comma-separated: robust), or none.")] = "none",
     deploy: Annotated[bool, typer.Option(
         "--deploy/--no-deploy", help="Run the certified controller on the board.")] = True,
     yes: Annotated[bool, typer.Option(
@@ -62,8 +65,10 @@ def commission_cmd(
     from pendulab.commission.run import commission
     from pendulab.rig.config import load_rig
 
+    recipes = () if train.strip().lower() == "none" else \
+        tuple(r.strip() for r in train.split(","))
     cfg = CommissionConfig(threshold=parse_threshold(threshold), scenarios=scenarios,
-                           seed=seed, deploy=deploy)
+                           seed=seed, deploy=deploy, recipes=recipes)
     results = commission(board, out, cfg, nominal=load_params(params), rig=load_rig(rig),
                          redo=tuple(redo or ()), progress=progress,
                          ask=(lambda _q: True) if yes else _ask,

@@ -20,6 +20,7 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 from pendulab.errors import PendulabError
+from pendulab.train.config import PRESETS
 
 __all__ = ["DEFAULT_CANDIDATES", "PROTOCOL_TAPS", "STEPS", "CommissionConfig",
            "parse_threshold"]
@@ -35,7 +36,10 @@ PROTOCOL_TAPS = "10:+14deg,25:-14deg"
 #: pendulab's default (Quanser's) and cheaper voltage, which catches a tapped pendulum
 #: harder, with a little less cart travel on the development rigs (unknown:0-11); heavier
 #: weights on the cart's position did not reduce its travel there, and R below 0.005
-#: leaves no disk margin in the rig's loop (docs/commission.md).
+#: leaves no disk margin in the rig's loop (docs/commission.md). The ``robust`` recipe
+#: trained on the fitted plant (``recipes``) passed 0 of 12 design scenarios on the
+#: development rigs unknown:3 and unknown:44, where these passed up to 3 and 12 of 12 (its
+#: cart travels to the watchdog after a tap), for a minute of training: so not by default.
 DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float, float], ...] = (
     (35.0, 0.1, 350.0, 0.1, 0.02),
     (35.0, 0.1, 350.0, 0.1, 0.01),
@@ -57,7 +61,9 @@ class CommissionConfig:
 
     ``chirp_amplitude`` (m) and ``swing_angle`` (rad): the hanging identification
     experiments; ``fit``: the parameters (and extras) identified; ``design_scenarios`` and
-    ``scenarios``: plants drawn from the fit for the choice among ``candidates`` and for
+    ``scenarios``: plants drawn from the fit for the choice among ``candidates`` (LQR
+    weights) and the controllers of ``recipes`` (training presets, trained on the fitted
+    plant for at most ``train_episodes`` episodes with the fit's uncertainty randomized) and for
     the certification (each runs the 5-run protocol, so the certification is
     ``5 scenarios`` protocol runs, at least 100); ``threshold``: the least predicted
     probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
@@ -70,6 +76,8 @@ class CommissionConfig:
     swing_angle: float = math.radians(20.0)
     fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c", "l_p")
     candidates: tuple[tuple[float, float, float, float, float], ...] = DEFAULT_CANDIDATES
+    recipes: tuple[str, ...] = ()     # off: see DEFAULT_CANDIDATES
+    train_episodes: int = 10_000
     runs: int = 5
     duration: float = 40.0
     taps: str = PROTOCOL_TAPS
@@ -98,6 +106,9 @@ class CommissionConfig:
                 raise out_of_range(_WHERE, "candidates", list(q),
                                    "5 finite LQR weights each, (q_x, q_x_dot, q_alpha, "
                                    "q_alpha_dot) >= 0 and R > 0")
+        for r in self.recipes:
+            check_choice(_WHERE, "recipes", r, PRESETS)
+        check_integer(_WHERE, "train_episodes", self.train_episodes, low=100, high=1_000_000)
         if self.scenarios * self.runs < 100:
             raise PendulabError(f"{_WHERE}: scenarios x runs = {self.scenarios * self.runs} "
                                 "is out of range: allowed at least 100 protocol runs")
@@ -111,8 +122,8 @@ class CommissionConfig:
         d = asdict(self)
         keys = {"experiments": ("chirp_amplitude", "swing_angle"),
                 "identify": ("fit",),
-                "design": ("candidates", "design_scenarios", "seed", "runs", "duration",
-                           "taps"),
+                "design": ("candidates", "recipes", "train_episodes", "design_scenarios",
+                           "seed", "runs", "duration", "taps"),
                 "certify": ("scenarios", "seed", "runs", "duration", "taps", "threshold"),
                 "deploy": ("seed", "runs", "duration", "taps", "deploy"),
                 "report": ()}[step]

@@ -117,15 +117,22 @@ def _design_section(results: Mapping[str, Any], runs: int) -> str:
     rows = []
     for k, c in enumerate(des["candidates"]):
         m = c.get("margins") or {}
-        rows.append([str(c["Q"]), c["R"], "yes" if k == des.get("chosen") else "",
-                     _num(m.get("disk_alpha"), ".3g"),
-                     f"{c['passed']}/{c['scenarios']}" if c.get("feasible")
-                     else "too little margin", _num(c.get("median_max_abs_x"), ".3f")])
+        if c.get("feasible"):
+            judged = f"{c['passed']}/{c['scenarios']}"
+        elif m:
+            judged = "too little margin"
+        else:
+            judged = c.get("how", "not made")
+        rows.append([c.get("name", f"LQR Q={c.get('Q')}, R={c.get('R')}"),
+                     "yes" if k == des.get("chosen") else "", _num(m.get("disk_alpha"), ".3g"),
+                     judged, _num(c.get("median_max_abs_x"), ".3f")])
     note = f"<p>{_e(des['skipped'])}.</p>" if "skipped" in des else ""
-    return (head + "<p>LQR candidates on the fitted plant; those with a disk margin of at "
-            "least 0.2 in the rig's loop run through the protocol "
-            f"({runs} runs) on the same design scenarios drawn from the fit.</p>"
-            + _table(["Q", "R", "chosen", "disk margin", f"scenarios {runs}/{runs}",
+    return (head + "<p>Candidates: LQR weights designed on the fitted plant, and the "
+            "training recipes' controllers trained on it with the fit's uncertainty "
+            "randomized; those with a disk margin of at least 0.2 in the rig's loop run "
+            f"through the protocol ({runs} runs) on the same design scenarios drawn from the "
+            "fit.</p>"
+            + _table(["candidate", "chosen", "disk margin", f"scenarios {runs}/{runs}",
                       "median max |x| [m]"], rows) + note)
 
 

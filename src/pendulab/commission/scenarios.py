@@ -55,6 +55,7 @@ __all__ = [
     "Scenario",
     "draw_scenarios",
     "protocol_config",
+    "training_randomization",
 ]
 
 #: The first word of the scenarios' seeds ("com" in ASCII), apart from every other stream.
@@ -145,6 +146,29 @@ def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
             value *= PENDULUM_COUNT
         effects[r.key] = value
     return Scenario(offsets, coulomb, effects)
+
+
+def training_randomization(fit: FitSummary, box: Mapping[str, tuple[float, float]]
+                           ) -> dict[str, list[float]]:
+    r"""What the fit knows as a training run's ``randomize`` table around ``fit.params``
+    (:class:`pendulab.train.config.TrainConfig`: relative ``[low, high]``,
+    :math:`p = \hat p (1 + \delta)`): a fitted parameter over its cluster-robust 95 %
+    interval, :math:`\delta \in [p_{lo} / \hat p - 1, p_{hi} / \hat p - 1]` (within the
+    training's bounds, -0.95 and :data:`MAX_FACTOR` - 1), every other parameter over the
+    plausible box except those a fitted one stands for, as :func:`draw_scenarios` draws
+    them. The unmodelled effects are not in the training model; the design and the
+    certification judge them."""
+    fixed = {a for name in fit.intervals for a in ABSORBED.get(name, ())}
+    out: dict[str, list[float]] = {}
+    for name in NAMES:
+        value = float(getattr(fit.params, name))
+        if name in fit.intervals:
+            lo, hi = fit.intervals[name]
+            out[name] = [min(max(lo / value - 1.0, -0.95), 0.0),
+                         max(min(hi / value - 1.0, MAX_FACTOR - 1.0), 0.0)]
+        elif name not in fixed and name in box and box[name] != (0.0, 0.0):
+            out[name] = [float(box[name][0]), float(box[name][1])]
+    return out
 
 
 def draw_scenarios(fit: FitSummary, nominal: Params, box: Mapping[str, tuple[float, float]],

@@ -5,8 +5,9 @@ into its own folder and returns its JSON result (``docs/commission.md``).
    to validate (voltage and travel limits of the rig file enforced);
 2. :func:`identify`: :func:`pendulab.sysid.run.identify` with Coulomb friction and the
    motor gain, the held-out validation and the adequacy check;
-3. :func:`design`: the LQR candidates on the fitted plant, each run through the protocol
-   on scenarios drawn from the fit (:mod:`.scenarios`), the best kept;
+3. :func:`design`: the LQR candidates designed on the fitted plant and the recipes'
+   controllers trained on it with the fit's uncertainty randomized, each run through the
+   protocol on scenarios drawn from the fit (:mod:`.scenarios`), the best kept;
 4. :func:`certify`: the kept controller's margins on the fitted plant and the protocol
    on fresh scenarios: the predicted probability of 5/5 with its Clopper-Pearson
    interval, and the decision;
@@ -36,6 +37,7 @@ from pendulab.commission.scenarios import (
     Scenario,
     draw_scenarios,
     protocol_config,
+    training_randomization,
 )
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
@@ -204,7 +206,7 @@ def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepCont
     return out
 
 
-def _candidate(fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
+def _lqr(fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
     from pendulab import lqr
 
     try:
@@ -213,10 +215,53 @@ def _candidate(fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
         return None
 
 
+def _trained(fit: FitSummary, recipe: str, ctx: StepContext) -> tuple[Policy | None, str]:
+    """``recipe`` trained on the fitted plant with the fit's uncertainty randomized
+    (:func:`.scenarios.training_randomization`), seed ``config.seed``, in
+    ``3-design/train-RECIPE``; ``None`` and why where it does not converge."""
+    import pendulab.train as T
+    from pendulab.params import NAMES
+
+    cfg = ctx.config
+    tc = T.preset(recipe).replace(
+        params={n: float(getattr(fit.params, n)) for n in NAMES},
+        randomize=training_randomization(fit, ctx.box), seeds=(cfg.seed,),
+        max_episodes=cfg.train_episodes)
+    task = ctx.progress.add(f"train {recipe}", total=cfg.train_episodes)
+
+    def shown(info: Any) -> bool:
+        ctx.progress.update(task, int(info.episodes[0]),
+                            f"return {float(info.running_mean[0]):.0f}")
+        return True
+
+    res = T.train(tc, ctx.dir / f"train-{recipe}", callback=shown)
+    seed = res.seeds[0]
+    if seed.policy is None:
+        return None, (f"did not reach its threshold in {seed.episodes} episodes "
+                      f"(mean return {seed.running_mean})")
+    return Policy.load(seed.policy), f"converged in {seed.converged_at} episodes"
+
+
+def _candidates(fit: FitSummary, ctx: StepContext
+                ) -> list[tuple[dict[str, Any], Callable[[], tuple[Policy | None, str]]]]:
+    """Each candidate's description and how to make it (trained ones only when judged)."""
+    out = []
+    for q in ctx.config.candidates:
+        out.append(({"kind": "lqr", "name": f"LQR Q={list(q[:4])}, R={q[4]}",
+                     "Q": list(q[:4]), "R": q[4]},
+                    lambda q=q: (_lqr(fit, q), "designed")))
+    for recipe in ctx.config.recipes:
+        out.append(({"kind": "trained", "name": f"{recipe} recipe trained on the fit",
+                     "recipe": recipe},
+                    lambda recipe=recipe: _trained(fit, recipe, ctx)))
+    return out
+
+
 def design(ctx: StepContext) -> dict[str, Any]:
-    """Every LQR candidate on the fitted plant, judged on the design scenarios; the one
-    that passes most of them 5/5 (then: the smallest typical cart excursion) is kept as
-    ``controller.json``."""
+    """Every candidate (the LQR weights and the training recipes) on the fitted plant,
+    judged on the design scenarios; of those with a disk margin of
+    :data:`MIN_DISK_MARGIN` in the rig's loop, the one that passes most of them 5/5
+    (then: the smallest typical cart excursion) is kept as ``controller.json``."""
     cfg = ctx.config
     if not ctx.results["identify"]["converged"]:
         return {"skipped": ctx.results["identify"]["why"]}
@@ -224,29 +269,29 @@ def design(ctx: StepContext) -> dict[str, Any]:
     scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.design_scenarios, cfg.seed,
                                DESIGN)
     rows, best, best_score = [], None, None
-    for k, q in enumerate(cfg.candidates):
-        policy = _candidate(fit, q)
+    made = _candidates(fit, ctx)
+    for k, (row, make) in enumerate(made):
+        policy, how = make()
         margins = None if policy is None else loop_margins(policy, fit.params)
+        row = {**row, "how": how, "margins": margins}
         if policy is None or not margins["stable"] or \
                 (margins["disk_alpha"] or 0.0) < MIN_DISK_MARGIN:
-            rows.append({"Q": list(q[:4]), "R": q[4], "feasible": False, "margins": margins})
+            rows.append({**row, "feasible": False})
             continue
-        judged = judge_scenarios(policy, scenarios, ctx, f"design {k + 1}/{len(cfg.candidates)}")
+        judged = judge_scenarios(policy, scenarios, ctx, f"design {k + 1}/{len(made)}")
         passed = sum(r["survived"] == cfg.runs for r in judged)
         x_typ = float(np.median([r["max_abs_x"] for r in judged]))
-        rows.append({"Q": list(q[:4]), "R": q[4], "feasible": True, "margins": margins,
-                     "passed": passed,
-                     "scenarios": len(judged), "median_max_abs_x": x_typ,
+        rows.append({**row, "feasible": True, "passed": passed, "scenarios": len(judged),
+                     "median_max_abs_x": x_typ,
                      "runs_survived": sum(r["survived"] for r in judged)})
         score = (passed, -x_typ)
         if best_score is None or score > best_score:
             best, best_score = (k, policy), score
     if best is None:
-        return {"skipped": f"no LQR candidate has a disk margin of {MIN_DISK_MARGIN} in the "
+        return {"skipped": f"no candidate has a disk margin of {MIN_DISK_MARGIN} in the "
                            "rig's loop on the fitted plant", "candidates": rows}
     best[1].save(ctx.dir / "controller.json")
-    q = cfg.candidates[best[0]]
-    return {"candidates": rows, "chosen": best[0], "Q": list(q[:4]), "R": q[4],
+    return {"candidates": rows, "chosen": best[0], "name": rows[best[0]]["name"],
             "controller": "controller.json"}
 
 
