@@ -14,6 +14,12 @@ Baselines, judged the same way: the LQR designed on the paper's table; the LQR (
 weights) designed on commissioning's fitted plant; the paper recipe and the robust recipe
 trained once on the table (REINFORCE, seed 0, the lab model) without identification.
 
+Two diagnostics read the rig's truth after its commissioning has finished (never an
+input to it): the LQR candidates of commissioning (``DEFAULT_CANDIDATES``) designed on the
+rig's true parameters, judged the same way: ``lqr-truth`` the default weights, ``truth-any``
+whether any candidate passes 5/5 (what the LQR family could do with the parameters known
+exactly; the unmodelled effects stay unknown to it).
+
 The rigs and the judging seed are fixed here and in docs/commission.md; never change them
 to make a number pass. Prints a line per rig and the totals with 95 % Clopper-Pearson
 intervals; ``--json FILE`` writes everything.
@@ -43,6 +49,7 @@ from _common import load_note
 from pendulab import lqr
 from pendulab._internal.io import atomic_write_text as write_atomic
 from pendulab.commission import CommissionConfig, commission
+from pendulab.commission.config import DEFAULT_CANDIDATES
 from pendulab.controllers import Policy
 from pendulab.params import Params
 from pendulab.stats import clopper_pearson
@@ -63,6 +70,17 @@ def judge(controller: Policy, seed: int) -> int:
                                       "taps": parse_taps(TAPS), "tap_calibration": "energy",
                                       "start": "hand-raise"})
     return int(run_lab(controller, cfg).survived)
+
+
+def truth_judged(seed: int) -> dict[str, int]:
+    """The diagnostics: every LQR candidate designed on the rig's true parameters, judged."""
+    from pendulab.virtual_lab.unknown import unknown_sections
+
+    nominal = Params()
+    offsets = unknown_sections(seed)["plant"]["param_offset"]
+    truth = nominal.replace(**{k: getattr(nominal, k) * (1.0 + v) for k, v in offsets.items()})
+    runs = [judge(lqr.design("lab", truth, Q=q[:4], R=q[4]), seed) for q in DEFAULT_CANDIDATES]
+    return {"lqr-truth": runs[0], "truth-any": 5 if max(runs) == 5 else max(runs)}
 
 
 def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
@@ -123,8 +141,13 @@ def main(argv: list[str] | None = None) -> int:
             kept = work / f"rig-{seed}" / "bench.json"
             if args.out is not None and kept.is_file():
                 rec = json.loads(kept.read_text())
+                if "truth" not in rec:          # kept by an earlier version of this script
+                    rec["truth"] = truth_judged(seed)
+                    write_atomic(kept, json.dumps(rec, indent=1, default=float))
                 rows.append(rec)
-                print(f"  unknown:{seed}: kept from {kept}", flush=True)
+                print(f"  unknown:{seed}: kept from {kept}; LQR on the truth "
+                      f"{rec['truth']['lqr-truth']}/5, any candidate "
+                      f"{rec['truth']['truth-any']}/5", flush=True)
                 continue
             rec = commission_rig(seed, work / f"rig-{seed}")
             certified, lqr_fit = rec.pop("controller"), rec.pop("lqr_fit")
@@ -133,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, policy in table.items():
                 base[name] = judge(policy, seed) if policy is not None else 0
             rec.update(survived=survived, right=rec["deployed"] and survived == 5,
-                       baselines=base)
+                       baselines=base, truth=truth_judged(seed))
             rows.append(rec)
             write_atomic(kept, json.dumps(rec, indent=1, default=float))
             print(f"  unknown:{seed}: {rec['wall_s']:.0f} s, P(5/5) {rec['p_hat']:.2f}, "
@@ -144,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
     right = sum(r["right"] for r in rows)
     refused = [r for r in rows if not r["deployed"]]
     brier = statistics.fmean((r["p_hat"] - (r["survived"] == 5)) ** 2 for r in rows)
+    deployed_fail = sum(r["deployed"] and r["survived"] < 5 for r in rows)
+    print(f"decisions: deployed and survived {right}, deployed and failed {deployed_fail}, "
+          f"refused where the certified controller survives "
+          f"{sum(r['survived'] == 5 for r in refused)}, refused where it fails "
+          f"{sum(r['survived'] < 5 for r in refused)}")
     print(f"commission: first time right {_rate(right, n)}; refused {len(refused)} "
           f"(of which the certified controller would have failed: "
           f"{sum(r['survived'] < 5 for r in refused)}); Brier score {brier:.3f}; wall time "
@@ -154,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
         k = sum(r["baselines"][name] == 5 for r in rows)
         best_baseline = max(best_baseline, k)
         print(f"  baseline {name:13s} first time right {_rate(k, n)}")
+    for name in ("lqr-truth", "truth-any"):
+        print(f"  diagnostic {name:11s} 5/5 on "
+              f"{_rate(sum(r['truth'][name] == 5 for r in rows), n)}")
     if args.json:
         write_atomic(args.json, json.dumps(rows, indent=1, default=float))
     # issue 24's targets: 95 % first time right, more often than every baseline, and one

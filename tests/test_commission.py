@@ -335,3 +335,61 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
                                log=lines.append)
     assert [ln.endswith("reused") for ln in lines] == [True] * 5 + [False]
     assert again["certify"]["p_hat"] == res["certify"]["p_hat"]
+
+
+# -- identification that runs off ------------------------------------------------------
+
+
+def test_a_parameter_that_runs_off_is_fixed_and_the_others_refitted(tmp_path, monkeypatch):
+    import pendulab.runlog
+    import pendulab.sysid.report
+    import pendulab.sysid.run as sysid_run
+    from pendulab._internal.progress import ProgressRows
+    from pendulab.commission.steps import StepContext, identify
+
+    calls = []
+
+    class Fitted:
+        converged, adequacy = True, None
+
+        def __init__(self, names):
+            self.names = tuple(names)
+
+        def get(self, name):
+            return 1.0
+
+    def fake_fit(train, names, **_kw):
+        calls.append(list(names))
+        for gone in ("B_p", "l_p"):
+            if gone in names:
+                raise sysid_run.RunOffError(f"identify: {gone} ran off toward infinity", gone)
+        return Fitted(names)
+
+    monkeypatch.setattr(sysid_run, "identify", fake_fit)
+    monkeypatch.setattr(pendulab.sysid.report, "write_fit", lambda res, folder: None)
+    monkeypatch.setattr(pendulab.runlog, "read_log", lambda path: None)
+    results = {"experiments": {"folder": "1-experiments", "logs": [
+        {"file": "a.csv", "role": "fit"}, {"file": "b.csv", "role": "validation"}]}}
+    ctx = StepContext(tmp_path, tmp_path, "virtual:unknown:7", CommissionConfig(), Params(),
+                      BOX, None, results, lambda _q: False, ProgressRows(False))
+    res = identify(ctx)
+    assert calls == [["B_c", "B_p", "K_t", "F_c", "l_p"], ["B_c", "K_t", "F_c", "l_p"],
+                     ["B_c", "K_t", "F_c"]]
+    assert res["converged"] and list(res["fitted"]) == ["B_c", "K_t", "F_c"]
+    assert [d["name"] for d in res["dropped"]] == ["B_p", "l_p"]
+    assert res["warnings"][0].startswith("B_p is not fitted: identify: B_p ran off")
+    # nothing left to fit: a refusal with the reason, not an error
+    ctx = StepContext(tmp_path, tmp_path, "virtual:unknown:7",
+                      CommissionConfig(fit=("B_p",)), Params(), BOX, None, results,
+                      lambda _q: False, ProgressRows(False))
+    res = identify(ctx)
+    assert not res["converged"] and "every parameter ran off" in res["why"]
+
+
+def test_a_run_off_error_crosses_processes_whole():
+    import pickle
+
+    from pendulab.sysid.run import RunOffError
+
+    err = pickle.loads(pickle.dumps(RunOffError("identify: B_p ran off", "B_p")))
+    assert isinstance(err, PendulabError) and err.name == "B_p" and "ran off" in str(err)

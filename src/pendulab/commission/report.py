@@ -90,23 +90,26 @@ def _fit_section(out: Path, results: Mapping[str, Any]) -> str:
 
     ident = results["identify"]
     folder = out / ident["folder"]
-    doc = json.loads((folder / "fit.json").read_text())
+    path = folder / "fit.json"
+    doc = json.loads(path.read_text()) if path.is_file() else {"fitted": {}}
     rows = []
     for name, r in doc["fitted"].items():
-        lo, hi = r["ci95"]
-        wide = r.get("ci95_widened")
-        rows.append([name, _num(r["value"]), _num(r["nominal"]), r["unit"],
-                     f"[{_num(lo)}, {_num(hi)}]",
-                     "" if wide is None else f"[{_num(wide[0])}, {_num(wide[1])}]"])
+        cells = [name, _num(r["value"]), _num(r["nominal"]), r["unit"]]
+        for key in ("ci95", "ci95_robust", "ci95_widened"):
+            v = r.get(key)
+            cells.append("" if v is None else f"[{_num(v[0])}, {_num(v[1])}]")
+        rows.append(cells)
+    dropped = [f"{d['name']} is not fitted (fixed at its nominal value, drawn from the "
+               f"plausible box): {d['why']}" for d in ident.get("dropped", [])]
     warn = "".join(f'<p class="warn">{_e(w)}</p>'
-                   for w in (doc.get("adequacy") or {}).get("warnings", []))
+                   for w in dropped + (doc.get("adequacy") or {}).get("warnings", []))
     figs = "".join(_img(out, f"{folder.name}/{p.name}", p.stem)
                    for p in sorted(folder.glob("*.png")))
     if not ident.get("converged", True):
         warn = f'<p class="warn">{_e(ident["why"])}</p>' + warn
     return ("<h2>2. Identification</h2>" + _table(
-        ["parameter", "fitted", "nominal", "unit", "95 %", "95 % widened"], rows)
-        + warn + figs)
+        ["parameter", "fitted", "nominal", "unit", "95 %", "95 % robust (the scenarios')",
+         "95 % widened"], rows) + warn + figs)
 
 
 def _design_section(results: Mapping[str, Any], runs: int) -> str:

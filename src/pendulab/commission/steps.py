@@ -152,6 +152,7 @@ def identify(ctx: StepContext) -> dict[str, Any]:
     """The fit (``fit.json``, ``params.toml``, ``fit.md``, figures)."""
     from pendulab.runlog import read_log
     from pendulab.sysid.report import write_fit
+    from pendulab.sysid.run import RunOffError
     from pendulab.sysid.run import identify as fit
 
     folder = ctx.path("experiments")
@@ -163,17 +164,32 @@ def identify(ctx: StepContext) -> dict[str, Any]:
     def show(stage: str, k: int, cost: float) -> None:
         ctx.progress.update(task, min(k, 100), f"{stage}: cost {cost:.4g}")
 
-    res = fit(train, list(ctx.config.fit), nominal=ctx.nominal, validation=check,
-              bootstrap=0, seed=ctx.config.seed, callback=show)
+    names, dropped = list(ctx.config.fit), []
+    while True:
+        try:
+            res = fit(train, names, nominal=ctx.nominal, validation=check, bootstrap=0,
+                      seed=ctx.config.seed, callback=show)
+            break
+        except RunOffError as err:
+            # as the error advises: fix it at its nominal value, where the scenarios draw
+            # it from the plausible box
+            dropped.append({"name": err.name, "why": str(err)})
+            names.remove(err.name)
+            if not names:
+                return {"converged": False, "dropped": dropped, "fitted": {},
+                        "why": f"every parameter ran off ({dropped[-1]['why']})",
+                        "adequate": None, "warnings": [], "inflation": None,
+                        "nrmse_validation": None}
     write_fit(res, ctx.dir)
     ad = res.adequacy
-    return {"converged": bool(res.converged),
+    warnings = [f"{d['name']} is not fitted: {d['why']}" for d in dropped]
+    return {"converged": bool(res.converged), "dropped": dropped,
             "why": None if res.converged else
             "the identification did not converge (a solve stopped at its iteration "
             "limit): the model does not fit this rig (see 2-identify/fit.md)",
             "fitted": {n: res.get(n) for n in res.names},
             "adequate": None if ad is None else bool(ad.adequate),
-            "warnings": [] if ad is None else list(ad.warnings),
+            "warnings": warnings + ([] if ad is None else list(ad.warnings)),
             "inflation": None if ad is None else float(ad.inflation),
             "nrmse_validation": None if ad is None else ad.nrmse_validation}
 

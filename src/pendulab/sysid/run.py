@@ -49,8 +49,8 @@ from pendulab.sysid.problem import (
     with_weights,
 )
 
-__all__ = ["JACOBIAN_COPIES", "ChannelStats", "FitResult", "candidates", "fit_bytes", "identify",
-           "prediction_error"]
+__all__ = ["JACOBIAN_COPIES", "ChannelStats", "FitResult", "RunOffError", "candidates",
+           "fit_bytes", "identify", "prediction_error"]
 
 
 @dataclass(frozen=True)
@@ -236,15 +236,27 @@ def _bootstrap(prob: Problem, sol: Solution, runs: int, seed: int) -> np.ndarray
 RUN_OFF = math.log(1e6)
 
 
+class RunOffError(PendulabError):
+    """A fitted parameter ran off toward 0 or infinity (:attr:`name`): the logs do not
+    determine it within the model, so it has no value and no interval."""
+
+    def __init__(self, message: str, name: str) -> None:
+        super().__init__(message)
+        self.name = name
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:      # across processes, too
+        return (type(self), (str(self), self.name))
+
+
 def _check_run_off(names: Sequence[str], phi: np.ndarray) -> None:
     """A parameter that ran off toward 0 or infinity has no interval: one line saying so."""
     for name, v in zip(names, phi, strict=True):
         if not abs(v) <= RUN_OFF:
             way = "0" if v < 0 else "infinity"
-            raise PendulabError(
+            raise RunOffError(
                 f"identify: {name} ran off toward {way} (a factor exp({v:.3g}) on its start): "
                 "the model does not explain the logs; fix it (--fix), add the cart's Coulomb "
-                "friction (F_c), or record an experiment that moves the cart more")
+                "friction (F_c), or record an experiment that moves the cart more", name)
 
 
 def _estimate(p: Params) -> Params:
