@@ -87,13 +87,12 @@ def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
     """The recipe's controller trained on the table (seed 0), and its training time."""
     import pendulab.train as T
 
-    t0 = time.perf_counter()
     run = folder / recipe
     res = (T.resume(run) if (run / "config.toml").is_file()     # an interrupted benchmark
            else T.train(T.preset(recipe).replace(seeds=(0,)), run))
     seed = res.seeds[0]
     policy = Policy.load(seed.policy) if seed.policy is not None else None
-    return policy, time.perf_counter() - t0
+    return policy, float(seed.wall_time_s or 0.0)
 
 
 def commission_rig(seed: int, out: Path) -> dict:

@@ -153,7 +153,39 @@ def test_an_exception_in_the_policy_writes_zero_volts_last(fake_hil, tmp_path):
     with pytest.raises(RuntimeError, match="policy bug"):
         run_rig(failing, backend, load_rig(), tmp_path, duration=2.0)
     _writes_zero_last(fake_hil.instances[0])
-    assert len(read_log(tmp_path / "rig.csv").t) == 199  # the rows before, on disk
+    # the rows before it are on disk (the warm-up's two calls come before the loop)
+    assert len(read_log(tmp_path / "rig.csv").t) == 197
+
+
+def test_nothing_compiles_after_the_board_is_armed(fake_hil, tmp_path, monkeypatch):
+    import jax
+
+    import pendulab.rig.loop as loop_mod
+    from pendulab.controllers import random_mlp
+
+    # a network shape no other test compiles: without the warm-up, its first engaged
+    # period would compile it (seconds of 0 V right after the pendulum is let go)
+    policy = random_mlp(jax.random.key(3), sizes=(4, 7, 1))
+    counts = []
+    real = loop_mod._compiled
+
+    def counted():
+        counts.append(real())
+        return counts[-1]
+
+    monkeypatch.setattr(loop_mod, "_compiled", counted)
+    backend = open_backend("q2_usb:0", load_rig(), duration=0.5)
+    result = run_rig(policy, backend, load_rig(), tmp_path, duration=0.5)
+    assert result.compiled_in_loop == 0 and result.rows > 0
+    assert counts[0] <= counts[1] == counts[2] == counts[-1]  # the warm-up compiled it
+
+
+def test_a_policy_that_is_not_finite_at_rest_is_not_armed(fake_hil, tmp_path):
+    backend = open_backend("q2_usb:0", load_rig(), duration=0.5)
+    with pytest.raises(PendulabError, match=r"^rig: the policy gives nan V at the upright "
+                       "rest state: the board is not armed$"):
+        run_rig(lambda s: float("nan"), backend, load_rig(), tmp_path, duration=0.5)
+    assert not fake_hil.instances        # never opened
 
 
 def test_ctrl_c_writes_zero_volts_last_and_keeps_the_log(fake_hil, tmp_path, capsys):
@@ -178,7 +210,8 @@ def test_sigterm_writes_zero_volts_last(fake_hil, tmp_path):
     before = signal.getsignal(signal.SIGTERM)
     backend = open_backend("q2_usb:0", load_rig(), duration=2.0)
     result = run_rig(terminated_midway, backend, load_rig(), tmp_path, duration=2.0)
-    assert result.reason == "terminated" and 99 <= result.rows <= 101
+    # the 100th call, two of them the warm-up's before the loop
+    assert result.reason == "terminated" and 97 <= result.rows <= 99
     assert signal.getsignal(signal.SIGTERM) is before
     _writes_zero_last(fake_hil.instances[0])
 

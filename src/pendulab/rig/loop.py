@@ -25,6 +25,11 @@ freely); the track limit and the clamp hold as for balancing.
 
 :func:`motor_guard` writes 0 V on every way out (the end, the watchdog, an exception in
 the policy, Ctrl-C, SIGTERM) before the board is closed.
+
+Before the board is armed, :func:`warm_up` runs every function of a period twice on
+representative inputs, so nothing compiles inside the loop (the first engaged period
+used to hold 0 V for the seconds the policy took to compile); ``rig.json``'s
+``compiled_in_loop`` counts what compiled after arming all the same (0 expected).
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ import numpy as np
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.validate import check_positive
 from pendulab.controllers import Policy
+from pendulab.errors import PendulabError
 from pendulab.rig.backend import Backend
 from pendulab.rig.config import RigConfig
 from pendulab.rig.logfile import LogWriter
@@ -55,7 +61,7 @@ from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, wa
 from pendulab.simulation import steps_in
 
 __all__ = ["REASONS", "TRIP_CODES", "Excitation", "Marks", "RigResult", "Terminated",
-           "motor_guard", "run_rig"]
+           "motor_guard", "run_rig", "warm_up"]
 
 #: How a run ends.
 REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "not-engaged",
@@ -75,7 +81,9 @@ class RigResult:
     (s after the first sample; None: never), the engaged time ``duration`` (s), the
     ``log`` and ``summary`` files, ``dry_run``, and the loop timing measured between
     successive samples (``period_max`` s, ``period_p99`` s, ``missed``: periods over 1.5
-    T; on the virtual backend these measure the computer, not a clock)."""
+    T; on the virtual backend these measure the computer, not a clock), and
+    ``compiled_in_loop``: programs compiled after the board was armed (0: the warm-up
+    before it compiled everything the periods run)."""
 
     reason: str
     rows: int
@@ -87,6 +95,7 @@ class RigResult:
     period_max: float
     period_p99: float
     missed: int
+    compiled_in_loop: int = 0
 
     @property
     def survived(self) -> bool:
@@ -165,6 +174,33 @@ _filter_step = jax.jit(filter_step)
 _apply_policy = jax.jit(lambda policy, s: policy(s))
 
 
+def _compiled() -> int:
+    """Programs compiled so far for the period's functions (grows when one compiles)."""
+    return _filter_step._cache_size() + _apply_policy._cache_size()
+
+
+def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
+    """Run every function of a period on representative inputs before the board is
+    armed, twice; refuse to arm where the second round still compiles.
+
+    The first call of a jitted function compiles it: in the first engaged period that
+    was seconds of 0 V right after the pendulum was let go (issue 25). The estimator's
+    state is not touched (the filter runs on a copy of the shape it will have)."""
+    y = np.zeros(2)
+    w = jnp.asarray(y[:, None] * filter_rest_state(est.filt, 1.0)[None])
+    for round_ in range(2):
+        before = _compiled()
+        _, v = _filter_step(w, jnp.asarray(y), *est.arrays)
+        u = act(np.array([y[0], float(np.asarray(v)[0]), y[1], float(np.asarray(v)[1])]))
+        if round_ == 1 and _compiled() != before:
+            raise PendulabError("rig: the period's functions still compile after the warm-up "
+                                "(the policy's input or output changes type between "
+                                "calls): the board is not armed")
+        if not math.isfinite(u):
+            raise PendulabError(f"rig: the policy gives {u} V at the upright rest state: "
+                                "the board is not armed")
+
+
 def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
     """The policy as state (4,) -> volts: a :class:`Policy` compiled, else called as is."""
     if isinstance(policy, Policy):
@@ -236,12 +272,11 @@ class Marks:
         return (1 if scheduled else 0), scheduled
 
 
-def _loop(backend: Backend, rig: RigConfig, act: Callable, log: LogWriter, n: int,
-          dry_run: bool, state: dict, timing: _Timing, marks: Marks,
+def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log: LogWriter,
+          n: int, dry_run: bool, state: dict, timing: _Timing, marks: Marks,
           excitation: Excitation | None = None) -> None:
     """The periods (module docstring) until the duration, a trip or a timeout."""
     T = 1.0 / backend.rate
-    est = _Estimator(backend, rig)
     engage = rig.engage_angle + 0.5 * backend.resolutions[1]
     hanging = excitation is not None and excitation.mounting == "hanging"
     extra = np.zeros(0) if excitation is None else np.asarray(excitation.volts, float)
@@ -341,11 +376,14 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error"}
     timing = _Timing()
     act = _policy_fn(policy)
+    est = _Estimator(backend, rig)
+    warm_up(act, est)               # before the board is armed: nothing compiles after
+    state["compiled"] = _compiled()
     log_path, summary = out / "rig.csv", out / "rig.json"
     try:
         with LogWriter(log_path, meta) as log, motor_guard(backend):
-            _loop(backend, rig, act, log, n, dry_run, state, timing, Marks(taps, T, keys),
-                  excitation)
+            _loop(backend, rig, act, est, log, n, dry_run, state, timing,
+                  Marks(taps, T, keys), excitation)
     except KeyboardInterrupt:
         state["reason"] = "interrupted"
     except Terminated:
@@ -355,7 +393,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         k_e = state["engaged_k"]
         result = RigResult(state["reason"], state["rows"], None if k_e is None else k_e * T,
                            state["rows"] * T, str(log_path), str(summary), dry_run, pmax,
-                           p99, missed)
+                           p99, missed, _compiled() - state["compiled"])
         atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
                                               indent=2) + "\n")
     return result

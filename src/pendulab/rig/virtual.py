@@ -138,29 +138,36 @@ class VirtualBackend:
         self._seen = np.zeros(2)
 
     def open(self) -> None:
-        """Put the plant at the run's initial state (the lab's protocol start)."""
+        """Put the plant at the run's initial state (the lab's protocol start), its period
+        compiled first (a real board has no program to compile: the loop's timing starts
+        from the first sample, not the simulator's compilation)."""
         self.z = tuple(jnp.asarray(v) for v in self.z0)
         self.k, self.stopped, self._held, self._prev = -1, False, 0.0, 0.0
+        self._period(0)                       # compiled, result dropped
         self._play = float(self.z0[0])
         self._fifo = [0.0] * self.config.loop.delay
+
+    def _period(self, k: int) -> tuple[tuple, bool]:
+        """The plant's state after one controller period from sample ``k`` with the held
+        voltage, and whether it stopped: the lab kernel's own plant period (a step at a
+        track end or non-finite keeps the last finite state and stops the plant)."""
+        V: Any = jnp.asarray(self._held)
+        if self._effects:
+            late = self._late[k] if k < len(self._late) else 0.0
+            V = (V, jnp.asarray(self._prev), jnp.asarray(late), self._inputs)
+        elif self._friction:
+            pl = self.config.plant
+            V = (V, jnp.asarray(pl.coulomb_friction), jnp.asarray(pl.friction_smoothing))
+        z, status, _ = _plant_period(
+            self.z, V, jnp.asarray(0), jnp.asarray(jnp.nan), k, self.true_params,
+            {"track": jnp.asarray(self.config.safety.track_limit)}, s=self._static)
+        return z, bool(status != 0)
 
     def wait(self) -> None:
         """Advance to the next sample: the plant runs one controller period with the
         held voltage (nothing before the first sample)."""
         if self.k >= 0 and not self.stopped:
-            V: Any = jnp.asarray(self._held)
-            if self._effects:
-                late = self._late[self.k] if self.k < len(self._late) else 0.0
-                V = (V, jnp.asarray(self._prev), jnp.asarray(late), self._inputs)
-            elif self._friction:
-                pl = self.config.plant
-                V = (V, jnp.asarray(pl.coulomb_friction), jnp.asarray(pl.friction_smoothing))
-            # the lab kernel's own plant period: a step at a track end or non-finite
-            # keeps the last finite state and stops the plant
-            self.z, status, _ = _plant_period(
-                self.z, V, jnp.asarray(0), jnp.asarray(jnp.nan), self.k, self.true_params,
-                {"track": jnp.asarray(self.config.safety.track_limit)}, s=self._static)
-            self.stopped = bool(status != 0)
+            self.z, self.stopped = self._period(self.k)
             self._prev = self._held
         self.k += 1
         # as the lab's period: the tap lands before the sample, on a plant still running
