@@ -350,3 +350,28 @@ def test_experiment_options_are_checked_in_one_line(tmp_path, capsys):
         code = main(["rig", "--board", "virtual:quanser-ip02", "--out", str(tmp_path), *args])
         err = capsys.readouterr().err
         assert code == 2 and err.count("\n") == 1 and text in err, (args, err)
+
+
+def test_two_runs_on_one_folder_are_refused_in_one_line(tmp_path, capsys):
+    import subprocess
+    import time
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, os, sys, time\n"
+        f"fd = os.open({str(out / '.pendulab.lock')!r}, os.O_RDWR | os.O_CREAT)\n"
+        "fcntl.flock(fd, fcntl.LOCK_EX); os.write(fd, b'pid 1 (test)')\n"
+        "print('held', flush=True); time.sleep(60)\n")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        t0 = time.perf_counter()
+        code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr",
+                     "--duration", "1", "--out", str(out)])
+        err = capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1, err
+        assert "another pendulab rig run is using this folder" in err
+        assert not (out / "rig.csv").exists() and time.perf_counter() - t0 < 30
+    finally:
+        holder.kill()
+        holder.wait()

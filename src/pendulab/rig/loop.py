@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pendulab._internal.io import atomic_write_text
+from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_positive
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
@@ -380,10 +381,19 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     warm_up(act, est)               # before the board is armed: nothing compiles after
     state["compiled"] = _compiled()
     log_path, summary = out / "rig.csv", out / "rig.json"
+    with RunLock(out, "rig run"):      # two runs on one folder would interleave rig.csv
+        return _run_locked(backend, rig, act, est, log_path, summary, meta, n, dry_run,
+                           state, timing, Marks(taps, T, keys), excitation)
+
+
+def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator,
+                log_path: Path, summary: Path, meta: dict, n: int, dry_run: bool,
+                state: dict, timing: _Timing, marks: Marks,
+                excitation: Excitation | None) -> RigResult:
+    T = 1.0 / backend.rate
     try:
         with LogWriter(log_path, meta) as log, motor_guard(backend):
-            _loop(backend, rig, act, est, log, n, dry_run, state, timing,
-                  Marks(taps, T, keys), excitation)
+            _loop(backend, rig, act, est, log, n, dry_run, state, timing, marks, excitation)
     except KeyboardInterrupt:
         state["reason"] = "interrupted"
     except Terminated:
