@@ -205,6 +205,17 @@ def test_a_damaged_file_redoes_its_step_and_those_after_it(tmp_path, steps):
     fake_steps.clear()
     _commission(tmp_path)
     assert fake_steps == list(STEPS[1:])
+    # an edited result (a value, or NaN) is not reused either: the step is redone
+    for value in ("12345", "NaN"):
+        path = tmp_path / "4-certify" / "step.json"
+        rec = json.loads(path.read_text())
+        text = path.read_text().replace(f'"value": {rec["result"]["value"]}',
+                                        f'"value": {value}', 1)
+        assert text != path.read_text()
+        path.write_text(text)
+        fake_steps.clear()
+        _commission(tmp_path)
+        assert fake_steps == ["certify", "deploy", "report"]
 
 
 def test_an_interrupted_commissioning_resumes_where_it_stopped(tmp_path, steps):

@@ -253,6 +253,25 @@ def test_the_report_has_contents_and_labelled_tables(study):
     assert height > width and width <= 1600, (height, width)
 
 
+def _first_float_set(doc, value):
+    """``doc`` with its first float (depth first) replaced by ``value``."""
+    done = []
+
+    def walk(v):
+        if isinstance(v, float) and not done:
+            done.append(v)
+            return value
+        if isinstance(v, dict):
+            return {k: walk(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [walk(x) for x in v]
+        return v
+
+    out = walk(doc)
+    assert done, "no float in the result"
+    return out
+
+
 def test_a_damaged_file_is_named_with_the_redo_that_repairs_it(study, tmp_path, capsys):
     src, _, _ = study
     run = tmp_path / "copy"
@@ -286,6 +305,16 @@ def test_a_damaged_file_is_named_with_the_redo_that_repairs_it(study, tmp_path, 
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/9] DGSM rankings"]
     with pytest.raises(PendulabError, match="redo = 'trian' is out of range"):
         run_study(run, cfg, redo=["trian"])
+    # a stage's result.json is checked too: an edited value, or NaN, is never reported
+    result = run / "roa" / "result.json"
+    good = result.read_text()
+    for value in (0.926, float("nan")):
+        result.write_text(json.dumps(_first_float_set(json.loads(good), value)))
+        with pytest.raises(PendulabError, match=r"reproduce: roa/result.json is missing or "
+                           r"changed since the roa stage wrote it .*--redo roa"):
+            run_study(run, cfg, log=lambda _: None)
+    result.write_text(good)
+    run_study(run, cfg, log=lambda _: None)
 
 
 def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):

@@ -19,7 +19,8 @@ from pendulab._internal.imports import closure, import_graph
 from pendulab.errors import PendulabError
 
 __all__ = ["BOOKKEEPING", "PACKAGE_ROOT", "check_finite", "code_digest", "damaged_files",
-           "file_digests", "finite_or_none", "json_default", "read_json"]
+           "file_digests", "finite_or_none", "json_default", "read_json", "result_digest",
+           "result_intact"]
 
 #: The source folder of the installed pendulab package (what the keys hash).
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
@@ -109,6 +110,26 @@ def check_finite(value: Any, where: str) -> None:
     elif isinstance(value, list | tuple):
         for i, v in enumerate(value):
             check_finite(v, f"{where}[{i}]")
+
+
+def result_digest(result: Any) -> str:
+    """The sha256 of a stage's result as canonical JSON (sorted keys, no NaN): stored
+    beside the result when the stage finishes, checked before the result is reused."""
+    text = json.dumps(result, sort_keys=True, allow_nan=False, default=json_default)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def result_intact(result: Any, digest: Any) -> bool:
+    """Whether ``result`` (read back from disk) is the one the stage finished with: its
+    digest matches and every float in it is finite (a damaged or edited value, NaN
+    included, is not)."""
+    if not isinstance(digest, str):
+        return False
+    try:
+        check_finite(result, "result")
+        return result_digest(result) == digest
+    except (PendulabError, ValueError, TypeError):
+        return False
 
 
 def finite_or_none(x: Any) -> float | None:

@@ -32,6 +32,8 @@ from pendulab._internal.stagefiles import (
     file_digests,
     json_default,
     read_json,
+    result_digest,
+    result_intact,
 )
 from pendulab._internal.validate import check_choice
 from pendulab._internal.version import VERSION
@@ -77,15 +79,17 @@ def _reusable(folder: Path, key: str) -> dict[str, Any] | None:
     rec = read_json(folder / "step.json")
     if not isinstance(rec, dict) or rec.get("format") != STEP_FORMAT or rec.get("key") != key:
         return None
-    if damaged_files(folder, rec.get("digests", {})):
+    if damaged_files(folder, rec.get("digests", {})) or \
+            not result_intact(rec.get("result"), rec.get("result_digest")):
         return None
     return rec.get("result")
 
 
 def _finish(folder: Path, key: str, result: dict[str, Any], seconds: float) -> None:
     check_finite(result, folder.name)
+    result = json.loads(json.dumps(result, default=json_default, allow_nan=False))
     rec = {"format": STEP_FORMAT, "key": key, "seconds": seconds, "result": result,
-           "digests": file_digests(folder)}
+           "result_digest": result_digest(result), "digests": file_digests(folder)}
     atomic_write_text(folder / "step.json",
                       json.dumps(rec, indent=1, default=json_default, allow_nan=False))
 

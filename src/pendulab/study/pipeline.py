@@ -41,6 +41,7 @@ from typing import Any
 
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.lock import RunLock
+from pendulab._internal.stagefiles import result_digest, result_intact
 from pendulab._internal.validate import check_choice
 from pendulab.errors import PendulabError
 from pendulab.study.config import FORMAT, PRESETS, StudyConfig
@@ -110,6 +111,8 @@ def _reused(stage: Stage, d: Path, key: str) -> dict[str, Any] | None:
             shutil.rmtree(d)  # inputs changed: nothing in it is valid any more
         return None
     bad = damaged_files(d, meta.get("files", {}))
+    if not result_intact(done, meta.get("result")):
+        bad = ["result.json", *bad]
     if bad:
         more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
         raise PendulabError(
@@ -155,7 +158,8 @@ def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None,
         result["wall_s"] = wall
         atomic_write_text(d / "result.json", json.dumps(result, indent=1) + "\n")
         atomic_write_text(d / "stage.json", json.dumps(
-            {"key": key, "status": "done", "wall_s": wall, "files": file_digests(d)},
+            {"key": key, "status": "done", "wall_s": wall, "files": file_digests(d),
+             "result": result_digest(result)},
             indent=1) + "\n")
         results[stage.name] = result
         log(f"{head}: done in {wall:.1f} s")
