@@ -192,6 +192,8 @@ def test_saturated_origin_and_bad_arguments_are_one_line():
     (["--delay", "-1"], "delay = -1 is out of range"),
     (["--delay", "101"], "delay = 101 is out of range: allowed an integer in [0, 100]"),
     (["--rate", "0", "--discrete"], "rate = 0 is out of range"),
+    # issue 26, item 9: a period of 1e300 s overflowed the hold (LinAlgError traceback)
+    (["--rate", "1e-300", "--discrete"], "rate = 1e-300 is out of range: allowed [1, 100000]"),
     (["--model", "nope"], "nope"),
     (["--preset", "nope"], "--preset = 'nope' is out of range"),
     (["--controller", "constant:12"], "saturated"),

@@ -306,6 +306,22 @@ def test_the_rig_file_is_checked_and_its_signs_are_undone(tmp_path):
     bad.write_text("[encoders]\nalpha_sign = 2\n")
     with pytest.raises(PendulabError, match="alpha_sign = 2 is out of range: allowed 1 or -1"):
         load_rig(bad)
+    # every limit is bounded by the rig (issue 26, items 10 and 19): a watchdog beyond the
+    # track never trips, a filter above Nyquist is no filter
+    for text, message in [
+        ("[safety]\nx_limit = 1e300\n", "x_limit = 1e+300 is out of range: allowed (0, 0.4] m"),
+        ("[safety]\nengage_timeout = 1e9\n", "engage_timeout = 1e+09 is out of range"),
+        ("[loop]\nrate = 1e-300\n", "rate = 1e-300 is out of range: allowed [1, 1000] Hz"),
+        ("[encoders]\nx_resolution = 1.0\n", "x_resolution = 1 is out of range"),
+        ("[filter]\ncutoff_hz = 400\n",
+         "[filter]: cutoff_hz = 400 is out of range: allowed (0, 250) Hz: below half the "
+         "[loop] rate 500 Hz (Nyquist)"),
+        ("[filter]\ndamping = nan\n", "damping = nan is out of range"),
+    ]:
+        bad.write_text(text)
+        with pytest.raises(PendulabError) as err:
+            load_rig(bad)
+        assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
     good = tmp_path / "rig.toml"
     good.write_text("[encoders]\nx_sign = -1\nalpha_sign = -1\n")
     rig = load_rig(good)

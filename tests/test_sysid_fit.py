@@ -137,6 +137,13 @@ def test_a_fit_that_does_not_converge_exits_3_without_params(logs, tmp_path, cap
     (["--fix", "m_q"], "--fix = 'm_q' is out of range"),
     (["--fit", "B_c", "--fix", "B_c"], "leave no parameter to fit"),
     (["--segment", "0.001"], "--segment = 0.001 is out of range"),
+    # issue 26, items 3-5: no traceback, and refused before the fit
+    (["--segment", "nan"], "--segment = nan is out of range"),
+    (["--segment", "inf"], "--segment = inf is out of range"),
+    (["--segment", "1e300"], "--segment = 1e+300 is out of range"),
+    (["--bootstrap", "2", "--seed", "-1"], "--seed = -1 is out of range"),
+    (["--bootstrap", "1000000000"], "--bootstrap = 1000000000 is out of range: allowed an "
+                                    "integer in [0, 1000]"),
     (["--bootstrap", "-1"], "--bootstrap = -1 is out of range"),
     (["--bootstrap", "1"], "--bootstrap = 1 is out of range: allowed 0 (none) or >= 2"),
     (["--max-iterations", "0"], "--max-iterations = 0 is out of range"),

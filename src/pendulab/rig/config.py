@@ -43,10 +43,23 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 
-__all__ = ["DAC_LIMIT", "SECTIONS", "RigConfig", "load_rig"]
+__all__ = ["BOUNDS", "DAC_LIMIT", "SECTIONS", "TRACK_HALF", "RigConfig", "load_rig"]
 
 #: The board's analog output range (V), Q2-USB and Q8-USB alike.
 DAC_LIMIT = 10.0
+
+#: Half the IP02's track (0.814 m of travel): a cart watchdog beyond it never trips.
+TRACK_HALF = 0.4
+
+#: The allowed range of every bounded number of a rig file: (low, high, unit), low open.
+#: Each bound is physical: the track, a quarter turn of the pendulum, a board's clock.
+BOUNDS: dict[str, tuple[float, float, str]] = {
+    "x_resolution": (0.0, 1e-3, "m"), "alpha_resolution": (0.0, 0.1, "rad"),
+    "gain": (0.0, 100.0, ""), "rate": (1.0, 1000.0, "Hz"), "cutoff_hz": (0.0, 500.0, "Hz"),
+    "damping": (0.0, 10.0, ""), "x_limit": (0.0, TRACK_HALF, "m"),
+    "alpha_limit": (0.0, math.pi / 2, "rad"), "engage_angle": (0.0, math.pi / 2, "rad"),
+    "engage_timeout": (0.0, 3600.0, "s"), "voltage_limit": (0.0, 1000.0, "V"),
+}
 
 #: Rig-file section -> its keys (the :class:`RigConfig` field names).
 SECTIONS = {
@@ -95,6 +108,10 @@ class RigConfig:
             for key in keys:
                 out[key] = _check(where, key, getattr(self, key))
         cfg = dataclasses.replace(self, **out)
+        if cfg.cutoff_hz >= cfg.rate / 2:
+            raise out_of_range(f"{self.source} [filter]", "cutoff_hz", cfg.cutoff_hz,
+                               f"(0, {cfg.rate / 2:g}) Hz: below half the [loop] rate "
+                               f"{cfg.rate:g} Hz (Nyquist)")
         if cfg.voltage_limit / cfg.gain > DAC_LIMIT * (1 + 1e-12):
             raise out_of_range(f"{self.source} [safety]", "voltage_limit", cfg.voltage_limit,
                                f"(0, {DAC_LIMIT * cfg.gain:g}] V: the DAC's +/-{DAC_LIMIT:g} V "
@@ -111,11 +128,10 @@ def _check(where: str, key: str, value: Any) -> Any:
         if sign not in (1, -1):
             raise out_of_range(where, key, value, "1 or -1")
         return sign
-    if key == "rate":
-        return check_number(where, key, value, low=0.0, high=1000.0, low_open=True, unit="Hz")
-    if key == "alpha_limit" or key == "engage_angle":
-        return check_number(where, key, value, low=0.0, high=math.pi / 2, low_open=True,
-                            unit="rad")
+    if key in BOUNDS:
+        low, high, unit = BOUNDS[key]
+        return check_number(where, key, value, low=low, high=high, low_open=low == 0.0,
+                            unit=unit or None)
     return check_positive(where, key, value)
 
 

@@ -43,6 +43,10 @@ __all__ = ["MAX_CONTROLLERS", "MAX_MARGIN_DELAY", "MAX_RATE", "PLANTS", "Control
 MAX_MARGIN_DELAY = 100
 #: Highest control rate (Hz) of a discrete variant.
 MAX_RATE = 100_000.0
+#: Lowest: the upright pendulum's unstable pole is near 6 rad/s, so a loop slower than 1 Hz
+#: holds its voltage longer than the pendulum takes to fall; periods of hours overflow the
+#: zero-order hold's matrix exponential.
+MIN_RATE = 1.0
 #: Most controllers in one call.
 MAX_CONTROLLERS = 64
 #: Discrete plants: the exact ZOH of the linearization, or the lab integrator's period map.
@@ -86,7 +90,7 @@ def loop_variants(K, model, params: Params | None, config, *, discrete: bool = F
         return loops
     cfg = load_config(config)
     hz = cfg.loop.rate if rate is None else check_number(
-        "margins", "rate", rate, low=0.0, high=MAX_RATE, low_open=True, unit="Hz")
+        "margins", "rate", rate, low=MIN_RATE, high=MAX_RATE, unit="Hz")
     T = 1.0 / hz
     phi = None
     if plant == "lab":

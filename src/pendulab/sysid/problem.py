@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
 
-from pendulab._internal.validate import check_choice, out_of_range
+from pendulab._internal.validate import check_choice, check_number, out_of_range
 from pendulab.errors import PendulabError
 from pendulab.integrators import INTEGRATORS
 from pendulab.models import Model, get_model, with_coulomb_friction
@@ -245,8 +245,13 @@ def build_problem(logs: Sequence[RunLog], names: Sequence[str], nominal: Params 
         raise PendulabError(f"{where}: the logs have different sample rates "
                             f"({', '.join(f'{r:g}' for r in rates)} Hz); fit them separately")
     T = 1.0 / rates[0]
-    if segment is not None and not round(segment / T) >= 2:
-        raise out_of_range(where, "--segment", segment, f">= {2 * T:g} s (two samples)")
+    if segment is not None:
+        # at most the longest log: a longer segment is that log in one piece
+        longest = max(len(log.t) for log in logs) * T
+        check_number(where, "--segment", segment, low=2 * T, high=max(longest, 2 * T),
+                     unit="s")
+        if not round(segment / T) >= 2:
+            raise out_of_range(where, "--segment", segment, f">= {2 * T:g} s (two samples)")
     # each log's own length: short segments cost precision (more initial states to
     # estimate, and a bias of order 1 / length that more segments do not remove), so a
     # hanging log keeps its 2 s beside an upright one (stacked, the shorter are padded)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pendulab._internal.budget import check_memory
-from pendulab._internal.validate import check_choice, check_integer, out_of_range
+from pendulab._internal.validate import check_choice, check_integer, check_seed, out_of_range
 from pendulab.errors import PendulabError, warn
 from pendulab.params import NAMES, Params
 from pendulab.runlog import RunLog
@@ -248,6 +248,10 @@ class RunOffError(PendulabError):
         return (type(self), (str(self), self.name))
 
 
+#: The most bootstrap refits ``identify`` takes (each is a whole solve).
+MAX_BOOTSTRAP = 1000
+
+
 def _check_run_off(names: Sequence[str], phi: np.ndarray) -> None:
     """A parameter that ran off toward 0 or infinity has no interval: one line saying so."""
     for name, v in zip(names, phi, strict=True):
@@ -304,7 +308,9 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
     """
     nominal = Params() if nominal is None else nominal
     max_iterations = check_integer("identify", "--max-iterations", max_iterations, low=1)
-    bootstrap = check_integer("identify", "--bootstrap", bootstrap, low=0)
+    # each refit is a whole solve (a second or more): a thousand is a long afternoon
+    bootstrap = check_integer("identify", "--bootstrap", bootstrap, low=0, high=MAX_BOOTSTRAP)
+    seed = check_seed("identify", seed, "--seed")
     if bootstrap == 1:  # one refit has no spread
         raise out_of_range("identify", "--bootstrap", 1, "0 (none) or >= 2 refits")
     names = candidates(fit, fix, nominal)
