@@ -157,8 +157,11 @@ def test_a_comparison_resumes_and_judges_each_unit_once(tiny, tmp_path):
     again = compare(cfg, out)                                   # nothing left to judge
     assert len(tiny) == 4 and again.aggregate["table"] == res.aggregate["table"]
     with open(out / "results.csv") as f:
+        header = next(csv.reader(f))
+        f.seek(0)
         rows = list(csv.DictReader(f))
     assert [r["unit"] for r in rows] == list(units)
+    assert len(header) == len(set(header)), header      # reached_threshold once (issue 26)
     data = json.loads((out / "results.json").read_text())
     assert data["aggregate"]["poi"]["energy_survived"]["tiny > lqr"]["strata"] == ["lab"]
     report = (out / "report.md").read_text()

@@ -75,10 +75,12 @@ def _est(e: dict[str, Any]) -> str:
 
 # -- results.csv -----------------------------------------------------------------------------
 def csv_text(result: CompareResult) -> str:
-    """One row per unit: its columns, then every metric (NaN empty)."""
-    metrics = list(result.aggregate["metrics"])
+    """One row per unit: its columns, then every metric (NaN empty); a metric that is
+    also a unit column (``reached_threshold``) is written once, as the unit's."""
+    metrics = [k for k in result.aggregate["metrics"] if k not in _UNIT_COLUMNS]
     extra = sorted({k for u in result.units for k, v in u["metrics"].items()
-                    if k not in metrics and isinstance(v, int | float)})
+                    if k not in metrics and k not in _UNIT_COLUMNS
+                    and isinstance(v, int | float)})
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([*_UNIT_COLUMNS, *metrics, *extra])
