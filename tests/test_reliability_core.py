@@ -59,6 +59,31 @@ def test_every_model_refuses_a_state_without_four_components(name):
                                rtol=1e-12)
 
 
+@pytest.mark.parametrize(("z", "match"), [
+    (jnp.zeros(3), r"^Policy: z.shape = \(3,\) is out of range: allowed \(\.\.\., 4\)"),
+    (np.zeros((2, 5)), r"^Policy: z.shape = \(2, 5\) is out of range"),
+    ("abcd", r"^Policy: z.shape = \(\) is out of range"),
+    (np.array(list("abcd")), r"^Policy: z.dtype = <U1 is out of range: allowed real numbers"),
+])
+def test_a_policy_refuses_a_state_of_the_wrong_shape_in_one_line(z, match):
+    K = pl.lqr.design("lab")
+    with pytest.raises(PendulabError, match=match):
+        K(z)
+    with pytest.raises(PendulabError, match=match):     # compiled, too: at trace time
+        jax.jit(K.__call__)(jnp.asarray(z)) if not isinstance(z, str) and \
+            np.asarray(z).dtype.kind == "f" else K(z)
+    # a plain list is a state like any other (issue 27)
+    assert float(K([0.01, -0.02, 0.05, 0.1])) == pytest.approx(float(K(jnp.array(
+        [0.01, -0.02, 0.05, 0.1]))))
+
+
+def test_control_step_refuses_a_state_without_four_components_in_one_line():
+    with pytest.raises(PendulabError, match=r"^control_step: z = 'tuple of 3' is out of range"):
+        control_step(get_model("lab"), zero(), Params(), (0.0, 0.0, 0.0))
+    with pytest.raises(PendulabError, match=r"^control_step: z = 'ArrayImpl' is out of range"):
+        control_step(get_model("lab"), zero(), Params(), jnp.zeros(4))
+
+
 def test_models_refuse_shapes_that_do_not_broadcast_and_bad_params():
     with pytest.raises(PendulabError, match=r"^lab: shapes do not broadcast: z \(4,\)"):
         pl.lab(Z0, np.ones(3), pl.params.stack([Params(), Params()]))

@@ -212,7 +212,15 @@ class Policy:
         return h[..., 0]
 
     def __call__(self, z: Any, xp=jnp) -> Any:
-        """Voltage for state(s) z of shape (..., 4)."""
+        """Voltage for state(s) z of shape (..., 4) (an array, or a plain list)."""
+        shape = np.shape(z)          # the static shape: no cost once compiled
+        if len(shape) == 0 or shape[-1] != 4:
+            raise out_of_range("Policy", "z.shape", shape,
+                               "(..., 4): the last axis is x, x_dot, alpha, alpha_dot")
+        if not hasattr(z, "dtype"):
+            z = xp.asarray(z, dtype=float)
+        if np.dtype(z.dtype).kind in "OSUb":
+            raise out_of_range("Policy", "z.dtype", z.dtype, "real numbers")
         return saturate(self.output_scale * self.net(z, xp), self.voltage_limit, xp)
 
     def scalar(self, z: Sequence[float]) -> float:

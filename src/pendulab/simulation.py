@@ -81,6 +81,10 @@ def control_step(model: Model, controller: Callable[[Any], Any], params: Params,
         raise PendulabError(f"control_step: controller: expected a callable z (..., 4) -> V "
                             f"(e.g. a Policy), got {type(controller).__name__}")
     params = as_params(params, "control_step")
+    if not isinstance(z, tuple | list) or len(z) != 4:
+        raise out_of_range("control_step", "z", f"{type(z).__name__} of {len(z)}"
+                           if isinstance(z, tuple | list) else type(z).__name__,
+                           "a state (x, x_dot, alpha, alpha_dot): 4 components")
     V = saturate(controller(xp.stack(z, axis=-1)), voltage_limit, xp)
     z, states = integrate_held(model, params, z, V, h=h, substeps=substeps,
                                integrator=integrator, xp=xp)
