@@ -215,7 +215,7 @@ def test_an_oversized_file_is_refused_before_reading(tmp_path):
     with pytest.raises(PendulabError, match=r"big.json: size = 50 MB is out of range: "
                                             r"allowed at most 50 MB"):
         C.Policy.load(big)
-    with pytest.raises(PendulabError, match="cannot read"):
+    with pytest.raises(PendulabError, match="is a folder, not a file"):
         C.Policy.load(tmp_path)  # a folder
 
 

@@ -222,7 +222,7 @@ def test_a_full_disk_on_a_final_output_leaves_no_summary(config, tmp_path, monke
                           "1,000,000 plant steps of h = 0.01 s)"),
     (("--duration", 10, "--h", 1e-6), "--duration = 10 is out of range: allowed [1, 1] s"),
     # under a memory limit (PENDULAB_MEMORY_BYTES), the estimate and the flag to change
-    (("--samples", 10**9, "memory=1e10"), "roa: --samples = 1000000000 needs about 1.6e+02 GB of "
+    (("--samples", 10**9, "memory=1e10"), "roa: --samples = 1000000000 needs about 160 GB of "
                                           "memory, this machine has 10 GB free: lower "
                                           "--samples"),
     (("--samples", 10_000, "--chunk-size", 10_000, "memory=1e6"),
@@ -247,7 +247,7 @@ def test_a_study_that_does_not_fit_the_disk_is_refused(capsys, tmp_path, monkeyp
                        "--out", tmp_path / "out")
     assert code == 2, err
     assert err == (f"pendulab: error: roa: --samples = 10000 needs about 1.7 MB of disk at "
-                   f"{tmp_path / 'out'}, this machine has 5e+02 kB free: lower --samples or "
+                   f"{tmp_path / 'out'}, this machine has 500 kB free: lower --samples or "
                    "free space\n")
 
 

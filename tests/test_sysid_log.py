@@ -99,6 +99,9 @@ HEAD = "t,x,alpha,V\n"
     ("# just a comment\n" + HEAD, "line 1: a comment line must be '# key: value'"),
     ("# notes: only metadata\n", "no header row"),
     (HEAD + "0,0,0,0\n", "at least 2 rows"),
+    # blank lines between rows count, as an editor counts them (issue 26, item 17)
+    (HEAD + "0,0,0,0\n\n\n0.01,0,nan,0\n", "row 5, column alpha: 'nan' is out of range"),
+    (HEAD + "0,0,0,0\n\n0.01,0,0,0\n\n0.01,0,0,0\n", "row 6, column t: 0.01 s is not after"),
 ])
 def test_bad_logs_are_one_line(tmp_path, text, message):
     path = tmp_path / "bad.csv"
@@ -115,6 +118,46 @@ def test_unreadable_files_are_one_line(tmp_path):
     (tmp_path / "bin.csv").write_bytes(b"t,x\n\xff\xfe")
     with pytest.raises(PendulabError, match=r"not a text file \(byte 4"):
         read_log(tmp_path / "bin.csv")
+
+
+def test_a_byte_order_mark_is_accepted(tmp_path):
+    path = tmp_path / "bom.csv"
+    path.write_bytes("\ufeff".encode() + (HEAD + "0,0,0,0\n0.01,0.5,0,0\n").encode())
+    assert read_log(path).x[1] == 0.5
+
+
+def test_endless_and_oversized_files_are_refused_from_the_cap(tmp_path, monkeypatch):
+    import os
+
+    import pendulab.runlog as runlog_mod
+    from pendulab._internal import io as io_mod
+    from pendulab.params import read_toml_params
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    pid = os.fork()
+    if pid == 0:                       # a writer that never stops, as `yes > fifo`
+        try:
+            with open(fifo, "wb") as f:
+                while True:
+                    f.write(b"y\n" * 4096)
+        finally:
+            os._exit(0)
+    try:
+        monkeypatch.setattr(runlog_mod, "MAX_LOG_BYTES", 2**16)
+        with pytest.raises(PendulabError, match=r"fifo: size = more than 66 kB is out of range: "
+                           r"allowed at most 66 kB \(a pendulab.log/1 CSV file\)"):
+            read_log(fifo)
+    finally:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+    big = tmp_path / "big.toml"
+    big.write_bytes(b"#" * (io_mod.MAX_TOML_BYTES + 1))
+    with pytest.raises(PendulabError, match=r"size = [\d.]+ MB is out of range: allowed at "
+                       r"most [\d.]+ MB \(a TOML file\)"):
+        read_toml_params(big)
+    with pytest.raises(PendulabError, match="is a folder, not a file"):
+        read_log(tmp_path)
 
 
 def test_write_refuses_non_finite_and_ragged_columns(tmp_path):

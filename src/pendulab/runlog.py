@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from pendulab._internal.io import atomic_write_text
+from pendulab._internal.io import atomic_write_text, read_bounded
 from pendulab.errors import PendulabError
 
 __all__ = ["COLUMNS", "EXTRA_COLUMNS", "FORMAT", "MAX_LOG_BYTES", "METADATA", "MOUNTINGS",
@@ -52,9 +52,11 @@ METADATA = {"format": FORMAT, "rate_hz": "a number > 0 (Hz)",
                              "the motor)",
             "notes": "free text"}
 MOUNTINGS = ("upright", "hanging")
-#: A log is read whole; 500 Hz for an hour of the eleven columns the virtual lab writes is
-#: about 450 MB.
-MAX_LOG_BYTES = 512 * 2**20
+#: A log is read whole, at about 13 bytes of memory per byte of CSV while it is parsed
+#: (issue 26 measured a 308 MB log at 4 GB and 300 s); 64 MiB is about 8 minutes at 500 Hz
+#: of the eleven columns the virtual lab writes (an identification experiment is 30 s),
+#: about 0.9 GB and a minute at most. Cut a longer recording into several logs.
+MAX_LOG_BYTES = 64 * 2**20
 _REQUIRED = ("t", "V")
 _OPTIONAL = ("x_dot", "alpha_dot")
 #: The optional columns kept in :attr:`RunLog.extra`, in the order :func:`write_log`
@@ -183,12 +185,14 @@ def _columns(header: list[str], where: str) -> dict[str, str]:
     return {n: n for n in names}
 
 
-def _numbers(rows: list[list[str]], names: list[str], where: str, first_row: int
+def _numbers(rows: list[list[str]], names: list[str], where: str, line: list[int]
              ) -> np.ndarray:
+    """The table as numbers; ``line[r]``: row ``r``'s line number in the file (an
+    editor's, counting comments and blank lines), which every error names."""
     out = np.empty((len(rows), len(names)))
     for r, row in enumerate(rows):
         if len(row) != len(names):
-            raise PendulabError(f"{where}: row {first_row + r}: {len(row)} values, the "
+            raise PendulabError(f"{where}: row {line[r]}: {len(row)} values, the "
                                 f"header has {len(names)}")
         for c, cell in enumerate(row):
             try:
@@ -196,26 +200,26 @@ def _numbers(rows: list[list[str]], names: list[str], where: str, first_row: int
             except ValueError:
                 v = math.nan
             if not math.isfinite(v):
-                raise PendulabError(f"{where}: row {first_row + r}, column {names[c]}: "
+                raise PendulabError(f"{where}: row {line[r]}, column {names[c]}: "
                                     f"{cell.strip()!r} is out of range: allowed a finite "
                                     "number")
             out[r, c] = v
     return out
 
 
-def _check_time(t: np.ndarray, meta: dict[str, Any], where: str, first_row: int) -> None:
+def _check_time(t: np.ndarray, meta: dict[str, Any], where: str, line: list[int]) -> None:
     dt = np.diff(t)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         k = int(bad[0]) + 1
-        raise PendulabError(f"{where}: row {first_row + k}, column t: {t[k]:g} s is not "
+        raise PendulabError(f"{where}: row {line[k]}, column t: {t[k]:g} s is not "
                             f"after the row before ({t[k - 1]:g} s): time must increase")
     step = 1.0 / meta["rate_hz"] if "rate_hz" in meta else float(np.median(dt))
     off = np.flatnonzero(np.abs(dt - step) > RATE_TOLERANCE * step)
     if off.size:
         k = int(off[0]) + 1
         raise PendulabError(
-            f"{where}: row {first_row + k}, column t: the interval {dt[k - 1]:g} s differs "
+            f"{where}: row {line[k]}, column t: the interval {dt[k - 1]:g} s differs "
             f"from the sample period {step:g} s by more than {RATE_TOLERANCE:.0%}: an "
             "inconsistent rate (a gap or a wrong rate_hz)")
 
@@ -235,27 +239,26 @@ def read_log(path: str | Path) -> RunLog:
     """
     path = Path(path)
     where = f"log {path}"
+    # a device or a FIFO is read up to the cap, never to its (possibly endless) end
+    raw = read_bounded(path, where, MAX_LOG_BYTES, "a pendulab.log/1 CSV file")
     try:
-        if path.stat().st_size > MAX_LOG_BYTES:
-            raise PendulabError(f"{where}: larger than {MAX_LOG_BYTES // 2**20} MB")
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise PendulabError(f"{where}: not found") from None
+        text = raw.decode("utf-8").removeprefix("\ufeff")   # a BOM from a spreadsheet
     except UnicodeDecodeError as err:
         raise PendulabError(f"{where}: not a text file (byte {err.start} is not UTF-8)"
                             ) from None
-    except OSError as err:
-        raise PendulabError(f"{where}: unreadable ({err.strerror or err})") from None
     meta, lines, header_line = _split(text, where)
     table = list(csv.reader(lines))
     names = [h.strip() for h in table[0]]
     _columns(table[0], where)
-    rows = [r for r in table[1:] if any(c.strip() for c in r)]
+    kept = [(header_line + 1 + k, r) for k, r in enumerate(table[1:])
+            if any(c.strip() for c in r)]
+    line = [n for n, _ in kept]
+    rows = [r for _, r in kept]
     if len(rows) < 2:
         raise PendulabError(f"{where}: at least 2 rows of samples are needed")
-    data = _numbers(rows, names, where, header_line + 1)
+    data = _numbers(rows, names, where, line)
     col = {n: data[:, i] for i, n in enumerate(names)}
-    _check_time(col["t"], meta, where, header_line + 1)
+    _check_time(col["t"], meta, where, line)
     for base in ("x", "alpha"):
         if f"{base}_counts" in col:
             key = f"{base}_resolution"

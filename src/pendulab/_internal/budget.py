@@ -41,10 +41,12 @@ MEMORY_FRACTION = 0.5
 
 
 def human_bytes(n: float) -> str:
-    """``3.2 TB``, ``512 MB``: decimal units, two significant figures."""
+    """``3.2 TB``, ``540 MB``: decimal units, two significant figures (whole numbers from
+    100 up, never ``5.4e+02``)."""
     for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
         if n >= size:
-            return f"{n / size:.2g} {unit}"
+            v = n / size
+            return f"{float(f'{v:.2g}'):.0f} {unit}" if v >= 100 else f"{v:.2g} {unit}"
     return f"{int(n)} B"
 
 

@@ -26,7 +26,12 @@ import numpy as np
 
 from pendulab.errors import PendulabError
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "npz_bytes", "read_npz", "read_toml"]
+__all__ = ["MAX_TOML_BYTES", "atomic_write_bytes", "atomic_write_text", "npz_bytes",
+           "read_bounded", "read_npz", "read_toml"]
+
+#: The largest TOML file pendulab reads (parameters, rig files, lab configurations,
+#: uncertainty tables: a few kB each).
+MAX_TOML_BYTES = 2**20
 
 
 def _umask() -> int:
@@ -92,13 +97,43 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def read_toml(path: str | Path, label: str, *, missing_hint: str = "") -> dict[str, Any]:
-    """Parse a TOML file; a missing or malformed file is a one-line PendulabError that
-    starts with ``label`` (e.g. "parameter file rig.toml")."""
+def read_bounded(path: str | Path, source: str, max_bytes: int, what: str = "",
+                 missing_hint: str = "") -> bytes:
+    """The bytes of ``path``, at most ``max_bytes``: a regular file larger than that is
+    refused from its size, and a pipe or a device (which may never end: ``/dev/zero``,
+    a FIFO fed by ``yes``) is read only up to one byte past the cap. One-line
+    PendulabErrors starting with ``source``; ``what`` says what the file should be."""
+    from pendulab._internal.budget import human_bytes
+
     try:
-        return tomllib.loads(Path(path).read_text())
+        with open(path, "rb") as f:
+            info = os.fstat(f.fileno())
+            if stat.S_ISDIR(info.st_mode):
+                raise PendulabError(f"{source}: is a folder, not a file")
+            if stat.S_ISREG(info.st_mode) and info.st_size > max_bytes:
+                raw, size = None, human_bytes(info.st_size)
+            else:
+                raw = f.read(max_bytes + 1)
+                size = f"more than {human_bytes(max_bytes)}"
     except FileNotFoundError:
-        raise PendulabError(f"{label}: not found{missing_hint}") from None
+        raise PendulabError(f"{source}: not found{missing_hint}") from None
+    except IsADirectoryError:
+        raise PendulabError(f"{source}: is a folder, not a file") from None
+    except OSError as err:
+        raise PendulabError(f"{source}: cannot read ({err.strerror or err})") from None
+    if raw is None or len(raw) > max_bytes:
+        raise PendulabError(f"{source}: size = {size} is out of range: allowed at most "
+                            f"{human_bytes(max_bytes)}" + (f" ({what})" if what else ""))
+    return raw
+
+
+def read_toml(path: str | Path, label: str, *, missing_hint: str = "") -> dict[str, Any]:
+    """Parse a TOML file (at most :data:`MAX_TOML_BYTES`); a missing, oversized, endless
+    or malformed file is a one-line PendulabError that starts with ``label`` (e.g.
+    "parameter file rig.toml"). A UTF-8 byte-order mark is accepted."""
+    raw = read_bounded(path, label, MAX_TOML_BYTES, "a TOML file", missing_hint)
+    try:
+        return tomllib.loads(raw.decode("utf-8").removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as err:
         raise PendulabError(f"{label}: invalid TOML ({err})") from None
     except UnicodeDecodeError:

@@ -18,8 +18,6 @@ from __future__ import annotations
 import json
 import math
 import numbers
-import os
-import stat
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pendulab._internal.budget import human_bytes
+from pendulab._internal.io import read_bounded
 from pendulab._internal.validate import check_keys, out_of_range
 from pendulab.errors import PendulabError
 
@@ -135,22 +133,7 @@ def check_fields(where: str, mapping: Mapping[str, Any], allowed: Sequence[str],
 
 
 def _read_bounded(path: Path, source: str, max_bytes: int) -> bytes:
-    try:
-        with open(path, "rb") as f:
-            info = os.fstat(f.fileno())
-            if stat.S_ISREG(info.st_mode) and info.st_size > max_bytes:
-                raw, size = None, human_bytes(info.st_size)
-            else:
-                raw = f.read(max_bytes + 1)  # a pipe or a device: never read it all
-                size = f"more than {human_bytes(max_bytes)}"
-    except FileNotFoundError:
-        raise PendulabError(f"{source}: not found") from None
-    except OSError as err:
-        raise PendulabError(f"{source}: cannot read ({err.strerror or err})") from None
-    if raw is None or len(raw) > max_bytes:
-        raise PendulabError(f"{source}: size = {size} is out of range: allowed at most "
-                            f"{human_bytes(max_bytes)} (the file is JSON text)")
-    return raw
+    return read_bounded(path, source, max_bytes, "the file is JSON text")
 
 
 def _unique(source: str, pairs: list[tuple[str, Any]]) -> dict[str, Any]:
