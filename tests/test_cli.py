@@ -140,3 +140,21 @@ def test_outputs_get_normal_permissions(tmp_path):
     os.umask(mask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
     assert not list(tmp_path.glob(".f.txt.*.tmp"))
+
+
+@pytest.mark.parametrize(("argv", "target", "said"), [
+    (["reproduce", "--preset", "smoke", "--no-progress"], "pendulab.study.pipeline.run_study",
+     "pendulab reproduce: interrupted; rerun the same command to resume (the finished "
+     "stages are reused)"),
+    (["compare", "--no-progress"], "pendulab.compare.compare",
+     "pendulab compare: interrupted; rerun the same command to resume (the units already "
+     "judged are kept)"),
+])
+def test_ctrl_c_says_what_a_rerun_keeps(capsys, tmp_path, monkeypatch, argv, target, said):
+    def interrupted(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(target, interrupted)
+    code = main([*argv, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 130 and err.strip().splitlines() == [said], err

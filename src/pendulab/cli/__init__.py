@@ -7,11 +7,12 @@ never a traceback: :func:`main` runs the Typer app in non-standalone mode and tu
 
 from __future__ import annotations
 
+import functools
 import sys
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from typer.exceptions import TyperException
@@ -56,26 +57,41 @@ def _root(version: Annotated[bool, typer.Option(
     """Inverted pendulum on a cart (Quanser IP02): models, simulation, controllers."""
 
 
+#: What a rerun keeps, for the commands that resume (the line Ctrl-C prints).
+RESUMES = {
+    "reproduce": "the finished stages are reused",
+    "compare": "the units already judged are kept",
+    "commission": "the finished steps are reused",
+}
+
+
+def interruptible(name: str, command: Callable[..., Any]) -> Callable[..., Any]:
+    """``command`` with Ctrl-C said in one line (and exit 130): Typer turns a
+    KeyboardInterrupt into a silent exit 130, so a command that does not say what was
+    kept itself (``train``, ``roa`` do) says it here."""
+    @functools.wraps(command)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except KeyboardInterrupt:
+            hint = RESUMES.get(name)
+            typer.echo(f"pendulab {name}: interrupted" + (
+                f"; rerun the same command to resume ({hint})" if hint else ""), err=True)
+            raise typer.Exit(130) from None
+    return run
+
+
 # One module per command (heavy imports wait inside the command functions).
 app.add_typer(params_app, name="params")
-app.command("models")(models_list)
-app.command("simulate")(simulate_cmd)
-app.command("lqr")(lqr_cmd)
-app.command("linearize")(linearize_cmd)
-app.command("train")(train_cmd)
-app.command("evaluate")(evaluate_cmd)
-app.command("lab")(lab_cmd)
-app.command("atlas")(atlas_cmd)
-app.command("margins")(margins_cmd)
-app.command("compare")(compare_cmd)
-app.command("tap-bound")(tap_bound_cmd)
-app.command("identify")(identify_cmd)
-app.command("rig")(rig_cmd)
-app.command("commission")(commission_cmd)
-app.command("roa")(roa_cmd)
-app.command("reproduce")(reproduce_cmd)
-app.command("export")(export_cmd)
-app.command("import-torch")(import_torch_cmd)
+for _name, _command in [
+        ("models", models_list), ("simulate", simulate_cmd), ("lqr", lqr_cmd),
+        ("linearize", linearize_cmd), ("train", train_cmd), ("evaluate", evaluate_cmd),
+        ("lab", lab_cmd), ("atlas", atlas_cmd), ("margins", margins_cmd),
+        ("compare", compare_cmd), ("tap-bound", tap_bound_cmd), ("identify", identify_cmd),
+        ("rig", rig_cmd), ("commission", commission_cmd), ("roa", roa_cmd),
+        ("reproduce", reproduce_cmd), ("export", export_cmd),
+        ("import-torch", import_torch_cmd)]:
+    app.command(_name)(interruptible(_name, _command))
 app.add_typer(sensitivity_app, name="sensitivity")
 
 
