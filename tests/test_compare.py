@@ -264,6 +264,22 @@ def test_the_command_checks_its_options_before_running(tmp_path):
     with pytest.raises(PendulabError, match="--recipe = 'nope'"):
         compare_cmd(recipe=["nope"], out=tmp_path / "c")
     assert not (tmp_path / "c").exists()
+    # named as on the command line, and refused before the tap bound runs (issue 26, 15)
+    with pytest.raises(PendulabError, match=r"^compare: --episodes = 2000000000 is out of "):
+        compare_cmd(recipe=["paper"], episodes=2 * 10**9, out=tmp_path / "c")
+
+
+def test_a_training_that_cannot_fit_is_refused_before_the_tap_bound(tmp_path, monkeypatch):
+    import pendulab.compare.run as run_mod
+
+    def bound(*_a, **_k):
+        raise AssertionError("the tap bound ran first")
+
+    monkeypatch.setattr(run_mod, "_bound", bound)
+    cfg = CompareConfig(recipes=("paper",), seeds=tuple(range(4096)), max_episodes=10**9)
+    with pytest.raises(PendulabError, match=r"^compare: --episodes = 1000000000 needs about "
+                       r".* of memory"):
+        run_mod.compare(cfg, tmp_path / "c")
 
 
 # -- the nominal plant -----------------------------------------------------------------------

@@ -215,9 +215,9 @@ class CompareConfig:
             raise out_of_range(_WHERE, "--seeds", list(seeds), "distinct seeds")
         check_bool(_WHERE, "--quick", self.quick)
         if self.max_episodes is not None:
-            check_integer(_WHERE, "max_episodes", self.max_episodes, low=100, high=10**9)
+            check_integer(_WHERE, "--episodes", self.max_episodes, low=100, high=10**9)
         if self.ppo_timesteps is not None:
-            check_integer(_WHERE, "ppo_timesteps", self.ppo_timesteps, low=1000,
+            check_integer(_WHERE, "--ppo-timesteps", self.ppo_timesteps, low=1000,
                           high=10**10)
         check_integer(_WHERE, "bootstrap_resamples", self.bootstrap_resamples, low=100,
                       high=10**6)

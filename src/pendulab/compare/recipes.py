@@ -54,8 +54,8 @@ from pendulab.train import (
     train,
 )
 
-__all__ = ["TAP_LQR_MODULE", "Trained", "ppo_available", "ppo_seed_files", "recipe_models",
-           "tap_lqr_policy", "train_recipe"]
+__all__ = ["TAP_LQR_MODULE", "Trained", "check_training", "ppo_available", "ppo_seed_files",
+           "recipe_models", "tap_lqr_policy", "train_recipe"]
 
 #: The module of the LQR tuned for the tap protocol (written beside this comparison).
 TAP_LQR_MODULE = "pendulab.robustness.tap_lqr"
@@ -111,6 +111,24 @@ def _reinforce_config(recipe: str, model: str, seeds: tuple[int, ...],
         cfg = cfg.replace(max_episodes=episode_limit,
                           window=min(cfg.window, episode_limit))
     return cfg.resolved()
+
+
+def check_training(recipes: tuple[str, ...], models: tuple[str, ...], seeds: tuple[int, ...],
+                   train_dir: Path, episode_limit: int | None,
+                   params: dict[str, float]) -> None:
+    """Refuse, before anything runs, a REINFORCE training this machine cannot hold (memory,
+    disk), in one line naming the command's options (``--episodes``, ``--seeds``)."""
+    from pendulab.train.chunks import choose_devices
+    from pendulab.train.resources import check_resources
+
+    names = {"max_episodes": "--episodes", "seeds": "--seeds"}
+    for recipe in recipes:
+        if recipe not in PRESETS:
+            continue
+        for model in recipe_models(recipe, models):
+            cfg = _reinforce_config(recipe, model, seeds, episode_limit, params)
+            check_resources(cfg, choose_devices(len(seeds), None, "compare"),
+                            train_dir / f"{recipe}-{model}", "compare", names)
 
 
 def _final_policy(folder: Path, cfg, index: int, seed: int) -> Path:

@@ -37,7 +37,7 @@ from pendulab._internal.jsonfile import read_json
 from pendulab._internal.lock import RunLock
 from pendulab.compare.config import CompareConfig
 from pendulab.compare.judge import failed_judgement, judge, metric_names, tap_bound_summary
-from pendulab.compare.recipes import Trained, recipe_models, train_recipe
+from pendulab.compare.recipes import Trained, check_training, recipe_models, train_recipe
 from pendulab.compare.report import write_report
 from pendulab.compare.result import CompareResult, plain
 from pendulab.controllers import Policy
@@ -233,6 +233,9 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
 
     with RunLock(out, "comparison"):
         _check_settings(out, cfg)
+        # before the tap bound (a minute): a training that cannot fit is refused at once
+        check_training(cfg.recipes, cfg.models, cfg.seeds, out / "train", cfg.episode_limit,
+                       cfg.params)
         bound = _bound(out, cfg, say)
         if executor is not None and executor.spec.kind == "local":
             executor = None  # today's path: each recipe judged as soon as it is trained
