@@ -426,6 +426,9 @@ def test_sweep_and_report_files(K, ideal, tmp_path):
     with pytest.raises(PendulabError, match=r"^--sweep friction=-1 \[plant\]: "
                        r"coulomb_friction = -1 is out of range"):
         sweep({"lqr": K}, ideal, "friction", [-1.0])
+    with pytest.raises(PendulabError, match=r"^--sweep delay: 10000 values is out of range: "
+                       r"allowed at most 100"):       # issue 26, item 8: before any run
+        sweep({"lqr": K}, ideal, "delay", list(range(10_000)))
     results = run_protocol({"lqr": K, "zero": zero()}, ideal)
     written = write_report(results, tmp_path / "rep", plots=False)
     assert {p.name for p in written} >= {"summary.csv", "summary.md", "config.toml"}

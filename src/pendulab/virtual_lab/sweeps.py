@@ -25,7 +25,7 @@ from pendulab.stats import clopper_pearson
 from pendulab.virtual_lab.config import LabConfig, load_config
 from pendulab.virtual_lab.lab import run_protocol
 
-__all__ = ["SWEEP_KNOBS", "SweepResult", "knob_label", "sweep", "sweep_config"]
+__all__ = ["MAX_SWEEP_VALUES", "SWEEP_KNOBS", "SweepResult", "knob_label", "sweep", "sweep_config"]
 
 #: knob -> (what it sets, unit). Any parameter name is a knob too: the relative error of the
 #: true value, p_true = p_nominal (1 + value).
@@ -47,6 +47,10 @@ def knob_label(knob: str) -> tuple[str, str]:
         return (f"relative error of the true {knob}", "1")
     raise out_of_range("--sweep", "knob", knob, f"one of {', '.join(SWEEP_KNOBS)} or a "
                        f"parameter name ({', '.join(p.name for p in PARAMETERS)})")
+
+
+#: The most values of one sweep (each runs the whole protocol, a second or more).
+MAX_SWEEP_VALUES = 100
 
 
 def sweep_config(cfg: LabConfig, knob: str, value: float) -> LabConfig:
@@ -116,6 +120,10 @@ def sweep(controllers: Mapping[str, Policy], config: LabConfig | str, knob: str,
     """
     if not values:
         raise PendulabError(f"--sweep {knob}: give at least one value")
+    if len(values) > MAX_SWEEP_VALUES:
+        raise PendulabError(f"--sweep {knob}: {len(values)} values is out of range: allowed "
+                            f"at most {MAX_SWEEP_VALUES} (each value runs the whole "
+                            "protocol for every controller: split the sweep)")
     cfg = load_config(config)
     configs = [sweep_config(cfg, knob, float(v)) for v in values]  # all checked up front
     survived: dict[str, list[int]] = {name: [] for name in controllers}
