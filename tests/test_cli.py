@@ -158,3 +158,27 @@ def test_ctrl_c_says_what_a_rerun_keeps(capsys, tmp_path, monkeypatch, argv, tar
     code = main([*argv, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 130 and err.strip().splitlines() == [said], err
+
+
+def test_a_numpy_warning_is_one_line(capsys):
+    from pendulab.cli import one_line_warnings
+
+    with one_line_warnings():
+        for _ in range(2):
+            np.float64(1.0) / np.float64(0.0)       # twice: said once
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pendulab: warning: divide by zero "
+                                               "encountered") and "test_cli.py:" in err[0]
+
+
+@pytest.mark.parametrize(("argv", "said"), [
+    # issue 26, item 20: absurd values were accepted in silence
+    (["simulate", "--x0", "1e300,0,0,0"], "simulate: z0 x = 1e+300 is out of range: allowed "
+                                          "[-4, 4] m"),
+    (["roa", "--box=-1e300,1e300"], "--box: x = 1e+300 is out of range"),
+    (["sensitivity", "global", "--relative", "0"], "relative = 0 is out of range"),
+])
+def test_absurd_values_are_one_line(capsys, tmp_path, argv, said):
+    code = main([*argv, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and said in err, err

@@ -157,6 +157,17 @@ def test_bad_options_are_one_line_errors(logs, tmp_path, capsys, args, message):
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
+def test_a_parameter_without_information_is_one_line_without_a_numpy_warning(
+        logs, tmp_path, capsys):
+    path = write_log(logs[0], tmp_path / "a.csv")       # two-sample segments: no information
+    code = main(["identify", "--log", str(path), "--segment", "0.008", "--out",
+                 str(tmp_path / "f")])
+    err = capsys.readouterr().err
+    assert code == 2 and "RuntimeWarning" not in err and "overflow" not in err, err
+    assert err.strip().splitlines()[-1].endswith("is inf: the fit is not usable (a parameter "
+                                                 "without information: fix it with --fix)")
+
+
 def test_bad_inputs_are_one_line_errors(logs, tmp_path, capsys):
     a = write_log(logs[0], tmp_path / "a.csv")
     other = RunLog(logs[0].t * 2, logs[0].x, logs[0].alpha, logs[0].V,

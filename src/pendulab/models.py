@@ -40,10 +40,12 @@ from pendulab.params import Params, as_params
 
 __all__ = [
     "MODELS",
+    "STATE_BOUNDS",
     "STATE_NAMES",
     "STATE_UNITS",
     "Accelerations",
     "Model",
+    "check_state_bounds",
     "check_state_shape",
     "force_voltage",
     "friction_voltage",
@@ -70,6 +72,22 @@ Accelerations = Callable[..., tuple[Any, Any]]
 
 STATE_NAMES: tuple[str, ...] = ("x", "x_dot", "alpha", "alpha_dot")
 STATE_UNITS: tuple[str, ...] = ("m", "m/s", "rad", "rad/s")
+#: The largest magnitude of each component of a given state (an initial state, a box's
+#: corner): ten times what the IP02 can reach (its track is +/-0.4 m, its motor moves the
+#: cart at under 1 m/s), a turn each way, a pendulum spun at 16 turns per second. Beyond
+#: them a state is a typing error, not a rig (``1e300`` ran to a NaN-free nonsense).
+STATE_BOUNDS: tuple[float, ...] = (4.0, 10.0, 2 * math.pi, 100.0)
+
+
+def check_state_bounds(where: str, field: str, z: Any) -> None:
+    """Refuse, in one line, a state (or states, last axis of 4) beyond :data:`STATE_BOUNDS`."""
+    arr = np.abs(np.asarray(z, dtype=float))
+    for i, (name, unit, bound) in enumerate(zip(STATE_NAMES, STATE_UNITS, STATE_BOUNDS,
+                                                strict=True)):
+        worst = float(np.max(arr[..., i])) if arr.size else 0.0
+        if worst > bound:
+            raise out_of_range(where, f"{field} {name}", worst,
+                               f"[-{bound:g}, {bound:g}] {unit}")
 
 
 def motor_force(x_dot: Any, V: Any, p: Params) -> Any:

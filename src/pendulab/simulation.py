@@ -29,7 +29,7 @@ from pendulab._internal.validate import check_number, check_positive, out_of_ran
 from pendulab.controllers import saturate
 from pendulab.errors import PendulabError
 from pendulab.integrators import State, get_integrator
-from pendulab.models import Model, get_model
+from pendulab.models import Model, check_state_bounds, get_model
 from pendulab.params import Params, as_params
 
 __all__ = ["DEFAULT_H", "DEFAULT_VOLTAGE_LIMIT", "DIVERGED_STATE", "MAX_DURATION",
@@ -355,6 +355,7 @@ def simulate(model: str | Model, controller: Callable[[Any], Any], z0: Any,
     if z0.shape[-1:] != (4,) or not bool(jnp.all(jnp.isfinite(z0))):
         raise out_of_range("simulate", "z0", np.asarray(z0).tolist(),
                            "finite states of shape (..., 4): x, x_dot, alpha, alpha_dot")
+    check_state_bounds("simulate", "z0", z0)
     batch = _batch_shape(z0, p, controller)
     check_memory("simulate", "duration", float(duration),
                  TRAJECTORY_BYTES * math.prod(batch) * (n * substeps + 1),
@@ -396,6 +397,7 @@ def parse_box(box: Any) -> tuple[np.ndarray, np.ndarray]:
                             f"(x, x_dot, alpha, alpha_dot), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise PendulabError(f"parse_box: box bounds must be finite, got {box!r}")
+    check_state_bounds("parse_box", "box", arr)
     low, high = arr
     for i, name in enumerate(("x", "x_dot", "alpha", "alpha_dot")):
         if not low[i] < high[i]:

@@ -98,17 +98,24 @@ app.add_typer(sensitivity_app, name="sensitivity")
 @contextmanager
 def one_line_warnings() -> Iterator[None]:
     """Show every :class:`~pendulab.errors.PendulabWarning` as one line on stderr,
-    ``pendulab: warning: ...``, each message once; other warnings as Python shows them."""
+    ``pendulab: warning: ...``, each message once; a NumPy floating-point
+    ``RuntimeWarning`` (an overflow, a division by zero) as one line too, naming where
+    (never the two-line source echo); other warnings as Python shows them."""
     shown: set[str] = set()
     with warnings.catch_warnings():
         original = warnings.showwarning
 
-        def show(message, category, *args, **kwargs):
-            if not issubclass(category, PendulabWarning):
-                return original(message, category, *args, **kwargs)
-            if str(message) not in shown:
-                shown.add(str(message))
-                print(f"pendulab: warning: {message}", file=sys.stderr, flush=True)
+        def show(message, category, filename="", lineno=0, *args, **kwargs):
+            if issubclass(category, PendulabWarning):
+                line = f"pendulab: warning: {message}"
+            elif issubclass(category, RuntimeWarning):
+                where = "/".join(str(filename).split("/")[-2:])
+                line = f"pendulab: warning: {message} (in {where}:{lineno})"
+            else:
+                return original(message, category, filename, lineno, *args, **kwargs)
+            if line not in shown:
+                shown.add(line)
+                print(line, file=sys.stderr, flush=True)
             return None
 
         warnings.simplefilter("always", PendulabWarning)

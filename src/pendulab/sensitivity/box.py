@@ -86,6 +86,10 @@ class ParameterBox:
                 rk = _relative(where, f"relative half-width of {name}", spec)
                 lo[name], hi[name] = nominal[name] * (1 - rk), nominal[name] * (1 + rk)
             check_range(where, name, lo[name], hi[name])
+        if all(hi[k] <= lo[k] for k in NAMES):
+            raise out_of_range(where, "relative", r, "(0, 1), or a parameter of --box with a "
+                               "width: a box of zero width in every parameter has nothing "
+                               "to rank")
         return cls(tuple(float(lo[k]) for k in NAMES), tuple(float(hi[k]) for k in NAMES))
 
     @property

@@ -117,13 +117,13 @@ class FitResult:
     def interval_robust(self) -> np.ndarray:
         """(P, 2): the cluster-robust 95 % interval ``p exp(+/- 1.96 sigma_robust)``."""
         v, s = self.value, self.sigma_robust
-        return np.stack([v * np.exp(-Z95 * s), v * np.exp(Z95 * s)], axis=1)
+        return _interval(v, s)
 
     @property
     def interval_widened(self) -> np.ndarray:
         """(P, 2): the 95 % interval ``p exp(+/- 1.96 sigma_widened)``."""
         v, s = self.value, self.sigma_widened
-        return np.stack([v * np.exp(-Z95 * s), v * np.exp(Z95 * s)], axis=1)
+        return _interval(v, s)
 
     def get(self, name: str) -> float:
         """A fitted or fixed parameter's (or extra's) estimate."""
@@ -142,7 +142,7 @@ class FitResult:
     def interval(self) -> np.ndarray:
         """(P, 2): the 95 % interval ``p exp(+/- 1.96 sigma)``."""
         v, s = self.value, self.sigma
-        return np.stack([v * np.exp(-Z95 * s), v * np.exp(Z95 * s)], axis=1)
+        return _interval(v, s)
 
     @property
     def correlation(self) -> np.ndarray:
@@ -246,6 +246,13 @@ class RunOffError(PendulabError):
 
     def __reduce__(self) -> tuple[type, tuple[str, str]]:      # across processes, too
         return (type(self), (str(self), self.name))
+
+
+def _interval(v: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(P, 2): ``v exp(+/- 1.96 s)``; a sigma past exp's range is an infinite bound (the
+    report refuses it in one line), not an overflow warning."""
+    with np.errstate(over="ignore"):
+        return np.stack([v * np.exp(-Z95 * s), v * np.exp(Z95 * s)], axis=1)
 
 
 #: The most bootstrap refits ``identify`` takes (each is a whole solve).
