@@ -391,3 +391,63 @@ def test_two_runs_on_one_folder_are_refused_in_one_line(tmp_path, capsys):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_full_disk_names_the_log_and_leaves_no_empty_one(tmp_path, capsys, monkeypatch):
+    import errno
+
+    import pendulab.rig.logfile as logfile_mod
+
+    calls, real = [], os.fsync
+
+    def full(fd):
+        calls.append(fd)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    # the disk fills as the header is flushed: no 0-byte rig.csv, the error names it
+    monkeypatch.setattr(logfile_mod.os, "fsync", full)
+    out = tmp_path / "run"
+    code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr", "--duration",
+                 "1", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and calls, err
+    assert f"{out / 'rig.csv'}: No space left on device" in err
+    assert not (out / "rig.csv").exists()
+    # the disk fills in the middle: the rows before it are kept, the error names rig.csv
+    # (not rig.json, which the same full disk refuses too)
+    calls[:] = []
+
+    def fills(fd):                          # the log's third flush fails
+        if not os.readlink(f"/proc/self/fd/{fd}").endswith("rig.csv"):
+            return real(fd)
+        calls.append(fd)
+        return full(fd) if len(calls) > 2 else real(fd)
+
+    append = logfile_mod.LogWriter.append
+
+    def flushing(self, *values):           # a flush every 100 rows, whatever the clock
+        append(self, *values)
+        if self.rows % 100 == 0:
+            self.flush()
+
+    monkeypatch.setattr(logfile_mod.os, "fsync", fills)
+    monkeypatch.setattr(logfile_mod.LogWriter, "append", flushing)
+    code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr", "--duration",
+                 "1", "--out", str(out)])
+    err = capsys.readouterr().err
+    monkeypatch.setattr(logfile_mod.os, "fsync", real)
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"{out / 'rig.csv'}: No space left on device" in err
+    assert (out / "rig.csv").read_text().count("\n") > 100       # the rows before it
+
+
+def test_a_disk_too_small_for_the_log_is_refused_before_arming(tmp_path, capsys, monkeypatch):
+    import pendulab._internal.budget as budget_mod
+
+    monkeypatch.setattr(budget_mod, "available_disk", lambda path: 10_000)
+    code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr", "--duration",
+                 "40", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "rig: --duration = 40 needs about" in err, err
+    assert "shorten --duration or free disk space" in err
+    assert not (tmp_path / "run" / "rig.csv").exists()

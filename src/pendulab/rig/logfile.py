@@ -49,27 +49,49 @@ class LogWriter:
         header = format_log(RunLog(empty, empty, empty, empty, empty, empty, dict(meta), "",
                                    {n: empty for n in COLUMNS[6:]}))
         self._file = open(self.path, "w", encoding="utf-8", newline="\n")
-        self._file.write(header)
-        self.flush()
+        try:
+            self._file.write(header)
+            self.flush()
+        except OSError:
+            # a log without even its header (a full disk) is no log: leave nothing
+            self._file.close()
+            self.path.unlink(missing_ok=True)
+            raise
+
+    def _named(self, err: OSError) -> OSError:
+        """The error with this log's path (a full disk names the file that failed)."""
+        return OSError(err.errno, err.strerror or str(err), str(self.path))
 
     def append(self, *values: float) -> None:
         """One row, in :data:`COLUMNS` order."""
-        self._file.write(",".join(repr(float(v)) for v in values) + "\n")
+        try:
+            self._file.write(",".join(repr(float(v)) for v in values) + "\n")
+        except OSError as err:
+            raise self._named(err) from None
         self.rows += 1
         if time.monotonic() - self._flushed >= self._every:
             self.flush()
 
     def flush(self) -> None:
         """Everything written so far onto the disk."""
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as err:
+            raise self._named(err) from None
         self._flushed = time.monotonic()
 
     def close(self) -> None:
-        """Flush and close (again: nothing)."""
+        """Flush and close (again: nothing); the rows a full disk refused are lost, the
+        ones before it stay."""
         if not self._file.closed:
-            self.flush()
-            self._file.close()
+            try:
+                self.flush()
+            finally:
+                try:
+                    self._file.close()
+                except OSError:
+                    pass
 
     def __enter__(self) -> LogWriter:
         return self

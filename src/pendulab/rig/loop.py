@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pendulab._internal.budget import check_disk
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_positive
@@ -67,6 +68,8 @@ __all__ = ["REASONS", "TRIP_CODES", "Excitation", "Marks", "RigResult", "Termina
 #: How a run ends.
 REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "not-engaged",
            "interrupted", "terminated")
+#: Bytes of one log row (ten numbers as shortest repr, at most about 20 characters each).
+ROW_BYTES = 220
 #: A period longer than this many T counts as a missed deadline.
 _LATE = 1.5
 
@@ -381,6 +384,10 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     warm_up(act, est)               # before the board is armed: nothing compiles after
     state["compiled"] = _compiled()
     log_path, summary = out / "rig.csv", out / "rig.json"
+    # the log's rows before the board is armed: a disk that cannot hold them is refused
+    # now, not when it fills in the middle of a balance
+    check_disk("rig", "--duration", duration, ROW_BYTES * n + 8192, out,
+               "shorten --duration or free disk space")
     with RunLock(out, "rig run"):      # two runs on one folder would interleave rig.csv
         return _run_locked(backend, rig, act, est, log_path, summary, meta, n, dry_run,
                            state, timing, Marks(taps, T, keys), excitation)
@@ -391,6 +398,7 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
                 state: dict, timing: _Timing, marks: Marks,
                 excitation: Excitation | None) -> RigResult:
     T = 1.0 / backend.rate
+    failed = False
     try:
         with LogWriter(log_path, meta) as log, motor_guard(backend):
             _loop(backend, rig, act, est, log, n, dry_run, state, timing, marks, excitation)
@@ -398,12 +406,19 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
         state["reason"] = "interrupted"
     except Terminated:
         state["reason"] = "terminated"
+    except BaseException:
+        failed = True
+        raise
     finally:
         pmax, p99, missed = timing.stats(T)
         k_e = state["engaged_k"]
         result = RigResult(state["reason"], state["rows"], None if k_e is None else k_e * T,
                            state["rows"] * T, str(log_path), str(summary), dry_run, pmax,
                            p99, missed, _compiled() - state["compiled"])
-        atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
-                                              indent=2) + "\n")
+        try:
+            atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
+                                                  indent=2) + "\n")
+        except OSError:
+            if not failed:       # else the error that ended the run (rig.csv) is the one
+                raise
     return result
