@@ -338,3 +338,37 @@ def test_roa_on_submitit_local_matches_local_and_reports_a_job_error(config, tmp
                                               r"ValueError: math domain error\)$"):
             map_units(ex, math.sqrt, [(-1.0,), (4.0,)], retries=0)
     assert got.summary() == ref.summary() and np.array_equal(got.labels, ref.labels)
+
+
+def test_pool_workers_die_with_their_parent(tmp_path):
+    """``kill -9`` of the parent ends its processes:N workers (issue 26, item 11)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import os, sys, time\n"
+        "from pendulab._internal.executor import open_executor\n"
+        "with open_executor('processes:2') as ex:\n"
+        "    pids = {ex.submit(os.getpid).result().value for _ in range(8)}\n"
+        "    print(' '.join(map(str, sorted(pids))), flush=True)\n"
+        "    time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        workers = [int(p) for p in parent.stdout.readline().split()]
+        assert workers and all(_alive(p) for p in workers)
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 20
+    while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(p) for p in workers), "workers outlived their parent"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"       # a zombie is dead, not yet reaped
+    except FileNotFoundError:
+        return False

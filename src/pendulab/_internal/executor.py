@@ -44,6 +44,8 @@ import contextlib
 import multiprocessing
 import os
 import re
+import signal
+import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -257,6 +259,35 @@ def _dask(spec: ExecutorSpec) -> Iterator[tuple[cf.Executor, int]]:
         yield client.get_executor(pure=False), max(slots, 1)
 
 
+def die_with_parent(parent: int) -> None:
+    """A pool worker's initializer: end when ``parent`` ends, however it ends.
+
+    ``kill -9`` of the parent leaves a ProcessPoolExecutor's workers running (issue 26:
+    two 330 MB workers minutes later). On Linux the kernel sends the worker SIGKILL when
+    its parent dies (``prctl(PR_SET_PDEATHSIG)``); everywhere, a daemon thread checks once
+    a second that the parent is still its parent and ends the worker otherwise."""
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:                     # it died before the prctl took hold
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="pendulab-parent-watch").start()
+
+
 @contextlib.contextmanager
 def open_executor(spec: ExecutorSpec | str, *, log_dir: str | Path = "submitit-logs"
                   ) -> Iterator[UnitExecutor]:
@@ -272,7 +303,9 @@ def open_executor(spec: ExecutorSpec | str, *, log_dir: str | Path = "submitit-l
     if spec.kind == "processes":
         def pool() -> cf.Executor:
             return cf.ProcessPoolExecutor(spec.workers,
-                                          mp_context=multiprocessing.get_context("spawn"))
+                                          mp_context=multiprocessing.get_context("spawn"),
+                                          initializer=die_with_parent,
+                                          initargs=(os.getpid(),))
 
         ex = UnitExecutor(pool(), spec, spec.workers, setup, renew=pool)
         try:
