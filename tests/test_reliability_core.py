@@ -290,7 +290,7 @@ def test_the_lab_bounds_plant_steps_and_refuses_what_does_not_fit(capsys, tmp_pa
         fine.replace(protocol={"duration": 3600.0})
     cfg = preset("ideal").replace(protocol={"duration": 3600.0, "runs": 10_000})
     monkeypatch.setenv("PENDULAB_MEMORY_BYTES", str(10**9))
-    with pytest.raises(PendulabError, match=r"^lab: --duration = 3600 needs about 7e\+02 GB of "
+    with pytest.raises(PendulabError, match=r"^lab: --duration = 3600 needs about 700 GB of "
                                             r"memory, this machine has 1 GB free: lower "
                                             r"--duration or --runs"):
         check_resources(cfg, 1)
@@ -306,3 +306,33 @@ def test_the_lab_bounds_plant_steps_and_refuses_what_does_not_fit(capsys, tmp_pa
         run_lab(zero(), cfg)
     with pytest.raises(PendulabError, match=r"^run_protocol: duration = 3600 needs about"):
         run_protocol({"a": zero(), "b": zero()}, cfg)
+
+
+def test_wrong_type_api_arguments_are_one_line(tmp_path):
+    """Issue 26, item 14: each of these raised a raw AttributeError, TypeError or
+    ValueError; the class (an argument of the wrong kind at a public entry) is checked."""
+    from pendulab.rig import load_rig, open_backend, run_rig
+    from pendulab.robustness.atlas import run_atlas
+    from pendulab.robustness.loop import continuous_loop
+    from pendulab.runlog import RunLog, read_log, write_log
+    from pendulab.sysid.run import identify
+
+    t = np.arange(5) * 0.01
+    log = RunLog(t, np.zeros(5), np.zeros(5), np.zeros(5), meta={"rate_hz": 100.0})
+    backend = open_backend("virtual:quanser-ip02", load_rig(), duration=1.0)
+    cases = [
+        (lambda: identify(["x"]), r"^identify: logs\[0\] = 'str' is out of range"),
+        (lambda: identify(log), r"^identify: logs: expected a list of RunLogs"),
+        (lambda: identify([log], validation="x"), r"^identify: validation: expected a list"),
+        (lambda: read_log(123), r"^read_log: path: expected a file name, got int"),
+        (lambda: write_log(str(tmp_path / "a.csv"), log), r"^write_log: log: expected a RunLog"),
+        (lambda: run_rig("x", backend, load_rig(), tmp_path / "r", duration=1.0),
+         r"^rig: policy: expected a Policy or a callable"),
+        (lambda: run_atlas({"a": "x"}), r"^atlas: controllers\['a'\] = 'str' is out of range"),
+        (lambda: continuous_loop("lab", None, np.zeros(3)),
+         r"^continuous_loop: K.shape = \(3,\) is out of range"),
+        (lambda: pl.linearize("lab", z_eq=dict), r"^linearize: z_eq, V_eq = 'type, float' is "),
+    ]
+    for call, match in cases:
+        with pytest.raises(PendulabError, match=match):
+            call()

@@ -326,12 +326,19 @@ def linearize(model: str | Model, z_eq: Any = 0.0, V_eq: Any = 0.0,
     """
     f = get_model(model)
     p = as_params(params, "linearize")
-    z_eq = jnp.asarray(z_eq, dtype=float)
+    try:
+        z_eq = jnp.asarray(z_eq, dtype=float)
+        V_eq = jnp.asarray(V_eq, dtype=float)
+    except (TypeError, ValueError):
+        raise out_of_range("linearize", "z_eq, V_eq", f"{type(z_eq).__name__}, "
+                           f"{type(V_eq).__name__}", "numbers: a state (4,) or a "
+                           "scalar, and a voltage") from None
+    if V_eq.shape != ():
+        raise out_of_range("linearize", "V_eq.shape", V_eq.shape, "(): one voltage")
     if z_eq.shape not in ((), (4,)):
         raise out_of_range("linearize", "z_eq.shape", z_eq.shape,
                            "() or (4,): x, x_dot, alpha, alpha_dot")
     z_eq = jnp.broadcast_to(z_eq, (4,))
-    V_eq = jnp.asarray(V_eq, dtype=float)
     A = jax.jacfwd(lambda z: f(z, V_eq, p))(z_eq)
     B = jax.jacfwd(lambda v: f(z_eq, v, p))(V_eq)
     return A, B[:, None]

@@ -30,6 +30,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -237,6 +238,8 @@ def read_log(path: str | Path) -> RunLog:
     RunLog
         Positions in SI units (counts times their resolution).
     """
+    if not isinstance(path, str | os.PathLike):
+        raise PendulabError(f"read_log: path: expected a file name, got {type(path).__name__}")
     path = Path(path)
     where = f"log {path}"
     # a device or a FIFO is read up to the cap, never to its (possibly endless) end
@@ -312,5 +315,11 @@ def write_log(log: RunLog, path: str | Path) -> Path:
     """Write ``log`` as ``pendulab.log/1`` (positions in SI units), atomically, as
     :func:`format_log` formats it, so :func:`read_log` gives every array back exactly.
     Nothing is written when a column is unknown, ragged or not finite."""
+    if not isinstance(log, RunLog):
+        raise PendulabError(f"write_log: log: expected a RunLog (write_log(log, path)), got "
+                            f"{type(log).__name__}")
+    if not isinstance(path, str | os.PathLike):
+        raise PendulabError(f"write_log: path: expected a file name, got "
+                            f"{type(path).__name__}")
     atomic_write_text(path, format_log(log))
     return Path(path)

@@ -363,6 +363,12 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         any other exception propagates, after 0 V was written and the log closed.
     """
     duration = check_positive("rig", "duration", duration, "s")
+    if not callable(policy):
+        raise PendulabError(f"rig: policy: expected a Policy or a callable state (4,) -> "
+                            f"volts, got {type(policy).__name__}")
+    if not isinstance(rig, RigConfig):
+        raise PendulabError(f"rig: rig: expected a RigConfig (pendulab.rig.load_rig), got "
+                            f"{type(rig).__name__}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     T = 1.0 / backend.rate

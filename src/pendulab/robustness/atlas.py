@@ -53,7 +53,13 @@ import numpy as np
 
 from pendulab._internal.executor import UnitExecutor, UnitsFailed, map_units
 from pendulab._internal.progress import ProgressRows
-from pendulab._internal.validate import check_choice, check_integer, check_number, check_seed
+from pendulab._internal.validate import (
+    check_choice,
+    check_integer,
+    check_number,
+    check_seed,
+    out_of_range,
+)
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.params import Params
@@ -302,8 +308,13 @@ def run_atlas(controllers: Mapping[str, Policy], config: LabConfig | str | Path 
     """
     level, runs, success, iterations, seed = _check_settings(level, runs, success,
                                                              iterations, seed)
-    if not controllers:
-        raise PendulabError("atlas: give at least one controller")
+    if not isinstance(controllers, Mapping) or not controllers:
+        raise PendulabError("atlas: controllers: give a mapping of names to controllers, at "
+                            "least one")
+    for name, c in controllers.items():
+        if not isinstance(c, Policy):
+            raise out_of_range("atlas", f"controllers[{name!r}]", type(c).__name__,
+                               "a pendulab Policy (pendulab.load_controller)")
     cfg = load_config(config)
     unc = uncertainty if isinstance(uncertainty, Uncertainty) else load_uncertainty(uncertainty)
     chosen = select_knobs(cfg, knobs)

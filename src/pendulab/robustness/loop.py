@@ -26,6 +26,7 @@ policy, ``V_k = u_{k-N}`` through a FIFO of ``N`` samples, held over the period 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +34,7 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 
-from pendulab._internal.validate import check_choice, check_integer, check_positive
+from pendulab._internal.validate import check_choice, check_integer, check_positive, out_of_range
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError, warn
 from pendulab.models import Model, get_model, linearize
@@ -197,8 +198,20 @@ def continuous_loop(model: str | Model, params: Params | None, K: np.ndarray) ->
     """The continuous loop: ``A, B`` of :func:`~pendulab.models.linearize` at the origin,
     ``C = K_pol``."""
     A, B = linearize(get_model(model), 0.0, 0.0, as_params(params, "margins"))
-    return Loop(np.asarray(A, float), np.asarray(B, float), np.asarray(K, float).reshape(1, 4),
+    return Loop(np.asarray(A, float), np.asarray(B, float), _gain("continuous_loop", K),
                 None, "continuous")
+
+
+def _gain(where: str, K: Any) -> np.ndarray:
+    """``K`` as the (1, 4) gain of a loop, or a one-line error."""
+    try:
+        k = np.asarray(K, dtype=float)
+    except (TypeError, ValueError):
+        raise out_of_range(where, "K", type(K).__name__, "4 gains (x, x_dot, alpha, "
+                           "alpha_dot)") from None
+    if k.size != 4 or k.ndim > 2 or not np.all(np.isfinite(k)):
+        raise out_of_range(where, "K.shape", k.shape, "(4,) or (1, 4) finite gains")
+    return k.reshape(1, 4)
 
 
 def integrator_map(model: str | Model, params: Params | None, T: float, h: float,

@@ -17,7 +17,7 @@ import numpy as np
 from pendulab._internal.budget import check_memory
 from pendulab._internal.validate import check_choice, check_integer, check_seed, out_of_range
 from pendulab.errors import PendulabError, warn
-from pendulab.params import NAMES, Params
+from pendulab.params import NAMES, Params, as_params
 from pendulab.runlog import RunLog
 from pendulab.sysid.adequacy import Adequacy, judge
 from pendulab.sysid.fit import (
@@ -313,7 +313,15 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
     FitResult
         ``converged`` False when a solve stopped at ``max_iterations``.
     """
-    nominal = Params() if nominal is None else nominal
+    nominal = as_params(nominal, "identify")
+    for role, given in (("logs", logs), ("validation", validation)):
+        if isinstance(given, RunLog | str) or not isinstance(given, Sequence):
+            raise PendulabError(f"identify: {role}: expected a list of RunLogs "
+                                f"(pendulab.runlog.read_log), got {type(given).__name__}")
+        for i, log in enumerate(given):
+            if not isinstance(log, RunLog):
+                raise out_of_range("identify", f"{role}[{i}]", type(log).__name__,
+                                   "a RunLog (pendulab.runlog.read_log)")
     max_iterations = check_integer("identify", "--max-iterations", max_iterations, low=1)
     # each refit is a whole solve (a second or more): a thousand is a long afternoon
     bootstrap = check_integer("identify", "--bootstrap", bootstrap, low=0, high=MAX_BOOTSTRAP)
