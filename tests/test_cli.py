@@ -173,7 +173,7 @@ def test_a_numpy_warning_is_one_line(capsys):
 
 @pytest.mark.parametrize(("argv", "said"), [
     # issue 26, item 20: absurd values were accepted in silence
-    (["simulate", "--x0", "1e300,0,0,0"], "simulate: z0 x = 1e+300 is out of range: allowed "
+    (["simulate", "--x0", "1e300,0,0,0"], "simulate: --x0 x = 1e+300 is out of range: allowed "
                                           "[-4, 4] m"),
     (["roa", "--box=-1e300,1e300"], "--box: x = 1e+300 is out of range"),
     (["sensitivity", "global", "--relative", "0"], "relative = 0 is out of range"),

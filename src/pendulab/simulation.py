@@ -355,7 +355,6 @@ def simulate(model: str | Model, controller: Callable[[Any], Any], z0: Any,
     if z0.shape[-1:] != (4,) or not bool(jnp.all(jnp.isfinite(z0))):
         raise out_of_range("simulate", "z0", np.asarray(z0).tolist(),
                            "finite states of shape (..., 4): x, x_dot, alpha, alpha_dot")
-    check_state_bounds("simulate", "z0", z0)
     batch = _batch_shape(z0, p, controller)
     check_memory("simulate", "duration", float(duration),
                  TRAJECTORY_BYTES * math.prod(batch) * (n * substeps + 1),

@@ -35,13 +35,15 @@ def simulate_cmd(
     """Simulate one closed-loop run and write its trajectory (at most 1e6 s and 1e8 plant
     steps; refused before it starts when the trajectory or its CSV would not fit in
     memory or on the disk)."""
-    from pendulab.models import get_model
+    from pendulab.models import check_state_bounds, get_model
     from pendulab.plotting import plot_trajectories
     from pendulab.simulation import simulate
 
     f = get_model(model)
     p = load_params(params)
     z0 = parse_floats(x0, "--x0", (4,))
+    # a typed state, not a search's bracket (the API takes any finite state)
+    check_state_bounds("simulate", "--x0", z0)
     _check_size(duration, h, control_period, out)
     ctrl = resolve_controller(controller, f, p)
     traj = simulate(f, ctrl, z0, duration, p, h=h, control_period=control_period,
