@@ -177,7 +177,7 @@ def test_nothing_compiles_after_the_board_is_armed(fake_hil, tmp_path, monkeypat
     backend = open_backend("q2_usb:0", load_rig(), duration=0.5)
     result = run_rig(policy, backend, load_rig(), tmp_path, duration=0.5)
     assert result.compiled_in_loop == 0 and result.rows > 0
-    assert counts[0] <= counts[1] == counts[2] == counts[-1]  # the warm-up compiled it
+    assert counts[1] == counts[2] and counts[3] == counts[-1]  # warm-up and loop: nothing
 
 
 def test_a_policy_that_is_not_finite_at_rest_is_not_armed(fake_hil, tmp_path):

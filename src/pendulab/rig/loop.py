@@ -26,10 +26,11 @@ freely); the track limit and the clamp hold as for balancing.
 :func:`motor_guard` writes 0 V on every way out (the end, the watchdog, an exception in
 the policy, Ctrl-C, SIGTERM) before the board is closed.
 
-Before the board is armed, :func:`warm_up` runs every function of a period twice on
-representative inputs, so nothing compiles inside the loop (the first engaged period
-used to hold 0 V for the seconds the policy took to compile); ``rig.json``'s
-``compiled_in_loop`` counts what compiled after arming all the same (0 expected).
+Before the board is armed, the filter and the policy are compiled ahead of time and
+:func:`warm_up` runs them twice on representative inputs, so nothing compiles inside the
+loop (the first engaged period used to hold 0 V for the seconds the policy took to
+compile); ``rig.json``'s ``compiled_in_loop`` counts every XLA program the process
+compiled after the board opened all the same (0 expected).
 """
 
 from __future__ import annotations
@@ -86,8 +87,8 @@ class RigResult:
     ``log`` and ``summary`` files, ``dry_run``, and the loop timing measured between
     successive samples (``period_max`` s, ``period_p99`` s, ``missed``: periods over 1.5
     T; on the virtual backend these measure the computer, not a clock), and
-    ``compiled_in_loop``: programs compiled after the board was armed (0: the warm-up
-    before it compiled everything the periods run)."""
+    ``compiled_in_loop``: XLA programs compiled after the board opened (0: everything the
+    periods run was compiled before)."""
 
     reason: str
     rows: int
@@ -146,6 +147,12 @@ class _Estimator:
         T = 1.0 / backend.rate
         self.filt = velocity_filter(2 * math.pi * rig.cutoff_hz, rig.damping, T)
         self.arrays = tuple(jnp.asarray(a) for a in self.filt.arrays())
+        self.np_arrays = tuple(np.asarray(a, dtype=float) for a in self.filt.arrays())
+        self.rest = filter_rest_state(self.filt, 1.0)
+        # compiled ahead of time, before the board is armed: the same program as
+        # jax.jit(filter_step) (so the lab's equality holds), at half the dispatch cost
+        self.step = jax.jit(filter_step).lower(
+            np.zeros((2, *np.shape(self.rest))), np.zeros(2), *self.np_arrays).compile()
         q = backend.resolutions
         self.scale = np.array([rig.x_sign * q[0], rig.alpha_sign * q[1]])
         # With a whole number of counts per half turn (4096 per turn: 2048), count from
@@ -157,8 +164,7 @@ class _Estimator:
         if backend.approach is not None:
             pos, vel, n_hist, q = backend.approach
             self.w = warm_filter(jnp.asarray(pos), jnp.asarray(vel), jnp.asarray(q),
-                                 jnp.asarray(filter_rest_state(self.filt, 1.0)),
-                                 self.arrays, n_hist, T)[0]
+                                 jnp.asarray(self.rest), self.arrays, n_hist, T)[0]
 
     def __call__(self, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(positions (x, alpha), velocity estimates (x_dot, alpha_dot))."""
@@ -168,19 +174,25 @@ class _Estimator:
             signs = np.sign(self.scale)
             y = np.abs(self.scale) * (signs * counts + np.array([0.0, self.half_turn]))
         if self.w is None:
-            self.w = jnp.asarray(y[:, None] * filter_rest_state(self.filt, 1.0)[None])
-        self.w, v = _filter_step(self.w, jnp.asarray(y), *self.arrays)
+            self.w = y[:, None] * self.rest[None]
+        self.w, v = self.step(self.w, y, *self.np_arrays)
         return y, np.asarray(v)
 
 
-#: Compiled once per process (a Policy is a pytree: one program per network shape).
-_filter_step = jax.jit(filter_step)
-_apply_policy = jax.jit(lambda policy, s: policy(s))
+_COMPILES = [0]
+
+
+def _count_compiles(event: str, _seconds: float, **_kwargs: Any) -> None:
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compiles)
 
 
 def _compiled() -> int:
-    """Programs compiled so far for the period's functions (grows when one compiles)."""
-    return _filter_step._cache_size() + _apply_policy._cache_size()
+    """XLA programs this process has compiled so far (any function: JAX reports each)."""
+    return _COMPILES[0]
 
 
 def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
@@ -191,10 +203,10 @@ def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
     was seconds of 0 V right after the pendulum was let go (issue 25). The estimator's
     state is not touched (the filter runs on a copy of the shape it will have)."""
     y = np.zeros(2)
-    w = jnp.asarray(y[:, None] * filter_rest_state(est.filt, 1.0)[None])
+    w = y[:, None] * est.rest[None]
     for round_ in range(2):
         before = _compiled()
-        _, v = _filter_step(w, jnp.asarray(y), *est.arrays)
+        _, v = est.step(w, y, *est.np_arrays)
         u = act(np.array([y[0], float(np.asarray(v)[0]), y[1], float(np.asarray(v)[1])]))
         if round_ == 1 and _compiled() != before:
             raise PendulabError("rig: the period's functions still compile after the warm-up "
@@ -206,9 +218,12 @@ def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
 
 
 def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
-    """The policy as state (4,) -> volts: a :class:`Policy` compiled, else called as is."""
+    """The policy as state (4,) -> volts: a :class:`Policy` compiled ahead of time (the
+    program ``jax.jit`` makes of it, the network's weights as its arguments), else
+    called as is."""
     if isinstance(policy, Policy):
-        return lambda s: float(np.asarray(_apply_policy(policy, jnp.asarray(s))).reshape(()))
+        compiled = jax.jit(lambda p, s: p(s)).lower(policy, np.zeros(4)).compile()
+        return lambda s: float(compiled(policy, s))
     return lambda s: float(np.asarray(policy(jnp.asarray(s))).reshape(()))
 
 
@@ -287,6 +302,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
     alpha_limit = math.inf if hanging else rig.alpha_limit
     if hanging:
         state["engaged_k"] = 0
+    state["compiled"] = _compiled()      # the board is open: nothing may compile now
     k = 0
     while True:
         backend.wait()
@@ -383,12 +399,12 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
                                                           if dry_run else "")
             + (f"; {excitation.description}" if excitation and excitation.description
                else "") + (f"; {notes}" if notes else "")}
-    state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error"}
+    state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error",
+                             "compiled": None}
     timing = _Timing()
     act = _policy_fn(policy)
     est = _Estimator(backend, rig)
     warm_up(act, est)               # before the board is armed: nothing compiles after
-    state["compiled"] = _compiled()
     log_path, summary = out / "rig.csv", out / "rig.json"
     # the log's rows before the board is armed: a disk that cannot hold them is refused
     # now, not when it fills in the middle of a balance
@@ -420,7 +436,8 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
         k_e = state["engaged_k"]
         result = RigResult(state["reason"], state["rows"], None if k_e is None else k_e * T,
                            state["rows"] * T, str(log_path), str(summary), dry_run, pmax,
-                           p99, missed, _compiled() - state["compiled"])
+                           p99, missed, 0 if state["compiled"] is None
+                           else _compiled() - state["compiled"])
         try:
             atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
                                                   indent=2) + "\n")
