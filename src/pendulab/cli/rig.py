@@ -28,7 +28,9 @@ _EXCITE_HELP = ("chirp | prbs | steps | free-swing: instead of balancing, an ide
                 "the pendulum's is off.")
 
 _BOARD_HELP = ("virtual:PRESET (virtual:quanser-ip02, virtual:ideal, virtual:unknown:SEED "
-               "(a hidden rig) or virtual:lab.toml: the virtual lab's true plant) or "
+               "(a hidden rig) or virtual:lab.toml: the virtual lab's true plant, waiting "
+               "for the loop), virtual-rt:PRESET (the same plant on the wall clock in a "
+               "process of its own: the rehearsal of a real board's timing) or "
                "BOARD:ID of a Quanser board (q2_usb:0, q8_usb:0, ...; needs "
                "quanser.hardware from the Quanser SDK / QUARC).")
 
@@ -64,6 +66,11 @@ def rig_cmd(
     mounting: Annotated[str, typer.Option("--mounting", help=_MOUNTING_HELP)] = "hanging",
     amplitude: Annotated[float | None, typer.Option(
         "--amplitude", help="With --excite: as for pendulab lab --excite.")] = None,
+    realtime: Annotated[bool, typer.Option(
+        "--realtime", help="Process hygiene that needs a permission: the loop on one core, "
+                           "SCHED_FIFO, memory locked (and the virtual-rt board's process "
+                           "on another core, one priority above); each step reported in "
+                           "rig.json, applied or refused.")] = False,
 ) -> None:
     """Run a controller on the rig, 0 V on every way out; logs rig.csv as it runs. With
     --excite, an identification experiment (the log for pendulab identify)."""
@@ -76,46 +83,62 @@ def rig_cmd(
     schedule = None if taps is None else parse_taps(taps)
     controller = resolve_controller(policy, "lab", p)
     backend, controller, duration, excitation = _open(
-        board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting, amplitude)
-    if reveal and not getattr(getattr(backend, "config", None), "hidden", False):
-        raise PendulabError(f"--reveal: only with a hidden virtual board "
-                            f"(--board virtual:unknown:SEED), not {board}")
-    # the taps that happen: those given, else a virtual preset's own
-    times = [t.time for t in (schedule if schedule is not None
-                              else getattr(backend, "taps", ()))]
+        board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting, amplitude,
+        realtime)
+    times = _tap_times(backend, board, schedule, reveal)
     result = run_rig(controller, backend, rig_cfg, out, duration=duration, dry_run=dry_run,
                      notes="" if excite and mounting == "hanging" else f"controller {policy}",
-                     taps=times, keys=keys, excitation=excitation)
+                     taps=times, keys=keys, excitation=excitation, realtime=realtime)
     if reveal:
         _reveal(backend, out)
-    engaged = ("never engaged" if result.engaged_at is None
-               else f"engaged at {result.engaged_at:.3f} s")
-    typer.echo(f"{backend.name}: {result.reason} after {result.duration:.3f} s ({engaged}); "
-               f"{result.rows} rows in {result.log}; missed deadlines {result.missed}")
+    typer.echo(_summary(backend, result))
     if result.reason in ("interrupted", "terminated"):
         raise typer.Exit(130)
 
 
+def _tap_times(backend, board: str, schedule, reveal: bool) -> list[float]:
+    """The taps that happen (those given, else a virtual preset's own), once ``--reveal``
+    is known to have a hidden board to reveal."""
+    if reveal and not getattr(getattr(backend, "config", None), "hidden", False):
+        raise PendulabError(f"--reveal: only with a hidden virtual board "
+                            f"(--board virtual:unknown:SEED), not {board}")
+    return [t.time for t in (schedule if schedule is not None
+                             else getattr(backend, "taps", ()))]
+
+
+def _summary(backend, result) -> str:
+    """The run in one line: how it ended, the log, and the timing that matters on this
+    board (a clocked one: the samples read late, against ``max_hold``)."""
+    engaged = ("never engaged" if result.engaged_at is None
+               else f"engaged at {result.engaged_at:.3f} s")
+    timing = (f"late samples {result.late} (at worst {result.behind_max} periods behind; "
+              f"max_hold {result.max_hold})" if backend.realtime
+              else f"missed deadlines {result.missed}")
+    return (f"{backend.name}: {result.reason} after {result.duration:.3f} s ({engaged}); "
+            f"{result.rows} rows in {result.log}; {timing}")
+
+
 def _open(board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting,
-          amplitude):
+          amplitude, realtime=False):
     """``(backend, controller, duration, excitation)``: the board, and with ``--excite``
     the experiment planned as ``pendulab lab --excite`` plans it
     (:func:`pendulab.virtual_lab.excite.plan_experiment`; on a virtual board its start is
     the plant's, so the log equals the lab's)."""
-    from pendulab.rig.backend import open_backend, parse_board
+    from pendulab.rig.backend import VIRTUAL, open_backend, parse_board
 
     if excite is None:
         duration = 40.0 if duration is None else duration
         return (open_backend(board, rig_cfg, duration=duration, seed=seed, params=p,
-                             taps=schedule), controller, duration, None)
+                             taps=schedule, realtime=realtime), controller, duration, None)
     from pendulab.rig.experiment import RELEASE_HINT, open_experiment
 
     if schedule is not None:
         raise PendulabError("--taps: not with --excite (an experiment runs one signal, "
                             "without taps)")
     opened = open_experiment(board, rig_cfg, excite, mounting=mounting, amplitude=amplitude,
-                             duration=duration, seed=seed, params=p, controller=controller)
-    if parse_board(board)[0] != "virtual" and excite == "free-swing" and mounting == "hanging":
+                             duration=duration, seed=seed, params=p, controller=controller,
+                             realtime=realtime)
+    if parse_board(board)[0] not in VIRTUAL and excite == "free-swing" and mounting == "hanging":
         typer.echo(f"pendulab rig: {RELEASE_HINT}", err=True)
     return opened
 

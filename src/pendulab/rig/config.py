@@ -25,6 +25,8 @@ optional; the defaults are the facts of ``docs/rig.md``).
     alpha_limit = 0.3490658503988659   # rad (20 deg), watchdog
     engage_angle = 0.05     # rad: the controller takes over within this of upright
     engage_timeout = 120.0  # s to wait for the pendulum to be raised
+    max_hold = 5            # periods a board may hold a voltage the loop was late to
+                            # replace; later: 0 V and the run ends (reason deadline)
 """
 
 from __future__ import annotations
@@ -43,10 +45,14 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 
-__all__ = ["BOUNDS", "DAC_LIMIT", "SECTIONS", "TRACK_HALF", "RigConfig", "load_rig"]
+__all__ = ["BOUNDS", "DAC_LIMIT", "MAX_HOLD", "SECTIONS", "TRACK_HALF", "RigConfig", "load_rig"]
 
 #: The board's analog output range (V), Q2-USB and Q8-USB alike.
 DAC_LIMIT = 10.0
+
+#: The most periods ``max_hold`` may allow (a second at 1 kHz: a held voltage that long
+#: is no longer a late period but a loop that has stopped).
+MAX_HOLD = 1000
 
 #: Half the IP02's track (0.814 m of travel): a cart watchdog beyond it never trips.
 TRACK_HALF = 0.4
@@ -68,7 +74,8 @@ SECTIONS = {
     "amplifier": ("gain",),
     "loop": ("rate",),
     "filter": ("cutoff_hz", "damping"),
-    "safety": ("voltage_limit", "x_limit", "alpha_limit", "engage_angle", "engage_timeout"),
+    "safety": ("voltage_limit", "x_limit", "alpha_limit", "engage_angle", "engage_timeout",
+               "max_hold"),
 }
 
 
@@ -92,6 +99,7 @@ class RigConfig:
     alpha_limit: float = math.radians(20.0)
     engage_angle: float = 0.05
     engage_timeout: float = 120.0
+    max_hold: int = 5
     source: str = "default rig"
 
     @property
@@ -123,6 +131,8 @@ def _check(where: str, key: str, value: Any) -> Any:
     """One rig-file value checked and normalised."""
     if key in ("analog_out", "cart_encoder", "pendulum_encoder"):
         return check_integer(where, key, value, low=0)
+    if key == "max_hold":
+        return check_integer(where, key, value, low=0, high=MAX_HOLD)
     if key in ("x_sign", "alpha_sign"):
         sign = check_integer(where, key, value)
         if sign not in (1, -1):

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from pendulab.errors import PendulabError
-from pendulab.rig.backend import Backend, open_backend, parse_board
+from pendulab.rig.backend import VIRTUAL, Backend, open_backend, parse_board
 from pendulab.rig.config import RigConfig
 from pendulab.rig.loop import Excitation
 
@@ -22,8 +22,8 @@ RELEASE_HINT = ("hold the pendulum about 20 deg from hanging, and let it go when
 
 def open_experiment(board: str, rig: RigConfig, signal: str, *, mounting: str = "hanging",
                     amplitude: float | None = None, duration: float | None = None,
-                    seed: int = 0, params: Any = None, controller: Any = None
-                    ) -> tuple[Backend, Any, float, Excitation]:
+                    seed: int = 0, params: Any = None, controller: Any = None,
+                    realtime: bool = False) -> tuple[Backend, Any, float, Excitation]:
     """``(backend, controller, duration, excitation)`` of experiment ``signal`` on
     ``board`` (not yet opened); ``controller``: upright, the balancing one (hanging:
     ignored, the position loop runs). The hanging amplitude is at most half the rig
@@ -32,7 +32,7 @@ def open_experiment(board: str, rig: RigConfig, signal: str, *, mounting: str = 
     from pendulab.virtual_lab.excite import plan_experiment
 
     kind, rest = parse_board(board)
-    base = (load_config(rest, "--board virtual:PRESET", "rig") if kind == "virtual"
+    base = (load_config(rest, "--board virtual:PRESET", "rig") if kind in VIRTUAL
             else load_config("quanser-ip02").replace("rig file", loop={"rate": rig.rate}))
     if mounting == "hanging" and amplitude is not None and signal != "free-swing" \
             and amplitude > rig.x_limit / 2:
@@ -48,7 +48,7 @@ def open_experiment(board: str, rig: RigConfig, signal: str, *, mounting: str = 
         raise PendulabError(text.replace("--signal =", "--excite =", 1)) from None
     cfg = plan.config
     backend = open_backend(board, rig, duration=cfg.protocol.duration, seed=seed,
-                           params=params, preset=cfg if kind == "virtual" else None,
-                           z0=plan.z0[0])
+                           params=params, preset=cfg if kind in VIRTUAL else None,
+                           z0=plan.z0[0], realtime=realtime)
     return (backend, plan.controller, cfg.protocol.duration,
             Excitation(plan.volts[0], mounting, f"experiment: {plan.description}"))

@@ -14,7 +14,13 @@ Each controller period ``k`` (``T = 1 / rate``, the backend's clock):
 4. **engage** once :math:`|\alpha|` is within ``engage_angle`` of upright (plus half an
    encoder count, the measurement's own error); until then 0 V, nothing logged;
 5. **watchdog** (armed from engagement): :math:`|x| > x_{lim}` or
-   :math:`|\alpha| > \alpha_{lim}` cuts the motor and ends the run;
+   :math:`|\alpha| > \alpha_{lim}` cuts the motor and ends the run; so does a
+   **deadline**: on a board that keeps its clock (``backend.realtime``), a sample read
+   more than ``max_hold`` periods after its tick (:meth:`~pendulab.rig.backend.Backend.
+   behind`), for the board then held the last voltage longer than the rig file allows
+   (reason ``deadline``, watchdog code 4; up to ``max_hold`` the late loop goes on with
+   the stale sample, the board holding the voltage meanwhile, and ``rig.json`` counts
+   the ``late`` samples and the worst ``behind``);
 6. **policy** ``u = pi(x, x_dot, alpha, alpha_dot)`` (plus an identification
    experiment's ``e_j``, :class:`Excitation`), **clamp** to +/-``voltage_limit``,
    **write** (0 V in a dry run, at a trip, or when ``u`` is not finite), log the row.
@@ -43,7 +49,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +65,7 @@ from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.rig.backend import Backend
 from pendulab.rig.config import RigConfig
+from pendulab.rig.hygiene import hygiene
 from pendulab.rig.logfile import LogWriter
 from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
 from pendulab.simulation import steps_in
@@ -67,8 +74,8 @@ __all__ = ["REASONS", "TRIP_CODES", "Excitation", "Marks", "RigResult", "Termina
            "motor_guard", "run_rig", "warm_up"]
 
 #: How a run ends.
-REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "not-engaged",
-           "interrupted", "terminated")
+REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "deadline",
+           "not-engaged", "interrupted", "terminated")
 #: Bytes of one log row (ten numbers as shortest repr, at most about 20 characters each).
 ROW_BYTES = 220
 #: A period longer than this many T counts as a missed deadline.
@@ -86,9 +93,14 @@ class RigResult:
     (s after the first sample; None: never), the engaged time ``duration`` (s), the
     ``log`` and ``summary`` files, ``dry_run``, and the loop timing measured between
     successive samples (``period_max`` s, ``period_p99`` s, ``missed``: periods over 1.5
-    T; on the virtual backend these measure the computer, not a clock), and
-    ``compiled_in_loop``: XLA programs compiled after the board opened (0: everything the
-    periods run was compiled before)."""
+    T; on the lockstep virtual board these measure the computer, not a clock;
+    ``period_max_engaged``: the longest after engagement), ``compiled_in_loop``: XLA
+    programs compiled after the board opened (0: everything the periods run was compiled
+    before), and on a board that keeps its clock ``late`` (samples read one or more
+    periods after their tick), ``behind_max`` (the most periods), ``max_hold`` (the rule)
+    and ``board_timing`` (the board's own timing, :meth:`~pendulab.rig.clocked.ClockedBackend.
+    timing`), and ``hygiene``: the steps :func:`pendulab.rig.hygiene.hygiene` applied to
+    the loop's process or was refused."""
 
     reason: str
     rows: int
@@ -101,6 +113,12 @@ class RigResult:
     period_p99: float
     missed: int
     compiled_in_loop: int = 0
+    period_max_engaged: float = 0.0
+    late: int = 0
+    behind_max: int = 0
+    max_hold: int | None = None
+    board_timing: dict = field(default_factory=dict)
+    hygiene: dict = field(default_factory=dict)
 
     @property
     def survived(self) -> bool:
@@ -197,18 +215,21 @@ def _compiled() -> int:
 
 def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
     """Run every function of a period on representative inputs before the board is
-    armed, twice; refuse to arm where the second round still compiles.
+    armed, three times; refuse to arm where the last round still compiles.
 
     The first call of a jitted function compiles it: in the first engaged period that
     was seconds of 0 V right after the pendulum was let go (issue 25). The estimator's
     state is not touched (the filter runs on a copy of the shape it will have)."""
     y = np.zeros(2)
-    w = y[:, None] * est.rest[None]
-    for round_ in range(2):
+    # the state the loop starts from (a NumPy array, or the approach's JAX array), then
+    # the step's own output, as every period after the first passes it
+    w = y[:, None] * est.rest[None] if est.w is None else est.w
+    for round_ in range(3):
         before = _compiled()
-        _, v = est.step(w, y, *est.np_arrays)
-        u = act(np.array([y[0], float(np.asarray(v)[0]), y[1], float(np.asarray(v)[1])]))
-        if round_ == 1 and _compiled() != before:
+        w, v = est.step(w, y, *est.np_arrays)
+        v = np.asarray(v)
+        u = act(np.array([y[0], v[0], y[1], v[1]]))
+        if round_ == 2 and _compiled() != before:
             raise PendulabError("rig: the period's functions still compile after the warm-up "
                                 "(the policy's input or output changes type between "
                                 "calls): the board is not armed")
@@ -228,11 +249,15 @@ def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
 
 
 class _Timing:
-    """Intervals between successive samples (wall clock)."""
+    """Intervals between successive samples (wall clock), the first engaged one's index,
+    and the samples read behind the board's clock."""
 
     def __init__(self) -> None:
         self.last: float | None = None
         self.periods: list[float] = []
+        self.engaged: int | None = None
+        self.late = 0
+        self.behind_max = 0
 
     def tick(self) -> float:
         """Count a sample; the seconds since the one before (0 for the first)."""
@@ -243,9 +268,18 @@ class _Timing:
         self.last = now
         return period
 
-    def stats(self, T: float) -> tuple[float, float, int]:
+    def behind(self, samples: int) -> None:
+        """Count a sample read ``samples`` periods after its tick."""
+        self.late += samples > 0
+        self.behind_max = max(self.behind_max, samples)
+
+    def stats(self, T: float) -> tuple[float, float, int, float]:
+        """``(max, p99, periods over 1.5 T, max after engagement)`` (s)."""
         p = np.asarray(self.periods) if self.periods else np.zeros(1)
-        return float(p.max()), float(np.percentile(p, 99)), int(np.sum(p > _LATE * T))
+        # periods[k - 1] ends at sample k: those from the first engaged sample on
+        after = p[self.engaged:] if self.engaged is not None and self.periods else p[:0]
+        return (float(p.max()), float(np.percentile(p, 99)), int(np.sum(p > _LATE * T)),
+                float(after.max()) if after.size else 0.0)
 
 
 @dataclass(frozen=True)
@@ -261,7 +295,7 @@ class Excitation:
 
 
 #: The log's ``watchdog`` code of each way a run is cut (0: armed, quiet).
-TRIP_CODES = {"watchdog-x": 1, "watchdog-alpha": 2, "non-finite-voltage": 3}
+TRIP_CODES = {"watchdog-x": 1, "watchdog-alpha": 2, "non-finite-voltage": 3, "deadline": 4}
 
 
 class Marks:
@@ -301,29 +335,35 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
     extra = np.zeros(0) if excitation is None else np.asarray(excitation.volts, float)
     alpha_limit = math.inf if hanging else rig.alpha_limit
     if hanging:
-        state["engaged_k"] = 0
+        state["engaged_k"] = timing.engaged = 0
     state["compiled"] = _compiled()      # the board is open: nothing may compile now
     k = 0
     while True:
         backend.wait()
         period = timing.tick()
+        lag = backend.behind() if backend.realtime else 0
         y, v = est(backend.read())
         if state["engaged_k"] is None:
             if abs(y[1]) <= engage:
-                state["engaged_k"] = k
+                state["engaged_k"] = timing.engaged = k
             elif k * T >= rig.engage_timeout:
                 state["reason"] = "not-engaged"
                 return
             else:
                 backend.write(0.0)
+                timing.behind(lag)
                 k += 1
                 continue
         j = k - state["engaged_k"]
-        trip = ("watchdog-x" if abs(y[0]) > rig.x_limit else
-                "watchdog-alpha" if abs(y[1]) > alpha_limit else None)
         u = act(np.array([y[0], v[0], y[1], v[1]]))
         if j < len(extra):
             u = u + float(extra[j])
+        if backend.realtime:           # again: a policy that overran is late by now
+            lag = max(lag, backend.behind())
+        timing.behind(lag)
+        trip = ("deadline" if lag > rig.max_hold else
+                "watchdog-x" if abs(y[0]) > rig.x_limit else
+                "watchdog-alpha" if abs(y[1]) > alpha_limit else None)
         if trip is None and not math.isfinite(u):
             trip = "non-finite-voltage"
         V = 0.0 if (trip or dry_run) else min(max(u, -rig.voltage_limit), rig.voltage_limit)
@@ -343,7 +383,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
 def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path, *,
             duration: float, dry_run: bool = False, notes: str = "",
             taps: Sequence[float] = (), keys: bool = False,
-            excitation: Excitation | None = None) -> RigResult:
+            excitation: Excitation | None = None, realtime: bool = False) -> RigResult:
     """Run ``policy`` on ``backend`` for ``duration`` seconds after engagement.
 
     Parameters
@@ -371,6 +411,10 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         An identification experiment (:class:`Excitation`): its volts added to the
         policy's output, its mounting in the log (hanging: engaged at once, the pendulum
         watchdog off).
+    realtime
+        Take the process-hygiene steps that need a permission (:mod:`pendulab.rig.
+        hygiene`: one core, SCHED_FIFO, memory locked); each is reported in ``rig.json``,
+        applied or refused. The garbage collector is paused in any case.
 
     Returns
     -------
@@ -410,7 +454,9 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     # now, not when it fills in the middle of a balance
     check_disk("rig", "--duration", duration, ROW_BYTES * n + 8192, out,
                "shorten --duration or free disk space")
-    with RunLock(out, "rig run"):      # two runs on one folder would interleave rig.csv
+    # two runs on one folder would interleave rig.csv
+    with RunLock(out, "rig run"), hygiene(realtime) as report:
+        state["hygiene"] = report
         return _run_locked(backend, rig, act, est, log_path, summary, meta, n, dry_run,
                            state, timing, Marks(taps, T, keys), excitation)
 
@@ -432,12 +478,16 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
         failed = True
         raise
     finally:
-        pmax, p99, missed = timing.stats(T)
+        pmax, p99, missed, p_engaged = timing.stats(T)
         k_e = state["engaged_k"]
+        clocked = bool(backend.realtime)
+        board = backend.timing() if hasattr(backend, "timing") else {}
         result = RigResult(state["reason"], state["rows"], None if k_e is None else k_e * T,
                            state["rows"] * T, str(log_path), str(summary), dry_run, pmax,
                            p99, missed, 0 if state["compiled"] is None
-                           else _compiled() - state["compiled"])
+                           else _compiled() - state["compiled"], p_engaged, timing.late,
+                           timing.behind_max, rig.max_hold if clocked else None, board,
+                           dict(state.get("hygiene", {})))
         try:
             atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
                                                   indent=2) + "\n")

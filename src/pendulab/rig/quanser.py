@@ -12,6 +12,8 @@ amplifier's gain). Nothing here has been run on a board yet (``docs/rig.md``).
 from __future__ import annotations
 
 import array
+import math
+import time
 from typing import Any
 
 import numpy as np
@@ -19,11 +21,24 @@ import numpy as np
 from pendulab.errors import PendulabError
 from pendulab.rig.config import RigConfig
 
-__all__ = ["QuanserBackend", "import_hil"]
+__all__ = ["QuanserBackend", "behind_clock", "import_hil"]
 
 #: Samples the reader task buffers: a second of samples at most, so a loop that falls
 #: behind reads the backlog instead of losing it (and the missed deadlines show).
 _BUFFER_SECONDS = 1.0
+
+
+#: A read that blocked this fraction of a period or longer waited for its sample.
+_FRESH = 0.25
+
+
+def behind_clock(anchor: tuple[float, int] | None, now: float, k: int, T: float) -> int:
+    """Whole periods that sample ``k``, read at ``now``, is behind a clock whose sample
+    ``anchor[1]`` was fresh at ``anchor[0]`` (0 without an anchor, or ahead of it)."""
+    if anchor is None:
+        return 0
+    t_a, k_a = anchor
+    return max(math.floor((now - t_a) / T + 1e-6) - (k - k_a), 0)
 
 
 def import_hil() -> Any:
@@ -50,6 +65,7 @@ class QuanserBackend:
     """
 
     approach = None
+    realtime = True
 
     def __init__(self, board_type: str, identifier: str, rig: RigConfig) -> None:
         self.board_type, self.identifier, self.rig = board_type, identifier, rig
@@ -64,6 +80,9 @@ class QuanserBackend:
         self._enc = array.array("I", [rig.cart_encoder, rig.pendulum_encoder])
         self._ao = array.array("I", [rig.analog_out])
         self._counts = array.array("i", [0, 0])
+        self._k = -1
+        self._anchor: tuple[float, int] | None = None
+        self._behind = 0
 
     def _error(self, what: str, err: Exception) -> PendulabError:
         msg = err.get_error_message() if hasattr(err, "get_error_message") else str(err)
@@ -92,10 +111,24 @@ class QuanserBackend:
 
     def wait(self) -> None:
         """Block on the reader task until the board's clock gives the next sample."""
+        start = time.perf_counter()
         try:
             self._card.task_read_encoder(self._task, 1, self._counts)
         except self._hil.HILError as err:
             raise self._error("reading the encoders", err) from None
+        now = time.perf_counter()
+        self._k += 1
+        self._behind = behind_clock(self._anchor, now, self._k, 1.0 / self.rate)
+        # a read that blocked for its sample is fresh: the clock's phase, measured anew
+        # at every such read (so the board's and the computer's clocks may drift apart)
+        if self._anchor is None or now - start >= _FRESH / self.rate:
+            self._anchor, self._behind = (now, self._k), 0
+
+    def behind(self) -> int:
+        """Samples the board's clock is estimated to be past the one just read: the
+        computer's clock since the last read that had to wait for its sample (the
+        reader task buffers samples, so a read that returns at once may be stale)."""
+        return self._behind
 
     def read(self) -> np.ndarray:
         """The counts of the sample :meth:`wait` returned with (cart, pendulum)."""

@@ -59,6 +59,8 @@ _plant_period = jax.jit(plant_period, static_argnames=("s",))
 
 class VirtualBackend:
     """The true plant of a virtual-lab preset as a rig (see the module docstring).
+    It waits for the loop (``realtime`` False); :class:`~pendulab.rig.clocked.
+    ClockedBackend` runs it on the wall clock.
 
     Parameters
     ----------
@@ -77,6 +79,8 @@ class VirtualBackend:
         identification experiment's start, :func:`pendulab.virtual_lab.excite.
         plan_experiment`).
     """
+
+    realtime = False
 
     def __init__(self, preset: Any, rig: RigConfig, *, duration: float, seed: int = 0,
                  run: int = 0, params: Params | None = None, taps: Any = None,
@@ -144,6 +148,8 @@ class VirtualBackend:
         self.z = tuple(jnp.asarray(v) for v in self.z0)
         self.k, self.stopped, self._held, self._prev = -1, False, 0.0, 0.0
         self._period(0)                       # compiled, result dropped
+        # a tap's alpha_dot jump is one array addition: compiled now, not at the tap
+        (self.z[3] + np.float64(0.0)).block_until_ready()
         self._play = float(self.z0[0])
         self._fifo = [0.0] * self.config.loop.delay
 
@@ -172,7 +178,7 @@ class VirtualBackend:
         self.k += 1
         # as the lab's period: the tap lands before the sample, on a plant still running
         if 0 <= self.k < len(self.kicks) and self.kicks[self.k] != 0 and not self.stopped:
-            self.z = (*self.z[:3], self.z[3] + self.kicks[self.k])
+            self.z = (*self.z[:3], self.z[3] + np.float64(self.kicks[self.k]))
         x, alpha = float(self.z[0]), float(self.z[2])
         if self._effects:
             x, alpha, self._play = measure(x, alpha, self._play, self._sensing, xp=np)
@@ -192,10 +198,19 @@ class VirtualBackend:
         """Queue ``volts`` through the loop delay, then the DAC and its output limit."""
         self.writes.append(float(volts))
         self._fifo.append(float(volts))
-        u = self._fifo.pop(0)
+        self.hold(self._fifo.pop(0))
+
+    def hold(self, volts: float) -> None:
+        """The DAC and its output limit: ``volts`` held from the next period on (what
+        :meth:`write` does after the loop delay; the clocked board calls it at its
+        ticks, :mod:`pendulab.rig.clocked`)."""
         act = self.config.actuator
-        V = float(quantize(np.float64(u), np.float64(act.dac_resolution), xp=np))
+        V = float(quantize(np.float64(volts), np.float64(act.dac_resolution), xp=np))
         self._held = min(max(V, -act.voltage_limit), act.voltage_limit)
+
+    def behind(self) -> int:
+        """0: this board waits for the loop (the plant moves only at :meth:`wait`)."""
+        return 0
 
     def close(self) -> None:
         """Nothing to release."""
