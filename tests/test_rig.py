@@ -153,8 +153,8 @@ def test_an_exception_in_the_policy_writes_zero_volts_last(fake_hil, tmp_path):
     with pytest.raises(RuntimeError, match="policy bug"):
         run_rig(failing, backend, load_rig(), tmp_path, duration=2.0)
     _writes_zero_last(fake_hil.instances[0])
-    # the rows before it are on disk (the warm-up's two calls come before the loop)
-    assert len(read_log(tmp_path / "rig.csv").t) == 197
+    # the rows before it are on disk (the warm-up's three calls come before the loop)
+    assert len(read_log(tmp_path / "rig.csv").t) == 196
 
 
 def test_nothing_compiles_after_the_board_is_armed(fake_hil, tmp_path, monkeypatch):
@@ -210,8 +210,8 @@ def test_sigterm_writes_zero_volts_last(fake_hil, tmp_path):
     before = signal.getsignal(signal.SIGTERM)
     backend = open_backend("q2_usb:0", load_rig(), duration=2.0)
     result = run_rig(terminated_midway, backend, load_rig(), tmp_path, duration=2.0)
-    # the 100th call, two of them the warm-up's before the loop
-    assert result.reason == "terminated" and 97 <= result.rows <= 99
+    # the 100th call, three of them the warm-up's before the loop
+    assert result.reason == "terminated" and 96 <= result.rows <= 98
     assert signal.getsignal(signal.SIGTERM) is before
     _writes_zero_last(fake_hil.instances[0])
 

@@ -179,6 +179,17 @@ def test_the_quanser_estimate_of_lateness_follows_the_clock():
     assert behind_clock((1.0, 0), 1.0 + 5 * T, 10, T) == 0       # ahead: buffered fast
 
 
+def test_realtime_steps_are_checked_in_one_line(tmp_path, capsys):
+    assert hygiene_module.parse_steps("all") == hygiene_module.STEPS
+    assert hygiene_module.parse_steps("fifo, affinity,fifo") == ("fifo", "affinity")
+    code = cli(["rig", "--board", "virtual:quanser-ip02", "--realtime", "turbo",
+                "--duration", "1", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "--realtime = 'turbo' is out of range: allowed all or a comma-separated list " \
+           "of affinity, fifo, mlock" in err
+
+
 @pytest.mark.parametrize("value,text", [
     (-1, "max_hold = -1 is out of range: allowed an integer in [0, 1000]"),
     (2.5, "max_hold = 2.5 is out of range"),
@@ -197,15 +208,17 @@ def test_hygiene_reports_each_step_applied_or_refused_and_undoes_it(monkeypatch)
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
     enabled = gc.isenabled()
-    with hygiene_module.hygiene(True) as report:
+    with hygiene_module.hygiene("all") as report:
         assert not gc.isenabled()
         assert report["gc"] == "paused"
         assert report["sched_fifo"].startswith("refused: Operation not permitted")
         assert report["affinity"].startswith("refused: Operation not permitted")
         assert report["mlock"].startswith(("applied", "refused"))
     assert gc.isenabled() == enabled
-    with hygiene_module.hygiene(False) as report:
+    with hygiene_module.hygiene(None) as report:
         assert set(report) == {"gc"}
+    with hygiene_module.hygiene("affinity", gc_pause=False) as report:
+        assert set(report) == {"affinity"} and gc.isenabled() == enabled
 
 
 def test_hygiene_applied_is_undone(monkeypatch):
@@ -213,7 +226,7 @@ def test_hygiene_applied_is_undone(monkeypatch):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
     monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: calls.append(cores))
     monkeypatch.setattr(os, "sched_setscheduler", lambda *a: calls.append(a[1]))
-    with hygiene_module.hygiene(True, core="first") as report:
+    with hygiene_module.hygiene(["affinity", "fifo"], core="first") as report:
         assert report["affinity"] == "applied: cpu 0"
         assert report["sched_fifo"] == f"applied: priority {hygiene_module.FIFO_PRIORITY}"
     assert calls[0] == {0} and calls[1] == os.SCHED_FIFO

@@ -24,8 +24,9 @@ def export_cmd(
         metavar="POLICY.json", help="Policy file (pendulab.policy/1 JSON).")],
     format: Annotated[list[str], typer.Option(
         "--format", "-f", metavar="FORMAT",
-        help="c | matlab | onnx | numpy | torch, or all; repeat or comma-separate "
-             "for several.")],
+        help="c | c-loop (the whole rig loop: calibration, filter, engage, watchdog, "
+             "policy, clamp; with a Simulink S-function) | matlab | onnx | numpy | torch, "
+             "or all; repeat or comma-separate for several.")],
     out: Annotated[Path | None, typer.Option(
         "--out", metavar="DIR",
         help="Folder to write into (default: the policy file's folder).")] = None,
@@ -35,6 +36,9 @@ def export_cmd(
     onnx_dtype: Annotated[str, typer.Option(
         metavar="float64|float32",
         help="ONNX tensor type: float64 (as simulated) | float32.")] = "float64",
+    rig: Annotated[Path | None, typer.Option(
+        "--rig", help="For c-loop: the rig file (rate, filter, encoders, limits; "
+                      "docs/rig.md). Default: the IP02 of docs/rig.md.")] = None,
 ) -> None:
     """Export a policy for the rig: C, MATLAB (Simulink/QUARC), ONNX, NumPy or PyTorch.
 
@@ -42,8 +46,10 @@ def export_cmd(
     written, so what goes onto the rig can be checked against what was simulated.
     """
     from pendulab.export.write import export_file
+    from pendulab.rig.config import load_rig
 
-    report = export_file(policy, format, out, name=name, onnx_dtype=onnx_dtype)
+    report = export_file(policy, format, out, name=name, onnx_dtype=onnx_dtype,
+                         rig=None if rig is None else load_rig(rig))
     typer.echo(report.formula)
     typer.echo(f"layers: {report.layers}")
     for note in report.notes:

@@ -66,11 +66,13 @@ def rig_cmd(
     mounting: Annotated[str, typer.Option("--mounting", help=_MOUNTING_HELP)] = "hanging",
     amplitude: Annotated[float | None, typer.Option(
         "--amplitude", help="With --excite: as for pendulab lab --excite.")] = None,
-    realtime: Annotated[bool, typer.Option(
-        "--realtime", help="Process hygiene that needs a permission: the loop on one core, "
-                           "SCHED_FIFO, memory locked (and the virtual-rt board's process "
-                           "on another core, one priority above); each step reported in "
-                           "rig.json, applied or refused.")] = False,
+    realtime: Annotated[str | None, typer.Option(
+        "--realtime", help="Process hygiene that needs a permission: affinity (the loop on "
+                           "one core), fifo (SCHED_FIFO), mlock (memory locked), "
+                           "comma-separated, or all (a virtual-rt board's process takes "
+                           "them too: another core, one priority above); each reported in "
+                           "rig.json, applied or refused. Read docs/rig.md's hazard before "
+                           "fifo.")] = None,
 ) -> None:
     """Run a controller on the rig, 0 V on every way out; logs rig.csv as it runs. With
     --excite, an identification experiment (the log for pendulab identify)."""
@@ -119,7 +121,7 @@ def _summary(backend, result) -> str:
 
 
 def _open(board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting,
-          amplitude, realtime=False):
+          amplitude, realtime=None):
     """``(backend, controller, duration, excitation)``: the board, and with ``--excite``
     the experiment planned as ``pendulab lab --excite`` plans it
     (:func:`pendulab.virtual_lab.excite.plan_experiment`; on a virtual board its start is

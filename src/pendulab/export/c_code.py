@@ -17,7 +17,7 @@ from pendulab.export.common import (
     state_doc,
 )
 
-__all__ = ["c_source"]
+__all__ = ["c_source", "policy_definitions"]
 
 
 def _comment(policy: Policy, source: str) -> str:
@@ -87,8 +87,9 @@ def _layer_loop(name: str, label: str, layer: Layer, prev: str) -> list[str]:
     return [*lines, "    }"]
 
 
-def _function(policy: Policy, name: str, labels: list[str], layers: list[Layer]) -> str:
-    fn = [f"double {name}(const double z[4])\n{{"]
+def _function(policy: Policy, name: str, labels: list[str], layers: list[Layer],
+              storage: str = "") -> str:
+    fn = [f"{storage}double {name}(const double z[4])\n{{"]
     fn += [f"    double h_{label}[{W.shape[0]}];"
            for label, (W, _b, _a) in zip(labels, layers, strict=True)]
     fn += ["    double v;", "    int i, j;", ""]
@@ -149,9 +150,16 @@ def c_source(policy: Policy, name: str = DEFAULT_NAME, *, source: str = "") -> t
     """
     check_exportable(policy)
     name = check_name(name)
+    comment = _comment(policy, source)
+    parts = [comment, f"#include \"{name}.h\"\n", policy_definitions(policy, name)]
+    return _header(policy, name, comment), "\n".join(parts)
+
+
+def policy_definitions(policy: Policy, name: str, *, static: bool = False) -> str:
+    """The weight arrays and ``double NAME(const double z[4])`` (:func:`c_source`'s),
+    ``static`` where another C file embeds them (the exported loop,
+    :mod:`pendulab.export.c_loop`)."""
     layers = float_arrays(policy)
     labels = layer_labels(len(layers))
-    comment = _comment(policy, source)
-    parts = [comment, f"#include \"{name}.h\"\n", *_arrays(name, labels, layers),
-             _function(policy, name, labels, layers)]
-    return _header(policy, name, comment), "\n".join(parts)
+    return "\n".join([*_arrays(name, labels, layers),
+                      _function(policy, name, labels, layers, "static " if static else "")])

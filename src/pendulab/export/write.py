@@ -10,6 +10,7 @@ from typing import Any
 from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy
 from pendulab.export.c_code import c_source
+from pendulab.export.c_loop import c_loop_source
 from pendulab.export.common import (
     DEFAULT_NAME,
     WHERE,
@@ -24,10 +25,11 @@ from pendulab.export.matlab import matlab_source
 from pendulab.export.numpy_files import npz_bytes, numpy_evaluator
 from pendulab.export.onnx_graph import check_onnx_dtype, onnx_model
 from pendulab.export.torch_io import torch_bytes, torch_note
+from pendulab.rig.config import RigConfig
 
 __all__ = ["FORMATS", "ExportReport", "export_file", "export_policy", "parse_formats"]
 
-FORMATS = ("c", "matlab", "onnx", "numpy", "torch")
+FORMATS = ("c", "c-loop", "matlab", "onnx", "numpy", "torch")
 
 #: (files as (path, content), notes for the CLI) of one format.
 _Files = tuple[list[tuple[Path, bytes | str]], list[str]]
@@ -68,8 +70,14 @@ def parse_formats(formats: str | Iterable[str]) -> list[str]:
 
 
 def _files(policy: Policy, fmt: str, out_dir: Path, name: str, onnx_dtype: str,
-           source: str) -> _Files:
+           source: str, rig: RigConfig | None) -> _Files:
     """The files of one format, in memory, and what the CLI should say about them."""
+    if fmt == "c-loop":
+        rig = RigConfig().validated() if rig is None else rig
+        files = c_loop_source(policy, rig, name, source=source)
+        return ([(out_dir / n, text) for n, text in files.items()],
+                [f"c-loop: the rig loop at {rig.rate:g} Hz for {rig.source} (rate and "
+                 f"limits in {name}_loop.h)"])
     if fmt == "c":
         header, src = c_source(policy, name, source=source)
         return [(out_dir / f"{name}.h", header), (out_dir / f"{name}.c", src)], []
@@ -87,7 +95,7 @@ def _files(policy: Policy, fmt: str, out_dir: Path, name: str, onnx_dtype: str,
 
 def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | Path, *,
                   name: str = DEFAULT_NAME, onnx_dtype: str = "float64",
-                  source: str = "") -> ExportReport:
+                  source: str = "", rig: RigConfig | None = None) -> ExportReport:
     """Write ``policy`` in each of ``formats`` into ``out_dir`` (atomic writes).
 
     Every format computes the whole deployed controller of the paper's eq.
@@ -112,6 +120,9 @@ def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | P
         The ONNX tensor type.
     source : str
         What the policy came from, named in the generated files.
+    rig : RigConfig, optional
+        For ``c-loop``: the rig file whose rate, filter, calibration and limits the
+        exported loop holds (default: the rig file's defaults).
 
     Returns
     -------
@@ -135,7 +146,7 @@ def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | P
     pending: list[tuple[Path, bytes | str]] = []
     notes: list[str] = []
     for fmt in fmts:
-        files, said = _files(policy, fmt, out_dir, name, onnx_dtype, source)
+        files, said = _files(policy, fmt, out_dir, name, onnx_dtype, source, rig)
         pending += files
         notes += said
     prepare_out_dir(out_dir)
@@ -158,7 +169,7 @@ def export_file(policy_path: str | Path, formats: str | Iterable[str],
     out_dir : str or Path, optional
         Default: the policy file's folder.
     **kwargs
-        ``name``, ``onnx_dtype``: as for :func:`export_policy`.
+        ``name``, ``onnx_dtype``, ``rig``: as for :func:`export_policy`.
 
     Returns
     -------

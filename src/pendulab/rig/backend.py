@@ -94,7 +94,7 @@ def parse_board(text: str) -> tuple[str, str]:
 
 def open_backend(board: str, rig: RigConfig, *, duration: float, seed: int = 0,
                  run: int = 0, params: Any = None, taps: Any = None, preset: Any = None,
-                 z0: Any = None, realtime: bool = False) -> Backend:
+                 z0: Any = None, realtime: Any = ()) -> Backend:
     """The backend ``--board`` names (not yet opened).
 
     Parameters
@@ -114,8 +114,8 @@ def open_backend(board: str, rig: RigConfig, *, duration: float, seed: int = 0,
         its plant (None: the preset's). A real board's taps are the operator's: the loop
         marks and announces them (:func:`pendulab.rig.loop.run_rig`).
     realtime
-        For ``virtual-rt``: its process takes the steps of
-        :func:`pendulab.rig.hygiene.hygiene` (``pendulab rig --realtime``).
+        For ``virtual-rt``: the steps of :func:`pendulab.rig.hygiene.hygiene` its process
+        takes (``pendulab rig --realtime``).
     preset, z0
         For the virtual backend: a lab configuration to use instead of the one the board
         names (an identification experiment's, built from it), and the plant's state at

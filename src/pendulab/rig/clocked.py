@@ -47,6 +47,7 @@ import sys
 import tempfile
 import time
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +55,7 @@ import numpy as np
 
 from pendulab.errors import PendulabError
 from pendulab.rig.config import RigConfig
-from pendulab.rig.hygiene import FIFO_PRIORITY, hygiene
+from pendulab.rig.hygiene import FIFO_PRIORITY, hygiene, parse_steps
 
 __all__ = ["BUFFER_SECONDS", "ClockedBackend", "board_main", "latch"]
 
@@ -87,10 +88,11 @@ def latch(values: np.ndarray, times: np.ndarray, count: int, tick_ns: int) -> tu
 
 class _Shared:
     """The memory both processes map (a file in ``/dev/shm`` where there is one): header,
-    sample ring, write ring, as NumPy views."""
+    sample ring (counts, and the pause of the board's clock before each), write ring, as
+    NumPy views."""
 
     def __init__(self, ring: int, path: str | None = None) -> None:
-        size = 8 * (_HEADER + 2 * ring + 2 * _WRITES)
+        size = 8 * (_HEADER + 3 * ring + 2 * _WRITES)
         if path is None:
             where = "/dev/shm" if os.path.isdir("/dev/shm") else None
             fd, path = tempfile.mkstemp(prefix="pendulab-virtual-rt-", dir=where)
@@ -105,7 +107,8 @@ class _Shared:
         buf = self.map
         self.header = np.ndarray((_HEADER,), np.int64, buf, 0)
         self.counts = np.ndarray((ring, 2), np.float64, buf, 8 * _HEADER)
-        off = 8 * (_HEADER + 2 * ring)
+        self.pause = np.ndarray((ring,), np.int64, buf, 8 * (_HEADER + 2 * ring))
+        off = 8 * (_HEADER + 3 * ring)
         self.wv = np.ndarray((_WRITES,), np.float64, buf, off)
         self.wt = np.ndarray((_WRITES,), np.int64, buf, off + 8 * _WRITES)
         self.ring = ring
@@ -116,7 +119,7 @@ class _Shared:
             os.unlink(self.path)
 
     def close(self) -> None:
-        del self.header, self.counts, self.wv, self.wt
+        del self.header, self.counts, self.pause, self.wv, self.wt
         self.map.close()
 
 
@@ -188,6 +191,7 @@ def _ticks(board: Any, counts: np.ndarray, sh: _Shared, max_hold: int, samples: 
         _sleep_until(tick)
         late = time.monotonic_ns() - tick
         sh.header[_LATE] = max(int(sh.header[_LATE]), late)
+        sh.pause[m % sh.ring] = late if late > T_ns // 2 else 0
         if late > T_ns // 2:
             # the board itself was held up (the machine, not the loop): its clock pauses
             # with it, so the loop is judged against the samples as they were published,
@@ -231,15 +235,16 @@ class ClockedBackend:
 
     Takes :class:`~pendulab.rig.virtual.VirtualBackend`'s arguments; the board's process
     starts at :meth:`open` (it builds and compiles its plant: seconds, before the first
-    sample) and ends at :meth:`close`. ``realtime``: the board's process takes the
-    steps of :func:`pendulab.rig.hygiene.hygiene` (the first core, SCHED_FIFO one above
-    the loop's) where allowed; its garbage collector is paused in any case.
+    sample) and ends at :meth:`close`. ``realtime``: the steps of
+    :func:`pendulab.rig.hygiene.hygiene` its process takes where allowed (``affinity``:
+    the first core; ``fifo``: one priority above the loop's); its garbage collector is
+    paused in any case.
     """
 
     realtime = True
 
-    def __init__(self, preset: Any, rig: RigConfig, *, realtime: bool = False,
-                 **kwargs: Any) -> None:
+    def __init__(self, preset: Any, rig: RigConfig, *,
+                 realtime: str | Sequence[str] | None = (), **kwargs: Any) -> None:
         from pendulab.rig.virtual import VirtualBackend
 
         # built here too: the loop needs the board's facts (rate, resolutions, the
@@ -258,7 +263,7 @@ class ClockedBackend:
                                                 "lab preset", 1)
         self._spec = {"preset": self._lockstep.config, "rig": rig, **kwargs}
         self._max_hold = rig.max_hold
-        self._realtime = bool(realtime)
+        self._realtime = parse_steps(realtime)
         self._ring = max(2, math.ceil(BUFFER_SECONDS * self.rate))
         self._shared: _Shared | None = None
         self._proc: Any = None
@@ -350,6 +355,12 @@ class ClockedBackend:
         late to replace, whichever is more (0: on time)."""
         sh = self._shared
         return max(int(sh.header[_PUB]) - self._k, int(sh.header[_HELD]), 0)
+
+    def paused(self) -> float:
+        """Seconds the board's clock paused before the sample :meth:`wait` returned (its
+        own process held up by the machine): the loop's period on this board's clock is
+        the wall-clock interval less this."""
+        return float(self._shared.pause[self._k % self._ring]) * 1e-9
 
     def read(self) -> np.ndarray:
         """The encoder counts of the sample :meth:`wait` returned."""

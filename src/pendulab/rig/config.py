@@ -45,7 +45,8 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 
-__all__ = ["BOUNDS", "DAC_LIMIT", "MAX_HOLD", "SECTIONS", "TRACK_HALF", "RigConfig", "load_rig"]
+__all__ = ["BOUNDS", "DAC_LIMIT", "MAX_HOLD", "SECTIONS", "TRACK_HALF", "Calibration", "RigConfig",
+           "calibration", "load_rig"]
 
 #: The board's analog output range (V), Q2-USB and Q8-USB alike.
 DAC_LIMIT = 10.0
@@ -125,6 +126,36 @@ class RigConfig:
                                f"(0, {DAC_LIMIT * cfg.gain:g}] V: the DAC's +/-{DAC_LIMIT:g} V "
                                f"times [amplifier] gain = {cfg.gain:g}")
         return cfg
+
+
+@dataclass(frozen=True)
+class Calibration:
+    r"""Counts to calibrated positions, as the rig loop computes them: with a whole
+    number ``half_turn`` of pendulum counts per half turn (4096 a turn: 2048)
+
+    .. math:: x = |s_x q_x| (\mathrm{sgn}(s_x q_x) c_x), \qquad
+              \alpha = |s_\alpha q_\alpha| (\mathrm{sgn}(s_\alpha q_\alpha)
+              c_\alpha + h),
+
+    one rounding each, so the angle lies exactly on the encoder's grid (``pi + q s c``
+    would round twice and sit an ulp off it); else (``half_turn`` None)
+    :math:`x = s_x q_x c_x`, :math:`\alpha = s_\alpha q_\alpha c_\alpha + \pi`.
+    ``engage``: the engage threshold on :math:`|\alpha|`, the rig file's
+    ``engage_angle`` plus half a count (the measurement's own error)."""
+
+    scale: tuple[float, float]
+    half_turn: float | None
+    engage: float
+
+
+def calibration(rig: RigConfig, resolutions: tuple[float, float]) -> Calibration:
+    """The :class:`Calibration` of ``rig`` on encoders of ``resolutions`` (m, rad per
+    count); the rig loop's and the exported C loop's (:mod:`pendulab.export.c_loop`)."""
+    q = resolutions
+    half = math.pi / q[1]
+    half_turn = float(round(half)) if abs(half - round(half)) < 1e-9 else None
+    return Calibration((rig.x_sign * q[0], rig.alpha_sign * q[1]), half_turn,
+                       rig.engage_angle + 0.5 * q[1])
 
 
 def _check(where: str, key: str, value: Any) -> Any:

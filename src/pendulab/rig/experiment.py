@@ -23,7 +23,7 @@ RELEASE_HINT = ("hold the pendulum about 20 deg from hanging, and let it go when
 def open_experiment(board: str, rig: RigConfig, signal: str, *, mounting: str = "hanging",
                     amplitude: float | None = None, duration: float | None = None,
                     seed: int = 0, params: Any = None, controller: Any = None,
-                    realtime: bool = False) -> tuple[Backend, Any, float, Excitation]:
+                    realtime: Any = ()) -> tuple[Backend, Any, float, Excitation]:
     """``(backend, controller, duration, excitation)`` of experiment ``signal`` on
     ``board`` (not yet opened); ``controller``: upright, the balancing one (hanging:
     ignored, the position loop runs). The hanging amplitude is at most half the rig

@@ -10,20 +10,28 @@ Always, for the run's duration:
   of periods. The loop's own allocations are freed by reference counting; a run of hours
   grows by what little cyclic garbage it makes.
 
-With ``realtime`` (``pendulab rig --realtime``), the steps that need a permission or
-change the machine's scheduling:
+The steps that need a permission or change the machine's scheduling, each asked for by
+name (``pendulab rig --realtime affinity,fifo,mlock`` or ``all``; :data:`STEPS`):
 
-* **CPU affinity** (``os.sched_setaffinity``) to one core, the last one allowed (the
-  one least likely to take the machine's interrupts), so the loop is not migrated;
-* **SCHED_FIFO** (``os.sched_setscheduler``) at priority :data:`FIFO_PRIORITY`: the loop
-  preempts every normal process (needs root or ``CAP_SYS_NICE``, or an ``rtprio`` limit
-  in ``/etc/security/limits.conf``); the kernel's real-time throttling still leaves
-  normal processes 5 % of each second, so a loop that spins cannot lock the machine;
-* **memory locked** (``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``): no page the
-  loop has touched is swapped out mid-run (needs ``CAP_IPC_LOCK`` or a large enough
-  ``RLIMIT_MEMLOCK``).
+* ``affinity``: **CPU affinity** (``os.sched_setaffinity``) to one core, the last one
+  allowed (the one least likely to take the machine's interrupts), so the loop is not
+  migrated;
+* ``fifo``: **SCHED_FIFO** (``os.sched_setscheduler``) at priority
+  :data:`FIFO_PRIORITY`: the loop preempts every normal process (needs root or
+  ``CAP_SYS_NICE``, or an ``rtprio`` limit in ``/etc/security/limits.conf``);
+* ``mlock``: **memory locked** (``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``):
+  no page the loop has touched is swapped out mid-run (needs ``CAP_IPC_LOCK`` or a
+  large enough ``RLIMIT_MEMLOCK``).
 
 Everything is undone when the run ends (the affinity, the scheduler and the lock too).
+
+**A hazard measured here, not a theory.** All three at once, as root in this project's
+2-core VM (a stock 6.18 kernel, not PREEMPT_RT): 16 s into a 40 s run the loop's process
+went into the kernel and stayed there, one core at 95 % for 15 minutes, SIGKILL pending
+and not delivered; it ended only when demoted with ``chrt -i -p 0 PID``. A SCHED_FIFO
+task can starve the per-CPU kernel work it is itself waiting for. On a desktop kernel
+take ``fifo`` only where you can watch it (``chrt -i -p 0 PID`` is the way out), and
+prefer a PREEMPT_RT kernel for the rig's computer.
 """
 
 from __future__ import annotations
@@ -32,10 +40,15 @@ import ctypes
 import gc
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import ExitStack, contextmanager
 
-__all__ = ["FIFO_PRIORITY", "hygiene"]
+from pendulab._internal.validate import out_of_range
+
+__all__ = ["FIFO_PRIORITY", "STEPS", "hygiene", "parse_steps"]
+
+#: The steps that need a permission, in the order they are applied.
+STEPS = ("affinity", "fifo", "mlock")
 
 #: SCHED_FIFO priority of the loop: above the kernel's default threaded interrupt
 #: handlers' 50 would starve the USB board's own interrupts; below is safe.
@@ -43,20 +56,44 @@ FIFO_PRIORITY = 40
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 
 
+def parse_steps(steps: str | Collection[str] | None) -> tuple[str, ...]:
+    """``--realtime``: ``all``, a comma-separated list or a collection of :data:`STEPS`
+    (None or empty: none)."""
+    if steps is None:
+        return ()
+    items = steps.split(",") if isinstance(steps, str) else list(steps)
+    out: list[str] = []
+    for item in (str(i).strip().lower() for i in items):
+        if not item:
+            continue
+        for step in (STEPS if item == "all" else (item,)):
+            if step not in STEPS:
+                raise out_of_range("rig", "--realtime", item,
+                                   f"all or a comma-separated list of {', '.join(STEPS)}")
+            if step not in out:
+                out.append(step)
+    return tuple(out)
+
+
 @contextmanager
-def hygiene(realtime: bool = False, *, core: str = "last", priority: int = FIFO_PRIORITY,
-            gc_pause: bool = True) -> Iterator[dict[str, str]]:
-    """Apply the steps (module docstring) for the ``with`` block; yields the report,
+def hygiene(steps: str | Collection[str] | None = (), *, core: str = "last",
+            priority: int = FIFO_PRIORITY, gc_pause: bool = True
+            ) -> Iterator[dict[str, str]]:
+    """Apply the ``steps`` (:func:`parse_steps`; the module docstring) for the ``with``
+    block, the garbage collector's pause too (``gc_pause``); yields the report,
     ``{step: "applied ..." or "refused: why"}``. ``core``: ``last`` or ``first`` of the
     allowed cores (the clocked board's process takes the first, the loop the last);
     ``priority``: SCHED_FIFO's."""
+    chosen = parse_steps(steps)
     report: dict[str, str] = {}
     with ExitStack() as undo:
         if gc_pause:
             undo.enter_context(_gc_paused(report))
-        if realtime:
+        if "affinity" in chosen:
             undo.enter_context(_affinity(report, core))
+        if "fifo" in chosen:
             undo.enter_context(_fifo(report, priority))
+        if "mlock" in chosen:
             undo.enter_context(_mlock(report))
         yield report
 

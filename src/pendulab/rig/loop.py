@@ -46,7 +46,6 @@ import math
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -64,9 +63,10 @@ from pendulab._internal.validate import check_positive
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.rig.backend import Backend
-from pendulab.rig.config import RigConfig
-from pendulab.rig.hygiene import hygiene
+from pendulab.rig.config import RigConfig, calibration
+from pendulab.rig.hygiene import hygiene, parse_steps
 from pendulab.rig.logfile import LogWriter
+from pendulab.rig.timing import LoopTiming
 from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
 from pendulab.simulation import steps_in
 
@@ -78,8 +78,6 @@ REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "d
            "not-engaged", "interrupted", "terminated")
 #: Bytes of one log row (ten numbers as shortest repr, at most about 20 characters each).
 ROW_BYTES = 220
-#: A period longer than this many T counts as a missed deadline.
-_LATE = 1.5
 
 
 class Terminated(BaseException):
@@ -100,7 +98,9 @@ class RigResult:
     periods after their tick), ``behind_max`` (the most periods), ``max_hold`` (the rule)
     and ``board_timing`` (the board's own timing, :meth:`~pendulab.rig.clocked.ClockedBackend.
     timing`), and ``hygiene``: the steps :func:`pendulab.rig.hygiene.hygiene` applied to
-    the loop's process or was refused."""
+    the loop's process or was refused; ``cost_*``: the loop's own work in an engaged
+    period, from its sample to its voltage written (median, p99, max; s), against the
+    period ``T``."""
 
     reason: str
     rows: int
@@ -119,6 +119,9 @@ class RigResult:
     max_hold: int | None = None
     board_timing: dict = field(default_factory=dict)
     hygiene: dict = field(default_factory=dict)
+    cost_median: float = 0.0
+    cost_p99: float = 0.0
+    cost_max: float = 0.0
 
     @property
     def survived(self) -> bool:
@@ -171,13 +174,9 @@ class _Estimator:
         # jax.jit(filter_step) (so the lab's equality holds), at half the dispatch cost
         self.step = jax.jit(filter_step).lower(
             np.zeros((2, *np.shape(self.rest))), np.zeros(2), *self.np_arrays).compile()
-        q = backend.resolutions
-        self.scale = np.array([rig.x_sign * q[0], rig.alpha_sign * q[1]])
-        # With a whole number of counts per half turn (4096 per turn: 2048), count from
-        # upright, q (s c + 2048): one rounding, the encoder grid itself, where
-        # pi + q s c would round twice and sit an ulp off the grid.
-        half = math.pi / q[1]
-        self.half_turn = float(round(half)) if abs(half - round(half)) < 1e-9 else None
+        cal = calibration(rig, backend.resolutions)
+        self.scale = np.array(cal.scale)
+        self.half_turn = cal.half_turn
         self.w: Any = None
         if backend.approach is not None:
             pos, vel, n_hist, q = backend.approach
@@ -248,40 +247,6 @@ def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
     return lambda s: float(np.asarray(policy(jnp.asarray(s))).reshape(()))
 
 
-class _Timing:
-    """Intervals between successive samples (wall clock), the first engaged one's index,
-    and the samples read behind the board's clock."""
-
-    def __init__(self) -> None:
-        self.last: float | None = None
-        self.periods: list[float] = []
-        self.engaged: int | None = None
-        self.late = 0
-        self.behind_max = 0
-
-    def tick(self) -> float:
-        """Count a sample; the seconds since the one before (0 for the first)."""
-        now = time.perf_counter()
-        period = 0.0 if self.last is None else now - self.last
-        if self.last is not None:
-            self.periods.append(period)
-        self.last = now
-        return period
-
-    def behind(self, samples: int) -> None:
-        """Count a sample read ``samples`` periods after its tick."""
-        self.late += samples > 0
-        self.behind_max = max(self.behind_max, samples)
-
-    def stats(self, T: float) -> tuple[float, float, int, float]:
-        """``(max, p99, periods over 1.5 T, max after engagement)`` (s)."""
-        p = np.asarray(self.periods) if self.periods else np.zeros(1)
-        # periods[k - 1] ends at sample k: those from the first engaged sample on
-        after = p[self.engaged:] if self.engaged is not None and self.periods else p[:0]
-        return (float(p.max()), float(np.percentile(p, 99)), int(np.sum(p > _LATE * T)),
-                float(after.max()) if after.size else 0.0)
-
-
 @dataclass(frozen=True)
 class Excitation:
     """An identification experiment on the rig (:mod:`pendulab.virtual_lab.excite`):
@@ -326,11 +291,11 @@ class Marks:
 
 
 def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log: LogWriter,
-          n: int, dry_run: bool, state: dict, timing: _Timing, marks: Marks,
+          n: int, dry_run: bool, state: dict, timing: LoopTiming, marks: Marks,
           excitation: Excitation | None = None) -> None:
     """The periods (module docstring) until the duration, a trip or a timeout."""
     T = 1.0 / backend.rate
-    engage = rig.engage_angle + 0.5 * backend.resolutions[1]
+    engage = calibration(rig, backend.resolutions).engage
     hanging = excitation is not None and excitation.mounting == "hanging"
     extra = np.zeros(0) if excitation is None else np.asarray(excitation.volts, float)
     alpha_limit = math.inf if hanging else rig.alpha_limit
@@ -340,7 +305,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
     k = 0
     while True:
         backend.wait()
-        period = timing.tick()
+        period = timing.tick(backend.paused() if hasattr(backend, "paused") else 0.0)
         lag = backend.behind() if backend.realtime else 0
         y, v = est(backend.read())
         if state["engaged_k"] is None:
@@ -368,6 +333,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
             trip = "non-finite-voltage"
         V = 0.0 if (trip or dry_run) else min(max(u, -rig.voltage_limit), rig.voltage_limit)
         backend.write(V)
+        timing.wrote()
         mark, scheduled = marks.at(j)
         if scheduled and backend.approach is None:  # a real rig: the operator's cue
             print(f"pendulab rig: tap now (t = {j * T:.2f} s)", file=sys.stderr, flush=True)
@@ -383,7 +349,8 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
 def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path, *,
             duration: float, dry_run: bool = False, notes: str = "",
             taps: Sequence[float] = (), keys: bool = False,
-            excitation: Excitation | None = None, realtime: bool = False) -> RigResult:
+            excitation: Excitation | None = None,
+            realtime: str | Sequence[str] | None = ()) -> RigResult:
     """Run ``policy`` on ``backend`` for ``duration`` seconds after engagement.
 
     Parameters
@@ -412,9 +379,10 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         policy's output, its mounting in the log (hanging: engaged at once, the pendulum
         watchdog off).
     realtime
-        Take the process-hygiene steps that need a permission (:mod:`pendulab.rig.
-        hygiene`: one core, SCHED_FIFO, memory locked); each is reported in ``rig.json``,
-        applied or refused. The garbage collector is paused in any case.
+        The process-hygiene steps that need a permission (:func:`pendulab.rig.hygiene.
+        parse_steps`: ``affinity``, ``fifo``, ``mlock`` or ``all``; read the hazard in
+        :mod:`pendulab.rig.hygiene` first); each is reported in ``rig.json``, applied or
+        refused. The garbage collector is paused in any case.
 
     Returns
     -------
@@ -423,6 +391,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         any other exception propagates, after 0 V was written and the log closed.
     """
     duration = check_positive("rig", "duration", duration, "s")
+    realtime = parse_steps(realtime)
     if not callable(policy):
         raise PendulabError(f"rig: policy: expected a Policy or a callable state (4,) -> "
                             f"volts, got {type(policy).__name__}")
@@ -445,7 +414,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
                else "") + (f"; {notes}" if notes else "")}
     state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error",
                              "compiled": None}
-    timing = _Timing()
+    timing = LoopTiming()
     act = _policy_fn(policy)
     est = _Estimator(backend, rig)
     warm_up(act, est)               # before the board is armed: nothing compiles after
@@ -463,7 +432,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
 
 def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator,
                 log_path: Path, summary: Path, meta: dict, n: int, dry_run: bool,
-                state: dict, timing: _Timing, marks: Marks,
+                state: dict, timing: LoopTiming, marks: Marks,
                 excitation: Excitation | None) -> RigResult:
     T = 1.0 / backend.rate
     failed = False
@@ -487,7 +456,7 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
                            p99, missed, 0 if state["compiled"] is None
                            else _compiled() - state["compiled"], p_engaged, timing.late,
                            timing.behind_max, rig.max_hold if clocked else None, board,
-                           dict(state.get("hygiene", {})))
+                           dict(state.get("hygiene", {})), *timing.cost())
         try:
             atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
                                                   indent=2) + "\n")
