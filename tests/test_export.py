@@ -164,8 +164,8 @@ def test_parse_formats():
     assert parse_formats(["c,matlab", "c", "NUMPY"]) == ["c", "matlab", "numpy"]
     assert parse_formats("all") == list(FORMATS)
     with pytest.raises(PendulabError, match=r"^export: --format = 'fortran' is out of range: "
-                                            r"allowed one of c, c-loop, matlab, onnx, numpy, torch, "
-                                            r"all, or a comma-separated list of them$"):
+                                            r"allowed one of c, c-loop, matlab, onnx, numpy, "
+                                            r"torch, all, or a comma-separated list of them$"):
         parse_formats("fortran")
     with pytest.raises(PendulabError, match=r"^export: --format = ',' is out of range: "
                                             r"allowed at least one of c, c-loop, matlab"):
