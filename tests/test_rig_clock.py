@@ -231,3 +231,11 @@ def test_hygiene_applied_is_undone(monkeypatch):
         assert report["sched_fifo"] == f"applied: priority {hygiene_module.FIFO_PRIORITY}"
     assert calls[0] == {0} and calls[1] == os.SCHED_FIFO
     assert calls[-1] == {0, 1}                        # the affinity restored last
+
+
+def test_importing_pendulab_makes_jax_cpu_dispatch_synchronous():
+    """A compiled call runs in the loop's own thread, not on a worker it waits for (the
+    priority inversion that made periods late under load: docs/rig.md)."""
+    import jax
+
+    assert jax.config.values["jax_cpu_enable_async_dispatch"] is False

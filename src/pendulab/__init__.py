@@ -6,6 +6,17 @@ the physics checks, linearization, sensitivities and LQR need it. Code that want
 (batch simulation, training) passes float32 arrays explicitly; JAX keeps float32 when all
 inputs are float32. The tests show where float32 gives the same answers.
 
+Dispatch policy: importing pendulab makes JAX's CPU dispatch synchronous
+(``jax_cpu_enable_async_dispatch`` off; it takes effect for the CPU client JAX creates
+at its first computation, so before that). A compiled call then runs in the calling
+thread rather than on a worker thread the caller waits for: the rig loop's calls under a
+loaded machine, measured (issue 25, 2 busy loops on 2 cores, the filter and a 4-72-20-1
+policy a period, 10,000 periods): p99 3.21 ms and 119 periods over 2 ms asynchronous,
+p99 0.38 ms and none (the worst 1.75 ms) synchronous. Training took as long either way
+(43.8-46.3 s against 45.8-45.9 s).
+``jax.config.update("jax_cpu_enable_async_dispatch", True)`` right after importing
+pendulab undoes it.
+
 The main API, in the paper's notation (state ``z = (x, x_dot, alpha, alpha_dot)``, SI
 units, ``alpha = 0`` upright, voltage ``V`` in volts):
 
@@ -34,6 +45,7 @@ from __future__ import annotations
 import jax
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 from pendulab._internal.version import VERSION  # noqa: E402
 from pendulab.controllers import Policy, constant, linear, load_controller, mlp, zero  # noqa: E402

@@ -64,8 +64,9 @@ _OPTIONAL = ("x_dot", "alpha_dot")
 #: writes them: the controller's output before the loop delay, DAC and saturation (V),
 #: the true state of a simulated run (SI units), and a real-time loop's record: the
 #: watchdog's state (0 armed and quiet; 1 cart, 2 pendulum, 3 a non-finite controller
-#: output: the motor cut at this sample), the measured period since the sample before
-#: (s; 0 for the first) and marks (1 a scheduled tap, 2 the operator's key press).
+#: output, 4 a deadline: the motor cut at this sample), the measured period since the
+#: sample before (s; 0 for the first) and marks (1 a scheduled tap, 2 the operator's key
+#: press).
 EXTRA_COLUMNS = ("V_cmd", "true_x", "true_x_dot", "true_alpha", "true_alpha_dot",
                  "watchdog", "period", "mark")
 #: Every column a log may have.
