@@ -57,6 +57,26 @@ class FakeHIL:
         self.calls.append(("write", voltages[0]))
         self.plant.write(voltages[0])
 
+    expire_at: ClassVar[int | None] = None
+
+    def watchdog_set_analog_expiration_state(self, channels, n, voltages):
+        assert list(channels) == [0] and n == 1 and list(voltages) == [0.0]
+        self.calls.append(("watchdog-state",))
+
+    def watchdog_start(self, timeout):
+        assert timeout == pytest.approx(6 / 500)      # max_hold + 1 periods
+        self.calls.append(("watchdog-start",))
+
+    def watchdog_reload(self):
+        """False from sample ``expire_at`` on (the board's output then holds 0 V)."""
+        expired = FakeHIL.expire_at is not None and self.samples >= FakeHIL.expire_at
+        if expired:
+            self.plant.write(0.0)
+        return not expired
+
+    def watchdog_stop(self):
+        self.calls.append(("watchdog-stop",))
+
     def task_create_encoder_reader(self, samples_in_buffer, channels, n):
         assert samples_in_buffer >= 1 and list(channels) == [0, 1] and n == 2
         return "task"
@@ -95,9 +115,9 @@ def fake_hil(monkeypatch):
     package.hardware = hardware
     monkeypatch.setitem(sys.modules, "quanser", package)
     monkeypatch.setitem(sys.modules, "quanser.hardware", hardware)
-    FakeHIL.instances, FakeHIL.interrupt_at = [], None
+    FakeHIL.instances, FakeHIL.interrupt_at, FakeHIL.expire_at = [], None, None
     yield FakeHIL
-    FakeHIL.interrupt_at = None
+    FakeHIL.interrupt_at = FakeHIL.expire_at = None
 
 
 def _writes_zero_last(card: FakeHIL) -> None:
@@ -178,6 +198,25 @@ def test_nothing_compiles_after_the_board_is_armed(fake_hil, tmp_path, monkeypat
     result = run_rig(policy, backend, load_rig(), tmp_path, duration=0.5)
     assert result.compiled_in_loop == 0 and result.rows > 0
     assert counts[1] == counts[2] and counts[3] == counts[-1]  # warm-up and loop: nothing
+
+
+def test_the_boards_watchdog_is_armed_and_its_expiry_ends_the_run(fake_hil, tmp_path):
+    """The board's own watchdog (0 V after max_hold + 1 periods without a reload) is armed
+    before the clock starts and stopped at the end; an expiry is a deadline."""
+    fake_hil.expire_at = 300
+    backend = open_backend("q2_usb:0", load_rig(), duration=2.0)
+    result = run_rig(lqr.design("lab"), backend, load_rig(), tmp_path, duration=2.0)
+    (card,) = fake_hil.instances
+    names = [c[0] for c in card.calls]
+    assert names.index("watchdog-state") < names.index("watchdog-start") < \
+        names.index("start")
+    assert "watchdog-stop" in names and names.index("watchdog-stop") < names.index("close")
+    assert result.reason == "deadline" and 299 <= result.rows <= 302
+    log = read_log(tmp_path / "rig.csv")
+    assert log.extra["watchdog"][-1] == 4 and log.V[-1] == 0.0
+    # nothing was written to the board after the expiry (it holds 0 V itself)
+    writes = [c for c in card.calls if c[0] == "write"]
+    assert len(writes) <= 300
 
 
 def test_a_policy_that_is_not_finite_at_rest_is_not_armed(fake_hil, tmp_path):

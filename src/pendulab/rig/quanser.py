@@ -6,7 +6,15 @@ Timing is the board's: a hardware-timed encoder reader task on ``Clock.HARDWARE_
 at the rig file's rate, whose ``task_read_encoder`` blocks until the clock's next sample
 (Quanser's ``hil_task_read_encoder`` example shows the pattern), so the loop never sleeps.
 The motor voltage goes out on the rig file's analog channel as ``V / gain`` (the
-amplifier's gain). Nothing here has been run on a board yet (``docs/rig.md``).
+amplifier's gain).
+
+The board's own **watchdog** holds the deadline rule where the loop cannot: armed at
+:meth:`QuanserBackend.open` with 0 V as the analog output's expiration state and a
+timeout of ``max_hold + 1`` periods, reloaded at every write (``watchdog_reload``), so a
+loop that hangs (or a computer that does) gets 0 V from the board itself. An expired
+watchdog is reported to the loop as a sample too late (:meth:`QuanserBackend.behind`),
+which ends the run with reason ``deadline``. Nothing here has been run on a board yet
+(``docs/rig.md``); the calls are those of Quanser's Python API as public code uses it.
 """
 
 from __future__ import annotations
@@ -83,6 +91,8 @@ class QuanserBackend:
         self._k = -1
         self._anchor: tuple[float, int] | None = None
         self._behind = 0
+        self._watchdog = False
+        self.expired = False
 
     def _error(self, what: str, err: Exception) -> PendulabError:
         msg = err.get_error_message() if hasattr(err, "get_error_message") else str(err)
@@ -100,6 +110,10 @@ class QuanserBackend:
             self._card.set_encoder_counts(self._enc, len(self._enc),
                                           array.array("i", [0, 0]))
             self.write(0.0)
+            self._card.watchdog_set_analog_expiration_state(self._ao, len(self._ao),
+                                                            array.array("d", [0.0]))
+            self._card.watchdog_start((self.rig.max_hold + 1) / self.rate)
+            self._watchdog = True
             buffered = max(1, round(_BUFFER_SECONDS * self.rate))
             self._task = self._card.task_create_encoder_reader(buffered, self._enc,
                                                                len(self._enc))
@@ -127,8 +141,9 @@ class QuanserBackend:
     def behind(self) -> int:
         """Samples the board's clock is estimated to be past the one just read: the
         computer's clock since the last read that had to wait for its sample (the
-        reader task buffers samples, so a read that returns at once may be stale)."""
-        return self._behind
+        reader task buffers samples, so a read that returns at once may be stale); past
+        ``max_hold`` once the board's watchdog has expired."""
+        return self.rig.max_hold + 1 if self.expired else self._behind
 
     def read(self) -> np.ndarray:
         """The counts of the sample :meth:`wait` returned with (cart, pendulum)."""
@@ -138,6 +153,10 @@ class QuanserBackend:
         """``volts / gain`` on the analog output (the amplifier multiplies by ``gain``)."""
         out = array.array("d", [float(volts) / self.rig.gain])
         try:
+            # an expired watchdog holds the output at 0 V until cleared: leave it so
+            if self._watchdog and (self.expired or not self._card.watchdog_reload()):
+                self.expired = True
+                return
             self._card.write_analog(self._ao, len(self._ao), out)
         except self._hil.HILError as err:
             raise self._error("writing the motor voltage", err) from None
@@ -149,6 +168,9 @@ class QuanserBackend:
         if card is None:
             return
         try:
+            if self._watchdog:
+                self._watchdog = False
+                card.watchdog_stop()
             if task is not None:
                 card.task_stop(task)
                 card.task_delete(task)
