@@ -178,6 +178,7 @@ ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustn
               "report"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("module_path", "expected"), [
     # the float32 sin/cos polynomials: the REINFORCE kernel runs them, so training is
     # redone, and with it every stage that reads the trained controllers

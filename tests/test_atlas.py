@@ -73,6 +73,7 @@ def test_every_knob_end_is_a_valid_configuration(preset):
                 assert imperfection_config(cfg, k, k.start)[0] == cfg
 
 
+@pytest.mark.slow
 def test_breaking_value_agrees_with_a_direct_check(ctrl):
     """l_p+ breaks the LQR under the criterion; evaluate's own pair_metrics (a second
     method) gives success >= level just below and < level at the breaking value."""
@@ -94,6 +95,7 @@ def test_breaking_value_agrees_with_a_direct_check(ctrl):
     assert row.ci[0] <= row.successes / RUNS <= row.ci[1]
 
 
+@pytest.mark.slow
 def test_protocol_breaking_delay_agrees_with_run_lab(ctrl):
     """Protocol success on a short preset: the loop delay at which the LQR breaks agrees
     with the virtual lab's own run_lab one sample below and at the breaking value."""
@@ -150,6 +152,7 @@ def test_cli_bad_input_is_one_line(args, msg, tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1 and msg in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_outputs_exist_and_agree(ctrl, bad, tmp_path):
     """Every file is written; the CSV, JSON and the rows agree; breaks-at-plausible is
     the plausible count against the level; the charts are PNGs."""
@@ -189,6 +192,7 @@ def test_a_batch_that_does_not_fit_the_memory_is_one_line(tmp_path, capsys, monk
     assert "lower --runs" in err and not (out / "atlas.csv").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("delay", [0, 1, 3])
 def test_the_traced_delay_gives_the_compiled_delays_voltages(delay):
     """The atlas's ring buffer (one program for every delay) against the lab's FIFO."""

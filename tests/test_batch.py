@@ -79,6 +79,7 @@ def test_vector_trig_matches_libm():
 
 
 # -- agreement with pendulab.simulation ------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator,substeps,vector_trig", [
     ("semi-implicit-euler", 1, True),
     ("rk4", 2, True),
@@ -99,6 +100,7 @@ def test_matches_simulate_float64(net, integrator, substeps, vector_trig):
     assert np.ptp(tr.z[:, -1, 0]) > 1e-3  # the batch really differs
 
 
+@pytest.mark.slow
 def test_batched_controllers_match_simulate(net):
     """One network per trajectory (weights with leading axis N)."""
     n = 24
@@ -207,6 +209,7 @@ _DEVICE_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_result_independent_of_chunks_and_devices(net, tmp_path):
     n, n_steps = 1001, 200
     z0 = uniform_box(n, BOX_NEAR, seed=8)

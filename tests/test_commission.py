@@ -57,6 +57,7 @@ def test_settings_are_checked_in_one_line(change, text):
     assert text in str(err.value) and "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_a_setting_redoes_its_step_and_those_after_it_only():
     base = run_mod.step_keys("virtual:unknown:7", CommissionConfig(), Params(), BOX)
     assert list(base) == list(STEPS)

@@ -91,6 +91,7 @@ def test_the_stratified_bootstrap_matches_a_direct_resampling():
 
 
 # -- one real judgement ------------------------------------------------------------------
+@pytest.mark.slow
 def test_the_lqr_survives_energy_taps_and_not_closed_loop_ones():
     lab = load_config("quanser-ip02").replace("test", protocol={"runs": 2, "duration": 9.0})
     s = JudgeSettings(eval_episodes=8, preset=lab, taps="3:+14deg,6:-14deg",
@@ -139,6 +140,7 @@ def tiny(monkeypatch):
     return calls
 
 
+@pytest.mark.slow
 def test_a_comparison_resumes_and_judges_each_unit_once(tiny, tmp_path):
     cfg = CompareConfig(recipes=("tiny", "lqr"), models=("lab",), seeds=(0, 1),
                         judge=JudgeSettings(tap_bound=False))

@@ -312,6 +312,7 @@ def test_an_experiment_on_a_hidden_rig_writes_no_truth(tmp_path, capsys):
         protocol={"duration": 1.0, "runs": 1, "taps": []}, safety={"watchdog": False})
 
 
+@pytest.mark.slow
 def test_the_virtual_board_gives_a_hidden_rigs_lab_run_bit_for_bit(tmp_path, capsys):
     code = main(["rig", "--board", "virtual:unknown:3", "--policy", "lqr", "--duration", "4",
                  "--seed", "2", "--taps", "2:+6deg", "--out", str(tmp_path), "--reveal"])

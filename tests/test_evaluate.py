@@ -100,6 +100,7 @@ STATES = np.array([
 ])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "model", "hold"), [("lqr-net", "lab", 1.0),
                                                      ("lqr-net", "lti", 19.5),
                                                      ("destab", "lab", 1.0)])
@@ -145,6 +146,7 @@ def test_aggregates_use_settled_runs_only_and_flag_divergence(controllers):
 
 
 # -- success on the training box -------------------------------------------------------
+@pytest.mark.slow
 def test_lqr_succeeds_on_the_training_box(results):
     r = by_pair(results)[("lqr-net", "lab")]
     assert r.n == 200 and r.successes == 200 and r.ci_low > 0.95

@@ -173,6 +173,7 @@ def _exit_once(folder: str, i: int) -> int:
     return i * i
 
 
+@pytest.mark.slow
 def test_a_dead_pool_worker_is_replaced_and_its_unit_retried(tmp_path):
     with open_executor("processes:1") as ex:
         assert map_units(ex, _exit_once, [(str(tmp_path), i) for i in range(5)]) == \

@@ -107,6 +107,7 @@ def recorded(tmp_path_factory):
     return policy, rig, board, result, out
 
 
+@pytest.mark.slow
 @needs_cc
 def test_the_exported_loop_gives_the_python_loops_voltages_sample_for_sample(
         tmp_path, recorded):

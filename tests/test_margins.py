@@ -74,6 +74,7 @@ def test_discrete_gain_margins_put_an_eigenvalue_on_the_unit_circle(lqr_lab, rat
     assert all(m.checks.values()), m.checks
 
 
+@pytest.mark.slow
 def test_delay_margin_matches_the_virtual_lab_ideal_preset(lqr_lab):
     """The discrete delay margin (100 Hz, the ideal preset) predicts the first delay (in
     samples) at which the virtual lab's upright stops being asymptotically stable, within
@@ -237,6 +238,7 @@ def test_an_unstable_nominal_loop_is_a_row_not_a_crash(tmp_path, capsys):
     capsys.readouterr()
 
 
+@pytest.mark.slow
 def test_an_output_path_that_is_a_file_or_in_use_is_one_line(tmp_path, capsys):
     from pendulab._internal.lock import RunLock
 

@@ -180,6 +180,7 @@ def test_undamped_simplified_model_conserves_energy():
     assert np.log2(errors["rk4", 2e-3] / errors["rk4", 1e-3]) == pytest.approx(4.0, abs=0.4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", ["lab", "simplified", "lti"])
 def test_upright_is_unstable_with_the_predicted_eigenvalue(model):
     A, _ = pl.linearize(model)

@@ -152,6 +152,7 @@ def test_the_lock_is_reentrant_in_one_process(tmp_path):
         pass
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", [
     ["train", "--resume", "{run}"],
     ["roa", "--controller", "lqr", "--model", "lab", "--samples", "64", "--out", "{run}"],

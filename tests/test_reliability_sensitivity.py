@@ -258,6 +258,7 @@ def test_sobol_seed_0_is_reproducible_and_differs_from_seed_1():
 
 
 # -- the memory-light reverse mode --------------------------------------------------------------
+@pytest.mark.slow
 def test_blocked_reverse_mode_equals_jacrev(lab_mlp):
     # 7 rows a pass leaves a padded last block (404 rows); 5000 is clipped to one pass
     plain = sens.local_sensitivity("lab", lab_mlp, Z0, 1.0, method="reverse")

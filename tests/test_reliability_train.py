@@ -90,6 +90,7 @@ def _damage(path: Path, how: str) -> None:
 
 
 # -- damaged checkpoints -------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["truncated", "empty", "bit flip"])
 def test_a_damaged_checkpoint_falls_back_to_the_previous_one(stopped, ref, tmp_path, capsys,
                                                              how):

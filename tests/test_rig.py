@@ -145,6 +145,7 @@ def test_quanser_board_balances_end_to_end_and_the_log_reads_back(fake_hil, tmp_
     assert np.array_equal(log.extra["V_cmd"].clip(-10, 10), log.V)
 
 
+@pytest.mark.slow
 def test_a_rig_log_is_fitted_by_pendulab_identify(fake_hil, tmp_path, capsys):
     """The rig's log is what system identification reads: the plant behind the fake
     board (the virtual lab's quanser-ip02, the paper's table) comes back from it."""
@@ -296,6 +297,7 @@ def test_without_quanser_hardware_the_error_is_one_line(monkeypatch, tmp_path, c
     assert "quanser.hardware" in err and "Quanser SDK and QUARC" in err and "PyPI" in err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("taps", [None, "2.5:+6deg"])
 def test_the_virtual_board_gives_the_virtual_labs_run(tmp_path, capsys, taps):
     code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr",
@@ -370,6 +372,7 @@ def test_the_rig_file_is_checked_and_its_signs_are_undone(tmp_path):
     assert backend.writes[-1] == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("board", "signal", "mounting"), [
     ("quanser-ip02", "chirp", "hanging"), ("unknown:3", "free-swing", "hanging"),
     ("quanser-ip02", "prbs", "upright")])

@@ -78,6 +78,7 @@ def lockstep_numpy(tmp_path_factory):
     return _run(path, "run", Overrun(10**9), board="virtual:quanser-ip02")
 
 
+@pytest.mark.slow
 def test_a_clocked_run_on_time_is_the_lockstep_boards_bit_for_bit(tmp_path, lockstep):
     result, log = _run(tmp_path, "rt", LQR)
     assert result.reason == "completed" and result.compiled_in_loop == 0
@@ -95,6 +96,7 @@ def test_a_clocked_run_on_time_is_the_lockstep_boards_bit_for_bit(tmp_path, lock
     assert {"late", "behind_max", "board_timing", "hygiene"} <= set(summary)
 
 
+@pytest.mark.slow
 def test_a_late_period_holds_the_voltage_and_the_run_goes_on(tmp_path, lockstep_numpy):
     """5 ms (2.5 T) in the policy at sample 300: the board holds the last voltage two or
     three ticks, the loop reads the backlog and catches up; the plant felt it."""
@@ -111,6 +113,7 @@ def test_a_late_period_holds_the_voltage_and_the_run_goes_on(tmp_path, lockstep_
     assert not np.array_equal(log.x, ref["x"])         # the consequence is physical
 
 
+@pytest.mark.slow
 def test_a_period_later_than_max_hold_cuts_the_motor_with_reason_deadline(tmp_path):
     """30 ms (15 T) at sample 200: the board's watchdog latches 0 V after max_hold ticks
     without a new voltage, and the loop ends the run at once with reason deadline."""
@@ -152,6 +155,7 @@ def test_a_board_without_a_loop_delay_is_refused_in_one_line(tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_the_cli_reports_the_clocked_timing(tmp_path, capsys):
     code = cli(["rig", "--board", "virtual-rt:quanser-ip02", "--policy", "lqr",
                 "--duration", "1", "--out", str(tmp_path / "r"), "--no-keys"])

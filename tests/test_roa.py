@@ -92,6 +92,7 @@ def test_roa_criteria_fail_diverged_states():
     np.testing.assert_array_equal(out["cart_ok"], [True, False, False, True])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("half,share", [(HALF_D, (0.02, 0.2)), (HALF_NEAR, (0.2, 0.8))],
                          ids=["paper-box-D", "near-origin"])
 def test_float32_gives_float64_roa_labels(net, half, share):

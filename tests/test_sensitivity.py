@@ -46,6 +46,7 @@ def _assert_exact_agree(comparison):
                 assert comparison.errors[(a, b)] < 1e-10, (a, b, comparison.errors[(a, b)])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", ["lab", "lti"])
 def test_methods_agree_uncontrolled(model):
     c = compare_methods(model, controllers.zero(), Z0, 1.0, methods=METHODS, repeats=1)
@@ -56,6 +57,7 @@ def test_methods_agree_uncontrolled(model):
     assert S.shape == (101, 4, 12) and np.abs(S).max() > 1e-3  # not trivially zero
 
 
+@pytest.mark.slow
 def test_methods_agree_with_mlp_controller(mlp_comparison):
     _assert_exact_agree(mlp_comparison)
     assert set(mlp_comparison.seconds) == set(METHODS)
@@ -219,6 +221,7 @@ def test_naive_stays_wrong_on_a_long_horizon(lab_mlp):
     assert relative_mse(r.S, fwd.S) > 1e-2
 
 
+@pytest.mark.slow
 def test_rk4_with_control_period(lab_lqr):
     kw = dict(integrator="rk4", control_period=0.02, h=0.01)
     c = compare_methods("lab", lab_lqr, Z0, 1.0, methods=("forward", "complex-step"),
@@ -228,6 +231,7 @@ def test_rk4_with_control_period(lab_lqr):
     np.testing.assert_allclose(c.results["forward"].z, traj.z, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_cli_sensitivity_local(tmp_path, capsys):
     from pendulab.cli import main
 

@@ -53,6 +53,7 @@ def _same(a: dgsm.GlobalSensitivity, b: dgsm.GlobalSensitivity) -> None:
     assert a.ties == b.ties and a.label == b.label
 
 
+@pytest.mark.slow
 def test_units_give_the_in_process_arrays_bit_for_bit(pool, systems):
     box = dgsm.ParameterBox.around()
     kw = dict(samples=SAMPLES, seed=3, n_bootstrap=20)
@@ -83,6 +84,7 @@ def test_a_divergence_on_the_workers_names_the_same_parameter_set(pool):
     assert f"parameter set {CHUNK + 1}:" in str(here.value)
 
 
+@pytest.mark.slow
 def test_cli_files_are_byte_identical_local_and_processes(tmp_path, capsys):
     files = {}
     for e in ("local", "processes:2"):

@@ -13,6 +13,7 @@ from pendulab.controllers import random_mlp
 from pendulab.integrators import ORDER
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator", ["semi-implicit-euler", "rk4"])
 @pytest.mark.parametrize("model", ["lab", "simplified"])
 def test_order_of_convergence_against_diffrax(model, integrator):

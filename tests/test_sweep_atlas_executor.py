@@ -73,6 +73,7 @@ def _run(args: list[str], capsys) -> str:
     return captured.out.replace(args[args.index("--out") + 1], "OUT")
 
 
+@pytest.mark.slow
 def test_sweep_files_are_byte_identical_on_a_process_pool(policies, shared_pool, tmp_path,
                                                           capsys):
     # the true parameters and the noise are traced, and both controllers are linear: one
@@ -97,6 +98,7 @@ def table(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_atlas_files_are_byte_identical_on_a_process_pool(policies, table, shared_pool,
                                                           tmp_path, capsys):
     """Protocol success: every kind of unit runs on the lab (the searches of a parameter
@@ -116,6 +118,7 @@ def test_atlas_files_are_byte_identical_on_a_process_pool(policies, table, share
     assert data["joint_worst_case"][0]["corners"] == 4 and len(data["largest_tap"]) == 1
 
 
+@pytest.mark.slow
 def test_atlas_criterion_units_of_two_controllers_match_the_batched_run(policies, table,
                                                                         shared_pool):
     """The criterion (the evaluation's simulation, not the lab) for the parameter

@@ -64,6 +64,7 @@ def test_the_jacobian_is_the_derivative_of_the_residuals(logs):
     assert np.allclose(j_z[..., 3], fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
 
 
+@pytest.mark.slow
 def test_clean_logs_give_back_the_true_plant_to_1e_6(fit_all):
     assert fit_all.converged
     assert set(fit_all.names) >= {"B_c", "B_p", "J_m"}
@@ -118,6 +119,7 @@ def test_identify_writes_params_usable_by_every_command(logs, tmp_path, capsys):
     assert code == 0
 
 
+@pytest.mark.slow
 def test_a_fit_that_does_not_converge_exits_3_without_params(logs, tmp_path, capsys):
     path = write_log(logs[0], tmp_path / "a.csv")
     out = tmp_path / "fit"
@@ -157,6 +159,7 @@ def test_bad_options_are_one_line_errors(logs, tmp_path, capsys, args, message):
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_a_parameter_without_information_is_one_line_without_a_numpy_warning(
         logs, tmp_path, capsys):
     path = write_log(logs[0], tmp_path / "a.csv")       # two-sample segments: no information
@@ -214,6 +217,7 @@ def test_a_logged_voltage_delay_moves_the_voltage_to_where_it_acted(tmp_path):
         read_log(tmp_path / "bad.csv")
 
 
+@pytest.mark.slow
 def test_coulomb_friction_is_fitted_beside_the_table(tmp_path, capsys):
     """A rig with Coulomb friction (the fit's own law): F_c, B_c and K_t come back, the
     friction is reported as an effect (fit.json, params.toml's comment), not a parameter;
@@ -263,6 +267,7 @@ def test_adequacy_widens_by_the_ar1_factor_and_warns():
     assert f"above {FAR_NRMSE:g}" in bad.warnings[1]
 
 
+@pytest.mark.slow
 def test_a_rig_the_model_does_not_explain_is_not_fitted_silently():
     """The amplifier 40 % low, strong stiction and a dead zone: the fit warns, and its
     widened intervals are many times the Fisher ones."""

@@ -23,6 +23,7 @@ def small_tap():
     return tb.min_peak_travel(0.5, COARSE)
 
 
+@pytest.mark.slow
 def test_small_tap_recoverable_and_replay_agrees(small_tap):
     r = small_tap
     assert r.recovered and r.value < 0.3 and r.kick == 0.5
@@ -71,6 +72,7 @@ def closed_loop_10deg():
     return tb.min_travel_for_deflection(math.radians(10.0), settings=COARSE)
 
 
+@pytest.mark.slow
 def test_closed_loop_deflection_is_the_taps_own_swing(closed_loop_10deg, small_tap, tmp_path):
     r, theta = closed_loop_10deg, math.radians(10.0)
     k = r.peak_index

@@ -197,6 +197,7 @@ def test_rollout_is_the_envs_dynamics_and_freezes():
     assert np.all(np.isfinite(s))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model, integrator, network", [
     ("lab", "semi-implicit-euler", "initial"), ("lti", "rk4", "initial"),
     ("lab", "semi-implicit-euler", "trained")])
@@ -223,6 +224,7 @@ def test_rollout_is_the_simulate_closed_loop(ref, model, integrator, network):
     np.testing.assert_allclose(z_fin[0, 0], traj.z[n], rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_gradient_is_the_reinforce_gradient():
     """Against a direct transcription of Algorithm 1's loss, -sum_t log pi(a_t|s_t) G_t."""
     cfg = SMALL.replace(dtype="float64", horizon=400)
@@ -288,6 +290,7 @@ def test_outputs(ref):
         T.train(SMALL, out)
 
 
+@pytest.mark.slow
 def test_deterministic_and_independent_of_batching(ref, tmp_path):
     """Same config -> same results; a seed's result does not depend on the other seeds,
     the device count or the episodes per compiled call."""
@@ -345,6 +348,7 @@ def test_bad_run_folders_and_checkpoints(ref, tmp_path):
         T.resume(tmp_path)
 
 
+@pytest.mark.slow
 def test_kill9_and_resume_is_identical(ref, tmp_path):
     """A real crash: kill -9 a training process after its second checkpoint, resume,
     and get exactly the uninterrupted run's results."""
@@ -399,6 +403,7 @@ def test_divergence_stops_without_policy(tmp_path):
     assert not list((tmp_path / "nan").glob("policy-*"))
 
 
+@pytest.mark.slow
 def test_options_beyond_the_paper(tmp_path):
     """Several episodes per update, return normalisation and an entropy bonus train too."""
     cfg = SMALL.replace(episodes_per_update=2, normalize_returns=True, entropy_coef=1e-3,
@@ -420,6 +425,7 @@ def _cli(capsys, *argv: str) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
+@pytest.mark.slow
 def test_cli_train_and_resume(ref, capsys, tmp_path):
     out = tmp_path / "cli"
     small = ["--model", "lab", "--seeds", "0,2", "--lr", "5e-3", "--threshold", "120",

@@ -59,6 +59,7 @@ def test_part_slices_cover_the_seeds_in_order():
     assert D.part_slices(2, 8) == [slice(0, 1), slice(1, 2)]
 
 
+@pytest.mark.slow
 def test_parts_on_a_spawn_pool_give_the_one_process_run(ref, tmp_path):
     with open_executor("processes:2") as ex:
         result = T.train(CFG, tmp_path / "pool", executor=ex)

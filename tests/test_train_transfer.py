@@ -109,6 +109,7 @@ def _numpy_episode(cfg, layers, z0, extras, odd: bool):
     return np.array(obs[:-1]), np.array(volts), np.array(rewards), cfg.horizon
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("symmetry", ["none", "odd"])
 def test_transfer_episode_is_the_transcribed_closed_loop(symmetry):
     """Randomized plant, quantized noisy encoders, the 10 Hz filter warmed by the hand's
@@ -180,6 +181,7 @@ def test_odd_policy_export_is_exact_and_odd():
         odd_layers(layers[:0])
 
 
+@pytest.mark.slow
 def test_randomized_noisy_run_resumes_to_the_same_result(tmp_path):
     cfg = T.TrainConfig(**{**ALL, "dtype": "float32", "horizon": 100, "max_episodes": 60})
     whole = T.train(cfg, tmp_path / "whole")

@@ -114,6 +114,7 @@ def test_quantizer_error_is_at_most_half_a_count():
     np.testing.assert_array_equal(np.asarray(quantize(y, 0.0)), y)  # resolution 0: exact
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["bilinear", "zoh"])
 def test_filter_frequency_response(method):
     wc, zeta, T = 2 * np.pi * 10, 0.9, 1 / 500
@@ -142,6 +143,7 @@ def test_filter_frequency_response(method):
     assert phase / -w == pytest.approx(2 * zeta / wc, rel=0.05 if method == "bilinear" else 0.1)
 
 
+@pytest.mark.slow
 def test_lab_velocity_estimates_are_the_filter_on_the_quantized_encoders(quanser_lqr):
     res = quanser_lqr
     cfg = res.config
