@@ -109,6 +109,7 @@ def test_protocol_breaking_delay_agrees_with_run_lab(ctrl):
         assert (got / 8 >= 0.5) is ok
 
 
+@pytest.mark.slow
 def test_robust_within_range_and_lqr_beats_a_bad_controller(ctrl, bad):
     """The LQR is not broken by B_c up to +900 %; the detuned controller breaks earlier
     (and at the plausible size or not, consistently with its own count)."""

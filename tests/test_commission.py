@@ -195,6 +195,7 @@ def test_a_rerun_reuses_every_step_and_gives_the_same_result(tmp_path, steps):
         {k: v for k, v in first.items() if k != "report"}
 
 
+@pytest.mark.slow
 def test_a_damaged_file_redoes_its_step_and_those_after_it(tmp_path, steps):
     fake_steps = steps[0]
     _commission(tmp_path)

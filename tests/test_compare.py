@@ -174,6 +174,7 @@ def test_a_comparison_resumes_and_judges_each_unit_once(tiny, tmp_path):
         compare(dataclasses.replace(cfg, seeds=(0,)), out)
 
 
+@pytest.mark.slow
 def test_a_comparison_on_an_executor_gives_the_same_results(tiny, tmp_path, here_executor):
     """REINFORCE seeds as parts, judgements as units after every recipe is trained; the
     units, aggregate and tables are those of the one-process run (times aside)."""

@@ -266,6 +266,7 @@ def test_horizon_and_divergence_errors():
         sys.evaluate(P)
 
 
+@pytest.mark.slow
 def test_cli_global_writes_measures_ranking_and_figure(tmp_path, lqr_policy, capsys):
     pol = tmp_path / "lqr.json"
     lqr_policy.save(pol)

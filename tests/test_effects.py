@@ -176,6 +176,7 @@ def test_the_compiled_loops_encoders_replayed_in_numpy():
         np.testing.assert_array_equal(res.y[i], want)
 
 
+@pytest.mark.slow
 def test_effects_change_the_run_and_off_leaves_it_alone():
     base = load_config("quanser-ip02").replace(protocol={"duration": 3.0, "runs": 1})
     ctrl = lqr.design("lab")

@@ -251,6 +251,7 @@ def invoke(app, *args):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
+@pytest.mark.slow
 def test_command_writes_report(app, tmp_path, K_lab):
     lqr.design("lab").save(tmp_path / "lab.json")
     zero().save(tmp_path / "zero.json")

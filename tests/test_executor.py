@@ -254,6 +254,7 @@ def _files(out: Path) -> dict[str, bytes]:
     return {name: (out / name).read_bytes() for name in ("summary.json", "samples.npz")}
 
 
+@pytest.mark.slow
 def test_roa_files_are_byte_identical_on_every_executor(config, tmp_path, capsys,
                                                          request):
     files = {}
@@ -341,6 +342,7 @@ def test_roa_on_submitit_local_matches_local_and_reports_a_job_error(config, tmp
     assert got.summary() == ref.summary() and np.array_equal(got.labels, ref.labels)
 
 
+@pytest.mark.slow
 def test_pool_workers_die_with_their_parent(tmp_path):
     """``kill -9`` of the parent ends its processes:N workers (issue 26, item 11)."""
     import subprocess

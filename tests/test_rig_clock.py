@@ -128,6 +128,7 @@ def test_a_period_later_than_max_hold_cuts_the_motor_with_reason_deadline(tmp_pa
         "deadline"
 
 
+@pytest.mark.slow
 def test_max_hold_is_the_rig_files_rule(tmp_path):
     """max_hold = 0: a single held tick ends the run."""
     rig = RigConfig(max_hold=0).validated()
@@ -135,6 +136,7 @@ def test_max_hold_is_the_rig_files_rule(tmp_path):
     assert result.reason == "deadline" and log.extra["watchdog"][-1] == 4
 
 
+@pytest.mark.slow
 def test_a_board_process_that_dies_is_a_one_line_error_and_the_record_stays(tmp_path):
     rig = RigConfig()
     backend = open_backend("virtual-rt:quanser-ip02", rig, duration=2.0)

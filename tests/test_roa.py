@@ -272,6 +272,7 @@ def labels32(paper_systems, paper_samples):
     return roa.evaluate_samples(roa.ROAConfig(paper_systems), paper_samples)
 
 
+@pytest.mark.slow
 def test_early_exit_gives_roa_labels(paper_systems, paper_samples, labels32):
     """40 s, the paper's criteria: the segmented run with dropped trajectories gives
     exactly the labels of pendulab.roa.criteria.roa_labels."""
@@ -405,6 +406,7 @@ def run(capsys, *argv):
     return code, out.out, out.err
 
 
+@pytest.mark.slow
 def test_command_end_to_end(capsys, tmp_path, net):
     net.save(tmp_path / "net.json")
     out = tmp_path / "roa"

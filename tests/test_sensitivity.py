@@ -64,6 +64,7 @@ def test_methods_agree_with_mlp_controller(mlp_comparison):
     assert all(s > 0 for s in mlp_comparison.seconds.values())
 
 
+@pytest.mark.slow
 def test_methods_agree_with_lqr_policy(lab_lqr):
     _assert_exact_agree(compare_methods("lab", lab_lqr, Z0, 5.0, repeats=1))
 
@@ -190,6 +191,7 @@ def test_compare_methods_bad_input(kwargs, match):
         compare_methods("lab", controllers.zero(), Z0, args.pop("horizon"), **args)
 
 
+@pytest.mark.slow
 def test_plot_sensitivity(tmp_path):
     z0 = [0.0, 0.0, 0.1, 0.0]
     K = lqr.design("lab").metadata["K"]

@@ -73,6 +73,7 @@ def test_clean_logs_give_back_the_true_plant_to_1e_6(fit_all):
         assert abs(value - truth) <= 1e-6 * truth, name
 
 
+@pytest.mark.slow
 def test_the_structural_ties_are_found_not_assumed(fit_all):
     an = fit_all.analysis
     assert an.rank == 6 and len(an.names) == 12
@@ -87,6 +88,7 @@ def test_the_structural_ties_are_found_not_assumed(fit_all):
     assert "/ K_t" in combos["R_m"][0] and combos["R_m"][1]
 
 
+@pytest.mark.slow
 def test_the_bootstrap_and_validation_are_reported(fit_all):
     assert fit_all.bootstrap_runs == 2 and np.all(np.isfinite(fit_all.bootstrap_sigma))
     (row,) = fit_all.validation
@@ -94,6 +96,7 @@ def test_the_bootstrap_and_validation_are_reported(fit_all):
     assert row["nrmse_alpha_fitted"] < 1e-6 < row["nrmse_alpha_nominal"]
 
 
+@pytest.mark.slow
 def test_identify_writes_params_usable_by_every_command(logs, tmp_path, capsys):
     paths = [str(write_log(log, tmp_path / f"{log.source}.csv")) for log in logs]
     args = [a for p in paths for a in ("--log", p)]

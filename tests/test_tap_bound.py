@@ -38,6 +38,7 @@ def test_small_tap_recoverable_and_replay_agrees(small_tap):
     assert v.survives(COARSE)
 
 
+@pytest.mark.slow
 def test_absurd_tap_not_recoverable():
     # the energy kick of a 2 rad swing: beyond the linearised plant's null-controllable slab
     dv = 2 * 4.7177 * math.sin(1.0)

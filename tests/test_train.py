@@ -176,6 +176,7 @@ def _one_update(cfg: T.TrainConfig, seed: int = 0, zero_noise: bool = False, par
     return spec, hp, state, [np.asarray(x) for x in out[:5]]
 
 
+@pytest.mark.slow
 def test_rollout_is_the_envs_dynamics_and_freezes():
     """The kernel's episode equals the native Gymnasium env driven by the same actions:
     same states, same reward (judged on the next state), same end; after the end the
@@ -381,6 +382,7 @@ def test_kill9_and_resume_is_identical(ref, tmp_path):
     assert (run / "policy-seed0.json").read_text() == (out / "policy-seed0.json").read_text()
 
 
+@pytest.mark.slow
 def test_divergence_stops_without_policy(tmp_path):
     with pytest.raises(T.TrainingDiverged, match=r"non-finite .* in seed 0 at episode \d+") \
             as err:

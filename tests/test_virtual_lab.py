@@ -72,6 +72,7 @@ def quanser_lqr(K):
 
 
 # -- ideal preset = the training simulation --------------------------------------------------------
+@pytest.mark.slow
 def test_ideal_preset_reproduces_simulate_and_lqr_balances(K, ideal):
     res = run_lab(K, ideal)
     n = ideal.n_samples
