@@ -34,7 +34,8 @@ MODULES = module_files(ROOT)
 LAYERS: list[list[str]] = [
     ["pendulab.errors pendulab._internal"],
     ["pendulab.params pendulab.models pendulab.integrators pendulab.controllers "
-     "pendulab.simulation pendulab.batch pendulab.lqr pendulab.stats pendulab.plotting "
+     "pendulab.simulation pendulab.batch pendulab.lqr pendulab.mpc pendulab.safety "
+     "pendulab.stats pendulab.plotting "
      "pendulab.sensing pendulab.runlog"],
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",

@@ -178,6 +178,6 @@ def test_write_refuses_non_finite_and_ragged_columns(tmp_path):
         write_log(log, tmp_path / "c.csv")
     log.extra = {"theta": log.V}
     with pytest.raises(PendulabError, match=r"^write_log: unknown extra column 'theta': "
-                                            r"allowed V_cmd, true_x, "):
+                                            r"allowed V_cmd, V_policy, true_x, "):
         write_log(log, tmp_path / "c.csv")
     assert not any((tmp_path / f).exists() for f in ("a.csv", "b.csv", "c.csv"))

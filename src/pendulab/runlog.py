@@ -18,7 +18,8 @@ Columns: ``t`` (s), ``x`` (m), ``alpha`` (rad, 0 upright, counter-clockwise posi
 estimates). Raw encoders instead of positions: ``x_counts`` and ``alpha_counts`` with
 ``x_resolution`` and ``alpha_resolution`` (per count) in the metadata. Further optional
 columns, known by name (:data:`EXTRA_COLUMNS`, kept in :attr:`RunLog.extra`): ``V_cmd``
-(the controller's output before the loop delay, DAC and saturation), the virtual lab's
+(the controller's output before the loop delay, DAC and saturation), ``V_policy`` (behind
+a safety filter, the filtered controller's own output), the virtual lab's
 true state ``true_x, true_x_dot, true_alpha, true_alpha_dot``, and a real-time loop's
 ``watchdog``, ``period`` and ``mark``. Every problem is
 one :class:`~pendulab.errors.PendulabError` line naming the file, and the row (its line
@@ -62,12 +63,13 @@ _REQUIRED = ("t", "V")
 _OPTIONAL = ("x_dot", "alpha_dot")
 #: The optional columns kept in :attr:`RunLog.extra`, in the order :func:`write_log`
 #: writes them: the controller's output before the loop delay, DAC and saturation (V),
+#: behind a safety filter the filtered controller's own output (V),
 #: the true state of a simulated run (SI units), and a real-time loop's record: the
 #: watchdog's state (0 armed and quiet; 1 cart, 2 pendulum, 3 a non-finite controller
 #: output, 4 a deadline: the motor cut at this sample), the measured period since the
 #: sample before (s; 0 for the first) and marks (1 a scheduled tap, 2 the operator's key
 #: press).
-EXTRA_COLUMNS = ("V_cmd", "true_x", "true_x_dot", "true_alpha", "true_alpha_dot",
+EXTRA_COLUMNS = ("V_cmd", "V_policy", "true_x", "true_x_dot", "true_alpha", "true_alpha_dot",
                  "watchdog", "period", "mark")
 #: Every column a log may have.
 COLUMNS = ("t", "x", "alpha", "V", *_OPTIONAL, *EXTRA_COLUMNS, "x_counts", "alpha_counts")

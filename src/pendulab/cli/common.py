@@ -6,6 +6,8 @@ point (:func:`pendulab.cli`) prints it as one line.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -13,8 +15,9 @@ import typer
 
 from pendulab._internal.validate import parse_floats
 
-__all__ = ["EXECUTOR_HELP", "ExecutorOption", "ParamsOption", "load_params",
-           "named_controllers", "parse_floats", "resolve_controller"]
+__all__ = ["EXECUTOR_HELP", "ExecutorOption", "LoopLimits", "ParamsOption",
+           "SafetyFilterOption", "load_params", "named_controllers", "parse_floats",
+           "resolve_controller", "with_safety_filter"]
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
                                                     "(default: the paper's table).")]
@@ -24,6 +27,11 @@ EXECUTOR_HELP = ("Where the independent units run: local (here, in order) | proc
                  "slurm:partition=P,time=MIN,mem=GB,cpus=C,file=F.toml. The same result on "
                  "every one. See docs/scale-out.md.")
 ExecutorOption = Annotated[str, typer.Option("--executor", help=EXECUTOR_HELP)]
+#: ``--safety-filter`` of the commands that run a controller in a loop.
+SafetyFilterOption = Annotated[bool, typer.Option("--safety-filter", help=(
+    "The controller(s) behind the predictive safety filter that keeps the cart inside the "
+    "track (docs/mpc.md), at the loop's rate and inside its watchdog, named NAME+filter; "
+    "its interventions are logged (V_policy) and counted."))]
 
 
 def load_params(path: Path | None):
@@ -33,19 +41,54 @@ def load_params(path: Path | None):
     return Params() if path is None else Params.from_toml(path)
 
 
-def resolve_controller(spec: str, model: Any, p: Any):
-    """``--controller``: ``lqr`` (designed on ``model`` with parameters ``p``), ``zero``,
-    ``constant:VOLTS`` or a policy file."""
+def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = None):
+    """``--controller``: ``lqr`` or ``mpc`` (designed on ``model`` with parameters ``p``;
+    the MPC at ``loop``'s period inside its watchdog, default the IP02's 500 Hz and
+    0.3 m, 20 deg), ``zero``, ``constant:VOLTS`` or a policy file."""
     from pendulab import lqr
     from pendulab.controllers import load_controller
 
     if spec == "lqr":
         return lqr.design(model, p)
+    if spec == "mpc":
+        from pendulab import mpc
+
+        return mpc.design(model, p, **(loop or LoopLimits()).design_kwargs())
     return load_controller(spec)
 
 
-def named_controllers(specs: list[str], model: Any, p: Any, flag: str = "--controller"
-                      ) -> dict[str, Any]:
+@dataclass(frozen=True)
+class LoopLimits:
+    """The loop a constrained controller (``mpc``, ``--safety-filter``) is designed for:
+    its period (s) and the watchdog's limits (m, rad); the soft limits sit inside them
+    (:func:`pendulab.mpc.soft_limits`)."""
+
+    period: float = 0.002
+    x_limit: float = 0.3
+    alpha_limit: float = math.radians(20.0)
+    #: The alpha_dot jump (rad/s) of the tap the safety filter keeps survivable.
+    tap: float = 0.0
+
+    def design_kwargs(self) -> dict[str, float]:
+        from pendulab.mpc import soft_limits
+
+        x_max, alpha_max = soft_limits(self.x_limit, self.alpha_limit)
+        return {"period": self.period, "x_max": x_max, "alpha_max": alpha_max}
+
+
+def with_safety_filter(controllers: dict[str, Any], model: Any, p: Any, loop: LoopLimits
+                       ) -> dict[str, Any]:
+    """``--safety-filter``: every controller behind the predictive safety filter
+    (:mod:`pendulab.safety`), named ``NAME+filter``."""
+    from pendulab.safety import safety_filter
+
+    return {f"{name}+filter": safety_filter(c, model, p, **loop.design_kwargs(),
+                                            tap=loop.tap)
+            for name, c in controllers.items()}
+
+
+def named_controllers(specs: list[str], model: Any, p: Any, flag: str = "--controller",
+                      loop: LoopLimits | None = None) -> dict[str, Any]:
     """Several ``--controller`` specs -> ``{name: Policy}``, in order. A name is the
     file's stem, ``folder-stem`` where stems collide, else the spec itself; a spec given
     twice is one line."""
@@ -59,5 +102,5 @@ def named_controllers(specs: list[str], model: Any, p: Any, flag: str = "--contr
               for s in specs]
     names = [stem if stems.count(stem) == 1 else (long if longer.count(long) == 1 else spec)
              for spec, stem, long in zip(specs, stems, longer, strict=True)]
-    return {name: resolve_controller(spec, model, p)
+    return {name: resolve_controller(spec, model, p, loop)
             for spec, name in zip(specs, names, strict=True)}

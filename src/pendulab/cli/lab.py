@@ -20,7 +20,14 @@ from typing import Annotated
 import typer
 
 from pendulab._internal.validate import out_of_range, parse_floats
-from pendulab.cli.common import ParamsOption, load_params, named_controllers
+from pendulab.cli.common import (
+    LoopLimits,
+    ParamsOption,
+    SafetyFilterOption,
+    load_params,
+    named_controllers,
+    with_safety_filter,
+)
 from pendulab.errors import PendulabError
 
 __all__ = ["lab_cmd", "parse_sweep", "parse_true_offset"]
@@ -90,6 +97,10 @@ def parse_true_offset(text: str) -> dict[str, float]:
     return out
 
 
+_TRUE_OFFSET_HELP = ("NAME=REL,...: the true parameters' relative offsets ([plant] "
+                     "param_offset), e.g. B_c=0.3,B_p=-0.4,J_m=0.2 (0.3: +30 %).")
+
+
 def lab_cmd(
     policy: Annotated[list[str] | None, typer.Option("--policy", help=_POLICY_HELP)] = None,
     preset: Annotated[str, typer.Option(
@@ -119,13 +130,12 @@ def lab_cmd(
     mounting: Annotated[str | None, typer.Option(
         help="With --excite: hanging (position loop, default) | upright (balancing).")] = None,
     amplitude: Annotated[float | None, typer.Option(help=_AMPLITUDE_HELP)] = None,
-    true_offset: Annotated[str | None, typer.Option(
-        help="NAME=REL,...: the true parameters' relative offsets ([plant] param_offset), "
-             "e.g. B_c=0.3,B_p=-0.4,J_m=0.2 (0.3: +30 %).")] = None,
+    true_offset: Annotated[str | None, typer.Option(help=_TRUE_OFFSET_HELP)] = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("lab"),
     plots: Annotated[bool, typer.Option(help="Draw the figures.")] = True,
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
     reveal: Annotated[bool, typer.Option("--reveal", help=_REVEAL_HELP)] = False,
+    safety_filter: SafetyFilterOption = False,
 ) -> None:
     """Run controllers through the virtual lab: the paper's protocol on a realistic rig.
 
@@ -155,7 +165,7 @@ def lab_cmd(
     for flag in ("--mounting", "--amplitude"):
         if given[flag] is not None:
             raise PendulabError(f"{flag}: only with --excite (an identification experiment)")
-    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec, reveal)
+    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec, reveal, safety_filter)
 
 
 def _config(preset: str, reveal: bool, changes: dict):
@@ -185,8 +195,21 @@ def _executor(text: str, sweeps: bool):
     return spec
 
 
+def guard_tap(p) -> float:
+    """The alpha_dot jump of the tap the safety filter keeps survivable: the paper's
+    protocol tap, :data:`pendulab.safety.GUARD_TAP_DEG`, energy-calibrated on the nominal
+    parameters (whatever taps this run has: the filter is one controller for all runs)."""
+    import math
+
+    from pendulab.params import Params
+    from pendulab.safety import GUARD_TAP_DEG
+    from pendulab.virtual_lab.sensors import tap_velocity
+
+    return tap_velocity(math.radians(GUARD_TAP_DEG), p or Params())
+
+
 def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
-                      reveal: bool) -> None:
+                      reveal: bool, safety_filter: bool = False) -> None:
     """The command without --excite: the protocol report, or --sweep."""
     from pendulab.virtual_lab.config import check_resources
 
@@ -196,7 +219,11 @@ def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
     # a sweep keeps one value's records at a time and writes no run CSV
     check_resources(cfg, len(policy), None if sweeps else out)
-    controllers = named_controllers(list(policy), "lab", p, "--policy")
+    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit,
+                      guard_tap(p))
+    controllers = named_controllers(list(policy), "lab", p, "--policy", loop)
+    if safety_filter:
+        controllers = with_safety_filter(controllers, "lab", p, loop)
     if sweeps:
         _run_sweeps(controllers, cfg, sweeps, p, out, plots, spec, reveal)
     else:
@@ -281,8 +308,10 @@ def _run_report(controllers, cfg, p, out: Path, plots: bool, reveal: bool) -> No
         fails = ", ".join(f"#{m.run} {m.reason} at {m.fail_time:.2f} s" for m in res.metrics
                           if not m.survived) or "no failures"
         tv = sorted(m.voltage_tv_per_s for m in res.metrics)[len(res.metrics) // 2]
+        share = res.intervention_share
+        filt = "" if share is None else f"; the filter intervened in {100 * share:.2f} %"
         typer.echo(f"{name:16s} survived {res.survived}/{len(res.metrics)} ({fails}); "
-                   f"median V TV {tv:.1f} V/s")
+                   f"median V TV {tv:.1f} V/s{filt}")
     typer.echo(f"wrote {len(written)} files into {out} (summary.md, summary.csv, ...)")
 
 

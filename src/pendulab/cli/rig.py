@@ -13,7 +13,15 @@ from typing import Annotated
 
 import typer
 
-from pendulab.cli.common import ParamsOption, load_params, resolve_controller
+from pendulab.cli.common import (
+    LoopLimits,
+    ParamsOption,
+    SafetyFilterOption,
+    load_params,
+    resolve_controller,
+    with_safety_filter,
+)
+from pendulab.cli.lab import guard_tap
 from pendulab.errors import PendulabError
 
 __all__ = ["rig_cmd"]
@@ -73,6 +81,7 @@ def rig_cmd(
                            "them too: another core, one priority above); each reported in "
                            "rig.json, applied or refused. Read docs/rig.md's hazard before "
                            "fifo.")] = None,
+    safety_filter: SafetyFilterOption = False,
 ) -> None:
     """Run a controller on the rig, 0 V on every way out; logs rig.csv as it runs. With
     --excite, an identification experiment (the log for pendulab identify)."""
@@ -83,7 +92,7 @@ def rig_cmd(
     rig_cfg = load_rig(rig)
     p = load_params(params)
     schedule = None if taps is None else parse_taps(taps)
-    controller = resolve_controller(policy, "lab", p)
+    controller = _controller(policy, p, rig_cfg, safety_filter)
     backend, controller, duration, excitation = _open(
         board, rig_cfg, controller, duration, seed, p, schedule, excite, mounting, amplitude,
         realtime)
@@ -96,6 +105,16 @@ def rig_cmd(
     typer.echo(_summary(backend, result))
     if result.reason in ("interrupted", "terminated"):
         raise typer.Exit(130)
+
+
+def _controller(policy: str, p, rig_cfg, safety_filter: bool):
+    """``--policy`` (an ``mpc`` at the rig's rate inside its watchdog), behind the safety
+    filter with ``--safety-filter``."""
+    loop = LoopLimits(rig_cfg.period, rig_cfg.x_limit, rig_cfg.alpha_limit, guard_tap(p))
+    controller = resolve_controller(policy, "lab", p, loop)
+    if safety_filter:
+        (controller,) = with_safety_filter({policy: controller}, "lab", p, loop).values()
+    return controller
 
 
 def _tap_times(backend, board: str, schedule, reveal: bool) -> list[float]:

@@ -62,11 +62,13 @@ from pendulab._internal.lock import RunLock
 from pendulab._internal.validate import check_positive
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.mpc import HostController
 from pendulab.rig.backend import Backend
 from pendulab.rig.config import RigConfig, calibration
 from pendulab.rig.hygiene import hygiene, parse_steps
 from pendulab.rig.logfile import LogWriter
 from pendulab.rig.timing import LoopTiming
+from pendulab.safety import SafetyFilter
 from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
 from pendulab.simulation import steps_in
 
@@ -238,12 +240,15 @@ def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
 
 
 def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
-    """The policy as state (4,) -> volts: a :class:`Policy` compiled ahead of time (the
-    program ``jax.jit`` makes of it, the network's weights as its arguments), else
-    called as is."""
-    if isinstance(policy, Policy):
+    """The policy as state (4,) -> volts: a :class:`Policy` or a safety filter compiled
+    ahead of time (the program ``jax.jit`` makes of it, the network's weights as its
+    arguments), the MPC's host solve as is, else called as is."""
+    if isinstance(policy, Policy | SafetyFilter):
         compiled = jax.jit(lambda p, s: p(s)).lower(policy, np.zeros(4)).compile()
         return lambda s: float(compiled(policy, s))
+    if isinstance(policy, HostController):
+        # the MPC's QP on NumPy, warm-started from the period before (no JAX round trip)
+        return policy.scalar
     return lambda s: float(np.asarray(policy(jnp.asarray(s))).reshape(()))
 
 

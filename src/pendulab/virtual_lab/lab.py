@@ -43,6 +43,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -50,8 +51,10 @@ from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES, get_model
+from pendulab.mpc import HostController
 from pendulab.params import Params
 from pendulab.runlog import RunLog
+from pendulab.safety import SafetyFilter, interventions
 from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import LabConfig, check_resources, load_config
 from pendulab.virtual_lab.draws import initial_states, run_keys, true_params
@@ -95,6 +98,27 @@ class LabRun:
     experiment: str = ""
     mounting: str = "upright"
     excitation: np.ndarray | None = None
+    #: Behind a safety filter (:mod:`pendulab.safety`): the filtered controller's own
+    #: voltage per run and sample (``V_cmd`` is the filter's); None without a filter.
+    V_policy: np.ndarray | None = None
+
+    def intervened(self, i: int) -> np.ndarray:
+        """Run ``i``'s engaged samples where the safety filter changed the controller's
+        voltage (all False without a filter)."""
+        act = self.active[i]
+        if self.V_policy is None:
+            return np.zeros(int(act.sum()), bool)
+        return interventions(self.V_cmd[i, act], self.V_policy[i, act])
+
+    @property
+    def intervention_share(self) -> float | None:
+        """Share of the engaged samples, over all runs, where the filter intervened
+        (None: no filter)."""
+        if self.V_policy is None:
+            return None
+        hits = [self.intervened(i) for i in range(len(self.status))]
+        n = sum(len(h) for h in hits)
+        return sum(int(h.sum()) for h in hits) / n if n else 0.0
 
     @property
     def survived(self) -> int:
@@ -125,6 +149,8 @@ class LabRun:
         meta["notes"] = (f"{what}; preset {cfg.name}, controller {self.name}, run {i + 1} "
                          f"of {pr.runs}, seed {pr.seed}")
         extra = {"V_cmd": self.V_cmd[i, :k]}
+        if self.V_policy is not None:
+            extra["V_policy"] = self.V_policy[i, :k]
         if reveal or not cfg.hidden:
             extra.update({f"true_{n}": self.z[i, :k, j] for j, n in enumerate(STATE_NAMES)})
         return RunLog(self.t[:k], self.y[i, :k, 0], self.y[i, :k, 1], self.V[i, :k],
@@ -234,9 +260,9 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
     LabRun
         The record of every run and its metrics.
     """
-    if not isinstance(controller, Policy):
-        raise PendulabError(f"virtual lab: the controller must be a Policy, got "
-                            f"{type(controller).__name__}")
+    if not isinstance(controller, Policy | HostController | SafetyFilter):
+        raise PendulabError(f"virtual lab: the controller must be a Policy, an MPC or a "
+                            f"safety filter, got {type(controller).__name__}")
     cfg = load_config(config)
     check_resources(cfg, 1, where="run_lab", flag="duration",
                     remedy="lower duration or runs")
@@ -257,7 +283,16 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
     metrics = tuple(run_metrics(cfg, i, t, z[i], V[i], active[i], int(status[i]),
                                 float(fail_t[i])) for i in range(cfg.protocol.runs))
     return LabRun(name, cfg, nominal, p_true, t, z0, z, y, v, V_cmd, V, active, status,
-                  fail_t, kicks, metrics, excitation=e)
+                  fail_t, kicks, metrics, excitation=e, V_policy=_unfiltered(controller, y, v))
+
+
+def _unfiltered(controller: Any, y: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+    """The filtered controller's own voltage for the states it saw (None: no filter);
+    it is stateless, so this is what it asked for at each sample."""
+    if not isinstance(controller, SafetyFilter):
+        return None
+    obs = jnp.stack([y[..., 0], v[..., 0], y[..., 1], v[..., 1]], axis=-1)
+    return np.asarray(jax.jit(controller.controller)(obs))
 
 
 def run_protocol(controllers: Mapping[str, Policy], config: LabConfig | str = "quanser-ip02",

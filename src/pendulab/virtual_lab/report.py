@@ -157,6 +157,23 @@ def _totals(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
     return lines
 
 
+def _filter_lines(results: Mapping[str, LabRun]) -> list[str]:
+    """A sentence per controller behind a safety filter: where and by how much it
+    changed the controller's voltage (engaged samples, all runs)."""
+    lines = []
+    for name, res in results.items():
+        if res.V_policy is None:
+            continue
+        hits = [res.intervened(i) for i in range(len(res.status))]
+        n, k = sum(len(h) for h in hits), sum(int(h.sum()) for h in hits)
+        dv = [np.abs(res.V_cmd[i, res.active[i]] - res.V_policy[i, res.active[i]]).max(
+            initial=0.0) for i in range(len(res.status))]
+        lines.append(f"- {name}: the safety filter changed the controller's voltage at "
+                     f"{k} of {n} engaged samples ({_fmt(100 * k / n if n else math.nan, '.2f')}"
+                     f" %), by at most {max(dv, default=0.0):.2f} V.")
+    return ["", *lines] if lines else []
+
+
 def _run_rows(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
     """One row per controller and run."""
     lines = ["## Runs", "",
@@ -183,7 +200,8 @@ def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ())
     """Per-controller totals, then every run, then the figures."""
     cfg = next(iter(results.values())).config
     pr = cfg.protocol
-    lines = [*_header(cfg), *_totals(results, pr.taps), "", *_run_rows(results, pr.taps)]
+    lines = [*_header(cfg), *_totals(results, pr.taps), *_filter_lines(results), "",
+             *_run_rows(results, pr.taps)]
     lines += [
         "", "Metrics over the samples before the run stopped, on the true state: RMS x = "
         "sqrt(mean x^2); V TV = total variation of the applied voltage per second "
