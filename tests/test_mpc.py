@@ -240,3 +240,42 @@ def test_rig_runs_the_mpc_and_the_filter(capsys, tmp_path):
                      str(tmp_path / name), *extra])
         text = capsys.readouterr().out
         assert code == 0 and "completed after 2.000 s" in text, text
+
+
+def test_a_solver_failure_in_the_rig_loop_drives_the_lqr_and_is_reported(tmp_path,
+                                                                         monkeypatch):
+    """Fault injection: an MPC whose every solve fails (DAQP's exit flag -4, its
+    iteration limit) balances on the virtual board as the rig-rate LQR it falls back to,
+    and rig.json counts each failure."""
+    import json
+
+    import daqp
+
+    from pendulab.rig.backend import open_backend
+    from pendulab.rig.config import load_rig
+    from pendulab.rig.loop import run_rig
+
+    rig = load_rig()
+    broken = mpc.design("lab")
+    real = daqp.solve
+    monkeypatch.setattr(mpc.daqp, "solve", lambda H, f, *a, **k: (
+        np.zeros(len(f)), 0.0, -4, {"iterations": 1000, "lam": np.zeros(len(a[1]))}))
+    result = run_rig(broken, open_backend("virtual:quanser-ip02", rig, duration=2.0), rig,
+                     tmp_path / "r", duration=2.0)
+    assert result.survived
+    saved = json.loads((tmp_path / "r" / "rig.json").read_text())["solver"]
+    assert saved["solves"] == saved["failures"] == result.rows
+    monkeypatch.setattr(mpc.daqp, "solve", real)
+    good = run_rig(mpc.design("lab"), open_backend("virtual:quanser-ip02", rig,
+                                                   duration=2.0), rig, tmp_path / "g",
+                   duration=2.0)
+    assert good.solver["failures"] == 0 and good.solver["solves"] == good.rows
+
+
+def test_atlas_runs_filtered_controllers(capsys, tmp_path):
+    code = main(["atlas", "--controller", "lqr", "--safety-filter", "--runs", "2",
+                 "--iterations", "1", "--knob", "B_c", "--no-joint", "--no-tap",
+                 "--no-progress", "--out", str(tmp_path / "a")])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "lqr+filter" in (tmp_path / "a" / "atlas.md").read_text()

@@ -18,7 +18,15 @@ from typing import Annotated
 
 import typer
 
-from pendulab.cli.common import ParamsOption, load_params, named_controllers
+from pendulab.cli.common import (
+    LoopLimits,
+    ParamsOption,
+    SafetyFilterOption,
+    load_params,
+    named_controllers,
+    with_safety_filter,
+)
+from pendulab.cli.lab import guard_tap
 from pendulab.errors import PendulabError
 
 __all__ = ["atlas_cmd"]
@@ -60,6 +68,7 @@ def atlas_cmd(
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("atlas"),
     progress: Annotated[bool, typer.Option(help="Progress bars on stderr.")] = True,
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
+    safety_filter: SafetyFilterOption = False,
 ) -> None:
     """The mismatch atlas: per controller and knob, the smallest change that breaks it.
 
@@ -83,7 +92,10 @@ def atlas_cmd(
     select_knobs(cfg, knob)                       # all input checked before any run
     unc = load_uncertainty(uncertainty)
     p = None if params is None else load_params(params)
-    ctrls = named_controllers(list(controller), "lab", p)
+    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit, guard_tap(p))
+    ctrls = named_controllers(list(controller), "lab", p, "--controller", loop)
+    if safety_filter:
+        ctrls = with_safety_filter(ctrls, "lab", p, loop)
     with RunLock(out, "atlas"):  # before the workers: a refused run starts nothing
         with open_executor(spec, log_dir=out / "submitit") as ex:
             atlas = run_atlas(ctrls, cfg, p, level=level, runs=runs, success=success,

@@ -102,7 +102,8 @@ class RigResult:
     timing`), and ``hygiene``: the steps :func:`pendulab.rig.hygiene.hygiene` applied to
     the loop's process or was refused; ``cost_*``: the loop's own work in an engaged
     period, from its sample to its voltage written (median, p99, max; s), against the
-    period ``T``."""
+    period ``T``; ``solver``: a QP controller's counts over the run (the MPC's
+    :class:`~pendulab.mpc.QPStats`: solves, failures, each failure's voltage the LQR's)."""
 
     reason: str
     rows: int
@@ -124,6 +125,7 @@ class RigResult:
     cost_median: float = 0.0
     cost_p99: float = 0.0
     cost_max: float = 0.0
+    solver: dict = field(default_factory=dict)
 
     @property
     def survived(self) -> bool:
@@ -237,6 +239,22 @@ def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
         if not math.isfinite(u):
             raise PendulabError(f"rig: the policy gives {u} V at the upright rest state: "
                                 "the board is not armed")
+
+
+def _solver_counts(policy: Any) -> dict | None:
+    """A QP controller's counts now (None: the controller has no solver)."""
+    stats = getattr(policy, "stats", None)
+    return None if stats is None else asdict(stats)
+
+
+def _solver_delta(policy: Any, before: dict | None) -> dict:
+    """The counts since ``before`` (the maximum iterations: the run's own where it grew)."""
+    now = _solver_counts(policy)
+    if now is None or before is None:
+        return {}
+    out = {k: now[k] - before[k] for k in now if k != "max_iterations"}
+    out["max_iterations"] = now["max_iterations"]
+    return out
 
 
 def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
@@ -423,6 +441,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     act = _policy_fn(policy)
     est = _Estimator(backend, rig)
     warm_up(act, est)               # before the board is armed: nothing compiles after
+    state["solver"], state["policy"] = _solver_counts(policy), policy
     log_path, summary = out / "rig.csv", out / "rig.json"
     # the log's rows before the board is armed: a disk that cannot hold them is refused
     # now, not when it fills in the middle of a balance
@@ -461,7 +480,8 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
                            p99, missed, 0 if state["compiled"] is None
                            else _compiled() - state["compiled"], p_engaged, timing.late,
                            timing.behind_max, rig.max_hold if clocked else None, board,
-                           dict(state.get("hygiene", {})), *timing.cost())
+                           dict(state.get("hygiene", {})), *timing.cost(),
+                           _solver_delta(state.get("policy"), state.get("solver")))
         try:
             atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
                                                   indent=2) + "\n")

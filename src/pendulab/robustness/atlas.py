@@ -62,12 +62,14 @@ from pendulab._internal.validate import (
 )
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.mpc import HostController
 from pendulab.params import Params
 from pendulab.robustness.atlas_points import PointRunner, imperfection_config
 from pendulab.robustness.atlas_runs import criterion_successes, lab_point, lab_successes
 from pendulab.robustness.bisect import bisect_lockstep
 from pendulab.robustness.knobs import Knob, select_knobs
 from pendulab.robustness.uncertainty import Uncertainty, load_uncertainty
+from pendulab.safety import SafetyFilter
 from pendulab.stats import clopper_pearson
 from pendulab.virtual_lab.config import LabConfig, load_config
 from pendulab.virtual_lab.lab import run_lab
@@ -312,9 +314,10 @@ def run_atlas(controllers: Mapping[str, Policy], config: LabConfig | str | Path 
         raise PendulabError("atlas: controllers: give a mapping of names to controllers, at "
                             "least one")
     for name, c in controllers.items():
-        if not isinstance(c, Policy):
+        if not isinstance(c, Policy | SafetyFilter | HostController):
             raise out_of_range("atlas", f"controllers[{name!r}]", type(c).__name__,
-                               "a pendulab Policy (pendulab.load_controller)")
+                               "a pendulab Policy (pendulab.load_controller) or one behind "
+                               "a safety filter (pendulab.safety.safety_filter)")
     cfg = load_config(config)
     unc = uncertainty if isinstance(uncertainty, Uncertainty) else load_uncertainty(uncertainty)
     chosen = select_knobs(cfg, knobs)
