@@ -50,8 +50,10 @@ from pendulab import lqr
 from pendulab._internal.io import atomic_write_text as write_atomic
 from pendulab.commission import CommissionConfig, commission
 from pendulab.commission.config import DEFAULT_CANDIDATES
+from pendulab.commission.steps import filtered
 from pendulab.controllers import Policy
 from pendulab.params import Params
+from pendulab.rig.config import load_rig
 from pendulab.stats import clopper_pearson
 from pendulab.virtual_lab import load_config, parse_taps, run_lab
 
@@ -105,6 +107,8 @@ def commission_rig(seed: int, out: Path) -> dict:
     path = out / res["design"]["folder"] / "controller.json"
     policy = Policy.load(path) if path.is_file() else None      # None: nothing certified
     fitted = out / res["identify"]["folder"] / "params.toml"    # absent: no converged fit
+    if policy is not None:          # behind the safety filter where the design chose it
+        policy = filtered(policy, Params.from_toml(fitted), res["design"], load_rig())
     p_hat = res["certify"]["p_hat"]
     return {"seed": seed, "wall_s": wall, "p_hat": 0.0 if p_hat is None else p_hat,
             "deployed": bool(res["deploy"]["deployed"]), "controller": policy,

@@ -50,6 +50,9 @@ def commission_cmd(
                         "join the LQR candidates (comma-separated: robust), or none.")] = "none",
     deploy: Annotated[bool, typer.Option(
         "--deploy/--no-deploy", help="Run the certified controller on the board.")] = True,
+    safety_filter: Annotated[bool, typer.Option(
+        "--safety-filter/--no-safety-filter", help="Each LQR candidate also behind the "
+        "safety filter designed on the fit (docs/mpc.md).")] = True,
     yes: Annotated[bool, typer.Option(
         "--yes", help="A real board: answer yes to every go-ahead (the operator stands by "
                       "the rig).")] = False,
@@ -68,7 +71,8 @@ def commission_cmd(
     recipes = () if train.strip().lower() == "none" else \
         tuple(r.strip() for r in train.split(","))
     cfg = CommissionConfig(threshold=parse_threshold(threshold), scenarios=scenarios,
-                           seed=seed, deploy=deploy, recipes=recipes)
+                           seed=seed, deploy=deploy, recipes=recipes,
+                           safety_filter=safety_filter)
     results = commission(board, out, cfg, nominal=load_params(params), rig=load_rig(rig),
                          redo=tuple(redo or ()), progress=progress,
                          ask=(lambda _q: True) if yes else _ask,

@@ -65,7 +65,9 @@ class CommissionConfig:
     weights) and the controllers of ``recipes`` (training presets, trained on the fitted
     plant for at most ``train_episodes`` episodes with the fit's uncertainty randomized) and for
     the certification (each runs the 5-run protocol, so the certification is
-    ``5 scenarios`` protocol runs, at least 100); ``threshold``: the least predicted
+    ``5 scenarios`` protocol runs, at least 100); ``safety_filter``: each LQR candidate
+    also behind the safety filter designed on the fit (:mod:`pendulab.safety`, docs/mpc.md);
+    ``threshold``: the least predicted
     probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
 
     threshold: float = 0.9
@@ -77,6 +79,7 @@ class CommissionConfig:
     fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c", "l_p")
     candidates: tuple[tuple[float, float, float, float, float], ...] = DEFAULT_CANDIDATES
     recipes: tuple[str, ...] = ()     # off: see DEFAULT_CANDIDATES
+    safety_filter: bool = True
     train_episodes: int = 10_000
     runs: int = 5
     duration: float = 40.0
@@ -96,6 +99,7 @@ class CommissionConfig:
         check_integer(_WHERE, "runs", self.runs, low=1, high=100)
         check_number(_WHERE, "duration", self.duration, low=26.0, high=600.0)
         check_bool(_WHERE, "deploy", self.deploy)
+        check_bool(_WHERE, "safety_filter", self.safety_filter)
         if not self.fit:
             raise out_of_range(_WHERE, "fit", "()", "one or more parameter names")
         if not self.candidates:
@@ -123,7 +127,7 @@ class CommissionConfig:
         keys = {"experiments": ("chirp_amplitude", "swing_angle"),
                 "identify": ("fit",),
                 "design": ("candidates", "recipes", "train_episodes", "design_scenarios",
-                           "seed", "runs", "duration", "taps"),
+                           "seed", "runs", "duration", "taps", "safety_filter"),
                 "certify": ("scenarios", "seed", "runs", "duration", "taps", "threshold"),
                 "deploy": ("seed", "runs", "duration", "taps", "deploy"),
                 "report": ()}[step]

@@ -21,6 +21,7 @@ in a fraction of the time. On a real board they run through :func:`pendulab.rig.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,8 +45,20 @@ from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.stats import clopper_pearson
 
-__all__ = ["EXPERIMENTS", "MIN_DISK_MARGIN", "StepContext", "certify", "deploy", "design",
-           "experiments", "identify", "judge_scenarios", "loop_margins"]
+__all__ = [
+    "EXPERIMENTS",
+    "MIN_DISK_MARGIN",
+    "StepContext",
+    "certify",
+    "chosen_controller",
+    "deploy",
+    "design",
+    "experiments",
+    "filtered",
+    "identify",
+    "judge_scenarios",
+    "loop_margins",
+]
 
 #: The least disk margin (symmetric, Seiler et al. 2020) of a deployable controller in the
 #: rig's sampled loop (one sample of delay, the velocity filter) on the fitted plant: the
@@ -266,6 +279,10 @@ def _candidates(fit: FitSummary, ctx: StepContext
         out.append(({"kind": "lqr", "name": f"LQR Q={list(q[:4])}, R={q[4]}",
                      "Q": list(q[:4]), "R": q[4]},
                     lambda q=q: (_lqr(fit, q), "designed")))
+    for q in ctx.config.candidates if ctx.config.safety_filter else ():
+        out.append(({"kind": "lqr+filter", "name": f"LQR Q={list(q[:4])}, R={q[4]} + "
+                     "safety filter", "Q": list(q[:4]), "R": q[4], "safety_filter": True},
+                    lambda q=q: (_lqr(fit, q), "designed, behind the safety filter")))
     for recipe in ctx.config.recipes:
         out.append(({"kind": "trained", "name": f"{recipe} recipe trained on the fit",
                      "recipe": recipe},
@@ -288,13 +305,15 @@ def design(ctx: StepContext) -> dict[str, Any]:
     made = _candidates(fit, ctx)
     for k, (row, make) in enumerate(made):
         policy, how = make()
+        # behind the filter: the policy's margins (the filter is the identity upright)
         margins = None if policy is None else loop_margins(policy, fit.params)
         row = {**row, "how": how, "margins": margins}
         if policy is None or not margins["stable"] or \
                 (margins["disk_alpha"] or 0.0) < MIN_DISK_MARGIN:
             rows.append({**row, "feasible": False})
             continue
-        judged = judge_scenarios(policy, scenarios, ctx, f"design {k + 1}/{len(made)}")
+        judged = judge_scenarios(filtered(policy, fit.params, row, ctx.rig), scenarios, ctx,
+                                 f"design {k + 1}/{len(made)}")
         passed = sum(r["survived"] == cfg.runs for r in judged)
         x_typ = float(np.median([r["max_abs_x"] for r in judged]))
         rows.append({**row, "feasible": True, "passed": passed, "scenarios": len(judged),
@@ -308,7 +327,31 @@ def design(ctx: StepContext) -> dict[str, Any]:
                            "rig's loop on the fitted plant", "candidates": rows}
     best[1].save(ctx.dir / "controller.json")
     return {"candidates": rows, "chosen": best[0], "name": rows[best[0]]["name"],
-            "controller": "controller.json"}
+            "controller": "controller.json",
+            "safety_filter": bool(rows[best[0]].get("safety_filter", False))}
+
+
+def filtered(policy: Policy, params: Params, row: dict[str, Any], rig: Any) -> Any:
+    """``policy`` behind the safety filter designed on the fitted plant where ``row`` (a
+    design candidate, or the design step's result) says so, on ``params`` (the fit's)
+    at the rig file's rate
+    inside its watchdog, guarding the protocol's 14 deg tap; else ``policy``."""
+    if not row.get("safety_filter"):
+        return policy
+    from pendulab.mpc import soft_limits
+    from pendulab.safety import GUARD_TAP_DEG, safety_filter
+    from pendulab.virtual_lab.sensors import tap_velocity
+
+    x_max, alpha_max = soft_limits(rig.x_limit, rig.alpha_limit)
+    return safety_filter(policy, "lab", params, period=rig.period, x_max=x_max,
+                         alpha_max=alpha_max,
+                         tap=tap_velocity(math.radians(GUARD_TAP_DEG), params))
+
+
+def chosen_controller(ctx: StepContext) -> Any:
+    """The design step's controller, behind the safety filter where it was chosen so."""
+    policy = Policy.load(ctx.path("design") / "controller.json")
+    return filtered(policy, fit_summary(ctx).params, ctx.results["design"], ctx.rig)
 
 
 def certify(ctx: StepContext) -> dict[str, Any]:
@@ -324,7 +367,7 @@ def certify(ctx: StepContext) -> dict[str, Any]:
     policy = Policy.load(ctx.path("design") / "controller.json")
     margins = loop_margins(policy, fit.params)
     scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.scenarios, cfg.seed, CERTIFY)
-    judged = judge_scenarios(policy, scenarios, ctx, "certify")
+    judged = judge_scenarios(chosen_controller(ctx), scenarios, ctx, "certify")
     passed = sum(r["survived"] == cfg.runs for r in judged)
     runs = sum(r["survived"] for r in judged)
     p_hat = passed / len(judged)
@@ -372,13 +415,13 @@ def deploy(ctx: StepContext) -> dict[str, Any]:
         return {"deployed": False, "why": "; ".join(cert["reasons"])}
     if not cfg.deploy:
         return {"deployed": False, "why": "--no-deploy"}
-    policy = Policy.load(ctx.path("design") / "controller.json")
+    policy = chosen_controller(ctx)
     if ctx.virtual:
         return _deploy_virtual(ctx, policy)
     return _deploy_real(ctx, policy)
 
 
-def _deploy_virtual(ctx: StepContext, policy: Policy) -> dict[str, Any]:
+def _deploy_virtual(ctx: StepContext, policy: Any) -> dict[str, Any]:
     from pendulab.virtual_lab.lab import run_lab
     from pendulab.virtual_lab.report import write_report
 
@@ -394,7 +437,7 @@ def _deploy_virtual(ctx: StepContext, policy: Policy) -> dict[str, Any]:
             "failures": [m.reason for m in res.metrics if not m.survived]}
 
 
-def _deploy_real(ctx: StepContext, policy: Policy) -> dict[str, Any]:
+def _deploy_real(ctx: StepContext, policy: Any) -> dict[str, Any]:
     from pendulab.rig.backend import open_backend
     from pendulab.rig.loop import run_rig
     from pendulab.virtual_lab.config import parse_taps
