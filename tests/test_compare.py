@@ -399,3 +399,40 @@ def test_the_command_passes_the_files_plant(tmp_path, monkeypatch):
     assert seen["cfg"].params == {"B_c": 4.2}
     assert main(["compare", "--recipe", "lqr", "--out", str(tmp_path / "c")]) == 0
     assert seen["cfg"].params == {}
+
+
+def test_filtered_recipes_judge_the_base_controllers_behind_the_filter(monkeypatch, tmp_path):
+    """``lqr+filter`` reuses ``lqr``'s design (one folder) and judges it behind the safety
+    filter; ``tiny+filter`` is seeded as ``tiny`` is (issue 28)."""
+    from pendulab.safety import SafetyFilter
+
+    monkeypatch.setitem(PRESETS, "tiny", TINY)
+    seen: dict[str, type] = {}
+
+    def fake(policy, name, settings, eval_models, *, params=None):
+        seen[name] = type(policy)
+        out = failed_judgement(eval_models)
+        out["notes"] = []
+        return out
+
+    monkeypatch.setattr(run_module, "judge", fake)
+    cfg = CompareConfig(recipes=("lqr", "lqr+filter", "tiny+filter"), models=("lab",),
+                        seeds=(0,), judge=JudgeSettings(tap_bound=False))
+    res = compare(cfg, tmp_path / "cmp")
+    assert [u["unit"] for u in res.units] == ["lqr/lab", "lqr+filter/lab",
+                                              "tiny+filter/lab/seed0"]
+    assert seen == {"lqr/lab": Policy, "lqr+filter/lab": SafetyFilter,
+                    "tiny+filter/lab/seed0": SafetyFilter}
+    assert sorted(p.name for p in (tmp_path / "cmp" / "train").iterdir()) == [
+        "lqr-lab", "tiny-lab"]
+    assert "lqr+filter" in (tmp_path / "cmp" / "report.md").read_text()
+
+
+def test_a_filtered_controllers_margins_are_its_own():
+    from pendulab.compare.judge import margins_summary
+    from pendulab.virtual_lab.taps import loop_safety_filter
+
+    pol = lqr.design("lab")
+    f = loop_safety_filter(pol, None, 0.002, 0.3, 0.349)
+    assert margins_summary(f, "f", "quanser-ip02") == margins_summary(pol, "p",
+                                                                      "quanser-ip02")

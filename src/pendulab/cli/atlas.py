@@ -26,7 +26,6 @@ from pendulab.cli.common import (
     named_controllers,
     with_safety_filter,
 )
-from pendulab.cli.lab import guard_tap
 from pendulab.errors import PendulabError
 
 __all__ = ["atlas_cmd"]
@@ -92,7 +91,7 @@ def atlas_cmd(
     select_knobs(cfg, knob)                       # all input checked before any run
     unc = load_uncertainty(uncertainty)
     p = None if params is None else load_params(params)
-    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit, guard_tap(p))
+    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit)
     ctrls = named_controllers(list(controller), "lab", p, "--controller", loop)
     if safety_filter:
         ctrls = with_safety_filter(ctrls, "lab", p, loop)

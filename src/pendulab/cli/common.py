@@ -66,8 +66,6 @@ class LoopLimits:
     period: float = 0.002
     x_limit: float = 0.3
     alpha_limit: float = math.radians(20.0)
-    #: The alpha_dot jump (rad/s) of the tap the safety filter keeps survivable.
-    tap: float = 0.0
 
     def design_kwargs(self) -> dict[str, float]:
         from pendulab.mpc import soft_limits
@@ -79,11 +77,11 @@ class LoopLimits:
 def with_safety_filter(controllers: dict[str, Any], model: Any, p: Any, loop: LoopLimits
                        ) -> dict[str, Any]:
     """``--safety-filter``: every controller behind the predictive safety filter
-    (:mod:`pendulab.safety`), named ``NAME+filter``."""
-    from pendulab.safety import safety_filter
+    (:func:`pendulab.virtual_lab.taps.loop_safety_filter`), named ``NAME+filter``."""
+    from pendulab.virtual_lab.taps import loop_safety_filter
 
-    return {f"{name}+filter": safety_filter(c, model, p, **loop.design_kwargs(),
-                                            tap=loop.tap)
+    return {f"{name}+filter": loop_safety_filter(c, p, loop.period, loop.x_limit,
+                                                 loop.alpha_limit, model)
             for name, c in controllers.items()}
 
 

@@ -22,7 +22,9 @@ from pendulab.cli.common import ExecutorOption, ParamsOption, load_params
 __all__ = ["compare_cmd"]
 
 _RECIPE_HELP = ("Recipe, repeatable: a REINFORCE preset (paper, robust, symmetric, ...), "
-                "ppo (the sb3 extra), lqr, lqr-taps. Default: paper, ppo, lqr.")
+                "ppo (the sb3 extra), lqr, lqr-taps, or any of them +filter (its "
+                "controllers behind the safety filter, docs/mpc.md). Default: paper, ppo, "
+                "lqr.")
 _MODEL_HELP = ("Model the recipes are trained (or the LQRs designed) on, repeatable; "
                "default lab. Every controller is evaluated on lab, lti and these.")
 

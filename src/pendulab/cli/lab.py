@@ -195,19 +195,6 @@ def _executor(text: str, sweeps: bool):
     return spec
 
 
-def guard_tap(p) -> float:
-    """The alpha_dot jump of the tap the safety filter keeps survivable: the paper's
-    protocol tap, :data:`pendulab.safety.GUARD_TAP_DEG`, energy-calibrated on the nominal
-    parameters (whatever taps this run has: the filter is one controller for all runs)."""
-    import math
-
-    from pendulab.params import Params
-    from pendulab.safety import GUARD_TAP_DEG
-    from pendulab.virtual_lab.sensors import tap_velocity
-
-    return tap_velocity(math.radians(GUARD_TAP_DEG), p or Params())
-
-
 def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
                       reveal: bool, safety_filter: bool = False) -> None:
     """The command without --excite: the protocol report, or --sweep."""
@@ -219,8 +206,7 @@ def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
     # a sweep keeps one value's records at a time and writes no run CSV
     check_resources(cfg, len(policy), None if sweeps else out)
-    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit,
-                      guard_tap(p))
+    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit)
     controllers = named_controllers(list(policy), "lab", p, "--policy", loop)
     if safety_filter:
         controllers = with_safety_filter(controllers, "lab", p, loop)

@@ -21,7 +21,6 @@ from pendulab.cli.common import (
     resolve_controller,
     with_safety_filter,
 )
-from pendulab.cli.lab import guard_tap
 from pendulab.errors import PendulabError
 
 __all__ = ["rig_cmd"]
@@ -110,7 +109,7 @@ def rig_cmd(
 def _controller(policy: str, p, rig_cfg, safety_filter: bool):
     """``--policy`` (an ``mpc`` at the rig's rate inside its watchdog), behind the safety
     filter with ``--safety-filter``."""
-    loop = LoopLimits(rig_cfg.period, rig_cfg.x_limit, rig_cfg.alpha_limit, guard_tap(p))
+    loop = LoopLimits(rig_cfg.period, rig_cfg.x_limit, rig_cfg.alpha_limit)
     controller = resolve_controller(policy, "lab", p, loop)
     if safety_filter:
         (controller,) = with_safety_filter({policy: controller}, "lab", p, loop).values()

@@ -21,7 +21,6 @@ in a fraction of the time. On a real board they run through :func:`pendulab.rig.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -338,14 +337,9 @@ def filtered(policy: Policy, params: Params, row: dict[str, Any], rig: Any) -> A
     inside its watchdog, guarding the protocol's 14 deg tap; else ``policy``."""
     if not row.get("safety_filter"):
         return policy
-    from pendulab.mpc import soft_limits
-    from pendulab.safety import GUARD_TAP_DEG, safety_filter
-    from pendulab.virtual_lab.sensors import tap_velocity
+    from pendulab.virtual_lab.taps import loop_safety_filter
 
-    x_max, alpha_max = soft_limits(rig.x_limit, rig.alpha_limit)
-    return safety_filter(policy, "lab", params, period=rig.period, x_max=x_max,
-                         alpha_max=alpha_max,
-                         tap=tap_velocity(math.radians(GUARD_TAP_DEG), params))
+    return loop_safety_filter(policy, params, rig.period, rig.x_limit, rig.alpha_limit)
 
 
 def chosen_controller(ctx: StepContext) -> Any:

@@ -12,7 +12,9 @@ one "seed"). The recipes:
 * ``lqr``: the LQR with the paper's weights on the model's linearization
   (:func:`pendulab.lqr.design`);
 * ``lqr-taps``: the LQR tuned for the tap protocol (``pendulab.robustness.tap_lqr``,
-  where it exists).
+  where it exists);
+* ``NAME+filter`` for any of them: the same controllers (trained once) judged behind the
+  safety filter of ``--safety-filter`` designed on the nominal plant (docs/mpc.md).
 
 ``models`` are the models every recipe is trained or designed on (a recipe x model
 grid); the cross-evaluation runs every controller on :attr:`CompareConfig.eval_models`,
@@ -54,9 +56,9 @@ from pendulab.params import NAMES, Params, changed_params
 from pendulab.train.config import PRESETS, parse_seeds
 from pendulab.virtual_lab.config import load_config, parse_taps
 
-__all__ = ["BASELINES", "CALIBRATIONS", "DETERMINISTIC", "EVAL_MODELS", "CompareConfig",
-           "JudgeSettings", "changed_params", "parse_seeds", "quick_settings",
-           "recipe_names", "unit_name"]
+__all__ = ["BASELINES", "CALIBRATIONS", "DETERMINISTIC", "EVAL_MODELS", "FILTER_SUFFIX",
+           "CompareConfig", "JudgeSettings", "base_recipe", "changed_params", "parse_seeds",
+           "quick_settings", "recipe_names", "unit_name"]
 
 #: Recipes that are not REINFORCE presets.
 BASELINES = ("ppo", "lqr", "lqr-taps")
@@ -69,9 +71,21 @@ CALIBRATIONS = ("energy", "closed-loop")
 _WHERE = "compare"
 
 
+#: A recipe named ``BASE+filter``: the controllers of recipe ``BASE``, judged behind the
+#: safety filter (:func:`pendulab.virtual_lab.taps.loop_safety_filter`, docs/mpc.md).
+FILTER_SUFFIX = "+filter"
+
+
+def base_recipe(recipe: str) -> str:
+    """``BASE`` of ``BASE+filter``; any other recipe itself."""
+    return recipe[:-len(FILTER_SUFFIX)] if recipe.endswith(FILTER_SUFFIX) else recipe
+
+
 def recipe_names() -> tuple[str, ...]:
-    """Every recipe name: the REINFORCE presets (at call time), then the baselines."""
-    return (*PRESETS, *BASELINES)
+    """Every recipe name: the REINFORCE presets (at call time), then the baselines, then
+    each of them behind the safety filter (``NAME+filter``)."""
+    base = (*PRESETS, *BASELINES)
+    return (*base, *(f"{r}{FILTER_SUFFIX}" for r in base))
 
 
 def unit_name(recipe: str, model: str, seed: int | None) -> str:
@@ -193,7 +207,7 @@ class CompareConfig:
 
     def seeds_of(self, recipe: str) -> tuple[int | None, ...]:
         """The seeds of ``recipe``: ``(None,)`` for a deterministic one."""
-        return (None,) if recipe in DETERMINISTIC else self.seeds
+        return (None,) if base_recipe(recipe) in DETERMINISTIC else self.seeds
 
     def unit_names(self, model: str) -> list[str]:
         """The units of every recipe on ``model``, in order."""

@@ -51,6 +51,7 @@ from pendulab.robustness.atlas import run_atlas
 from pendulab.robustness.bisect import bisect_lockstep
 from pendulab.robustness.knobs import select_knobs
 from pendulab.robustness.margins_study import controller_margins
+from pendulab.safety import SafetyFilter
 from pendulab.virtual_lab.config import LabConfig, load_config, parse_taps
 from pendulab.virtual_lab.lab import LabRun, run_lab
 
@@ -175,9 +176,13 @@ def largest_tap(policy: Policy, preset: str | LabConfig, taps: str, calibration:
 def margins_summary(policy: Policy, name: str, preset: str | LabConfig,
                     params: Params | None = None) -> dict[str, float]:
     """The margins of the rig's loop (sampled, the preset's delay and filter) on the lab
-    model of ``params`` (None: the paper's table)."""
+    model of ``params`` (None: the paper's table); behind a safety filter, those of the
+    controller it filters (where no limit is active, as at upright, the filter passes its
+    voltage unchanged)."""
     cfg = load_config(preset)
-    rows = controller_margins({name: policy}, "lab", params, cfg, delay=cfg.loop.delay,
+    # a filtered controller's: its own (the filter is the identity around upright)
+    inner = policy.controller if isinstance(policy, SafetyFilter) else policy
+    rows = controller_margins({name: inner}, "lab", params, cfg, delay=cfg.loop.delay,
                               velocity_filter=True)
     m = rows[-1].margins
     return {"margin_disk": float(m.disk_alpha), "margin_delay_ms": 1e3 * float(m.delay_s),

@@ -33,7 +33,7 @@ import json
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,7 @@ import jax
 
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.jsonfile import read_json
+from pendulab.compare.config import base_recipe
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError, warn
 from pendulab.params import Params
@@ -122,7 +123,7 @@ def check_training(recipes: tuple[str, ...], models: tuple[str, ...], seeds: tup
     from pendulab.train.resources import check_resources
 
     names = {"max_episodes": "--episodes", "seeds": "--seeds"}
-    for recipe in recipes:
+    for recipe in dict.fromkeys(base_recipe(r) for r in recipes):
         if recipe not in PRESETS:
             continue
         for model in recipe_models(recipe, models):
@@ -314,7 +315,8 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
     Parameters
     ----------
     recipe
-        A :data:`pendulab.train.PRESETS` name, ``ppo``, ``lqr`` or ``lqr-taps``.
+        A :data:`pendulab.train.PRESETS` name, ``ppo``, ``lqr`` or ``lqr-taps``, or any of
+        them ``+filter`` (the same controllers, named as this recipe's units).
     model
         The model trained or designed on.
     seeds
@@ -345,6 +347,12 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
         Empty for a skipped recipe.
     """
     skip = skip or (lambda m: warn(m, stacklevel=4))
+    if recipe != base_recipe(recipe):      # the base's controllers, trained (or read) once
+        base = train_recipe(base_recipe(recipe), model, seeds, train_dir,
+                            episode_limit=episode_limit, timestep_limit=timestep_limit,
+                            progress=progress, preset=preset, quick=quick, skip=skip,
+                            params=params, executor=executor)
+        return [replace(t, unit=_name(recipe, model, t.seed), recipe=recipe) for t in base]
     folder = train_dir / f"{recipe}-{model}"
     params = dict(params or {})
     if recipe in PRESETS:
@@ -368,5 +376,5 @@ def train_recipe(recipe: str, model: str, seeds: tuple[int, ...], train_dir: Pat
 def recipe_models(recipe: str, models: tuple[str, ...]) -> tuple[str, ...]:
     """The models ``recipe`` runs on: ``models``, except ``lqr-taps``, which is tuned in
     the virtual lab and so designed on its plant, the lab model, whatever ``models``."""
-    return ("lab",) if recipe == "lqr-taps" else models
+    return ("lab",) if base_recipe(recipe) == "lqr-taps" else models
 

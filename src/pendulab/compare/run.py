@@ -35,7 +35,7 @@ from pendulab._internal.executor import map_units
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.jsonfile import read_json
 from pendulab._internal.lock import RunLock
-from pendulab.compare.config import CompareConfig
+from pendulab.compare.config import CompareConfig, base_recipe
 from pendulab.compare.judge import failed_judgement, judge, metric_names, tap_bound_summary
 from pendulab.compare.recipes import Trained, check_training, recipe_models, train_recipe
 from pendulab.compare.report import write_report
@@ -44,7 +44,8 @@ from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.stats import interval_estimate, probability_of_improvement
 from pendulab.train.config import PRESETS
-from pendulab.virtual_lab.config import parse_taps
+from pendulab.virtual_lab.config import load_config, parse_taps
+from pendulab.virtual_lab.taps import loop_safety_filter
 
 if TYPE_CHECKING:
     from pendulab._internal.executor import UnitExecutor
@@ -127,7 +128,16 @@ def _keep(out: Path, t: Trained, judgement: dict[str, Any], wall: float, log: Lo
 
 
 def _judge_args(t: Trained, cfg: CompareConfig) -> tuple:
-    return (None if t.policy is None else Policy.load(t.policy), t.unit, t.note, cfg)
+    """``judge_unit``'s arguments: the unit's controller (behind the safety filter for a
+    ``+filter`` recipe, designed on the nominal plant for the preset's loop)."""
+    if t.policy is None:
+        return None, t.unit, t.note, cfg
+    policy = Policy.load(t.policy)
+    if t.recipe != base_recipe(t.recipe):
+        lab = load_config(cfg.settings.preset)
+        policy = loop_safety_filter(policy, cfg.plant, lab.period, lab.safety.x_limit,
+                                    lab.safety.alpha_limit)
+    return policy, t.unit, t.note, cfg
 
 
 def _judged(out: Path, t: Trained, cfg: CompareConfig, log: Log) -> dict[str, Any]:
@@ -252,7 +262,7 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
                 if executor is None:
                     units += [_judged(out, t, cfg, say) for t in trained]
                 pending += trained
-                if not trained and recipe not in PRESETS:
+                if not trained and base_recipe(recipe) not in PRESETS:
                     break          # skipped (no sb3, no module): on every model alike
         if executor is not None:
             units = _judged_on(executor, out, pending, cfg, say)

@@ -22,7 +22,8 @@ from pendulab.simulation import simulate
 from pendulab.virtual_lab.config import LabConfig
 from pendulab.virtual_lab.sensors import tap_velocity
 
-__all__ = ["CALIBRATION_WINDOW", "closed_loop_tap_velocity", "tap_impulses", "tap_velocities"]
+__all__ = ["CALIBRATION_WINDOW", "closed_loop_tap_velocity", "guard_tap", "loop_safety_filter",
+           "tap_impulses", "tap_velocities"]
 
 #: Seconds after a tap within which the closed-loop calibration looks for the peak.
 CALIBRATION_WINDOW = 2.0
@@ -110,3 +111,27 @@ def tap_impulses(cfg: LabConfig, kicks: Sequence[float]) -> np.ndarray:
     for tap, kick in zip(cfg.protocol.taps, kicks, strict=True):
         out[min(math.ceil(tap.time / cfg.period - 1e-9), cfg.n_samples - 1)] += kick
     return out
+
+
+def guard_tap(p: Params | None = None) -> float:
+    """The alpha_dot jump (rad/s) of the tap a safety filter keeps survivable: the
+    paper's protocol tap, :data:`pendulab.safety.GUARD_TAP_DEG`, energy-calibrated on the
+    nominal parameters ``p`` (default: the paper's table)."""
+    from pendulab.safety import GUARD_TAP_DEG
+
+    return tap_velocity(math.radians(GUARD_TAP_DEG), Params() if p is None else p)
+
+
+def loop_safety_filter(controller, p: Params | None, period: float, x_limit: float,
+                       alpha_limit: float, model: str | Model = "lab"):
+    """``controller`` behind the safety filter (:func:`pendulab.safety.safety_filter`)
+    designed on ``model`` with ``p`` for a loop of ``period`` s inside a watchdog of
+    ``x_limit`` m and ``alpha_limit`` rad (the soft limits inside it,
+    :func:`pendulab.mpc.soft_limits`), guarding :func:`guard_tap`: the one filter of
+    ``--safety-filter``, the commissioning and the comparison."""
+    from pendulab.mpc import soft_limits
+    from pendulab.safety import safety_filter
+
+    x_max, alpha_max = soft_limits(x_limit, alpha_limit)
+    return safety_filter(controller, model, p, period=period, x_max=x_max,
+                         alpha_max=alpha_max, tap=guard_tap(p))
