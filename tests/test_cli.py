@@ -182,3 +182,12 @@ def test_absurd_values_are_one_line(capsys, tmp_path, argv, said):
     code = main([*argv, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and said in err, err
+
+
+def test_a_glob_after_a_one_value_option_says_to_repeat_it(capsys, tmp_path):
+    for name in ("a.csv", "b.csv"):
+        (tmp_path / name).write_text("")
+    code, _, err = run(capsys, "identify", "--log", str(tmp_path / "a.csv"),
+                       str(tmp_path / "b.csv"), "--out", str(tmp_path / "o"))
+    assert code == 2 and err.count("\n") == 1
+    assert "repeat it for each, e.g. --log a.csv --log b.csv" in err

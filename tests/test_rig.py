@@ -276,6 +276,10 @@ def test_a_real_boards_taps_are_announced_and_marked(fake_hil, tmp_path, capsys)
     log = read_log(tmp_path / "rig.csv")
     assert list(np.flatnonzero(log.extra["mark"])) == [250]
     assert np.max(np.abs(log.alpha)) < np.radians(5)  # nobody tapped: the fake has no hand
+    # the codes are integers in the file (issue 27: they read "0.0")
+    rows = [line.split(",") for line in (tmp_path / "rig.csv").read_text().splitlines()
+            if line[:1].isdigit()]
+    assert {r[7] for r in rows} == {"0"} and {r[9] for r in rows} == {"0", "1"}
 
 
 def test_a_dry_run_writes_only_zero_volts(fake_hil, tmp_path):

@@ -138,7 +138,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pendulab: error: {err}", file=sys.stderr)
         return 2
     except TyperException as err:  # usage errors: unknown option, bad type, missing value
-        print(f"pendulab: error: {' '.join(err.format_message().split())}", file=sys.stderr)
+        message = " ".join(err.format_message().split())
+        if "unexpected extra argument" in message:
+            # a shell glob after a one-value option (--log rec/*.csv) gives the rest loose
+            message += (" (an option takes one value: repeat it for each, e.g. --log a.csv "
+                        "--log b.csv)")
+        print(f"pendulab: error: {message}", file=sys.stderr)
         return 2
     except OSError as err:  # unwritable output folder, disk full, ...
         where = f"{err.filename}: " if err.filename else ""

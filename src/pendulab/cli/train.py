@@ -51,8 +51,9 @@ _Window = Annotated[int | None, typer.Option(
     help="Episodes in that running mean (at most 100000); preset: 100.")]
 _Preset = Annotated[str, typer.Option(
     "--preset", "--recipe",
-    help="Recipe: paper (the paper's algorithm) | robust (trained to survive the rig: "
-         "docs/training.md).")]
+    help="Recipe: paper (the paper's algorithm) | symmetric (paper with an odd policy) | "
+         "robust (trained to survive the rig) | any other name of "
+         "pendulab.train.PRESETS; docs/training.md.")]
 _Params = Annotated[Path | None, typer.Option(
     "--params", help="TOML parameter file of the rig (default: the paper's table).")
                   ]

@@ -95,8 +95,10 @@ class LogWriter:
             raise self._error
 
     def append(self, *values: float) -> None:
-        """One row, in :data:`COLUMNS` order."""
-        self._pending.append(",".join(repr(float(v)) for v in values) + "\n")
+        """One row, in :data:`COLUMNS` order; integers (the watchdog's code, the mark)
+        as integers, every other value as the shortest repr of its double."""
+        self._pending.append(",".join(str(v) if isinstance(v, int) else repr(float(v))
+                                      for v in values) + "\n")
         self.rows += 1
         if time.monotonic() - self._flushed >= self._every:
             self.flush()
