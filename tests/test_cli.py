@@ -191,3 +191,18 @@ def test_a_glob_after_a_one_value_option_says_to_repeat_it(capsys, tmp_path):
                        str(tmp_path / "b.csv"), "--out", str(tmp_path / "o"))
     assert code == 2 and err.count("\n") == 1
     assert "repeat it for each, e.g. --log a.csv --log b.csv" in err
+
+
+def test_a_policy_trained_on_another_plant_is_named_in_a_warning(capsys, tmp_path):
+    from pendulab import lqr
+
+    pol = lqr.design("lab")
+    pol.metadata["params"] = {"B_c": 7.0}
+    pol.save(tmp_path / "p.json")
+    (tmp_path / "bc7.toml").write_text("[params]\nB_c = 7.0\n")
+    args = ["margins", "--controller", str(tmp_path / "p.json")]
+    code, _, err = run(capsys, *args, "--out", str(tmp_path / "a"))
+    assert code == 0 and "trained on another plant (B_c=7)" in err
+    code, _, err = run(capsys, *args, "--params", str(tmp_path / "bc7.toml"), "--out",
+                       str(tmp_path / "b"))
+    assert code == 0 and "another plant" not in err

@@ -16,7 +16,8 @@ import typer
 from pendulab._internal.validate import parse_floats
 
 __all__ = ["EXECUTOR_HELP", "ExecutorOption", "LoopLimits", "ParamsOption",
-           "SafetyFilterOption", "load_params", "named_controllers", "parse_floats",
+           "SafetyFilterOption", "check_recorded_plant", "load_params", "named_controllers",
+           "parse_floats",
            "resolve_controller", "with_safety_filter"]
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
@@ -50,6 +51,10 @@ def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = 
 
     if spec == "lqr":
         return lqr.design(model, p)
+    if spec not in ("mpc", "zero") and not spec.startswith("constant:"):
+        controller = load_controller(spec)
+        check_recorded_plant(spec, controller, p)
+        return controller
     if spec == "mpc":
         from pendulab import mpc
 
@@ -83,6 +88,28 @@ def with_safety_filter(controllers: dict[str, Any], model: Any, p: Any, loop: Lo
     return {f"{name}+filter": loop_safety_filter(c, p, loop.period, loop.x_limit,
                                                  loop.alpha_limit, model)
             for name, c in controllers.items()}
+
+
+def check_recorded_plant(spec: str, controller: Any, p: Any) -> None:
+    """Warn, in one line, where a policy file records a plant (its training's parameters,
+    ``metadata.params``: the changes from the paper's table) other than the one this
+    command runs on (``--params``; none: the table)."""
+    from pendulab.errors import warn
+    from pendulab.params import NAMES, changed_params
+
+    recorded = (getattr(controller, "metadata", None) or {}).get("params")
+    if not isinstance(recorded, dict):
+        return
+    try:
+        theirs = changed_params(recorded)
+    except (TypeError, ValueError):
+        return
+    ours = {} if p is None else changed_params({n: getattr(p, n) for n in NAMES})
+    if theirs != ours:
+        shown = ", ".join(f"{k}={v:g}" for k, v in theirs.items()) or "the paper's table"
+        here = "the paper's table" if not ours else "--params"
+        warn(f"{spec}: trained on another plant ({shown}) than this command's ({here}); "
+             f"give --params with the file it was trained on to judge it there")
 
 
 def named_controllers(specs: list[str], model: Any, p: Any, flag: str = "--controller",
