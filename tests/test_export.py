@@ -602,3 +602,15 @@ def test_unwritable_out_dir_is_pendulab_error(tmp_path, monkeypatch):
                                             r"\(Permission denied\)"):
         export_policy(paper_policy(), "c", tmp_path)
     assert Path(tmp_path).is_dir()
+
+
+def test_the_c_header_states_the_loop_it_needs(tmp_path):
+    from pendulab import lqr
+    from pendulab.cli import main
+
+    pol = lqr.design("lab")
+    pol.save(tmp_path / "p.json")
+    assert main(["export", str(tmp_path / "p.json"), "--format", "c", "--out",
+                 str(tmp_path / "c")]) == 0
+    text = (tmp_path / "c" / "pendulab_policy.h").read_text()
+    assert "500 Hz" in text and "10 Hz velocity filter" in text and "c-loop" in text

@@ -253,8 +253,8 @@ def _run_excite(signal: str, mounting: str | None, amplitude: float | None, poli
     for path, log, m in zip(written, logs, res.metrics, strict=False):
         end = "ran to the end" if m.survived else f"stopped at {m.fail_time:.2f} s ({m.reason})"
         typer.echo(f"{path}: {len(log.t)} samples at {log.rate_hz:g} Hz, {end}")
-    typer.echo(f"wrote {len(written)} files into {out} "
-               f"({', '.join(p.name for p in written[len(logs):])})")
+    rest = [p.name for p in written[len(logs):]]
+    typer.echo(f"wrote {len(logs)} log(s) and {', '.join(rest)} into {out}")
 
 
 def _given(**values) -> dict:

@@ -29,6 +29,12 @@ def _comment(policy: Policy, source: str) -> str:
         f"layers {layer_summary(policy)},",
         "relu(h) = max(h, 0) elementwise, clip(v, lo, hi) = min(max(v, lo), hi).",
         f"z = ({state_doc()}), alpha = 0 upright; V in volts.",
+        "",
+        "The loop it needs (what every pendulab rig check ran, docs/export.md): 500 Hz,",
+        "x_dot and alpha_dot from the 10 Hz velocity filter (wc = 2 pi 10 rad/s, damping",
+        "0.9, bilinear) on the encoders, one sample of delay, the watchdog at |x| > 0.3 m",
+        "or |alpha| > 20 deg. The whole loop, calibration and filter included, is",
+        "pendulab export --format c-loop.",
     ]
     return "/*\n" + "".join(f" * {line}".rstrip() + "\n" for line in doc) + " */\n"
 
