@@ -497,3 +497,12 @@ def test_a_disk_too_small_for_the_log_is_refused_before_arming(tmp_path, capsys,
     assert code == 2 and err.count("\n") == 1 and "rig: --duration = 40 needs about" in err, err
     assert "shorten --duration or free disk space" in err
     assert not (tmp_path / "run" / "rig.csv").exists()
+
+
+def test_a_rig_run_refuses_another_runs_folder(tmp_path, capsys):
+    (tmp_path / "metrics.csv").write_text("episode\n")
+    code = main(["rig", "--board", "virtual:quanser-ip02", "--policy", "lqr", "--duration",
+                 "1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "holds another run (metrics.csv)" in err and err.count("\n") == 1
+    assert not (tmp_path / "rig.csv").exists()

@@ -241,6 +241,21 @@ def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
                                 "the board is not armed")
 
 
+#: Files that mark a folder as another command's run (a training run, a lab report, a
+#: comparison, an atlas, margins): a rig run there would mix its log with theirs.
+OTHER_RUNS = ("metrics.csv", "checkpoint.npz", "summary.md", "compare.json", "atlas.json",
+              "margins.json", "step.json")
+
+
+def check_own_folder(out: Path) -> None:
+    """Refuse, in one line, an output folder that holds another command's run."""
+    if out.is_dir():
+        found = sorted(n for n in OTHER_RUNS if (out / n).exists())
+        if found:
+            raise PendulabError(f"rig: --out {out}: holds another run ({', '.join(found)}); "
+                                "give the rig run a folder of its own")
+
+
 def _solver_counts(policy: Any) -> dict | None:
     """A QP controller's counts now (None: the controller has no solver)."""
     stats = getattr(policy, "stats", None)
@@ -422,6 +437,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         raise PendulabError(f"rig: rig: expected a RigConfig (pendulab.rig.load_rig), got "
                             f"{type(rig).__name__}")
     out = Path(out)
+    check_own_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     T = 1.0 / backend.rate
     n = steps_in(duration, T)
