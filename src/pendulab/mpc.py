@@ -190,6 +190,10 @@ class HorizonQP:
         N = len(p.lengths)
         self.sense = np.r_[np.zeros(N), np.full(2 * N, 8)].astype(np.int32)
 
+    def forget(self, run: Any) -> None:
+        """Drop ``run``'s warm start."""
+        self._duals.pop(run, None)
+
     def solve(self, H: np.ndarray, f: np.ndarray, z: np.ndarray, run: Any = 0
               ) -> tuple[np.ndarray | None, int]:
         """``(c, flag)``: the minimiser of ``c'Hc/2 + f'c`` within the limits from state
@@ -296,8 +300,10 @@ class MPC(HostController):
         """The corrections ``c`` (V, one per block) the QP chooses at state ``z`` (None:
         the solve failed): the whole predicted plan, of which the loop applies the first
         voltage ``-K z + c_0``. Not warm-started."""
-        return self._qp.solve(self._H, self._f, np.asarray(z, dtype=float).reshape(4),
-                              object())[0]
+        c = self._qp.solve(self._H, self._f, np.asarray(z, dtype=float).reshape(4),
+                           "plan")[0]
+        self._qp.forget("plan")
+        return c
 
     def scalar(self, z: Any) -> float:
         """Volts for one state (plain floats/NumPy), warm-started (the rig's call)."""

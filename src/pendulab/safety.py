@@ -5,32 +5,36 @@ predictive safety filter for learning-based control of constrained nonlinear dyn
 systems", Automatica 2021, with the backup-controller continuation of Gurriet et al.,
 "A scalable safety critical control framework for nonlinear systems", IEEE Access 2020):
 at each sample the controller's voltage ``u_p`` passes unchanged if, after it, the
-backup controller (the rig-rate LQR of :mod:`pendulab.mpc`) keeps the predicted cart and
-pendulum inside their limits for the horizon; otherwise the filter applies the voltage
-closest to ``u_p`` for which it does:
+backup controller (the rig-rate LQR of :mod:`pendulab.mpc`) keeps the predicted cart,
+pendulum and its own voltage inside their limits for the horizon; otherwise the filter
+applies the voltage closest to ``u_p`` for which it does:
 
-    min_u (u - u_p)^2   s.t.  |x_k(u)| <= x_max, |alpha_k(u)| <= alpha_max, k = 1..N,
+    min_u (u - u_p)^2   s.t.  |x_k(u)| <= x_max, |alpha_k(u)| <= alpha_max,
+                              |K z_k(u)| <= voltage_limit,  k = 1..N,
     z_1 = A_d z + B_d u,  z_{k+1} = (A_d - B_d K) z_k,
 
-on the model linearized upright and discretised at the loop's period. Every predicted
-``x_k, alpha_k`` is affine in the one decision ``u``, so the constraints cut an interval
-``[lo, hi]`` and the solution is ``clip(u_p, lo, hi)``: exact, in closed form, pure JAX
-(it compiles into the virtual lab's loop and the rig's period like any policy), and the
-identity wherever ``u_p`` is safe (its derivative there is the controller's).
+on the model linearized upright and discretised at the loop's period. Every prediction
+is affine in the one decision ``u``, so the constraints cut an interval ``[lo, hi]`` and
+the solution is ``clip(u_p, lo, hi)``: exact, in closed form, pure JAX (it compiles into
+the virtual lab's loop and the rig's period like any policy), and the identity wherever
+``u_p`` is safe (its derivative there is the controller's). Where the narrower interval
+that also keeps a tap of ``tap`` rad/s arriving now survivable is not empty (the cart's
+prediction shifted by the backup's saturated reply to it, :func:`tap_travel`), the
+filter clips to that one.
 
 Why this form: a filter whose continuation is free (the full MPC's corrections) lets the
 controller ride the edge of the safe set, and was measured to chatter between +/-10 V
 there until the pendulum fell (the paper recipe's seed 0 after a 14 deg tap: the cart
 held at 0.25 m, the watchdog's 20 deg reached in 0.5 s); a fixed backup that is known to
-balance (the LQR survives the protocol) intervenes earlier and hands over smoothly. A
+balance (the LQR survives the protocol) intervenes earlier, while a recovery exists. A
 control barrier function on ``x`` would need a hand-made higher-order barrier for the
 unstable pendulum; the prediction is the model's own.
 
 Where the guarantee stops (docs/mpc.md): the prediction is linear and nominal (model
 mismatch, the velocity filter's lag and the loop's delay are not in it, which is why
-the limits sit inside the watchdog's); the backup's voltage is not limited in the
-prediction (after a large tap the LQR saturates: the prediction is then optimistic);
-there is no invariant set beyond the horizon; where no voltage keeps the prediction
+the limits sit inside the watchdog's); the tap's effect is added to the prediction as
+if it superposed (it does not, exactly, once the backup saturates); there is no
+invariant set beyond the horizon; where no voltage keeps the prediction
 inside (the interval is empty) the filter applies the backup's own voltage ``clip(-K z)``
 and says so (:meth:`SafetyFilter.feasible`).
 """
