@@ -50,7 +50,7 @@ from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
 
 __all__ = ["ACTIVATIONS", "FORMAT", "KEYS", "LAYER_KEYS", "MAX_FILE_BYTES", "REQUIRED_KEYS",
-           "Policy", "constant", "linear", "linear_as_mlp",
+           "Metadata", "Policy", "constant", "linear", "linear_as_mlp",
            "load_controller", "mlp", "random_mlp", "relu", "saturate", "zero"]
 
 FORMAT = "pendulab.policy/1"
@@ -148,7 +148,7 @@ def _checked(where: str, fields: tuple[str, str, str], weights: Any, biases: Any
     return Ws, bs, acts, scale, limit, json_value(where, "metadata", metadata)
 
 
-class _Metadata:
+class Metadata:
     """Free-form metadata carried through JAX transformations but kept out of the
     compilation cache key: all instances compare equal, so two policies with the same
     architecture and different labels share one compiled kernel."""
@@ -159,7 +159,7 @@ class _Metadata:
         self.value = value
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, _Metadata)
+        return isinstance(other, Metadata)
 
     def __hash__(self) -> int:
         return 0
@@ -186,7 +186,7 @@ class Policy:
     # -- pytree ------------------------------------------------------------------
     def tree_flatten(self):
         aux = (self.activations, self.output_scale, self.voltage_limit,
-               _Metadata(self.metadata))
+               Metadata(self.metadata))
         return (self.weights, self.biases), aux
 
     @classmethod

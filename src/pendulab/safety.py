@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pendulab._internal.validate import check_number, check_positive
-from pendulab.controllers import saturate
+from pendulab.controllers import Metadata, saturate
 from pendulab.errors import PendulabError
 from pendulab.lqr import DEFAULT_Q, DEFAULT_R
 from pendulab.models import Model, get_model, linearize
@@ -68,19 +68,6 @@ GUARD_TAP_DEG = 14.0
 MAX_SAMPLES = 20_000
 
 
-class _Frozen:
-    """Metadata as pytree aux data: equal whatever it holds (it changes no program)."""
-
-    def __init__(self, value: dict) -> None:
-        self.value = value
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, _Frozen)
-
-    def __hash__(self) -> int:
-        return 0
-
-
 @jax.tree_util.register_pytree_node_class
 class SafetyFilter:
     """``controller``'s voltage through the safety filter (module docstring); build it
@@ -97,7 +84,7 @@ class SafetyFilter:
 
     def tree_flatten(self):
         return ((self.controller, self.M, self.b, self.limits, self.K, self.D),
-                (self.voltage_limit, _Frozen(self.metadata)))
+                (self.voltage_limit, Metadata(self.metadata)))
 
     @classmethod
     def tree_unflatten(cls, aux, children):
