@@ -7,8 +7,8 @@ the paper's table; the virtual lab's ``quanser-ip02`` preset, 5 runs of 40 s, se
 taps ``10:+14deg,25:-14deg`` (the protocol of issues 24 and 28); the filter of
 ``--safety-filter`` (x_max 0.25 m, alpha_max 18 deg, 1 s horizon at 500 Hz, guarding a
 14 deg energy tap). Seeds 0-7 were the filter's development set (its design changed
-three times on them, docs/mpc.md), seeds 8-15 were held out until the design was fixed:
-both are reported, apart.
+three times on them, docs/mpc.md), seeds 8-15 were held out until the fixed-share tap
+guard, seeds 16-23 until the graded guard: each set is reported apart.
 
 Per seed: runs surviving the protocol bare and filtered (a seed counts when 5/5), the
 share of engaged samples where the filter changed the voltage in the tap-free protocol,
@@ -16,7 +16,7 @@ and the controller's own cart offset (mean x over 2-10 s of its bare run: the re
 the filter must intervene, docs/mpc.md). Totals with Clopper-Pearson intervals.
 
 Run: ``python benchmarks/bench_filter.py [--train-dir DIR]`` (about 4 minutes here with
-the training; ``--train-dir`` reuses a ``pendulab train --seeds 0-15`` folder).
+the training; ``--train-dir`` reuses a ``pendulab train --seeds 0-23`` folder).
 """
 
 from __future__ import annotations
@@ -39,8 +39,11 @@ from pendulab.virtual_lab.config import parse_taps
 from pendulab.virtual_lab.lab import run_lab
 from pendulab.virtual_lab.sensors import tap_velocity
 
-SEEDS = tuple(range(16))
-DEVELOPMENT = tuple(range(8))
+SEEDS = tuple(range(24))
+#: The sets, in the order the design met them: 0-7 shaped it (three versions), 8-15 were
+#: held out until the fixed-share tap guard, 16-23 until the graded guard
+#: (``GUARD_LEVELS``), made after seed 0's runs showed a cart left outside the band.
+SETS = {"dev": range(0, 8), "held-1": range(8, 16), "held-2": range(16, 24)}
 TAPS = "10:+14deg,25:-14deg"
 
 
@@ -62,7 +65,7 @@ def main() -> int:
         base.protocol, taps=parse_taps(TAPS)))
     tap = tap_velocity(math.radians(GUARD_TAP_DEG), pl.Params())
     rows = []
-    print(f"{'seed':>4s} {'set':5s} {'bare':>5s} {'filter':>6s} {'tap-free share':>15s} "
+    print(f"{'seed':>4s} {'set':6s} {'bare':>5s} {'filter':>6s} {'tap-free share':>15s} "
           f"{'offset [m]':>10s}")
     for s, pol in pols.items():
         filt = safety_filter(pol, period=base.period, tap=tap)
@@ -70,13 +73,13 @@ def main() -> int:
         t = bare.t
         keep = (t > 2) & (t < 10) & bare.active[0]
         offset = float(bare.z[0, keep, 0].mean()) if keep.any() else math.nan
-        row = (s, "dev" if s in DEVELOPMENT else "held", bare.survived, behind.survived,
-               quiet.intervention_share, offset)
+        row = (s, next(k for k, r in SETS.items() if s in r), bare.survived,
+               behind.survived, quiet.intervention_share, offset)
         rows.append(row)
-        print(f"{s:4d} {row[1]:5s} {bare.survived:3d}/5 {behind.survived:4d}/5 "
+        print(f"{s:4d} {row[1]:6s} {bare.survived:3d}/5 {behind.survived:4d}/5 "
               f"{100 * row[4]:14.2f}% {offset:10.3f}")
-    for label, sel in (("development (0-7)", "dev"), ("held out (8-15)", "held"),
-                       ("all", None)):
+    for label, sel in (("development (0-7)", "dev"), ("held out (8-15)", "held-1"),
+                       ("held out (16-23)", "held-2"), ("all", None)):
         part = [r for r in rows if sel is None or r[1] == sel]
         n = len(part)
         k_bare = sum(r[2] == 5 for r in part)

@@ -17,10 +17,11 @@ on the model linearized upright and discretised at the loop's period. Every pred
 is affine in the one decision ``u``, so the constraints cut an interval ``[lo, hi]`` and
 the solution is ``clip(u_p, lo, hi)``: exact, in closed form, pure JAX (it compiles into
 the virtual lab's loop and the rig's period like any policy), and the identity wherever
-``u_p`` is safe (its derivative there is the controller's). Where the narrower interval
-that also keeps a tap of ``tap`` rad/s arriving now survivable is not empty (the cart's
-prediction shifted by the backup's saturated reply to it, :func:`tap_travel`), the
-filter clips to that one.
+``u_p`` is safe (its derivative there is the controller's). The interval is narrowed
+to keep the largest share (:data:`GUARD_LEVELS`) of a tap of ``tap`` rad/s arriving now
+survivable that can still be kept so (the cart's prediction shifted by the backup's
+saturated reply to it, :func:`tap_travel`): after a tap has thrown the cart outside the
+full tap's band, the filter steers it back in.
 
 Why this form: a filter whose continuation is free (the full MPC's corrections) lets the
 controller ride the edge of the safe set, and was measured to chatter between +/-10 V
@@ -56,14 +57,16 @@ from pendulab.models import Model, get_model, linearize
 from pendulab.mpc import DEFAULT_ALPHA_MAX, DEFAULT_X_MAX, check_limits, discretize, dlqr
 from pendulab.params import Params
 
-__all__ = ["GUARD_TAP_DEG", "INTERVENTION_TOL", "MAX_SAMPLES", "SafetyFilter", "interventions",
-           "safety_filter", "tap_travel"]
+__all__ = ["GUARD_LEVELS", "GUARD_TAP_DEG", "INTERVENTION_TOL", "MAX_SAMPLES", "SafetyFilter",
+           "interventions", "safety_filter", "tap_travel"]
 
 #: A filtered voltage this far from the controller's counts as an intervention (V).
 INTERVENTION_TOL = 1e-6
 #: The tap the command line's filter keeps survivable (deg, energy-calibrated): the
 #: paper's protocol tap (+/-14 deg), a design requirement of the filter, not of a run.
 GUARD_TAP_DEG = 14.0
+#: The shares of the guarded tap the filter tries to keep survivable, largest first.
+GUARD_LEVELS = (1.0, 0.75, 0.5, 0.25)
 #: The longest horizon in samples (each is a row of the prediction).
 MAX_SAMPLES = 20_000
 
@@ -91,15 +94,18 @@ class SafetyFilter:
         limit, meta = aux
         return cls(*children, limit, meta.value)
 
-    def interval(self, z: Any, xp=jnp, shift: Any = 0.0, rows: int = 3
+    def predicted(self, z: Any, xp=jnp) -> Any:
+        """``(..., N, 3)``: the predicted cart, angle and backup voltage with ``u = 0``."""
+        return xp.einsum("kij,...j->...ki", xp.asarray(self.M), z)
+
+    def interval(self, z: Any, xp=jnp, shift: Any = 0.0, rows: int = 3, a: Any = None
                  ) -> tuple[Any, Any]:
         """``(lo, hi)``: the voltages after which the backup keeps the prediction inside
-        the limits, for states ``(..., 4)`` (``lo > hi``: none); ``shift`` ``(N, 3)`` moves
-        every prediction (a tap's effect)."""
-        M, b, lim = (xp.asarray(a)[..., :rows] for a in (self.M.swapaxes(-1, -2), self.b,
-                                                           self.limits))
-        a = xp.einsum("kji,...j->...ki", M, z) + shift[..., :rows] if np.ndim(shift) else (
-            xp.einsum("kji,...j->...ki", M, z) + shift)                # (..., N, rows)
+        the limits, for states ``(..., 4)`` (``lo > hi``: none); ``shift`` ``(N, rows)``
+        moves the first ``rows`` predictions (a tap's effect); ``a``: :meth:`predicted`,
+        where already computed."""
+        a = (self.predicted(z, xp) if a is None else a)[..., :rows] + shift
+        b, lim = xp.asarray(self.b)[:, :rows], xp.asarray(self.limits)[:rows]
         # -lim <= a + b u <= lim, one half-line per sign of b (b = 0: no bound on u)
         safe_b = xp.where(b == 0, 1.0, b)
         up, down = (lim - a) / safe_b, (-lim - a) / safe_b
@@ -113,17 +119,23 @@ class SafetyFilter:
         return lo <= hi
 
     def bounds(self, z: Any, xp=jnp) -> tuple[Any, Any]:
-        """The interval the controller's voltage is clipped to: the one that also keeps
-        a tap of ``+/-tap`` arriving now survivable where that is not empty, else the
-        nominal one (``lo > hi``: neither exists)."""
-        lo, hi = self.interval(z, xp)
-        d = xp.asarray(self.D)[:, None]
-        lo_p, hi_p = self.interval(z, xp, d, rows=1)
-        lo_m, hi_m = self.interval(z, xp, -d, rows=1)
-        lo_r, hi_r = xp.maximum(lo, xp.maximum(lo_p, lo_m)), xp.minimum(
-            hi, xp.minimum(hi_p, hi_m))
-        robust = lo_r <= hi_r
-        return xp.where(robust, lo_r, lo), xp.where(robust, hi_r, hi)
+        """The interval the controller's voltage is clipped to: the nominal one, narrowed
+        to keep the largest share of the guarded tap (:data:`GUARD_LEVELS`, +/-) arriving
+        now survivable that can still be kept so (``lo > hi``: no voltage is safe). The
+        shares nest (a larger tap's interval lies inside a smaller one's), so a state
+        outside the full tap's band is steered back toward it, not left alone."""
+        a = self.predicted(z, xp)
+        lo, hi = self.interval(z, xp, a=a)
+        out_lo, out_hi = lo, hi
+        for level in GUARD_LEVELS[::-1]:          # the largest feasible share wins
+            d = (xp.asarray(self.D) * level)[:, None]
+            lo_p, hi_p = self.interval(z, xp, d, rows=1, a=a)
+            lo_m, hi_m = self.interval(z, xp, -d, rows=1, a=a)
+            lo_r = xp.maximum(lo, xp.maximum(lo_p, lo_m))
+            hi_r = xp.minimum(hi, xp.minimum(hi_p, hi_m))
+            ok = lo_r <= hi_r
+            out_lo, out_hi = xp.where(ok, lo_r, out_lo), xp.where(ok, hi_r, out_hi)
+        return out_lo, out_hi
 
     def __call__(self, z: Any, xp=jnp) -> Any:
         """The filtered voltage for states ``(..., 4)``."""
