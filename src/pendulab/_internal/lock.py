@@ -19,10 +19,27 @@ from typing import Any, ClassVar
 
 from pendulab.errors import PendulabError
 
-__all__ = ["LOCK_NAME", "RunLock"]
+__all__ = ["LOCK_NAME", "OTHER_RUNS", "RunLock", "refuse_other_runs"]
 
 #: The lock file inside a run folder.
 LOCK_NAME = ".pendulab.lock"
+
+
+#: Files that mark a folder as a command's run (a training run, a lab report, a
+#: comparison, an atlas, margins, a commissioning step).
+OTHER_RUNS = ("metrics.csv", "checkpoint.npz", "summary.md", "compare.json", "atlas.json",
+              "margins.json", "step.json")
+
+
+def refuse_other_runs(folder: Path, where: str, what: str) -> None:
+    """Refuse, in one line, a ``folder`` that holds another command's run (its files
+    would be mixed with ``what``'s)."""
+    folder = Path(folder)
+    if folder.is_dir():
+        found = sorted(n for n in OTHER_RUNS if (folder / n).exists())
+        if found:
+            raise PendulabError(f"{where} {folder}: holds another run ({', '.join(found)}); "
+                                f"give {what} a folder of its own")
 
 
 class RunLock:

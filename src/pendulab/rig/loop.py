@@ -58,7 +58,7 @@ import numpy as np
 
 from pendulab._internal.budget import check_disk
 from pendulab._internal.io import atomic_write_text
-from pendulab._internal.lock import RunLock
+from pendulab._internal.lock import RunLock, refuse_other_runs
 from pendulab._internal.validate import check_positive
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
@@ -239,21 +239,6 @@ def warm_up(act: Callable[[np.ndarray], float], est: _Estimator) -> None:
         if not math.isfinite(u):
             raise PendulabError(f"rig: the policy gives {u} V at the upright rest state: "
                                 "the board is not armed")
-
-
-#: Files that mark a folder as another command's run (a training run, a lab report, a
-#: comparison, an atlas, margins): a rig run there would mix its log with theirs.
-OTHER_RUNS = ("metrics.csv", "checkpoint.npz", "summary.md", "compare.json", "atlas.json",
-              "margins.json", "step.json")
-
-
-def check_own_folder(out: Path) -> None:
-    """Refuse, in one line, an output folder that holds another command's run."""
-    if out.is_dir():
-        found = sorted(n for n in OTHER_RUNS if (out / n).exists())
-        if found:
-            raise PendulabError(f"rig: --out {out}: holds another run ({', '.join(found)}); "
-                                "give the rig run a folder of its own")
 
 
 def _solver_counts(policy: Any) -> dict | None:
@@ -437,7 +422,7 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         raise PendulabError(f"rig: rig: expected a RigConfig (pendulab.rig.load_rig), got "
                             f"{type(rig).__name__}")
     out = Path(out)
-    check_own_folder(out)
+    refuse_other_runs(out, "rig: --out", "the rig run")
     out.mkdir(parents=True, exist_ok=True)
     T = 1.0 / backend.rate
     n = steps_in(duration, T)
