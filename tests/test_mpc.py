@@ -4,6 +4,7 @@ discretisation, a step-by-step simulation of the prediction)."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -25,6 +26,7 @@ from pendulab.virtual_lab.lab import run_lab
 T = 0.002
 
 
+@functools.lru_cache(maxsize=1)
 def _plant():
     A, B = (np.asarray(a) for a in linearize(get_model("lab"), 0.0, 0.0, pl.Params()))
     return mpc.discretize(A, B, T)
@@ -96,6 +98,7 @@ def test_an_active_track_limit_holds_in_the_prediction():
     assert 0.25 < x_peak < simulate(np.zeros_like(c))[0] and u_peak <= 10.0 + 1e-6
 
 
+@pytest.mark.slow
 def test_warm_and_cold_starts_give_the_same_voltage():
     cfg = _lab()
     res = run_lab(mpc.design("lab"), cfg)
@@ -272,6 +275,7 @@ def test_a_solver_failure_in_the_rig_loop_drives_the_lqr_and_is_reported(tmp_pat
     assert good.solver["failures"] == 0 and good.solver["solves"] == good.rows
 
 
+@pytest.mark.slow
 def test_atlas_runs_filtered_controllers(capsys, tmp_path):
     code = main(["atlas", "--controller", "lqr", "--safety-filter", "--runs", "2",
                  "--iterations", "1", "--knob", "B_c", "--no-joint", "--no-tap",
