@@ -75,8 +75,9 @@ MAX_SAMPLES = 20_000
 class SafetyFilter:
     """``controller``'s voltage through the safety filter (module docstring); build it
     with :func:`safety_filter`. A pytree whose leaves are the controller's and the
-    prediction's arrays: ``M`` ``(N, 2, 4)`` and ``b`` ``(N, 2)`` give the predicted
-    ``(x_k, alpha_k) = M_k z + b_k u``; ``limits`` ``(2,)``; ``K`` ``(4,)`` the backup."""
+    prediction's arrays: ``M`` ``(N, 3, 4)`` and ``b`` ``(N, 3)`` give the predicted
+    cart, angle and backup voltage ``M_k z + b_k u``; ``limits`` ``(3,)`` theirs; ``K``
+    ``(4,)`` the backup; ``D`` ``(N,)`` the cart's travel after the guarded tap."""
 
     def __init__(self, controller: Any, M: Any, b: Any, limits: Any, K: Any, D: Any,
                  voltage_limit: float, metadata: Mapping[str, Any] | None = None) -> None:
@@ -122,8 +123,9 @@ class SafetyFilter:
         """The interval the controller's voltage is clipped to: the nominal one, narrowed
         to keep the largest share of the guarded tap (:data:`GUARD_LEVELS`, +/-) arriving
         now survivable that can still be kept so (``lo > hi``: no voltage is safe). The
-        shares nest (a larger tap's interval lies inside a smaller one's), so a state
-        outside the full tap's band is steered back toward it, not left alone."""
+        shares nest (a larger tap's interval lies inside a smaller one's): a state outside
+        the full tap's band keeps what it can (one sample's voltage cannot steer it back:
+        docs/mpc.md)."""
         a = self.predicted(z, xp)
         lo, hi = self.interval(z, xp, a=a)
         out_lo, out_hi = lo, hi
