@@ -97,11 +97,12 @@ def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
     return policy, float(seed.wall_time_s or 0.0)
 
 
-def commission_rig(seed: int, out: Path) -> dict:
+def commission_rig(seed: int, out: Path, safety_filter: bool = False) -> dict:
     """Commission ``unknown:seed`` from scratch into ``out``; its record."""
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    res = commission(f"virtual:unknown:{seed}", out, CommissionConfig(), progress=False,
+    res = commission(f"virtual:unknown:{seed}", out,
+                     CommissionConfig(safety_filter=safety_filter), progress=False,
                      log=lambda _line: None)
     wall = time.perf_counter() - t0
     path = out / res["design"]["folder"] / "controller.json"
@@ -128,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rigs", type=int, default=len(SEEDS))
     parser.add_argument("--out", type=Path, default=None, help="keep the commissionings")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--safety-filter", action="store_true",
+                        help="each LQR candidate also behind the safety filter")
     args = parser.parse_args(argv)
     seeds = SEEDS[:args.rigs]
     print(f"bench_commission ({load_note()}); rigs {seeds[0]}-{seeds[-1]}")
@@ -152,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{rec['truth']['lqr-truth']}/5, any candidate "
                       f"{rec['truth']['truth-any']}/5", flush=True)
                 continue
-            rec = commission_rig(seed, work / f"rig-{seed}")
+            rec = commission_rig(seed, work / f"rig-{seed}", args.safety_filter)
             certified, lqr_fit = rec.pop("controller"), rec.pop("lqr_fit")
             survived = judge(certified, seed) if certified is not None else 0
             base = {"lqr-fit": judge(lqr_fit, seed) if lqr_fit is not None else 0}

@@ -406,3 +406,20 @@ def test_a_run_off_error_crosses_processes_whole():
 
     err = pickle.loads(pickle.dumps(RunOffError("identify: B_p ran off", "B_p")))
     assert isinstance(err, PendulabError) and err.name == "B_p" and "ran off" in str(err)
+
+
+def test_a_design_chosen_behind_the_filter_runs_behind_it():
+    """The design step's ``safety_filter`` flag wraps the kept LQR in the rig's filter
+    (certify and deploy use it); without the flag the policy runs bare."""
+    from pendulab import lqr
+    from pendulab.commission.steps import filtered
+    from pendulab.rig.config import load_rig
+    from pendulab.safety import SafetyFilter
+
+    pol = lqr.design("lab")
+    wrapped = filtered(pol, Params(), {"safety_filter": True}, load_rig())
+    assert isinstance(wrapped, SafetyFilter) and wrapped.controller is pol
+    assert wrapped.metadata["period"] == load_rig().period
+    assert filtered(pol, Params(), {}, load_rig()) is pol
+    assert CommissionConfig().safety_filter is False
+    assert "safety_filter" in CommissionConfig().inputs("design")

@@ -52,7 +52,8 @@ def commission_cmd(
         "--deploy/--no-deploy", help="Run the certified controller on the board.")] = True,
     safety_filter: Annotated[bool, typer.Option(
         "--safety-filter/--no-safety-filter", help="Each LQR candidate also behind the "
-        "safety filter designed on the fit (docs/mpc.md).")] = True,
+        "safety filter designed on the fit (docs/mpc.md; it doubles the design step and "
+        "changed no outcome on the benchmark).")] = False,
     yes: Annotated[bool, typer.Option(
         "--yes", help="A real board: answer yes to every go-ahead (the operator stands by "
                       "the rig).")] = False,

@@ -66,7 +66,8 @@ class CommissionConfig:
     plant for at most ``train_episodes`` episodes with the fit's uncertainty randomized) and for
     the certification (each runs the 5-run protocol, so the certification is
     ``5 scenarios`` protocol runs, at least 100); ``safety_filter``: each LQR candidate
-    also behind the safety filter designed on the fit (:mod:`pendulab.safety`, docs/mpc.md);
+    also behind the safety filter designed on the fit (:mod:`pendulab.safety`, docs/mpc.md;
+    off by default: on the benchmark it changed no outcome and doubles the design step);
     ``threshold``: the least predicted
     probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
 
@@ -79,7 +80,7 @@ class CommissionConfig:
     fit: tuple[str, ...] = ("B_c", "B_p", "K_t", "F_c", "l_p")
     candidates: tuple[tuple[float, float, float, float, float], ...] = DEFAULT_CANDIDATES
     recipes: tuple[str, ...] = ()     # off: see DEFAULT_CANDIDATES
-    safety_filter: bool = True
+    safety_filter: bool = False     # off: it changed no benchmark outcome (commission.md)
     train_episodes: int = 10_000
     runs: int = 5
     duration: float = 40.0
