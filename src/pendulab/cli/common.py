@@ -17,8 +17,7 @@ from pendulab._internal.validate import parse_floats
 
 __all__ = ["EXECUTOR_HELP", "ExecutorOption", "LoopLimits", "ParamsOption",
            "SafetyFilterOption", "check_recorded_plant", "load_params", "named_controllers",
-           "parse_floats",
-           "resolve_controller", "with_safety_filter"]
+           "parse_floats", "resolve_controller", "with_safety_filter"]
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
                                                     "(default: the paper's table).")]
@@ -51,15 +50,13 @@ def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = 
 
     if spec == "lqr":
         return lqr.design(model, p)
-    if spec not in ("mpc", "zero") and not spec.startswith("constant:"):
-        controller = load_controller(spec)
-        check_recorded_plant(spec, controller, p)
-        return controller
     if spec == "mpc":
         from pendulab import mpc
 
         return mpc.design(model, p, **(loop or LoopLimits()).design_kwargs())
-    return load_controller(spec)
+    controller = load_controller(spec)
+    check_recorded_plant(spec, controller, p)
+    return controller
 
 
 @dataclass(frozen=True)
@@ -71,6 +68,11 @@ class LoopLimits:
     period: float = 0.002
     x_limit: float = 0.3
     alpha_limit: float = math.radians(20.0)
+
+    @classmethod
+    def of_lab(cls, cfg: Any) -> LoopLimits:
+        """A virtual-lab configuration's loop: its period and its watchdog."""
+        return cls(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit)
 
     def design_kwargs(self) -> dict[str, float]:
         from pendulab.mpc import soft_limits

@@ -206,7 +206,7 @@ def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
     # a sweep keeps one value's records at a time and writes no run CSV
     check_resources(cfg, len(policy), None if sweeps else out)
-    loop = LoopLimits(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit)
+    loop = LoopLimits.of_lab(cfg)
     controllers = named_controllers(list(policy), "lab", p, "--policy", loop)
     if safety_filter:
         controllers = with_safety_filter(controllers, "lab", p, loop)
