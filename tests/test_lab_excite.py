@@ -127,7 +127,7 @@ def test_the_logs_read_back_exactly(hanging_steps, tmp_path):
     back = read_log(write_log(logs[1], tmp_path / "run.csv"))
     for name in ("t", "x", "alpha", "V", "x_dot", "alpha_dot"):
         assert np.array_equal(getattr(back, name), getattr(logs[1], name)), name
-    assert list(back.extra) == list(RUN_COLUMNS[6:])  # V_cmd and the true state
+    assert list(back.extra) == list(RUN_COLUMNS[6:-1])  # V_cmd and the true state, no mark
     np.testing.assert_array_equal(back.extra["true_alpha"], res.z[1, :, 2])
     np.testing.assert_array_equal(back.extra["V_cmd"], res.V_cmd[1])
     np.testing.assert_array_equal(back.alpha, res.y[1, :, 1])

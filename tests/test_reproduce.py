@@ -8,6 +8,7 @@ import copy
 import json
 import re
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -84,6 +85,25 @@ def test_claims_follow_the_results_not_constants(study):
     changed["dgsm"]["uncontrolled_top2"] = ["m_c", "K_g"]
     verdict = next(c for c in claims(changed) if c.id == "uncontrolled_sensitivity").verdict
     assert verdict == "not reproduced"
+
+
+def _keys(v, path=""):
+    """Every key path of the nested dicts in ``v`` (lists are leaves)."""
+    if not isinstance(v, dict):
+        return {path}
+    return {p for k, x in v.items() for p in _keys(x, f"{path}.{k}")} | {path}
+
+
+def test_the_claims_fixture_has_the_shape_of_a_fresh_study(study):
+    """tests/data/smoke-study-results.json, which test_claims runs every claim on, has
+    every key a fresh smoke study's results have, and no other: a stage that changes
+    its result's layout fails here until the fixture is regenerated."""
+    run, _, _ = study
+    fresh = _stage_results(run)
+    fixture = json.loads((Path(__file__).parent / "data" /
+                          "smoke-study-results.json").read_text())
+    for name in STAGES[:-1]:
+        assert _keys(fixture[name]) == _keys(fresh[name]), name
 
 
 def test_environment_is_recorded(study):

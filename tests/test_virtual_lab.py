@@ -255,6 +255,9 @@ def test_taps_in_the_lab_push_in_the_requested_direction(K, ideal):
         k = round(tap.time / ideal.period)
         assert np.all(res.z[:, :k] == 0.0)  # at rest upright until the tap
         np.testing.assert_allclose(res.z[:, k, 3], kick)  # applied just before sample k
+        # the log marks that sample 3, a simulated tap (identify starts a segment there)
+        assert np.flatnonzero(res.log(0).extra["mark"]).tolist() == [k]
+        assert res.log(0).extra["mark"][k] == 3.0
         assert np.all(np.sign(res.z[:, k + 1: k + 4, 2]) == np.sign(tap.angle))
         m = res.metrics[0]
         assert m.survived and m.tap_peaks[0] > 0  # signed: in the tap's direction

@@ -67,8 +67,9 @@ _OPTIONAL = ("x_dot", "alpha_dot")
 #: the true state of a simulated run (SI units), and a real-time loop's record: the
 #: watchdog's state (0 armed and quiet; 1 cart, 2 pendulum, 3 a non-finite controller
 #: output, 4 a deadline: the motor cut at this sample), the measured period since the
-#: sample before (s; 0 for the first) and marks (1 a scheduled tap, 2 the operator's key
-#: press).
+#: sample before (s; 0 for the first) and marks (1 a scheduled tap, announced to the
+#: operator, who taps soon after; 2 the operator's key press; 3 a simulated tap, applied
+#: at exactly this sample).
 EXTRA_COLUMNS = ("V_cmd", "V_policy", "true_x", "true_x_dot", "true_alpha", "true_alpha_dot",
                  "watchdog", "period", "mark")
 #: Every column a log may have.

@@ -26,7 +26,7 @@ from pendulab.compare.result import CompareResult, plain
 from pendulab.params import DEFAULTS
 from pendulab.virtual_lab.config import parse_taps
 
-__all__ = ["KEY_METRICS", "LABELS", "csv_text", "markdown", "write_report"]
+__all__ = ["KEY_METRICS", "LABELS", "csv_text", "markdown", "tap_bracket", "write_report"]
 
 #: Metric -> its label in tables and figures.
 LABELS = {
@@ -147,25 +147,54 @@ def _bound_lines(result: CompareResult) -> list[str]:
         f"{_f(b.get('angle_deg'))} deg: {_f(b.get('bound_travel_m'))} m (watchdog "
         f"{_f(b.get('x_limit_m'))} m)", "",
         "Every recipe's largest survivable tap against it (IQM over seeds, and the best "
-        "controller):", "",
+        "controller's bracket: its largest survived tap is a lower bound):", "",
         "| recipe | energy (deg) | best | of the bound | closed-loop (deg) | best | of the "
         "bound |", "|---|---|---|---|---|---|---|",
         *(_against_bound(result, r) for r in result.aggregate["recipes"])]
 
 
+def tap_bracket(largest: Any, first_failing: Any) -> str:
+    """A largest survivable tap as its search's bracket: ``14 to 14.6`` (the largest that
+    survived, the first that failed), ``at least 60`` where none failed up to the search's
+    end, ``-`` where none was measured.
+
+    >>> tap_bracket(14.0, 14.62), tap_bracket(60.0, float("nan")), tap_bracket(None, None)
+    ('14 to 14.6', 'at least 60', '-')
+    """
+    if largest is None or not math.isfinite(largest):
+        return "-"
+    if first_failing is None or not math.isfinite(first_failing):
+        return f"at least {_f(largest)}"
+    return f"{_f(largest)} to {_f(first_failing)}"
+
+
 def _against_bound(result: CompareResult, recipe: str) -> str:
-    """One recipe's row of the bound table: IQM, best, best / bound per calibration."""
+    """One recipe's row of the bound table: IQM, the best controller's bracket and the
+    share of the bound it reaches at least, per calibration."""
     b, cells = result.bound, []
     for cal in ("energy", "closed"):
         m = f"{cal}_largest_tap_deg"
-        vals = [u["metrics"].get(m) for u in result.units if u["recipe"] == recipe]
-        vals = [v for v in vals if v is not None and math.isfinite(v)]
-        best = max(vals) if vals else math.nan
+        units = [u["metrics"] for u in result.units if u["recipe"] == recipe
+                 and u["metrics"].get(m) is not None and math.isfinite(u["metrics"][m])]
+        best = max(units, key=lambda u: u[m], default=None)
         bound = b.get(f"bound_{cal}_deg")
-        frac = best / bound if bound and math.isfinite(best) else math.nan
-        cells += [_est(result.aggregate["table"][recipe][m]["all"]), _f(best),
-                  "-" if math.isnan(frac) else f"{100 * frac:.0f} %"]
+        frac = best[m] / bound if bound and best is not None else math.nan
+        cells += [_est(result.aggregate["table"][recipe][m]["all"]),
+                  "-" if best is None else tap_bracket(
+                      best[m], best.get(f"{cal}_first_failing_tap_deg")),
+                  "-" if math.isnan(frac) else f"at least {100 * frac:.0f} %"]
     return f"| {recipe} | " + " | ".join(cells) + " |"
+
+
+def _tap_criterion(result: CompareResult) -> list[str]:
+    """The one definition of the largest survivable tap, as every table here uses it."""
+    return [f"Survival is judged by the virtual lab's watchdog (`{result.config.settings.preset}`"
+            " preset), every run of the protocol. The largest survivable tap is the largest "
+            "size theta at which every run of the protocol, its taps set to +/-theta (signs "
+            "and times kept), survives; its search brackets it, so a value is a lower bound "
+            "('14 to 14.6': survived at 14, failed at 14.6; 'at least': none failed up to "
+            "the search's end). `pendulab atlas` uses the same criterion for its largest "
+            "tap, on its own protocol (one tap at mid-run).", ""]
 
 
 def _unit_lines(result: CompareResult) -> list[str]:
@@ -176,8 +205,10 @@ def _unit_lines(result: CompareResult) -> list[str]:
     lines = ["| unit | " + " | ".join(_label(c) for c in cols) + " |",
              "|---" * (len(cols) + 1) + "|"]
     for u in result.units:
-        lines.append(f"| {u['unit']} | " + " | ".join(_f(u["metrics"].get(c)) for c in cols)
-                     + " |")
+        m = u["metrics"]
+        lines.append(f"| {u['unit']} | " + " | ".join(
+            tap_bracket(m.get(c), m.get(c.replace("largest", "first_failing")))
+            if c.endswith("largest_tap_deg") else _f(m.get(c)) for c in cols) + " |")
     return lines
 
 
@@ -209,7 +240,7 @@ def markdown(result: CompareResult, figures: Sequence[str]) -> str:
              "protocol's runs.", "", "## Training and cross-evaluation", ""]
     lines += _table(result, ["reached_threshold", "train_wall_s",
                              *(f"eval_{m}" for m in cfg.eval_models)])
-    lines += ["", "## The virtual lab's tap protocol", ""]
+    lines += ["", "## The virtual lab's tap protocol", "", *_tap_criterion(result)]
     lines += _table(result, [f"{c}_{k}" for c in ("energy", "closed") for k in (
         "survived", "recovery_ccw_s", "recovery_cw_s", "largest_tap_deg")])
     lines += ["", "## Margins and the mismatch atlas", ""]

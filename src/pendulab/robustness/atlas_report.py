@@ -22,7 +22,8 @@ import numpy as np
 
 from pendulab._internal.figures import pyplot, save_figure
 from pendulab._internal.io import atomic_write_text
-from pendulab.robustness.atlas import Atlas, AtlasRow
+from pendulab.evaluate.metrics import ALPHA_BOUND, X_BOUND
+from pendulab.robustness.atlas import Atlas, AtlasRow, TapLimit
 
 __all__ = ["CSV_COLUMNS", "atlas_csv", "atlas_json", "atlas_markdown", "margin_factor",
            "write_atlas"]
@@ -97,10 +98,46 @@ def _show(r: AtlasRow, v: float) -> str:
     return f"{v:.3g} {r.knob.shown_unit}"
 
 
+def success_text(atlas: Atlas) -> str:
+    """The criterion the atlas's rows are judged by, in words (the largest tap has its own,
+    :func:`tap_text`)."""
+    s, sa = atlas.settings, atlas.config.safety
+    judged = (f"a point breaks where fewer than {100 * s['level']:.0f} % of its "
+              f"{s['runs']} runs succeed")
+    if s["success"] == "criterion":
+        return (f"Success criterion: the paper's, as `pendulab evaluate` judges it (|x| <= "
+                f"{X_BOUND:g} m and |alpha| <= {ALPHA_BOUND:g} rad throughout 20 s, from "
+                f"the evaluation's starts); {judged}.")
+    return (f"Success criterion: surviving the {s['preset']} protocol, judged by the "
+            f"virtual lab's watchdog (|x| <= {sa.x_limit:g} m, |alpha| <= "
+            f"{math.degrees(sa.alpha_limit):.0f} deg); {judged}.")
+
+
+def tap_text(atlas: Atlas) -> str:
+    """How the largest tap is judged: its own protocol and criterion."""
+    sa = atlas.config.safety
+    return (f"One counter-clockwise energy-calibrated tap at mid-run, added to the "
+            f"{atlas.settings['preset']} protocol; judged by the virtual lab's watchdog "
+            f"(|x| <= {sa.x_limit:g} m, |alpha| <= {math.degrees(sa.alpha_limit):.0f} deg) "
+            "with every run surviving, not by the success criterion of the table above. "
+            "The search brackets the answer: at least the largest tap that survived, less "
+            "than the first that failed ('at least' where none failed up to the search's "
+            "end).")
+
+
+def tap_bracket(t: TapLimit) -> str:
+    """``14.2 to 15.1`` (survived, first failing), or ``at least 60`` where none failed."""
+    if not math.isfinite(t.angle_deg):
+        return "-"
+    if not math.isfinite(t.broken_deg):
+        return f"at least {t.angle_deg:.3g}"
+    return f"{t.angle_deg:.3g} to {t.broken_deg:.3g}"
+
+
 def atlas_markdown(atlas: Atlas) -> str:
     s = atlas.settings
     lines = [f"# Mismatch atlas ({s['success']} success, level {s['level']:g}, {s['runs']} "
-             f"runs per point, preset {s['preset']})", "",
+             f"runs per point, preset {s['preset']})", "", success_text(atlas), "",
              "| controller | knob | status | breaking value | k/n there (95 % CI) | "
              "plausible | k/n at plausible | breaks at plausible |",
              "|---|---|---|---:|---|---:|---|---|"]
@@ -122,12 +159,13 @@ def atlas_markdown(atlas: Atlas) -> str:
             lines.append(f"| {j.controller} | {j.corners} | {corner} | {j.successes}/{j.runs} "
                          f"({j.ci[0]:.2f}-{j.ci[1]:.2f}) | {'**yes**' if j.breaks else 'no'} |")
     if atlas.taps:
-        lines += ["", "## Largest tap every protocol run survives", "",
-                  "| controller | tap (energy, deg) | peak deflection (deg) | first failing "
-                  "(deg) |", "|---|---:|---:|---:|"]
+        lines += ["", "## Largest tap every protocol run survives (watchdog)", "",
+                  tap_text(atlas), "",
+                  "| controller | largest tap (energy, deg) | survived (deg) | peak deflection "
+                  "there (deg) | first failing (deg) |", "|---|---|---:|---:|---:|"]
         for t in atlas.taps:
-            lines.append(f"| {t.controller} | {_fmt(t.angle_deg)} | {_fmt(t.peak_deg)} | "
-                         f"{_fmt(t.broken_deg)} |")
+            lines.append(f"| {t.controller} | {tap_bracket(t)} | {_fmt(t.angle_deg)} | "
+                         f"{_fmt(t.peak_deg)} | {_fmt(t.broken_deg)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -164,9 +202,13 @@ def _tornado(ax, atlas: Atlas, controllers: list[str]) -> None:
     unscaled = [lab for lab in labels if all(r.plausible == r.knob.start for r in rows
                                              if lab in (r.knob.name, r.knob.label))]
     labels = [lab for lab in labels if lab not in unscaled]
-    worst = {lab: min((margin_factor(r) for r in rows if lab in (r.knob.name, r.knob.label)),
+    # the order of the fragility ranks (pendulab reproduce's table): the smallest breaking
+    # factor over the drawn controllers first, a knob not broken in its range last
+    # (its drawn factor is only a lower bound), ties by name; drawn from the top down
+    worst = {lab: min((margin_factor(r) if r.status != "not broken" else math.inf
+                       for r in rows if lab in (r.knob.name, r.knob.label)),
                       default=math.inf) for lab in labels}
-    labels.sort(key=lambda lab: -worst[lab] if math.isfinite(worst[lab]) else -math.inf)
+    labels.sort(key=lambda lab: (worst[lab], lab), reverse=True)
     colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple"]
     h = 0.8 / len(controllers)
     for i, name in enumerate(controllers):

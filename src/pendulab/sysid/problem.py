@@ -25,6 +25,7 @@ block sparse: :func:`jacobian_matrix` assembles it as a SciPy sparse matrix.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -43,9 +44,10 @@ from pendulab.params import NAMES, SPECS, Params
 from pendulab.runlog import RunLog
 from pendulab.simulation import integrate_held
 
-__all__ = ["DEFAULT_SEGMENT", "EXTRAS", "FIT_NAMES", "FRICTION_SMOOTHING", "MAX_PLANT_STEP",
-           "Extra", "Problem", "Static", "applied", "build_problem", "effects_at", "extra_start",
-           "jacobian_blocks", "jacobian_matrix", "params_at", "predict", "residuals",
+__all__ = ["DEFAULT_SEGMENT", "EXACT_MARKS", "EXTRAS", "FIT_NAMES", "FRICTION_SMOOTHING",
+           "HAND_MARKS", "MARK_WINDOW", "MAX_PLANT_STEP", "Extra", "Problem", "Static",
+           "applied", "build_problem", "effects_at", "extra_start", "jacobian_blocks",
+           "jacobian_matrix", "marked_times", "params_at", "predict", "residuals",
            "sparsity", "with_weights"]
 
 #: Default segment length (s) by mounting: upright runs diverge from the data with the
@@ -53,6 +55,14 @@ __all__ = ["DEFAULT_SEGMENT", "EXTRAS", "FIT_NAMES", "FRICTION_SMOOTHING", "MAX_
 DEFAULT_SEGMENT = {"upright": 0.5, "hanging": 2.0}
 #: The plant step of the prediction is at most this (s): the virtual lab's 1 ms.
 MAX_PLANT_STEP = 1e-3
+#: Around each sample the log marks as a push by hand (its ``mark`` column: 1 a scheduled
+#: tap, announced to the operator, 2 the operator's key press), the seconds before and
+#: after in which the pendulum may have been pushed: those samples are left out of the fit
+#: (no model here has the push) and the segments start afresh after them. A simulated tap
+#: (mark 3) lands exactly on its sample: the segments only start afresh there.
+MARK_WINDOW = (0.25, 1.0)
+#: The ``mark`` codes of a push by hand, and of a push exactly at the sample.
+HAND_MARKS, EXACT_MARKS = (1, 2), (3,)
 #: Fallback noise scales (m, rad) of a log without encoder resolutions.
 _DEFAULT_SIGMA = (1e-4, 1e-3)
 
@@ -121,6 +131,10 @@ class Problem:
     start: np.ndarray
     sources: tuple[str, ...]
     extras: dict = field(default_factory=dict)
+    #: Per log, the times (s) of the pushes by hand whose windows were left out
+    #: (:data:`MARK_WINDOW`), and of the exact pushes where the segments start afresh.
+    left_out: tuple[tuple[float, ...], ...] = ()
+    cut_at: tuple[tuple[float, ...], ...] = ()
 
     @property
     def n_params(self) -> int:
@@ -179,12 +193,41 @@ def _velocity_guess(t: np.ndarray, pos: np.ndarray, est: np.ndarray | None, k: i
 
 
 def _segments(log: RunLog, length: int) -> list[tuple[int, int]]:
-    """(first, end) sample indices of ``log``'s segments; a short tail joins the last."""
+    """(first, end) sample indices of ``log``'s segments; a short tail joins the last.
+    The samples within :data:`MARK_WINDOW` of a push by hand are in none, and segmenting
+    starts afresh at each marked push (a new segment, a new initial state: the push
+    changed the state)."""
     n = len(log.t)
-    cuts = list(range(0, n, length))
-    if len(cuts) > 1 and n - cuts[-1] < length // 2:
-        cuts.pop()
-    return [(a, cuts[i + 1] if i + 1 < len(cuts) else n) for i, a in enumerate(cuts)]
+    t = np.asarray(log.t)
+    hand, exact = marked_times(log, HAND_MARKS), marked_times(log, EXACT_MARKS)
+    before, after = MARK_WINDOW
+    keep = np.ones(n, bool)
+    for m in hand:
+        keep[(t >= m - before) & (t < m + after)] = False
+    edges = sorted({0, n, *np.searchsorted(t, [*hand, *exact]).tolist()})
+    out = []
+    for lo, hi in itertools.pairwise(edges):
+        idx = np.flatnonzero(keep[lo:hi]) + lo
+        for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if idx.size else ():
+            a0, n_run = int(run[0]), len(run)
+            if n_run < 2:
+                continue
+            cuts = list(range(0, n_run, length))
+            if len(cuts) > 1 and n_run - cuts[-1] < length // 2:
+                cuts.pop()
+            out += [(a0 + a, a0 + (cuts[i + 1] if i + 1 < len(cuts) else n_run))
+                    for i, a in enumerate(cuts)]
+    return out
+
+
+def marked_times(log: RunLog, codes: Sequence[int] = (*HAND_MARKS, *EXACT_MARKS),
+                 ) -> np.ndarray:
+    """The times (s) of the log's samples marked with one of ``codes`` (none without the
+    ``mark`` column)."""
+    mark = log.extra.get("mark")
+    if mark is None:
+        return np.zeros(0)
+    return np.asarray(log.t)[np.isin(np.asarray(mark), codes)]
 
 
 def _check_names(names: Sequence[str], where: str) -> tuple[str, ...]:
@@ -288,8 +331,11 @@ def applied(log: RunLog) -> RunLog:
 def _stack(logs, length, static, nominal, names) -> Problem:
     V, y, mask, weight, z0, li, start = [], [], [], [], [], [], []
     logs = [applied(log) for log in logs]
+    left_out, cut = [], []
     for i, log in enumerate(logs):
         sigma = _noise_scale(log)
+        left_out.append(tuple(float(t) for t in marked_times(log, HAND_MARKS)))
+        cut.append(tuple(float(t) for t in marked_times(log, EXACT_MARKS)))
         for a, b in _segments(log, length[i]):
             n = b - a
             pad = max(length[i], n) - n
@@ -301,13 +347,19 @@ def _stack(logs, length, static, nominal, names) -> Problem:
                        log.alpha[a], _velocity_guess(log.t, log.alpha, log.alpha_dot, a)])
             li.append(i)
             start.append(a)
+    if not V:
+        raise PendulabError("identify: every sample of the logs lies within "
+                            f"{MARK_WINDOW[0]:g} s before to {MARK_WINDOW[1]:g} s after a "
+                            "marked tap by hand: nothing is left to fit; record a run "
+                            "without taps")
     width = max(len(v) for v in V)
     V = [np.pad(v, (0, width - len(v))) for v in V]
     y = [np.pad(v, ((0, width - len(v)), (0, 0))) for v in y]
     mask = [np.pad(v, (0, width - len(v))) for v in mask]
     return Problem(static, nominal, tuple(names), np.asarray(V), np.asarray(y),
                    np.asarray(mask), np.asarray(weight), np.asarray(z0, float),
-                   np.asarray(li), np.asarray(start), tuple(log.source for log in logs))
+                   np.asarray(li), np.asarray(start), tuple(log.source for log in logs),
+                   left_out=tuple(left_out), cut_at=tuple(cut))
 
 
 def params_at(phi: jax.Array, nominal: Params, free: Sequence[int]) -> Params:

@@ -102,6 +102,7 @@ def fit_document(res: FitResult) -> dict[str, Any]:
             "lag1_where": res.adequacy.lag1_where, "nrmse_fit": res.adequacy.nrmse_fit,
             "nrmse_validation": res.adequacy.nrmse_validation,
             "inflation": res.adequacy.inflation, "warnings": list(res.adequacy.warnings)},
+        "flags": list(res.flags),
     }
     return _finite(doc, "fit")
 
@@ -160,6 +161,9 @@ def fit_markdown(res: FitResult) -> str:
                 + f". Intervals widened {ad.inflation:.3g}x (docs/sysid.md)."]
         out += [""] + [f"- **Warning**: {w}." for w in ad.warnings] if ad.warnings else [
             "", "No warning: the residuals look like the sensors' noise."]
+    if res.flags:
+        out += ["", "## What in the logs the model cannot explain", "",
+                *(f"- **Flagged**: {f}." for f in res.flags)]
     fixed = [f"{n} = {v:.6g} {EXTRAS[n].unit} ({EXTRAS[n].description})"
              for n, v in res.extras.items() if n not in res.names]
     if fixed:

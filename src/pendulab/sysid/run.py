@@ -28,6 +28,7 @@ from pendulab.sysid.fit import (
     least_squares,
     reweighted,
 )
+from pendulab.sysid.flags import data_flags, outlier_segments
 from pendulab.sysid.identifiability import (
     PREFERENCE,
     Identifiability,
@@ -97,6 +98,8 @@ class FitResult:
     extras_start: dict = field(default_factory=dict)
     #: Whether the model explains the data (:mod:`pendulab.sysid.adequacy`).
     adequacy: Adequacy | None = None
+    #: What in the logs the model cannot explain (:mod:`pendulab.sysid.flags`).
+    flags: tuple[str, ...] = ()
 
     @property
     def sigma(self) -> np.ndarray:
@@ -281,6 +284,16 @@ def _estimate(p: Params) -> Params:
                             "(--fix), or add the cart's Coulomb friction (F_c)") from None
 
 
+def _flags(logs: Sequence[RunLog], prob_c: Problem, prob: Problem, sol: Solution,
+           ) -> tuple[str, ...]:
+    """What in the logs the fitted model cannot explain (:mod:`pendulab.sysid.flags`),
+    the residuals measured in the encoders' noise scales (``prob_c``'s weights, before the
+    refit's)."""
+    r_fit = residuals(prob, sol.phi, sol.z0) / prob.weight[:, None, :]
+    return (*data_flags(logs, prob_c),
+            *outlier_segments(prob, r_fit * prob_c.weight[:, None, :]))
+
+
 def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
              fix: Sequence[str] = (), nominal: Params | None = None, *, model: str = "lab",
              segment: float | None = None, bootstrap: int = 0, seed: int = 0,
@@ -359,11 +372,12 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
     checked = prediction_error(validation, estimate, nominal, model=model, segment=segment,
                                extras=extras, extras_start=prob_c.extras)
     adequacy = judge(stats, checked)
-    for text in adequacy.warnings:
+    flags = _flags(logs, prob_c, prob, sol)
+    for text in (*flags, *adequacy.warnings):
         warn(f"identify: {text}")
     return FitResult(
         model, sel.fitted, nominal, estimate, sol.phi, cov, robust, s2, analysis, sel,
         first.converged and sol.converged, sol.message, first.iterations + sol.iterations,
         first.evaluations + sol.evaluations, sol.cost, stats, prob, sol.z0, boot,
         bootstrap if boot is not None else 0, checked, extras, dict(prob_c.extras),
-        adequacy)
+        adequacy, flags)

@@ -39,6 +39,7 @@ controller (paired comparison), and independent of how many runs there are. Taps
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -134,8 +135,9 @@ class LabRun:
         """Run ``i`` as a ``pendulab.log/1`` record (:mod:`pendulab.runlog`), rows up to
         and including the sample where it stopped: ``x``, ``alpha`` measured (the
         encoders), ``V`` applied, ``x_dot``, ``alpha_dot`` the estimates the controller
-        saw, and the extra columns ``V_cmd`` and ``true_x ... true_alpha_dot`` (not for a
-        hidden rig, ``unknown:SEED``, unless ``reveal``: a real rig's log has no true
+        saw, and the extra columns ``V_cmd``, ``mark`` (3 at each tap's sample: a simulated tap,
+        exactly there; only with taps) and ``true_x ... true_alpha_dot`` (not for a hidden
+        rig, ``unknown:SEED``, unless ``reveal``: a real rig's log has no true
         state). Metadata: the loop rate, the mounting, the encoder resolutions (where not
         0: exact) and notes naming the experiment, preset, controller, run and seed."""
         k = self.rows(i)
@@ -149,6 +151,15 @@ class LabRun:
         meta["notes"] = (f"{what}; preset {cfg.name}, controller {self.name}, run {i + 1} "
                          f"of {pr.runs}, seed {pr.seed}")
         extra = {"V_cmd": self.V_cmd[i, :k]}
+        if pr.taps:
+            # mark 3, a simulated tap at exactly this sample (the rig's 1 is an announced
+            # one, the operator's push comes later): identify restarts its segments here
+            mark = np.zeros(k)
+            for tap in pr.taps:
+                j = min(math.ceil(tap.time / cfg.period - 1e-9), cfg.n_samples - 1)
+                if j < k:
+                    mark[j] = 3.0
+            extra["mark"] = mark
         if self.V_policy is not None:
             extra["V_policy"] = self.V_policy[i, :k]
         if reveal or not cfg.hidden:

@@ -58,9 +58,10 @@ __all__ = [
 
 #: Columns of a run CSV (a ``pendulab.log/1`` file), in order (SI units; angles in rad;
 #: volts): measured positions, applied voltage, estimated velocities, the controller's
-#: output before the delay, the true state.
+#: output before the delay, the true state, and (in runs with taps only) the mark of each
+#: tap's sample.
 RUN_COLUMNS: tuple[str, ...] = ("t", "x", "alpha", "V", "x_dot", "alpha_dot",
-                                *(c for c in EXTRA_COLUMNS if c == "V_cmd" or
+                                *(c for c in EXTRA_COLUMNS if c in ("V_cmd", "mark") or
                                   c.startswith("true_")))
 
 

@@ -19,8 +19,13 @@ The modules:
 
 - :mod:`~pendulab.study.report.values`: a claim, its values with their sources, number
   formats;
-- :mod:`~pendulab.study.report.claims`: one function per claim of the paper;
-- :mod:`~pendulab.study.report.render`: the markdown, one function per section, and HTML;
+- :mod:`~pendulab.study.report.paper`: what the paper says, claim by claim;
+- :mod:`~pendulab.study.report.claims`: one function per claim of the paper, each verdict
+  computed from the numbers it summarises (tests/test_claims.py changes them);
+- :mod:`~pendulab.study.report.anomalies`: where two analyses of one controller disagree,
+  with the likely reason (the ``Anomalies`` section);
+- :mod:`~pendulab.study.report.render`: the markdown, one function per section;
+- :mod:`~pendulab.study.report.htmlpage`: the same as one self-contained HTML file;
 - :mod:`~pendulab.study.report.plant`: the plant the study ran on (the ``Plant``
   section) and what another plant than the paper's table means for each claim;
 - :mod:`~pendulab.study.report.errata`: the printed vs. corrected lab model figure;

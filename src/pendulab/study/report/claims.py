@@ -13,19 +13,22 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from pendulab.study.report.paper import PAPER
 from pendulab.study.report.plant import on_paper_plant, qualify
 from pendulab.study.report.values import (
     DIFFERS,
     NOT_REPRODUCED,
     REPRODUCED,
     Claim,
+    count,
     dist,
     fixed,
     num,
+    seeds_word,
 )
 
 __all__ = [
-    "CLAIMS", "PAPER", "claim_complex_step", "claim_dgsm_ranking", "claim_lab_protocol",
+    "CLAIMS", "claim_complex_step", "claim_dgsm_ranking", "claim_lab_protocol",
     "claim_lti_on_lab", "claim_mismatch", "claim_roa", "claim_training", "claim_transfer",
     "claim_uncontrolled_sensitivity", "claims",
 ]
@@ -34,72 +37,61 @@ Results = Mapping[str, Any]
 EV = "evaluate:summary"
 LAB = "lab:summary"
 
-#: What the paper says: claim id -> (title, statement).
-PAPER: dict[str, tuple[str, str]] = {
-    "training": (
-        "Both controllers stabilise their training model",
-        "REINFORCE converges on both the LTI and the lab model; each controller balances "
-        "the model it was trained on."),
-    "lti_on_lab": (
-        "The LTI-trained controller fails on the lab model",
-        "Simulated on the lab model, the LTI-trained controller drives the cart past 0.2 m "
-        "(section 3.2 figures), while it balances the LTI model."),
-    "lab_protocol": (
-        "Lab experiments: LTI fails 3 of 5, lab-trained 5 of 5",
-        "On the rig, the LTI-trained controller fails in 3 of 5 balancing runs and "
-        "chatters in the other 2; the lab-trained one balances in all 5 and rejects taps "
-        "of up to about 14 deg."),
-    "uncontrolled_sensitivity": (
-        "Uncontrolled sensitivity is led by l_p and g",
-        "Without control the trajectories are most sensitive to the pendulum length and "
-        "gravity (section 4.2)."),
-    "complex_step": (
-        "Complex step agrees with AD and is faster than JAX",
-        "The complex-step and JAX sensitivities agree (relative error < 1e-5) for smooth "
-        "systems; the complex step is up to 5x faster than JAX; it fails for ReLU "
-        "controllers (the K_t figure)."),
-    "dgsm_ranking": (
-        "DGSM rankings of the closed loops (Table sensitivity_rankings)",
-        "The rankings differ between the LTI- and lab-trained controllers; B_c ranks 5th "
-        "with the LTI-trained controller and 9th with the lab-trained one; K_m ranks 2nd "
-        "and 5th."),
-    "mismatch": (
-        "B_c and K_m explain the LTI-trained controller's failure",
-        "From the DGSM ranking, the paper suggests that the cart damping B_c (and K_m) "
-        "explain why the LTI-trained controller failed on the rig while the lab-trained "
-        "one did not (section 4.2)."),
-    "transfer": (
-        "A trained controller rejects 14 deg taps; robust, symmetric training as the remedy",
-        "On the rig the lab-trained controller rejects taps of up to about 14 deg, "
-        "recovering faster from counter-clockwise than from clockwise ones (section 3.3); "
-        "the conclusion names distributionally robust training and symmetry-aware "
-        "networks for controllers that transfer."),
-    "roa": (
-        "Region of attraction: 33 % / 20 % / 57 % for (a) / (b) / (c)",
-        "With adaptive sampling (80,979 samples) the stable fractions are 33 % (LTI-trained "
-        "on LTI), 20 % (LTI-trained on lab) and 57 % (lab-trained on lab): c > a > b."),
-}
-
-
 def _new(cid: str) -> Claim:
     """The claim ``cid`` with the paper's title and statement, nothing measured yet."""
     return Claim(cid, *PAPER[cid])
 
 
+def _own_model_success(c: Claim, results: Results, model: str) -> dict[str, tuple[int, int]]:
+    """Seed -> (successes, starts) of that seed's ``model``-trained controller on
+    ``model`` (the evaluation's rows ``"{model}-seed{s}@{model}"``), each recorded."""
+    out = {}
+    for key in results["evaluate"]["rows"]:
+        ctrl, _, on = key.partition("@")
+        if on == model and ctrl.startswith(f"{model}-seed"):
+            seed = ctrl.removeprefix(f"{model}-seed")
+            out[seed] = tuple(c.read(results, {
+                f"{model}_seed{seed}_{f}": f"evaluate:rows.{key}.{f}"
+                for f in ("successes", "n")}))
+    return out
+
+
 def claim_training(results: Results) -> Claim:
+    """Every seed counted: converged or not, and its controller's successes from the
+    evaluation's starts on its own model (a median over seeds would hide a failed seed)."""
     c = _new("training")
-    lti, lab, conv_lti, conv_lab = c.read(results, {
-        "lti_on_lti": f"{EV}.lti@lti.success_rate",
-        "lab_on_lab": f"{EV}.lab@lab.success_rate",
-        "converged_lti": "train:models.lti.converged",
-        "converged_lab": "train:models.lab.converged",
-    })
-    c.measured = (f"converged seeds: LTI {dist(conv_lti)}, lab {dist(conv_lab)}; "
-                  f"balanced for the whole episode from the training box: LTI-trained on "
-                  f"LTI {dist(lti)}, lab-trained on lab {dist(lab)}.")
-    c.judge((lti.get("median") or 0) >= 0.95 and (lab.get("median") or 0) >= 0.95,
-            "both medians >= 95 % success on their own model",
-            "a median success rate on the training model is below 95 %")
+    seeds_lti, seeds_lab = c.read(results, {"seeds_lti": "train:models.lti.seeds",
+                                            "seeds_lab": "train:models.lab.seeds"})
+    own = {m: _own_model_success(c, results, m) for m in ("lti", "lab")}
+    conv = {m: [str(r["seed"]) for r in rows if r["converged"]]
+            for m, rows in (("lti", seeds_lti), ("lab", seeds_lab))}
+    n_seeds = {"lti": len(seeds_lti), "lab": len(seeds_lab)}
+    good = {m: sorted((s for s, (k, n) in own[m].items() if n and k / n >= 0.95), key=int)
+            for m in own}
+
+    def pooled(m: str) -> str:
+        k, n = (sum(v[i] for v in own[m].values()) for i in (0, 1))
+        return count(k, n)
+
+    c.measured = (f"converged: LTI {len(conv['lti'])}/{n_seeds['lti']} seeds, lab "
+                  f"{len(conv['lab'])}/{n_seeds['lab']}; balanced for the whole episode "
+                  f"from the evaluation's starts in the training box, pooled over seeds: "
+                  f"LTI-trained on LTI {pooled('lti')}, lab-trained on lab {pooled('lab')}; "
+                  f"seeds with at least 95 % success on their own model: LTI-trained "
+                  f"{len(good['lti'])}/{len(own['lti'])}, lab-trained "
+                  f"{len(good['lab'])}/{len(own['lab'])}.")
+    bad = {m: sorted(set(own[m]) - set(good[m]), key=int) for m in own}
+    n_bad = len(bad["lti"]) + len(bad["lab"])
+    total = len(own["lti"]) + len(own["lab"])
+    if total and not n_bad:
+        c.verdict, c.reason = REPRODUCED, ("every seed's controller balances at least 95 % "
+                                           "of the starts on its own model")
+    else:
+        which = "; ".join(f"{name} {seeds_word(bad[m])}" for m, name in
+                          (("lti", "LTI-trained"), ("lab", "lab-trained")) if bad[m])
+        c.verdict = DIFFERS if 2 * n_bad <= total else NOT_REPRODUCED
+        c.reason = (f"below 95 % success on its own model: {which}" if total
+                    else "no evaluation rows")
     return c
 
 
@@ -130,21 +122,50 @@ def claim_lti_on_lab(results: Results) -> Claim:
     return c
 
 
-def _lab_verdict(c: Claim, runs: int, med: Mapping[str, float | None]) -> None:
-    """Balancing and tapped runs survived (medians over seeds) -> the lab claim's verdict."""
-    if None in med.values():
+def _lab_counts(c: Claim, results: Results, protocol: str, name: str,
+                ) -> tuple[int, int, list[str]]:
+    """Runs survived and run, pooled over seeds, and the seeds that survived every run, of
+    controller ``name`` in ``protocol`` (``balance`` or ``taps``); each count recorded."""
+    k = n = 0
+    every = []
+    for seed in results["lab"]["per_seed"]:
+        src = f"lab:per_seed.{seed}.{protocol}.{name}"
+        survived, runs = c.read(results, {f"{protocol}_{name}_seed{seed}_{f}": f"{src}.{f}"
+                                          for f in ("survived", "runs")})
+        k, n = k + survived, n + runs
+        if survived == runs:
+            every.append(seed)
+    return k, n, every
+
+
+def _lab_verdict(c: Claim, counts: Mapping[str, tuple[int, int, list[str]]]) -> None:
+    """The lab claim's verdict from the pooled counts (``bl``/``bb``: balancing, LTI- and
+    lab-trained; ``tl``/``tb``: with taps), each sentence true of every run."""
+    (bl, nl, _), (bb, nb, _), (tl, ntl, _), (tb, ntb, _) = (
+        counts[k] for k in ("bl", "bb", "tl", "tb"))
+    if not (nl and nb):
         c.verdict, c.reason = NOT_REPRODUCED, "no virtual lab runs"
-    elif med["bb"] >= runs and med["tb"] >= runs and med["bl"] < runs:
-        c.verdict, c.reason = REPRODUCED, ("the LTI-trained controller fails balancing runs, "
-                                          "the lab-trained one survives them and the taps")
-    elif med["bb"] >= runs and med["bl"] >= runs:
+        return
+
+    def taps(k: int, n: int) -> str:
+        return ("every tapped run" if k == n else "no tapped run" if k == 0
+                else f"{k} of {n} tapped runs")
+
+    after = (f"after the taps the LTI-trained controller survives {taps(tl, ntl)}, the "
+             f"lab-trained one {taps(tb, ntb)}")
+    if bb == nb and tb == ntb and bl < nl:
+        c.verdict, c.reason = REPRODUCED, (
+            f"the LTI-trained controller fails {nl - bl} of {nl} balancing runs; the "
+            f"lab-trained one survives every balancing and tapped run")
+    elif bb == nb and bl == nl:
         c.verdict, c.reason = NOT_REPRODUCED, (
-            "both controllers balance every run in the virtual lab"
-            + ("; both are stopped by the watchdog after the taps"
-               if med["tb"] < runs and med["tl"] < runs else "")
-            + ": the virtual lab's imperfections do not break the LTI-trained controller")
+            "both controllers balance every run in the virtual lab: its imperfections do "
+            f"not break the LTI-trained controller; {after}")
     else:
-        c.verdict, c.reason = DIFFERS, "see the per-seed table in the Virtual lab section"
+        fails = "; ".join(f"the {who} controller fails {n - k} of {n} balancing runs"
+                          for who, k, n in (("LTI-trained", bl, nl), ("lab-trained", bb, nb))
+                          if k < n)
+        c.verdict, c.reason = DIFFERS, f"{fails}; {after} (per seed: Virtual lab section)"
 
 
 def _tap_text(facts: Mapping[str, Any]) -> str:
@@ -159,13 +180,11 @@ def _tap_text(facts: Mapping[str, Any]) -> str:
 
 
 def claim_lab_protocol(results: Results) -> Claim:
+    """Runs counted, pooled over seeds, with the seeds that survived every run; the
+    verdict's sentences hold for every run (:func:`_lab_verdict`)."""
     c = _new("lab_protocol")
-    runs, b_lti, b_lab, t_lti, t_lab, tv_lti, tv_lab, taps = c.read(results, {
+    runs, tv_lti, tv_lab, taps = c.read(results, {
         "runs": "lab:runs",
-        "lti_balance": f"{LAB}.balance.LTI-trained.survived",
-        "lab_balance": f"{LAB}.balance.lab-trained.survived",
-        "lti_taps": f"{LAB}.taps.LTI-trained.survived",
-        "lab_taps": f"{LAB}.taps.lab-trained.survived",
         "lti_chatter": f"{LAB}.balance.LTI-trained.chatter_tv_per_s",
         "lab_chatter": f"{LAB}.balance.lab-trained.chatter_tv_per_s",
         "taps": "lab:taps",
@@ -178,12 +197,21 @@ def claim_lab_protocol(results: Results) -> Claim:
         "lab_rms_x": f"{LAB}.balance.lab-trained.rms_x",
         "watchdog_x": "lab:watchdog_x",
     })
+    counts = {key: _lab_counts(c, results, proto, name) for key, proto, name in (
+        ("bl", "balance", "LTI-trained"), ("bb", "balance", "lab-trained"),
+        ("tl", "taps", "LTI-trained"), ("tb", "taps", "lab-trained"))}
+    n_seeds = len(results["lab"]["per_seed"])
+
+    def runs_of(key: str) -> str:
+        k, n, every = counts[key]
+        return f"{count(k, n)}, every run in {len(every)}/{n_seeds} seeds"
+
     volts, deg, cm = fixed(0, " V/s"), fixed(1, " deg"), lambda v: f"{100 * v:.1f} cm"
-    c.measured = (f"virtual lab ({results['lab']['preset']} preset), runs survived out of "
-                  f"{runs}: balancing, LTI-trained {dist(b_lti, num)}, lab-trained "
-                  f"{dist(b_lab, num)}; with taps {taps}, LTI-trained "
-                  f"{dist(t_lti, num)}, lab-trained {dist(t_lab, num)}. Voltage total "
-                  f"variation while balancing (chattering): LTI-trained "
+    c.measured = (f"virtual lab ({results['lab']['preset']} preset), {runs} runs per seed "
+                  f"and controller, runs survived pooled over {n_seeds} seeds: balancing, "
+                  f"LTI-trained {runs_of('bl')}, lab-trained {runs_of('bb')}; with taps "
+                  f"{taps}, LTI-trained {runs_of('tl')}, lab-trained {runs_of('tb')}. "
+                  f"Voltage total variation while balancing (chattering): LTI-trained "
                   f"{dist(tv_lti, volts)}, lab-trained {dist(tv_lab, volts)}. "
                   f"The taps: {_tap_text(facts)}; the pendulum's peak deflection after a "
                   f"tap, LTI-trained {dist(peak_lti, deg)}, lab-trained "
@@ -191,8 +219,7 @@ def claim_lab_protocol(results: Results) -> Claim:
                   f"distance from the centre: LTI-trained {dist(x_lti, cm)}, lab-trained "
                   f"{dist(x_lab, cm)}), closer to the {100 * limit:.0f} cm watchdog before "
                   f"any tap: the paper's reward never penalises the cart position.")
-    _lab_verdict(c, runs, {k: d.get("median") for k, d in (
-        ("bl", b_lti), ("bb", b_lab), ("tl", t_lti), ("tb", t_lab))})
+    _lab_verdict(c, counts)
     return c
 
 
@@ -381,7 +408,8 @@ def claim_transfer(results: Results) -> Claim:
         v = per[recipe][metric]["iqm"]
         return "none" if v is None else f"{v:.3g}{unit}"
 
-    parts = [f"{name} {n_of(name)} (largest tap {iqm(name, 'energy_largest_tap_deg', ' deg')}, "
+    parts = [f"{name} {n_of(name)} (largest survivable tap at least "
+             f"{iqm(name, 'energy_largest_tap_deg', ' deg')}, "
              f"recovery ccw {iqm(name, 'energy_recovery_ccw_s', ' s')} / cw "
              f"{iqm(name, 'energy_recovery_cw_s', ' s')})" for name in per]
     bnd = (f"; no controller survives a push above {bound['bound_energy_deg']:.3g} deg, nor "
@@ -389,7 +417,9 @@ def claim_transfer(results: Results) -> Claim:
            "(the tap bound)" if bound.get("available") and bound.get("bound_energy_deg")
            else "")
     c.measured = ("controllers surviving every run of the +/-14 deg protocol (energy "
-                  "calibration, quanser-ip02): " + "; ".join(parts) + bnd + ".")
+                  "calibration, quanser-ip02; survival judged by the virtual lab's watchdog, "
+                  "the largest tap an IQM over seeds of each search's lower end): "
+                  + "; ".join(parts) + bnd + ".")
     frac = {r: per[r]["survived_all_energy"] / max(per[r]["units"], 1) for r in per}
     robust, paper = frac.get("robust"), frac.get("paper")
     if robust is None:

@@ -3,9 +3,8 @@ rendering of it (figures embedded as data URIs)."""
 
 from __future__ import annotations
 
-import base64
-import html
 import json
+import math
 import re
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -13,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from pendulab.params import NAMES
+from pendulab.study.report.anomalies import anomalies
 from pendulab.study.report.plant import (
     OTHER_PLANT,
     describe_plant,
@@ -27,6 +27,7 @@ __all__ = [
     "SECTIONS",
     "figure",
     "markdown",
+    "section_anomalies",
     "section_claims",
     "section_dgsm",
     "section_environment",
@@ -42,12 +43,12 @@ __all__ = [
     "section_transfer",
     "slug",
     "table",
-    "to_html",
 ]
 
-SECTIONS = ("Environment", "Plant", "Claims", "Training", "Cross-evaluation", "Local sensitivity",
-            "Global sensitivity (DGSM)", "Region of attraction", "Virtual lab",
-            "Robustness", "Training that transfers", "Model errata", "Stages")
+SECTIONS = ("Plant", "Claims", "Anomalies", "Training", "Cross-evaluation",
+            "Local sensitivity", "Global sensitivity (DGSM)", "Region of attraction",
+            "Virtual lab", "Robustness", "Training that transfers", "Model errata", "Stages",
+            "Environment")
 #: The paper's stable fractions (adaptive sampling), beside this run's.
 PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
              "lab-trained on lab": "57 %"}
@@ -98,7 +99,7 @@ def section_environment(results: Results, env: Mapping[str, Any]) -> list[str]:
                                                    f"{env['system']}"],
             ["created", env["created"]], ["study settings", f"`{cfg}`"]]
     rows += [[p, v or "not installed"] for p, v in env["packages"].items()]
-    return ["## Environment\n", table(["", ""], rows)]
+    return ["## Environment\n", table(["what", "version or value"], rows)]
 
 
 def section_plant(results: Results) -> list[str]:
@@ -117,6 +118,26 @@ def section_claims(cl: Sequence[Claim]) -> list[str]:
             table(["claim", "paper", "this run", "verdict"],
                   [[c.title, c.paper, c.measured, f"**{c.verdict}**: {c.reason}"]
                    for c in cl])]
+
+
+def section_anomalies(results: Results) -> list[str]:
+    """Where two analyses of one controller disagree, each with the likely reason
+    (:mod:`pendulab.study.report.anomalies`); said plainly when none do."""
+    found = anomalies(results)
+    head = "## Anomalies\n"
+    if not found:
+        return [head, "No two analyses of the same controller contradict each other "
+                     "(checked for every seed: the cross-evaluation against the region of "
+                     "attraction, the virtual lab and the margins; the virtual lab against "
+                     "the margins).\n"]
+    return [
+        head,
+        f"{len(found)} disagreement{'s' if len(found) > 1 else ''} between analyses of the "
+        "same controller. Read that controller's numbers in the sections below with "
+        "these in mind.\n",
+        table(["seed", "controller", "analyses", "what they say", "likely reason"],
+              [[a.seed, a.controller, a.analyses, a.disagreement, a.likely]
+               for a in found])]
 
 
 def section_training(results: Results) -> list[str]:
@@ -283,19 +304,41 @@ def section_lab(results: Results) -> list[str]:
     return md
 
 
+def _missing_margins(per_seed: Mapping[str, Any], name: str) -> dict[str, str]:
+    """Margin field -> why some seeds have no value for controller ``name``: an unstable
+    sampled loop (no margin is defined) or no crossing (that margin is infinite)."""
+    why: dict[str, list[str]] = {}
+    for seed, entry in per_seed.items():
+        m = entry.get(name) or {}
+        for f, v in m.items():
+            if f in ("stable", "variant") or v is not None:
+                continue
+            unstable = m.get("stable") is False
+            why.setdefault(f, []).append(
+                f"seed {seed}, {'loop unstable at upright' if unstable else 'infinite'}")
+    return {f: "; ".join(w) for f, w in why.items()}
+
+
 def section_robustness(results: Results) -> list[str]:
     rb = results["robustness"]
     ms, at = rb["margins"], rb["atlas"]
     variant = next(iter(ms["per_seed"].values()))["variant"]
     rows = []
     for name, fields in ms["summary"].items():
-        rows.append([name, dist(fields["k_low"], fixed(3)).replace(" over ", " / "),
-                     dist(fields["k_high"], fixed(2)).replace(" over ", " / "),
-                     dist(fields["pm_deg"], fixed(1)).replace(" over ", " / "),
-                     dist(fields["delay_s"], lambda v: f"{1e3 * v:.1f} ms"
-                          ).replace(" over ", " / "),
-                     dist(fields["disk_alpha"], fixed(2)).replace(" over ", " / ")])
-    ranks = [[n, *(num(at["rank"][c][n], "g") for c in at["rank"])] for n in NAMES]
+        why = _missing_margins(ms["per_seed"], name)
+        cells = [dist(fields[f], fmt, why.get(f, "")).replace(" over ", " / ")
+                 for f, fmt in (("k_low", fixed(3)), ("k_high", fixed(2)),
+                                ("pm_deg", fixed(1)),
+                                ("delay_s", lambda v: f"{1e3 * v:.1f} ms"),
+                                ("disk_alpha", fixed(2)))]
+        rows.append([name, *cells])
+    # the tornado's order: the smaller breaking factor over the controllers first
+    def fragility(n: str) -> tuple[float, str]:
+        f = [at["factor"][c][n] for c in at["factor"]]
+        return min((v for v in f if v is not None), default=math.inf), n
+
+    ranks = [[n, *(num(at["rank"][c][n], "g") for c in at["rank"])]
+             for n in sorted(NAMES, key=fragility)]
     return [
         "## Robustness\n",
         f"Linear margins of the closed loop at upright, broken at the plant input, on the "
@@ -303,9 +346,12 @@ def section_robustness(results: Results) -> list[str]:
         "[range] over seeds.\n",
         table(["controller", "lower gain margin", "upper gain margin", "phase margin [deg]",
                "delay margin", "disk margin"], rows),
-        f"Mismatch atlas, seed {at['seed']}, {at['runs']} starts per point: the rank of "
-        "each parameter by how small a change (as a multiple of its plausible "
-        "uncertainty) breaks the controller, 1 = most fragile.\n",
+        f"Mismatch atlas, seed {at['seed']}, {at['runs']} starts per point, judged by the "
+        "paper's success criterion (|x| <= 0.2 m, |alpha| <= 0.2 rad for 20 s; a point "
+        "breaks below half its runs): the rank of each parameter by how small a change "
+        "(as a multiple of its plausible uncertainty) breaks the controller, 1 = most "
+        "fragile; rows in the tornado's order (the smaller factor over the controllers "
+        "first, parameters no change breaks last).\n",
         table(["parameter", *at["rank"]], ranks),
         figure(at["figure"], f"Seed {at['seed']}: the mismatch atlas (margin factor per "
                              "parameter direction; red lines: the plausible size)"),
@@ -348,7 +394,11 @@ def section_transfer(results: Results) -> list[str]:
         f"{', '.join(map(str, tr['seeds']))}; {'quick' if tr['quick'] else 'full'} "
         "settings of `pendulab compare`, docs/compare.md and docs/training.md), each "
         "controller through the virtual lab's quanser-ip02 protocol with +/-14 deg taps. "
-        "Cells: interquartile mean over seeds [95 % stratified-bootstrap interval].\n"
+        "Cells: interquartile mean over seeds [95 % stratified-bootstrap interval]. "
+        "Survival is judged by the virtual lab's watchdog, every run; a largest tap is "
+        "the largest size at which every run of the protocol, its taps set to that size, "
+        "survives, and is a lower bound (the search's last survivor; the first failing "
+        "size is in the comparison's report).\n"
         + stage_plant_note(results, "transfer"),
         table(["recipe", "seeds surviving every run (energy)", "runs survived (energy)",
                "recovery ccw [s]", "recovery cw [s]", "largest tap, energy [deg]",
@@ -414,75 +464,13 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
         md.append(f"**This study's plant is not the paper's:** {describe_plant(results)} "
                   "(see [Plant](#plant)).\n")
     md += contents()
-    md += section_environment(results, env)
     md += section_plant(results)
     md += section_claims(cl)
+    md += section_anomalies(results)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
                     section_roa, section_lab, section_robustness, section_transfer):
         md += section(results)
     md += section_errata(errata)
     md += section_stages(results)
+    md += section_environment(results, env)
     return "\n".join(md)
-
-
-# -- HTML ------------------------------------------------------------------------------
-def _inline(s: str) -> str:
-    s = html.escape(s)
-    s = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", s)
-    s = re.sub(r"`(.+?)`", r"<code>\1</code>", s)
-    s = re.sub(r"\[([^\]]+)\]\((#[\w-]+)\)", r'<a href="\2">\1</a>', s)
-    return re.sub(r"\*(.+?)\*", r"<i>\1</i>", s)
-
-
-def _html_table(rows: list[list[str]]) -> str:
-    head, rest = rows[0], rows[2:]  # rows[1] is the |---| line
-    t = ["<table><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head) + "</tr>"]
-    t += ["<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in rest]
-    return "".join(t) + "</table>"
-
-
-def _html_figure(line: str, run_dir: Path) -> str | None:
-    m = re.match(r"!\[(.*)\]\((.*)\)", line)
-    if not m:
-        return None
-    p = run_dir / m.group(2)
-    mime = "image/gif" if p.suffix == ".gif" else "image/png"
-    data = base64.b64encode(p.read_bytes()).decode()
-    return f'<figure><img alt="{html.escape(m.group(1))}" src="data:{mime};base64,{data}"></figure>'
-
-
-_STYLE = ("body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;"
-          "padding:0 1em;color:#222}table{border-collapse:collapse;margin:1em 0}"
-          "td,th{border:1px solid #ccc;padding:4px 8px;vertical-align:top;font-size:14px}"
-          "th{background:#f2f4f7}img{max-width:100%}figure{margin:1em 0}"
-          "code{background:#f4f4f4;padding:0 3px}")
-
-
-def to_html(md: str, run_dir: Path) -> str:
-    """A small markdown-to-HTML rendering (headings, tables, figures, paragraphs) with
-    every figure embedded, so the file stands alone."""
-    body, lines, i = [], md.splitlines(), 0
-    while i < len(lines):
-        line = lines[i]
-        if line.startswith("#"):
-            level = len(line) - len(line.lstrip("#"))
-            title = line[level:].strip()
-            body.append(f'<h{level} id="{slug(title)}">{_inline(title)}</h{level}>')
-        elif line.startswith("!["):
-            fig = _html_figure(line, run_dir)
-            if fig:
-                body.append(fig)
-        elif line.startswith("|"):
-            rows = []
-            while i < len(lines) and lines[i].startswith("|"):
-                cells = re.split(r"(?<!\\)\|", lines[i].strip()[1:-1])
-                rows.append([c.strip().replace("\\|", "|") for c in cells])
-                i += 1
-            body.append(_html_table(rows))
-            continue
-        elif line.strip():
-            body.append(f"<p>{_inline(line)}</p>")
-        i += 1
-    return ("<!doctype html><html><head><meta charset='utf-8'><title>pendulab report"
-            f"</title><style>{_STYLE}</style></head><body>" + "\n".join(body) +
-            "</body></html>\n")

@@ -3,13 +3,15 @@ the number formats the claims and the tables share."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from pendulab.stats import clopper_pearson
+
 __all__ = [
-    "DIFFERS", "NOT_COMPARABLE", "NOT_REPRODUCED", "REPRODUCED", "Claim", "dist", "fixed",
-    "lookup", "num", "pct",
+    "DIFFERS", "NOT_COMPARABLE", "NOT_REPRODUCED", "REPRODUCED", "Claim", "count", "dist",
+    "fixed", "lookup", "num", "pct", "seeds_word",
 ]
 
 REPRODUCED, NOT_REPRODUCED, DIFFERS = "reproduced", "not reproduced", "differs"
@@ -82,15 +84,46 @@ def fixed(digits: int, suffix: str = "") -> Callable[[float], str]:
     return lambda v: f"{v:.{digits}f}{suffix}"
 
 
-def dist(d: Mapping[str, Any], fmt: Callable[[Any], str] = pct) -> str:
-    """``median [low, high] over n seeds`` of a statistic over seeds.
+def count(k: int, n: int) -> str:
+    """A count as a count: ``k/n``, with the 95 % Clopper-Pearson interval on the rate
+    when there is more than one trial (a median of counts over seeds would read "1 [0.05,
+    1.95] runs").
+
+    >>> count(3, 5), count(0, 1), count(0, 0)
+    ('3/5 (95 % CI 15–95 %)', '0/1', '0/0')
+    """
+    if n <= 1:
+        return f"{k}/{n}"
+    low, high = clopper_pearson(k, n)
+    return f"{k}/{n} (95 % CI {100 * low:.0f}–{100 * high:.0f} %)"
+
+
+def seeds_word(seeds: Sequence[Any]) -> str:
+    """``seed 2`` or ``seeds 2, 5``; ``no seed`` for none.
+
+    >>> seeds_word([]), seeds_word(["2"]), seeds_word([2, 5])
+    ('no seed', 'seed 2', 'seeds 2, 5')
+    """
+    if not seeds:
+        return "no seed"
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
+
+
+def dist(d: Mapping[str, Any], fmt: Callable[[Any], str] = pct, why_missing: str = "") -> str:
+    """``median [low, high] over n seeds`` of a statistic over seeds; seeds without a
+    value are said in place, with ``why_missing`` when given.
 
     >>> dist({"median": 0.5, "low": 0.25, "high": 0.75, "n": 4})
     '50.0 % [25.0 %, 75.0 %] over 4 seeds'
+    >>> dist({"median": 0.5, "low": 0.5, "high": 0.5, "n": 1, "missing": 1}, why_missing="unstable")
+    '50.0 % (1 seed; 1 more without a value: unstable)'
     """
+    missing = (d or {}).get("missing") or 0
+    gap = (f"{missing} more without a value" + (f": {why_missing}" if why_missing else "")
+           if missing else "")
     if not d or d.get("median") is None:
-        return "n/a"
+        return f"n/a ({gap})" if gap else "n/a"
     if d["n"] == 1:
-        return f"{fmt(d['median'])} (1 seed)"
+        return f"{fmt(d['median'])} (1 seed{'; ' + gap if gap else ''})"
     return (f"{fmt(d['median'])} [{fmt(d['low'])}, {fmt(d['high'])}] over {d['n']} "
-            "seeds")
+            "seeds" + (f" ({gap})" if gap else ""))

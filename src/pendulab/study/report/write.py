@@ -16,8 +16,9 @@ from pendulab._internal.io import atomic_write_text
 from pendulab._internal.version import VERSION
 from pendulab.study.report.claims import claims
 from pendulab.study.report.errata import errata_comparison
+from pendulab.study.report.htmlpage import to_html
 from pendulab.study.report.plant import plant_of
-from pendulab.study.report.render import SECTIONS, markdown, to_html
+from pendulab.study.report.render import SECTIONS, markdown
 
 __all__ = ["PACKAGES", "REPORT_FILES", "environment", "git_commit", "write_report"]
 

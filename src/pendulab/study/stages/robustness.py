@@ -60,8 +60,10 @@ def _margins(ctx: StageContext, seeds: list[int], cfg: VC.LabConfig) -> dict[str
                                   delay=cfg.loop.delay,
                                   velocity_filter=cfg.sensors.velocity == "filter")
         rig = [r for r in rows if r.margins.variant not in ("continuous", "discrete")]
+        # "stable" tells a missing margin (none exists: inf) from an unstable loop (nan)
         per_seed[str(seed)] = {r.name: {f: finite_or_none(getattr(r.margins, f))
-                                        for f in MARGIN_FIELDS} for r in rig}
+                                        for f in MARGIN_FIELDS} | {"stable": r.margins.stable}
+                               for r in rig}
         per_seed[str(seed)]["variant"] = rig[0].margins.variant
     summary = {name: {f: over_seeds([per_seed[str(s)][name][f] for s in seeds])
                       for f in MARGIN_FIELDS} for name in TRAINED}
