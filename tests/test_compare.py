@@ -436,3 +436,62 @@ def test_a_filtered_controllers_margins_are_its_own():
     f = loop_safety_filter(pol, None, 0.002, 0.3, 0.349)
     assert margins_summary(f, "f", "quanser-ip02") == margins_summary(pol, "p",
                                                                       "quanser-ip02")
+
+
+# -- policy files judged as they are (issue 27) -------------------------------------------
+def _stub_judge(monkeypatch, seen):
+    def fake(policy, name, settings, eval_models, *, params=None):
+        seen.append(name)
+        out = failed_judgement(eval_models)
+        out.update(notes=[], eval_lab=0.5 if name == "mine" else 1.0)
+        return out
+
+    monkeypatch.setattr(run_module, "judge", fake)
+
+
+def test_a_policy_file_is_judged_beside_the_recipes_and_once(monkeypatch, tmp_path):
+    seen: list[str] = []
+    _stub_judge(monkeypatch, seen)
+    pol = tmp_path / "mine.json"
+    lqr.design("lab", Params(B_c=4.2)).save(pol)
+    cfg = CompareConfig(recipes=("lqr",), policies=(("mine", str(pol)),),
+                        judge=JudgeSettings(tap_bound=False))
+    res = compare(cfg, tmp_path / "cmp")
+    assert [u["unit"] for u in res.units] == ["lqr/lab", "mine"] and seen == ["lqr/lab", "mine"]
+    assert res.aggregate["recipes"] == ["lqr", "mine"]
+    assert res.aggregate["table"]["mine"]["eval_lab"]["all"]["iqm"] == 0.5
+    report = (tmp_path / "cmp" / "report.md").read_text()
+    assert f"Policy files judged as they are: mine (`{pol.resolve()}`)" in report
+    assert "| mine |" in report
+    compare(cfg, tmp_path / "cmp")                       # resumed: nothing judged again
+    assert seen == ["lqr/lab", "mine"]
+    lqr.design("lab").save(pol)                          # another controller in the file
+    compare(cfg, tmp_path / "cmp")
+    assert seen == ["lqr/lab", "mine", "mine"]
+
+
+@pytest.mark.parametrize(("spec", "message"), [
+    ("mine", "--policy 'mine': expected NAME=FILE"),
+    ("lqr=POL", "compare: --policy lqr: the name is a recipe"),
+    ("a b=POL", "compare: --policy = 'a b' is out of range: allowed a name of letters"),
+    ("mine=missing.json", "missing.json"),
+])
+def test_a_bad_policy_option_is_one_line(spec, message, tmp_path, capsys):
+    pol = tmp_path / "p.json"
+    lqr.design("lab").save(pol)
+    code = main(["compare", "--policy", spec.replace("POL", str(pol)), "--out",
+                 str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and message in err, err
+    with pytest.raises(PendulabError, match="given twice"):
+        CompareConfig(policies=(("a", str(pol)), ("a", str(pol)))).resolved()
+
+
+def test_a_policy_trained_on_another_plant_is_named(tmp_path):
+    from pendulab.cli.compare import _policy_files
+
+    pol = tmp_path / "fit.json"
+    p = lqr.design("lab")
+    Policy(p.weights, p.biases, p.activations, metadata={"params": {"B_c": 4.2}}).save(pol)
+    with pytest.warns(UserWarning, match=r"--policy fit: trained on another plant \(B_c=4.2\)"):
+        assert _policy_files([f"fit={pol}"], None) == (("fit", str(pol)),)

@@ -50,6 +50,10 @@ def compare_cmd(
                         ] = False,
     params: ParamsOption = None,
     executor: ExecutorOption = "local",
+    policy: Annotated[list[str] | None, typer.Option(
+        "--policy", help="NAME=FILE, repeatable: a policy file judged as it is, beside "
+                         "the recipes (none trained for it). With --policy and no "
+                         "--recipe, the recipes are lqr alone (the reference).")] = None,
 ) -> None:
     """Train every recipe on every model for every seed, judge each controller on the
     virtual lab's +/-14 deg tap protocol (both calibrations), the cross-evaluation,
@@ -70,10 +74,12 @@ def compare_cmd(
         (0, 1) if quick else tuple(range(8)))
     # only the differences: a file of the paper's values is the paper's comparison
     plant = {} if params is None else changed_params(load_params(params).as_dict())
-    cfg = CompareConfig(recipes=tuple(recipe or ("paper", "ppo", "lqr")),
+    files = _policy_files(policy or [], params)
+    default = ("lqr",) if files else ("paper", "ppo", "lqr")
+    cfg = CompareConfig(recipes=tuple(recipe or default),
                         models=tuple(model or ("lab",)), seeds=chosen, quick=quick,
                         max_episodes=episodes, ppo_timesteps=ppo_timesteps,
-                        params=plant).resolved()
+                        params=plant, policies=files).resolved()
     from pendulab._internal.executor import open_executor, parse_executor
 
     spec = parse_executor(executor)
@@ -88,3 +94,25 @@ def compare_cmd(
                    f"{e['iqm']:.2f}, closed-loop {c['iqm']:.2f}")
     typer.echo(f"wrote {len(result.files)} files into {out} (report.md, results.csv, ...) "
                f"in {result.wall_time_s:.0f} s")
+
+
+def _policy_files(specs: list[str], params: Path | None) -> tuple[tuple[str, str], ...]:
+    """``--policy NAME=FILE`` specs as (name, file) pairs (the names and files are checked
+    by :class:`~pendulab.compare.config.CompareConfig`), each file's recorded plant
+    compared with ``--params`` (a warning where they differ)."""
+    from pendulab.cli.common import check_recorded_plant
+    from pendulab.controllers import Policy
+    from pendulab.errors import PendulabError
+
+    out = []
+    p = None if params is None else load_params(params)
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not (sep and name and path):
+            raise PendulabError(f"--policy {spec!r}: expected NAME=FILE, e.g. "
+                                "mine=train/policy-seed0.json")
+        if Path(path).is_file():
+            check_recorded_plant(f"--policy {name}", Policy.load(path), p)
+        out.append((name, path))
+    return tuple(out)
+

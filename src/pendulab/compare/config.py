@@ -16,6 +16,12 @@ one "seed"). The recipes:
 * ``NAME+filter`` for any of them: the same controllers (trained once) judged behind the
   safety filter of ``--safety-filter`` designed on the nominal plant (docs/mpc.md).
 
+``policies`` are controllers that exist already (``--policy NAME=FILE``: a trained
+policy, a fit's LQR, anyone's export), each judged as a unit named ``NAME`` of its own
+group ``NAME``, beside the recipes and the same way; nothing is trained for them. Their
+paths are part of the settings; their contents are checked per judgement (a changed
+file is judged again).
+
 ``models`` are the models every recipe is trained or designed on (a recipe x model
 grid); the cross-evaluation runs every controller on :attr:`CompareConfig.eval_models`,
 ``lab`` and ``lti`` and any other model given.
@@ -38,8 +44,10 @@ pendulab.errors.PendulabError: compare: --recipe = 'nope' is out of range: allow
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from pendulab._internal.validate import (
@@ -174,6 +182,7 @@ class CompareConfig:
     bootstrap_resamples: int = 2000
     bootstrap_seed: int = 0
     params: dict[str, float] = field(default_factory=dict)  # the plant: table + these
+    policies: tuple[tuple[str, str], ...] = ()   # (name, policy file) judged as they are
 
     @property
     def plant(self) -> Params | None:
@@ -213,9 +222,16 @@ class CompareConfig:
         """The units of every recipe on ``model``, in order."""
         return [unit_name(r, model, s) for r in self.recipes for s in self.seeds_of(r)]
 
+    @property
+    def groups(self) -> tuple[str, ...]:
+        """What the aggregate compares: every recipe, then every policy file's name."""
+        return (*self.recipes, *(name for name, _ in self.policies))
+
     def resolved(self) -> CompareConfig:
         """Validated: one-line errors for a bad recipe, model, seed or setting."""
-        recipes = _distinct("--recipe", self.recipes, recipe_names())
+        policies = _checked_policies(self.policies)
+        recipes = (_distinct("--recipe", self.recipes, recipe_names())
+                   if self.recipes or not policies else ())
         models = _distinct("--model", self.models, MODELS)
         seeds = self.seeds
         if isinstance(seeds, str):
@@ -241,7 +257,7 @@ class CompareConfig:
             self.settings.check()
         return dataclasses.replace(self, recipes=recipes, models=models,
                                    seeds=tuple(int(s) for s in seeds), judge=judge,
-                                   params=_checked_params(self.params))
+                                   params=_checked_params(self.params), policies=policies)
 
     def to_dict(self) -> dict[str, Any]:
         """The settings a run folder records (``compare.json``); a rerun must match.
@@ -255,7 +271,8 @@ class CompareConfig:
                "bootstrap_resamples": self.bootstrap_resamples,
                "bootstrap_seed": self.bootstrap_seed}
         changes = changed_params(self.params)
-        return (out | {"params": changes}) if changes else out
+        out = (out | {"params": changes}) if changes else out
+        return (out | {"policies": {n: p for n, p in self.policies}}) if self.policies else out
 
 
 def _checked_params(values: Any) -> dict[str, float]:
@@ -267,6 +284,33 @@ def _checked_params(values: Any) -> dict[str, float]:
     check_keys(where, values, NAMES)     # a nested [params] table is a mistake here
     Params.from_mapping(values, source=where)
     return changed_params(values)
+
+
+#: A policy file's name in the comparison: letters, digits, ``_ . -``.
+_POLICY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
+def _checked_policies(values: Any) -> tuple[tuple[str, str], ...]:
+    """``(name, path)`` pairs: each name well formed, distinct and not a recipe's, each
+    file a policy that loads (one line naming the ``--policy`` otherwise); the paths
+    absolute, so that a resumed comparison finds them from anywhere."""
+    from pendulab.controllers import Policy
+
+    out: list[tuple[str, str]] = []
+    for item in values or ():
+        if not (isinstance(item, tuple | list) and len(item) == 2):
+            raise out_of_range(_WHERE, "--policy", item, "NAME=FILE")
+        name, path = str(item[0]), Path(item[1])
+        if not _POLICY_NAME.fullmatch(name):
+            raise out_of_range(_WHERE, "--policy", name, "a name of letters, digits, "
+                               "'_', '.' and '-' (at most 64), e.g. mine=fit/lqr.json")
+        if name in recipe_names() or name in (n for n, _ in out):
+            raise PendulabError(f"{_WHERE}: --policy {name}: the name is "
+                                f"{'a recipe' if name in recipe_names() else 'given twice'}"
+                                "; give each policy its own name")
+        Policy.load(path)        # a missing or damaged file: its own one-line error
+        out.append((name, str(path.resolve())))
+    return tuple(out)
 
 
 def _distinct(flag: str, values: Any, allowed: Any) -> tuple[str, ...]:

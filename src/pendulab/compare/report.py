@@ -228,8 +228,12 @@ def markdown(result: CompareResult, figures: Sequence[str]) -> str:
     """``report.md``: settings, the aggregate tables, the probability of improvement,
     the tap bound against the largest taps, every unit, notes."""
     cfg, s = result.config, result.config.settings
+    files = ("Policy files judged as they are: " + ", ".join(
+        f"{n} (`{p}`)" for n, p in cfg.policies) + ". ") if cfg.policies else ""
     lines = ["# Comparison of training recipes", "",
-             f"Recipes {', '.join(cfg.recipes)}; trained on {', '.join(cfg.models)}; seeds "
+             files +
+             f"Recipes {', '.join(cfg.recipes) or 'none'}; trained on "
+             f"{', '.join(cfg.models)}; seeds "
              f"{', '.join(map(str, cfg.seeds))}{' (quick settings)' if cfg.quick else ''}; "
              f"evaluated on {', '.join(cfg.eval_models)} ({s.eval_episodes} starts); "
              f"virtual lab `{s.preset}` with taps `{s.taps}` in both calibrations. "

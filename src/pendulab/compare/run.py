@@ -140,6 +140,20 @@ def _judge_args(t: Trained, cfg: CompareConfig) -> tuple:
     return policy, t.unit, t.note, cfg
 
 
+def _policy_units(cfg: CompareConfig) -> list[Trained]:
+    """A unit per ``--policy NAME=FILE``: judged as it is, its group its own name, its
+    model and convergence the ones the file records (``lab`` and True where it records
+    none)."""
+    out = []
+    for name, path in cfg.policies:
+        meta = Policy.load(path).metadata
+        out.append(Trained(name, name, str(meta.get("model") or "lab"), None, "file",
+                           Path(path), bool(meta.get("converged", True)), None,
+                           meta.get("episodes") if isinstance(meta.get("episodes"), int)
+                           else None, "a policy file, judged as it is"))
+    return out
+
+
 def _judged(out: Path, t: Trained, cfg: CompareConfig, log: Log) -> dict[str, Any]:
     """The unit's judgement: from ``judge/<unit>.json`` when its policy is unchanged."""
     stored = _stored(out, t)
@@ -189,7 +203,7 @@ def aggregate_units(units: list[dict[str, Any]], cfg: CompareConfig) -> dict[str
     recipe over every other, per metric."""
     metrics = metric_names(cfg.eval_models)
     opts = {"resamples": cfg.bootstrap_resamples, "seed": cfg.bootstrap_seed}
-    recipes = [r for r in cfg.recipes if any(u["recipe"] == r for u in units)]
+    recipes = [r for r in cfg.groups if any(u["recipe"] == r for u in units)]
     models = {r: tuple(dict.fromkeys(u["model"] for u in units if u["recipe"] == r))
               for r in recipes}
     strata = {r: {m: {model: [u["metrics"].get(m, math.nan) for u in units
@@ -264,6 +278,11 @@ def compare(cfg: CompareConfig, out_dir: str | Path, *, progress: bool = False,
                 pending += trained
                 if not trained and base_recipe(recipe) not in PRESETS:
                     break          # skipped (no sb3, no module): on every model alike
+        for t in _policy_units(cfg):
+            say(f"{t.unit}: policy file {t.policy}")
+            if executor is None:
+                units.append(_judged(out, t, cfg, say))
+            pending.append(t)
         if executor is not None:
             units = _judged_on(executor, out, pending, cfg, say)
         result = CompareResult(out, cfg, units, aggregate_units(units, cfg), bound,
