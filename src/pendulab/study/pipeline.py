@@ -44,6 +44,7 @@ from pendulab._internal.lock import RunLock
 from pendulab._internal.stagefiles import result_digest, result_intact
 from pendulab._internal.validate import check_choice
 from pendulab.errors import PendulabError
+from pendulab.study.background import Background, enabled
 from pendulab.study.config import FORMAT, PRESETS, StudyConfig
 from pendulab.study.stage import (
     Stage,
@@ -122,6 +123,26 @@ def _reused(stage: Stage, d: Path, key: str) -> dict[str, Any] | None:
     return done
 
 
+def _start(stage: Stage, d: Path, key: str) -> None:
+    """A fresh or resumed stage's folder, marked running under its key."""
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(d / "stage.json", json.dumps(
+        {"key": key, "status": "running", "started": time.time()}) + "\n")
+
+
+def _record(stage: Stage, d: Path, key: str, result: dict[str, Any], wall: float
+            ) -> dict[str, Any]:
+    """The finished stage's result, checked, with its wall time, and its stage.json."""
+    result = json.loads(json.dumps(result, default=json_default))
+    check_finite(result, stage.name)
+    result["wall_s"] = wall
+    atomic_write_text(d / "result.json", json.dumps(result, indent=1) + "\n")
+    atomic_write_text(d / "stage.json", json.dumps(
+        {"key": key, "status": "done", "wall_s": wall, "files": file_digests(d),
+         "result": result_digest(result)}, indent=1) + "\n")
+    return result
+
+
 def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None,
                 redo: tuple[str, ...], progress: bool,
                 log: Callable[[str], None], executor: Any = None
@@ -131,36 +152,53 @@ def _run_locked(run: Path, cfg: StudyConfig, only: Sequence[str] | None,
     names = [s.name for s in STAGES]
     last = max(names.index(n) for n in only) if only else len(STAGES) - 1
     keys = stage_keys(cfg, STAGES[:last + 1])
+    for stage in STAGES[:last + 1]:
+        if stage.name in redo and (run / stage.name).exists():
+            shutil.rmtree(run / stage.name)
+            log(f"{stage.name}: removed its folder to redo it (--redo {stage.name})")
+    # a later stage that reads no other starts now, beside the others (background.py)
+    aside: dict[str, Background] = {}
+    if enabled(executor):
+        for stage in STAGES[1:last + 1]:
+            d = run / stage.name
+            if not stage.needs and _reused(stage, d, keys[stage.name]) is None:
+                _start(stage, d, keys[stage.name])
+                aside[stage.name] = Background(stage, d, run, cfg)
+    try:
+        return _stages(run, cfg, last, keys, progress, log, executor, aside)
+    finally:
+        for bg in aside.values():
+            bg.stop()
+
+
+def _stages(run: Path, cfg: StudyConfig, last: int, keys: dict[str, str], progress: bool,
+            log: Callable[[str], None], executor: Any, aside: dict[str, Background]
+            ) -> dict[str, dict[str, Any]]:
+    """Every stage up to ``last`` in order: reused, collected from the background, or
+    run here."""
     results: dict[str, dict[str, Any]] = {}
     for i, stage in enumerate(STAGES[:last + 1]):
         key = keys[stage.name]
         d = run / stage.name
         head = f"[{i + 1}/{last + 1}] {stage.title}"
-        if stage.name in redo and d.exists():
-            shutil.rmtree(d)
-            log(f"{head}: removed its folder to redo it (--redo {stage.name})")
-        done = _reused(stage, d, key)
-        if done is not None:
-            results[stage.name] = done
-            log(f"{head}: reused (finished earlier, {done.get('wall_s', 0.0):.1f} s)")
-            continue
-        d.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(d / "stage.json", json.dumps(
-            {"key": key, "status": "running", "started": time.time()}) + "\n")
-        log(f"{head} ...")
-        t0 = time.perf_counter()
-        ctx = StageContext(dir=d, run_dir=run, config=cfg, results=results,
-                           progress=progress, log=log, executor=executor)
-        result = stage.run(ctx)
-        wall = time.perf_counter() - t0
-        result = json.loads(json.dumps(result, default=json_default))
-        check_finite(result, stage.name)
-        result["wall_s"] = wall
-        atomic_write_text(d / "result.json", json.dumps(result, indent=1) + "\n")
-        atomic_write_text(d / "stage.json", json.dumps(
-            {"key": key, "status": "done", "wall_s": wall, "files": file_digests(d),
-             "result": result_digest(result)},
-            indent=1) + "\n")
-        results[stage.name] = result
+        if stage.name in aside:
+            log(f"{head} ... (ran beside the stages before it)")
+            result, wall, lines = aside.pop(stage.name).join()
+            for line in lines:
+                log(line)
+        else:
+            done = _reused(stage, d, key)
+            if done is not None:
+                results[stage.name] = done
+                log(f"{head}: reused (finished earlier, {done.get('wall_s', 0.0):.1f} s)")
+                continue
+            _start(stage, d, key)
+            log(f"{head} ...")
+            t0 = time.perf_counter()
+            ctx = StageContext(dir=d, run_dir=run, config=cfg, results=results,
+                               progress=progress, log=log, executor=executor)
+            result = stage.run(ctx)
+            wall = time.perf_counter() - t0
+        results[stage.name] = _record(stage, d, key, result, wall)
         log(f"{head}: done in {wall:.1f} s")
     return results

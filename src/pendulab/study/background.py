@@ -1,0 +1,102 @@
+"""A stage that reads no other stage's result runs beside the others, in a second process.
+
+The study's stages leave much of a second core idle (the quick study measured 122 % CPU
+on two cores, 2026-12-24), and the ``transfer`` stage, a comparison of training recipes
+and the longest stage of the quick study, reads nothing the others write (its
+``needs`` are empty). :class:`Background` starts such a stage at the study's start in a
+spawned process; the pipeline collects it (:meth:`Background.join`) where it would have
+run it, logs its lines there and records it exactly as if it had run in place: the same
+inputs, code and key, so the same result (the test compares it with an executor's run).
+
+Only on a machine with two or more cores and without an executor (there the executor's
+workers hold the parallel work). A failure in the child is raised where the stage would
+have run (a :class:`~pendulab.errors.PendulabError` as its one line); a study that stops
+early (an error in another stage, Ctrl-C) terminates the child, and the stage resumes
+from its folder on the next run as any interrupted stage does. ``PENDULAB_BACKGROUND=0``
+turns it off.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import pickle
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pendulab.errors import PendulabError
+from pendulab.study.stage import Stage, StageContext, json_default
+
+if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
+    from pendulab.study.config import StudyConfig
+
+__all__ = ["Background", "enabled"]
+
+
+def enabled(executor: Any) -> bool:
+    """Whether stages may run in the background here: two cores or more, no executor,
+    and not turned off by ``PENDULAB_BACKGROUND=0``."""
+    return (executor is None and (os.cpu_count() or 1) >= 2
+            and os.environ.get("PENDULAB_BACKGROUND", "1") != "0")
+
+
+def _child(stage: Stage, d: Path, run: Path, cfg: StudyConfig, conn: Any) -> None:
+    """Run ``stage`` (no earlier results: it needs none) and send back ``(status, result
+    or exception, log lines, wall seconds)``."""
+    lines: list[str] = []
+    t0 = time.perf_counter()
+    try:
+        ctx = StageContext(dir=d, run_dir=run, config=cfg, results={}, progress=False,
+                           log=lines.append)
+        result = json.loads(json.dumps(stage.run(ctx), default=json_default))
+        conn.send(("done", result, lines, time.perf_counter() - t0))
+    except BaseException as err:  # every failure, Ctrl-C too, goes to the parent
+        try:
+            pickle.dumps(err)
+        except Exception:
+            err = PendulabError(f"reproduce: stage {stage.name}: {type(err).__name__}: "
+                                f"{err}")
+        conn.send(("error", err, lines, time.perf_counter() - t0))
+    finally:
+        conn.close()
+
+
+class Background:
+    """Stage ``stage`` running in a spawned process into ``d`` (already created); the
+    stage travels by reference (its functions are a module's), its result as JSON."""
+
+    def __init__(self, stage: Stage, d: Path, run: Path, cfg: StudyConfig) -> None:
+        self.stage = stage
+        mp = multiprocessing.get_context("spawn")   # JAX's threads do not survive a fork
+        self._conn, child = mp.Pipe(duplex=False)
+        self._proc = mp.Process(target=_child, args=(stage, d, run, cfg, child),
+                                name=f"pendulab-{stage.name}", daemon=True)
+        self._proc.start()
+        child.close()
+
+    def join(self) -> tuple[dict[str, Any], float, list[str]]:
+        """Wait for the stage: its result, wall time (s) and log lines; its failure is
+        raised here."""
+        try:
+            status, payload, lines, wall = self._conn.recv()
+        except EOFError:
+            self._proc.join()
+            raise PendulabError(
+                f"reproduce: the {self.stage.name} stage's process ended without a result "
+                f"(exit code {self._proc.exitcode}: out of memory, or killed); rerun to "
+                "resume it") from None
+        finally:
+            self._conn.close()
+        self._proc.join()
+        if status == "error":
+            raise payload
+        return payload, wall, lines
+
+    def stop(self) -> None:
+        """Terminate the stage's process if it still runs."""
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(5)
+        self._conn.close()

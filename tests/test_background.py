@@ -1,0 +1,82 @@
+"""A stage that reads no other runs in a second process (pendulab.study.background): its
+result, log lines and wall time come back where the pipeline collects it, its failure is
+raised there as its own one line, a process that dies is named, and a study that stops
+early terminates it."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from pendulab.errors import PendulabError
+from pendulab.study.background import Background, enabled
+from pendulab.study.config import PRESETS
+from pendulab.study.stage import Stage
+
+
+def _inputs(cfg):
+    return {}
+
+
+def _works(ctx):
+    ctx.log("    half way")
+    (ctx.dir / "out.txt").write_text(f"pid {os.getpid()}")
+    return {"seeds": list(ctx.config.seeds), "value": 0.5}
+
+
+def _fails(ctx):
+    ctx.log("    about to fail")
+    raise PendulabError("transfer: --recipe = 'nope' is out of range")
+
+
+def _dies(ctx):
+    os._exit(3)
+
+
+def _sleeps(ctx):
+    time.sleep(60)
+    return {}
+
+
+def _stage(run):
+    return Stage("transfer", "a test stage", run, _inputs)
+
+
+def test_a_stage_in_the_background_gives_its_result_lines_and_time(tmp_path):
+    bg = Background(_stage(_works), tmp_path, tmp_path, PRESETS["smoke"])
+    result, wall, lines = bg.join()
+    assert result == {"seeds": [0, 1], "value": 0.5} and lines == ["    half way"]
+    assert 0 < wall < 60
+    assert (tmp_path / "out.txt").read_text() != f"pid {os.getpid()}"   # another process
+
+
+def test_its_failure_is_raised_where_it_is_collected(tmp_path):
+    bg = Background(_stage(_fails), tmp_path, tmp_path, PRESETS["smoke"])
+    with pytest.raises(PendulabError, match=r"^transfer: --recipe = 'nope' is out of range$"):
+        bg.join()
+
+
+def test_a_process_that_dies_is_named_in_one_line(tmp_path):
+    bg = Background(_stage(_dies), tmp_path, tmp_path, PRESETS["smoke"])
+    with pytest.raises(PendulabError, match=r"ended without a result \(exit code 3"):
+        bg.join()
+
+
+def test_stop_terminates_a_running_stage(tmp_path):
+    bg = Background(_stage(_sleeps), tmp_path, tmp_path, PRESETS["smoke"])
+    t0 = time.perf_counter()
+    bg.stop()
+    assert time.perf_counter() - t0 < 10 and not bg._proc.is_alive()
+
+
+def test_background_needs_two_cores_no_executor_and_not_turned_off(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.delenv("PENDULAB_BACKGROUND", raising=False)
+    assert enabled(None) and not enabled(object())
+    monkeypatch.setenv("PENDULAB_BACKGROUND", "0")
+    assert not enabled(None)
+    monkeypatch.delenv("PENDULAB_BACKGROUND")
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert not enabled(None)
