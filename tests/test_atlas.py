@@ -219,3 +219,32 @@ def test_the_traced_delay_gives_the_compiled_delays_voltages(delay):
     for a, b in zip(fifo[0], ring[0], strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(np.asarray(fifo[1]), np.asarray(ring[1]))
+
+
+def test_the_joint_search_finds_the_worst_corner_of_a_monotone_box():
+    """Beyond ENUMERATE_CORNERS the joint worst case is a local search: where each
+    parameter moves success one way whatever the others do (here a random separable
+    score, and one with interactions that keep each direction's sign), it finds the
+    enumeration's worst corner, screening a small share of the corners."""
+    import itertools
+
+    from pendulab.robustness.atlas import ENUMERATE_CORNERS, worst_corner
+
+    rng = np.random.default_rng(3)
+    n = 12
+    w = rng.normal(size=n)
+    pair = rng.uniform(0, 0.1, (n, n)) * np.sign(np.outer(w, w))  # reinforcing each sign
+    calls = []
+
+    def score(cs):
+        calls.append(len(cs))
+        b = np.asarray(cs, float)
+        return [(float(v),) for v in b @ w + np.einsum("ki,ij,kj->k", b, pair, b)]
+
+    corner, seen = worst_corner(score, n)
+    steps = len(calls)
+    every = list(itertools.product((0, 1), repeat=n))
+    keys = score(every)
+    assert corner == every[int(np.argmin([k[0] for k in keys]))]
+    assert 2**n > ENUMERATE_CORNERS and seen <= 4 * (n + 1) * n and steps <= n + 3
+    assert worst_corner(lambda cs: [(sum(c),) for c in cs], 4) == ((0, 0, 0, 0), 16)

@@ -83,6 +83,11 @@ SUCCESS = ("criterion", "protocol")
 MAX_RUNS = 100_000
 #: Starts per corner in the joint worst-case screen.
 SCREEN_RUNS = 16
+#: Up to this many corners (ten uncertain parameters) the joint worst case screens every
+#: one; beyond, a local search (:func:`worst_corner`) bounds the time.
+ENUMERATE_CORNERS = 1024
+#: The local search's starts: the all-low and all-high corners and seeded random ones.
+SEARCH_STARTS = 4
 
 
 @dataclass(frozen=True)
@@ -114,6 +119,9 @@ class JointWorst:
     ci: tuple[float, float]
     breaks: bool
     corners: int
+    #: The corners screened: all of them up to :data:`ENUMERATE_CORNERS`, else those the
+    #: local search visited (:func:`worst_corner`).
+    screened: int = 0
 
 
 @dataclass(frozen=True)
@@ -186,21 +194,82 @@ def _rows(names: list[str], searches: list[tuple[int, Knob]], results: list, nom
     return rows
 
 
+def worst_corner(evaluate, n: int, seed: int = 0) -> tuple[tuple[int, ...], int]:
+    """The worst corner of ``n`` binary coordinates (``1``: a parameter's high end) by
+    ``evaluate(corners) -> keys`` (a key per corner, smaller is worse), and how many
+    corners were evaluated.
+
+    Every corner where ``2^n <= ENUMERATE_CORNERS``; beyond, a steepest-descent local
+    search: from :data:`SEARCH_STARTS` corners (all low, all high, the rest seeded random)
+    each moves to its worst single-bit neighbour while that is worse, every iteration's
+    new neighbours in one ``evaluate`` call. It finds the box's worst corner where each
+    parameter moves success one way whatever the others do (the monotonicity the corner
+    screen assumes anyway); otherwise it is the worst corner it met, said as such.
+
+    >>> bad = lambda cs: [(-sum(c),) for c in cs]            # more ones: worse
+    >>> worst_corner(bad, 3)
+    ((1, 1, 1), 8)
+    >>> corner, seen = worst_corner(bad, 14)
+    >>> corner == (1,) * 14 and seen < 2**14 // 10
+    True
+    """
+    if 2**n <= ENUMERATE_CORNERS:
+        corners = list(itertools.product((0, 1), repeat=n))
+        keys = evaluate(corners)
+        best = min(range(len(corners)), key=lambda i: keys[i])
+        return corners[best], len(corners)
+    rng = np.random.default_rng(seed)
+    current = [(0,) * n, (1,) * n] + [tuple(int(b) for b in rng.integers(0, 2, n))
+                                      for _ in range(SEARCH_STARTS - 2)]
+    seen: dict[tuple[int, ...], Any] = {}
+
+    def score(cs: list[tuple[int, ...]]) -> None:
+        new = [c for c in dict.fromkeys(cs) if c not in seen]
+        if new:
+            seen.update(zip(new, evaluate(new), strict=True))
+
+    score(current)
+    moving = list(range(len(current)))
+    while moving:
+        flips = {i: [(*current[i][:j], 1 - current[i][j], *current[i][j + 1:])
+                     for j in range(n)] for i in moving}
+        score([c for cs in flips.values() for c in cs])
+        still = []
+        for i in moving:
+            nxt = min(flips[i], key=lambda c: seen[c])
+            if seen[nxt] < seen[current[i]]:
+                current[i] = nxt
+                still.append(i)
+        moving = still
+    return min(seen, key=lambda c: seen[c]), len(seen)
+
+
 def _joint(runner: PointRunner, names: list[str], unc: Uncertainty, level: float,
            rows: ProgressRows) -> list[JointWorst]:
     """Worst corner of the plausible parameter box, per controller (module docstring)."""
     box = unc.box()
-    corners = [dict(zip(box, c, strict=True))
-               for c in itertools.product(*[sorted(set(b)) for b in box.values()])]
+    ends = {p: sorted(set(b)) for p, b in box.items()}
+    params = [p for p in box if len(ends[p]) == 2]      # a one-sided range has one end
+    fixed = {p: ends[p][0] for p in box if len(ends[p]) == 1}
+    n_corners = 2 ** len(params)
     n = len(runner.z0)
     screen = runner.z0[:min(SCREEN_RUNS, n)]
-    task = rows.add("joint worst case", len(names), f"{len(corners)} corners")
+    how = "every corner" if n_corners <= ENUMERATE_CORNERS else "local search"
+    task = rows.add("joint worst case", len(names), f"{n_corners} corners, {how}")
     out = []
     for ci, name in enumerate(names):
-        k, score = criterion_successes(runner.controllers, runner.nominal, screen,
-                                       runner.settings, [(ci, c) for c in corners],
-                                       dtype=np.float32)
-        worst = corners[int(np.lexsort((-score, k))[0])]
+        def corner_of(bits: tuple[int, ...]) -> dict[str, float]:
+            return {**fixed, **{p: ends[p][b] for p, b in zip(params, bits, strict=True)}}
+
+        def evaluate(bits_list, ci=ci):
+            k, score = criterion_successes(runner.controllers, runner.nominal, screen,
+                                           runner.settings,
+                                           [(ci, corner_of(b)) for b in bits_list],
+                                           dtype=np.float32)
+            return [(int(a), -float(b)) for a, b in zip(k, score, strict=True)]
+
+        bits, screened = worst_corner(evaluate, len(params), seed=ci)
+        worst = {p: corner_of(bits)[p] for p in box}
         if runner.success == "criterion":
             kk = int(criterion_successes(runner.controllers, runner.nominal, runner.z0,
                                          runner.settings, [(ci, worst)])[0][0])
@@ -208,7 +277,7 @@ def _joint(runner: PointRunner, names: list[str], unc: Uncertainty, level: float
             kk = int(lab_successes(runner.lab, [lab_point(runner.lab, ci, deltas=worst)],
                                    runner.widths)[0])
         out.append(JointWorst(name, worst, kk, n, clopper_pearson(kk, n), kk / n < level,
-                              len(corners)))
+                              n_corners, screened))
         rows.advance(task)
     return out
 

@@ -78,7 +78,8 @@ def atlas_json(atlas: Atlas) -> str:
             "joint_worst_case": [{"controller": j.controller, "corner": j.corner,
                                   "successes": j.successes, "runs": j.runs,
                                   "ci": list(j.ci), "breaks": j.breaks,
-                                  "corners": j.corners} for j in atlas.joint],
+                                  "corners": j.corners, "screened": j.screened}
+                                 for j in atlas.joint],
             "largest_tap": [{"controller": t.controller, "angle_deg": clean(t.angle_deg),
                              "peak_deg": clean(t.peak_deg), "broken_deg": clean(t.broken_deg),
                              "runs": t.runs} for t in atlas.taps]}
@@ -151,12 +152,20 @@ def atlas_markdown(atlas: Atlas) -> str:
                      f"{r.plausible_successes}/{r.runs} | "
                      f"{'**yes**' if r.breaks_at_plausible else 'no'} |")
     if atlas.joint:
+        searched = any(j.screened and j.screened < j.corners for j in atlas.joint)
         lines += ["", "## Joint worst case in the plausible box (corners, screened with the "
-                  "criterion)", "", "| controller | corners | worst corner | k/n | breaks |",
-                  "|---|---:|---|---|---|"]
+                  "criterion)", "",
+                  *(["Too many corners to screen each: a local search from the all-low, "
+                     "all-high and two random corners, each moving to its worst single-"
+                     "parameter neighbour while that is worse. It finds the worst corner "
+                     "where each parameter moves success one way whatever the others do; "
+                     "otherwise the worst corner it met.", ""] if searched else []),
+                  "| controller | corners | screened | worst corner | k/n | breaks |",
+                  "|---|---:|---:|---|---|---|"]
         for j in atlas.joint:
             corner = ", ".join(f"{k} {v:+.3g}" for k, v in j.corner.items())
-            lines.append(f"| {j.controller} | {j.corners} | {corner} | {j.successes}/{j.runs} "
+            lines.append(f"| {j.controller} | {j.corners} | {j.screened or j.corners} | "
+                         f"{corner} | {j.successes}/{j.runs} "
                          f"({j.ci[0]:.2f}-{j.ci[1]:.2f}) | {'**yes**' if j.breaks else 'no'} |")
     if atlas.taps:
         lines += ["", "## Largest tap every protocol run survives (watchdog)", "",
