@@ -8,9 +8,9 @@ the paper-weight LQR of the table and the latter as the paper's 4-36-10-1 ReLU n
 table with ``B_c`` +20 % and ``K_t`` -5 % (a fit's typical change). Success: the paper's
 criterion; 64 runs per point, 8 bisection iterations, the largest tap too.
 
-* **enumerate** - :data:`~pendulab.robustness.atlas.ENUMERATE_CORNERS` raised to 4,096:
+* **enumerate** - :data:`~pendulab.robustness.corners.ENUMERATE_CORNERS` raised to 4,096:
   every corner screened (the behaviour before);
-* **search** - the default: the local search (:func:`~pendulab.robustness.atlas.worst_corner`).
+* **search** - the default: the local search (:func:`~pendulab.robustness.corners.worst_corner`).
 
 Each case is the whole atlas, cold in its own process order (enumerate first, so the
 search's run finds nothing compiled that the enumeration did not also compile), and the
@@ -33,6 +33,7 @@ configure_cpu_devices()
 from pendulab import controllers, lqr  # noqa: E402
 from pendulab.params import Params  # noqa: E402
 from pendulab.robustness import atlas as A  # noqa: E402
+from pendulab.robustness import corners  # noqa: E402
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import load_note  # noqa: E402
@@ -51,8 +52,8 @@ def main() -> int:
     ctrls = _controllers(p)
     print(load_note(), flush=True)
     out: dict[str, tuple[float, list]] = {}
-    for case, limit in (("enumerate", 4096), ("search", A.ENUMERATE_CORNERS)):
-        A.ENUMERATE_CORNERS = limit
+    for case, limit in (("enumerate", 4096), ("search", corners.ENUMERATE_CORNERS)):
+        corners.ENUMERATE_CORNERS = limit
         t0 = time.perf_counter()
         atlas = A.run_atlas(ctrls, "quanser-ip02", p)
         wall = time.perf_counter() - t0

@@ -228,7 +228,7 @@ def test_the_joint_search_finds_the_worst_corner_of_a_monotone_box():
     enumeration's worst corner, screening a small share of the corners."""
     import itertools
 
-    from pendulab.robustness.atlas import ENUMERATE_CORNERS, worst_corner
+    from pendulab.robustness.corners import ENUMERATE_CORNERS, worst_corner
 
     rng = np.random.default_rng(3)
     n = 12

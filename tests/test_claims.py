@@ -81,30 +81,30 @@ def _lab(results, seed, proto, name, survived):
 
 
 def test_lab_protocol_says_only_what_every_run_shows(results):
-    """The smoke run: both balance 4/4, the LTI-trained controller survives no tapped run
-    and the lab-trained one 2 of 4. The old verdict read 'both are stopped by the watchdog
-    after the taps' from the medians over seeds."""
+    """The smoke run: both balance 6/6, the LTI-trained controller survives no tapped run
+    and the lab-trained one 3 of 6 (seed 1's). The old verdict read 'both are stopped by
+    the watchdog after the taps' from the medians over seeds."""
     c = claim(results, "lab_protocol")
     assert c.verdict == "not reproduced"
     assert "both controllers balance every run" in c.reason
-    assert "LTI-trained controller survives no tapped run, the lab-trained one 2 of 4" in (
+    assert "LTI-trained controller survives no tapped run, the lab-trained one 3 of 6" in (
         c.reason)
-    assert "lab-trained 2/4 (95 % CI 7–93 %), every run in 1/2 seeds" in c.measured
+    assert "lab-trained 3/6 (95 % CI 12–88 %), every run in 1/2 seeds" in c.measured
     _lab(results, "1", "taps", "lab-trained", 0)
     assert "the lab-trained one no tapped run" in claim(results, "lab_protocol").reason
     # the paper's outcome: the LTI-trained controller fails balancing runs, the
     # lab-trained one survives every run
     _lab(results, "0", "balance", "LTI-trained", 1)
     for seed in ("0", "1"):
-        _lab(results, seed, "taps", "lab-trained", 2)
+        _lab(results, seed, "taps", "lab-trained", 3)
     c = claim(results, "lab_protocol")
-    assert c.verdict == "reproduced" and "fails 1 of 4 balancing runs" in c.reason
+    assert c.verdict == "reproduced" and "fails 2 of 6 balancing runs" in c.reason
     # a seed whose lab-trained controller balances no run (the seed-2 case)
     _lab(results, "1", "balance", "lab-trained", 0)
     c = claim(results, "lab_protocol")
     assert c.verdict == "differs"
-    assert "the lab-trained controller fails 2 of 4 balancing runs" in c.reason
-    assert "lab-trained 2/4 (95 % CI 7–93 %), every run in 1/2 seeds" in c.measured
+    assert "the lab-trained controller fails 3 of 6 balancing runs" in c.reason
+    assert "lab-trained 3/6 (95 % CI 12–88 %), every run in 1/2 seeds" in c.measured
 
 
 def test_uncontrolled_sensitivity_follows_the_dgsm_top_two(results):
@@ -207,7 +207,7 @@ def test_the_seed2_anomaly_is_flagged_in_the_generated_report(results):
     section = md.split("## Anomalies\n", 1)[1].split("\n## ", 1)[0]
     assert "3 disagreements" in section
     assert "cross-evaluation on the lab model 40/40; region of attraction 0/2048" in section
-    assert "virtual lab balancing runs 0/2" in section
+    assert "virtual lab balancing runs 0/3" in section
     # the robustness table says why seed 1 has no margins, in place
     assert "seed 1, loop unstable at upright" in md
     consistent = markdown(results, claims(results), env, {"cases": {}, "figure": "e.png"})

@@ -308,8 +308,8 @@ def test_an_experiment_on_a_hidden_rig_writes_no_truth(tmp_path, capsys):
     code = main(["lab", "--excite", "chirp", "--preset", "unknown:12", "--runs", "1",
                  "--duration", "1", "--out", str(tmp_path)])
     assert code == 0, capsys.readouterr().err
-    assert not (tmp_path / "truth.toml").exists()
-    assert load_config(tmp_path / "config.toml") == load_config("unknown:12").replace(
+    assert not list(tmp_path.glob("*truth*"))
+    assert load_config(tmp_path / "chirp-hanging-config.toml") == load_config("unknown:12").replace(
         protocol={"duration": 1.0, "runs": 1, "taps": []}, safety={"watchdog": False})
 
 

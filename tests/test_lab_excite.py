@@ -8,8 +8,9 @@ reference and is exactly V_cmd = k_p (r - x_meas), a free swing has the hanging 
 decays, a track end still stops a run; K_t/R_m and K_g/r_mp cannot be separated; upright
 runs balance with the added voltage from the protocol's start; initial states differ by
 seed even without noise; a zero excitation leaves the lab's program bit for bit; the logs
-read back exactly with read_log; the command end to end (logs, truth.toml or one per run,
-config.toml) and its one-line errors.
+read back exactly with read_log; the command end to end (logs, the experiment's truth
+file or one per run, its config file, several experiments in one folder) and its
+one-line errors.
 
 Short runs (4 s, 2 runs) on few compiled kernels: the ideal preset (100 Hz) for most,
 quanser-ip02 for one hanging and one upright experiment.
@@ -242,17 +243,28 @@ def test_cli_writes_logs_truth_and_config(tmp_path, capsys):
     lines = captured.out.splitlines()
     assert lines[0] == f"{out / 'steps-hanging-1.csv'}: 400 samples at 100 Hz, ran to the end"
     assert lines[1].startswith(f"{out / 'steps-hanging-2.csv'}: ")
-    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "steps-hanging-1.csv",
-                                                     "steps-hanging-2.csv", "truth.toml"]
-    truth, given = read_toml_params(out / "truth.toml")
+    assert sorted(p.name for p in out.iterdir()) == [
+        "steps-hanging-1.csv", "steps-hanging-2.csv", "steps-hanging-config.toml",
+        "steps-hanging-truth.toml"]
+    assert lines[-1] == (f"wrote 2 log(s) and steps-hanging-truth.toml, "
+                         f"steps-hanging-config.toml into {out}")
+    truth, given = read_toml_params(out / "steps-hanging-truth.toml")
     p = Params()
     assert truth.B_c == pytest.approx(1.3 * p.B_c) and truth.B_p == pytest.approx(0.6 * p.B_p)
     assert truth.J_m == pytest.approx(1.2 * p.J_m) and truth.m_c == p.m_c and len(given) == 12
-    cfg = load_config(out / "config.toml")
+    cfg = load_config(out / "steps-hanging-config.toml")
     assert cfg.plant.param_offset == {"B_c": 0.3, "B_p": -0.4, "J_m": 0.2}
     assert not cfg.safety.watchdog and cfg.protocol.duration == 4.0
     log = read_log(out / "steps-hanging-2.csv")
     assert log.mounting == "hanging" and len(log.t) == 400 and "run 2 of 2" in log.meta["notes"]
+    # a second experiment in the same folder keeps the first one's files
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(["lab", "--excite", "free-swing", "--preset", "ideal", "--duration", "2",
+                 "--true-offset", "B_c=0.1", "--out", str(out)]) == 0
+    after = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert all(after[name] == data for name, data in before.items())
+    assert {"free-swing-hanging-1.csv", "free-swing-hanging-truth.toml",
+            "free-swing-hanging-config.toml"} <= set(after)
 
 
 def test_cli_upright_and_a_spread_writes_one_truth_per_run(tmp_path, capsys):
@@ -266,9 +278,10 @@ def test_cli_upright_and_a_spread_writes_one_truth_per_run(tmp_path, capsys):
                  "--seed", "4", "--out", str(out)])
     captured = capsys.readouterr()
     assert code == 0, captured.err
-    assert {p.name for p in out.iterdir()} == {"chirp-upright-1.csv", "chirp-upright-2.csv",
-                                               "truth-1.toml", "truth-2.toml", "config.toml"}
-    k = [read_toml_params(out / f"truth-{i}.toml")[0].K_m for i in (1, 2)]
+    assert {p.name for p in out.iterdir()} == {
+        "chirp-upright-1.csv", "chirp-upright-2.csv", "chirp-upright-truth-1.toml",
+        "chirp-upright-truth-2.toml", "chirp-upright-config.toml"}
+    k = [read_toml_params(out / f"chirp-upright-truth-{i}.toml")[0].K_m for i in (1, 2)]
     assert k[0] != k[1] and all(abs(v / Params().K_m - 1) <= 0.1 for v in k)
     log = read_log(out / "chirp-upright-1.csv")
     assert log.mounting == "upright" and "added to mine's voltage, amplitude 0.5 V" in \

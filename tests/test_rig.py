@@ -400,6 +400,10 @@ def test_an_experiment_on_the_virtual_board_gives_the_labs_log(tmp_path, capsys,
     if mounting == "hanging":
         assert np.all(np.abs(rig.alpha - np.pi) < 1.0)  # hanging, and no alpha watchdog trip
     assert "experiment:" in rig.meta["notes"]
+    np.testing.assert_array_equal(rig.t, ref.t)
+    times = [ln.split(",", 1)[0] for ln in open(tmp_path / "rig.csv")
+             if not ln.startswith("#")][1:]
+    assert times[9] == "0.018" and max(map(len, times)) <= 5   # k / rate, no float tails
 
 
 def test_experiment_options_are_checked_in_one_line(tmp_path, capsys):

@@ -38,6 +38,7 @@ from pendulab.simulation import simulate
 from pendulab.virtual_lab.config import LabConfig, load_config, preset
 from pendulab.virtual_lab.draws import initial_states, true_params
 from pendulab.virtual_lab.lab import run_lab, run_protocol
+from pendulab.virtual_lab.metrics import swing_back
 from pendulab.virtual_lab.report import RUN_COLUMNS, write_report, write_sweep
 from pendulab.virtual_lab.sections import PENDULUM_COUNT, Tap, parse_taps
 from pendulab.virtual_lab.sensors import (
@@ -246,6 +247,17 @@ def test_tap_energy_calibration_swings_the_hanging_pendulum_by_the_angle():
         assert swing == pytest.approx(abs(theta), rel=0.06)  # the free cart takes ~5 %
 
 
+def test_a_taps_swing_back_is_the_other_sides_deflection_after_the_peak():
+    t = np.arange(300) * 0.01
+    alpha = 0.2 * np.sin(2 * np.pi * t) * np.exp(-t)      # out to +0.16, back to -0.10
+    back = swing_back(alpha, 0, 300, 1.0, peak_len=50)
+    assert back == pytest.approx(-alpha[25:].min()) and 0.05 < back < 0.17
+    assert swing_back(alpha, 0, 300, -1.0, peak_len=50) == pytest.approx(
+        alpha[np.argmin(alpha[:50]):].max())                # a cw tap: back is positive
+    assert swing_back(np.abs(alpha), 0, 300, 1.0, 50) == 0.0   # never to the other side
+    assert math.isnan(swing_back(alpha, 300, 300, 1.0, 50))
+
+
 def test_taps_in_the_lab_push_in_the_requested_direction(K, ideal):
     for text in ("1:+14deg", "1:-14deg"):
         (tap,) = parse_taps(text)
@@ -262,6 +274,7 @@ def test_taps_in_the_lab_push_in_the_requested_direction(K, ideal):
         m = res.metrics[0]
         assert m.survived and m.tap_peaks[0] > 0  # signed: in the tap's direction
         assert 0 < m.tap_recoveries[0] < 2.0
+        assert m.tap_swing_backs[0] >= 0.0      # the LQR's swing to the other side
     # the same push from either side: the lab LQR is symmetric
     assert m.tap_peaks[0] == pytest.approx(
         run_lab(K, ideal.replace(protocol={"taps": parse_taps("1:+14deg")}),
@@ -461,6 +474,10 @@ def test_cli_end_to_end(tmp_path, capsys, K):
     run1 = read_log(out / "lab-lqr" / "run-1.csv")
     header = next(ln for ln in open(out / "lab-lqr" / "run-1.csv") if not ln.startswith("#"))
     assert header.strip() == ",".join(RUN_COLUMNS)
+    # times as k / rate: "0.07", never "0.07000000000000001"
+    times = [ln.split(",", 1)[0] for ln in open(out / "lab-lqr" / "run-1.csv")
+             if not ln.startswith("#")][1:]
+    assert max(map(len, times)) <= 4 and times[7] == "0.07"
     assert len(run1.t) == round(DURATION * 100) and run1.rate_hz == 100.0
     assert run1.mounting == "upright" and "controller lab-lqr, run 1 of 3" in run1.meta["notes"]
     assert set(run1.extra) == set(RUN_COLUMNS[6:])

@@ -360,7 +360,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
         mark, scheduled = marks.at(j)
         if scheduled and backend.approach is None:  # a real rig: the operator's cue
             print(f"pendulab rig: tap now (t = {j * T:.2f} s)", file=sys.stderr, flush=True)
-        log.append(j * T, y[0], y[1], V, v[0], v[1], u if math.isfinite(u) else 0.0,
+        log.append(j / backend.rate, y[0], y[1], V, v[0], v[1], u if math.isfinite(u) else 0.0,
                    TRIP_CODES.get(trip, 0), period, mark)
         state["rows"] = j + 1
         if trip is not None or j + 1 >= n:

@@ -42,7 +42,6 @@ every executor. With none (or ``local``) it runs here as one batch of all contro
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -64,6 +63,7 @@ from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.mpc import HostController
 from pendulab.params import Params
+from pendulab.robustness import corners
 from pendulab.robustness.atlas_points import PointRunner, imperfection_config
 from pendulab.robustness.atlas_runs import criterion_successes, lab_point, lab_successes
 from pendulab.robustness.bisect import bisect_lockstep
@@ -83,11 +83,6 @@ SUCCESS = ("criterion", "protocol")
 MAX_RUNS = 100_000
 #: Starts per corner in the joint worst-case screen.
 SCREEN_RUNS = 16
-#: Up to this many corners (ten uncertain parameters) the joint worst case screens every
-#: one; beyond, a local search (:func:`worst_corner`) bounds the time.
-ENUMERATE_CORNERS = 1024
-#: The local search's starts: the all-low and all-high corners and seeded random ones.
-SEARCH_STARTS = 4
 
 
 @dataclass(frozen=True)
@@ -119,8 +114,9 @@ class JointWorst:
     ci: tuple[float, float]
     breaks: bool
     corners: int
-    #: The corners screened: all of them up to :data:`ENUMERATE_CORNERS`, else those the
-    #: local search visited (:func:`worst_corner`).
+    #: The corners screened: all of them up to
+    #: :data:`~pendulab.robustness.corners.ENUMERATE_CORNERS`, else those the local search
+    #: visited (:func:`~pendulab.robustness.corners.worst_corner`).
     screened: int = 0
 
 
@@ -194,56 +190,6 @@ def _rows(names: list[str], searches: list[tuple[int, Knob]], results: list, nom
     return rows
 
 
-def worst_corner(evaluate, n: int, seed: int = 0) -> tuple[tuple[int, ...], int]:
-    """The worst corner of ``n`` binary coordinates (``1``: a parameter's high end) by
-    ``evaluate(corners) -> keys`` (a key per corner, smaller is worse), and how many
-    corners were evaluated.
-
-    Every corner where ``2^n <= ENUMERATE_CORNERS``; beyond, a steepest-descent local
-    search: from :data:`SEARCH_STARTS` corners (all low, all high, the rest seeded random)
-    each moves to its worst single-bit neighbour while that is worse, every iteration's
-    new neighbours in one ``evaluate`` call. It finds the box's worst corner where each
-    parameter moves success one way whatever the others do (the monotonicity the corner
-    screen assumes anyway); otherwise it is the worst corner it met, said as such.
-
-    >>> bad = lambda cs: [(-sum(c),) for c in cs]            # more ones: worse
-    >>> worst_corner(bad, 3)
-    ((1, 1, 1), 8)
-    >>> corner, seen = worst_corner(bad, 14)
-    >>> corner == (1,) * 14 and seen < 2**14 // 10
-    True
-    """
-    if 2**n <= ENUMERATE_CORNERS:
-        corners = list(itertools.product((0, 1), repeat=n))
-        keys = evaluate(corners)
-        best = min(range(len(corners)), key=lambda i: keys[i])
-        return corners[best], len(corners)
-    rng = np.random.default_rng(seed)
-    current = [(0,) * n, (1,) * n] + [tuple(int(b) for b in rng.integers(0, 2, n))
-                                      for _ in range(SEARCH_STARTS - 2)]
-    seen: dict[tuple[int, ...], Any] = {}
-
-    def score(cs: list[tuple[int, ...]]) -> None:
-        new = [c for c in dict.fromkeys(cs) if c not in seen]
-        if new:
-            seen.update(zip(new, evaluate(new), strict=True))
-
-    score(current)
-    moving = list(range(len(current)))
-    while moving:
-        flips = {i: [(*current[i][:j], 1 - current[i][j], *current[i][j + 1:])
-                     for j in range(n)] for i in moving}
-        score([c for cs in flips.values() for c in cs])
-        still = []
-        for i in moving:
-            nxt = min(flips[i], key=lambda c: seen[c])
-            if seen[nxt] < seen[current[i]]:
-                current[i] = nxt
-                still.append(i)
-        moving = still
-    return min(seen, key=lambda c: seen[c]), len(seen)
-
-
 def _joint(runner: PointRunner, names: list[str], unc: Uncertainty, level: float,
            rows: ProgressRows) -> list[JointWorst]:
     """Worst corner of the plausible parameter box, per controller (module docstring)."""
@@ -254,7 +200,7 @@ def _joint(runner: PointRunner, names: list[str], unc: Uncertainty, level: float
     n_corners = 2 ** len(params)
     n = len(runner.z0)
     screen = runner.z0[:min(SCREEN_RUNS, n)]
-    how = "every corner" if n_corners <= ENUMERATE_CORNERS else "local search"
+    how = "every corner" if n_corners <= corners.ENUMERATE_CORNERS else "local search"
     task = rows.add("joint worst case", len(names), f"{n_corners} corners, {how}")
     out = []
     for ci, name in enumerate(names):
@@ -268,7 +214,7 @@ def _joint(runner: PointRunner, names: list[str], unc: Uncertainty, level: float
                                            dtype=np.float32)
             return [(int(a), -float(b)) for a, b in zip(k, score, strict=True)]
 
-        bits, screened = worst_corner(evaluate, len(params), seed=ci)
+        bits, screened = corners.worst_corner(evaluate, len(params), seed=ci)
         worst = {p: corner_of(bits)[p] for p in box}
         if runner.success == "criterion":
             kk = int(criterion_successes(runner.controllers, runner.nominal, runner.z0,

@@ -289,7 +289,7 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
                                      None if e is None else jnp.asarray(e),
                                      s=loop_static(cfg, excite=e is not None))
     z, y, v, V_cmd, V, active = (np.asarray(a) for a in rec)
-    t = np.arange(cfg.n_samples) * cfg.period
+    t = np.arange(cfg.n_samples) / cfg.loop.rate   # k / rate: 0.018, not 0.018000000000000002
     status, fail_t = np.asarray(status), np.asarray(fail_t, dtype=float)
     metrics = tuple(run_metrics(cfg, i, t, z[i], V[i], active[i], int(status[i]),
                                 float(fail_t[i])) for i in range(cfg.protocol.runs))

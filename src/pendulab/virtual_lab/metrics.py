@@ -39,6 +39,9 @@ class RunMetrics:
     saturated_fraction: float
     tap_peaks: tuple[float, ...]
     tap_recoveries: tuple[float, ...]
+    #: Per tap, the largest deflection to the other side after the peak (rad, >= 0; the
+    #: swing back that a +14 deg tap's signed peak does not show); NaN as the peaks.
+    tap_swing_backs: tuple[float, ...] = ()
 
 
 def recovery(t: np.ndarray, alpha: np.ndarray, lo: int, hi: int, sign: float,
@@ -76,23 +79,36 @@ def _signal_metrics(cfg: LabConfig, x: np.ndarray, alpha: np.ndarray, V: np.ndar
             float(np.mean(np.abs(V) >= cfg.actuator.voltage_limit * (1 - 1e-12))))
 
 
+def swing_back(alpha: np.ndarray, lo: int, hi: int, sign: float, peak_len: int) -> float:
+    """The largest deflection against the tap's direction, ``max(-sign alpha, 0)``, from
+    the peak (within the first ``peak_len`` samples) to the window's end ``hi``."""
+    seg = alpha[lo:hi]
+    if seg.size == 0:
+        return math.nan
+    k_peak = int(np.argmax(sign * seg[:peak_len]))
+    return float(max(np.max(-sign * seg[k_peak:]), 0.0))
+
+
 def _tap_metrics(cfg: LabConfig, t: np.ndarray, alpha: np.ndarray, n: int
-                 ) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """(peaks, recoveries) of every tap, NaN for taps at or after the stop (sample ``n``)."""
+                 ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """(peaks, recoveries, swing-backs) of every tap, NaN for taps at or after the stop
+    (sample ``n``)."""
     pr = cfg.protocol
     hold = steps_in(pr.recovery_hold, cfg.period)
     peak_len = steps_in(CALIBRATION_WINDOW, cfg.period)
     taps = pr.taps
-    peaks, recs = [], []
+    peaks, recs, backs = [], [], []
     for i, tap in enumerate(taps):
         lo = int(np.searchsorted(t, tap.time - 1e-12))
         hi = int(np.searchsorted(t, taps[i + 1].time - 1e-12)) if i + 1 < len(taps) else len(t)
+        sign = math.copysign(1.0, tap.angle)
         peak, rec = (math.nan, math.nan) if lo >= n else recovery(
-            t, alpha, lo, min(hi, n), math.copysign(1.0, tap.angle), pr.recovery_band, hold,
-            peak_len)
+            t, alpha, lo, min(hi, n), sign, pr.recovery_band, hold, peak_len)
         peaks.append(peak)
         recs.append(rec)
-    return tuple(peaks), tuple(recs)
+        backs.append(math.nan if lo >= n else swing_back(alpha, lo, min(hi, n), sign,
+                                                         peak_len))
+    return tuple(peaks), tuple(recs), tuple(backs)
 
 
 def run_metrics(cfg: LabConfig, run: int, t: np.ndarray, z: np.ndarray, V: np.ndarray,
@@ -102,8 +118,9 @@ def run_metrics(cfg: LabConfig, run: int, t: np.ndarray, z: np.ndarray, V: np.nd
     ``rms_x = sqrt(mean x^2)``; ``voltage_tv_per_s = sum |V_k - V_{k-1}| / (n T)`` (the
     chattering measure of :mod:`pendulab.evaluate.core`); ``saturated_fraction`` of samples
     at the voltage limit; per tap the peak signed deflection ``sign(theta) alpha`` within
-    :data:`~pendulab.virtual_lab.taps.CALIBRATION_WINDOW` s and the recovery time (see
-    :func:`recovery`), NaN for taps at or after the failure.
+    :data:`~pendulab.virtual_lab.taps.CALIBRATION_WINDOW` s, the recovery time (see
+    :func:`recovery`) and the swing back to the other side (:func:`swing_back`), NaN for
+    taps at or after the failure.
 
     Parameters
     ----------
@@ -122,7 +139,7 @@ def run_metrics(cfg: LabConfig, run: int, t: np.ndarray, z: np.ndarray, V: np.nd
     RunMetrics
     """
     act = np.asarray(active, bool)
-    peaks, recs = _tap_metrics(cfg, t, z[:, 2], int(act.sum()))
+    peaks, recs, backs = _tap_metrics(cfg, t, z[:, 2], int(act.sum()))
     return RunMetrics(run + 1, status == 0, fail_time if status else math.nan,
                       REASONS[status], *_signal_metrics(cfg, z[act, 0], z[act, 2], V[act]),
-                      peaks, recs)
+                      peaks, recs, backs)

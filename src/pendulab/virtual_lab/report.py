@@ -12,15 +12,17 @@
 :func:`write_experiment` writes, for an identification experiment
 (:func:`pendulab.virtual_lab.excite.run_experiment`)::
 
-    OUT/<signal>-<mounting>-<i>.csv one pendulab.log/1 log per run
-    OUT/truth.toml                  the runs' true parameters ([params]; truth-<i>.toml
-                                    per run where they differ; a hidden rig's only with
-                                    reveal)
-    OUT/config.toml                 the configuration that ran
+    OUT/<signal>-<mounting>-<i>.csv           one pendulab.log/1 log per run
+    OUT/<signal>-<mounting>-truth.toml        the runs' true parameters ([params];
+                                              ...-truth-<i>.toml per run where they
+                                              differ; a hidden rig's only with reveal)
+    OUT/<signal>-<mounting>-config.toml       the configuration that ran
+
+(each named by its experiment: a chirp and a free swing share a folder).
 
 A hidden rig (``unknown:SEED``, :mod:`pendulab.virtual_lab.unknown`) keeps its secret in
 every file unless ``reveal``: ``config.toml`` names it and what the user changed, the run
-logs have no true-state columns, and no ``truth.toml`` is written. With ``reveal`` the
+logs have no true-state columns, and no truth file is written. With ``reveal`` the
 ``config.toml`` is the rig in full (every effect) and ``truth.toml`` its parameters.
 
 :func:`write_sweep` writes, for a :class:`~pendulab.virtual_lab.sweeps.SweepResult`,
@@ -83,7 +85,7 @@ def summary_columns(n_taps: int) -> list[str]:
     cols = ["controller", "run", "survived", "fail_time", "reason", "rms_x", "max_abs_x",
             "max_abs_alpha", "rms_voltage", "voltage_tv_per_s", "saturated_fraction"]
     for j in range(1, n_taps + 1):
-        cols += [f"tap{j}_kick", f"tap{j}_peak", f"tap{j}_recovery"]
+        cols += [f"tap{j}_kick", f"tap{j}_peak", f"tap{j}_recovery", f"tap{j}_swing_back"]
     return cols
 
 
@@ -100,8 +102,9 @@ def summary_csv(results: Mapping[str, LabRun]) -> str:
                    *(f"{v:.6g}" for v in (m.rms_x, m.max_abs_x, m.max_abs_alpha,
                                           m.rms_voltage, m.voltage_tv_per_s,
                                           m.saturated_fraction))]
-            for kick, peak, rec in zip(res.kicks, m.tap_peaks, m.tap_recoveries, strict=True):
-                row += [f"{kick:.6g}", f"{peak:.6g}", f"{rec:.6g}"]
+            for kick, peak, rec, back in zip(res.kicks, m.tap_peaks, m.tap_recoveries,
+                                             m.tap_swing_backs, strict=True):
+                row += [f"{kick:.6g}", f"{peak:.6g}", f"{rec:.6g}", f"{back:.6g}"]
             w.writerow(row)
     return buf.getvalue()
 
@@ -179,15 +182,18 @@ def _run_rows(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
     """One row per controller and run."""
     lines = ["## Runs", "",
              "| controller | run | outcome | RMS x [m] | max abs x [m] | max abs alpha [deg] "
-             "| RMS V [V] | V TV [V/s] | saturated | taps: peak [deg] / recovery [s] |",
+             "| RMS V [V] | V TV [V/s] | saturated | taps: peak / swing back [deg], "
+             "recovery [s] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         for m in res.metrics:
             outcome = "survived" if m.survived else f"{m.reason} at {m.fail_time:.2f} s"
             tap_txt = ", ".join(
                 f"{t.label()}: {_fmt(math.degrees(p), '+.1f')} / "
+                f"{_fmt(-math.degrees(b), '+.1f')}, "
                 f"{_fmt(r, '.2f', 'not recovered' if math.isfinite(p) else 'after failure')}"
-                for t, p, r in zip(taps, m.tap_peaks, m.tap_recoveries, strict=True)
+                for t, p, r, b in zip(taps, m.tap_peaks, m.tap_recoveries, m.tap_swing_backs,
+                                      strict=True)
             ) or "-"
             lines.append(f"| {name} | {m.run} | {outcome} | {_fmt(m.rms_x, '.4f')} | "
                          f"{_fmt(m.max_abs_x, '.3f')} | "
@@ -207,7 +213,9 @@ def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ())
         "", "Metrics over the samples before the run stopped, on the true state: RMS x = "
         "sqrt(mean x^2); V TV = total variation of the applied voltage per second "
         "(chattering); saturated = share of samples at the voltage limit. A tap's peak is "
-        "its signed deflection (positive: in the tap's direction); recovery = time from the "
+        "its signed deflection (positive: in the tap's direction), its swing back the "
+        "largest deflection to the other side after the peak (negative: against the "
+        "tap); recovery = time from the "
         f"tap until |alpha| <= {math.degrees(pr.recovery_band):.2f} deg holds for "
         f"{pr.recovery_hold:g} s (n/a: not within the window before the next tap, or the "
         "run had stopped). Failure reasons: "
@@ -352,9 +360,10 @@ def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,
     return [out / "config.toml", out / "summary.csv", out / "summary.md", *written, *truth]
 
 
-def write_truth(res: LabRun, out: Path) -> list[Path]:
-    """``truth.toml``: the true parameters where every run has the same (else
-    ``truth-<i>.toml`` per run; :func:`pendulab.params.read_toml_params` reads either)."""
+def write_truth(res: LabRun, out: Path, prefix: str = "") -> list[Path]:
+    """``<prefix>truth.toml``: the true parameters where every run has the same (else
+    ``<prefix>truth-<i>.toml`` per run; :func:`pendulab.params.read_toml_params` reads
+    either)."""
     from pendulab.params import NAMES, Params
 
     runs = len(res.metrics)
@@ -362,7 +371,7 @@ def write_truth(res: LabRun, out: Path) -> list[Path]:
     shared = bool(np.all(table == table[0]))
     written = []
     for i in range(1 if shared else runs):
-        p = out / ("truth.toml" if shared else f"truth-{i + 1}.toml")
+        p = out / (f"{prefix}truth.toml" if shared else f"{prefix}truth-{i + 1}.toml")
         Params(**{n: float(v) for n, v in zip(NAMES, table[i], strict=True)}).to_toml(p)
         written.append(p)
     return written
@@ -371,18 +380,20 @@ def write_truth(res: LabRun, out: Path) -> list[Path]:
 def write_experiment(res: LabRun, out_dir: str | Path, stem: str, *,
                      reveal: bool = False) -> list[Path]:
     """An experiment's files (module docstring): ``<stem>-<i>.csv`` per run (``i`` from
-    1), the truth (:func:`write_truth`; a hidden rig's only with ``reveal``) and
-    ``config.toml``. Returns the paths, the logs first."""
+    1), the truth ``<stem>-truth.toml`` (:func:`write_truth`; a hidden rig's only with
+    ``reveal``) and ``<stem>-config.toml``, each named by its experiment so that several
+    experiments share a folder. Returns the paths, the logs first."""
     out = _out_dir(out_dir)
+    name = slug(stem)
     written = []
     for i in range(len(res.metrics)):
-        p = out / f"{slug(stem)}-{i + 1}.csv"
+        p = out / f"{name}-{i + 1}.csv"
         atomic_write_text(p, run_csv(res, i, reveal))
         written.append(p)
     if reveal or not res.config.hidden:
-        written += write_truth(res, out)
-    res.config.to_toml(out / "config.toml", reveal)
-    return [*written, out / "config.toml"]
+        written += write_truth(res, out, f"{name}-")
+    res.config.to_toml(out / f"{name}-config.toml", reveal)
+    return [*written, out / f"{name}-config.toml"]
 
 
 # -- sweeps ------------------------------------------------------------------------------

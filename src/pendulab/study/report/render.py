@@ -260,12 +260,15 @@ def _lab_rows(lb: Mapping[str, Any]) -> list[list[Any]]:
                 stops = "; ".join(f"{k} x {f}" if k > 1 else f
                                   for f, k in Counter(fails).items())
                 peaks = [abs(p) for run in e["tap_peaks_deg"] for p in run if p is not None]
+                backs = [b for run in e.get("tap_swing_backs_deg", []) for b in run
+                         if b is not None]
                 rms = [v for v in e["rms_x"] if v is not None]
                 rows.append([s, proto, name, f"{e['survived']}/{e['runs']}",
                              stops or "none",
                              ", ".join(num(v, ".0f") for v in e["voltage_tv_per_s"]),
                              f"{100 * max(rms):.1f}" if rms else "n/a",
-                             f"{max(peaks):.1f}" if peaks else "—"])
+                             f"{max(peaks):.1f}" if peaks else "—",
+                             f"{max(backs):.1f}" if backs else "—"])
     return rows
 
 
@@ -280,7 +283,8 @@ def _tap_sentence(lb: Mapping[str, Any]) -> str:
         how = ("calibrated in closed loop: per controller, the jump after which it lets "
                "the pendulum reach the tap's angle in the training simulation")
     return (f"Taps are {how}. How far the pendulum then deflects depends on the "
-            "controller (the last column, the largest peak over the runs). A controller "
+            "controller (the largest peak over the runs, in the tap's direction, and the "
+            "largest swing back to the other side after it). A controller "
             "whose cart balances off centre (RMS x) starts each tap closer to the "
             f"{100 * lb['watchdog_x']:.0f} cm watchdog.\n")
 
@@ -293,7 +297,8 @@ def section_lab(results: Results) -> list[str]:
           f"and seed: balancing runs, then runs with taps {lb['taps']}.\n",
           _tap_sentence(lb),
           table(["seed", "protocol", "controller", "survived", "stops",
-                 "V TV per run [V/s]", "max RMS x [cm]", "max tap peak [deg]"],
+                 "V TV per run [V/s]", "max RMS x [cm]", "max tap peak [deg]",
+                 "max swing back [deg]"],
                 _lab_rows(lb))]
     for f in lb.get("figures", []):
         md.append(figure(f, f"Virtual lab, {Path(f).parent.parent.name.split('-')[-1]} "

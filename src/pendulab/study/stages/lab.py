@@ -43,7 +43,9 @@ def _lab_entry(res: Any) -> dict[str, Any]:
             "rms_x": [finite_or_none(m.rms_x) for m in ms],
             "tap_peaks_deg": [[finite_or_none(math.degrees(p)) for p in m.tap_peaks]
                               for m in ms],
-            "tap_recoveries": [[finite_or_none(r) for r in m.tap_recoveries] for m in ms]}
+            "tap_recoveries": [[finite_or_none(r) for r in m.tap_recoveries] for m in ms],
+            "tap_swing_backs_deg": [[finite_or_none(math.degrees(b)) for b in m.tap_swing_backs]
+                                    for m in ms]}
 
 
 def _median_or_none(values: list[float | None]) -> float | None:
