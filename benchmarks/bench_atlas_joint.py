@@ -42,9 +42,9 @@ TARGET_S = 120.0
 
 
 def _controllers(fitted: Params) -> dict:
-    K = lqr.design("lab")
-    return {"lqr-fitted": lqr.design("lab", fitted), "lqr": K,
-            "lqr-as-mlp": controllers.linear_as_mlp(K)}
+    paper = lqr.design("lab")
+    return {"lqr-fitted": lqr.design("lab", fitted), "lqr": paper,
+            "lqr-as-mlp": controllers.linear_as_mlp(paper.metadata["K"])}
 
 
 def main() -> int:
