@@ -164,11 +164,12 @@ def test_parse_formats():
     assert parse_formats(["c,matlab", "c", "NUMPY"]) == ["c", "matlab", "numpy"]
     assert parse_formats("all") == list(FORMATS)
     with pytest.raises(PendulabError, match=r"^export: --format = 'fortran' is out of range: "
-                                            r"allowed one of c, c-loop, matlab, onnx, numpy, "
-                                            r"torch, all, or a comma-separated list of them$"):
+                                            r"allowed one of c, c-loop, c-filter, matlab, onnx, "
+                                            r"numpy, torch, all, or a comma-separated list of "
+                                            r"them$"):
         parse_formats("fortran")
     with pytest.raises(PendulabError, match=r"^export: --format = ',' is out of range: "
-                                            r"allowed at least one of c, c-loop, matlab"):
+                                            r"allowed at least one of c, c-loop, c-filter, matlab"):
         parse_formats([","])
 
 
@@ -202,6 +203,52 @@ def test_c_export_compiles_warning_free_and_matches(kind, states, tmp_path):
     got = np.array([fn((ctypes.c_double * 4)(*z)) for z in states])
     assert_close(got, reference(policy, states))
     assert np.isnan(fn((ctypes.c_double * 4)(0.0, float("nan"), 0.0, 0.0)))  # as Python
+
+
+def test_the_safety_filter_exports_to_c_and_matches_the_python_filter(tmp_path, capsys):
+    """``--format c-filter``: the policy behind the safety filter of the rig's loop,
+    compiled warning-free, gives the Python filter's voltages (to 1e-9 V: only the dot
+    products' summation order differs) on states where it intervenes and where not."""
+    from pendulab.cli import main
+    from pendulab.params import Params
+    from pendulab.safety import INTERVENTION_TOL
+    from pendulab.virtual_lab.taps import loop_safety_filter
+
+    cc = _c_compiler()
+    if cc is None:
+        pytest.skip("no C compiler on PATH")
+    policy = paper_policy()
+    policy.save(tmp_path / "p.json")
+    (tmp_path / "fit.toml").write_text("[params]\nB_c = 6.0\n")
+    code = main(["export", str(tmp_path / "p.json"), "--format", "c-filter", "--params",
+                 str(tmp_path / "fit.toml"), "--name", "ctl", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 0 and "c-filter: the policy behind the safety filter for 500 Hz" in out
+    src = (tmp_path / "ctl_filter.c").read_text()
+    assert "malloc" not in src and "math.h" not in src and formula(policy) in src
+    lib = tmp_path / "libfilter.so"
+    flags = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Wshadow", "-Wconversion",
+             "-Wmissing-prototypes", "-Werror", "-O2", "-fPIC", "-shared"]
+    proc = subprocess.run([cc, *flags, "-o", str(lib), str(tmp_path / "ctl_filter.c")],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    so = ctypes.CDLL(str(lib))
+    so.ctl_filtered.restype = so.ctl_filter.restype = ctypes.c_double
+    so.ctl_filtered.argtypes = [ctypes.POINTER(ctypes.c_double)]
+    so.ctl_filter.argtypes = [ctypes.POINTER(ctypes.c_double), ctypes.c_double]
+    flt = loop_safety_filter(policy, Params(B_c=6.0), 0.002, 0.3, np.radians(20.0))
+    Z = np.random.default_rng(0).uniform([-0.3, -1, -0.3, -3], [0.3, 1, 0.3, 3], (600, 4))
+    want = np.asarray(flt(Z, np))
+    got = np.array([so.ctl_filtered((ctypes.c_double * 4)(*z)) for z in Z])
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    changed = np.abs(want - np.asarray(policy(Z, np))) > INTERVENTION_TOL
+    assert 0.05 < changed.mean() < 0.95            # both regimes exercised
+    for z in Z[:50]:                               # the filter alone, any u_p
+        lo, hi = (float(v) for v in flt.bounds(z, np))
+        for u_p in (-30.0, -2.0, 0.0, 2.0, 30.0):
+            want_u = min(max(u_p, lo), hi) if lo <= hi else float(flt(z, np))
+            assert so.ctl_filter((ctypes.c_double * 4)(*z), u_p) == pytest.approx(
+                min(max(want_u, -10.0), 10.0), abs=1e-9)
 
 
 def test_c_literals_are_exact():

@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 
+from pendulab.cli.common import ParamsOption, load_params
 from pendulab.errors import PendulabError
 
 __all__ = ["export_cmd", "import_torch_cmd"]
@@ -25,8 +26,9 @@ def export_cmd(
     format: Annotated[list[str], typer.Option(
         "--format", "-f", metavar="FORMAT",
         help="c | c-loop (the whole rig loop: calibration, filter, engage, watchdog, "
-             "policy, clamp; with a Simulink S-function) | matlab | onnx | numpy | torch, "
-             "or all; repeat or comma-separate for several.")],
+             "policy, clamp; with a Simulink S-function) | c-filter (the policy behind "
+             "the safety filter, docs/mpc.md) | matlab | onnx | numpy | torch, or all; "
+             "repeat or comma-separate for several.")],
     out: Annotated[Path | None, typer.Option(
         "--out", metavar="DIR",
         help="Folder to write into (default: the policy file's folder).")] = None,
@@ -37,8 +39,9 @@ def export_cmd(
         metavar="float64|float32",
         help="ONNX tensor type: float64 (as simulated) | float32.")] = "float64",
     rig: Annotated[Path | None, typer.Option(
-        "--rig", help="For c-loop: the rig file (rate, filter, encoders, limits; "
-                      "docs/rig.md). Default: the IP02 of docs/rig.md.")] = None,
+        "--rig", help="For c-loop and c-filter: the rig file (rate, filter, encoders, "
+                      "limits; docs/rig.md). Default: the IP02 of docs/rig.md.")] = None,
+    params: ParamsOption = None,
 ) -> None:
     """Export a policy for the rig: C, MATLAB (Simulink/QUARC), ONNX, NumPy or PyTorch.
 
@@ -49,7 +52,8 @@ def export_cmd(
     from pendulab.rig.config import load_rig
 
     report = export_file(policy, format, out, name=name, onnx_dtype=onnx_dtype,
-                         rig=None if rig is None else load_rig(rig))
+                         rig=None if rig is None else load_rig(rig),
+                         params=None if params is None else load_params(params))
     typer.echo(report.formula)
     typer.echo(f"layers: {report.layers}")
     for note in report.notes:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -10,6 +11,7 @@ from typing import Any
 from pendulab._internal.validate import out_of_range
 from pendulab.controllers import Policy
 from pendulab.export.c_code import c_source
+from pendulab.export.c_filter import c_filter_source
 from pendulab.export.c_loop import c_loop_source
 from pendulab.export.common import (
     DEFAULT_NAME,
@@ -25,11 +27,12 @@ from pendulab.export.matlab import matlab_source
 from pendulab.export.numpy_files import npz_bytes, numpy_evaluator
 from pendulab.export.onnx_graph import check_onnx_dtype, onnx_model
 from pendulab.export.torch_io import torch_bytes, torch_note
+from pendulab.params import Params
 from pendulab.rig.config import RigConfig
 
 __all__ = ["FORMATS", "ExportReport", "export_file", "export_policy", "parse_formats"]
 
-FORMATS = ("c", "c-loop", "matlab", "onnx", "numpy", "torch")
+FORMATS = ("c", "c-loop", "c-filter", "matlab", "onnx", "numpy", "torch")
 
 #: (files as (path, content), notes for the CLI) of one format.
 _Files = tuple[list[tuple[Path, bytes | str]], list[str]]
@@ -70,8 +73,21 @@ def parse_formats(formats: str | Iterable[str]) -> list[str]:
 
 
 def _files(policy: Policy, fmt: str, out_dir: Path, name: str, onnx_dtype: str,
-           source: str, rig: RigConfig | None) -> _Files:
+           source: str, rig: RigConfig | None, params: Params | None = None) -> _Files:
     """The files of one format, in memory, and what the CLI should say about them."""
+    if fmt == "c-filter":
+        from pendulab.virtual_lab.taps import loop_safety_filter
+
+        rig = RigConfig().validated() if rig is None else rig
+        flt = loop_safety_filter(policy, params, 1.0 / rig.rate, rig.x_limit,
+                                 rig.alpha_limit)
+        loop = (f"{rig.rate:g} Hz inside the watchdog |x| <= {rig.x_limit:g} m, |alpha| <= "
+                f"{math.degrees(rig.alpha_limit):.3g} deg ({rig.source}), on "
+                + ("the paper's table" if params is None else "the --params plant"))
+        files = c_filter_source(flt, name, source=source, loop=loop)
+        return ([(out_dir / n, text) for n, text in files.items()],
+                [f"c-filter: the policy behind the safety filter for {loop} "
+                 f"({name}_filtered(z) in {name}_filter.h)"])
     if fmt == "c-loop":
         rig = RigConfig().validated() if rig is None else rig
         files = c_loop_source(policy, rig, name, source=source)
@@ -95,7 +111,8 @@ def _files(policy: Policy, fmt: str, out_dir: Path, name: str, onnx_dtype: str,
 
 def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | Path, *,
                   name: str = DEFAULT_NAME, onnx_dtype: str = "float64",
-                  source: str = "", rig: RigConfig | None = None) -> ExportReport:
+                  source: str = "", rig: RigConfig | None = None,
+                  params: Params | None = None) -> ExportReport:
     """Write ``policy`` in each of ``formats`` into ``out_dir`` (atomic writes).
 
     Every format computes the whole deployed controller of the paper's eq.
@@ -122,7 +139,11 @@ def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | P
         What the policy came from, named in the generated files.
     rig : RigConfig, optional
         For ``c-loop``: the rig file whose rate, filter, calibration and limits the
-        exported loop holds (default: the rig file's defaults).
+        exported loop holds (default: the rig file's defaults); for ``c-filter``, the
+        rate and watchdog the safety filter is designed for.
+    params : Params, optional
+        For ``c-filter``: the nominal plant the filter predicts with (default: the
+        paper's table).
 
     Returns
     -------
@@ -146,7 +167,7 @@ def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | P
     pending: list[tuple[Path, bytes | str]] = []
     notes: list[str] = []
     for fmt in fmts:
-        files, said = _files(policy, fmt, out_dir, name, onnx_dtype, source, rig)
+        files, said = _files(policy, fmt, out_dir, name, onnx_dtype, source, rig, params)
         pending += files
         notes += said
     prepare_out_dir(out_dir)
@@ -169,7 +190,7 @@ def export_file(policy_path: str | Path, formats: str | Iterable[str],
     out_dir : str or Path, optional
         Default: the policy file's folder.
     **kwargs
-        ``name``, ``onnx_dtype``, ``rig``: as for :func:`export_policy`.
+        ``name``, ``onnx_dtype``, ``rig``, ``params``: as for :func:`export_policy`.
 
     Returns
     -------
