@@ -495,3 +495,52 @@ def test_a_policy_trained_on_another_plant_is_named(tmp_path):
     Policy(p.weights, p.biases, p.activations, metadata={"params": {"B_c": 4.2}}).save(pol)
     with pytest.warns(UserWarning, match=r"--policy fit: trained on another plant \(B_c=4.2\)"):
         assert _policy_files([f"fit={pol}"], None) == (("fit", str(pol)),)
+
+
+def test_the_mpc_recipe_is_designed_for_the_presets_loop_and_judged_as_the_mpc(
+        monkeypatch, tmp_path):
+    """``mpc``: one deterministic unit per model; its file is the MPC's rig-rate LQR with
+    the design recorded, and the judgement runs the MPC itself (issue 28)."""
+    from pendulab.mpc import MPC
+
+    seen: dict[str, type] = {}
+
+    def fake(policy, name, settings, eval_models, *, params=None):
+        seen[name] = type(policy)
+        out = failed_judgement(eval_models)
+        out["notes"] = []
+        return out
+
+    monkeypatch.setattr(run_module, "judge", fake)
+    cfg = CompareConfig(recipes=("lqr", "mpc"), models=("lab",), seeds=(0, 1),
+                        judge=JudgeSettings(tap_bound=False))
+    res = compare(cfg, tmp_path / "cmp")
+    assert [u["unit"] for u in res.units] == ["lqr/lab", "mpc/lab"]
+    assert seen == {"lqr/lab": Policy, "mpc/lab": MPC}
+    record = Policy.load(tmp_path / "cmp" / "train" / "mpc-lab" / "mpc-lab.json")
+    assert record.metadata["controller"] == "mpc" and record.metadata["preset"] == (
+        "quanser-ip02")
+
+
+def test_the_mpc_is_judged_without_the_atlas_and_with_its_laws_margins():
+    from pendulab.compare.judge import margins_summary
+    from pendulab.compare.recipes import mpc_for
+    from pendulab.controllers import linear
+
+    m = mpc_for("lab", "quanser-ip02", None)
+    assert margins_summary(m, "mpc", "quanser-ip02") == margins_summary(
+        linear(np.asarray(m.K)), "K", "quanser-ip02")
+
+
+def test_a_host_solved_controller_skips_the_atlas_with_a_note(monkeypatch):
+    from pendulab.compare.recipes import mpc_for
+
+    monkeypatch.setattr(judge_module, "evaluate", lambda *a, **k: [])
+    monkeypatch.setattr(judge_module, "_run", lambda *a, **k: None)
+    monkeypatch.setattr(judge_module, "largest_tap", lambda *a, **k: {})
+    monkeypatch.setattr(judge_module, "atlas_summary", lambda *a, **k: pytest.fail("atlas"))
+    out = judge(mpc_for("lab", "quanser-ip02", None), "mpc/lab",
+                JudgeSettings(atlas_runs=8, tap_bound=False), ("lab",))
+    assert any(n.startswith("atlas: not run for a controller solved on the host")
+               for n in out["notes"])
+    assert math.isnan(out["atlas_breaks_plausible"]) and out["margin_stable"] == 1.0

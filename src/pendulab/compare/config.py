@@ -13,6 +13,9 @@ one "seed"). The recipes:
   (:func:`pendulab.lqr.design`);
 * ``lqr-taps``: the LQR tuned for the tap protocol (``pendulab.robustness.tap_lqr``,
   where it exists);
+* ``mpc``: the track-aware linear MPC (:func:`pendulab.mpc.design`) for the preset's
+  loop (its rate, soft limits inside its watchdog); its QP is solved on the host each
+  sample, so the mismatch atlas is not run for it (said in its notes);
 * ``NAME+filter`` for any of them: the same controllers (trained once) judged behind the
   safety filter of ``--safety-filter`` designed on the nominal plant (docs/mpc.md).
 
@@ -69,9 +72,9 @@ __all__ = ["BASELINES", "CALIBRATIONS", "DETERMINISTIC", "EVAL_MODELS", "FILTER_
            "quick_settings", "recipe_names", "unit_name"]
 
 #: Recipes that are not REINFORCE presets.
-BASELINES = ("ppo", "lqr", "lqr-taps")
+BASELINES = ("ppo", "lqr", "lqr-taps", "mpc")
 #: Recipes without randomness: one controller per model, no seeds.
-DETERMINISTIC = ("lqr", "lqr-taps")
+DETERMINISTIC = ("lqr", "lqr-taps", "mpc")
 #: The models every controller is cross-evaluated on (besides those trained on).
 EVAL_MODELS = ("lab", "lti")
 #: The virtual lab's tap calibrations, both judged.

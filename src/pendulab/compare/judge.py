@@ -43,9 +43,10 @@ from typing import Any
 
 import numpy as np
 
-from pendulab.controllers import Policy
+from pendulab.controllers import Policy, linear
 from pendulab.errors import PendulabError
 from pendulab.evaluate.core import evaluate
+from pendulab.mpc import MPC, HostController
 from pendulab.params import Params
 from pendulab.robustness.atlas import run_atlas
 from pendulab.robustness.bisect import bisect_lockstep
@@ -178,10 +179,13 @@ def margins_summary(policy: Policy, name: str, preset: str | LabConfig,
     """The margins of the rig's loop (sampled, the preset's delay and filter) on the lab
     model of ``params`` (None: the paper's table); behind a safety filter, those of the
     controller it filters (where no limit is active, as at upright, the filter passes its
-    voltage unchanged)."""
+    voltage unchanged); of the MPC, those of its law where no limit is active."""
     cfg = load_config(preset)
-    # a filtered controller's: its own (the filter is the identity around upright)
+    # a filtered controller's: its own (the filter is the identity around upright); the
+    # MPC's: its law where no limit is active, the rig-rate LQR -K z (its derivative)
     inner = policy.controller if isinstance(policy, SafetyFilter) else policy
+    if isinstance(inner, MPC):
+        inner = linear(np.asarray(inner.K, float), voltage_limit=inner.voltage_limit)
     rows = controller_margins({name: inner}, "lab", params, cfg, delay=cfg.loop.delay,
                               velocity_filter=True)
     m = rows[-1].margins
@@ -245,7 +249,12 @@ def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str], 
                 end_deg=s.tap_end_deg, name=name, known=run, params=params).items()})
         out.update(_guarded("margins", notes, lambda: margins_summary(
             policy, name, s.preset, params), _MARGINS))
-        if s.atlas_runs > 0:
+        inner = policy.controller if isinstance(policy, SafetyFilter) else policy
+        if s.atlas_runs > 0 and isinstance(inner, HostController):
+            notes.append("atlas: not run for a controller solved on the host each sample "
+                         "(the MPC's QP: the atlas's batched runs would take hours)")
+            out.update({k: math.nan for k in _ATLAS})
+        elif s.atlas_runs > 0:
             out.update(_guarded("atlas", notes, lambda: atlas_summary(
                 policy, name, s.preset, runs=s.atlas_runs, iterations=s.atlas_iterations,
                 knobs=s.atlas_knobs, joint=s.atlas_joint, params=params), _ATLAS))

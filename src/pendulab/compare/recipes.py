@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.jsonfile import read_json
@@ -55,8 +56,8 @@ from pendulab.train import (
     train,
 )
 
-__all__ = ["TAP_LQR_MODULE", "Trained", "check_training", "ppo_available", "ppo_seed_files",
-           "recipe_models", "tap_lqr_policy", "train_recipe"]
+__all__ = ["TAP_LQR_MODULE", "Trained", "check_training", "mpc_for", "ppo_available",
+           "ppo_seed_files", "recipe_models", "tap_lqr_policy", "train_recipe"]
 
 #: The module of the LQR tuned for the tap protocol (written beside this comparison).
 TAP_LQR_MODULE = "pendulab.robustness.tap_lqr"
@@ -281,6 +282,33 @@ def tap_lqr_policy(preset: str = "quanser-ip02", quick: bool = False,
     return policy if isinstance(policy, Policy) else None
 
 
+def mpc_for(model: str, preset: str, params: Params | None):
+    """The ``mpc`` recipe's controller: :func:`pendulab.mpc.design` on ``model`` with
+    ``params`` for the loop of ``preset`` (its period; soft limits inside its watchdog,
+    :func:`pendulab.mpc.soft_limits`). Deterministic: the comparison designs it again
+    where it judges it, from the unit's record."""
+    from pendulab import mpc
+    from pendulab.virtual_lab.config import load_config as load_lab
+
+    lab = load_lab(preset)
+    x_max, alpha_max = mpc.soft_limits(lab.safety.x_limit, lab.safety.alpha_limit)
+    return mpc.design(model, params, period=lab.period, x_max=x_max, alpha_max=alpha_max,
+                      voltage_limit=lab.actuator.voltage_limit)
+
+
+def _mpc_record(model: str, preset: str, plant: Params | None) -> Policy:
+    """The unit's file for the ``mpc`` recipe: its rig-rate LQR (the law where no limit
+    is active, and the fallback of a failed solve) with the design in its metadata; the
+    judgement designs the MPC itself again (:func:`mpc_for`)."""
+    from pendulab.controllers import linear
+
+    m = mpc_for(model, preset, plant)
+    return linear(np.asarray(m.K, float), voltage_limit=m.voltage_limit,
+                  metadata={"controller": "mpc", "model": model, "preset": preset,
+                            **{k: v for k, v in m.metadata.items()
+                               if isinstance(v, int | float | str)}})
+
+
 def _design(recipe: str, model: str, folder: Path, preset: str, quick: bool,
             params: dict[str, float]) -> list[Trained]:
     from pendulab import lqr
@@ -291,6 +319,7 @@ def _design(recipe: str, model: str, folder: Path, preset: str, quick: bool,
     if not (path.exists() and timing.exists()):
         t0 = time.perf_counter()
         policy = (lqr.design(model, plant) if recipe == "lqr"
+                  else _mpc_record(model, preset, plant) if recipe == "mpc"
                   else tap_lqr_policy(preset, quick, plant))
         wall = time.perf_counter() - t0
         if policy is None:

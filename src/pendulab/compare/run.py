@@ -37,7 +37,13 @@ from pendulab._internal.jsonfile import read_json
 from pendulab._internal.lock import RunLock
 from pendulab.compare.config import CompareConfig, base_recipe
 from pendulab.compare.judge import failed_judgement, judge, metric_names, tap_bound_summary
-from pendulab.compare.recipes import Trained, check_training, recipe_models, train_recipe
+from pendulab.compare.recipes import (
+    Trained,
+    check_training,
+    mpc_for,
+    recipe_models,
+    train_recipe,
+)
 from pendulab.compare.report import write_report
 from pendulab.compare.result import CompareResult, plain
 from pendulab.controllers import Policy
@@ -132,7 +138,8 @@ def _judge_args(t: Trained, cfg: CompareConfig) -> tuple:
     ``+filter`` recipe, designed on the nominal plant for the preset's loop)."""
     if t.policy is None:
         return None, t.unit, t.note, cfg
-    policy = Policy.load(t.policy)
+    policy = (mpc_for(t.model, cfg.settings.preset, cfg.plant)
+              if base_recipe(t.recipe) == "mpc" else Policy.load(t.policy))
     if t.recipe != base_recipe(t.recipe):
         lab = load_config(cfg.settings.preset)
         policy = loop_safety_filter(policy, cfg.plant, lab.period, lab.safety.x_limit,
