@@ -401,12 +401,8 @@ def test_the_command_passes_the_files_plant(tmp_path, monkeypatch):
     assert seen["cfg"].params == {}
 
 
-def test_filtered_recipes_judge_the_base_controllers_behind_the_filter(monkeypatch, tmp_path):
-    """``lqr+filter`` reuses ``lqr``'s design (one folder) and judges it behind the safety
-    filter; ``tiny+filter`` is seeded as ``tiny`` is (issue 28)."""
-    from pendulab.safety import SafetyFilter
-
-    monkeypatch.setitem(PRESETS, "tiny", TINY)
+def _judged_types(monkeypatch) -> dict[str, type]:
+    """The judgement stubbed: unit -> the type of the controller it was given."""
     seen: dict[str, type] = {}
 
     def fake(policy, name, settings, eval_models, *, params=None):
@@ -416,6 +412,16 @@ def test_filtered_recipes_judge_the_base_controllers_behind_the_filter(monkeypat
         return out
 
     monkeypatch.setattr(run_module, "judge", fake)
+    return seen
+
+
+def test_filtered_recipes_judge_the_base_controllers_behind_the_filter(monkeypatch, tmp_path):
+    """``lqr+filter`` reuses ``lqr``'s design (one folder) and judges it behind the safety
+    filter; ``tiny+filter`` is seeded as ``tiny`` is (issue 28)."""
+    from pendulab.safety import SafetyFilter
+
+    monkeypatch.setitem(PRESETS, "tiny", TINY)
+    seen = _judged_types(monkeypatch)
     cfg = CompareConfig(recipes=("lqr", "lqr+filter", "tiny+filter"), models=("lab",),
                         seeds=(0,), judge=JudgeSettings(tap_bound=False))
     res = compare(cfg, tmp_path / "cmp")
@@ -503,15 +509,7 @@ def test_the_mpc_recipe_is_designed_for_the_presets_loop_and_judged_as_the_mpc(
     the design recorded, and the judgement runs the MPC itself (issue 28)."""
     from pendulab.mpc import MPC
 
-    seen: dict[str, type] = {}
-
-    def fake(policy, name, settings, eval_models, *, params=None):
-        seen[name] = type(policy)
-        out = failed_judgement(eval_models)
-        out["notes"] = []
-        return out
-
-    monkeypatch.setattr(run_module, "judge", fake)
+    seen = _judged_types(monkeypatch)
     cfg = CompareConfig(recipes=("lqr", "mpc"), models=("lab",), seeds=(0, 1),
                         judge=JudgeSettings(tap_bound=False))
     res = compare(cfg, tmp_path / "cmp")

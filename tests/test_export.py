@@ -181,6 +181,18 @@ def _c_compiler() -> str | None:
     return None
 
 
+def _compiled(cc: str, source: Path) -> ctypes.CDLL:
+    """``source`` built warning-free (``-Werror`` with every warning that matters) into a
+    shared library, loaded."""
+    lib = source.with_name(f"lib{source.stem}.so")
+    flags = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Wshadow", "-Wconversion",
+             "-Wmissing-prototypes", "-Werror", "-O2", "-fPIC", "-shared"]
+    proc = subprocess.run([cc, *flags, "-o", str(lib), str(source)],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    return ctypes.CDLL(str(lib))
+
+
 @pytest.mark.parametrize("kind", sorted(POLICIES))
 def test_c_export_compiles_warning_free_and_matches(kind, states, tmp_path):
     cc = _c_compiler()
@@ -191,13 +203,7 @@ def test_c_export_compiles_warning_free_and_matches(kind, states, tmp_path):
     assert [p.name for p in report.files] == ["pendulab_policy.h", "pendulab_policy.c"]
     src = (tmp_path / "pendulab_policy.c").read_text()
     assert "malloc" not in src and "math.h" not in src and formula(policy) in src
-    lib = tmp_path / "libpolicy.so"
-    flags = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Wshadow", "-Wconversion",
-             "-Wmissing-prototypes", "-Werror", "-O2", "-fPIC", "-shared"]
-    proc = subprocess.run([cc, *flags, "-o", str(lib), str(tmp_path / "pendulab_policy.c")],
-                          capture_output=True, text=True, check=False)
-    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
-    fn = ctypes.CDLL(str(lib)).pendulab_policy
+    fn = _compiled(cc, tmp_path / "pendulab_policy.c").pendulab_policy
     fn.restype = ctypes.c_double
     fn.argtypes = [ctypes.POINTER(ctypes.c_double)]
     got = np.array([fn((ctypes.c_double * 4)(*z)) for z in states])
@@ -226,13 +232,7 @@ def test_the_safety_filter_exports_to_c_and_matches_the_python_filter(tmp_path, 
     assert code == 0 and "c-filter: the policy behind the safety filter for 500 Hz" in out
     src = (tmp_path / "ctl_filter.c").read_text()
     assert "malloc" not in src and "math.h" not in src and formula(policy) in src
-    lib = tmp_path / "libfilter.so"
-    flags = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Wshadow", "-Wconversion",
-             "-Wmissing-prototypes", "-Werror", "-O2", "-fPIC", "-shared"]
-    proc = subprocess.run([cc, *flags, "-o", str(lib), str(tmp_path / "ctl_filter.c")],
-                          capture_output=True, text=True, check=False)
-    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
-    so = ctypes.CDLL(str(lib))
+    so = _compiled(cc, tmp_path / "ctl_filter.c")
     so.ctl_filtered.restype = so.ctl_filter.restype = ctypes.c_double
     so.ctl_filtered.argtypes = [ctypes.POINTER(ctypes.c_double)]
     so.ctl_filter.argtypes = [ctypes.POINTER(ctypes.c_double), ctypes.c_double]
