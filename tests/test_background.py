@@ -36,6 +36,7 @@ def _dies(ctx):
 
 
 def _sleeps(ctx):
+    (ctx.dir / "started").write_text("")
     time.sleep(60)
     return {}
 
@@ -80,3 +81,17 @@ def test_background_needs_two_cores_no_executor_and_not_turned_off(monkeypatch):
     monkeypatch.delenv("PENDULAB_BACKGROUND")
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
     assert not enabled(None)
+
+
+def test_ctrl_c_is_the_studys_the_stage_process_ignores_it(tmp_path):
+    import signal
+
+    bg = Background(_stage(_sleeps), tmp_path, tmp_path, PRESETS["smoke"])
+    t0 = time.perf_counter()
+    while not (tmp_path / "started").exists() and time.perf_counter() - t0 < 60:
+        time.sleep(0.05)                           # the stage runs: its handlers are set
+    os.kill(bg._proc.pid, signal.SIGINT)
+    time.sleep(0.5)
+    assert bg._proc.is_alive()                     # only the study stops it
+    bg.stop()
+    assert not bg._proc.is_alive()

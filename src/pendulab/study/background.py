@@ -18,10 +18,12 @@ turns it off.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
 import pickle
+import signal
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -45,6 +47,8 @@ def enabled(executor: Any) -> bool:
 def _child(stage: Stage, d: Path, run: Path, cfg: StudyConfig, conn: Any) -> None:
     """Run ``stage`` (no earlier results: it needs none) and send back ``(status, result
     or exception, log lines, wall seconds)``."""
+    # Ctrl-C is the study's: the parent stops this process (SIGTERM), no traceback here
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     lines: list[str] = []
     t0 = time.perf_counter()
     try:
@@ -58,7 +62,8 @@ def _child(stage: Stage, d: Path, run: Path, cfg: StudyConfig, conn: Any) -> Non
         except Exception:
             err = PendulabError(f"reproduce: stage {stage.name}: {type(err).__name__}: "
                                 f"{err}")
-        conn.send(("error", err, lines, time.perf_counter() - t0))
+        with contextlib.suppress(OSError):      # the parent gone: nobody to tell
+            conn.send(("error", err, lines, time.perf_counter() - t0))
     finally:
         conn.close()
 
