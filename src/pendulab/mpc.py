@@ -287,9 +287,9 @@ class MPC(HostController):
         return np.array([self._solve(row, i) for i, row in enumerate(z)])
 
     def _solve(self, z: np.ndarray, run: Any) -> float:
-        u_lqr = -float(self.K @ z)
-        if not np.all(np.isfinite(z)):
+        if not np.all(np.isfinite(z)):      # a diverged state: NaN out, no solve, no warning
             return math.nan
+        u_lqr = -float(self.K @ z)
         c, _ = self._qp.solve(self._H, self._f, z, run)
         V = self.voltage_limit
         if c is None:
