@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -117,7 +118,6 @@ def test_a_failed_solve_gives_the_lqr_voltage_and_is_counted():
     assert m.scalar(z) == pytest.approx(float(np.clip(-m.K @ z, -10, 10)))
     assert m.stats.failures == 1
     assert math.isnan(m.scalar([math.nan, 0, 0, 0]))
-    import warnings
     with warnings.catch_warnings():     # a diverged (inf) state: NaN out, no numpy warning
         warnings.simplefilter("error")
         assert math.isnan(m.scalar([math.inf, 0.0, 0.0, 0.0]))
