@@ -59,6 +59,7 @@ def test_its_failure_is_raised_where_it_is_collected(tmp_path):
         bg.join()
 
 
+@pytest.mark.slow
 def test_a_process_that_dies_is_named_in_one_line(tmp_path):
     bg = Background(_stage(_dies), tmp_path, tmp_path, PRESETS["smoke"])
     with pytest.raises(PendulabError, match=r"ended without a result \(exit code 3"):
@@ -83,6 +84,7 @@ def test_background_needs_two_cores_no_executor_and_not_turned_off(monkeypatch):
     assert not enabled(None)
 
 
+@pytest.mark.slow
 def test_ctrl_c_is_the_studys_the_stage_process_ignores_it(tmp_path):
     import signal
 
