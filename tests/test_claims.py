@@ -213,3 +213,11 @@ def test_the_seed2_anomaly_is_flagged_in_the_generated_report(results):
     consistent = markdown(results, claims(results), env, {"cases": {}, "figure": "e.png"})
     assert "No two analyses of the same controller contradict" in consistent
     assert consistent.index("## Claims") < consistent.index("## Environment")
+
+
+def test_the_training_table_counts_converged_seeds(results):
+    from pendulab.study.report.render import section_training
+
+    assert "| lti | 2/2 |" in section_training(results)[1]
+    results["train"]["models"]["lab"]["seeds"][0]["converged"] = False
+    assert "| lab | 1/2 (not: seed 0) |" in section_training(results)[1]

@@ -21,7 +21,7 @@ from pendulab.study.report.plant import (
     plant_rows,
     stage_plant_note,
 )
-from pendulab.study.report.values import Claim, dist, fixed, num, pct
+from pendulab.study.report.values import Claim, dist, fixed, num, pct, seeds_word
 
 __all__ = [
     "SECTIONS",
@@ -140,12 +140,21 @@ def section_anomalies(results: Results) -> list[str]:
                for a in found])]
 
 
+def _converged(seeds: Sequence[Mapping[str, Any]]) -> str:
+    """``k/n``, the seeds that did not converge named (a count, not a median of 0s and
+    1s)."""
+    missed = [str(r["seed"]) for r in seeds if not r["converged"]]
+    return (f"{len(seeds) - len(missed)}/{len(seeds)}"
+            + (f" (not: {seeds_word(missed)})" if missed else ""))
+
+
 def section_training(results: Results) -> list[str]:
     tr = results["train"]["models"]
     md = ["## Training\n",
           table(["model", "seeds converged", "episodes to converge", "learning rate",
                  "wall time"],
-                [[m, dist(tr[m]["converged"]), dist(tr[m]["episodes_to_converge"], fixed(0)),
+                [[m, _converged(tr[m]["seeds"]),
+                  dist(tr[m]["episodes_to_converge"], fixed(0)),
                   f"{tr[m]['learning_rate']:g}", f"{tr[m]['wall_time_s']:.1f} s"]
                  for m in ("lti", "lab")])]
     for m in ("lti", "lab"):
