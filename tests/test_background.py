@@ -97,3 +97,52 @@ def test_ctrl_c_is_the_studys_the_stage_process_ignores_it(tmp_path):
     assert bg._proc.is_alive()                     # only the study stops it
     bg.stop()
     assert not bg._proc.is_alive()
+
+
+@pytest.mark.slow
+def test_a_study_killed_outright_takes_its_stage_process_with_it(tmp_path):
+    """SIGKILL runs no clean-up in the study: the stage's process notices its parent is
+    gone and ends within a second or two."""
+    import signal
+    import subprocess
+    import sys
+
+    (tmp_path / "stagefns.py").write_text(
+        "import time\n"
+        "def inputs(cfg):\n"
+        "    return {}\n"
+        "def sleeps(ctx):\n"
+        "    (ctx.dir / 'started').write_text('')\n"
+        "    time.sleep(120)\n"
+        "    return {}\n")
+    (tmp_path / "study.py").write_text(
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "import stagefns\n"
+        "from pendulab.study.background import Background\n"
+        "from pendulab.study.config import PRESETS\n"
+        "from pendulab.study.stage import Stage\n"
+        "if __name__ == '__main__':\n"
+        "    d = Path(sys.argv[1])\n"
+        "    bg = Background(Stage('transfer', 't', stagefns.sleeps, stagefns.inputs), d, d,\n"
+        "                    PRESETS['smoke'])\n"
+        "    print(bg._proc.pid, flush=True)\n"
+        "    time.sleep(120)\n")
+    study = subprocess.Popen([sys.executable, str(tmp_path / "study.py"), str(tmp_path)],
+                             stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    child = int(study.stdout.readline())
+    t0 = time.perf_counter()
+    while not (tmp_path / "started").exists() and time.perf_counter() - t0 < 60:
+        time.sleep(0.05)
+    study.send_signal(signal.SIGKILL)
+    study.wait()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < 10:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        pytest.fail("the stage's process outlived the study by 10 s")

@@ -12,7 +12,8 @@ Only on a machine with two or more cores and without an executor (there the exec
 workers hold the parallel work). A failure in the child is raised where the stage would
 have run (a :class:`~pendulab.errors.PendulabError` as its one line); a study that stops
 early (an error in another stage, Ctrl-C) terminates the child, and the stage resumes
-from its folder on the next run as any interrupted stage does. ``PENDULAB_BACKGROUND=0``
+from its folder on the next run as any interrupted stage does; a study killed outright
+(SIGKILL, SIGTERM) takes its stage process with it within a second. ``PENDULAB_BACKGROUND=0``
 turns it off.
 """
 
@@ -24,6 +25,7 @@ import multiprocessing
 import os
 import pickle
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,11 +46,23 @@ def enabled(executor: Any) -> bool:
             and os.environ.get("PENDULAB_BACKGROUND", "1") != "0")
 
 
+def _exit_with(parent: int, every: float = 1.0) -> None:
+    """End this process within ``every`` seconds of its parent's end, however that came
+    (a study killed outright runs no clean-up that could stop it)."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="pendulab-parent-watch", daemon=True).start()
+
+
 def _child(stage: Stage, d: Path, run: Path, cfg: StudyConfig, conn: Any) -> None:
     """Run ``stage`` (no earlier results: it needs none) and send back ``(status, result
     or exception, log lines, wall seconds)``."""
     # Ctrl-C is the study's: the parent stops this process (SIGTERM), no traceback here
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_with(os.getppid())
     lines: list[str] = []
     t0 = time.perf_counter()
     try:
