@@ -55,7 +55,8 @@ from pendulab.models import Model, get_model, linearize
 from pendulab.params import Params
 
 __all__ = ["DEFAULT_ALPHA_MAX", "DEFAULT_X_MAX", "MPC", "HorizonQP", "HostController",
-           "Prediction", "QPStats", "check_limits", "design", "discretize", "dlqr", "horizon_qp",
+           "Prediction", "QPStats", "check_limits", "design", "design_for_loop", "discretize",
+           "dlqr", "horizon_qp",
            "host_call", "prediction", "soft_limits"]
 
 #: Default soft limits: 5 cm and 2 deg inside the IP02's watchdog (0.3 m, 20 deg), the
@@ -401,3 +402,13 @@ def design(model: str | Model = "lab", params: Params | None = None, *,
                     alpha_max=alpha_max, Q=Q, R=R, voltage_limit=voltage_limit,
                     iter_limit=iter_limit)
     return MPC(qp, {"kind": "mpc", **qp.metadata})
+
+
+def design_for_loop(model: str | Model, params: Params | None, period: float,
+                    x_limit: float, alpha_limit: float, voltage_limit: float = 10.0) -> MPC:
+    """The MPC of a loop of ``period`` s inside a watchdog of ``x_limit`` m and
+    ``alpha_limit`` rad (its soft limits inside them, :func:`soft_limits`): the one MPC of
+    ``--policy mpc`` and of the comparison's ``mpc`` recipe."""
+    x_max, alpha_max = soft_limits(x_limit, alpha_limit)
+    return design(model, params, period=period, x_max=x_max, alpha_max=alpha_max,
+                  voltage_limit=voltage_limit)

@@ -53,7 +53,8 @@ def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = 
     if spec == "mpc":
         from pendulab import mpc
 
-        return mpc.design(model, p, **(loop or LoopLimits()).design_kwargs())
+        loop = loop or LoopLimits()
+        return mpc.design_for_loop(model, p, loop.period, loop.x_limit, loop.alpha_limit)
     controller = load_controller(spec)
     check_recorded_plant(spec, controller, p)
     return controller
@@ -73,12 +74,6 @@ class LoopLimits:
     def of_lab(cls, cfg: Any) -> LoopLimits:
         """A virtual-lab configuration's loop: its period and its watchdog."""
         return cls(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit)
-
-    def design_kwargs(self) -> dict[str, float]:
-        from pendulab.mpc import soft_limits
-
-        x_max, alpha_max = soft_limits(self.x_limit, self.alpha_limit)
-        return {"period": self.period, "x_max": x_max, "alpha_max": alpha_max}
 
 
 def with_safety_filter(controllers: dict[str, Any], model: Any, p: Any, loop: LoopLimits

@@ -174,6 +174,11 @@ def largest_tap(policy: Policy, preset: str | LabConfig, taps: str, calibration:
 
 
 # -- margins and the atlas -------------------------------------------------------------------
+def _unfiltered(policy: Any) -> Any:
+    """The controller behind a safety filter; any other controller itself."""
+    return policy.controller if isinstance(policy, SafetyFilter) else policy
+
+
 def margins_summary(policy: Policy, name: str, preset: str | LabConfig,
                     params: Params | None = None) -> dict[str, float]:
     """The margins of the rig's loop (sampled, the preset's delay and filter) on the lab
@@ -183,7 +188,7 @@ def margins_summary(policy: Policy, name: str, preset: str | LabConfig,
     cfg = load_config(preset)
     # a filtered controller's: its own (the filter is the identity around upright); the
     # MPC's: its law where no limit is active, the rig-rate LQR -K z (its derivative)
-    inner = policy.controller if isinstance(policy, SafetyFilter) else policy
+    inner = _unfiltered(policy)
     if isinstance(inner, MPC):
         inner = linear(np.asarray(inner.K, float), voltage_limit=inner.voltage_limit)
     rows = controller_margins({name: inner}, "lab", params, cfg, delay=cfg.loop.delay,
@@ -249,8 +254,7 @@ def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str], 
                 end_deg=s.tap_end_deg, name=name, known=run, params=params).items()})
         out.update(_guarded("margins", notes, lambda: margins_summary(
             policy, name, s.preset, params), _MARGINS))
-        inner = policy.controller if isinstance(policy, SafetyFilter) else policy
-        if s.atlas_runs > 0 and isinstance(inner, HostController):
+        if s.atlas_runs > 0 and isinstance(_unfiltered(policy), HostController):
             notes.append("atlas: not run for a controller solved on the host each sample "
                          "(the MPC's QP: the atlas's batched runs would take hours)")
             out.update({k: math.nan for k in _ATLAS})

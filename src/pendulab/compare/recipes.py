@@ -283,17 +283,16 @@ def tap_lqr_policy(preset: str = "quanser-ip02", quick: bool = False,
 
 
 def mpc_for(model: str, preset: str, params: Params | None):
-    """The ``mpc`` recipe's controller: :func:`pendulab.mpc.design` on ``model`` with
-    ``params`` for the loop of ``preset`` (its period; soft limits inside its watchdog,
-    :func:`pendulab.mpc.soft_limits`). Deterministic: the comparison designs it again
-    where it judges it, from the unit's record."""
+    """The ``mpc`` recipe's controller: :func:`pendulab.mpc.design_for_loop` on ``model``
+    with ``params`` for the loop of ``preset`` (its period, watchdog and voltage limit).
+    Deterministic: the comparison designs it again where it judges it, from the unit's
+    record."""
     from pendulab import mpc
     from pendulab.virtual_lab.config import load_config as load_lab
 
     lab = load_lab(preset)
-    x_max, alpha_max = mpc.soft_limits(lab.safety.x_limit, lab.safety.alpha_limit)
-    return mpc.design(model, params, period=lab.period, x_max=x_max, alpha_max=alpha_max,
-                      voltage_limit=lab.actuator.voltage_limit)
+    return mpc.design_for_loop(model, params, lab.period, lab.safety.x_limit,
+                               lab.safety.alpha_limit, lab.actuator.voltage_limit)
 
 
 def _mpc_record(model: str, preset: str, plant: Params | None) -> Policy:
