@@ -61,7 +61,7 @@ def data_flags(logs: Sequence[RunLog], prob: Problem) -> list[str]:
         if V.size and V.max() > 0:
             share = float(np.mean(V >= V.max() * (1 - 1e-9)))
             if share > SATURATED_SHARE:
-                out.append(f"{log.source or f'log {i + 1}'}: {100 * share:.1f} % of the "
+                out.append(f"{name}: {100 * share:.1f} % of the "
                            f"samples at the voltage limit +/-{V.max():.3g} V (saturated): "
                            "a real amplifier may not deliver the commanded voltage there, "
                            "and the model assumes it does")

@@ -192,14 +192,14 @@ def _velocity_guess(t: np.ndarray, pos: np.ndarray, est: np.ndarray | None, k: i
     return float(est[k]) if est is not None else 0.0
 
 
-def _segments(log: RunLog, length: int) -> list[tuple[int, int]]:
+def _segments(log: RunLog, length: int, hand: Sequence[float] = (),
+              exact: Sequence[float] = ()) -> list[tuple[int, int]]:
     """(first, end) sample indices of ``log``'s segments; a short tail joins the last.
-    The samples within :data:`MARK_WINDOW` of a push by hand are in none, and segmenting
-    starts afresh at each marked push (a new segment, a new initial state: the push
-    changed the state)."""
+    The samples within :data:`MARK_WINDOW` of a push by hand (times ``hand``) are in
+    none, and segmenting starts afresh at each push, by hand or ``exact`` (a new segment,
+    a new initial state: the push changed the state)."""
     n = len(log.t)
     t = np.asarray(log.t)
-    hand, exact = marked_times(log, HAND_MARKS), marked_times(log, EXACT_MARKS)
     before, after = MARK_WINDOW
     keep = np.ones(n, bool)
     for m in hand:
@@ -336,7 +336,7 @@ def _stack(logs, length, static, nominal, names) -> Problem:
         sigma = _noise_scale(log)
         left_out.append(tuple(float(t) for t in marked_times(log, HAND_MARKS)))
         cut.append(tuple(float(t) for t in marked_times(log, EXACT_MARKS)))
-        for a, b in _segments(log, length[i]):
+        for a, b in _segments(log, length[i], left_out[-1], cut[-1]):
             n = b - a
             pad = max(length[i], n) - n
             V.append(np.pad(log.V[a:b], (0, pad)))

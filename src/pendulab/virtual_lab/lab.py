@@ -39,7 +39,6 @@ controller (paired comparison), and independent of how many runs there are. Taps
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -63,7 +62,7 @@ from pendulab.virtual_lab.effects import has_effects, with_rig_effects
 from pendulab.virtual_lab.kernel import LoopStatic, run_kernel, shared_inputs
 from pendulab.virtual_lab.metrics import RunMetrics, run_metrics
 from pendulab.virtual_lab.sensors import with_coulomb_friction
-from pendulab.virtual_lab.taps import tap_velocities
+from pendulab.virtual_lab.taps import tap_samples, tap_velocities
 
 __all__ = ["LabRun", "check_friction_step", "loop_static", "run_lab", "run_protocol"]
 
@@ -155,8 +154,7 @@ class LabRun:
             # mark 3, a simulated tap at exactly this sample (the rig's 1 is an announced
             # one, the operator's push comes later): identify restarts its segments here
             mark = np.zeros(k)
-            for tap in pr.taps:
-                j = min(math.ceil(tap.time / cfg.period - 1e-9), cfg.n_samples - 1)
+            for j in tap_samples(cfg):
                 if j < k:
                     mark[j] = 3.0
             extra["mark"] = mark

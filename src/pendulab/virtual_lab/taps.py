@@ -23,7 +23,7 @@ from pendulab.virtual_lab.config import LabConfig
 from pendulab.virtual_lab.sensors import tap_velocity
 
 __all__ = ["CALIBRATION_WINDOW", "closed_loop_tap_velocity", "guard_tap", "loop_safety_filter",
-           "tap_impulses", "tap_velocities"]
+           "tap_impulses", "tap_samples", "tap_velocities"]
 
 #: Seconds after a tap within which the closed-loop calibration looks for the peak.
 CALIBRATION_WINDOW = 2.0
@@ -108,9 +108,17 @@ def tap_impulses(cfg: LabConfig, kicks: Sequence[float]) -> np.ndarray:
     (so with exact state the controller reacts at once, as in the calibration
     simulation)."""
     out = np.zeros(cfg.n_samples)
-    for tap, kick in zip(cfg.protocol.taps, kicks, strict=True):
-        out[min(math.ceil(tap.time / cfg.period - 1e-9), cfg.n_samples - 1)] += kick
+    for k, kick in zip(tap_samples(cfg), kicks, strict=True):
+        out[k] += kick
     return out
+
+
+def tap_samples(cfg: LabConfig) -> list[int]:
+    """The controller sample each tap of ``cfg`` lands on, ``k = ceil(t_i / T)`` (the last
+    sample for a tap at or after the run's end): where :func:`tap_impulses` applies it
+    and the run log marks it."""
+    return [min(math.ceil(tap.time / cfg.period - 1e-9), cfg.n_samples - 1)
+            for tap in cfg.protocol.taps]
 
 
 def guard_tap(p: Params | None = None) -> float:
