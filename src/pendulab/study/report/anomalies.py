@@ -27,14 +27,13 @@ from typing import Any
 
 from pendulab.evaluate.core import DEFAULT_BOX
 from pendulab.roa.config import PAPER_BOX
+from pendulab.study.stages.common import TRAINED
 
 __all__ = ["EVAL_OK", "Anomaly", "anomalies"]
 
 Results = Mapping[str, Any]
 #: A controller "balances" in the cross-evaluation from this success rate on.
 EVAL_OK = 0.9
-#: Trained controller name in the later stages -> the model it was trained on.
-TRAINED = {"LTI-trained": "lti", "lab-trained": "lab"}
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext, finite_or_none
 from pendulab.study.stages.common import (
     SENS_X0,
+    TRAINED,
     need_pairs,
     plant,
     plant_changes,
@@ -67,7 +68,7 @@ def run_dgsm(ctx: StageContext) -> dict[str, Any]:
     first = None
     for seed in seeds:
         runs = [base] + [measure(lab, policy(ctx, m, seed))
-                         for lab, m in (("LTI-trained", "lti"), ("lab-trained", "lab"))]
+                         for lab, m in TRAINED.items()]
         d = ctx.dir / f"seed{seed}"
         rankings = dgsm.write_outputs(d, [r for r, _ in runs], [s for _, s in runs],
                                       settings={"seed": seed, "samples": c.dgsm_samples})

@@ -16,7 +16,14 @@ from pendulab.robustness.atlas_report import margin_factor, write_atlas
 from pendulab.robustness.margins_study import controller_margins
 from pendulab.stats import over_seeds
 from pendulab.study.stage import Stage, StageContext, finite_or_none
-from pendulab.study.stages.common import need_pairs, plant, plant_changes, plant_inputs, policy
+from pendulab.study.stages.common import (
+    TRAINED,
+    need_pairs,
+    plant,
+    plant_changes,
+    plant_inputs,
+    policy,
+)
 from pendulab.virtual_lab import config as VC
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
@@ -26,7 +33,6 @@ __all__ = ["STAGE", "fragility_ranks", "run_robustness"]
 
 #: The margins the report compares, from :class:`pendulab.robustness.margins.Margins`.
 MARGIN_FIELDS = ("k_low", "k_high", "pm_deg", "delay_s", "disk_alpha")
-TRAINED = ("LTI-trained", "lab-trained")
 
 
 def _rob_inputs(c: StudyConfig) -> dict[str, Any]:
@@ -54,8 +60,7 @@ def _margins(ctx: StageContext, seeds: list[int], cfg: VC.LabConfig) -> dict[str
     and velocity filter): each margin over seeds."""
     per_seed: dict[str, Any] = {}
     for seed in seeds:
-        ctrls = {name: policy(ctx, model, seed) for name, model in zip(
-            TRAINED, ("lti", "lab"), strict=True)}
+        ctrls = {name: policy(ctx, model, seed) for name, model in TRAINED.items()}
         rows = controller_margins(ctrls, "lab", plant(ctx.config), cfg, discrete=True,
                                   delay=cfg.loop.delay,
                                   velocity_filter=cfg.sensors.velocity == "filter")
@@ -73,8 +78,7 @@ def _margins(ctx: StageContext, seeds: list[int], cfg: VC.LabConfig) -> dict[str
 def _atlas(ctx: StageContext, seed: int, cfg: VC.LabConfig) -> dict[str, Any]:
     """The first seed pair over the 24 parameter directions (criterion success)."""
     c = ctx.config
-    ctrls = {name: policy(ctx, model, seed) for name, model in zip(
-        TRAINED, ("lti", "lab"), strict=True)}
+    ctrls = {name: policy(ctx, model, seed) for name, model in TRAINED.items()}
     atlas = run_atlas(ctrls, cfg, plant(c), runs=c.atlas_runs, iterations=c.atlas_iterations,
                       knobs=list(NAMES), joint=False, tap=False, progress=ctx.progress,
                       executor=ctx.executor)
