@@ -101,18 +101,18 @@ def atlas_cmd(
                               iterations=iterations, seed=seed, uncertainty=unc, knobs=knob,
                               joint=joint, tap=tap, progress=progress, executor=ex)
         written = write_atlas(atlas, out)
-    _summary(atlas, success)
+    _summary(atlas)
     typer.echo(f"wrote {len(written)} files into {out} (atlas.md, atlas.csv, ...)")
 
 
-def _summary(atlas, success: str) -> None:
+def _summary(atlas) -> None:
     """What breaks at plausible size and the largest taps, each with its criterion."""
-    from pendulab.robustness.atlas_report import tap_bracket
+    from pendulab.robustness.atlas_report import criterion_label, tap_bracket
 
     broken = [f"{r.controller} {r.knob.label}" for r in atlas.rows if r.breaks_at_plausible]
-    crit = ("success criterion |x| <= 0.2 m, |alpha| <= 0.2 rad" if success == "criterion"
-            else "the protocol's watchdog")
-    typer.echo(f"breaks at plausible size ({crit}): {', '.join(broken) or 'none'}")
+    typer.echo(f"breaks at plausible size ({criterion_label(atlas)}): "
+               f"{', '.join(broken) or 'none'}")
     if atlas.taps:
         typer.echo("largest tap every protocol run survives (watchdog): " + "; ".join(
-            f"{t.controller} {tap_bracket(t)} deg" for t in atlas.taps))
+            f"{t.controller} {tap_bracket(t.angle_deg, t.broken_deg)} deg"
+            for t in atlas.taps))

@@ -24,9 +24,10 @@ from pendulab._internal.figures import pyplot, save_figure
 from pendulab._internal.io import atomic_write_text
 from pendulab.compare.result import CompareResult, plain
 from pendulab.params import DEFAULTS
+from pendulab.robustness.atlas_report import tap_bracket
 from pendulab.virtual_lab.config import parse_taps
 
-__all__ = ["KEY_METRICS", "LABELS", "csv_text", "markdown", "tap_bracket", "write_report"]
+__all__ = ["KEY_METRICS", "LABELS", "csv_text", "markdown", "write_report"]
 
 #: Metric -> its label in tables and figures.
 LABELS = {
@@ -151,21 +152,6 @@ def _bound_lines(result: CompareResult) -> list[str]:
         "| recipe | energy (deg) | best | of the bound | closed-loop (deg) | best | of the "
         "bound |", "|---|---|---|---|---|---|---|",
         *(_against_bound(result, r) for r in result.aggregate["recipes"])]
-
-
-def tap_bracket(largest: Any, first_failing: Any) -> str:
-    """A largest survivable tap as its search's bracket: ``14 to 14.6`` (the largest that
-    survived, the first that failed), ``at least 60`` where none failed up to the search's
-    end, ``-`` where none was measured.
-
-    >>> tap_bracket(14.0, 14.62), tap_bracket(60.0, float("nan")), tap_bracket(None, None)
-    ('14 to 14.6', 'at least 60', '-')
-    """
-    if largest is None or not math.isfinite(largest):
-        return "-"
-    if first_failing is None or not math.isfinite(first_failing):
-        return f"at least {_f(largest)}"
-    return f"{_f(largest)} to {_f(first_failing)}"
 
 
 def _against_bound(result: CompareResult, recipe: str) -> str:

@@ -23,7 +23,7 @@ import numpy as np
 from pendulab._internal.figures import pyplot, save_figure
 from pendulab._internal.io import atomic_write_text
 from pendulab.evaluate.metrics import ALPHA_BOUND, X_BOUND
-from pendulab.robustness.atlas import Atlas, AtlasRow, TapLimit
+from pendulab.robustness.atlas import Atlas, AtlasRow
 
 __all__ = ["CSV_COLUMNS", "atlas_csv", "atlas_json", "atlas_markdown", "margin_factor",
            "write_atlas"]
@@ -99,6 +99,15 @@ def _show(r: AtlasRow, v: float) -> str:
     return f"{v:.3g} {r.knob.shown_unit}"
 
 
+def criterion_label(atlas: Atlas) -> str:
+    """The atlas's success criterion in a few words (the command's summary line)."""
+    sa = atlas.config.safety
+    if atlas.settings["success"] == "criterion":
+        return f"success criterion |x| <= {X_BOUND:g} m, |alpha| <= {ALPHA_BOUND:g} rad"
+    return (f"the protocol's watchdog |x| <= {sa.x_limit:g} m, |alpha| <= "
+            f"{math.degrees(sa.alpha_limit):.0f} deg")
+
+
 def success_text(atlas: Atlas) -> str:
     """The criterion the atlas's rows are judged by, in words (the largest tap has its own,
     :func:`tap_text`)."""
@@ -126,13 +135,19 @@ def tap_text(atlas: Atlas) -> str:
             "end).")
 
 
-def tap_bracket(t: TapLimit) -> str:
-    """``14.2 to 15.1`` (survived, first failing), or ``at least 60`` where none failed."""
-    if not math.isfinite(t.angle_deg):
+def tap_bracket(largest: float | None, first_failing: float | None) -> str:
+    """A largest survivable tap as its search's bracket (deg): ``14 to 14.6`` (the largest
+    that survived, the first that failed), ``at least 60`` where none failed up to the
+    search's end, ``-`` where none was measured; the atlas's and the comparison's.
+
+    >>> tap_bracket(14.0, 14.62), tap_bracket(60.0, float("nan")), tap_bracket(None, None)
+    ('14 to 14.6', 'at least 60', '-')
+    """
+    if largest is None or not math.isfinite(largest):
         return "-"
-    if not math.isfinite(t.broken_deg):
-        return f"at least {t.angle_deg:.3g}"
-    return f"{t.angle_deg:.3g} to {t.broken_deg:.3g}"
+    if first_failing is None or not math.isfinite(first_failing):
+        return f"at least {largest:.3g}"
+    return f"{largest:.3g} to {first_failing:.3g}"
 
 
 def atlas_markdown(atlas: Atlas) -> str:
@@ -173,7 +188,8 @@ def atlas_markdown(atlas: Atlas) -> str:
                   "| controller | largest tap (energy, deg) | survived (deg) | peak deflection "
                   "there (deg) | first failing (deg) |", "|---|---|---:|---:|---:|"]
         for t in atlas.taps:
-            lines.append(f"| {t.controller} | {tap_bracket(t)} | {_fmt(t.angle_deg)} | "
+            lines.append(f"| {t.controller} | {tap_bracket(t.angle_deg, t.broken_deg)} | "
+                         f"{_fmt(t.angle_deg)} | "
                          f"{_fmt(t.peak_deg)} | {_fmt(t.broken_deg)} |")
     return "\n".join(lines) + "\n"
 
