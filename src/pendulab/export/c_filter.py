@@ -127,11 +127,9 @@ double {name}_filter(const double z[4], double u_p)
         u = u_p;
         if (u < out_lo) u = out_lo;
         if (u > out_hi) u = out_hi;
-    }} else {{                                  /* no voltage is safe: the backup's */
+    }} else {{                     /* no voltage is safe: the backup's, clamped below */
         u = -(z[0] * {name}_K[0] + z[1] * {name}_K[1] + z[2] * {name}_K[2]
               + z[3] * {name}_K[3]);
-        if (u > {lim}) u = {lim};
-        else if (u < -{lim}) u = -{lim};
     }}
     if (u > {lim}) u = {lim};
     else if (u < -{lim}) u = -{lim};

@@ -1,5 +1,5 @@
-"""The report's text: markdown, one function per section, and a self-contained HTML
-rendering of it (figures embedded as data URIs)."""
+"""The report's text: markdown, one function per section (the self-contained HTML of it
+is :mod:`pendulab.study.report.htmlpage`'s)."""
 
 from __future__ import annotations
 
