@@ -221,6 +221,65 @@ def test_the_traced_delay_gives_the_compiled_delays_voltages(delay):
     np.testing.assert_array_equal(np.asarray(fifo[1]), np.asarray(ring[1]))
 
 
+@pytest.mark.slow
+def test_the_tap_peak_is_measured_on_the_bisections_own_runs(ctrl):
+    """The largest tap's peak deflection comes from the runs that judged the tap (no
+    second lab run): the kernel's window maximum is the virtual lab's own metric of the
+    same runs (the lab's loop with the atlas's static part, so the same program)."""
+    import dataclasses
+    import math as m
+
+    from pendulab.robustness.atlas_runs import (
+        lab_base,
+        lab_point,
+        lab_successes,
+        mid_run_sample,
+        peak_window,
+    )
+    from pendulab.virtual_lab.draws import initial_states as lab_starts
+    from pendulab.virtual_lab.lab import loop_static
+    from pendulab.virtual_lab.sections import Tap
+
+    cfg = load_config("quanser-ip02").replace("test", protocol={"runs": 3, "duration": 6.0,
+                                                                "taps": ()})
+    base = lab_base(cfg, Params(), lab_starts(cfg), [ctrl])
+    pt = lab_point(base, 0, tap_deg=9.0)
+    # the lab's own loop as the atlas runs it: no friction term when there is no friction
+    pt = dataclasses.replace(pt, static=dataclasses.replace(loop_static(cfg), delay=0,
+                                                            ring=pt.static.ring))
+    res = lab_successes(base, [pt], window=peak_window(cfg))
+    assert res.shape == (1, 2) and res[0, 0] == 3
+    assert lab_successes(base, [pt]).tolist() == [3]          # the same survivals without
+    tapped = cfg.replace("test", protocol={
+        "taps": (Tap(mid_run_sample(cfg) * cfg.period, m.radians(9.0)),)})
+    lab = run_lab(ctrl, tapped, Params())
+    want = max(r.tap_peaks[-1] for r in lab.metrics)
+    assert lab.survived == 3 and 0.5 * m.radians(9.0) > want > 0
+    assert res[0, 1] == pytest.approx(want, rel=2e-3)
+
+
+@pytest.mark.slow
+def test_new_programs_run_beside_compiled_ones(ctrl, bad):
+    """A call whose program is new (another controller rate) runs in a worker thread
+    beside the compiled ones: every point's survivals are those of one call per point."""
+    from pendulab.robustness.atlas_points import imperfection_config
+    from pendulab.robustness.atlas_runs import lab_base, lab_point, lab_successes
+    from pendulab.virtual_lab.draws import initial_states as lab_starts
+
+    cfg = load_config("quanser-ip02").replace("test", protocol={"runs": 2, "duration": 3.0,
+                                                                "taps": ()})
+    base = lab_base(cfg, Params(), lab_starts(cfg), [ctrl, bad])
+    rate = next(k for k in select_knobs(cfg, ["rate"]))
+    pts = [lab_point(base, 0), lab_point(base, 1)]
+    pts += [lab_point(base, c, imperfection_config(cfg, rate, v)[0])
+            for c, v in ((0, 8), (1, 8), (0, 40))]
+    widths: dict = {}
+    lab_successes(base, pts[:2], widths)                     # the base program compiled
+    together = lab_successes(base, pts, widths)
+    alone = [int(lab_successes(base, [p])[0]) for p in pts]
+    assert together.tolist() == alone and together.dtype == np.int64
+
+
 def test_the_joint_search_finds_the_worst_corner_of_a_monotone_box():
     """Beyond ENUMERATE_CORNERS the joint worst case is a local search: where each
     parameter moves success one way whatever the others do (here a random separable

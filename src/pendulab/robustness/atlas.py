@@ -65,7 +65,12 @@ from pendulab.mpc import HostController
 from pendulab.params import Params
 from pendulab.robustness import corners
 from pendulab.robustness.atlas_points import PointRunner, imperfection_config
-from pendulab.robustness.atlas_runs import criterion_successes, lab_point, lab_successes
+from pendulab.robustness.atlas_runs import (
+    criterion_successes,
+    lab_point,
+    lab_successes,
+    mid_run_sample,
+)
 from pendulab.robustness.bisect import bisect_lockstep
 from pendulab.robustness.knobs import Knob, select_knobs
 from pendulab.robustness.uncertainty import Uncertainty, load_uncertainty
@@ -234,18 +239,23 @@ def _taps(runner: PointRunner, names: list[str], knob: Knob, iterations: int,
     base = runner.protocol
     n = base.z0.shape[0]
     task = rows.add("largest tap", iterations + 1)
+    seen: dict = {}     # (controller, angle) -> peak deflection (rad), from the same runs
     res = bisect_lockstep(
         [knob] * len(names),
-        lambda pts: runner([(i, knob, v) for i, v in pts], base), n,
+        lambda pts: runner([(i, knob, v) for i, v in pts], base, peaks=seen), n,
         lambda k, m: k < m, iterations=iterations,
         on_iteration=lambda d, t: rows.update(task, d))
     out = []
     cfg = base.config
-    t_tap = math.ceil(0.5 * cfg.n_samples) * cfg.period
+    t_tap = mid_run_sample(cfg) * cfg.period
     for ci, (name, r) in enumerate(zip(names, res, strict=True)):
         angle = r.last_ok if r.broken else r.value
         peak = math.nan
-        if angle > 0:
+        if angle > 0 and (ci, angle) in seen:
+            # the bisection ran this angle: every run survived it (it is the last one
+            # that did), and its runs measured the peak
+            peak = math.degrees(seen[(ci, angle)])
+        elif angle > 0:
             c = cfg.replace("atlas tap", protocol={
                 "taps": (*cfg.protocol.taps, Tap(t_tap, math.radians(angle))),
                 "tap_calibration": "energy"})

@@ -28,6 +28,7 @@ from pendulab.robustness.atlas_runs import (
     lab_base,
     lab_point,
     lab_successes,
+    peak_window,
 )
 from pendulab.robustness.knobs import Knob
 from pendulab.virtual_lab.config import CART_COUNT, PENDULUM_COUNT, LabConfig
@@ -86,8 +87,11 @@ class PointRunner:
         self.widths: dict = {}
 
     def __call__(self, points: list[tuple[int, Knob | None, float]],
-                 base: Any = None) -> np.ndarray:
-        """Successes per point; ``knob=None``: the nominal point of the knob's plant."""
+                 base: Any = None, peaks: dict | None = None) -> np.ndarray:
+        """Successes per point; ``knob=None``: the nominal point of the knob's plant.
+        ``peaks`` (lab points only): filled with ``(controller, value) -> `` the largest
+        true ``alpha`` (rad) of any run in the extra tap's window
+        (:func:`~pendulab.robustness.atlas_runs.peak_window`)."""
         base = base or self.lab
         out = np.zeros(len(points), dtype=np.int64)
         crit, lab = [], []
@@ -106,7 +110,13 @@ class PointRunner:
                                        self.settings, [c for _, c in crit],
                                        widths=self.widths)
             out[[j for j, _ in crit]] = k
-        if lab:
+        if lab and peaks is not None:
+            res = lab_successes(base, [p for _, p in lab], self.widths,
+                                window=peak_window(base.config))
+            out[[j for j, _ in lab]] = res[:, 0].astype(np.int64)
+            for (j, _), peak in zip(lab, res[:, 1], strict=True):
+                peaks[(points[j][0], points[j][2])] = float(peak)
+        elif lab:
             out[[j for j, _ in lab]] = lab_successes(base, [p for _, p in lab],
                                                      self.widths)
         return out

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -42,15 +43,16 @@ from pendulab.controllers import Policy
 from pendulab.evaluate.core import EvalSettings
 from pendulab.evaluate.metrics import EpisodeMetrics
 from pendulab.params import NAMES, Params
+from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import RECORD_BYTES, LabConfig
 from pendulab.virtual_lab.draws import run_keys, true_params
 from pendulab.virtual_lab.kernel import LoopStatic, run_kernel, shared_inputs
 from pendulab.virtual_lab.lab import loop_static
 from pendulab.virtual_lab.sensors import tap_velocity
-from pendulab.virtual_lab.taps import tap_impulses, tap_velocities
+from pendulab.virtual_lab.taps import CALIBRATION_WINDOW, tap_impulses, tap_velocities
 
 __all__ = ["LabBase", "LabPoint", "Switch", "criterion_successes", "lab_base", "lab_point",
-           "lab_successes", "shift_params"]
+           "lab_successes", "mid_run_sample", "peak_window", "shift_params"]
 
 
 @jax.tree_util.register_pytree_node_class
@@ -112,6 +114,19 @@ def shift_params(p: Params, nominal: Params, deltas: Mapping[str, float]) -> Par
     return Params.tree_unflatten(None, leaves)
 
 
+def mid_run_sample(cfg: LabConfig) -> int:
+    """The sample of the atlas's extra tap: mid-run."""
+    return min(math.ceil(0.5 * cfg.n_samples), cfg.n_samples - 1)
+
+
+def peak_window(cfg: LabConfig) -> tuple[int, int]:
+    """Samples ``(k0, k1)`` in which the extra tap's peak deflection is measured: the
+    virtual lab's swing-out window (:data:`~pendulab.virtual_lab.taps.CALIBRATION_WINDOW`)
+    from the tap, as in :func:`pendulab.virtual_lab.metrics.recovery`."""
+    k0 = mid_run_sample(cfg)
+    return k0, min(k0 + steps_in(CALIBRATION_WINDOW, cfg.period), cfg.n_samples)
+
+
 def lab_point(base: LabBase, controller: int, cfg: LabConfig | None = None,
               deltas: Mapping[str, float] | None = None, tap_deg: float = 0.0) -> LabPoint:
     """A point: ``cfg`` (default the base's), the true parameters shifted by ``deltas``,
@@ -120,8 +135,7 @@ def lab_point(base: LabBase, controller: int, cfg: LabConfig | None = None,
     ctrl = base.controllers[controller]
     kicks = tap_impulses(cfg, tap_velocities(cfg, base.nominal, ctrl))
     if tap_deg:
-        k = min(math.ceil(0.5 * cfg.n_samples), cfg.n_samples - 1)
-        kicks[k] += tap_velocity(math.radians(tap_deg), base.nominal)
+        kicks[mid_run_sample(cfg)] += tap_velocity(math.radians(tap_deg), base.nominal)
     shared = shared_inputs(cfg, [0.0] * len(cfg.protocol.taps))
     shared["kicks"] = jnp.asarray(kicks)
     p = shift_params(base.true, base.nominal, deltas or {})
@@ -142,19 +156,26 @@ def _padded(n: int, multiple: int) -> int:
     return multiple * math.ceil(max(n, 1) / multiple)
 
 
-@partial(jax.jit, static_argnames=("s", "mesh"))
-def _group_kernel(policies, index, shared, params, z0, keys, *, s: LoopStatic, mesh: Mesh):
-    """Survival (status 0) of every run of every point of one static group."""
+@partial(jax.jit, static_argnames=("s", "mesh", "window"))
+def _group_kernel(policies, index, shared, params, z0, keys, *, s: LoopStatic, mesh: Mesh,
+                  window: tuple[int, int] | None = None):
+    """Survival (status 0) of every run of every point of one static group; with
+    ``window = (k0, k1)`` also the largest true ``alpha`` of any run over samples
+    ``k0 <= k < k1`` (a tap's peak deflection, as :mod:`pendulab.virtual_lab.metrics`
+    measures it)."""
 
     def body(policies, index, shared, params, z0, keys):
         def one(i, sh, p):
-            status = run_kernel(Switch(policies, i), sh, p, z0, keys, s=s)[1]
-            return jnp.sum(status == 0)
+            rec, status, _ = run_kernel(Switch(policies, i), sh, p, z0, keys, s=s)
+            alive = jnp.sum(status == 0)
+            if window is None:
+                return alive, jnp.zeros(())
+            return alive, jnp.max(rec[0][:, window[0]:window[1], 2])
         return jax.vmap(one)(index, shared, params)
 
     return jax.shard_map(body, mesh=mesh, in_specs=(P(), P("p"), P("p"), P("p"), P(), P()),
-                         out_specs=P("p"), check_vma=False)(policies, index, shared, params,
-                                                            z0, keys)
+                         out_specs=(P("p"), P("p")), check_vma=False)(
+        policies, index, shared, params, z0, keys)
 
 
 def _stack(trees: Sequence[Any]) -> Any:
@@ -167,10 +188,11 @@ def _stack(trees: Sequence[Any]) -> Any:
 SPLIT_POINTS = 4
 
 
-def _groups(points: Sequence[LabPoint], widths: dict
+def _groups(points: Sequence[LabPoint], widths: dict, split: bool = False
             ) -> list[tuple[LoopStatic, tuple[int, ...] | None, list[int]]]:
     """(static, controllers in the call or None for all, point indices) of every call: a
-    group is split by controller when large or when its split calls exist already."""
+    group is split by controller when large, when its split calls exist already or when
+    ``split``."""
     by_static: dict[LoopStatic, list[int]] = {}
     for i, pt in enumerate(points):
         by_static.setdefault(pt.static, []).append(i)
@@ -178,25 +200,37 @@ def _groups(points: Sequence[LabPoint], widths: dict
     for s, idx in by_static.items():
         ctrls = sorted({points[i].controller for i in idx})
         known = all((s, (c,)) in widths for c in ctrls)
-        if (len(idx) >= SPLIT_POINTS or known) and len(ctrls) > 1:
+        if (len(idx) >= SPLIT_POINTS or known or split) and len(ctrls) > 1:
             out += [(s, (c,), [i for i in idx if points[i].controller == c]) for c in ctrls]
         else:
             out.append((s, None, idx))
     return out
 
 
-def lab_successes(base: LabBase, points: Sequence[LabPoint],
-                  widths: dict | None = None) -> np.ndarray:
+def lab_successes(base: LabBase, points: Sequence[LabPoint], widths: dict | None = None,
+                  window: tuple[int, int] | None = None) -> np.ndarray:
     """Surviving runs at every point (one compiled call per static group, or per
     controller in a large group). ``widths`` (call -> padded width, updated) keeps a
-    call's width across calls, so that a shrinking group reuses its compiled program."""
+    call's width across calls, so that a shrinking group reuses its compiled program.
+    With ``window`` (samples ``k0, k1``) an array ``(points, 2)``: the surviving runs and
+    the largest true ``alpha`` (rad) of any run in the window.
+
+    Calls whose program is new (each controller rate the bisection tries is one, about
+    2 s to compile) run in a worker thread beside the calls already compiled: pendulab
+    turns JAX's asynchronous CPU dispatch off for the rig loop, so without the thread
+    a compilation would wait for the runs before it."""
     widths = {} if widths is None else widths
-    out = np.zeros(len(points), dtype=np.int64)
+    out = np.zeros((len(points), 2))
     devs = jax.local_devices()
     mesh = Mesh(np.array(devs), ("p",))
     runs = base.z0.shape[0]
-    for s, ctrls, idx in _groups(points, widths):
-        key = (s, ctrls)
+    calls = []
+    # a peak (a continuous value, unlike a count) is bit-identical only between two runs
+    # of one program: one controller per call, as a unit on an executor runs it, ...
+    for s, ctrls, idx in _groups(points, widths, split=window is not None):
+        # ... and of the same width (the batch's size changes the arithmetic's order)
+        key = (s, ctrls) if window is None else (s, ctrls, window)
+        known = key in widths
         width = max(_padded(len(idx), len(devs)), widths.get(key, 0))
         widths[key] = width
         check_memory("atlas", "--runs", runs, width * runs * s.n * RECORD_BYTES,
@@ -205,12 +239,34 @@ def lab_successes(base: LabBase, points: Sequence[LabPoint],
         policies = base.controllers if ctrls is None else tuple(
             base.controllers[c] for c in ctrls)
         index = jnp.asarray([0 if ctrls else points[i].controller for i in sel])
-        shared = _stack([points[i].shared for i in sel])
-        params = _stack([points[i].params for i in sel])
-        k = _group_kernel(policies, index, shared, params, jnp.asarray(base.z0),
-                          jnp.asarray(base.keys), s=s, mesh=mesh)
-        out[idx] = np.asarray(k)[:len(idx)]
-    return out
+        args = (policies, index, _stack([points[i].shared for i in sel]),
+                _stack([points[i].params for i in sel]), jnp.asarray(base.z0),
+                jnp.asarray(base.keys))
+        calls.append((known, idx, partial(_group_kernel, *args, s=s, mesh=mesh,
+                                          window=window)))
+
+    def run(call) -> None:
+        _, idx, kernel = call
+        alive, peak = kernel()
+        out[idx] = np.stack([np.asarray(alive), np.asarray(peak)], axis=1)[:len(idx)]
+
+    new = [c for c in calls if not c[0]]
+    if len(new) < 2 and len(new) == len(calls):
+        for c in calls:
+            run(c)
+        return _result(out, window)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = [pool.submit(run, c) for c in new]
+        for c in calls:
+            if c[0]:
+                run(c)
+        for f in pending:
+            f.result()
+    return _result(out, window)
+
+
+def _result(out: np.ndarray, window: tuple[int, int] | None) -> np.ndarray:
+    return out if window is not None else out[:, 0].astype(np.int64)
 
 
 def criterion_successes(controllers: Sequence[Policy], nominal: Params, z0: np.ndarray,
