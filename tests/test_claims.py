@@ -221,3 +221,42 @@ def test_the_training_table_counts_converged_seeds(results):
     assert "| lti | 2/2 |" in section_training(results)[1]
     results["train"]["models"]["lab"]["seeds"][0]["converged"] = False
     assert "| lab | 1/2 (not: seed 0) |" in section_training(results)[1]
+
+
+def _with_filter(results, free_units, survived=2):
+    tr = results["transfer"]
+    e = copy.deepcopy(tr["per_recipe"]["paper"])
+    e.update(survived_all_energy=survived, interventions_free_units=free_units)
+    tr["per_recipe"]["paper+filter"] = e
+    if "paper+filter" not in tr["recipes"]:
+        tr["recipes"].append("paper+filter")
+    tr["per_recipe"]["paper"]["survived_all_energy"] = 0
+    return results
+
+
+def test_the_constraints_section_follows_its_numbers(results):
+    """The safety filter's sentence counts the controllers behind it that survive and
+    those within the interventions' goal, per controller (not an average); the MPC's
+    sentence is there only when the MPC was judged."""
+    from pendulab.study.report.render import section_constraints
+
+    text = "\n".join(section_constraints(_with_filter(results, [0.004, 0.002])))
+    assert "2 of 2 paper controllers survive" in text and "(0 of 2 without)" in text
+    assert "at most 0.4 % of the samples" in text and "met by 2 of 2 controllers" in text
+    text = "\n".join(section_constraints(_with_filter(results, [0.004, 0.02], survived=1)))
+    assert "1 of 2 paper controllers survive" in text
+    assert "at most 2.0 % of the samples" in text and "met by 1 of 2 controllers" in text
+    text = "\n".join(section_constraints(_with_filter(results, [None, None])))
+    assert "its interventions were not measured" in text
+    tr = results["transfer"]
+    tr["recipes"].remove("paper+filter")
+    del tr["per_recipe"]["paper+filter"]
+    text = "\n".join(section_constraints(results))
+    assert "No recipe of the comparison behind the safety filter" in text
+    assert "| paper+filter |" not in text
+    assert "is not among this run's recipes" in text
+    tr["per_recipe"]["mpc"] = copy.deepcopy(tr["per_recipe"]["lqr"])
+    tr["per_recipe"]["mpc"]["energy_largest_tap_deg"] = {"iqm": 15.9, "low": 15.9,
+                                                         "high": 15.9, "n": 1}
+    text = "\n".join(section_constraints(results))
+    assert "at least 15.9 deg for the MPC" in text and "not among" not in text

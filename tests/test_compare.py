@@ -36,7 +36,7 @@ from pendulab.params import Params
 from pendulab.stats import stratified_bootstrap
 from pendulab.train import load_config as load_train_config
 from pendulab.train.config import PRESETS, TrainConfig
-from pendulab.virtual_lab.config import load_config
+from pendulab.virtual_lab.config import load_config, parse_taps
 
 
 # -- statistics --------------------------------------------------------------------------
@@ -108,6 +108,29 @@ def test_the_lqr_survives_energy_taps_and_not_closed_loop_ones():
     assert out["margin_disk"] > 0.3 and out["margin_delay_ms"] > 5
     assert set(metric_names(("lab", "lti"))) - {"reached_threshold", "train_wall_s"} <= set(
         out) | {"atlas_breaks_plausible", "atlas_joint_breaks"}
+
+
+@pytest.mark.slow
+def test_a_filtered_controllers_interventions_are_counted_without_and_with_taps():
+    """``interventions_free``: the share of the tap-free runs' samples the filter changed
+    (the LQR, already safe, almost never); ``interventions_energy`` from the protocol
+    already run; NaN for a controller without the filter."""
+    from pendulab.compare.judge import filter_summary
+    from pendulab.virtual_lab.lab import run_lab
+    from pendulab.virtual_lab.taps import loop_safety_filter
+
+    lab = load_config("quanser-ip02").replace("test", protocol={"runs": 2, "duration": 4.0,
+                                                                "taps": ()})
+    plain = lqr.design("lab")
+    assert all(math.isnan(v) for v in filter_summary(plain, lab, None, "lqr").values())
+    guarded = loop_safety_filter(plain, None, lab.period, lab.safety.x_limit,
+                                 lab.safety.alpha_limit)
+    tapped = lab.replace("test", protocol={"taps": parse_taps("2:+14deg", "taps", "t")})
+    energy = run_lab(guarded, tapped, None)
+    out = filter_summary(guarded, lab, energy, "lqr+filter")
+    assert 0.0 <= out["interventions_free"] <= 0.01
+    assert out["interventions_energy"] == pytest.approx(energy.intervention_share)
+    assert out["interventions_energy"] >= out["interventions_free"]
 
 
 # -- the run folder -----------------------------------------------------------------------

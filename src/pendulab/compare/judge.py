@@ -25,7 +25,11 @@ one row of ``results.csv``:
   bisection (:func:`pendulab.robustness.bisect.bisect_lockstep`) on the atlas's ``tap``
   knob coordinate up to ``tap_end_deg``. In the closed-loop calibration, an angle that
   cannot be calibrated (the controller lets the pendulum drift past it without a tap, or
-  no push up to 4096 energy taps reaches it) counts as not survived.
+  no push up to 4096 energy taps reaches it) counts as not survived;
+* ``interventions_free``/``interventions_energy`` (a controller behind the safety
+  filter, ``RECIPE+filter``; NaN for any other): the share of the engaged samples in
+  which the filter changed the controller's voltage, in the protocol's runs without
+  taps and in the energy protocol.
 
 Every judgement takes the nominal plant ``params`` (:class:`~pendulab.params.Params`;
 None, the default: the paper's table): the cross-evaluation's models, the virtual lab's
@@ -56,7 +60,7 @@ from pendulab.safety import SafetyFilter
 from pendulab.virtual_lab.config import LabConfig, load_config, parse_taps
 from pendulab.virtual_lab.lab import LabRun, run_lab
 
-__all__ = ["CAL_KEYS", "METRICS", "atlas_summary", "failed_judgement", "judge",
+__all__ = ["CAL_KEYS", "METRICS", "atlas_summary", "failed_judgement", "filter_summary", "judge",
            "largest_tap", "margins_summary", "metric_names", "protocol_config",
            "protocol_summary", "tap_bound_summary"]
 
@@ -68,6 +72,9 @@ _PROTOCOL = {"survived": True, "recovery_ccw_s": False, "recovery_cw_s": False,
 _MARGINS = {"margin_disk": True, "margin_delay_ms": True, "margin_pm_deg": True,
             "margin_gain_low": False, "margin_gain_high": True}
 _ATLAS = {"atlas_breaks_plausible": False, "atlas_joint_breaks": False}
+#: A safety filter's interventions: share of the engaged samples where it changed the
+#: controller's voltage, in the protocol without taps and in the energy protocol.
+_FILTER = {"interventions_free": False, "interventions_energy": False}
 
 
 def metric_names(eval_models: Sequence[str]) -> dict[str, bool]:
@@ -78,6 +85,7 @@ def metric_names(eval_models: Sequence[str]) -> dict[str, bool]:
         out.update({f"{cal}_{k}": v for k, v in _PROTOCOL.items()})
     out.update(_MARGINS)
     out.update(_ATLAS)
+    out.update(_FILTER)
     return out
 
 
@@ -225,7 +233,22 @@ def failed_judgement(eval_models: Sequence[str]) -> dict[str, Any]:
         out[f"{cal}_survived"] = out[f"{cal}_largest_tap_deg"] = 0.0
     out.update({k: math.nan for k in _MARGINS})
     out.update({k: math.nan for k in _ATLAS})
+    out.update({k: math.nan for k in _FILTER})
     return out
+
+
+def filter_summary(policy: Any, preset: str | LabConfig, energy: LabRun | None,
+                   name: str, params: Params | None = None) -> dict[str, float]:
+    """A safety filter's interventions (:data:`_FILTER`; NaN for any other controller):
+    in the protocol's runs without taps (the filter's cost where nothing threatens the
+    track) and in the energy protocol ``energy`` (already run)."""
+    if not isinstance(policy, SafetyFilter):
+        return {k: math.nan for k in _FILTER}
+    free = run_lab(policy, load_config(preset).replace("compare", protocol={"taps": ()}),
+                   params, name=name)
+    share = None if energy is None else energy.intervention_share
+    return {"interventions_free": float(free.intervention_share),
+            "interventions_energy": math.nan if share is None else float(share)}
 
 
 def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str], *,
@@ -242,9 +265,10 @@ def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str], 
         ev = evaluate({name: policy}, tuple(eval_models), episodes=s.eval_episodes,
                       params=params)
         out.update({f"eval_{r.model}": float(r.success_rate) for r in ev})
+        ran: dict[str, LabRun | None] = {}
         for cal, key in CAL_KEYS.items():
             cfg_of = lambda a, c=cal: protocol_config(s.preset, s.taps, c, a)  # noqa: E731
-            run = _run(policy, cfg_of, None, name, params)
+            run = ran[key] = _run(policy, cfg_of, None, name, params)
             summary = protocol_summary(run) if run is not None else {"survived": 0.0}
             if run is None:
                 notes.append(f"{cal}: the protocol's taps cannot be calibrated")
@@ -252,6 +276,7 @@ def judge(policy: Policy, name: str, settings: Any, eval_models: Sequence[str], 
             out.update({f"{key}_{k}": v for k, v in largest_tap(
                 policy, s.preset, s.taps, cal, iterations=s.tap_iterations,
                 end_deg=s.tap_end_deg, name=name, known=run, params=params).items()})
+        out.update(filter_summary(policy, s.preset, ran["energy"], name, params))
         out.update(_guarded("margins", notes, lambda: margins_summary(
             policy, name, s.preset, params), _MARGINS))
         if s.atlas_runs > 0 and isinstance(_unfiltered(policy), HostController):

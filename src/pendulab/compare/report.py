@@ -43,6 +43,8 @@ LABELS = {
     "margin_disk": "disk margin (rig loop)", "margin_delay_ms": "delay margin (ms)",
     "margin_pm_deg": "phase margin (deg)", "atlas_breaks_plausible":
     "atlas: knobs broken at plausible size", "atlas_joint_breaks": "atlas: joint worst breaks",
+    "interventions_free": "filter interventions, no taps (share of samples)",
+    "interventions_energy": "filter interventions, energy taps (share of samples)",
 }
 #: The metrics of the figure and of the probability-of-improvement table.
 KEY_METRICS = ("eval_lab", "eval_lti", "energy_survived", "closed_survived",

@@ -172,7 +172,8 @@ PRESETS: dict[str, StudyConfig] = {
     "full": StudyConfig(seeds=tuple(range(8)), eval_episodes=200, dgsm_samples=1024,
                         sobol_samples=256, roa_samples=80_979, roa_adaptive_samples=80_979,
                         atlas_runs=64, atlas_iterations=8,
-                        transfer_recipes="paper,robust,symmetric,ppo,lqr,lqr-taps",
+                        transfer_recipes="paper,robust,symmetric,ppo,lqr,lqr-taps,mpc,"
+                                         "paper+filter",
                         transfer_quick=False, transfer_seeds=0),
     "smoke": StudyConfig(seeds=(0, 1), eval_episodes=40, dgsm_samples=64, sobol_samples=16,
                          timing_horizon=10.0, roa_samples=2048, roa_adaptive_samples=2048,

@@ -7,12 +7,13 @@ import json
 import math
 import re
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from pendulab.params import NAMES
 from pendulab.study.report.anomalies import anomalies
+from pendulab.study.report.constraints import section_constraints
 from pendulab.study.report.plant import (
     OTHER_PLANT,
     describe_plant,
@@ -21,7 +22,16 @@ from pendulab.study.report.plant import (
     plant_rows,
     stage_plant_note,
 )
-from pendulab.study.report.values import Claim, dist, fixed, num, pct, seeds_word
+from pendulab.study.report.values import (
+    Claim,
+    dist,
+    fixed,
+    interval_cell,
+    num,
+    pct,
+    seeds_word,
+    table,
+)
 
 __all__ = [
     "SECTIONS",
@@ -29,6 +39,7 @@ __all__ = [
     "markdown",
     "section_anomalies",
     "section_claims",
+    "section_constraints",
     "section_dgsm",
     "section_environment",
     "section_errata",
@@ -47,8 +58,8 @@ __all__ = [
 
 SECTIONS = ("Plant", "Claims", "Anomalies", "Training", "Cross-evaluation",
             "Local sensitivity", "Global sensitivity (DGSM)", "Region of attraction",
-            "Virtual lab", "Robustness", "Training that transfers", "Model errata", "Stages",
-            "Environment")
+            "Virtual lab", "Robustness", "Training that transfers",
+            "Constraint-aware control", "Model errata", "Stages", "Environment")
 #: The paper's stable fractions (adaptive sampling), beside this run's.
 PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
              "lab-trained on lab": "57 %"}
@@ -73,22 +84,6 @@ def contents() -> list[str]:
 def figure(path: str, caption: str) -> str:
     """A markdown image with its caption below."""
     return f"![{caption}]({path})\n\n*{caption}*\n"
-
-
-def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A markdown table.
-
-    >>> print(table(["a", "b"], [[1, "|x|"]]), end="")
-    | a | b |
-    |---|---|
-    | 1 | \\|x\\| |
-    """
-    def cell(c: Any) -> str:  # a pipe inside a cell (|x|) would end it
-        return str(c).replace("|", "\\|")
-
-    out = ["| " + " | ".join(cell(c) for c in header) + " |", "|" + "---|" * len(header)]
-    out += ["| " + " | ".join(cell(c) for c in r) + " |" for r in rows]
-    return "\n".join(out) + "\n"
 
 
 # -- the sections ----------------------------------------------------------------------
@@ -372,24 +367,15 @@ def section_robustness(results: Results) -> list[str]:
     ]
 
 
-def _interval(cell: Mapping[str, Any], fmt: Callable[[float], str]) -> str:
-    """An IQM cell as ``v [low, high]``, ``-`` where nothing was measured."""
-    if cell.get("iqm") is None:
-        return "-"
-    if cell.get("low") is None or cell["low"] == cell["high"]:
-        return fmt(cell["iqm"])
-    return f"{fmt(cell['iqm'])} [{fmt(cell['low'])}, {fmt(cell['high'])}]"
-
-
 def section_transfer(results: Results) -> list[str]:
     tr = results["transfer"]
     f2, f1 = fixed(2), fixed(1)
+    cells = (("energy_survived", f2), ("energy_recovery_ccw_s", f2),
+             ("energy_recovery_cw_s", f2), ("energy_largest_tap_deg", f1),
+             ("closed_survived", f2), ("closed_largest_tap_deg", f1), ("train_wall_s", f1),
+             ("eval_lab", f2))
     rows = [[name, f"{r['survived_all_energy']}/{r['units']}",
-             _interval(r["energy_survived"], f2),
-             _interval(r["energy_recovery_ccw_s"], f2), _interval(r["energy_recovery_cw_s"], f2),
-             _interval(r["energy_largest_tap_deg"], f1), _interval(r["closed_survived"], f2),
-             _interval(r["closed_largest_tap_deg"], f1), _interval(r["train_wall_s"], f1),
-             _interval(r["eval_lab"], f2)]
+             *(interval_cell(r[m], fmt) for m, fmt in cells)]
             for name, r in tr["per_recipe"].items()]
     b = tr["bound"]
     bound = (f"The tap bound (any voltage sequence, exact state, nominal lab model; "
@@ -482,7 +468,8 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
     md += section_claims(cl)
     md += section_anomalies(results)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
-                    section_roa, section_lab, section_robustness, section_transfer):
+                    section_roa, section_lab, section_robustness, section_transfer,
+                    section_constraints):
         md += section(results)
     md += section_errata(errata)
     md += section_stages(results)

@@ -11,7 +11,7 @@ from pendulab.stats import clopper_pearson
 
 __all__ = [
     "DIFFERS", "NOT_COMPARABLE", "NOT_REPRODUCED", "REPRODUCED", "Claim", "count", "dist",
-    "fixed", "lookup", "num", "pct", "seeds_word",
+    "fixed", "interval_cell", "lookup", "num", "pct", "seeds_word", "table",
 ]
 
 REPRODUCED, NOT_REPRODUCED, DIFFERS = "reproduced", "not reproduced", "differs"
@@ -127,3 +127,32 @@ def dist(d: Mapping[str, Any], fmt: Callable[[Any], str] = pct, why_missing: str
         return f"{fmt(d['median'])} (1 seed{'; ' + gap if gap else ''})"
     return (f"{fmt(d['median'])} [{fmt(d['low'])}, {fmt(d['high'])}] over {d['n']} "
             "seeds" + (f" ({gap})" if gap else ""))
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A markdown table.
+
+    >>> print(table(["a", "b"], [[1, "|x|"]]), end="")
+    | a | b |
+    |---|---|
+    | 1 | \\|x\\| |
+    """
+    def cell(c: Any) -> str:  # a pipe inside a cell (|x|) would end it
+        return str(c).replace("|", "\\|")
+
+    out = ["| " + " | ".join(cell(c) for c in header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(cell(c) for c in r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def interval_cell(cell: Mapping[str, Any], fmt: Callable[[float], str]) -> str:
+    """An IQM cell as ``v [low, high]``, ``-`` where nothing was measured.
+
+    >>> interval_cell({"iqm": 0.5, "low": 0.25, "high": 1.0}, str), interval_cell({}, str)
+    ('0.5 [0.25, 1.0]', '-')
+    """
+    if cell.get("iqm") is None:
+        return "-"
+    if cell.get("low") is None or cell["low"] == cell["high"]:
+        return fmt(cell["iqm"])
+    return f"{fmt(cell['iqm'])} [{fmt(cell['low'])}, {fmt(cell['high'])}]"

@@ -18,14 +18,16 @@ from pendulab.study.stages.common import need_pairs, plant, plant_changes, plant
 from pendulab.virtual_lab import config as VC
 from pendulab.virtual_lab import lab as VL
 from pendulab.virtual_lab import report as VR
-from pendulab.virtual_lab.taps import tap_velocities
+from pendulab.virtual_lab.taps import loop_safety_filter, tap_velocities
 
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["PAPER_LAB", "STAGE", "run_lab"]
+__all__ = ["FILTERED", "PAPER_LAB", "STAGE", "run_lab"]
 
 PAPER_LAB = {"lti_failures": 3, "lab_failures": 0, "runs": 5, "tap_deg": 14}
+#: The lab-trained controller behind the safety filter, run beside it.
+FILTERED = "lab-trained+filter"
 
 
 def _lab_inputs(c: StudyConfig) -> dict[str, Any]:
@@ -45,7 +47,9 @@ def _lab_entry(res: Any) -> dict[str, Any]:
                               for m in ms],
             "tap_recoveries": [[finite_or_none(r) for r in m.tap_recoveries] for m in ms],
             "tap_swing_backs_deg": [[finite_or_none(math.degrees(b)) for b in m.tap_swing_backs]
-                                    for m in ms]}
+                                    for m in ms],
+            # behind the safety filter: the share of engaged samples it changed (else None)
+            "interventions": res.intervention_share}
 
 
 def _median_or_none(values: list[float | None]) -> float | None:
@@ -108,9 +112,12 @@ def run_lab(ctx: StageContext) -> dict[str, Any]:
                            "tap_facts": _tap_facts(protocols["taps"], p),
                            "watchdog_x": base.safety.x_limit, "params": plant_changes(c)}
     lqr_pol = lqr.design("lab", p)
+    loop = base.period, base.safety.x_limit, base.safety.alpha_limit
     for seed in seeds:
         ctrls = {"LTI-trained": policy(ctx, "lti", seed),
                  "lab-trained": policy(ctx, "lab", seed)}
+        # the paper's lab-trained controller behind the safety filter (docs/mpc.md)
+        ctrls[FILTERED] = loop_safety_filter(ctrls["lab-trained"], p, *loop)
         if seed == seeds[0]:
             ctrls["LQR (lab model)"] = lqr_pol
         entry: dict[str, Any] = {}
@@ -127,6 +134,8 @@ def run_lab(ctx: StageContext) -> dict[str, Any]:
                 out[f"summary_md_{proto}"] = ctx.rel(d / "summary.md")
                 if c.gif and proto == "taps":
                     for name, res in results.items():
+                        if name == FILTERED:
+                            continue
                         path = ctx.dir / f"{VR.slug(name)}.gif"
                         lab_animation(res, 0, path, seconds=30.0)
                         out["gifs"][name] = ctx.rel(path)

@@ -28,7 +28,8 @@ __all__ = ["METRICS", "STAGE", "recipes_of", "run_transfer", "seeds_of"]
 #: The aggregated metrics the report shows, per recipe (IQM over seeds, interval).
 METRICS = ("reached_threshold", "train_wall_s", "eval_lab", "eval_lti", "energy_survived",
            "energy_recovery_ccw_s", "energy_recovery_cw_s", "energy_largest_tap_deg",
-           "closed_survived", "closed_largest_tap_deg", "margin_disk")
+           "closed_survived", "closed_largest_tap_deg", "margin_disk", "interventions_free",
+           "interventions_energy")
 
 
 def recipes_of(c: StudyConfig) -> tuple[str, ...]:
@@ -70,6 +71,9 @@ def run_transfer(ctx: StageContext) -> dict[str, Any]:
         full = sum(1 for u in units if (u["metrics"].get("energy_survived") or 0) >= 1.0)
         per_recipe[recipe] = {
             "units": len(units), "survived_all_energy": full,
+            # per unit (a goal holds per controller, not for an average of them)
+            "interventions_free_units": [_num(u["metrics"].get("interventions_free"))
+                                         for u in units],
             **{m: _cell(table[recipe].get(m)) for m in METRICS}}
     poi = res.aggregate["poi"].get("energy_survived", {}).get("robust > paper")
     bound = res.bound
