@@ -34,7 +34,7 @@ MODULES = module_files(ROOT)
 LAYERS: list[list[str]] = [
     ["pendulab.errors pendulab._internal"],
     ["pendulab.params pendulab.models pendulab.integrators pendulab.controllers "
-     "pendulab.simulation pendulab.batch pendulab.lqr pendulab.mpc pendulab.safety "
+     "pendulab.simulation pendulab.batch pendulab.lqr pendulab.mpc pendulab.nmpc pendulab.safety "
      "pendulab.stats pendulab.plotting "
      "pendulab.sensing pendulab.runlog"],
     ["pendulab.envs"],

@@ -287,3 +287,23 @@ def test_atlas_runs_filtered_controllers(capsys, tmp_path):
     text = capsys.readouterr().out
     assert code == 0, text
     assert "lqr+filter" in (tmp_path / "a" / "atlas.md").read_text()
+
+
+def test_the_nonlinear_mpc_without_casadi_says_how_to_install_it(monkeypatch):
+    """The ``nmpc`` extra absent: one line naming the package and the install command."""
+    import importlib
+
+    import pendulab._internal.optional as optional
+    from pendulab.nmpc import design_nmpc
+
+    real = importlib.import_module
+
+    def no_casadi(name, *a, **k):
+        if name == "casadi":
+            raise ImportError("No module named 'casadi'")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(optional.importlib, "import_module", no_casadi)
+    with pytest.raises(PendulabError, match=r"nmpc needs CasADi, which is not installed: "
+                                            r"pip install -e \"\.\[nmpc\]\""):
+        design_nmpc()

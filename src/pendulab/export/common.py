@@ -11,7 +11,6 @@ with ``a_k`` ReLU or the identity, ``s`` the output scale and ``V_lim`` the volt
 
 from __future__ import annotations
 
-import importlib
 import keyword
 import re
 from collections.abc import Sequence
@@ -21,6 +20,7 @@ from types import ModuleType
 import numpy as np
 
 from pendulab._internal.io import atomic_write_bytes, atomic_write_text
+from pendulab._internal.optional import require_package
 from pendulab._internal.validate import check_choice, check_positive, out_of_range
 from pendulab.controllers import ACTIVATIONS, Policy
 from pendulab.errors import PendulabError
@@ -219,12 +219,7 @@ def require(module: str, needed_by: str) -> ModuleType:
         What asked, the start of the error: ``"export: --format torch"``,
         ``"import-torch"``.
     """
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        name, how = INSTALL[module]
-        raise PendulabError(f"{needed_by} needs {name}, which is not installed: {how}"
-                            ) from None
+    return require_package(module, needed_by, *INSTALL[module])
 
 
 def prepare_out_dir(out_dir: str | Path) -> Path:
