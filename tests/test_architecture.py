@@ -39,7 +39,7 @@ LAYERS: list[list[str]] = [
      "pendulab.sensing pendulab.runlog"],
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
-     "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid"],
+     "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid", "pendulab.swingup"],
     ["pendulab.robustness", "pendulab.rig"],
     ["pendulab.compare"],
     ["pendulab.study", "pendulab.export", "pendulab.commission"],
