@@ -25,7 +25,9 @@ The modules:
 - :mod:`~pendulab.study.report.anomalies`: where two analyses of one controller disagree,
   with the likely reason (the ``Anomalies`` section);
 - :mod:`~pendulab.study.report.render`: the markdown, one function per section;
-- :mod:`~pendulab.study.report.htmlpage`: the same as one self-contained HTML file;
+- :mod:`~pendulab.study.report.constraints`: the ``Constraint-aware control`` section;
+- :mod:`~pendulab.study.report.htmlpage`: the same as one self-contained HTML file
+  (markdown-it-py);
 - :mod:`~pendulab.study.report.plant`: the plant the study ran on (the ``Plant``
   section) and what another plant than the paper's table means for each claim;
 - :mod:`~pendulab.study.report.errata`: the printed vs. corrected lab model figure;
