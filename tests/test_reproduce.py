@@ -388,3 +388,45 @@ def test_on_another_plant_the_report_says_what_each_claim_was_judged_on(study):
     assert on_fit["transfer"].verdict == paper["transfer"].verdict
     assert on_fit["transfer"].reason.endswith("judged on this study's plant, not the "
                                               "paper's (see Plant)")
+
+
+def _chromium() -> str | None:
+    """A Chromium for Playwright: Debian's (what .ci/run installs), or Playwright's own."""
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if path := shutil.which(name):
+            return path
+    return None
+
+
+def test_the_report_opens_in_a_real_browser(study, tmp_path):
+    """The self-contained report.html in headless Chromium: no console error, every
+    image decoded, the claims table there; a screenshot kept where ``PENDULAB_ARTIFACTS``
+    says (CI's artifact folder), else in the test's folder."""
+    import os
+
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the browser extra")
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no Chromium on this machine (.ci/run installs Debian's)")
+    run, _, _ = study
+    out = Path(os.environ.get("PENDULAB_ARTIFACTS") or tmp_path)
+    out.mkdir(parents=True, exist_ok=True)
+    errors: list[str] = []
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=exe, args=["--no-sandbox"])
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto((run / "report.html").resolve().as_uri())
+            images = page.evaluate("Array.from(document.images).map("
+                                   "i => [i.complete && i.naturalWidth > 0, i.alt])")
+            claims_rows = page.locator("h2#claims + table tr").count()
+            page.screenshot(path=str(out / "report-screenshot.png"), full_page=False)
+        finally:
+            browser.close()
+    assert errors == []
+    assert len(images) >= 10 and all(ok for ok, _ in images), images
+    assert all(alt for _, alt in images)                 # every figure says what it shows
+    assert claims_rows >= 1 + 9                          # a header and every claim
+    assert (out / "report-screenshot.png").stat().st_size > 10_000
