@@ -47,3 +47,75 @@ def test_the_fastest_swing_up_found_stays_inside_and_replays_to_upright():
     r = replay(b)
     assert np.max(np.abs(r - b.z)) < 1e-5
     assert abs(r[-1, 2]) < 1e-5
+
+
+# -- the energy swing-up -----------------------------------------------------------------
+def _swing(controller, z0, seconds):
+    from pendulab.simulation import simulate
+
+    tr = simulate("lab", controller, np.asarray(z0, float), seconds, control_period=0.002,
+                  h=0.002, integrator="rk4")
+    z = np.asarray(tr.z)
+    return np.asarray(tr.t), z, np.mod(z[..., 2] + np.pi, 2 * np.pi) - np.pi
+
+
+def test_the_energy_and_the_regions_of_the_law():
+    from pendulab.params import Params
+    from pendulab.swingup import energy_swingup, pendulum_energy
+
+    p = Params()
+    assert float(pendulum_energy(np.array([0, 0, math.pi, 0.0]), p)) == pytest.approx(
+        -2 * p.m_p * p.g * p.l_p)
+    assert float(pendulum_energy(np.zeros(4), p)) == 0.0
+    c = energy_swingup(p)
+    modes = c.mode(np.array([[0, 0, 0.1, 0], [0, 0, math.pi, 0.1], [0, 0, 2.0, 1.0],
+                             [0, 0, 1.0, 0.5]]))
+    assert modes.tolist() == [0, 1, 2, 2]
+    # inside the catch it is the LQR exactly; hanging at rest it pumps at the limit
+    z = np.array([0.01, 0.0, 0.1, 0.0])
+    assert float(c(z)) == pytest.approx(-float(np.asarray(c.K) @ z))
+    assert abs(float(c(np.array([0, 0, math.pi, 0.0])))) == pytest.approx(10.0)
+
+
+def test_bad_gains_are_one_line_errors():
+    from pendulab.swingup import energy_swingup
+
+    with pytest.raises(PendulabError, match="swing-up: catch_deg"):
+        energy_swingup(catch_deg=120)
+    with pytest.raises(PendulabError, match="swing-up: k_p"):
+        energy_swingup(k_p=0.0)
+
+
+@pytest.mark.slow
+def test_it_swings_up_from_hanging_inside_the_track_and_stays_up():
+    """Issue 29's protocol on the nominal lab model (exact state): from hanging at rest
+    with small perturbations, up within 15 s, balanced after, the cart inside 0.35 m."""
+    from pendulab.swingup import energy_swingup
+
+    rng = np.random.default_rng(7)
+    n = 24
+    z0 = np.stack([rng.normal(0, 0.005, n), rng.normal(0, 0.005, n),
+                   math.pi + rng.normal(0, 0.02, n), rng.normal(0, 0.05, n)], -1)
+    t, z, alpha = _swing(energy_swingup(), z0, 25.0)
+    up = np.abs(alpha) < math.radians(10)
+    assert up.any(axis=1).all()
+    first = np.argmax(up, axis=1)
+    assert np.max(t[first]) < 15.0
+    assert all((np.abs(alpha[i, k:]) < math.radians(20)).all() for i, k in enumerate(first))
+    assert np.max(np.abs(z[..., 0])) <= 0.35
+    assert np.max(np.abs(alpha[:, -1])) < math.radians(1.0)
+
+
+@pytest.mark.slow
+def test_a_pendulum_knocked_over_is_swung_up_again():
+    """A push that the catch cannot hold throws the pendulum over; the same law (no
+    memory) swings it up again and balances it."""
+    from pendulab.swingup import energy_swingup
+
+    _, z, alpha = _swing(energy_swingup(), [0.0, 0.0, 0.0, 4.0], 25.0)
+    fell = np.abs(alpha) > math.radians(90)
+    assert fell.any()                                    # it went over
+    after = np.argmax(fell)
+    assert (np.abs(alpha[after:]) < math.radians(10)).any()
+    assert np.max(np.abs(alpha[-500:])) < math.radians(1.0)   # balanced at the end
+    assert np.max(np.abs(z[:, 0])) <= 0.35
