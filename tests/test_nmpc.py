@@ -39,9 +39,9 @@ def test_the_prediction_is_the_lab_models_own_dynamics():
     """The CasADi step integrates pendulab's lab accelerations (the one function every
     other part uses): it matches pendulab's RK4 at the same step and held voltage."""
     p = Params()
-    F = casadi_step(casadi, get_model("lab"), p, 0.02, 4)
+    F = casadi_step(casadi, get_model("lab"), p, 4)
     z = np.array([0.05, -0.1, 0.2, 0.5])
-    got = np.asarray(F(z, 3.0)).ravel()
+    got = np.asarray(F(z, 3.0, 0.02)).ravel()
     want, _ = integrate_held(get_model("lab"), p, tuple(z), 3.0, h=0.005, substeps=4,
                              integrator="rk4", xp=np)
     np.testing.assert_allclose(got, np.asarray(want, float), rtol=0, atol=1e-10)

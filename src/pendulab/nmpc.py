@@ -57,7 +57,7 @@ from pendulab.mpc import (
 )
 from pendulab.params import NAMES, Params
 
-__all__ = ["NMPC", "casadi_step", "design_nmpc"]
+__all__ = ["NMPC", "casadi_step", "design_nmpc", "float_params"]
 
 #: IPOPT's statuses that carry a solution.
 _SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -72,28 +72,29 @@ def _casadi() -> Any:
                            'pip install -e ".[nmpc]" (CasADi, with IPOPT)')
 
 
-def _floats(p: Params) -> Params:
+def float_params(p: Params) -> Params:
     """``p`` with plain float leaves (CasADi's symbols do not mix with JAX arrays)."""
     return Params.tree_unflatten(None, [float(np.asarray(getattr(p, n))) for n in NAMES])
 
 
-def casadi_step(ca: Any, f: Model, p: Params, dt: float, substeps: int) -> Any:
-    """``F(z, V)``: ``substeps`` RK4 steps of ``f``'s accelerations over ``dt``, ``V``
-    held (a CasADi function)."""
-    z, V = ca.SX.sym("z", 4), ca.SX.sym("V")
+def casadi_step(ca: Any, f: Model, p: Params, substeps: int) -> Any:
+    """``F(z, V, h)``: ``substeps`` RK4 steps of ``f``'s accelerations (pendulab's one
+    dynamics function, on CasADi symbols) over ``h`` seconds, ``V`` held; ``p`` with float
+    leaves (:func:`float_params`). A CasADi function; ``h`` may be a decision variable."""
+    z, V, h = ca.SX.sym("z", 4), ca.SX.sym("V"), ca.SX.sym("h")
 
     def rhs(s):
         xdd, add = f.accelerations(s[0], s[1], s[2], s[3], V, p, xp=ca)
         return ca.vertcat(s[1], xdd, s[3], add)
 
-    h, s = dt / substeps, z
+    dt, s = h / substeps, z
     for _ in range(substeps):
         k1 = rhs(s)
-        k2 = rhs(s + 0.5 * h * k1)
-        k3 = rhs(s + 0.5 * h * k2)
-        k4 = rhs(s + h * k3)
-        s = s + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("F", [z, V], [s])
+        k2 = rhs(s + 0.5 * dt * k1)
+        k3 = rhs(s + 0.5 * dt * k2)
+        k4 = rhs(s + dt * k3)
+        s = s + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("F", [z, V, h], [s])
 
 
 class NMPC(HostController):
@@ -232,20 +233,20 @@ def design_nmpc(model: str | Model = "lab", params: Params | None = None, *,
         raise PendulabError(f"nmpc: horizon = {horizon:g} s is {N} samples at dt = {dt:g} s; "
                             f"allowed: at most {MAX_SAMPLES} samples")
     f = get_model(model)
-    p = _floats(params if params is not None else Params())
+    p = float_params(params if params is not None else Params())
     A, B = (np.asarray(a) for a in linearize(f, 0.0, 0.0, p))
     Ad, Bd = discretize(A, B, dt)
     Qd = (np.diag(np.asarray(Q, float)) if np.ndim(Q) == 1 else np.asarray(Q, float)) * dt
     Rd = float(np.asarray(R, float)) * dt
     K, P = dlqr(Ad, Bd, Qd, Rd)
     K = K.reshape(4)
-    F = casadi_step(ca, f, p, dt, substeps)
+    F = casadi_step(ca, f, p, substeps)
 
     Z = ca.MX.sym("Z", 4, N + 1)
     U = ca.MX.sym("U", 1, N)
     sx, sa = ca.MX.sym("sx", 1, N), ca.MX.sym("sa", 1, N)
     # the N steps as one mapped function: derivatives per step, not of one inlined graph
-    g = [ca.reshape(Z[:, 1:] - F.map(N)(Z[:, :N], U), -1, 1)]
+    g = [ca.reshape(Z[:, 1:] - F.map(N)(Z[:, :N], U, ca.repmat(dt, 1, N)), -1, 1)]
     Zs = Z[:, :N]
     cost = ca.sum2(ca.sum1(Zs * ca.mtimes(ca.DM(Qd), Zs))) + Rd * ca.sumsqr(U)
     zN = Z[:, N]

@@ -42,7 +42,8 @@ from pendulab._internal.optional import require_package
 from pendulab._internal.validate import check_integer, check_number
 from pendulab.errors import PendulabError
 from pendulab.models import get_model
-from pendulab.params import NAMES, Params
+from pendulab.nmpc import casadi_step, float_params
+from pendulab.params import Params
 from pendulab.simulation import integrate_held
 
 __all__ = ["SwingupBound", "SwingupSettings", "min_time_swingup", "replay"]
@@ -104,23 +105,7 @@ class SwingupBound:
 
 
 def _problem(ca, s: SwingupSettings):
-    p = Params.tree_unflatten(None, [float(np.asarray(getattr(s.params, n)))
-                                     for n in NAMES])
-    f = get_model(s.model)
-    z, V, h = ca.SX.sym("z", 4), ca.SX.sym("V"), ca.SX.sym("h")
-
-    def rhs(q):
-        xdd, add = f.accelerations(q[0], q[1], q[2], q[3], V, p, xp=ca)
-        return ca.vertcat(q[1], xdd, q[3], add)
-
-    def rk4(q, hh):
-        k1 = rhs(q)
-        k2 = rhs(q + 0.5 * hh * k1)
-        k3 = rhs(q + 0.5 * hh * k2)
-        k4 = rhs(q + hh * k3)
-        return q + hh / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-    F = ca.Function("F", [z, V, h], [rk4(rk4(z, 0.5 * h), 0.5 * h)])
+    F = casadi_step(ca, get_model(s.model), float_params(s.params), 2)
     N = s.samples
     opti = ca.Opti()
     Z, U, T = opti.variable(4, N + 1), opti.variable(1, N), opti.variable()
