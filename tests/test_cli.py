@@ -39,6 +39,20 @@ def test_simulate_writes_csv_and_plot(capsys, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_simulate_swings_up_from_hanging(capsys, tmp_path):
+    """``--controller swingup`` (docs/swingup.md): from hanging to upright inside the
+    track in a few seconds."""
+    csv = tmp_path / "s.csv"
+    code, _out, err = run(capsys, "simulate", "--controller", "swingup", "--x0",
+                          "0,0,3.1316,0", "--duration", "6", "--h", "0.002",
+                          "--integrator", "rk4", "--out", str(csv))
+    assert code == 0, err
+    data = np.loadtxt(csv, delimiter=",", skiprows=1)
+    alpha = np.mod(data[:, 3] + np.pi, 2 * np.pi) - np.pi
+    assert abs(alpha[0]) > 3.0 and np.max(np.abs(alpha[-250:])) < 0.02
+    assert np.max(np.abs(data[:, 1])) < 0.35 and np.max(np.abs(data[:, 5])) <= 10.0
+
+
 def test_lqr_then_simulate_with_policy_file(capsys, tmp_path):
     pol = tmp_path / "lqr.json"
     code, out, _ = run(capsys, "lqr", "--model", "lti", "--out", str(pol))

@@ -44,7 +44,8 @@ def load_params(path: Path | None):
 def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = None):
     """``--controller``: ``lqr`` or ``mpc`` (designed on ``model`` with parameters ``p``;
     the MPC at ``loop``'s period inside its watchdog, default the IP02's 500 Hz and
-    0.3 m, 20 deg), ``zero``, ``constant:VOLTS`` or a policy file."""
+    0.3 m, 20 deg), ``swingup`` (the energy swing-up, its catch the LQR of ``model``;
+    docs/swingup.md), ``zero``, ``constant:VOLTS`` or a policy file."""
     from pendulab import lqr
     from pendulab.controllers import load_controller
 
@@ -55,6 +56,10 @@ def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = 
 
         loop = loop or LoopLimits()
         return mpc.design_for_loop(model, p, loop.period, loop.x_limit, loop.alpha_limit)
+    if spec == "swingup":
+        from pendulab.swingup import energy_swingup
+
+        return energy_swingup(p, balance=lqr.design(model, p))
     controller = load_controller(spec)
     check_recorded_plant(spec, controller, p)
     return controller

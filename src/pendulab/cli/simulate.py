@@ -16,7 +16,8 @@ __all__ = ["CSV_ROWS_PER_S", "CSV_ROW_BYTES", "linearize_cmd", "lqr_cmd", "simul
 def simulate_cmd(
     model: Annotated[str, typer.Option(help="Plant model (see `pendulab models`).")] = "lab",
     controller: Annotated[str, typer.Option(
-        help="zero | constant:VOLTS | lqr (designed on --model) | a policy JSON file."
+        help="zero | constant:VOLTS | lqr (designed on --model) | swingup (the energy "
+             "swing-up, e.g. from --x0 0,0,3.1416,0; docs/swingup.md) | a policy JSON file."
     )] = "lqr",
     x0: Annotated[str, typer.Option(help="Initial state x,x_dot,alpha,alpha_dot (SI).")
                   ] = "0,0,0.1,0",
