@@ -325,6 +325,7 @@ def test_the_paper_plant_leaves_the_comparison_as_it_was():
     assert fitted.plant == Params(B_c=4.2, K_m=0.0081)
 
 
+@pytest.mark.slow
 def test_the_plant_reaches_every_training_and_judgement_and_the_folder(tiny, monkeypatch,
                                                                       tmp_path):
     plants: list = []

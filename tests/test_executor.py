@@ -329,6 +329,7 @@ def test_roa_chunk_failing_always_is_reported_and_the_others_are_kept(config, tm
     assert again.summary() == roa.run_study(config, seed=5, plot=False).summary()
 
 
+@pytest.mark.slow
 def test_roa_on_submitit_local_matches_local_and_reports_a_job_error(config, tmp_path):
     pytest.importorskip("submitit")
     import math

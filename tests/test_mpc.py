@@ -227,6 +227,7 @@ def test_bad_filters_are_one_line(args, said):
         safety_filter(lqr.design("lab"), tap=-1.0)
 
 
+@pytest.mark.slow
 def test_lab_cli_safety_filter_and_mpc(capsys, tmp_path):
     out = tmp_path / "lab"
     code = main(["lab", "--policy", "mpc", "--policy", "lqr", "--safety-filter", "--runs",
@@ -240,6 +241,7 @@ def test_lab_cli_safety_filter_and_mpc(capsys, tmp_path):
     assert "V_policy" in log.extra
 
 
+@pytest.mark.slow
 def test_rig_runs_the_mpc_and_the_filter(capsys, tmp_path):
     for extra, name in ((["--policy", "mpc"], "m"), (["--policy", "lqr", "--safety-filter"],
                                                      "f")):
