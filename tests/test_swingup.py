@@ -119,3 +119,51 @@ def test_a_pendulum_knocked_over_is_swung_up_again():
     assert (np.abs(alpha[after:]) < math.radians(10)).any()
     assert np.max(np.abs(alpha[-500:])) < math.radians(1.0)   # balanced at the end
     assert np.max(np.abs(z[:, 0])) <= 0.35
+
+
+def test_the_energy_target_moves_where_pumping_stops():
+    from pendulab.params import Params
+    from pendulab.swingup import energy_swingup, pendulum_energy
+
+    p = Params()
+    alpha = math.radians(60.0)
+    # E = -0.02 J at 60 deg: the alpha_dot that leaves that much short of upright's
+    ad = math.sqrt(2 * (-0.02 - p.m_p * p.g * p.l_p * (math.cos(alpha) - 1)) / p.J_p)
+    z = np.array([0.0, 0.0, alpha, -ad])
+    assert float(pendulum_energy(z, p)) == pytest.approx(-0.02)
+    assert int(energy_swingup(p).mode(z)) == 3                  # coast: enough energy
+    assert int(energy_swingup(p, E_target=0.15).mode(z)) == 2   # still short: stage
+
+
+@pytest.mark.slow
+def test_through_the_virtual_labs_loop_an_energy_target_swings_it_up():
+    """docs/swingup.md: with the rig's quantization, velocity filter and delay (the
+    virtual lab's kernel, watchdog off, started hanging) the default law stalls short of
+    upright; pumping toward 0.15 J above upright's gets every run up."""
+    import jax.numpy as jnp
+
+    from pendulab.params import Params
+    from pendulab.robustness.atlas_runs import lab_base, lab_point
+    from pendulab.swingup import energy_swingup
+    from pendulab.virtual_lab.config import load_config
+    from pendulab.virtual_lab.kernel import run_kernel
+
+    cfg = load_config("quanser-ip02").replace("t", safety={"watchdog": False},
+                                               protocol={"runs": 8, "duration": 15.0,
+                                                         "taps": ()})
+    rng = np.random.default_rng(0)
+    z0 = np.stack([np.zeros(8), np.zeros(8), math.pi + rng.normal(0, 0.02, 8),
+                   rng.normal(0, 0.05, 8)], -1)
+
+    def final_angles(c):
+        base = lab_base(cfg, Params(), z0, [c])
+        pt = lab_point(base, 0)
+        rec = run_kernel(c, pt.shared, pt.params, jnp.asarray(z0), jnp.asarray(base.keys),
+                         s=pt.static)[0]
+        z = np.asarray(rec[0])
+        return np.mod(z[:, -1, 2] + np.pi, 2 * np.pi) - np.pi, np.max(np.abs(z[..., 0]))
+
+    stalled, _ = final_angles(energy_swingup())
+    assert np.all(np.abs(stalled) > math.radians(20))
+    up, x_max = final_angles(energy_swingup(E_target=0.15, E_catch=0.25))
+    assert np.all(np.abs(up) < math.radians(2)) and x_max < 0.35

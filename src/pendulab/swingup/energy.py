@@ -14,8 +14,9 @@ the voltage is, by region:
 * **catch** (``cos alpha > cos alpha_c`` and ``|E| < E_catch``): the balance
   controller's, ``-K z`` (the energy test keeps a pendulum thrown over the top with
   energy to spare out of it);
-* **pump** (``|phi| < phi_w``, near the bottom): ``V_max sat(k_E (-E) sign(alpha_dot
-  cos alpha))``. There ``dE/dt`` is proportional to ``alpha_dot cos alpha x_ddot`` at its
+* **pump** (``|phi| < phi_w``, near the bottom): ``V_max sat(k_E (E_t - E) sign(alpha_dot
+  cos alpha))``, ``E_t`` upright's 0 or a little above (a loop's lag costs energy).
+  There ``dE/dt`` is proportional to ``alpha_dot cos alpha x_ddot`` at its
   largest (``|cos alpha|`` near 1, ``|alpha_dot|`` at its peak), and the cart, staged to
   be moving the other way, reverses with the back-EMF on its side (Astrom and Furuta,
   "Swinging up a pendulum by energy control", Automatica 2000, for the energy law; the
@@ -24,7 +25,7 @@ the voltage is, by region:
   ``alpha_dot`` at the *next* bottom passage (the current sign while the pendulum falls
   toward the bottom, the opposite while it rises from it), so that the reversal starts
   from the side it will drive away from;
-* **coast** (``E > -E_off``, nearly enough energy): the PD servo to the centre, so that the
+* **coast** (``E > E_t - E_off``, nearly enough energy): the PD servo to the centre, so that the
   pendulum rises to the catch with the cart slowing at the middle.
 
 One function of the state, no memory, so the same law re-swings a pendulum that falls (a
@@ -77,7 +78,7 @@ class EnergySwingUp:
         alpha, phi, E = self._angles(jnp.asarray(z, float))
         g = self.gains
         m = jnp.where(jnp.abs(phi) < g["phi_w"], 1, 2)
-        m = jnp.where(E > -g["E_off"], 3, m)
+        m = jnp.where(E > g["E_target"] - g["E_off"], 3, m)
         return jnp.where(self._catching(alpha, E), 0, m)
 
     def _angles(self, z: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -92,13 +93,13 @@ class EnergySwingUp:
         x, x_dot, alpha_dot = z[..., 0], z[..., 1], z[..., 3]
         alpha, phi, E = self._angles(z)
         toward = jnp.where(alpha_dot * jnp.cos(alpha) >= 0, 1.0, -1.0)
-        pump = jnp.clip(g["k_E"] * (-E) * toward, -Vmax, Vmax)
+        pump = jnp.clip(g["k_E"] * (g["E_target"] - E) * toward, -Vmax, Vmax)
         falling = phi * alpha_dot < 0                      # moving toward the bottom
         side = jnp.where(falling, jnp.sign(alpha_dot), -jnp.sign(alpha_dot))
         stage = jnp.clip(g["k_p"] * (side * g["x_stage"] - x) - g["k_d"] * x_dot, -Vmax, Vmax)
         coast = jnp.clip(-g["k_p"] * x - g["k_d"] * x_dot, -Vmax, Vmax)
         V = jnp.where(jnp.abs(phi) < g["phi_w"], pump, stage)
-        V = jnp.where(E > -g["E_off"], coast, V)
+        V = jnp.where(E > g["E_target"] - g["E_off"], coast, V)
         zb = jnp.stack([x, x_dot, alpha, alpha_dot], axis=-1)
         balance = -(zb @ self.K)
         return jnp.where(self._catching(alpha, E), balance, V)
@@ -113,7 +114,7 @@ class EnergySwingUp:
 def energy_swingup(params: Params | None = None, *, balance: Any = None,
                    catch_deg: float = 30.0, pump_deg: float = 20.0, x_stage: float = 0.18,
                    k_p: float = 60.0, k_d: float = 6.0, k_E: float = 60.0,
-                   E_off: float = 0.05, E_catch: float = 0.15,
+                   E_target: float = 0.0, E_off: float = 0.05, E_catch: float = 0.15,
                    voltage_limit: float = 10.0) -> EnergySwingUp:
     """The swing-up for ``params`` (the nominal plant; default the paper's table).
 
@@ -130,8 +131,15 @@ def energy_swingup(params: Params | None = None, *, balance: Any = None,
         The cart servo's gains (V/m, V s/m).
     k_E
         The energy gain (V/J; saturated at the voltage limit far from upright).
+    E_target
+        The energy pumped toward (J above upright's). 0 suits exact state; through the
+        virtual lab's loop (the velocity filter and the delay cost energy on the way up)
+        the pendulum then stalls 40 deg short of upright, and ``E_target = 0.15`` with
+        ``E_catch = 0.25`` swung up 16 of 16 runs there, but only 53 of 200 over the
+        plausible box's corners in exact state (docs/swingup.md): no one setting yet.
     E_off
-        The energy short of upright (J) at which pumping stops and the cart is centred.
+        The energy short of ``E_target`` (J) at which pumping stops and the cart is
+        centred.
     E_catch
         The catch needs ``|E| < E_catch`` (J) as well as the angle.
     voltage_limit
@@ -151,6 +159,7 @@ def energy_swingup(params: Params | None = None, *, balance: Any = None,
         "k_p": check_positive(where, "k_p", k_p, "V/m"),
         "k_d": check_number(where, "k_d", k_d, low=0.0, high=1e4, unit="V s/m"),
         "k_E": check_positive(where, "k_E", k_E, "V/J"),
+        "E_target": check_number(where, "E_target", E_target, low=0.0, high=10.0, unit="J"),
         "E_off": check_number(where, "E_off", E_off, low=0.0, high=10.0, unit="J"),
         "E_catch": check_positive(where, "E_catch", E_catch, "J"),
         "voltage_limit": check_positive(where, "voltage_limit", voltage_limit, "V"),
