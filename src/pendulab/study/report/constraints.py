@@ -7,7 +7,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from pendulab.compare.config import FILTER_SUFFIX, base_recipe
 from pendulab.study.report.values import count, fixed, interval_cell, num, pct, table
+from pendulab.study.stages.common import FILTERED
 
 __all__ = ["FILTER_FREE_GOAL", "section_constraints"]
 
@@ -16,7 +18,6 @@ Results = Mapping[str, Any]
 #: Issue 28's target for the filter in the tap-free runs: at most this share of the
 #: samples changed (docs/mpc.md: met by controllers whose cart balances near the centre).
 FILTER_FREE_GOAL = 0.01
-_FILTER = "+filter"
 
 
 def _filter_rows(tr: Mapping[str, Any]) -> tuple[list[list[Any]], list[str]]:
@@ -24,8 +25,8 @@ def _filter_rows(tr: Mapping[str, Any]) -> tuple[list[list[Any]], list[str]]:
     rows, said = [], []
     pr = tr["per_recipe"]
     f2 = fixed(2)
-    for name in [r for r in tr["recipes"] if r.endswith(_FILTER)]:
-        base = name[:-len(_FILTER)]
+    for name in [r for r in tr["recipes"] if r.endswith(FILTER_SUFFIX)]:
+        base = base_recipe(name)
         for r in ([base] if base in pr else []) + [name]:
             e = pr[r]
             rows.append([r, f"{e['survived_all_energy']}/{e['units']}",
@@ -74,14 +75,11 @@ def _mpc_sentence(tr: Mapping[str, Any]) -> str:
             f"{'unit' if m['units'] == 1 else 'units'}.\n")
 
 
-_LAB_FILTERED = "lab-trained+filter"
-
-
 def _lab_filter_sentence(lb: Mapping[str, Any]) -> str:
     """The virtual lab's lab-trained controllers with and without the filter, pooled
     over seeds, and the filter's interventions in the balancing runs, per seed."""
     per = lb["per_seed"]
-    seeds = [s for s, e in per.items() if _LAB_FILTERED in e.get("taps", {})]
+    seeds = [s for s, e in per.items() if FILTERED in e.get("taps", {})]
     if not seeds:
         return ""
 
@@ -92,10 +90,10 @@ def _lab_filter_sentence(lb: Mapping[str, Any]) -> str:
                 == per[s][proto][name]["runs"]]
         return k, n, full
 
-    kf, nf, full_f = pooled("taps", _LAB_FILTERED)
+    kf, nf, full_f = pooled("taps", FILTERED)
     kb, nb, full_b = pooled("taps", "lab-trained")
-    shares = {s: per[s]["balance"][_LAB_FILTERED].get("interventions") for s in seeds
-              if _LAB_FILTERED in per[s].get("balance", {})}
+    shares = {s: per[s]["balance"][FILTERED].get("interventions") for s in seeds
+              if FILTERED in per[s].get("balance", {})}
     known = {s: v for s, v in shares.items() if v is not None}
     line = (f"In the virtual lab ({lb['preset']}, taps {lb['taps']}), the lab-trained "
             f"controllers behind the filter survive {count(kf, nf)} runs with taps, every "

@@ -13,13 +13,15 @@ from pendulab.study.stage import StageContext
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["FIGURE_X0", "MODELS", "SENS_X0", "TRAINED", "changed_params", "need_pairs",
+__all__ = ["FIGURE_X0", "FILTERED", "MODELS", "SENS_X0", "TRAINED", "changed_params", "need_pairs",
            "paired_seeds", "plant", "plant_changes", "plant_inputs", "policy"]
 
 #: The models the study trains on, and compares.
 MODELS = ("lti", "lab")
 #: The trained controllers' names in the later stages' results -> the model of each.
 TRAINED = {"LTI-trained": "lti", "lab-trained": "lab"}
+#: The lab stage's lab-trained controller behind the safety filter (docs/mpc.md).
+FILTERED = "lab-trained+filter"
 
 #: The initial state of the paper's single-trajectory figures and of the local sensitivity.
 FIGURE_X0 = (0.0, 0.0, 0.05, 0.0)

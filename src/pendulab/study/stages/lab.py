@@ -14,7 +14,14 @@ from pendulab.params import Params
 from pendulab.stats import over_seeds
 from pendulab.study.report.animation import lab_animation
 from pendulab.study.stage import Stage, StageContext, finite_or_none
-from pendulab.study.stages.common import need_pairs, plant, plant_changes, plant_inputs, policy
+from pendulab.study.stages.common import (
+    FILTERED,
+    need_pairs,
+    plant,
+    plant_changes,
+    plant_inputs,
+    policy,
+)
 from pendulab.virtual_lab import config as VC
 from pendulab.virtual_lab import lab as VL
 from pendulab.virtual_lab import report as VR
@@ -23,11 +30,9 @@ from pendulab.virtual_lab.taps import loop_safety_filter, tap_velocities
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["FILTERED", "PAPER_LAB", "STAGE", "run_lab"]
+__all__ = ["PAPER_LAB", "STAGE", "run_lab"]
 
 PAPER_LAB = {"lti_failures": 3, "lab_failures": 0, "runs": 5, "tap_deg": 14}
-#: The lab-trained controller behind the safety filter, run beside it.
-FILTERED = "lab-trained+filter"
 
 
 def _lab_inputs(c: StudyConfig) -> dict[str, Any]:
