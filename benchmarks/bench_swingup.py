@@ -7,11 +7,20 @@ the pendulum is within 10 deg of upright within 15 s, stays within 20 deg from t
 least 30 s), and the cart stays within 0.35 m throughout. Cases: 200 starts on the nominal
 plant (seed 2); 40 random corners of the plausible box (robustness/uncertainty.toml, seed
 3) x 5 starts, the law designed on the nominal plant; pushes from upright at rest (alpha_dot
-jumps) that the catch cannot hold. The seeds are fixed here; they were not chosen by
-their results.
+jumps) that the catch cannot hold. Then the same protocol through the virtual lab's loop
+(``--lab``; preset ``quanser-ip02``, ``[protocol] start = "hanging"``: quantized encoders,
+the 10 Hz velocity filter, one sample of delay, the x watchdog at 0.3 m; the law built as
+``pendulab lab --policy swingup`` builds it, its energy read the filter's lag late):
+200 runs (lab seed 4) on the nominal plant; the 40 corners above x 5 runs (lab seed 5);
+40 development hidden rigs ``unknown:3000`` to ``unknown:3039`` x 5 runs (never the
+commissioning benchmark's seeds; friction, stiction, amplifier error, backlash, cable,
+jitter as docs/virtual-lab.md draws them; the law designed on the paper's table). A lab
+run succeeds on the same test and when the lab did not stop it (watchdog, track end).
+The seeds are fixed here; they were not chosen by their results.
 
-Run: ``python benchmarks/bench_swingup.py [--gif docs/img/swingup.gif]`` (about a
-minute; ``--gif`` also draws hanging -> upright -> a push that knocks it over -> upright).
+Run: ``python benchmarks/bench_swingup.py [--lab] [--gif docs/img/swingup.gif]`` (about a
+minute; ``--lab`` some minutes more; ``--gif`` also draws hanging -> upright -> a push that
+knocks it over -> upright).
 Exits 1 when the nominal case is below 99 %.
 """
 
@@ -25,51 +34,29 @@ import time
 import numpy as np
 
 import pendulab  # noqa: F401  (float64)
+from pendulab.models import wrap_angle
 from pendulab.params import NAMES, Params
 from pendulab.robustness.uncertainty import load_uncertainty
-from pendulab.simulation import simulate
 from pendulab.swingup import energy_swingup
+from pendulab.swingup.protocol import box_corners, hanging_starts, judge, run_exact
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import load_note
 
-X_TRACK, UP_DEG, HOLD_DEG, BY_S = 0.35, 10.0, 20.0, 15.0
+X_TRACK = 0.35
 
 
 def _starts(n: int, rng: np.random.Generator) -> np.ndarray:
-    return np.stack([rng.normal(0, 0.005, n), rng.normal(0, 0.005, n),
-                     math.pi + rng.normal(0, 0.02, n), rng.normal(0, 0.05, n)], -1)
+    return hanging_starts(n, rng)
 
 
 def _run(c, z0, params=None, seconds=45.0):
-    tr = simulate("lab", c, z0, seconds, params, control_period=0.002, h=0.002,
-                  integrator="rk4", check_finite=False)
-    z, t = np.asarray(tr.z), np.asarray(tr.t)
-    return t, z, np.mod(z[..., 2] + np.pi, 2 * np.pi) - np.pi
-
-
-def judge(t, z, alpha) -> dict[str, np.ndarray]:
-    up = np.abs(alpha) < math.radians(UP_DEG)
-    got = up.any(axis=-1)
-    first = np.argmax(up, axis=-1)
-    t_up = np.where(got, t[first], np.inf)
-    held = np.array([g and bool((np.abs(a[k:]) < math.radians(HOLD_DEG)).all())
-                     and t[-1] - t[k] >= 30.0 for g, a, k in zip(got, alpha, first, strict=True)])
-    x_max = np.max(np.abs(z[..., 0]), axis=-1)
-    return {"ok": got & (t_up <= BY_S) & held & (x_max <= X_TRACK), "t_up": t_up,
-            "x_max": x_max}
+    t, z = run_exact(c, z0, params, seconds)
+    return t, z, wrap_angle(z[..., 2])
 
 
 def corners(n_corners: int, per: int, rng: np.random.Generator) -> Params:
-    box = load_uncertainty().box()
-    names = [n for n in box if len(set(box[n])) == 2]
-    bits = rng.integers(0, 2, (n_corners, len(names)))
-    p0 = Params()
-    leaves = {n: np.full(n_corners * per, float(getattr(p0, n))) for n in NAMES}
-    for j, n in enumerate(names):
-        lo, hi = box[n]
-        leaves[n] = np.repeat(float(getattr(p0, n)) * (1 + np.where(bits[:, j], hi, lo)), per)
-    return Params.tree_unflatten(None, [leaves[n] for n in NAMES])
+    return box_corners(load_uncertainty().box(), n_corners, per, rng)
 
 
 def draw_gif(c, path: str) -> None:
@@ -88,7 +75,7 @@ def draw_gif(c, path: str) -> None:
     r = CartPoleRenderer(width=480, height=320, x_threshold=X_TRACK,
                          alpha_threshold=c.metadata["alpha_c"])
     z = z.copy()
-    z[:, 2] = np.mod(z[:, 2] + np.pi, 2 * np.pi) - np.pi
+    z[:, 2] = wrap_angle(z[:, 2])
     frames = []
     for k in range(0, len(t), 20):                    # 25 frames per second
         img = Image.fromarray(r.render(z[k]))
@@ -101,21 +88,57 @@ def draw_gif(c, path: str) -> None:
     print(f"wrote {path} ({len(frames)} frames)")
 
 
+def _lab_judge(res) -> dict[str, np.ndarray]:
+    return judge(res.t, res.z, res.status)
+
+
+def lab_cases(P: Params) -> list[tuple[str, dict[str, np.ndarray]]]:
+    """The protocol through the virtual lab's loop (module docstring)."""
+    from pendulab.cli.common import LoopLimits, resolve_controller
+    from pendulab.virtual_lab.config import load_config
+    from pendulab.virtual_lab.lab import run_lab
+
+    def law(cfg):
+        return resolve_controller("swingup", "lab", None, LoopLimits.of_lab(cfg))
+
+    proto = {"start": "hanging", "duration": 45.0, "taps": ()}
+    cfg = load_config("quanser-ip02").replace("bench", protocol={**proto, "runs": 200,
+                                                                  "seed": 4})
+    out = [("lab, 200 runs, nominal", _lab_judge(run_lab(law(cfg), cfg)))]
+    cfg = cfg.replace("bench", protocol={"runs": 5, "seed": 5})
+    parts = [_lab_judge(run_lab(law(cfg), cfg, Params.tree_unflatten(
+        None, [np.asarray(getattr(P, n))[5 * i] for n in NAMES]))) for i in range(40)]
+    out.append(("lab, 40 corners x 5 runs", {k: np.concatenate([d[k] for d in parts])
+                                             for k in parts[0]}))
+    parts = []
+    for seed in range(3000, 3040):
+        rig = load_config(f"unknown:{seed}").replace("bench", protocol={**proto, "runs": 5,
+                                                                         "seed": 5})
+        parts.append(_lab_judge(run_lab(law(rig), rig)))
+    out.append(("lab, 40 development hidden rigs x 5 runs",
+                {k: np.concatenate([d[k] for d in parts]) for k in parts[0]}))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--gif", help="also draw the swing-up, a knock-over and the re-swing")
+    ap.add_argument("--lab", action="store_true", help="also through the virtual lab's loop")
     args = ap.parse_args()
     print(load_note(), flush=True)
     c = energy_swingup()
     t0 = time.perf_counter()
-    nom = judge(*_run(c, _starts(200, np.random.default_rng(2))))
+    nom = judge(*_run(c, _starts(200, np.random.default_rng(2)))[:2])
     rng = np.random.default_rng(3)
     P = corners(40, 5, rng)
-    cor = judge(*_run(c, _starts(200, rng), P))
+    cor = judge(*_run(c, _starts(200, rng), P)[:2])
     bad_corners = len(set((np.nonzero(~cor["ok"])[0] // 5).tolist()))
+    cases = [("200 starts, nominal", nom), ("40 corners x 5 starts", cor)]
+    if args.lab:
+        cases += lab_cases(P)
     print("| case | succeeded | time to upright (median / max) | largest |x| |")
     print("|---|---:|---:|---:|")
-    for name, r in (("200 starts, nominal", nom), ("40 corners x 5 starts", cor)):
+    for name, r in cases:
         fin = np.isfinite(r["t_up"])
         print(f"| {name} | {int(r['ok'].sum())}/{len(r['ok'])} | "
               f"{np.median(r['t_up'][fin]):.2f} / {np.max(r['t_up'][fin]):.2f} s | "

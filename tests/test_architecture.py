@@ -36,11 +36,11 @@ LAYERS: list[list[str]] = [
     ["pendulab.params pendulab.models pendulab.integrators pendulab.controllers "
      "pendulab.simulation pendulab.batch pendulab.lqr pendulab.mpc pendulab.nmpc pendulab.safety "
      "pendulab.stats pendulab.plotting "
-     "pendulab.sensing pendulab.runlog"],
+     "pendulab.sensing pendulab.runlog pendulab.telemetry"],
     ["pendulab.envs"],
     ["pendulab.train", "pendulab.evaluate", "pendulab.sensitivity", "pendulab.roa",
-     "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid", "pendulab.swingup"],
-    ["pendulab.robustness", "pendulab.rig"],
+     "pendulab.virtual_lab", "pendulab.baselines", "pendulab.sysid"],
+    ["pendulab.robustness", "pendulab.rig", "pendulab.swingup"],
     ["pendulab.compare"],
     ["pendulab.study", "pendulab.export", "pendulab.commission"],
     ["pendulab.cli pendulab.__main__", "pendulab"],
@@ -176,7 +176,7 @@ def _changed_by_editing(root: Path, module_path: str) -> set[str]:
 
 
 ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "transfer",
-              "report"}
+              "swingup", "report"}
 
 
 @pytest.mark.slow
@@ -184,16 +184,17 @@ ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustn
     # the float32 sin/cos polynomials: the REINFORCE kernel runs them, so training is
     # redone, and with it every stage that reads the trained controllers
     ("_internal/vecmath.py", ALL_STAGES),
-    ("train/log.py", ALL_STAGES),
+    ("train/log.py", ALL_STAGES - {"swingup"}),      # the swing-up trains nothing
     # the batched rollout: cross-evaluation, the region of attraction, the atlas and the
     # comparison of recipes (which cross-evaluates and runs the atlas), not training
-    ("batch.py", {"evaluate", "roa", "robustness", "transfer", "report"}),
+    # (and the swing-up's, whose catch region is certified by the ROA machinery)
+    ("batch.py", {"evaluate", "roa", "robustness", "transfer", "swingup", "report"}),
     ("evaluate/core.py", {"evaluate", "robustness", "transfer", "report"}),  # atlas criterion
     ("sensitivity/dgsm.py", {"dgsm", "report"}),
     ("sensitivity/local.py", {"sensitivity", "report"}),
-    ("virtual_lab/sensors.py", {"lab", "robustness", "transfer", "report"}),
+    ("virtual_lab/sensors.py", {"lab", "robustness", "transfer", "swingup", "report"}),
     ("robustness/margins.py", {"robustness", "transfer", "report"}),
-    ("roa/plot.py", {"roa", "report"}),
+    ("roa/plot.py", {"roa", "swingup", "report"}),
     ("models.py", ALL_STAGES),           # the physics: everything
     ("cli/roa.py", set()),               # the command line runs no stage
 ])

@@ -45,6 +45,7 @@ def _stage(run):
     return Stage("transfer", "a test stage", run, _inputs)
 
 
+@pytest.mark.slow
 def test_a_stage_in_the_background_gives_its_result_lines_and_time(tmp_path):
     bg = Background(_stage(_works), tmp_path, tmp_path, PRESETS["smoke"])
     result, wall, lines = bg.join()
@@ -53,6 +54,7 @@ def test_a_stage_in_the_background_gives_its_result_lines_and_time(tmp_path):
     assert (tmp_path / "out.txt").read_text() != f"pid {os.getpid()}"   # another process
 
 
+@pytest.mark.slow
 def test_its_failure_is_raised_where_it_is_collected(tmp_path):
     bg = Background(_stage(_fails), tmp_path, tmp_path, PRESETS["smoke"])
     with pytest.raises(PendulabError, match=r"^transfer: --recipe = 'nope' is out of range$"):

@@ -111,6 +111,7 @@ def test_malformed_policy_file(capsys, tmp_path):
                           in err)
 
 
+@pytest.mark.slow
 def test_console_script_exit_code():
     proc = subprocess.run([sys.executable, "-m", "pendulab", "simulate", "--model", "x"],
                           capture_output=True, text=True)
@@ -130,6 +131,7 @@ def test_lqr_on_an_overflowing_parameter_file_is_one_line(capsys, tmp_path):
     assert not (tmp_path / "k.json").exists()
 
 
+@pytest.mark.slow
 def test_version_from_the_command_and_python_m(capsys):
     import pendulab
 
@@ -207,6 +209,7 @@ def test_a_glob_after_a_one_value_option_says_to_repeat_it(capsys, tmp_path):
     assert "repeat it for each, e.g. --log a.csv --log b.csv" in err
 
 
+@pytest.mark.slow
 def test_a_policy_trained_on_another_plant_is_named_in_a_warning(capsys, tmp_path):
     from pendulab import lqr
 

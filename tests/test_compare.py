@@ -439,6 +439,7 @@ def _judged_types(monkeypatch) -> dict[str, type]:
     return seen
 
 
+@pytest.mark.slow
 def test_filtered_recipes_judge_the_base_controllers_behind_the_filter(monkeypatch, tmp_path):
     """``lqr+filter`` reuses ``lqr``'s design (one folder) and judges it behind the safety
     filter; ``tiny+filter`` is seeded as ``tiny`` is (issue 28)."""

@@ -19,6 +19,7 @@ def _python_blocks(text: str) -> list[str]:
     return re.findall(r"```python\n(.*?)```", text, flags=re.S)
 
 
+@pytest.mark.slow
 def test_the_readme_snippet_runs_in_an_empty_folder(tmp_path):
     blocks = _python_blocks((ROOT / "README.md").read_text())
     assert blocks, "README has a Python snippet"

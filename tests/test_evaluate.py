@@ -215,6 +215,7 @@ def test_box_forms():
 
 
 # -- the report ------------------------------------------------------------------------
+@pytest.mark.slow
 def test_report_files(results, tmp_path):
     paths = write_report(results, tmp_path / "eval", plot_duration=5.0)
     out = tmp_path / "eval"

@@ -146,7 +146,8 @@ def test_a_missing_extra_is_named(monkeypatch):
 
 
 # -- map_units: order, retries, failures --------------------------------------------------
-@pytest.mark.parametrize("engine", ["local", "pool", "dask_ex"])
+@pytest.mark.parametrize("engine", ["local", "pool",
+                                    pytest.param("dask_ex", marks=pytest.mark.slow)])
 def test_map_units_keeps_unit_order_retries_and_reports(engine, request, tmp_path):
     if engine == "local":
         ctx = open_executor("local")
@@ -271,6 +272,7 @@ def test_roa_files_are_byte_identical_on_every_executor(config, tmp_path, capsys
     assert _files(tmp_path / "dask") == files["local"]
 
 
+@pytest.mark.slow
 def test_roa_on_dask_matches_local_and_resumes_without_recomputing(config, dask_ex,
                                                                     tmp_path):
     ref = roa.run_study(config, seed=3, plot=False)

@@ -251,6 +251,7 @@ def test_rig_runs_the_mpc_and_the_filter(capsys, tmp_path):
         assert code == 0 and "completed after 2.000 s" in text, text
 
 
+@pytest.mark.slow
 def test_a_solver_failure_in_the_rig_loop_drives_the_lqr_and_is_reported(tmp_path,
                                                                          monkeypatch):
     """Fault injection: an MPC whose every solve fails (DAQP's exit flag -4, its

@@ -26,7 +26,7 @@ from pendulab.study.report.write import environment
 pytestmark = pytest.mark.slow
 
 STAGES = ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness", "transfer",
-          "report")
+          "swingup", "report")
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +126,7 @@ def test_rerun_reuses_and_a_change_redoes_only_what_depends_on_it(study):
     redone = run_study(run, reproduce.PRESETS["smoke"], log=lines.append)
     # (its key is unchanged, so the stages after it are still valid and reused)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
-        "[5/9] region of attraction"]
+        "[5/10] region of attraction"]
     assert redone["roa"]["summary"] == results["roa"]["summary"]
     # a changed size: only the stages that depend on it
     lines.clear()
@@ -322,7 +322,7 @@ def test_a_damaged_file_is_named_with_the_redo_that_repairs_it(study, tmp_path, 
     lines: list[str] = []
     run_study(run, cfg, redo=["dgsm"], log=lines.append)
     assert measures.read_bytes() == good
-    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/9] DGSM rankings"]
+    assert [ln.split(":")[0] for ln in lines if "done in" in ln] == ["[4/10] DGSM rankings"]
     with pytest.raises(PendulabError, match="redo = 'trian' is out of range"):
         run_study(run, cfg, redo=["trian"])
     # a stage's result.json is checked too: an edited value, or NaN, is never reported
@@ -350,7 +350,7 @@ def test_a_code_change_redoes_the_stages_that_run_it(study, monkeypatch):
     lines: list[str] = []
     run_study(run, cfg, log=lines.append)
     assert [ln.split(":")[0] for ln in lines if "done in" in ln] == [
-        "[4/9] DGSM rankings", "[9/9] report"]
+        "[4/10] DGSM rankings", "[10/10] report"]
 
 
 def test_on_another_plant_the_report_says_what_each_claim_was_judged_on(study):

@@ -27,7 +27,7 @@ from pendulab.study.stages.common import plant
 from pendulab.train import load_config
 
 USES_PLANT = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness",
-              "transfer", "report"}
+              "transfer", "swingup", "report"}
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,10 @@ of how late a sample is.
 A clocked run depends on this machine's timing, so the tests assert what holds however
 loaded it is: equality with the lockstep board up to the first tick the board had to
 hold (``first_held``), and the rules' consequences where a policy overruns on purpose by
-far more than any scheduling noise.
+far more than any scheduling noise. A test whose run must *complete* runs under
+:data:`PATIENT` (max_hold 100 periods, 200 ms): with the default 5 (10 ms) a stall of the
+machine alone ends a run with reason deadline (a CI run did, at the 5 ms overrun; three
+busy loops beside it on this 2-core machine reproduce it).
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ from pendulab.rig.quanser import behind_clock
 from pendulab.runlog import read_log
 
 LQR = lqr.design("lab")
+#: A rig whose board holds a voltage 100 periods before its watchdog cuts: far above any
+#: stall of a loaded machine, so that only an overrun made on purpose trips it.
+PATIENT = RigConfig(max_hold=100).validated()
 #: The policy calls of the loop's warm-up before the board is armed (rig.loop.warm_up).
 WARM_CALLS = 3
 
@@ -80,10 +86,10 @@ def lockstep_numpy(tmp_path_factory):
 
 @pytest.mark.slow
 def test_a_clocked_run_on_time_is_the_lockstep_boards_bit_for_bit(tmp_path, lockstep):
-    result, log = _run(tmp_path, "rt", LQR)
+    result, log = _run(tmp_path, "rt", LQR, rig=PATIENT)
     assert result.reason == "completed" and result.compiled_in_loop == 0
     timing = result.board_timing
-    assert timing["board_ticks"] >= 1000 and result.max_hold == 5
+    assert timing["board_ticks"] >= 1000 and result.max_hold == 100
     assert result.hygiene["gc"] == "paused" and timing["board_hygiene"]["gc"] == "paused"
     # up to the first tick that held a stale voltage (None on an idle machine: all of it)
     upto = len(log.t) if timing["first_held"] is None else timing["first_held"]
@@ -100,7 +106,7 @@ def test_a_clocked_run_on_time_is_the_lockstep_boards_bit_for_bit(tmp_path, lock
 def test_a_late_period_holds_the_voltage_and_the_run_goes_on(tmp_path, lockstep_numpy):
     """5 ms (2.5 T) in the policy at sample 300: the board holds the last voltage two or
     three ticks, the loop reads the backlog and catches up; the plant felt it."""
-    result, log = _run(tmp_path, "late", Overrun(300, 0.005))
+    result, log = _run(tmp_path, "late", Overrun(300, 0.005), rig=PATIENT)
     assert result.reason == "completed"
     assert result.late >= 1 and 2 <= result.behind_max <= result.max_hold
     timing = result.board_timing
@@ -115,9 +121,12 @@ def test_a_late_period_holds_the_voltage_and_the_run_goes_on(tmp_path, lockstep_
 
 @pytest.mark.slow
 def test_a_period_later_than_max_hold_cuts_the_motor_with_reason_deadline(tmp_path):
-    """30 ms (15 T) at sample 200: the board's watchdog latches 0 V after max_hold ticks
-    without a new voltage, and the loop ends the run at once with reason deadline."""
-    result, log = _run(tmp_path, "deadline", Overrun(200, 0.030))
+    """200 ms (100 T) at sample 200 against max_hold 25 (50 ms, so that the machine's own
+    stalls before it do not end the run first): the board's watchdog latches 0 V after
+    max_hold ticks without a new voltage, and the loop ends the run at once with reason
+    deadline."""
+    rig = RigConfig(max_hold=25).validated()
+    result, log = _run(tmp_path, "deadline", Overrun(200, 0.2), rig=rig)
     assert result.reason == "deadline" and not result.survived
     assert result.behind_max > result.max_hold
     assert log.extra["watchdog"][-1] == 4 and log.V[-1] == 0.0
@@ -130,15 +139,23 @@ def test_a_period_later_than_max_hold_cuts_the_motor_with_reason_deadline(tmp_pa
 
 @pytest.mark.slow
 def test_max_hold_is_the_rig_files_rule(tmp_path):
-    """max_hold = 0: a single held tick ends the run."""
+    """max_hold = 0: a single held tick ends the run, at the 5 ms overrun of sample 200 at
+    the latest, earlier where the machine itself held one (a CI run's ended at its first
+    sample: the log then has a single row, too few for read_log, so the rows are read
+    here as text)."""
     rig = RigConfig(max_hold=0).validated()
-    result, log = _run(tmp_path, "zero", Overrun(200, 0.005), rig=rig)
-    assert result.reason == "deadline" and log.extra["watchdog"][-1] == 4
+    backend = open_backend("virtual-rt:quanser-ip02", rig, duration=2.0)
+    result = run_rig(Overrun(200, 0.005), backend, rig, tmp_path / "zero", duration=2.0)
+    assert result.reason == "deadline" and 1 <= result.rows <= 201
+    rows = [ln for ln in (tmp_path / "zero" / "rig.csv").read_text().splitlines()
+            if ln and not ln.startswith("#")]
+    watchdog = rows[0].split(",").index("watchdog")
+    assert len(rows) == result.rows + 1 and rows[-1].split(",")[watchdog] == "4"
 
 
 @pytest.mark.slow
 def test_a_board_process_that_dies_is_a_one_line_error_and_the_record_stays(tmp_path):
-    rig = RigConfig()
+    rig = PATIENT
     backend = open_backend("virtual-rt:quanser-ip02", rig, duration=2.0)
     with pytest.raises(PendulabError, match="board's process") as err:
         run_rig(Overrun(100, kill=backend), backend, rig, tmp_path / "dead", duration=2.0)
@@ -159,10 +176,12 @@ def test_a_board_without_a_loop_delay_is_refused_in_one_line(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_the_cli_reports_the_clocked_timing(tmp_path, capsys):
-    code = cli(["rig", "--board", "virtual-rt:quanser-ip02", "--policy", "lqr",
-                "--duration", "1", "--out", str(tmp_path / "r"), "--no-keys"])
+    rig = tmp_path / "patient.toml"
+    rig.write_text(f"[safety]\nmax_hold = {PATIENT.max_hold}\n")
+    code = cli(["rig", "--board", "virtual-rt:quanser-ip02", "--policy", "lqr", "--rig",
+                str(rig), "--duration", "1", "--out", str(tmp_path / "r"), "--no-keys"])
     out = capsys.readouterr().out
-    assert code == 0 and "late samples" in out and "max_hold 5" in out
+    assert code == 0 and "late samples" in out and "max_hold 100" in out
 
 
 def test_latch_takes_the_last_write_before_the_tick():

@@ -135,35 +135,159 @@ def test_the_energy_target_moves_where_pumping_stops():
     assert int(energy_swingup(p, E_target=0.15).mode(z)) == 2   # still short: stage
 
 
-@pytest.mark.slow
-def test_through_the_virtual_labs_loop_an_energy_target_swings_it_up():
-    """docs/swingup.md: with the rig's quantization, velocity filter and delay (the
-    virtual lab's kernel, watchdog off, started hanging) the default law stalls short of
-    upright; pumping toward 0.15 J above upright's gets every run up."""
-    import jax.numpy as jnp
+# -- the certified catch region ----------------------------------------------------------
+def test_the_lyapunov_matrix_is_the_lqr_riccati_solution_and_decreases():
+    """For the LQR designed with the same Q, R, P is its Riccati solution (a second
+    computation: pendulab.lqr.lqr), and v = z'Pz decreases along the linear loop."""
+    from pendulab import lqr
+    from pendulab.models import linearize
+    from pendulab.swingup import lyapunov_matrix
 
+    A, B = (np.asarray(m) for m in linearize("lab", 0.0, 0.0))
+    K, S, _ = lqr.lqr(A, B, lqr.DEFAULT_Q, lqr.DEFAULT_R)
+    P = lyapunov_matrix(K)
+    np.testing.assert_allclose(P, S, rtol=1e-6, atol=1e-8)
+    Acl = A - B @ K.reshape(1, 4)
+    assert np.all(np.linalg.eigvalsh(Acl.T @ P + P @ Acl) < 0)
+
+
+def test_the_certified_region_catches_its_draws_and_wraps_the_angle():
+    from pendulab import lqr
+    from pendulab.roa import roa_labels
+    from pendulab.swingup import certified_catch, energy_swingup
+
+    K = np.asarray(lqr.design("lab").metadata["K"])
+    region = certified_catch(K, samples=40, seed=1, levels=(0.5, 1.0, 2.0, 1e4),
+                             duration=3.0)
+    # every level up to the region's had all its draws caught; the last tried did not
+    assert region.level in region.levels[:-1] and region.caught[-1] < 40
+    assert all(c == 40 for lv, c in zip(region.levels, region.caught, strict=True)
+               if lv <= region.level)
+    assert 0.9 < region.confidence_bound < 1.0
+    # a fresh draw inside is caught too (a second sample: the certificate's claim)
+    from pendulab.swingup.catch import ellipsoid_draws
+
+    z0 = ellipsoid_draws(region.P, region.level, 40, np.random.default_rng(99))
+    assert bool(np.all(region.contains(z0, np)))
+    ok = roa_labels("lab", lqr.design("lab"), z0, duration=3.0, h=0.002, x_limit=0.35)
+    assert ok.mean() >= 0.95
+    # alpha wrapped: a state one turn away is the same state
+    z = np.array([0.01, 0.0, 0.05, 0.0])
+    assert float(region.value(z + np.array([0, 0, 2 * math.pi, 0]), np)) == pytest.approx(
+        float(region.value(z, np)))
+    # the swing-up with it catches exactly inside the region
+    c = energy_swingup(catch=region)
+    inside = z0[:5]
+    assert (np.asarray(c.mode(inside)) == 0).all()
+    far = np.array([0.0, 0.0, math.radians(25), 0.0])      # inside 30 deg, outside the set
+    assert not bool(region.contains(far, np)) and int(c.mode(far)) != 0
+    assert int(energy_swingup().mode(far)) == 0             # the angle test takes it
+
+
+def test_a_region_with_no_certified_level_is_refused():
+    from pendulab import lqr
+    from pendulab.swingup import certified_catch, energy_swingup
+
+    K = np.asarray(lqr.design("lab").metadata["K"])
+    with pytest.raises(PendulabError, match="certified_catch: samples"):
+        certified_catch(K, samples=3)
+    region = certified_catch(K, samples=20, levels=(1e6,), duration=2.0)
+    assert region.level == 0.0
+    with pytest.raises(PendulabError, match="the certified level is 0"):
+        energy_swingup(catch=region)
+
+
+# -- the protocol from hanging ------------------------------------------------------------
+def test_the_protocol_judges_time_to_upright_the_hold_and_the_track():
+    from pendulab.swingup.protocol import judge, summary
+
+    t = np.arange(0, 45.0, 0.01)
+    alpha = np.where(t < 3.0, math.pi, 0.01)               # up at 3 s, held
+    z = np.zeros((5, len(t), 4))
+    z[:, :, 2] = alpha
+    z[1, :, 2] = np.where(t < 16.0, math.pi, 0.0)           # up too late
+    z[2, 2000, 2] = math.radians(25)                        # up, then not held
+    z[3, 100, 0] = 0.36                                     # off the track
+    z[4, :, 2] += 2 * np.pi                                 # a turn more: still upright
+    j = judge(t, z)
+    assert j["ok"].tolist() == [True, False, False, False, True]
+    assert j["t_up"][0] == pytest.approx(3.0) and j["t_up"][1] == pytest.approx(16.0)
+    assert not judge(t, z[:1], status=np.array([1]))["ok"][0]  # the lab stopped it
+    s = summary(j)
+    assert (s["runs"], s["succeeded"]) == (5, 2) and s["low"] < 0.4 < s["high"]
+
+
+def test_box_corners_are_corners_of_the_box():
     from pendulab.params import Params
-    from pendulab.robustness.atlas_runs import lab_base, lab_point
+    from pendulab.swingup.protocol import box_corners
+
+    p0 = Params()
+    P = box_corners({"B_c": (-0.5, 0.5), "K_t": (-0.1, 0.1), "m_c": (0.0, 0.0)}, 6, 2,
+                    np.random.default_rng(0))
+    B = np.asarray(P.B_c) / float(p0.B_c)
+    assert B.shape == (12,) and set(np.round(B, 12)) <= {0.5, 1.5}
+    assert np.all(B[::2] == B[1::2])                         # each corner repeated
+    assert np.all(np.asarray(P.m_c) == float(p0.m_c))        # a point is not a box side
+
+
+@pytest.mark.slow
+def test_the_region_of_attraction_of_the_swing_up_wraps_the_angle(tmp_path):
+    """``roa`` runs the swing-up as any controller; its success test reads the angle
+    wrapped (``wrap_angle``): from hanging the law brings the pendulum up on either side,
+    a turn apart. The early-exit labels of ``run_study`` equal the plain ones."""
+    from pendulab import roa
+    from pendulab.roa.labels import plain_labels
     from pendulab.swingup import energy_swingup
-    from pendulab.virtual_lab.config import load_config
-    from pendulab.virtual_lab.kernel import run_kernel
+    from pendulab.swingup.protocol import hanging_starts
 
-    cfg = load_config("quanser-ip02").replace("t", safety={"watchdog": False},
-                                               protocol={"runs": 8, "duration": 15.0,
-                                                         "taps": ()})
-    rng = np.random.default_rng(0)
-    z0 = np.stack([np.zeros(8), np.zeros(8), math.pi + rng.normal(0, 0.02, 8),
-                   rng.normal(0, 0.05, 8)], -1)
+    c = energy_swingup()
+    z0 = hanging_starts(8, np.random.default_rng(0))
+    kw = {"duration": 12.0, "h": 0.002, "x_limit": 0.35, "integrator": "rk4",
+          "dtype": np.float64}
+    wrapped = roa.roa_labels("lab", c, z0, wrap_angle=True, **kw)
+    plain = roa.roa_labels("lab", c, z0, **kw)
+    assert wrapped.all() and 0 < plain.sum() < len(plain)     # some came up a turn away
+    cfg = roa.ROAConfig(systems=(roa.System(label="swing-up", model="lab", controller=c),),
+                        samples=8, box=((-0.05, -0.01, math.pi - 0.1, -0.5),
+                                        (0.05, 0.01, math.pi + 0.1, 0.5)),
+                        duration=12.0, h=0.002, integrator="rk4", x_limit=0.35,
+                        wrap_angle=True, dtype="float64", segment=4.0)
+    res = roa.run_study(cfg, seed=0, out_dir=tmp_path / "roa", plot=False)
+    (est,) = res.estimates
+    assert est.successes == est.n == 8
+    samples = np.load(tmp_path / "roa" / "samples.npz")
+    assert np.array_equal(plain_labels(cfg, samples["z0"]), samples["labels"])
+    assert '"wrap_angle": true' in (tmp_path / "roa" / "summary.json").read_text()
 
-    def final_angles(c):
-        base = lab_base(cfg, Params(), z0, [c])
-        pt = lab_point(base, 0)
-        rec = run_kernel(c, pt.shared, pt.params, jnp.asarray(z0), jnp.asarray(base.keys),
-                         s=pt.static)[0]
-        z = np.asarray(rec[0])
-        return np.mod(z[:, -1, 2] + np.pi, 2 * np.pi) - np.pi, np.max(np.abs(z[..., 0]))
 
-    stalled, _ = final_angles(energy_swingup())
-    assert np.all(np.abs(stalled) > math.radians(20))
-    up, x_max = final_angles(energy_swingup(E_target=0.15, E_catch=0.25))
-    assert np.all(np.abs(up) < math.radians(2)) and x_max < 0.35
+def test_a_swing_up_is_plotted_on_a_full_turn(tmp_path, capsys):
+    """``simulate --plot`` of a swing-up draws the angle wrapped on (-180, 180] deg (its
+    default axis stops at 4x the 0.2 rad bound, where a swing-up is off the plot)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pendulab.cli import main as cli
+
+    seen = {}
+    real = plt.close
+
+    def keep(fig=None):
+        if fig is not None and hasattr(fig, "axes"):
+            seen["ylim"] = fig.axes[1].get_ylim()
+            seen["y"] = fig.axes[1].lines[0].get_ydata()
+        return real(fig)
+
+    plt.close = keep
+    try:
+        code = cli(["simulate", "--controller", "swingup", "--x0", "0,0,3.1316,0",
+                    "--duration", "8", "--h", "0.002", "--integrator", "rk4", "--plot",
+                    str(tmp_path / "su.png"), "--out", str(tmp_path / "su.csv")])
+    finally:
+        plt.close = real
+    assert code == 0 and (tmp_path / "su.png").read_bytes()[:4] == b"\x89PNG"
+    lo, hi = seen["ylim"]
+    assert lo < -180 and hi > 180
+    y = np.asarray(seen["y"], float)
+    assert np.nanmax(np.abs(y)) <= 180 and np.isnan(y).any()      # broken where it wraps

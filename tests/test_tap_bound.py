@@ -174,6 +174,7 @@ def test_bad_inputs_one_line():
         assert "\n" not in str(err.value)
 
 
+@pytest.mark.slow
 def test_tuned_lqr_on_tiny_grid():
     kw = dict(runs=1, duration=4.0, iterations=4)
     res = tune_tap_lqr(rounds=1, dims=("alpha",), **kw)

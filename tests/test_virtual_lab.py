@@ -454,6 +454,7 @@ def test_sweep_and_report_files(K, ideal, tmp_path):
     assert load_config(tmp_path / "rep" / "config.toml") == ideal
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path, capsys, K):
     pol = tmp_path / "lab-lqr.json"
     K.save(pol)

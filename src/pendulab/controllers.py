@@ -50,7 +50,7 @@ from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
 
 __all__ = ["ACTIVATIONS", "FORMAT", "KEYS", "LAYER_KEYS", "MAX_FILE_BYTES", "REQUIRED_KEYS",
-           "Metadata", "Policy", "constant", "linear", "linear_as_mlp",
+           "Metadata", "Policy", "constant", "is_jax_controller", "linear", "linear_as_mlp",
            "load_controller", "mlp", "random_mlp", "relu", "saturate", "zero"]
 
 FORMAT = "pendulab.policy/1"
@@ -69,6 +69,16 @@ MAX_FILE_BYTES = 50_000_000
 #: How a layer's fields are named in errors: in a file, and in ``Policy(...)``.
 _FILE_FIELDS = ("layers[{}].weight", "layers[{}].bias", "layers[{}].activation")
 _PYTHON_FIELDS = ("weights[{}]", "biases[{}]", "activations[{}]")
+
+
+def is_jax_controller(c: Any) -> bool:
+    """Whether ``c`` is a callable registered as a JAX pytree (a :class:`Policy`, the
+    swing-up law of :mod:`pendulab.swingup`): a compiled loop can take it as an argument
+    and compile it once, whatever its numbers."""
+    if not callable(c) or isinstance(c, type):
+        return False
+    leaves, treedef = jax.tree_util.tree_flatten(c)
+    return not (treedef.num_leaves == 1 and leaves and leaves[0] is c)
 
 
 def relu(h: Any, xp=jnp) -> Any:

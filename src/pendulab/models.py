@@ -65,6 +65,7 @@ __all__ = [
     "simplified",
     "simplified_accelerations",
     "with_coulomb_friction",
+    "wrap_angle",
 ]
 
 #: (x, x_dot, alpha, alpha_dot, V, params, xp) -> (x_ddot, alpha_ddot)
@@ -233,6 +234,14 @@ class Model:
     def scalar_fields(self, z: tuple[float, float, float, float], V: float, p: Params):
         """dz/dt on Python floats via :mod:`math` (no JAX dispatch; ~1 us)."""
         return self.fields(*z, V, p, math)
+
+
+def wrap_angle(alpha: Any) -> Any:
+    """``alpha`` in ``[-pi, pi)``, 0 upright: ``(alpha + pi) mod 2 pi - pi``, the floor
+    modulo of Python's and NumPy's and JAX's ``%`` alike (floats, arrays, traced values).
+    The models count turns (``alpha`` is continuous); a swing-up, which may bring the
+    pendulum up a turn away, is judged and drawn on this."""
+    return (alpha + math.pi) % (2 * math.pi) - math.pi
 
 
 def check_state_shape(where: str, field: str, z: Any) -> jax.Array:

@@ -37,8 +37,8 @@ import scipy.signal
 from pendulab.params import Params
 
 __all__ = ["DiscreteFilter", "analytic_response", "delay_push", "difference_step",
-           "filter_rest_state", "filter_step", "pendulum_rate", "quantize", "tap_velocity",
-           "velocity_filter", "warm_filter"]
+           "estimate_lag", "filter_rest_state", "filter_step", "pendulum_rate", "quantize",
+           "tap_velocity", "velocity_filter", "warm_filter"]
 
 
 def quantize(y: Any, q: Any, xp=jnp) -> Any:
@@ -91,6 +91,16 @@ class DiscreteFilter:
             z = np.exp(1j * w * self.T)
             out.append(self.C @ np.linalg.solve(z * np.eye(2) - self.A, self.B) + self.D)
         return np.asarray(out)
+
+    def lag(self, omega: float) -> float:
+        r"""How late a velocity estimate is at ``omega`` (rad/s), against the exact
+        derivative ``j omega``: ``tau = (pi/2 - arg H(e^{j omega T})) / omega`` (s); about
+        ``2 zeta / omega_c`` at low frequency (29 ms for the rig's 10 Hz, 0.9)."""
+        w = float(omega)
+        if not (w > 0 and math.isfinite(w)):
+            raise ValueError(f"omega = {omega!r}: allowed > 0 (rad/s)")
+        phase = float(np.angle(self.frequency_response(w)[0]))
+        return (math.pi / 2 - phase) / w
 
 
 def analytic_response(omega: Any, cutoff: float, damping: float) -> np.ndarray:
@@ -236,6 +246,24 @@ def pendulum_rate(p: Params) -> Any:
 
     its unstable eigenvalue upright and its swing frequency hanging."""
     return (3.0 * p.g / (4.0 * p.l_p)) ** 0.5
+
+
+def estimate_lag(velocity: str, T: float, p: Params, cutoff: float = 0.0,
+                 damping: float = 0.0, method: str = "bilinear") -> float:
+    r"""How late a loop's velocity estimate is at the pendulum's own frequency (s):
+    ``"filter"``, :meth:`DiscreteFilter.lag` of :func:`velocity_filter` (``cutoff`` in
+    rad/s) at :func:`pendulum_rate` (29 ms for the rig's 10 Hz, 0.9); ``"difference"``,
+    the backward difference's ``T / 2``; ``"exact"``, 0.
+
+    What a law that reads energy from the estimate needs (the swing-up,
+    :mod:`pendulab.swingup.energy`): the velocity belongs to the angle ``lag`` earlier."""
+    if velocity == "filter":
+        return velocity_filter(cutoff, damping, T, method).lag(float(pendulum_rate(p)))
+    if velocity == "difference":
+        return 0.5 * T
+    if velocity == "exact":
+        return 0.0
+    raise ValueError(f"velocity = {velocity!r}: allowed filter, difference or exact")
 
 
 def tap_velocity(angle: float, p: Params) -> float:

@@ -15,10 +15,15 @@ __all__ = ["bounded_ylim", "draw_bounds", "pyplot", "save_figure"]
 
 
 def pyplot():
-    """matplotlib.pyplot on the Agg backend (no display needed; PNGs only)."""
+    """matplotlib.pyplot on the Agg backend (no display needed; PNGs only), unless the
+    caller imported pyplot first: a notebook's inline backend (or any the user chose) is
+    kept, so that its own figures still show after pendulab drew one."""
+    import sys
+
     import matplotlib
 
-    matplotlib.use("Agg")
+    if "matplotlib.pyplot" not in sys.modules:
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt

@@ -4,11 +4,12 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from types import ModuleType
 
 from pendulab.errors import PendulabError
 
-__all__ = ["require_package"]
+__all__ = ["check_package", "require_package"]
 
 
 def require_package(module: str, needed_by: str, name: str, how: str) -> ModuleType:
@@ -19,3 +20,10 @@ def require_package(module: str, needed_by: str, name: str, how: str) -> ModuleT
     except ImportError:
         raise PendulabError(f"{needed_by} needs {name}, which is not installed: {how}"
                             ) from None
+
+
+def check_package(module: str, needed_by: str, name: str, how: str) -> None:
+    """:func:`require_package`'s check and message without the import (for a process
+    that must not load the package itself: the rig loop hands Rerun to a child)."""
+    if importlib.util.find_spec(module) is None:
+        raise PendulabError(f"{needed_by} needs {name}, which is not installed: {how}")

@@ -27,6 +27,7 @@ from pendulab.cli.identify import identify_cmd
 from pendulab.cli.lab import lab_cmd
 from pendulab.cli.margins import margins_cmd
 from pendulab.cli.params import models_list, params_app
+from pendulab.cli.replay import replay_cmd
 from pendulab.cli.reproduce import reproduce_cmd
 from pendulab.cli.rig import rig_cmd
 from pendulab.cli.roa import roa_cmd
@@ -88,7 +89,8 @@ for _name, _command in [
         ("linearize", linearize_cmd), ("train", train_cmd), ("evaluate", evaluate_cmd),
         ("lab", lab_cmd), ("atlas", atlas_cmd), ("margins", margins_cmd),
         ("compare", compare_cmd), ("tap-bound", tap_bound_cmd), ("identify", identify_cmd),
-        ("rig", rig_cmd), ("commission", commission_cmd), ("roa", roa_cmd),
+        ("rig", rig_cmd), ("replay", replay_cmd), ("commission", commission_cmd),
+        ("roa", roa_cmd),
         ("reproduce", reproduce_cmd), ("export", export_cmd),
         ("import-torch", import_torch_cmd)]:
     app.command(_name)(interruptible(_name, _command))

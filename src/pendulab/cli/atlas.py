@@ -91,7 +91,7 @@ def atlas_cmd(
     select_knobs(cfg, knob)                       # all input checked before any run
     unc = load_uncertainty(uncertainty)
     p = None if params is None else load_params(params)
-    loop = LoopLimits.of_lab(cfg)
+    loop = LoopLimits.of_lab(cfg, p)
     ctrls = named_controllers(list(controller), "lab", p, "--controller", loop)
     if safety_filter:
         ctrls = with_safety_filter(ctrls, "lab", p, loop)

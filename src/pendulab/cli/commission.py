@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from pendulab.cli.common import ParamsOption, load_params
+from pendulab.cli.common import LiveOption, LiveToOption, ParamsOption, live_sink, load_params
 
 __all__ = ["REFUSED_EXIT", "commission_cmd"]
 
@@ -22,6 +22,11 @@ REFUSED_EXIT = 3
 
 _BOARD_HELP = ("virtual:unknown:SEED (a hidden rig), virtual:PRESET or virtual:lab.toml, "
                "or a Quanser board BOARD:ID (q2_usb:0; needs the Quanser SDK).")
+
+
+_FILTER_HELP = ("Each LQR candidate also behind the safety filter designed on the fit "
+                "(docs/mpc.md; it doubles the design step and changed no outcome on the "
+                "benchmark).")
 
 
 def _ask(question: str) -> bool:
@@ -51,9 +56,7 @@ def commission_cmd(
     deploy: Annotated[bool, typer.Option(
         "--deploy/--no-deploy", help="Run the certified controller on the board.")] = True,
     safety_filter: Annotated[bool, typer.Option(
-        "--safety-filter/--no-safety-filter", help="Each LQR candidate also behind the "
-        "safety filter designed on the fit (docs/mpc.md; it doubles the design step and "
-        "changed no outcome on the benchmark).")] = False,
+        "--safety-filter/--no-safety-filter", help=_FILTER_HELP)] = False,
     yes: Annotated[bool, typer.Option(
         "--yes", help="A real board: answer yes to every go-ahead (the operator stands by "
                       "the rig).")] = False,
@@ -62,6 +65,8 @@ def commission_cmd(
                        "experiments | identify | design | certify | deploy | report.")] = None,
     progress: Annotated[bool, typer.Option(
         "--progress/--no-progress", help="Show the steps' progress.")] = True,
+    live: LiveOption = False,
+    live_to: LiveToOption = "spawn",
 ) -> None:
     """Commission a rig: identify it, design and certify a controller on what the fit
     says, deploy it if the prediction clears the threshold, report (commission.html)."""
@@ -77,7 +82,8 @@ def commission_cmd(
     results = commission(board, out, cfg, nominal=load_params(params), rig=load_rig(rig),
                          redo=tuple(redo or ()), progress=progress,
                          ask=(lambda _q: True) if yes else _ask,
-                         log=lambda line: typer.echo(line, err=True))
+                         log=lambda line: typer.echo(line, err=True),
+                         live=live_sink(live, live_to))
     cert, dep = results["certify"], results["deploy"]
     if cert["p_hat"] is not None:
         typer.echo(f"predicted P(5/5) = {cert['p_hat']:.2f} [{cert['ci95'][0]:.2f}, "

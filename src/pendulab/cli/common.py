@@ -14,10 +14,24 @@ from typing import Annotated, Any
 import typer
 
 from pendulab._internal.validate import parse_floats
+from pendulab.errors import PendulabError
 
-__all__ = ["EXECUTOR_HELP", "ExecutorOption", "LoopLimits", "ParamsOption",
-           "SafetyFilterOption", "check_recorded_plant", "load_params", "named_controllers",
-           "parse_floats", "resolve_controller", "with_safety_filter"]
+__all__ = [
+    "EXECUTOR_HELP",
+    "ExecutorOption",
+    "LiveOption",
+    "LiveToOption",
+    "LoopLimits",
+    "ParamsOption",
+    "SafetyFilterOption",
+    "check_recorded_plant",
+    "live_sink",
+    "load_params",
+    "named_controllers",
+    "parse_floats",
+    "resolve_controller",
+    "with_safety_filter",
+]
 
 ParamsOption = Annotated[Path | None, typer.Option("--params", help="TOML parameter file "
                                                     "(default: the paper's table).")]
@@ -33,6 +47,28 @@ SafetyFilterOption = Annotated[bool, typer.Option("--safety-filter", help=(
     "track (docs/mpc.md), at the loop's rate and inside its watchdog, named NAME+filter; "
     "its interventions are logged (V_policy) and counted."))]
 
+LiveOption = Annotated[bool, typer.Option("--live", help=(
+    "Stream x, alpha, V, the velocity estimates, the watchdog margins and the loop's timing "
+    "to the Rerun viewer while the run goes on (the live extra; docs/telemetry.md); the "
+    "loop never waits for it."))]
+LiveToOption = Annotated[str, typer.Option("--live-to", help=(
+    "Where --live streams: spawn (start the native viewer), a viewer's URL "
+    "(rerun+http://HOST:PORT/proxy) or FILE.rrd (a recording to open later with rerun "
+    "FILE.rrd)."))]
+
+
+def live_sink(live: bool, live_to: str) -> str | None:
+    """``--live``/``--live-to`` as the sink to stream to (None: no live view), checked."""
+    from pendulab.telemetry import parse_sink, require_rerun
+
+    if not live:
+        if live_to != "spawn":
+            raise PendulabError("--live-to: only with --live")
+        return None
+    sink = parse_sink(live_to)
+    require_rerun("--live")
+    return sink
+
 
 def load_params(path: Path | None):
     """The parameter file's values, or the paper's table when ``path`` is None."""
@@ -44,8 +80,9 @@ def load_params(path: Path | None):
 def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = None):
     """``--controller``: ``lqr`` or ``mpc`` (designed on ``model`` with parameters ``p``;
     the MPC at ``loop``'s period inside its watchdog, default the IP02's 500 Hz and
-    0.3 m, 20 deg), ``swingup`` (the energy swing-up, its catch the LQR of ``model``;
-    docs/swingup.md), ``zero``, ``constant:VOLTS`` or a policy file."""
+    0.3 m, 20 deg), ``swingup`` (the energy swing-up, its catch the LQR of ``model``, its
+    energy read ``loop.velocity_lag`` late; docs/swingup.md), ``zero``,
+    ``constant:VOLTS`` or a policy file."""
     from pendulab import lqr
     from pendulab.controllers import load_controller
 
@@ -59,7 +96,8 @@ def resolve_controller(spec: str, model: Any, p: Any, loop: LoopLimits | None = 
     if spec == "swingup":
         from pendulab.swingup import energy_swingup
 
-        return energy_swingup(p, balance=lqr.design(model, p))
+        lag = 0.0 if loop is None else loop.velocity_lag
+        return energy_swingup(p, balance=lqr.design(model, p), velocity_lag=lag)
     controller = load_controller(spec)
     check_recorded_plant(spec, controller, p)
     return controller
@@ -74,11 +112,15 @@ class LoopLimits:
     period: float = 0.002
     x_limit: float = 0.3
     alpha_limit: float = math.radians(20.0)
+    #: How late the loop's velocity estimates are (s; the swing-up reads energy from them)
+    velocity_lag: float = 0.0
 
     @classmethod
-    def of_lab(cls, cfg: Any) -> LoopLimits:
-        """A virtual-lab configuration's loop: its period and its watchdog."""
-        return cls(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit)
+    def of_lab(cls, cfg: Any, p: Any = None) -> LoopLimits:
+        """A virtual-lab configuration's loop: its period, its watchdog and its velocity
+        estimates' lag."""
+        return cls(cfg.period, cfg.safety.x_limit, cfg.safety.alpha_limit,
+                   cfg.velocity_lag(p))
 
 
 def with_safety_filter(controllers: dict[str, Any], model: Any, p: Any, loop: LoopLimits

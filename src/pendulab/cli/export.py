@@ -22,7 +22,9 @@ __all__ = ["export_cmd", "import_torch_cmd"]
 
 def export_cmd(
     policy: Annotated[Path, typer.Argument(
-        metavar="POLICY.json", help="Policy file (pendulab.policy/1 JSON).")],
+        metavar="POLICY.json", help="Policy file (pendulab.policy/1 JSON), or swingup: the "
+                                    "energy swing-up with its switching logic (c, matlab; "
+                                    "its velocity lag from --rig).")],
     format: Annotated[list[str], typer.Option(
         "--format", "-f", metavar="FORMAT",
         help="c | c-loop (the whole rig loop: calibration, filter, engage, watchdog, "
@@ -48,12 +50,17 @@ def export_cmd(
     Prints the controller as the paper's explicit formula, the layer sizes and the files
     written, so what goes onto the rig can be checked against what was simulated.
     """
-    from pendulab.export.write import export_file
+    from pendulab.export.write import export_file, export_swingup
     from pendulab.rig.config import load_rig
 
-    report = export_file(policy, format, out, name=name, onnx_dtype=onnx_dtype,
-                         rig=None if rig is None else load_rig(rig),
-                         params=None if params is None else load_params(params))
+    rig_cfg = None if rig is None else load_rig(rig)
+    p = None if params is None else load_params(params)
+    if str(policy) == "swingup" and not policy.exists():
+        report = export_swingup(format, Path(".") if out is None else out, name=name,
+                                rig=rig_cfg, params=p)
+    else:
+        report = export_file(policy, format, out, name=name, onnx_dtype=onnx_dtype,
+                             rig=rig_cfg, params=p)
     typer.echo(report.formula)
     typer.echo(f"layers: {report.layers}")
     for note in report.notes:

@@ -3,7 +3,7 @@
 :func:`lab_cmd` is registered on the main app in :mod:`pendulab.cli`. It parses options,
 loads the preset and the controllers, and calls :func:`pendulab.virtual_lab.lab.run_protocol`
 and :func:`pendulab.virtual_lab.report.write_report` (or, with ``--sweep``,
-:func:`pendulab.virtual_lab.lab.sweep` and :func:`~pendulab.virtual_lab.report.write_sweep`;
+:func:`pendulab.virtual_lab.sweeps.sweep` and :func:`~pendulab.virtual_lab.report.write_sweep`;
 with ``--excite``, :func:`pendulab.virtual_lab.excite.run_experiment` and
 :func:`~pendulab.virtual_lab.report.write_experiment`), so the API and the command give
 the same numbers. ``--executor`` runs a sweep's values on a process pool, a Dask cluster
@@ -21,9 +21,12 @@ import typer
 
 from pendulab._internal.validate import out_of_range, parse_floats
 from pendulab.cli.common import (
+    LiveOption,
+    LiveToOption,
     LoopLimits,
     ParamsOption,
     SafetyFilterOption,
+    live_sink,
     load_params,
     named_controllers,
     with_safety_filter,
@@ -36,6 +39,15 @@ _POLICY_HELP = ("Controller: a policy file (pendulab.policy/1), lqr (designed on
                 "model with the nominal parameters), zero or constant:VOLTS; repeat for "
                 "several. With --excite --mounting upright: the one balancing controller "
                 "(default lqr).")
+_PRESET_HELP = ("ideal | quanser-ip02 | unknown:SEED (a hidden rig: parameters and unmodelled "
+                "effects drawn from a documented distribution, kept secret) | a TOML file "
+                "with the same schema.")
+_TAP_CALIBRATION_HELP = ("energy (the same push for every controller) | closed-loop (the push "
+                         "that deflects this controller's pendulum by the angle in the "
+                         "training simulation); preset: energy.")
+_START_HELP = ("Where each run starts: hand-raise (preset: raised by hand, engaged at 0.05 "
+               "rad) | near-upright | hanging (at rest, for a swing-up such as --policy "
+               "swingup: the angle watchdog off, the track's on; docs/swingup.md).")
 _SWEEP_HELP = ("KNOB=V1,V2,...: instead of the protocol report, survival against one "
                "imperfection (delay [samples], cutoff [Hz], friction [N], rate [Hz], "
                "x_noise [m], alpha_noise [rad], or a parameter name such as B_c: relative "
@@ -103,10 +115,7 @@ _TRUE_OFFSET_HELP = ("NAME=REL,...: the true parameters' relative offsets ([plan
 
 def lab_cmd(
     policy: Annotated[list[str] | None, typer.Option("--policy", help=_POLICY_HELP)] = None,
-    preset: Annotated[str, typer.Option(
-        help="ideal | quanser-ip02 | unknown:SEED (a hidden rig: parameters and unmodelled "
-             "effects drawn from a documented distribution, kept secret) | a TOML file "
-             "with the same schema.")] = "quanser-ip02",
+    preset: Annotated[str, typer.Option(help=_PRESET_HELP)] = "quanser-ip02",
     runs: Annotated[int | None, typer.Option(help="Runs per controller (preset: 5).")] = None,
     duration: Annotated[float | None, typer.Option(
         help="Seconds per run after engagement (preset: 40; with --excite: 30 for chirp, "
@@ -116,10 +125,8 @@ def lab_cmd(
     taps: Annotated[str | None, typer.Option(
         help="Taps TIME:ANGLE<deg|rad>, comma-separated, e.g. 10:+14deg,20:-14deg "
              "(+: counter-clockwise).")] = None,
-    tap_calibration: Annotated[str | None, typer.Option(
-        help="energy (the same push for every controller) | closed-loop (the push that "
-             "deflects this controller's pendulum by the angle in the training "
-             "simulation); preset: energy.")] = None,
+    tap_calibration: Annotated[str | None, typer.Option(help=_TAP_CALIBRATION_HELP)] = None,
+    start: Annotated[str | None, typer.Option(help=_START_HELP)] = None,
     rate: Annotated[float | None, typer.Option(
         help="Controller rate [Hz] (preset: 500; 100 as in training).")] = None,
     delay: Annotated[int | None, typer.Option(
@@ -136,22 +143,28 @@ def lab_cmd(
     executor: Annotated[str, typer.Option(help=_EXECUTOR_HELP)] = "local",
     reveal: Annotated[bool, typer.Option("--reveal", help=_REVEAL_HELP)] = False,
     safety_filter: SafetyFilterOption = False,
+    live: LiveOption = False,
+    live_to: LiveToOption = "spawn",
 ) -> None:
     """Run controllers through the virtual lab: the paper's protocol on a realistic rig.
 
     Writes a CSV per run, summary.csv, summary.md and figures (x and alpha per run, as in
     the paper's appendix) into --out; with --sweep, survival against one imperfection;
-    with --excite, the logs of an identification experiment.
+    with --excite, the logs of an identification experiment. With --live, each run goes
+    to the viewer as it is written (the lab computes its runs together, in one batch).
     """
     from pendulab.virtual_lab.config import parse_taps
 
+    sink = live_sink(live, live_to)
+    if sink is not None and sweep:
+        raise PendulabError("--live: not with --sweep (a sweep writes no run logs)")
     spec = _executor(executor, bool(sweep) and excite is None)
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     given = {"--sweep": sweep, "--taps": taps, "--tap-calibration": tap_calibration,
              "--mounting": mounting, "--amplitude": amplitude}
     cfg = _config(preset, reveal, {
-        "protocol": _given(runs=runs, duration=duration, seed=seed,
+        "protocol": _given(runs=runs, duration=duration, seed=seed, start=start,
                            tap_calibration=tap_calibration,
                            taps=None if taps is None else parse_taps(taps)),
         "loop": _given(rate=rate, delay=delay),
@@ -160,12 +173,27 @@ def lab_cmd(
     p = None if params is None else load_params(params)
     if excite is not None:
         _run_excite(excite, mounting, amplitude, policy, cfg, p, out, given,
-                    _given(duration=duration, seed=seed, runs=runs), reveal)
+                    _given(duration=duration, seed=seed, runs=runs), reveal, sink)
         return
     for flag in ("--mounting", "--amplitude"):
         if given[flag] is not None:
             raise PendulabError(f"{flag}: only with --excite (an identification experiment)")
-    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec, reveal, safety_filter)
+    _run_protocol_cmd(policy, cfg, sweep, p, out, plots, spec, reveal, safety_filter, sink)
+
+
+def _stream_runs(sink: str | None, runs: list[tuple[str, object]], cfg) -> None:
+    """``--live``: each written run (a name and its ``RunLog``) to the viewer, one
+    recording each, as fast as it goes (the runs are computed: scrub them on the viewer's
+    timeline; ``pendulab replay --speed 1`` plays one at the rig's pace)."""
+    if sink is None:
+        return
+    from pendulab.telemetry import log_rows, sink_for, stream_rows, view_limits
+
+    for name, log in runs:
+        limits = view_limits(cfg.safety.x_limit, cfg.safety.alpha_limit,
+                             log.mounting == "hanging")
+        stream_rows(log_rows(log), sink_for(sink, name), f"pendulab lab {name}", limits)
+    typer.echo(f"streamed {len(runs)} run(s) to {sink}", err=True)
 
 
 def _config(preset: str, reveal: bool, changes: dict):
@@ -196,7 +224,8 @@ def _executor(text: str, sweeps: bool):
 
 
 def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
-                      reveal: bool, safety_filter: bool = False) -> None:
+                      reveal: bool, safety_filter: bool = False,
+                      sink: str | None = None) -> None:
     """The command without --excite: the protocol report, or --sweep."""
     from pendulab.virtual_lab.config import check_resources
 
@@ -206,18 +235,19 @@ def _run_protocol_cmd(policy, cfg, sweep, p, out: Path, plots: bool, spec,
     sweeps = [parse_sweep(s) for s in sweep or []]  # all checked before any run
     # a sweep keeps one value's records at a time and writes no run CSV
     check_resources(cfg, len(policy), None if sweeps else out)
-    loop = LoopLimits.of_lab(cfg)
+    loop = LoopLimits.of_lab(cfg, p)
     controllers = named_controllers(list(policy), "lab", p, "--policy", loop)
     if safety_filter:
         controllers = with_safety_filter(controllers, "lab", p, loop)
     if sweeps:
         _run_sweeps(controllers, cfg, sweeps, p, out, plots, spec, reveal)
     else:
-        _run_report(controllers, cfg, p, out, plots, reveal)
+        _run_report(controllers, cfg, p, out, plots, reveal, sink)
 
 
 def _run_excite(signal: str, mounting: str | None, amplitude: float | None, policy, cfg, p,
-                out: Path, given: dict, options: dict, reveal: bool) -> None:
+                out: Path, given: dict, options: dict, reveal: bool,
+                sink: str | None = None) -> None:
     """``--excite``: one experiment's logs, truth and config, and a line per log."""
     from pendulab._internal.validate import check_choice
     from pendulab.virtual_lab.config import check_resources
@@ -255,6 +285,8 @@ def _run_excite(signal: str, mounting: str | None, amplitude: float | None, poli
         typer.echo(f"{path}: {len(log.t)} samples at {log.rate_hz:g} Hz, {end}")
     rest = [p.name for p in written[len(logs):]]
     typer.echo(f"wrote {len(logs)} log(s) and {', '.join(rest)} into {out}")
+    _stream_runs(sink, [(path.stem, log) for path, log in zip(written, logs, strict=False)],
+                 res.config)
 
 
 def _given(**values) -> dict:
@@ -283,28 +315,48 @@ def _run_sweeps(controllers, cfg, sweeps, p, out: Path, plots: bool, spec,
     typer.echo(f"wrote {', '.join(str(w) for w in [*written, out / 'config.toml'])}")
 
 
-def _run_report(controllers, cfg, p, out: Path, plots: bool, reveal: bool) -> None:
+def _run_report(controllers, cfg, p, out: Path, plots: bool, reveal: bool,
+                sink: str | None = None) -> None:
     """The protocol report: every run of every controller, and a line per controller."""
     from pendulab.virtual_lab.lab import run_protocol
-    from pendulab.virtual_lab.report import write_report
+    from pendulab.virtual_lab.report import slug, write_report
 
     results = run_protocol(controllers, cfg, p)
     written = write_report(results, out, plots=plots, reveal=reveal)
     for name, res in results.items():
-        fails = ", ".join(f"#{m.run} {m.reason} at {m.fail_time:.2f} s" for m in res.metrics
-                          if not m.survived) or "no failures"
+        fails = ", ".join(f"#{m.run} {m.reason}" + (f" at {m.fail_time:.2f} s" if
+                                                   math.isfinite(m.fail_time) else "")
+                          for m in res.metrics if not m.survived) or "no failures"
         tv = sorted(m.voltage_tv_per_s for m in res.metrics)[len(res.metrics) // 2]
         share = res.intervention_share
         filt = "" if share is None else f"; the filter intervened in {100 * share:.2f} %"
         typer.echo(f"{name:16s} survived {res.survived}/{len(res.metrics)} ({fails}); "
                    f"median V TV {tv:.1f} V/s{filt}")
+        if cfg.protocol.start == "hanging":
+            typer.echo(f"{'':16s} {_swing_line(res)}")
     typer.echo(f"wrote {len(written)} files into {out} (summary.md, summary.csv, ...)")
+    _stream_runs(sink, [(f"{slug(name)}-run-{i + 1}", res.log(i, reveal)) for name, res in
+                        results.items() for i in range(len(res.metrics))], cfg)
+
+
+def _swing_line(res) -> str:
+    """From hanging: how many got up, how fast, how far the cart went, falls."""
+    import numpy as np
+
+    up = [m.t_upright for m in res.metrics if math.isfinite(m.t_upright)]
+    fast = (f", time to upright median {np.median(up):.2f} s, max {max(up):.2f} s"
+            if up else "")
+    return (f"from hanging: up {len(up)}/{len(res.metrics)}{fast}; largest |x| "
+            f"{max(m.max_abs_x for m in res.metrics):.3f} m; falls "
+            f"{sum(m.falls for m in res.metrics)}, recovered "
+            f"{sum(m.recoveries for m in res.metrics)}")
 
 
 #: The prefix of a LabConfig error about a field -> the option that sets it.
 _OPTIONS = {"[protocol]: runs": "--runs", "[protocol]: duration": "--duration",
             "[protocol]: seed": "--seed", "[protocol]: tap_calibration": "--tap-calibration",
-            "[protocol]: taps": "--taps", "[loop]: rate": "--rate", "[loop]: delay": "--delay",
+            "[protocol]: taps": "--taps", "[protocol]: start": "--start",
+            "[loop]: rate": "--rate", "[loop]: delay": "--delay",
             "[plant]: param_offset.": "--true-offset "}
 
 

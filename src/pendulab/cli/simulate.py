@@ -36,6 +36,8 @@ def simulate_cmd(
     """Simulate one closed-loop run and write its trajectory (at most 1e6 s and 1e8 plant
     steps; refused before it starts when the trajectory or its CSV would not fit in
     memory or on the disk)."""
+    import numpy as np
+
     from pendulab.models import check_state_bounds, get_model
     from pendulab.plotting import plot_trajectories
     from pendulab.simulation import simulate
@@ -53,8 +55,11 @@ def simulate_cmd(
     typer.echo(f"wrote {out} ({len(traj.t)} rows; final x = {traj.z[-1, 0]:+.4f} m, "
                f"alpha = {traj.z[-1, 2]:+.4f} rad)")
     if plot is not None:
+        # a swing-up passes every angle: drawn wrapped on a full turn
         plot_trajectories([traj], [f"{controller} on {f.name}"], plot,
-                          title=f"{f.name} model, controller {controller}, x0 = ({x0})")
+                          title=f"{f.name} model, controller {controller}, x0 = ({x0})",
+                          wrap_angle=controller == "swingup"
+                          or bool(np.any(np.abs(traj.z[:, 2]) > np.pi / 2)))
         typer.echo(f"wrote {plot}")
 
 

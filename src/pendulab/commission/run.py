@@ -41,6 +41,7 @@ from pendulab.commission import steps as step_functions
 from pendulab.commission.config import STEPS, CommissionConfig
 from pendulab.errors import PendulabError
 from pendulab.params import Params
+from pendulab.telemetry import parse_sink
 
 __all__ = ["STEP_FORMAT", "commission", "step_keys"]
 
@@ -107,7 +108,8 @@ def commission(board: str, out: str | Path, config: CommissionConfig | None = No
                nominal: Params | None = None, box: dict[str, tuple[float, float]] | None = None,
                rig: Any = None, redo: Sequence[str] = (), progress: bool = True,
                ask: Callable[[str], bool] | None = None,
-               log: Callable[[str], None] = print) -> dict[str, dict[str, Any]]:
+               log: Callable[[str], None] = print,
+               live: str | None = None) -> dict[str, dict[str, Any]]:
     """Commission ``board`` into ``out``: identify, design, certify, deploy, report.
 
     Parameters
@@ -131,6 +133,10 @@ def commission(board: str, out: str | Path, config: CommissionConfig | None = No
         The progress rows on stderr; the operator's go-ahead on a real board
         (``ask(question) -> bool``; default: refuse, so a real board needs one); a line per
         finished step.
+    live
+        Stream every run on the board (the experiments, the deployment's runs) to a live
+        view (:func:`pendulab.telemetry.parse_sink`), one recording per run; it changes
+        no step's result, so a reused step is not redone for it.
 
     Returns
     -------
@@ -149,6 +155,8 @@ def commission(board: str, out: str | Path, config: CommissionConfig | None = No
     if box is None:
         box = {k: tuple(v) for k, v in default_uncertainty().parameters.items()}
     rig = load_rig(None) if rig is None else rig
+    if live is not None:
+        live = parse_sink(live, "live", "commission")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise PendulabError(f"commission: --out {out} exists and is not a folder")
@@ -156,10 +164,10 @@ def commission(board: str, out: str | Path, config: CommissionConfig | None = No
     keys = step_keys(board, config, nominal, box, rig)
     with RunLock(out, "commissioning"), ProgressRows(progress, remaining=False) as rows:
         return _run(board, out, config, nominal, box, rig, keys, set(redo), rows,
-                    ask or (lambda _q: False), log)
+                    ask or (lambda _q: False), log, live)
 
 
-def _run(board, out, config, nominal, box, rig, keys, redo, rows, ask, log):
+def _run(board, out, config, nominal, box, rig, keys, redo, rows, ask, log, live):
     results: dict[str, dict[str, Any]] = {}
     fresh = False
     for i, name in enumerate(STEPS, start=1):
@@ -175,7 +183,8 @@ def _run(board, out, config, nominal, box, rig, keys, redo, rows, ask, log):
         fresh = True
         _clear(folder)
         ctx = step_functions.StepContext(folder, out, board, config, nominal, box, rig,
-                                         results, ask, rows, log)
+                                         results, ask, rows, log,
+                                         extra={"live": live})
         t0 = time.perf_counter()
         result = (_report if name == "report" else _RUNNERS[name])(ctx)
         seconds = time.perf_counter() - t0

@@ -43,6 +43,7 @@ from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.stats import clopper_pearson
+from pendulab.telemetry import sink_for
 
 __all__ = [
     "EXPERIMENTS",
@@ -94,6 +95,12 @@ class StepContext:
     progress: Any
     log: Callable[[str], None] = print
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def live(self, run: str) -> str | None:
+        """The live view's sink for one run on the board (None: none;
+        :func:`pendulab.telemetry.sink_for`)."""
+        sink = self.extra.get("live")
+        return None if sink is None else sink_for(sink, run)
 
     @property
     def virtual(self) -> bool:
@@ -153,7 +160,7 @@ def _real_experiment(ctx: StepContext, signal: str, amplitude: Any, path: Path) 
         params=ctx.nominal)
     folder = ctx.dir / f"{path.stem}-rig"
     res = run_rig(controller, backend, ctx.rig, folder, duration=duration,
-                  excitation=excitation)
+                  excitation=excitation, live=ctx.live(folder.name))
     if res.reason not in ("completed", "duration"):
         raise PendulabError(f"commission: the {signal} experiment stopped: {res.reason} "
                             "(see its log; rerun to retry)")
@@ -446,7 +453,8 @@ def _deploy_real(ctx: StepContext, policy: Any) -> dict[str, Any]:
         backend = open_backend(ctx.board, ctx.rig, duration=cfg.duration, seed=cfg.seed,
                                params=ctx.nominal)
         res = run_rig(policy, backend, ctx.rig, ctx.dir / f"run-{i + 1}",
-                      duration=cfg.duration, taps=times, notes="commissioned controller")
+                      duration=cfg.duration, taps=times, notes="commissioned controller",
+                      live=ctx.live(f"run-{i + 1}"))
         ok = res.reason in ("completed", "duration")
         survived += ok
         if not ok:

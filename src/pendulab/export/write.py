@@ -30,7 +30,8 @@ from pendulab.export.torch_io import torch_bytes, torch_note
 from pendulab.params import Params
 from pendulab.rig.config import RigConfig
 
-__all__ = ["FORMATS", "ExportReport", "export_file", "export_policy", "parse_formats"]
+__all__ = ["FORMATS", "SWINGUP_FORMATS", "ExportReport", "export_file", "export_policy",
+           "export_swingup", "parse_formats"]
 
 FORMATS = ("c", "c-loop", "c-filter", "matlab", "onnx", "numpy", "torch")
 
@@ -201,3 +202,51 @@ def export_file(policy_path: str | Path, formats: str | Iterable[str],
     policy = Policy.load(policy_path)
     target = policy_path.parent if out_dir is None else Path(out_dir)
     return export_policy(policy, formats, target, source=policy_path.name, **kwargs)
+
+
+#: The formats of the swing-up law (:func:`export_swingup`).
+SWINGUP_FORMATS = ("c", "matlab")
+
+
+def export_swingup(formats: str | Iterable[str], out_dir: str | Path, *,
+                   name: str = DEFAULT_NAME, rig: RigConfig | None = None,
+                   params: Params | None = None) -> ExportReport:
+    """Write the energy swing-up with its catch (:func:`pendulab.swingup.energy_swingup`
+    on ``params``, its energy read with the velocity lag of ``rig``'s filter; what
+    ``pendulab rig --policy swingup`` runs) as C and/or MATLAB
+    (:mod:`pendulab.export.swingup_code`); generated before anything is written.
+
+    Returns
+    -------
+    ExportReport
+        The law in words, its settings, the files written.
+    """
+    from pendulab import lqr
+    from pendulab.export.swingup_code import swingup_c, swingup_matlab
+    from pendulab.swingup import energy_swingup
+
+    fmts = parse_formats(formats)
+    bad = [f for f in fmts if f not in SWINGUP_FORMATS]
+    if bad:
+        raise out_of_range(WHERE, "--format", bad[0], "c or matlab for the swing-up (a "
+                           "function of the state with its switching logic)")
+    name = check_name(name)
+    rig = RigConfig().validated() if rig is None else rig
+    p = Params() if params is None else params
+    lag = rig.velocity_lag(p)
+    law = energy_swingup(p, balance=lqr.design("lab", p), velocity_lag=lag)
+    source = f"the energy swing-up on {'the paper table' if params is None else '--params'}"
+    pending: list[tuple[Path, bytes | str]] = []
+    if "c" in fmts:
+        pending += [(Path(out_dir) / n, t) for n, t in swingup_c(law, name,
+                                                                 source=source).items()]
+    if "matlab" in fmts:
+        pending.append((Path(out_dir) / f"{name}.m", swingup_matlab(law, name, source=source)))
+    prepare_out_dir(out_dir)
+    K = ", ".join(f"{k:.4g}" for k in law.metadata["K"])
+    report = ExportReport("energy swing-up, catch by the LQR V = -K z (docs/swingup.md)",
+                          f"K = ({K}); velocity lag {lag * 1e3:.3g} ms ({rig.source})",
+                          notes=["c: link with -lm (cos, fmod)"] if "c" in fmts else [])
+    for path, data in pending:
+        report.files.append(write_file(path, data))
+    return report

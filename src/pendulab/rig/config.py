@@ -108,6 +108,16 @@ class RigConfig:
         """The controller period T = 1 / rate (s)."""
         return 1.0 / self.rate
 
+    def velocity_lag(self, p: Any = None) -> float:
+        """How late the loop's filtered velocities are at the pendulum's frequency (s;
+        :func:`pendulab.sensing.estimate_lag`, ``p`` the nominal parameters), as
+        :meth:`pendulab.virtual_lab.config.LabConfig.velocity_lag` for the lab's loop."""
+        from pendulab.params import Params
+        from pendulab.sensing import estimate_lag
+
+        return estimate_lag("filter", self.period, Params() if p is None else p,
+                            2 * math.pi * self.cutoff_hz, self.damping)
+
     def validated(self) -> RigConfig:
         """This config with every value checked (one-line errors naming the file, the
         section and the key)."""

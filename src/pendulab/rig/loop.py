@@ -27,10 +27,15 @@ Each controller period ``k`` (``T = 1 / rate``, the backend's clock):
 
 An experiment with the pendulum hanging (:class:`Excitation`, ``mounting = "hanging"``)
 engages at the first sample and arms only the cart's watchdog (the pendulum swings
-freely); the track limit and the clamp hold as for balancing.
+freely); the track limit and the clamp hold as for balancing. A run that starts hanging
+(``start = "hanging"``, a swing-up) engages at the first sample too, with the swing-up
+watchdog (the cart's only: the angle is free while it swings); once the pendulum has
+stayed within ``alpha_limit`` of upright (wrapped: it may have gone round) for
+:data:`CATCH_HOLD`, the balance watchdog arms as well, unless ``reswing`` leaves the
+angle free for good (a fall is then swung up again).
 
-:func:`motor_guard` writes 0 V on every way out (the end, the watchdog, an exception in
-the policy, Ctrl-C, SIGTERM) before the board is closed.
+:func:`~pendulab.rig.guard.motor_guard` writes 0 V on every way out (the end, the
+watchdog, an exception in the policy, Ctrl-C, SIGTERM) before the board is closed.
 
 Before the board is armed, the filter and the policy are compiled ahead of time and
 :func:`warm_up` runs them twice on representative inputs, so nothing compiles inside the
@@ -43,11 +48,8 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import sys
-import threading
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,18 +61,22 @@ import numpy as np
 from pendulab._internal.budget import check_disk
 from pendulab._internal.io import atomic_write_text
 from pendulab._internal.lock import RunLock, refuse_other_runs
-from pendulab._internal.validate import check_positive
-from pendulab.controllers import Policy
+from pendulab._internal.validate import check_choice, check_positive
+from pendulab.controllers import Policy, is_jax_controller
 from pendulab.errors import PendulabError
+from pendulab.models import wrap_angle
 from pendulab.mpc import HostController
 from pendulab.rig.backend import Backend
 from pendulab.rig.config import RigConfig, calibration
+from pendulab.rig.guard import Terminated, motor_guard
 from pendulab.rig.hygiene import hygiene, parse_steps
 from pendulab.rig.logfile import LogWriter
+from pendulab.rig.marks import Marks
 from pendulab.rig.timing import LoopTiming
 from pendulab.safety import SafetyFilter
 from pendulab.sensing import filter_rest_state, filter_step, velocity_filter, warm_filter
 from pendulab.simulation import steps_in
+from pendulab.telemetry import TeeLog, live_stats, open_live, parse_sink, view_limits
 
 __all__ = ["REASONS", "TRIP_CODES", "Excitation", "Marks", "RigResult", "Terminated",
            "motor_guard", "run_rig", "warm_up"]
@@ -80,11 +86,6 @@ REASONS = ("completed", "watchdog-x", "watchdog-alpha", "non-finite-voltage", "d
            "not-engaged", "interrupted", "terminated")
 #: Bytes of one log row (ten numbers as shortest repr, at most about 20 characters each).
 ROW_BYTES = 220
-
-
-class Terminated(BaseException):
-    """SIGTERM arrived (raised in the loop by :func:`motor_guard`'s handler; a
-    BaseException so that no ``except Exception`` in a policy swallows it)."""
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,9 @@ class RigResult:
     the loop's process or was refused; ``cost_*``: the loop's own work in an engaged
     period, from its sample to its voltage written (median, p99, max; s), against the
     period ``T``; ``solver``: a QP controller's counts over the run (the MPC's
-    :class:`~pendulab.mpc.QPStats`: solves, failures, each failure's voltage the LQR's)."""
+    :class:`~pendulab.mpc.QPStats`: solves, failures, each failure's voltage the LQR's);
+    ``live``: with a live view, its sink and the samples sent to and dropped for the viewer
+    (:class:`~pendulab.telemetry.LiveSink`; the log keeps every row either way)."""
 
     reason: str
     rows: int
@@ -126,43 +129,16 @@ class RigResult:
     cost_p99: float = 0.0
     cost_max: float = 0.0
     solver: dict = field(default_factory=dict)
+    live: dict = field(default_factory=dict)
+    #: From hanging (``start = "hanging"``): when the balance watchdog armed (s after
+    #: engagement: the pendulum held within ``alpha_limit`` for :data:`CATCH_HOLD`);
+    #: None: never (or ``reswing``: it never arms).
+    caught_at: float | None = None
 
     @property
     def survived(self) -> bool:
         """The whole duration balanced, motor never cut."""
         return self.reason == "completed"
-
-
-@contextmanager
-def motor_guard(backend: Backend, *, handle_sigterm: bool = True) -> Iterator[Backend]:
-    """Open ``backend``; on every exit write 0 V, then close it.
-
-    SIGTERM (in the main thread) raises :class:`Terminated` inside the block, so it takes
-    the same way out as Ctrl-C's KeyboardInterrupt; the previous handler is restored.
-    A backend whose :meth:`~Backend.open` fails is closed without a write (nothing was
-    driven)."""
-    previous = None
-    if handle_sigterm and threading.current_thread() is threading.main_thread():
-        def _term(signum: int, frame: Any) -> None:
-            raise Terminated
-
-        previous = signal.signal(signal.SIGTERM, _term)
-    try:
-        try:
-            backend.open()
-        except BaseException:
-            backend.close()
-            raise
-        try:
-            yield backend
-        finally:
-            try:
-                backend.write(0.0)
-            finally:
-                backend.close()
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 class _Estimator:
@@ -261,7 +237,9 @@ def _policy_fn(policy: Callable) -> Callable[[np.ndarray], float]:
     """The policy as state (4,) -> volts: a :class:`Policy` or a safety filter compiled
     ahead of time (the program ``jax.jit`` makes of it, the network's weights as its
     arguments), the MPC's host solve as is, else called as is."""
-    if isinstance(policy, Policy | SafetyFilter):
+    if isinstance(policy, Policy | SafetyFilter) or is_jax_controller(policy):
+        # compiled once, as the lab's kernel has it (the swing-up law op by op would be
+        # a millisecond of dispatch per period, and round differently)
         compiled = jax.jit(lambda p, s: p(s)).lower(policy, np.zeros(4)).compile()
         return lambda s: float(compiled(policy, s))
     if isinstance(policy, HostController):
@@ -282,35 +260,13 @@ class Excitation:
     description: str = ""
 
 
+#: From hanging: how long the pendulum stays within ``alpha_limit`` before the balance
+#: watchdog arms (s; the virtual lab's "balanced at the end" window).
+CATCH_HOLD = 1.0
+
+
 #: The log's ``watchdog`` code of each way a run is cut (0: armed, quiet).
 TRIP_CODES = {"watchdog-x": 1, "watchdog-alpha": 2, "non-finite-voltage": 3, "deadline": 4}
-
-
-class Marks:
-    """The log's ``mark`` column: 1 at the first engaged sample at or after each
-    scheduled tap (``times``, s after engagement; on a real board the loop also announces
-    it on stderr, the operator taps), 2 at the sample after the operator pressed Enter
-    (``keys``: a reader thread on a terminal's stdin)."""
-
-    def __init__(self, times: Sequence[float], T: float, keys: bool = False) -> None:
-        self._due = sorted(math.ceil(t / T - 1e-9) for t in times)
-        self._pressed = threading.Event()
-        if keys and sys.stdin is not None and sys.stdin.isatty():
-            threading.Thread(target=self._read_keys, daemon=True).start()
-
-    def _read_keys(self) -> None:
-        for _ in sys.stdin:
-            self._pressed.set()
-
-    def at(self, j: int) -> tuple[int, bool]:
-        """``(mark, scheduled)`` of engaged sample ``j`` (a key press wins the column)."""
-        scheduled = bool(self._due) and j >= self._due[0]
-        if scheduled:
-            self._due.pop(0)
-        if self._pressed.is_set():
-            self._pressed.clear()
-            return 2, scheduled
-        return (1 if scheduled else 0), scheduled
 
 
 def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log: LogWriter,
@@ -320,9 +276,11 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
     T = 1.0 / backend.rate
     engage = calibration(rig, backend.resolutions).engage
     hanging = excitation is not None and excitation.mounting == "hanging"
+    swing = state.get("start") == "hanging"
     extra = np.zeros(0) if excitation is None else np.asarray(excitation.volts, float)
-    alpha_limit = math.inf if hanging else rig.alpha_limit
-    if hanging:
+    alpha_limit = math.inf if hanging or swing else rig.alpha_limit
+    catch_n, held = steps_in(CATCH_HOLD, T), 0
+    if hanging or swing:
         state["engaged_k"] = timing.engaged = 0
     state["compiled"] = _compiled()      # the board is open: nothing may compile now
     k = 0
@@ -343,6 +301,11 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
                 k += 1
                 continue
         j = k - state["engaged_k"]
+        angle = wrap_angle(y[1]) if swing else y[1]
+        if swing and alpha_limit == math.inf and not state.get("reswing"):
+            held = held + 1 if abs(angle) <= rig.alpha_limit else 0
+            if held >= catch_n:          # caught: from now on the balance watchdog too
+                alpha_limit, state["caught_k"] = rig.alpha_limit, j
         u = act(np.array([y[0], v[0], y[1], v[1]]))
         if j < len(extra):
             u = u + float(extra[j])
@@ -351,7 +314,7 @@ def _loop(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator, log:
         timing.behind(lag)
         trip = ("deadline" if lag > rig.max_hold else
                 "watchdog-x" if abs(y[0]) > rig.x_limit else
-                "watchdog-alpha" if abs(y[1]) > alpha_limit else None)
+                "watchdog-alpha" if abs(angle) > alpha_limit else None)
         if trip is None and not math.isfinite(u):
             trip = "non-finite-voltage"
         V = 0.0 if (trip or dry_run) else min(max(u, -rig.voltage_limit), rig.voltage_limit)
@@ -373,7 +336,9 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
             duration: float, dry_run: bool = False, notes: str = "",
             taps: Sequence[float] = (), keys: bool = False,
             excitation: Excitation | None = None,
-            realtime: str | Sequence[str] | None = ()) -> RigResult:
+            realtime: str | Sequence[str] | None = (),
+            live: str | None = None, start: str = "upright",
+            reswing: bool = False) -> RigResult:
     """Run ``policy`` on ``backend`` for ``duration`` seconds after engagement.
 
     Parameters
@@ -406,6 +371,14 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         parse_steps`: ``affinity``, ``fifo``, ``mlock`` or ``all``; read the hazard in
         :mod:`pendulab.rig.hygiene` first); each is reported in ``rig.json``, applied or
         refused. The garbage collector is paused in any case.
+    live
+        Stream every sample to a live view (:func:`pendulab.telemetry.parse_sink`:
+        ``spawn``, a viewer URL or ``FILE.rrd``), from a process of its own that the loop
+        never waits for (:mod:`pendulab.telemetry`); started before the board is armed.
+    start, reswing
+        ``upright`` (engaged once the pendulum is raised within ``engage_angle``) or
+        ``hanging`` (a swing-up: engaged at once, the balance watchdog armed after the
+        catch, or never with ``reswing``; module docstring).
 
     Returns
     -------
@@ -414,7 +387,13 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
         any other exception propagates, after 0 V was written and the log closed.
     """
     duration = check_positive("rig", "duration", duration, "s")
+    check_choice("rig", "start", start, ("upright", "hanging"))
+    if start == "hanging" and excitation is not None:
+        raise PendulabError("rig: start = 'hanging' is a swing-up; an identification "
+                            "experiment has its own mounting (not both)")
     realtime = parse_steps(realtime)
+    if live is not None:
+        live = parse_sink(live, "live", "rig")
     if not callable(policy):
         raise PendulabError(f"rig: policy: expected a Policy or a callable state (4,) -> "
                             f"volts, got {type(policy).__name__}")
@@ -435,9 +414,10 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
             "notes": f"pendulab rig on {backend.name}" + (" (dry run: 0 V written)"
                                                           if dry_run else "")
             + (f"; {excitation.description}" if excitation and excitation.description
-               else "") + (f"; {notes}" if notes else "")}
+               else "") + ("; started hanging (a swing-up)" if start == "hanging" else "")
+            + (f"; {notes}" if notes else "")}
     state: dict[str, Any] = {"engaged_k": None, "rows": 0, "reason": "error",
-                             "compiled": None}
+                             "compiled": None, "start": start, "reswing": reswing}
     timing = LoopTiming()
     act = _policy_fn(policy)
     est = _Estimator(backend, rig)
@@ -449,8 +429,11 @@ def run_rig(policy: Callable, backend: Backend, rig: RigConfig, out: str | Path,
     check_disk("rig", "--duration", duration, ROW_BYTES * n + 8192, out,
                "shorten --duration or free disk space")
     # two runs on one folder would interleave rig.csv
-    with RunLock(out, "rig run"), hygiene(realtime) as report:
-        state["hygiene"] = report
+    limits = view_limits(rig.x_limit, rig.alpha_limit, start == "hanging" or (
+        excitation is not None and excitation.mounting == "hanging"))
+    with RunLock(out, "rig run"), open_live(live, f"pendulab rig {out.name}", limits) as sink, \
+            hygiene(realtime) as report:
+        state["hygiene"], state["live"] = report, sink
         return _run_locked(backend, rig, act, est, log_path, summary, meta, n, dry_run,
                            state, timing, Marks(taps, T, keys), excitation)
 
@@ -463,7 +446,9 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
     failed = False
     try:
         with LogWriter(log_path, meta) as log, motor_guard(backend):
-            _loop(backend, rig, act, est, log, n, dry_run, state, timing, marks, excitation)
+            sink = state.get("live")
+            _loop(backend, rig, act, est, log if sink is None else TeeLog(log, sink), n,
+                  dry_run, state, timing, marks, excitation)
     except KeyboardInterrupt:
         state["reason"] = "interrupted"
     except Terminated:
@@ -482,7 +467,9 @@ def _run_locked(backend: Backend, rig: RigConfig, act: Callable, est: _Estimator
                            else _compiled() - state["compiled"], p_engaged, timing.late,
                            timing.behind_max, rig.max_hold if clocked else None, board,
                            dict(state.get("hygiene", {})), *timing.cost(),
-                           _solver_delta(state.get("policy"), state.get("solver")))
+                           _solver_delta(state.get("policy"), state.get("solver")),
+                           live_stats(state.get("live")),
+                           None if state.get("caught_k") is None else state["caught_k"] * T)
         try:
             atomic_write_text(summary, json.dumps({"board": backend.name, **asdict(result)},
                                                   indent=2) + "\n")

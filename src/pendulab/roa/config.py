@@ -188,10 +188,10 @@ class ROAConfig:
     duration, h, substeps, integrator, voltage_limit, dtype
         ``duration`` seconds of ``integrator`` with plant step ``h``, control period
         ``substeps * h``, voltage clipped to ``voltage_limit``, in ``dtype``.
-    final_window, x_limit, alpha_limit
+    final_window, x_limit, alpha_limit, wrap_angle
         Success (:class:`~pendulab.roa.criteria.ROACriteria`): ``|x| <= x_limit`` at
         every step and ``|alpha| < alpha_limit`` throughout the final ``final_window``
-        seconds.
+        seconds (``alpha`` wrapped with ``wrap_angle``: a swing-up, upright a turn away).
     chunk_size, segment, kernel_chunk, devices
         Work: chunks of ``chunk_size`` samples (the resume and distribution unit),
         segments of ``segment`` seconds for the early exit (None: one segment, no early
@@ -202,6 +202,8 @@ class ROAConfig:
     adaptive : AdaptiveSettings
         The rounds of the adaptive method.
 
+    Notes
+    -----
     Neither the work nor the report settings change any label. Values are kept as given
     (not converted), so the :func:`fingerprint` of a configuration stays what it was.
     """
@@ -218,6 +220,7 @@ class ROAConfig:
     final_window: float = 1.0
     x_limit: float = 0.2
     alpha_limit: float = 0.05
+    wrap_angle: bool = False
     dtype: str = "float32"
     chunk_size: int = 32_768
     segment: float | None = 1.0
@@ -258,6 +261,8 @@ class ROAConfig:
         check_positive(where, "voltage_limit", self.voltage_limit, "V")
         check_positive(where, "x_limit", self.x_limit, "m")
         check_positive(where, "alpha_limit", self.alpha_limit, "rad")
+        if not isinstance(self.wrap_angle, bool):
+            raise out_of_range(where, "wrap_angle", self.wrap_angle, "true or false")
         check_choice(where, "dtype", self.dtype, ("float32", "float64"))
 
     def _check_work_and_report(self) -> None:
@@ -320,7 +325,8 @@ class ROAConfig:
     def criteria(self) -> dict[str, float]:
         """The success criteria, as written to ``summary.json``."""
         return {"x_limit": float(self.x_limit), "alpha_limit": float(self.alpha_limit),
-                "final_window": float(self.final_window)}
+                "final_window": float(self.final_window),
+                **({"wrap_angle": True} if self.wrap_angle else {})}
 
     def chunk_sizes(self) -> list[int]:
         """Samples per chunk (adaptive: per round)."""

@@ -64,7 +64,8 @@ def _labels_one(config: ROAConfig, system: System, z0: np.ndarray, dtype: Any
         # last window steps), so all but a longer last segment share one compiled kernel.
         crit = ROACriteria(periods * config.substeps, config.window_steps,
                            x_limit=float(config.x_limit),
-                           alpha_limit=float(config.alpha_limit))
+                           alpha_limit=float(config.alpha_limit),
+                           wrap_angle=config.wrap_angle)
         res = rollout(system.model, system.controller, z, periods, system.params,
                       reducer=crit, **common)
         # NaN and inf stick (semi-implicit Euler carries them into x), so the final
@@ -124,6 +125,7 @@ def plain_labels(config: ROAConfig, z0: Any) -> np.ndarray:
                                 h=config.h, substeps=config.substeps,
                                 final_window=config.final_window, x_limit=config.x_limit,
                                 alpha_limit=config.alpha_limit, dtype=_dtype(config),
+                                wrap_angle=config.wrap_angle,
                                 integrator=config.integrator,
                                 voltage_limit=config.voltage_limit,
                                 chunk_size=config.kernel_chunk, devices=config.devices)

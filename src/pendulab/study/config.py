@@ -64,6 +64,9 @@ class StudyConfig:
     transfer_recipes: str = "paper,robust,lqr"   # recipes compared (pendulab compare)
     transfer_quick: bool = True         # the comparison's quick settings
     transfer_seeds: int = 2             # the first N of `seeds` it trains (0: all)
+    swingup_runs: int = 200             # swing-up from hanging, exact state, nominal
+    swingup_corners: int = 40           # ... on corners of the plausible box (x 5 starts)
+    swingup_lab_runs: int = 20          # ... through the virtual lab's loop
     params: dict[str, float] = field(default_factory=dict)  # the plant: paper's table + these
     params_source: str = ""             # the parameter file of `params` ("" : none)
 
@@ -81,7 +84,8 @@ class StudyConfig:
             check_seed(where, s, "seeds")
         for name, lo in (("max_episodes", 100), ("eval_episodes", 1), ("dgsm_samples", 2),
                          ("roa_samples", 1), ("lab_runs", 1), ("sobol_samples", 0),
-                         ("roa_adaptive_samples", 0)):
+                         ("roa_adaptive_samples", 0), ("swingup_runs", 1),
+                         ("swingup_corners", 1), ("swingup_lab_runs", 1)):
             check_integer(where, name, getattr(self, name), low=lo)
         check_integer(where, "atlas_runs", self.atlas_runs, low=1, high=4096)
         check_integer(where, "atlas_iterations", self.atlas_iterations, low=1, high=30)
@@ -177,5 +181,6 @@ PRESETS: dict[str, StudyConfig] = {
                         transfer_quick=False, transfer_seeds=0),
     "smoke": StudyConfig(seeds=(0, 1), eval_episodes=40, dgsm_samples=64, sobol_samples=16,
                          timing_horizon=10.0, roa_samples=2048, roa_adaptive_samples=2048,
-                         lab_runs=3, gif=True, atlas_runs=16, atlas_iterations=4),
+                         lab_runs=3, gif=True, atlas_runs=16, atlas_iterations=4,
+                         swingup_runs=20, swingup_corners=4, swingup_lab_runs=3),
 }

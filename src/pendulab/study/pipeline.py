@@ -64,6 +64,7 @@ from pendulab.study.stages import (
     roa,
     robustness,
     sensitivity,
+    swingup,
     train,
     transfer,
 )
@@ -73,7 +74,7 @@ __all__ = ["STAGES", "run_study"]
 #: The stages in the order they run (each reads the results of the ones before it).
 STAGES: tuple[Stage, ...] = (train.STAGE, evaluate.STAGE, sensitivity.STAGE, dgsm.STAGE,
                              roa.STAGE, lab.STAGE, robustness.STAGE, transfer.STAGE,
-                             report.STAGE)
+                             swingup.STAGE, report.STAGE)
 
 
 def run_study(run_dir: str | Path, config: StudyConfig | None = None, *,

@@ -11,9 +11,10 @@ pendulum's energy relative to upright
 
 the voltage is, by region:
 
-* **catch** (``cos alpha > cos alpha_c`` and ``|E| < E_catch``): the balance
+* **catch** (``cos alpha > cos alpha_c`` and ``|E| < E_catch``; or, given a certified
+  catch region (:mod:`pendulab.swingup.catch`), ``z^T P z <= c*``): the balance
   controller's, ``-K z`` (the energy test keeps a pendulum thrown over the top with
-  energy to spare out of it);
+  energy to spare out of it; the region also the cart racing toward the track's end);
 * **pump** (``|phi| < phi_w``, near the bottom): ``V_max sat(k_E (E_t - E) sign(alpha_dot
   cos alpha))``, ``E_t`` upright's 0 or a little above (a loop's lag costs energy).
   There ``dE/dt`` is proportional to ``alpha_dot cos alpha x_ddot`` at its
@@ -30,8 +31,11 @@ the voltage is, by region:
 
 One function of the state, no memory, so the same law re-swings a pendulum that falls (a
 tap that knocks it over is a new swing-up) and the virtual lab, the rig loop and
-``simulate`` run it as any policy. The gains were chosen on the nominal lab model in
-simulation (48 starts hanging with small perturbations, 500 Hz, exact state; docs/swingup.md).
+``simulate`` run it as any policy. The pump's and catch's numbers were chosen on the nominal
+lab model in simulation (48 starts hanging, 500 Hz, exact state), the cart servo's ``k_p``,
+``k_d`` on development runs with exact state and through the virtual lab's loop
+(docs/swingup.md). A loop whose velocity estimate is late (the rig's filter: 29 ms) gives
+``velocity_lag``: the energy is read at the angle that velocity belongs to.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ import numpy as np
 
 from pendulab import lqr
 from pendulab._internal.validate import check_number, check_positive
+from pendulab.errors import PendulabError
+from pendulab.models import wrap_angle
 from pendulab.params import Params
 
 __all__ = ["EnergySwingUp", "energy_swingup", "pendulum_energy"]
@@ -79,12 +85,20 @@ class EnergySwingUp:
         g = self.gains
         m = jnp.where(jnp.abs(phi) < g["phi_w"], 1, 2)
         m = jnp.where(E > g["E_target"] - g["E_off"], 3, m)
-        return jnp.where(self._catching(alpha, E), 0, m)
+        return jnp.where(self._catching(jnp.asarray(z, float), alpha, E), 0, m)
+
+    def energy(self, z: Any) -> jax.Array:
+        """The energy the law reads from ``z`` (J): :func:`pendulum_energy` at the angle
+        ``alpha - tau alpha_dot`` the (``tau`` s late) velocity estimate belongs to."""
+        return self._angles(jnp.asarray(z, float))[2]
 
     def _angles(self, z: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        alpha = jnp.mod(z[..., 2] + jnp.pi, 2 * jnp.pi) - jnp.pi
+        alpha = wrap_angle(z[..., 2])
         phi = jnp.mod(alpha, 2 * jnp.pi) - jnp.pi               # 0 hanging
-        return alpha, phi, pendulum_energy(z, self.p)
+        # a velocity estimate late by tau is the velocity at the angle alpha - tau
+        # alpha_dot: the energy of that one instant, not of two
+        lagged = z.at[..., 2].add(-self.gains.get("tau", 0.0) * z[..., 3])
+        return alpha, phi, pendulum_energy(lagged, self.p)
 
     def __call__(self, z: Any, xp=jnp) -> Any:
         z = jnp.asarray(z, dtype=float)
@@ -102,20 +116,25 @@ class EnergySwingUp:
         V = jnp.where(E > g["E_target"] - g["E_off"], coast, V)
         zb = jnp.stack([x, x_dot, alpha, alpha_dot], axis=-1)
         balance = -(zb @ self.K)
-        return jnp.where(self._catching(alpha, E), balance, V)
+        return jnp.where(self._catching(zb, alpha, E), balance, V)
 
-    def _catching(self, alpha: jax.Array, E: jax.Array) -> jax.Array:
-        """Inside the catch angle with the energy near upright's (a pendulum thrown over
-        the top with energy to spare is not caught: the LQR would chase it off the track)."""
+    def _catching(self, z: jax.Array, alpha: jax.Array, E: jax.Array) -> jax.Array:
+        """Inside the certified catch region where there is one (``z`` with ``alpha``
+        wrapped); else inside the catch angle with the energy near upright's (a pendulum
+        thrown over the top with energy to spare is not caught: the LQR would chase it off
+        the track)."""
         g = self.gains
+        if "P" in g:
+            return jnp.einsum("...i,ij,...j->...", z, g["P"], z) <= g["level"]
         return (jnp.cos(alpha) > jnp.cos(g["alpha_c"])) & (jnp.abs(E) < g["E_catch"])
 
 
 def energy_swingup(params: Params | None = None, *, balance: Any = None,
                    catch_deg: float = 30.0, pump_deg: float = 20.0, x_stage: float = 0.18,
-                   k_p: float = 60.0, k_d: float = 6.0, k_E: float = 60.0,
+                   k_p: float = 40.0, k_d: float = 4.0, k_E: float = 60.0,
                    E_target: float = 0.0, E_off: float = 0.05, E_catch: float = 0.15,
-                   voltage_limit: float = 10.0) -> EnergySwingUp:
+                   voltage_limit: float = 10.0, velocity_lag: float = 0.0,
+                   catch: Any = None) -> EnergySwingUp:
     """The swing-up for ``params`` (the nominal plant; default the paper's table).
 
     Parameters
@@ -144,6 +163,10 @@ def energy_swingup(params: Params | None = None, *, balance: Any = None,
         The catch needs ``|E| < E_catch`` (J) as well as the angle.
     voltage_limit
         The pump's and the servo's saturation (V).
+    catch
+        A :class:`~pendulab.swingup.catch.CatchRegion` (:func:`~pendulab.swingup.catch.
+        certified_catch` of the same balance gain): the catch is its sublevel set instead
+        of ``catch_deg`` and ``E_catch``.
     """
     where = "swing-up"
     p = params if params is not None else Params()
@@ -163,8 +186,16 @@ def energy_swingup(params: Params | None = None, *, balance: Any = None,
         "E_off": check_number(where, "E_off", E_off, low=0.0, high=10.0, unit="J"),
         "E_catch": check_positive(where, "E_catch", E_catch, "J"),
         "voltage_limit": check_positive(where, "voltage_limit", voltage_limit, "V"),
+        "tau": check_number(where, "velocity_lag", velocity_lag, low=0.0, high=1.0,
+                            unit="s"),
     }
     meta = {"kind": "energy-swingup", "K": K.tolist(),
             **{k: float(v) for k, v in gains.items()}}
+    if catch is not None:
+        if catch.level <= 0:
+            raise PendulabError("swing-up: catch: the certified level is 0 (no level of the "
+                                "grid had every draw caught): no region to catch in")
+        gains["P"], gains["level"] = np.asarray(catch.P, dtype=float), float(catch.level)
+        meta["catch"] = {"level": float(catch.level), "P": np.asarray(catch.P).tolist()}
     return EnergySwingUp(jnp.asarray(K), {k: jnp.asarray(v) for k, v in gains.items()}, p,
                          meta)

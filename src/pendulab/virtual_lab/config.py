@@ -21,6 +21,7 @@ The section dataclasses and the tap parser are re-exported here, so that
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
@@ -94,6 +95,17 @@ class LabConfig:
     def n_samples(self) -> int:
         """Controller samples in one run."""
         return steps_in(self.protocol.duration, self.period)
+
+    def velocity_lag(self, p: Any = None) -> float:
+        """How late this loop's velocity estimates are at the pendulum's frequency (s;
+        :func:`pendulab.sensing.estimate_lag`, ``p`` the nominal parameters)."""
+        from pendulab.params import Params
+        from pendulab.sensing import estimate_lag
+
+        se = self.sensors
+        return estimate_lag(se.velocity, self.period, Params() if p is None else p,
+                            2 * math.pi * se.filter_cutoff_hz, se.filter_damping,
+                            se.filter_method)
 
     def replace(self, source: str = "LabConfig", **sections: Mapping[str, Any]) -> LabConfig:
         """A validated copy with fields changed, e.g. ``replace(loop={"delay": 2})``.

@@ -30,7 +30,8 @@ def initial_states(cfg: LabConfig, seed: int | None = None) -> np.ndarray:
     ``u ~ U(-1, 1)^4``. ``hand-raise``: the cart at rest at ``x ~ U(-b_x, b_x)``, the
     pendulum let go at ``|alpha| = engage_angle`` on a random side, still moving toward
     upright at ``raise_speed (1 + u / 2)``, ``u ~ U(-1, 1)`` (the end of a slow raise by
-    hand).
+    hand). ``hanging`` (a swing-up, docs/swingup.md): the box around hanging at rest,
+    ``z0 = (0, 0, pi, 0) + b * u`` (the cart at rest: ``b_x_dot`` unused).
 
     Parameters
     ----------
@@ -52,6 +53,8 @@ def initial_states(cfg: LabConfig, seed: int | None = None) -> np.ndarray:
         u = np.asarray(jax.random.uniform(k_init, (6,), minval=-1.0, maxval=1.0))
         if pr.start == "near-upright":
             out.append(box * u[:4])
+        elif pr.start == "hanging":
+            out.append([box[0] * u[0], 0.0, np.pi + box[2] * u[2], box[3] * u[3]])
         else:
             side = 1.0 if u[4] >= 0 else -1.0
             speed = pr.raise_speed * (1.0 + 0.5 * u[5])

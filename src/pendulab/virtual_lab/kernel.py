@@ -97,7 +97,9 @@ def shared_inputs(cfg: LabConfig, kicks: Sequence[float]) -> dict[str, Any]:
         "rest": jnp.asarray(filter_rest_state(filt, 1.0)),
         "q": jnp.asarray([se.x_resolution, se.alpha_resolution]),
         "noise": jnp.asarray([se.x_noise, se.alpha_noise]),
-        "watchdog": jnp.asarray([sa.x_limit, sa.alpha_limit] if sa.watchdog else [off, off]),
+        # from hanging the angle is free (a swing-up passes every angle): the track only
+        "watchdog": jnp.asarray([sa.x_limit, off if cfg.protocol.start == "hanging"
+                                 else sa.alpha_limit] if sa.watchdog else [off, off]),
         "track": jnp.asarray(sa.track_limit),
         "dac": jnp.asarray(cfg.actuator.dac_resolution),
         "vlim": jnp.asarray(cfg.actuator.voltage_limit),

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pendulab._internal.validate import out_of_range
-from pendulab.controllers import Policy
+from pendulab.controllers import Policy, is_jax_controller
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES, get_model
 from pendulab.mpc import HostController
@@ -249,8 +249,9 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
     Parameters
     ----------
     controller
-        A :class:`~pendulab.controllers.Policy`, evaluated on the measured state
-        ``(y_x, v_x, y_alpha, v_alpha)`` once per controller period.
+        A :class:`~pendulab.controllers.Policy` (or an MPC, a safety filter, a JAX
+        controller such as :func:`pendulab.swingup.energy_swingup`), evaluated on the
+        measured state ``(y_x, v_x, y_alpha, v_alpha)`` once per controller period.
     config
         A preset name, a TOML path or a :class:`~pendulab.virtual_lab.config.LabConfig`.
     params
@@ -269,9 +270,11 @@ def run_lab(controller: Policy, config: LabConfig | str = "quanser-ip02",
     LabRun
         The record of every run and its metrics.
     """
-    if not isinstance(controller, Policy | HostController | SafetyFilter):
-        raise PendulabError(f"virtual lab: the controller must be a Policy, an MPC or a "
-                            f"safety filter, got {type(controller).__name__}")
+    if not (isinstance(controller, Policy | HostController | SafetyFilter)
+            or is_jax_controller(controller)):
+        raise PendulabError(f"virtual lab: the controller must be a Policy, an MPC, a "
+                            f"safety filter or a JAX controller (a callable pytree of the "
+                            f"state, as the swing-up), got {type(controller).__name__}")
     cfg = load_config(config)
     check_resources(cfg, 1, where="run_lab", flag="duration",
                     remedy="lower duration or runs")

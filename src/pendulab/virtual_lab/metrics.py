@@ -12,15 +12,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pendulab.models import wrap_angle
 from pendulab.simulation import steps_in
 from pendulab.virtual_lab.config import LabConfig
 from pendulab.virtual_lab.taps import CALIBRATION_WINDOW
 
-__all__ = ["REASONS", "RunMetrics", "recovery", "run_metrics"]
+__all__ = ["FALLEN", "NOT_BALANCED", "REASONS", "UPRIGHT", "RunMetrics", "recovery",
+           "run_metrics", "swing_events"]
 
 #: Why a run stopped, by status code (0: it survived the whole duration).
 REASONS: dict[int, str] = {0: "", 1: "watchdog x", 2: "watchdog alpha", 3: "track end",
                            4: "diverged"}
+#: A run from hanging that ran to the end without being balanced there.
+NOT_BALANCED = "not balanced at the end"
+#: From hanging: the pendulum is up within this of upright, and has fallen past this
+#: (horizontal: past it the balance law cannot bring it back; the swing-up must).
+UPRIGHT, FALLEN = math.radians(10.0), math.radians(90.0)
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,12 @@ class RunMetrics:
     #: Per tap, the largest deflection to the other side after the peak (rad, >= 0; the
     #: swing back that a +14 deg tap's signed peak does not show); NaN as the peaks.
     tap_swing_backs: tuple[float, ...] = ()
+    #: From hanging (``[protocol] start = "hanging"``; NaN and 0 otherwise): the first
+    #: time the pendulum is within :data:`UPRIGHT` of upright (s, NaN: never), how often
+    #: it fell past :data:`FALLEN` after being up, and how often it came back up after.
+    t_upright: float = math.nan
+    falls: int = 0
+    recoveries: int = 0
 
 
 def recovery(t: np.ndarray, alpha: np.ndarray, lo: int, hi: int, sign: float,
@@ -111,9 +124,37 @@ def _tap_metrics(cfg: LabConfig, t: np.ndarray, alpha: np.ndarray, n: int
     return tuple(peaks), tuple(recs), tuple(backs)
 
 
+def swing_events(t: np.ndarray, alpha: np.ndarray) -> tuple[float, int, int]:
+    """(time to upright, falls, recoveries) of a run from hanging, ``alpha`` wrapped: the
+    first sample within :data:`UPRIGHT`; then each time past :data:`FALLEN` after being up
+    is a fall, each return within :data:`UPRIGHT` after a fall a recovery."""
+    a = np.abs(alpha)
+    level = np.where(a < UPRIGHT, 1, np.where(a > FALLEN, -1, 0))
+    k = np.nonzero(level)[0]
+    if not np.any(level[k] == 1):
+        return math.nan, 0, 0
+    first = int(k[np.argmax(level[k] == 1)])
+    seq = level[k[k >= first]]
+    changes = seq[np.concatenate([[True], seq[1:] != seq[:-1]])]   # 1, -1, 1, ...
+    falls = int(np.sum(changes == -1))
+    return float(t[first]), falls, int(np.sum(changes == 1)) - 1
+
+
+def _balanced_at_end(cfg: LabConfig, alpha: np.ndarray) -> bool:
+    """Within the balance watchdog's angle (``[safety] alpha_limit``) over the last second
+    of the run (the whole run if shorter)."""
+    last = min(len(alpha), steps_in(1.0, cfg.period))
+    return bool(last and np.all(np.abs(alpha[-last:]) <= cfg.safety.alpha_limit))
+
+
 def run_metrics(cfg: LabConfig, run: int, t: np.ndarray, z: np.ndarray, V: np.ndarray,
                 active: np.ndarray, status: int, fail_time: float) -> RunMetrics:
     """Metrics of one run from its record (true state; ``active`` samples only).
+
+    From hanging (``[protocol] start = "hanging"``) the angle is wrapped, the run
+    *survives* when it runs to the end balanced there (:func:`_balanced_at_end`; reason
+    :data:`NOT_BALANCED` otherwise), and :func:`swing_events` gives the time to upright,
+    the falls and the recoveries.
 
     ``rms_x = sqrt(mean x^2)``; ``voltage_tv_per_s = sum |V_k - V_{k-1}| / (n T)`` (the
     chattering measure of :mod:`pendulab.evaluate.core`); ``saturated_fraction`` of samples
@@ -139,7 +180,16 @@ def run_metrics(cfg: LabConfig, run: int, t: np.ndarray, z: np.ndarray, V: np.nd
     RunMetrics
     """
     act = np.asarray(active, bool)
-    peaks, recs, backs = _tap_metrics(cfg, t, z[:, 2], int(act.sum()))
-    return RunMetrics(run + 1, status == 0, fail_time if status else math.nan,
-                      REASONS[status], *_signal_metrics(cfg, z[act, 0], z[act, 2], V[act]),
-                      peaks, recs, backs)
+    if cfg.protocol.start != "hanging":
+        peaks, recs, backs = _tap_metrics(cfg, t, z[:, 2], int(act.sum()))
+        return RunMetrics(run + 1, status == 0, fail_time if status else math.nan,
+                          REASONS[status], *_signal_metrics(cfg, z[act, 0], z[act, 2],
+                                                            V[act]), peaks, recs, backs)
+    alpha = wrap_angle(np.asarray(z[:, 2]))
+    peaks, recs, backs = _tap_metrics(cfg, t, alpha, int(act.sum()))
+    swing = swing_events(t[act], alpha[act])
+    balanced = status == 0 and _balanced_at_end(cfg, alpha)
+    reason = REASONS[status] if status else ("" if balanced else NOT_BALANCED)
+    return RunMetrics(run + 1, balanced, fail_time if status else math.nan, reason,
+                      *_signal_metrics(cfg, z[act, 0], alpha[act], V[act]), peaks, recs,
+                      backs, *swing)

@@ -48,8 +48,9 @@ from pendulab._internal.io import atomic_write_text
 from pendulab.errors import PendulabError
 from pendulab.runlog import EXTRA_COLUMNS, format_log
 from pendulab.virtual_lab.config import LabConfig, Tap
+from pendulab.virtual_lab.figures import plot_overlay, plot_runs
 from pendulab.virtual_lab.lab import LabRun
-from pendulab.virtual_lab.metrics import REASONS
+from pendulab.virtual_lab.metrics import FALLEN, REASONS, UPRIGHT
 from pendulab.virtual_lab.sweeps import SweepResult, knob_label
 
 __all__ = [
@@ -80,22 +81,24 @@ def run_csv(res: LabRun, i: int, reveal: bool = False) -> str:
     return format_log(res.log(i, reveal))
 
 
-def summary_columns(n_taps: int) -> list[str]:
-    """The header of ``summary.csv`` for ``n_taps`` taps."""
+def summary_columns(n_taps: int, hanging: bool = False) -> list[str]:
+    """The header of ``summary.csv`` for ``n_taps`` taps (and, from hanging, the
+    swing-up's time to upright, falls and recoveries)."""
     cols = ["controller", "run", "survived", "fail_time", "reason", "rms_x", "max_abs_x",
             "max_abs_alpha", "rms_voltage", "voltage_tv_per_s", "saturated_fraction"]
     for j in range(1, n_taps + 1):
         cols += [f"tap{j}_kick", f"tap{j}_peak", f"tap{j}_recovery", f"tap{j}_swing_back"]
-    return cols
+    return cols + (["t_upright", "falls", "recoveries"] if hanging else [])
 
 
 def summary_csv(results: Mapping[str, LabRun]) -> str:
     """One row per controller and run; tap columns: alpha_dot jump (rad/s), peak signed
     deflection (rad) and recovery time (s) of each tap."""
-    n_taps = len(next(iter(results.values())).config.protocol.taps)
+    pr = next(iter(results.values())).config.protocol
+    hanging = pr.start == "hanging"
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(summary_columns(n_taps))
+    w.writerow(summary_columns(len(pr.taps), hanging))
     for name, res in results.items():
         for m in res.metrics:
             row = [name, m.run, int(m.survived), f"{m.fail_time:.6g}", m.reason,
@@ -105,6 +108,8 @@ def summary_csv(results: Mapping[str, LabRun]) -> str:
             for kick, peak, rec, back in zip(res.kicks, m.tap_peaks, m.tap_recoveries,
                                              m.tap_swing_backs, strict=True):
                 row += [f"{kick:.6g}", f"{peak:.6g}", f"{rec:.6g}", f"{back:.6g}"]
+            if hanging:
+                row += [f"{m.t_upright:.6g}", m.falls, m.recoveries]
             w.writerow(row)
     return buf.getvalue()
 
@@ -140,6 +145,35 @@ def _header(cfg: LabConfig) -> list[str]:
         f"({pr.tap_calibration} calibration).", ""]
 
 
+def _failure(m) -> str:
+    """``0.53 s, watchdog x``, or the reason alone for a run that ran to the end."""
+    return f"{m.fail_time:.2f} s, {m.reason}" if math.isfinite(m.fail_time) else m.reason
+
+
+def _swing_lines(results: Mapping[str, LabRun]) -> list[str]:
+    """From hanging: per controller, how many runs ended balanced, the time to upright,
+    the cart's travel, the falls and the recoveries."""
+    lines = ["", "## From hanging", "",
+             "| controller | balanced at the end | up (within "
+             f"{math.degrees(UPRIGHT):g} deg) | time to upright, median / max [s] | "
+             "largest abs x [m] | falls | recovered |",
+             "|---|---|---|---|---|---|---|"]
+    for name, res in results.items():
+        ms = res.metrics
+        up = [m.t_upright for m in ms if math.isfinite(m.t_upright)]
+        lines.append(
+            f"| {name} | {res.survived}/{len(ms)} | {len(up)}/{len(ms)} | "
+            f"{_fmt(_median(up), '.2f')} / {_fmt(max(up, default=math.nan), '.2f')} | "
+            f"{_fmt(max((m.max_abs_x for m in ms), default=math.nan), '.3f')} | "
+            f"{sum(m.falls for m in ms)} | {sum(m.recoveries for m in ms)} |")
+    lines += ["", f"Started hanging, the angle watchdog off (the track's stays on); a run "
+              f"survives when it runs to the end balanced (within the watchdog's "
+              f"{math.degrees(results[next(iter(results))].config.safety.alpha_limit):g} "
+              f"deg over the last second); a fall is a pass beyond "
+              f"{math.degrees(FALLEN):g} deg after being up, recovered when it is up again."]
+    return lines
+
+
 def _totals(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
     """One row per controller: survived, failures, medians, mean recovery per direction."""
     lines = ["| controller | survived | failures (time, reason) | median RMS x [m] | "
@@ -148,7 +182,7 @@ def _totals(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
              "|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         ms = res.metrics
-        fails = "; ".join(f"run {m.run}: {m.fail_time:.2f} s, {m.reason}" for m in ms
+        fails = "; ".join(f"run {m.run}: {_failure(m)}" for m in ms
                           if not m.survived) or "none"
         rec = {+1: [], -1: []}
         for m in ms:
@@ -187,7 +221,9 @@ def _run_rows(results: Mapping[str, LabRun], taps: Sequence[Tap]) -> list[str]:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, res in results.items():
         for m in res.metrics:
-            outcome = "survived" if m.survived else f"{m.reason} at {m.fail_time:.2f} s"
+            outcome = "survived" if m.survived else (
+                f"{m.reason} at {m.fail_time:.2f} s" if math.isfinite(m.fail_time)
+                else m.reason)
             tap_txt = ", ".join(
                 f"{t.label()}: {_fmt(math.degrees(p), '+.1f')} / "
                 f"{_fmt(-math.degrees(b), '+.1f')}, "
@@ -207,7 +243,8 @@ def summary_markdown(results: Mapping[str, LabRun], figures: Sequence[str] = ())
     """Per-controller totals, then every run, then the figures."""
     cfg = next(iter(results.values())).config
     pr = cfg.protocol
-    lines = [*_header(cfg), *_totals(results, pr.taps), *_filter_lines(results), "",
+    lines = [*_header(cfg), *_totals(results, pr.taps), *_filter_lines(results),
+             *(_swing_lines(results) if pr.start == "hanging" else ()), "",
              *_run_rows(results, pr.taps)]
     lines += [
         "", "Metrics over the samples before the run stopped, on the true state: RMS x = "
@@ -232,99 +269,6 @@ def _out_dir(out_dir: str | Path) -> Path:
     if out.exists() and not out.is_dir():
         raise PendulabError(f"--out {out}: exists and is not a folder")
     return out
-
-
-# -- figures ----------------------------------------------------------------------------------
-def _decorate(ax_x, ax_a, res: LabRun, i: int | None) -> None:
-    """Watchdog limits (dashed red), track ends (grey band), tap times (dotted, signed)."""
-    cfg = res.config
-    sa = cfg.safety
-    if sa.watchdog:
-        for s in (-1, 1):
-            ax_x.axhline(s * sa.x_limit, color="tab:red", ls="--", lw=0.9)
-            ax_a.axhline(s * math.degrees(sa.alpha_limit), color="tab:red", ls="--", lw=0.9)
-    lim = max(sa.track_limit, sa.x_limit) * 1.08
-    for s in (-1, 1):
-        ax_x.axhspan(s * sa.track_limit, s * lim, color="0.8", lw=0)
-    ax_x.set_ylim(-lim, lim)
-    a_lim = math.degrees(sa.alpha_limit) * 1.3
-    ax_a.set_ylim(-a_lim, a_lim)
-    for tap in cfg.protocol.taps:
-        for ax in (ax_x, ax_a):
-            ax.axvline(tap.time, color="tab:green", ls=":", lw=1.0)
-        label = f"{math.degrees(tap.angle):+.0f}°".replace("-", "\u2212")
-        ax_a.annotate(label, (tap.time, 0.98), xytext=(2, 0), textcoords="offset points",
-                      fontsize=7, xycoords=("data", "axes fraction"), ha="left", va="top",
-                      color="tab:green")
-    if i is not None and not res.metrics[i].survived:
-        m = res.metrics[i]
-        for ax in (ax_x, ax_a):
-            ax.axvline(m.fail_time, color="k", lw=0.9)
-        late = m.fail_time > 0.7 * cfg.protocol.duration
-        ax_a.annotate(f"stop: {m.reason}\nat {m.fail_time:.2f} s", (m.fail_time, 0.5),
-                      xytext=(-3 if late else 3, 0), textcoords="offset points", fontsize=7,
-                      xycoords=("data", "axes fraction"), ha="right" if late else "left",
-                      va="center")
-    for ax in (ax_x, ax_a):
-        ax.grid(True, lw=0.4, alpha=0.6)
-        ax.set_xlim(0, cfg.protocol.duration)
-
-
-def plot_runs(res: LabRun, path: str | Path) -> None:
-    """One row per run: cart position (left) and pendulum angle (right) against time."""
-    from pendulab._internal.figures import pyplot, save_figure
-
-    plt = pyplot()
-    n = len(res.metrics)
-    fig, axes = plt.subplots(n, 2, figsize=(11, 1.9 * n + 0.9), sharex=True, squeeze=False,
-                             layout="constrained")
-    for i, m in enumerate(res.metrics):
-        k = res.rows(i)
-        ax_x, ax_a = axes[i]
-        ax_x.plot(res.t[:k], res.z[i, :k, 0], color="tab:blue", lw=0.9)
-        ax_a.plot(res.t[:k], np.degrees(res.z[i, :k, 2]), color="tab:orange", lw=0.9)
-        _decorate(ax_x, ax_a, res, i)
-        state = "survived" if m.survived else "failed"
-        ax_x.set_ylabel(f"run #{m.run}: {state}\nx [m]", fontsize=8)
-        ax_a.set_ylabel("α [deg]", fontsize=8)
-    axes[-1, 0].set_xlabel("time t [s]")
-    axes[-1, 1].set_xlabel("time t [s]")
-    axes[0, 0].set_title("cart position", fontsize=9)
-    axes[0, 1].set_title("pendulum angle (counter-clockwise +)", fontsize=9)
-    fig.suptitle(_title(res), fontsize=10)
-    save_figure(fig, path)
-    plt.close(fig)
-
-
-def plot_overlay(res: LabRun, path: str | Path) -> None:
-    """All runs overlaid: cart position (top) and pendulum angle (bottom)."""
-    from pendulab._internal.figures import pyplot, save_figure
-
-    plt = pyplot()
-    fig, (ax_x, ax_a) = plt.subplots(2, 1, figsize=(9, 5.8), sharex=True, layout="constrained")
-    for i, m in enumerate(res.metrics):
-        k = res.rows(i)
-        label = f"run #{m.run}" + ("" if m.survived else f" ({m.reason} at {m.fail_time:.1f} s)")
-        ax_x.plot(res.t[:k], res.z[i, :k, 0], lw=0.9, label=label)
-        ax_a.plot(res.t[:k], np.degrees(res.z[i, :k, 2]), lw=0.9)
-        if not m.survived:
-            ax_x.plot(res.t[k - 1], res.z[i, k - 1, 0], "kx", ms=6)
-            ax_a.plot(res.t[k - 1], np.degrees(res.z[i, k - 1, 2]), "kx", ms=6)
-    _decorate(ax_x, ax_a, res, None)
-    ax_x.set_ylabel("cart position x [m]")
-    ax_a.set_ylabel("pendulum angle α [deg]")
-    ax_a.set_xlabel("time t [s]")
-    ax_x.legend(loc="upper right", fontsize=7, ncol=2, framealpha=0.85)
-    fig.suptitle(_title(res), fontsize=10)
-    save_figure(fig, path)
-    plt.close(fig)
-
-
-def _title(res: LabRun) -> str:
-    cfg = res.config
-    return (f"{res.name} in the virtual lab ({cfg.name}): {res.survived}/{len(res.metrics)} "
-            f"runs survived {cfg.protocol.duration:g} s\ndashed red: watchdog, grey: track "
-            "ends, dotted green: taps, black: stop")
 
 
 def write_report(results: Mapping[str, LabRun], out_dir: str | Path, *,

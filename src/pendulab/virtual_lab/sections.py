@@ -40,7 +40,7 @@ CART_COUNT = 22.7485e-6
 PENDULUM_COUNT = 2.0 * math.pi / 4096
 VELOCITY_MODES = ("filter", "difference", "exact")
 FILTER_METHODS = ("bilinear", "zoh")
-STARTS = ("hand-raise", "near-upright")
+STARTS = ("hand-raise", "near-upright", "hanging")
 TAP_CALIBRATIONS = ("energy", "closed-loop")
 PRESETS = ("ideal", "quanser-ip02")
 

@@ -22,6 +22,7 @@ from pendulab.study.report.plant import (
     plant_rows,
     stage_plant_note,
 )
+from pendulab.study.report.swingup import section_swingup
 from pendulab.study.report.values import (
     Claim,
     dist,
@@ -59,7 +60,7 @@ __all__ = [
 SECTIONS = ("Plant", "Claims", "Anomalies", "Training", "Cross-evaluation",
             "Local sensitivity", "Global sensitivity (DGSM)", "Region of attraction",
             "Virtual lab", "Robustness", "Training that transfers",
-            "Constraint-aware control", "Model errata", "Stages", "Environment")
+            "Constraint-aware control", "Swing-up", "Model errata", "Stages", "Environment")
 #: The paper's stable fractions (adaptive sampling), beside this run's.
 PAPER_ROA = {"LTI-trained on LTI": "33 %", "LTI-trained on lab": "20 %",
              "lab-trained on lab": "57 %"}
@@ -469,7 +470,7 @@ def markdown(results: Results, cl: list[Claim], env: Mapping[str, Any],
     md += section_anomalies(results)
     for section in (section_training, section_evaluate, section_sensitivity, section_dgsm,
                     section_roa, section_lab, section_robustness, section_transfer,
-                    section_constraints):
+                    section_constraints, section_swingup):
         md += section(results)
     md += section_errata(errata)
     md += section_stages(results)

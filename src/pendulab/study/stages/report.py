@@ -27,4 +27,4 @@ def _report_inputs(c: StudyConfig) -> dict[str, Any]:
 
 STAGE = Stage("report", "report", run_report, _report_inputs,
               ("train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustness",
-               "transfer"))
+               "transfer", "swingup"))
