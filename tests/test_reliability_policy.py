@@ -22,7 +22,8 @@ from pendulab import controllers as C
 from pendulab.cli import main
 from pendulab.errors import PendulabError
 
-ALLOWED = "allowed format, state_order, output_scale, voltage_limit, layers, metadata"
+ALLOWED = ("allowed format, state_order, features, output_scale, voltage_limit, layers, "
+           "metadata")
 
 
 def lqr_file() -> dict:

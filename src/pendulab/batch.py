@@ -302,6 +302,7 @@ def _prepare_params(params: Params, n: int, dtype: Any) -> tuple[dict, dict]:
 def _prepare_controller(controller: Any, n: int, dtype: Any):
     """-> (static spec, [(array, batched?)] weights, same for biases)."""
     if isinstance(controller, Policy):
+        controller.require_state("rollout")
         spec = _PolicyStatic(tuple(controller.activations), float(controller.output_scale),
                              float(controller.voltage_limit))
         weights, biases = [], []

@@ -17,9 +17,11 @@ ReLU comes from evaluating ``max`` on complex numbers).
 
 The file format is JSON, documented in ``docs/policy-format.md``. One strict schema checks
 files (:meth:`Policy.load`) and policies built in Python (``Policy(...)``, :func:`mlp`,
-:func:`linear`, ...): every key but ``metadata`` is required, unknown keys are refused,
+:func:`linear`, ...): every key but ``features`` and ``metadata`` is required, unknown
+keys are refused,
 every weight is a finite real number (named by its index, ``weights[0][2][1]``), the
-layers chain from the 4 states to the one voltage, and metadata is plain JSON.
+layers chain from the 4 states (or their ``features``, :data:`FEATURES`) to the one voltage,
+and metadata is plain JSON.
 :meth:`Policy.save` checks the same, so it never writes a file that ``load`` rejects.
 """
 
@@ -49,18 +51,26 @@ from pendulab._internal.validate import (
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES
 
-__all__ = ["ACTIVATIONS", "FORMAT", "KEYS", "LAYER_KEYS", "MAX_FILE_BYTES", "REQUIRED_KEYS",
-           "Metadata", "Policy", "constant", "is_jax_controller", "linear", "linear_as_mlp",
-           "load_controller", "mlp", "random_mlp", "relu", "saturate", "zero"]
+__all__ = ["ACTIVATIONS", "FEATURES", "FORMAT", "KEYS", "LAYER_KEYS", "MAX_FILE_BYTES",
+           "REQUIRED_KEYS", "Metadata", "Policy", "constant", "feature_map",
+           "is_jax_controller", "linear", "linear_as_mlp", "load_controller", "mlp",
+           "random_mlp", "relu", "saturate", "zero"]
 
 FORMAT = "pendulab.policy/1"
 ACTIVATIONS = ("relu", "none")
-#: The keys of a policy file, in the order pendulab writes them.
-KEYS = ("format", "state_order", "output_scale", "voltage_limit", "layers", "metadata")
-#: All but ``metadata``: a default for a missing scale, limit or state order would run the
-#: controller silently at another gain (``output_scale`` is 10 for the paper's network, 1
-#: for linear feedback) or on permuted states. Every file pendulab wrote has them all.
-REQUIRED_KEYS = KEYS[:-1]
+#: The network's input, by name -> its width: ``state``, the 4 states as they are (every
+#: balance controller); ``sincos``, ``(x, x_dot, sin alpha, cos alpha, alpha_dot)`` (a
+#: swing-up: the angle counts turns on a rig, and hanging is one state, not +/-pi).
+FEATURES = {"state": 4, "sincos": 5}
+#: The keys of a policy file, in the order pendulab writes them (``features`` only when
+#: not ``state``, so that every file written before it is unchanged).
+KEYS = ("format", "state_order", "features", "output_scale", "voltage_limit", "layers",
+        "metadata")
+#: All but ``features`` and ``metadata``: a default for a missing scale, limit or state
+#: order would run the controller silently at another gain (``output_scale`` is 10 for the
+#: paper's network, 1 for linear feedback) or on permuted states. Every file pendulab
+#: wrote has them all; a missing ``features`` is ``state``, what every file before it meant.
+REQUIRED_KEYS = ("format", "state_order", "output_scale", "voltage_limit", "layers")
 #: The keys of one layer, all required (a missing activation would run as linear).
 LAYER_KEYS = ("weight", "bias", "activation")
 #: Largest policy file read (the paper's 4-36-10-1 network takes about 20 kB).
@@ -79,6 +89,14 @@ def is_jax_controller(c: Any) -> bool:
         return False
     leaves, treedef = jax.tree_util.tree_flatten(c)
     return not (treedef.num_leaves == 1 and leaves and leaves[0] is c)
+
+
+def feature_map(features: str, z: Any, xp=jnp) -> Any:
+    """The network's input of states ``z`` of shape ``(..., 4)`` (:data:`FEATURES`)."""
+    if features == "state":
+        return z
+    return xp.stack([z[..., 0], z[..., 1], xp.sin(z[..., 2]), xp.cos(z[..., 2]),
+                     z[..., 3]], axis=-1)
 
 
 def relu(h: Any, xp=jnp) -> Any:
@@ -100,9 +118,11 @@ def _layer_list(where: str, field: str, value: Any) -> tuple:
 
 
 def _check_layers(where: str, fields: tuple[str, str, str], weights: Any, biases: Any,
-                  activations: Any, *, batch: bool) -> tuple[tuple, tuple, tuple]:
-    """The layers' arrays, checked: real and finite, shapes chaining from the 4 states to
-    the 1 voltage; with ``batch``, leading axes (a batch of controllers) that broadcast."""
+                  activations: Any, *, batch: bool, n_in: int = 4
+                  ) -> tuple[tuple, tuple, tuple]:
+    """The layers' arrays, checked: real and finite, shapes chaining from the ``n_in``
+    inputs (the 4 states, or their features) to the 1 voltage; with ``batch``, leading
+    axes (a batch of controllers) that broadcast."""
     wf, bf, af = fields
     weights, biases, activations = (_layer_list(where, f.split("[")[0], v) for f, v in
                                     zip(fields, (weights, biases, activations), strict=True))
@@ -112,7 +132,7 @@ def _check_layers(where: str, fields: tuple[str, str, str], weights: Any, biases
                             f"{counts[1]} and {counts[2]} entries: need one of each per "
                             "layer, at least one layer")
     axes = " with optional leading batch axes" if batch else ""
-    Ws, bs, leading, n_in = [], [], [], len(STATE_NAMES)
+    Ws, bs, leading = [], [], []
     for i, (W, b, act) in enumerate(zip(weights, biases, activations, strict=True)):
         W, b = (real_array(where, wf.format(i), W, None if batch else 2),
                 real_array(where, bf.format(i), b, None if batch else 1))
@@ -147,15 +167,18 @@ def _positive(where: str, field: str, value: Any, unit: str | None = None) -> fl
 
 
 def _checked(where: str, fields: tuple[str, str, str], weights: Any, biases: Any,
-             activations: Any, scale: Any, limit: Any, metadata: Any, *, batch: bool
-             ) -> tuple[tuple, tuple, tuple, float, float, dict[str, Any]]:
+             activations: Any, scale: Any, limit: Any, metadata: Any, *, batch: bool,
+             features: Any = "state"
+             ) -> tuple[tuple, tuple, tuple, float, float, dict[str, Any], str]:
     """Every field of a policy checked against the one schema (files and Python)."""
-    Ws, bs, acts = _check_layers(where, fields, weights, biases, activations, batch=batch)
+    features = check_choice(where, "features", features, FEATURES)
+    Ws, bs, acts = _check_layers(where, fields, weights, biases, activations, batch=batch,
+                                 n_in=FEATURES[features])
     scale = _positive(where, "output_scale", scale)
     limit = _positive(where, "voltage_limit", limit, "V")
     if not isinstance(metadata, Mapping):
         raise out_of_range(where, "metadata", brief(metadata), "a JSON object")
-    return Ws, bs, acts, scale, limit, json_value(where, "metadata", metadata)
+    return Ws, bs, acts, scale, limit, json_value(where, "metadata", metadata), features
 
 
 class Metadata:
@@ -187,22 +210,24 @@ class Policy:
     def __init__(self, weights: Sequence[Any], biases: Sequence[Any],
                  activations: Sequence[str], *, output_scale: float = 10.0,
                  voltage_limit: float = 10.0, metadata: Mapping[str, Any] | None = None,
-                 ) -> None:
+                 features: str = "state") -> None:
         (self.weights, self.biases, self.activations, self.output_scale, self.voltage_limit,
-         self.metadata) = _checked("Policy", _PYTHON_FIELDS, weights, biases, activations,
-                                   output_scale, voltage_limit,
-                                   {} if metadata is None else metadata, batch=True)
+         self.metadata, self.features) = _checked(
+            "Policy", _PYTHON_FIELDS, weights, biases, activations, output_scale,
+            voltage_limit, {} if metadata is None else metadata, batch=True,
+            features=features)
 
     # -- pytree ------------------------------------------------------------------
     def tree_flatten(self):
         aux = (self.activations, self.output_scale, self.voltage_limit,
-               Metadata(self.metadata))
+               Metadata(self.metadata), self.features)
         return (self.weights, self.biases), aux
 
     @classmethod
     def tree_unflatten(cls, aux, children):
-        activations, scale, limit, meta = aux
+        activations, scale, limit, meta, features = aux
         obj = object.__new__(cls)
+        obj.features = features
         obj.weights, obj.biases = tuple(children[0]), tuple(children[1])
         obj.activations, obj.output_scale, obj.voltage_limit = activations, scale, limit
         obj.metadata = dict(meta.value)
@@ -211,7 +236,7 @@ class Policy:
     # -- evaluation --------------------------------------------------------------
     def net(self, z: Any, xp=jnp) -> Any:
         """The network's scalar output (before scale and clip) for z of shape (..., 4)."""
-        h = z
+        h = feature_map(self.features, z, xp)
         for W, b, act in zip(self.weights, self.biases, self.activations, strict=True):
             if xp.ndim(W) == 2:
                 h = h @ xp.swapaxes(xp.asarray(W), 0, 1) + b
@@ -237,6 +262,16 @@ class Policy:
         """Voltage for one state on plain floats/NumPy (no JAX dispatch)."""
         return float(self(np.asarray(z, dtype=float), np))
 
+    def require_state(self, where: str) -> None:
+        """Refuse, in one line, a policy whose input is not the plain state: for code that
+        reads the layers as a network of ``z`` (a feature-aware reader is named)."""
+        if self.features != "state":
+            raise PendulabError(
+                f"{where}: the policy's features = {self.features!r} (a network of "
+                "(x, x_dot, sin alpha, cos alpha, alpha_dot)) is not supported here: "
+                "allowed 'state'; simulate, lab, rig and the C, MATLAB and NumPy exports "
+                "run it")
+
     @property
     def layer_sizes(self) -> tuple[int, ...]:
         return (int(np.shape(self.weights[0])[-1]),
@@ -244,9 +279,11 @@ class Policy:
 
     # -- file format ---------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
+        head = {"format": FORMAT, "state_order": list(STATE_NAMES)}
+        if self.features != "state":
+            head["features"] = self.features
         return {
-            "format": FORMAT,
-            "state_order": list(STATE_NAMES),
+            **head,
             "output_scale": self.output_scale,
             "voltage_limit": self.voltage_limit,
             "layers": [{"weight": np.asarray(W, dtype=float).tolist(),
@@ -268,7 +305,7 @@ class Policy:
         try:
             parts = _checked(where, _PYTHON_FIELDS, self.weights, self.biases,
                              self.activations, self.output_scale, self.voltage_limit,
-                             self.metadata, batch=False)
+                             self.metadata, batch=False, features=self.features)
             text = json.dumps(_assemble(Policy, *parts).to_dict(), indent=1,
                               allow_nan=False) + "\n"
         except PendulabError as err:
@@ -302,7 +339,8 @@ class Policy:
         parts = _checked(source, _FILE_FIELDS, *([layer[k] for layer in layers]
                                                  for k in LAYER_KEYS),
                          data["output_scale"], data["voltage_limit"],
-                         data.get("metadata", {}), batch=False)
+                         data.get("metadata", {}), batch=False,
+                         features=data.get("features", "state"))
         return _assemble(cls, *parts)
 
     @classmethod
@@ -313,9 +351,11 @@ class Policy:
 
 
 def _assemble(cls: type[Policy], weights: tuple, biases: tuple, activations: tuple,
-              scale: float, limit: float, metadata: dict[str, Any]) -> Policy:
+              scale: float, limit: float, metadata: dict[str, Any],
+              features: str = "state") -> Policy:
     """A Policy of fields already checked (no second pass over the weights)."""
     obj = object.__new__(cls)
+    obj.features = features
     obj.weights, obj.biases, obj.activations = weights, biases, activations
     obj.output_scale, obj.voltage_limit, obj.metadata = scale, limit, metadata
     return obj
@@ -347,11 +387,12 @@ def linear(K: Any, *, voltage_limit: float = 10.0, metadata: Mapping[str, Any] |
 
 
 def mlp(weights: Sequence[Any], biases: Sequence[Any], *, output_scale: float = 10.0,
-        voltage_limit: float = 10.0, metadata: Mapping[str, Any] | None = None) -> Policy:
+        voltage_limit: float = 10.0, metadata: Mapping[str, Any] | None = None,
+        features: str = "state") -> Policy:
     """ReLU network (ReLU on every layer but the last), as in the paper."""
     acts = ["relu"] * (len(_layer_list("mlp", "weights", weights)) - 1) + ["none"]
     return Policy(weights, biases, acts, output_scale=output_scale,
-                  voltage_limit=voltage_limit, metadata=metadata)
+                  voltage_limit=voltage_limit, metadata=metadata, features=features)
 
 
 def random_mlp(key: Any, sizes: Sequence[int] = (4, 36, 10, 1), **kwargs: Any) -> Policy:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pendulab.controllers import Policy
 from pendulab.export.common import (
     DEFAULT_NAME,
+    SINCOS_DOC,
     Layer,
     check_exportable,
     check_name,
@@ -29,6 +30,8 @@ def _comment(policy: Policy, source: str) -> str:
         f"layers {layer_summary(policy)},",
         "relu(h) = max(h, 0) elementwise, clip(v, lo, hi) = min(max(v, lo), hi).",
         f"z = ({state_doc()}), alpha = 0 upright; V in volts.",
+        *([f"{SINCOS_DOC}: sin and cos from libm (link with -lm)."]
+          if policy.features == "sincos" else []),
         "",
         "The loop it needs (what every pendulab rig check ran, docs/export.md): 500 Hz,",
         "x_dot and alpha_dot from the 10 Hz velocity filter (wc = 2 pi 10 rad/s, damping",
@@ -41,6 +44,7 @@ def _comment(policy: Policy, source: str) -> str:
 
 def _header(policy: Policy, name: str, comment: str) -> str:
     guard = f"{name.upper()}_H"
+    libm = "sin and cos from libm" if policy.features == "sincos" else "no libm"
     return (
         f"{comment}"
         f"#ifndef {guard}\n#define {guard}\n\n"
@@ -49,7 +53,7 @@ def _header(policy: Policy, name: str, comment: str) -> str:
         f"#define {name.upper()}_OUTPUT_SCALE {literal(policy.output_scale)}\n"
         f"#define {name.upper()}_VOLTAGE_LIMIT {literal(policy.voltage_limit)}\n\n"
         f"/* Motor voltage for state z = (x, x_dot, alpha, alpha_dot), SI units.\n"
-        f" * Pure function: no allocation, no globals written, no libm; re-entrant. */\n"
+        f" * Pure function: no allocation, no globals written, {libm}; re-entrant. */\n"
         f"double {name}(const double z[4]);\n\n"
         f"#ifdef __cplusplus\n}}\n#endif\n\n#endif /* {guard} */\n"
     )
@@ -100,6 +104,11 @@ def _function(policy: Policy, name: str, labels: list[str], layers: list[Layer],
            for label, (W, _b, _a) in zip(labels, layers, strict=True)]
     fn += ["    double v;", "    int i, j;", ""]
     prev = "z"
+    if policy.features == "sincos":  # phi(z), the network's input
+        fn[1:1] = ["    double phi[5];"]
+        fn += ["    phi[0] = z[0];", "    phi[1] = z[1];", "    phi[2] = sin(z[2]);",
+               "    phi[3] = cos(z[2]);", "    phi[4] = z[3];", ""]
+        prev = "phi"
     for label, layer in zip(labels, layers, strict=True):
         fn += _layer_loop(name, label, layer, prev)
         prev = f"h_{label}"
@@ -154,10 +163,13 @@ def c_source(policy: Policy, name: str = DEFAULT_NAME, *, source: str = "") -> t
     >>> "double lqr(const double z[4]);" in header
     True
     """
-    check_exportable(policy)
+    check_exportable(policy, "c", ("state", "sincos"))
     name = check_name(name)
     comment = _comment(policy, source)
-    parts = [comment, f"#include \"{name}.h\"\n", policy_definitions(policy, name)]
+    include = f"#include \"{name}.h\"\n"
+    if policy.features == "sincos":
+        include = f"#include <math.h>\n\n{include}"
+    parts = [comment, include, policy_definitions(policy, name)]
     return _header(policy, name, comment), "\n".join(parts)
 
 

@@ -148,7 +148,7 @@ def c_filter_source(flt: SafetyFilter, name: str, *, source: str = "",
     """``{file name: text}`` of ``NAME_filter.h`` and ``NAME_filter.c`` (module
     docstring) for ``flt`` around a :class:`~pendulab.controllers.Policy`; ``loop``
     describes the loop it was designed for (rate, limits), for the generated comment."""
-    check_exportable(flt.controller)
+    check_exportable(flt.controller, "c-filter")
     name = check_name(name)
     M, b = np.asarray(flt.M, float), np.asarray(flt.b, float)
     N = M.shape[0]

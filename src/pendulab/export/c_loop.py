@@ -264,7 +264,7 @@ def c_loop_source(policy: Policy, rig: RigConfig | None = None, name: str = "pen
     """``{file name: text}`` of the exported loop (module docstring): ``NAME_loop.h``,
     ``NAME_loop.c`` and ``NAME_loop_sfun.c``, for ``policy`` on ``rig`` (default: the
     rig file's defaults, :mod:`pendulab.rig.config`)."""
-    check_exportable(policy)
+    check_exportable(policy, "c-loop")
     name = check_name(name)
     rig = RigConfig().validated() if rig is None else rig
     engage = calibration(rig, (rig.x_resolution, rig.alpha_resolution)).engage

@@ -22,12 +22,13 @@ import numpy as np
 from pendulab._internal.io import atomic_write_bytes, atomic_write_text
 from pendulab._internal.optional import require_package
 from pendulab._internal.validate import check_choice, check_positive, out_of_range
-from pendulab.controllers import ACTIVATIONS, Policy
+from pendulab.controllers import ACTIVATIONS, FEATURES, Policy
 from pendulab.errors import PendulabError
 from pendulab.models import STATE_NAMES, STATE_UNITS
 
 __all__ = [
-    "DEFAULT_NAME", "INSTALL", "MATLAB_MAX_NAME", "PER_LINE", "WHERE", "Layer", "check_exportable",
+    "DEFAULT_NAME", "INSTALL", "MATLAB_MAX_NAME", "PER_LINE", "SINCOS_DOC", "WHERE", "Layer",
+    "check_exportable",
     "check_name", "chunks", "float_arrays", "formula", "layer_labels",
     "layer_summary", "literal", "prepare_out_dir", "require", "shortest", "state_doc",
     "write_file",
@@ -43,8 +44,11 @@ Layer = tuple[np.ndarray, np.ndarray, str]
 
 
 # -- checks ----------------------------------------------------------------------------
-def check_exportable(policy: Policy) -> None:
-    """Refuse what no single-controller target can run: batches, NaN/inf, bad shapes.
+def check_exportable(policy: Policy, fmt: str = "", features: Sequence[str] = ("state",)
+                     ) -> None:
+    """Refuse what no single-controller target can run: batches, NaN/inf, bad shapes;
+    and a policy whose input (``policy.features``) the format ``fmt`` does not compute
+    (``features``: the ones it does).
 
     ``Policy.load`` already validates files; this guards policies built in Python (e.g. a
     batch of controllers from a sweep, weights with leading axes).
@@ -66,7 +70,12 @@ def check_exportable(policy: Policy) -> None:
             np.ndim(b) != 1 for b in policy.biases):
         raise PendulabError(f"{WHERE}: a batch of policies cannot be exported; export one "
                             "controller (weights of shape (out, in)) at a time")
-    n_in = len(STATE_NAMES)
+    if policy.features not in features:
+        raise out_of_range(f"{WHERE} --format {fmt}" if fmt else WHERE, "features",
+                           policy.features,
+                           f"{' or '.join(map(repr, features))} (the formats c, matlab and "
+                           "numpy compute the sincos features)")
+    n_in = FEATURES[policy.features]
     for i, (W, b, act) in enumerate(zip(policy.weights, policy.biases, policy.activations,
                                         strict=True)):
         shape = np.shape(W)
@@ -150,7 +159,7 @@ def formula(policy: Policy) -> str:
     >>> formula(linear([-7.0, -9.0, -40.0, -5.0]))
     'V = clip(b_m + W_m z, -10, 10)'
     """
-    expr = "z"
+    expr = "z" if policy.features == "state" else "phi(z)"
     labels = layer_labels(len(policy.weights))
     for k, (label, act) in enumerate(zip(labels, policy.activations, strict=True)):
         inner = f"b_{label} + W_{label} {expr}"
@@ -179,6 +188,10 @@ def layer_summary(policy: Policy) -> str:
         parts.append(f"W_{label} {out}x{n_in} {act}")
     sizes = " -> ".join(str(n) for n in policy.layer_sizes)
     return f"{sizes} ({', '.join(parts)})"
+
+
+#: The sincos features in the generated files' comments.
+SINCOS_DOC = "phi(z) = (x, x_dot, sin(alpha), cos(alpha), alpha_dot)"
 
 
 def state_doc() -> str:

@@ -35,8 +35,9 @@ def numpy_arrays(policy: Policy) -> dict[str, np.ndarray]:
     dict of str to numpy.ndarray
         ``weight_k`` (out, in) and ``bias_k`` (out,) for ``k = 0 .. m-1``,
         ``activations``, ``output_scale`` ``s``, ``voltage_limit`` ``V_lim``,
-        ``state_order`` and ``formula``: ``V = clip(s * h_m, -V_lim, V_lim)`` with
-        ``h_k = a_k(W_k h_{k-1} + b_k)``, ``h_0 = z``.
+        ``state_order``, ``features`` and ``formula``: ``V = clip(s * h_m, -V_lim,
+        V_lim)`` with ``h_k = a_k(W_k h_{k-1} + b_k)``, ``h_0 = z`` (``features =
+        "sincos"``: ``h_0 = (x, x_dot, sin alpha, cos alpha, alpha_dot)``).
 
     Examples
     --------
@@ -45,7 +46,7 @@ def numpy_arrays(policy: Policy) -> dict[str, np.ndarray]:
     >>> data["weight_0"].shape, str(data["formula"])
     ((1, 4), 'V = clip(b_m + W_m z, -10, 10)')
     """
-    check_exportable(policy)
+    check_exportable(policy, "numpy", ("state", "sincos"))
     data: dict[str, np.ndarray] = {}
     for k, (W, b, _a) in enumerate(float_arrays(policy)):
         data[f"weight_{k}"] = W
@@ -54,6 +55,7 @@ def numpy_arrays(policy: Policy) -> dict[str, np.ndarray]:
     data["output_scale"] = np.array(policy.output_scale)
     data["voltage_limit"] = np.array(policy.voltage_limit)
     data["state_order"] = np.array(STATE_NAMES, dtype=str)
+    data["features"] = np.array(policy.features)
     data["formula"] = np.array(formula(policy))
     return data
 
@@ -98,10 +100,15 @@ class NpzPolicy:
             self.biases = [data[f"bias_{{k}}"] for k in range(len(self.activations))]
             self.output_scale = float(data["output_scale"])
             self.voltage_limit = float(data["voltage_limit"])
+            # "sincos": the network reads (x, x_dot, sin alpha, cos alpha, alpha_dot)
+            self.features = str(data["features"]) if "features" in data.files else "state"
 
     def __call__(self, z):
         z = np.asarray(z, dtype=np.float64)
         h = z
+        if self.features == "sincos":
+            h = np.stack([z[..., 0], z[..., 1], np.sin(z[..., 2]), np.cos(z[..., 2]),
+                          z[..., 3]], axis=-1)
         for W, b, act in zip(self.weights, self.biases, self.activations):
             h = h @ W.T + b
             if act == "relu":

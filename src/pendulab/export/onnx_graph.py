@@ -86,7 +86,7 @@ def onnx_model(policy: Policy, dtype: str = "float64", *, source: str = "") -> A
         Checked with ``onnx.checker``; metadata ``formula``, ``layers``, ``state_order``
         and ``source``. Needs the ``onnx`` extra.
     """
-    check_exportable(policy)
+    check_exportable(policy, "onnx")
     check_onnx_dtype(dtype)
     onnx = require("onnx", f"{WHERE}: --format onnx")
     from onnx import TensorProto, helper, numpy_helper

@@ -67,7 +67,7 @@ def torch_sequential(policy: Policy) -> Any:
         ``Linear`` modules (float64) with a ``ReLU`` after each ``relu`` layer. Needs the
         ``torch`` extra.
     """
-    check_exportable(policy)
+    check_exportable(policy, "torch")
     torch = require("torch", EXPORT_NEEDS)
     modules = []
     for W, b, act in float_arrays(policy):

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from pendulab._internal.validate import out_of_range
-from pendulab.controllers import Policy
+from pendulab.controllers import FEATURES, Policy
 from pendulab.export.c_code import c_source
 from pendulab.export.c_filter import c_filter_source
 from pendulab.export.c_loop import c_loop_source
@@ -161,7 +161,7 @@ def export_policy(policy: Policy, formats: str | Iterable[str], out_dir: str | P
     V = clip(b_m + W_m z, -10, 10) ['pendulab_policy.h', 'pendulab_policy.c', 'pendulab_policy.m']
     """
     fmts = parse_formats(formats)
-    check_exportable(policy)
+    check_exportable(policy, features=tuple(FEATURES))  # each format checks its own
     name = check_name(name)
     check_onnx_dtype(onnx_dtype)
     out_dir = Path(out_dir)

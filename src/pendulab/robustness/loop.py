@@ -113,6 +113,7 @@ def linearize_policy(policy: Policy, *, tol: float = KINK_TOL, step: float = 1e-
     """
     if not isinstance(policy, Policy) or any(np.ndim(W) != 2 for W in policy.weights):
         raise PendulabError(f"margins: controller {name}: expected one Policy")
+    policy.require_state(f"margins: controller {name}")
     scale = policy.output_scale
 
     def u(z):

@@ -143,6 +143,8 @@ def naive_clip(V: Any, limit: float) -> Any:
 
 def _naive_controller(policy: Policy):
     """The policy's network evaluated with :func:`naive_relu` and :func:`naive_clip`."""
+    policy.require_state("sensitivity")
+
     def call(z):
         h = z
         for W, b, act in zip(policy.weights, policy.biases, policy.activations,
