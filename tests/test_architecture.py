@@ -184,7 +184,7 @@ ALL_STAGES = {"train", "evaluate", "sensitivity", "dgsm", "roa", "lab", "robustn
     # the float32 sin/cos polynomials: the REINFORCE kernel runs them, so training is
     # redone, and with it every stage that reads the trained controllers
     ("_internal/vecmath.py", ALL_STAGES),
-    ("train/log.py", ALL_STAGES - {"swingup"}),      # the swing-up trains nothing
+    ("train/log.py", ALL_STAGES),      # the swing-up trains too (the train package)
     # the batched rollout: cross-evaluation, the region of attraction, the atlas and the
     # comparison of recipes (which cross-evaluates and runs the atlas), not training
     # (and the swing-up's, whose catch region is certified by the ROA machinery)

@@ -47,7 +47,8 @@ from pendulab._internal.progress import ProgressRows
 from pendulab._internal.version import VERSION
 from pendulab.baselines.ppo_config import PPOConfig
 from pendulab.baselines.sb3_policy import policy_from_sb3, require_sb3
-from pendulab.envs import ENV_IDS, register_envs
+from pendulab.envs import ENV_IDS, SWINGUP_ID, register_envs
+from pendulab.envs.swingup import TRAINING_TASK
 from pendulab.errors import PendulabError
 
 __all__ = ["METRICS_HEADER", "EpisodeLog", "PPOResult", "PPOSeedResult", "env_id",
@@ -166,7 +167,11 @@ def make_env(cfg: PPOConfig) -> Any:
     options: dict[str, Any] = {"model": cfg.model, "voltage_limit": cfg.voltage_limit}
     if cfg.params:
         options["params"] = dict(cfg.params)
-    env = gym.make(env_id(cfg.model), max_episode_steps=cfg.horizon, **options)
+    name = env_id(cfg.model)
+    if cfg.task == "swingup":
+        name = SWINGUP_ID
+        options.update(TRAINING_TASK, randomize=dict(cfg.randomize))
+    env = gym.make(name, max_episode_steps=cfg.horizon, **options)
     one = np.ones(1, np.float32)
     return RescaleAction(env, -one, one)
 

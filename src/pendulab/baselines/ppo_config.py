@@ -39,10 +39,15 @@ from pendulab._internal.validate import (
     out_of_range,
 )
 from pendulab._internal.version import VERSION
+from pendulab.envs.swingup import check_box
 from pendulab.models import MODELS
 from pendulab.params import Params
 
-__all__ = ["MAX_SEEDS", "MAX_TIMESTEPS", "PPOConfig", "validate"]
+__all__ = ["MAX_SEEDS", "MAX_TIMESTEPS", "TASKS", "PPOConfig", "validate"]
+
+#: The tasks: the paper's balance, and the swing-up of ``pendulab/LabCartPoleSwingUp-v0``
+#: (:data:`pendulab.envs.swingup.TRAINING_TASK`, the compiled PPO's task).
+TASKS = ("balance", "swingup")
 
 #: Seeds of one run at most (trained one after the other).
 MAX_SEEDS = 4096
@@ -65,11 +70,13 @@ class PPOConfig:
     """
 
     # -- the task (the paper's; the envs' semantics) --------------------------------
+    task: str = "balance"           # balance (the paper's) | swingup (issue 29, lab model)
     model: str = "lab"              # any registered model (pendulab.MODELS)
     params: dict[str, float] = field(default_factory=dict)  # overrides of the paper's table
     seeds: tuple[int, ...] = (0,)   # one agent per seed, trained one after the other
     horizon: int = 2000             # steps per episode at most (20 s of h = 0.01 s)
     voltage_limit: float = 10.0     # env action space [-10, 10] V; PPO acts in [-1, 1]
+    randomize: dict[str, float] = field(default_factory=dict)  # swingup: relative box
     # -- when a seed is done --------------------------------------------------------
     threshold: float = 1950.0       # mean undiscounted return of the last `window` ...
     window: int = 100               # ... finished training episodes that completes it
@@ -115,7 +122,8 @@ class PPOConfig:
         plain.update(seeds=tuple(int(s) for s in self.seeds),
                      net_arch=tuple(int(n) for n in self.net_arch),
                      vf_arch=tuple(int(n) for n in self.vf_arch),
-                     params={k: float(v) for k, v in self.params.items()})
+                     params={k: float(v) for k, v in self.params.items()},
+                     randomize={k: float(v) for k, v in self.randomize.items()})
         return self.replace(**plain)
 
     def to_dict(self) -> dict[str, Any]:
@@ -169,7 +177,12 @@ def validate(cfg: PPOConfig, where: str = _WHERE) -> None:
     where : str
         Where it was given, the head of the message.
     """
+    check_choice(where, "task", cfg.task, TASKS)
     check_choice(where, "model", cfg.model, MODELS)
+    check_box(where, cfg.randomize)
+    if cfg.randomize and cfg.task != "swingup":
+        raise out_of_range(where, "randomize", cfg.randomize, "{} for the balance task "
+                           "(the swing-up's environment draws a plant per episode)")
     if not isinstance(cfg.params, dict):
         raise out_of_range(where, "params", cfg.params, "a table of parameter overrides")
     Params.from_mapping(cfg.params, source=f"{where} params")

@@ -87,8 +87,9 @@ def _layers(policy: Any) -> list[tuple[np.ndarray, np.ndarray, str]]:
              a) for W, b, a in layers]
 
 
-def _check_actor(policy: Any) -> tuple[float, float]:
-    """Refuse actors the format cannot hold; return the action space's ``(low, high)``."""
+def _check_actor(policy: Any) -> tuple[float, float, str]:
+    """Refuse actors the format cannot hold; return the action space's ``(low, high)`` and
+    the policy's features (an observation of 5: the swing-up's ``sincos``)."""
     if not all(hasattr(policy, k) for k in ("mlp_extractor", "action_net", "action_space")):
         raise out_of_range(_WHERE, "model.policy", type(policy).__name__,
                            "an SB3 ActorCriticPolicy (PPO, A2C)")
@@ -100,13 +101,15 @@ def _check_actor(policy: Any) -> tuple[float, float]:
         raise out_of_range(_WHERE, "action distribution", type(policy.action_dist).__name__,
                            "DiagGaussianDistribution without squashing (no gSDE)")
     obs, act = policy.observation_space, policy.action_space
-    if tuple(getattr(obs, "shape", ())) != (4,):
+    shape = tuple(getattr(obs, "shape", ()))
+    if shape not in ((4,), (5,)):
         raise out_of_range(_WHERE, "observation_space.shape", getattr(obs, "shape", None),
-                           "(4,): x, x_dot, alpha, alpha_dot")
+                           "(4,): x, x_dot, alpha, alpha_dot, or (5,): x, x_dot, sin alpha, "
+                           "cos alpha, alpha_dot (the swing-up)")
     if tuple(getattr(act, "shape", ())) != (1,) or not np.all(np.isfinite(
             [act.low, act.high])):
         raise out_of_range(_WHERE, "action_space", repr(act), "a bounded Box of shape (1,)")
-    return float(act.low[0]), float(act.high[0])
+    return float(act.low[0]), float(act.high[0]), "state" if shape == (4,) else "sincos"
 
 
 def fold_normalization(W: np.ndarray, b: np.ndarray, mean: Any, var: Any, epsilon: float
@@ -181,7 +184,7 @@ def policy_from_sb3(model: Any, vec_normalize: Any = None, *, voltage_limit: flo
     voltage_limit = check_positive(_WHERE, "voltage_limit", voltage_limit, unit="V")
     check_bool(_WHERE, "ignore_obs_clip", ignore_obs_clip)
     policy = getattr(model, "policy", model)
-    low, high = _check_actor(policy)
+    low, high, features = _check_actor(policy)
     layers = _layers(policy)
     stats = _obs_stats(vec_normalize, ignore_obs_clip)
     if stats is not None:
@@ -199,4 +202,4 @@ def policy_from_sb3(model: Any, vec_normalize: Any = None, *, voltage_limit: flo
     meta.update(metadata or {})
     return Policy([W for W, _, _ in layers], [b for _, b, _ in layers],
                   [a for _, _, a in layers], output_scale=voltage_limit / half,
-                  voltage_limit=voltage_limit, metadata=meta)
+                  voltage_limit=voltage_limit, metadata=meta, features=features)

@@ -35,6 +35,7 @@ from pendulab.cli.sensitivity import sensitivity_app
 from pendulab.cli.simulate import linearize_cmd, lqr_cmd, simulate_cmd
 from pendulab.cli.tap_bound import tap_bound_cmd
 from pendulab.cli.train import train_cmd
+from pendulab.cli.train_swingup import train_swingup_cmd
 from pendulab.errors import PendulabError, PendulabWarning
 
 __all__ = ["app", "main", "one_line_warnings"]
@@ -63,6 +64,8 @@ RESUMES = {
     "reproduce": "the finished stages are reused",
     "compare": "the units already judged are kept",
     "commission": "the finished steps are reused",
+    "train-swingup": "finished seeds are kept, the one training continues from its "
+                     "checkpoint",
 }
 
 
@@ -86,7 +89,8 @@ def interruptible(name: str, command: Callable[..., Any]) -> Callable[..., Any]:
 app.add_typer(params_app, name="params")
 for _name, _command in [
         ("models", models_list), ("simulate", simulate_cmd), ("lqr", lqr_cmd),
-        ("linearize", linearize_cmd), ("train", train_cmd), ("evaluate", evaluate_cmd),
+        ("linearize", linearize_cmd), ("train", train_cmd),
+        ("train-swingup", train_swingup_cmd), ("evaluate", evaluate_cmd),
         ("lab", lab_cmd), ("atlas", atlas_cmd), ("margins", margins_cmd),
         ("compare", compare_cmd), ("tap-bound", tap_bound_cmd), ("identify", identify_cmd),
         ("rig", rig_cmd), ("replay", replay_cmd), ("commission", commission_cmd),

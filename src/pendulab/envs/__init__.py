@@ -1,6 +1,8 @@
 """Gymnasium environments of the IP02 inverted pendulum on a cart.
 
-Three registered IDs, one per plant model (the task is the same):
+Three registered IDs of the balance task, one per plant model, and the swing-up
+(``pendulab/LabCartPoleSwingUp-v0``, :mod:`pendulab.envs.swingup`: from hanging, the
+track the only bound, observation ``(x, x_dot, sin alpha, cos alpha, alpha_dot)``):
 
 ============================== ============ ===========================================
 ID                             model        use
@@ -36,6 +38,11 @@ ENV_IDS: dict[str, str] = {
     "pendulab/LTICartPole-v0": "lti",
 }
 
+#: The swing-up (issue 29): from hanging, the track the only bound, on the lab model.
+SWINGUP_ID = "pendulab/LabCartPoleSwingUp-v0"
+#: 10 s at the swing-up's 10 ms control period.
+SWINGUP_EPISODE_STEPS = 1000
+
 ENTRY_POINT = "pendulab.envs.cartpole:PendulabCartPoleEnv"
 VECTOR_ENTRY_POINT = "pendulab.envs.vector:PendulabCartPoleVectorEnv"
 #: 20 s at the paper's h = 0.01 s (keep equal to config.DEFAULT_MAX_EPISODE_STEPS).
@@ -44,6 +51,8 @@ MAX_EPISODE_STEPS = 2000
 _LAZY = {
     "PendulabCartPoleEnv": "pendulab.envs.cartpole",
     "CartPoleFunctional": "pendulab.envs.functional",
+    "SwingUpFunctional": "pendulab.envs.swingup",
+    "PendulabSwingUpEnv": "pendulab.envs.swingup",
     "EnvParams": "pendulab.envs.functional",
     "PendulabCartPoleVectorEnv": "pendulab.envs.vector",
     "CartPoleRenderer": "pendulab.envs.render",
@@ -52,11 +61,12 @@ _LAZY = {
     "make_config": "pendulab.envs.config",
 }
 
-__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "register_envs", *_LAZY]
+__all__ = ["ENV_IDS", "MAX_EPISODE_STEPS", "SWINGUP_EPISODE_STEPS", "SWINGUP_ID",
+           "register_envs", *_LAZY]
 
 
 def register_envs() -> None:
-    """Register the three IDs with Gymnasium. Idempotent: IDs already present are kept
+    """Register the four IDs with Gymnasium. Idempotent: IDs already present are kept
     (re-registering would make Gymnasium warn about overriding)."""
     from gymnasium.envs.registration import register, registry
 
@@ -65,6 +75,9 @@ def register_envs() -> None:
             continue
         register(id=env_id, entry_point=ENTRY_POINT, vector_entry_point=VECTOR_ENTRY_POINT,
                  max_episode_steps=MAX_EPISODE_STEPS, kwargs={"model": model})
+    if SWINGUP_ID not in registry:
+        register(id=SWINGUP_ID, entry_point="pendulab.envs.swingup:PendulabSwingUpEnv",
+                 max_episode_steps=SWINGUP_EPISODE_STEPS, kwargs={"model": "lab"})
 
 
 def __getattr__(name: str) -> Any:
