@@ -181,6 +181,19 @@ def test_formats_that_read_the_layers_as_a_network_of_z_refuse(tmp_path, fmt, ca
         linearize_policy(pol)
 
 
+def test_the_batched_kernel_runs_a_sincos_policy_as_simulate_does():
+    from pendulab.batch import rollout
+    from pendulab.simulation import simulate
+
+    pol = sincos_policy(1)
+    z0 = np.array([[0, 0, math.pi - 0.02, 0], [0.01, 0, 0.1, 0.02]])
+    got = rollout("lab", pol, z0, 50, h=0.002, substeps=5, integrator="rk4",
+                  vector_trig=False).z
+    want = simulate("lab", pol, z0, 0.5, h=0.002, control_period=0.01,
+                    integrator="rk4").z
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want)[:, -1], atol=1e-9)
+
+
 # -- the compiled PPO ----------------------------------------------------------------------
 def test_gae_is_the_backward_sum():
     rng = np.random.default_rng(0)

@@ -301,8 +301,9 @@ def _prepare_params(params: Params, n: int, dtype: Any) -> tuple[dict, dict]:
 
 def _prepare_controller(controller: Any, n: int, dtype: Any):
     """-> (static spec, [(array, batched?)] weights, same for biases)."""
-    if isinstance(controller, Policy):
-        controller.require_state("rollout")
+    # a network of the state runs in the kernel's own layout; one of other features
+    # (a swing-up's sin/cos) runs as any callable controller, compiled into the kernel
+    if isinstance(controller, Policy) and controller.features == "state":
         spec = _PolicyStatic(tuple(controller.activations), float(controller.output_scale),
                              float(controller.voltage_limit))
         weights, biases = [], []

@@ -269,8 +269,8 @@ class Policy:
             raise PendulabError(
                 f"{where}: the policy's features = {self.features!r} (a network of "
                 "(x, x_dot, sin alpha, cos alpha, alpha_dot)) is not supported here: "
-                "allowed 'state'; simulate, lab, rig and the C, MATLAB and NumPy exports "
-                "run it")
+                "allowed 'state'; simulate, lab, rig, evaluate, roa and the C, MATLAB and "
+                "NumPy exports run it")
 
     @property
     def layer_sizes(self) -> tuple[int, ...]:
