@@ -13,9 +13,10 @@ filter, one sample of delay, the x watchdog at 0.3 m). A seed passes issue 29's 
 >= 90 % of the nominal 200. The seeds were fixed before any result was seen.
 
 The peer: SB3's PPO on ``pendulab/LabCartPoleSwingUp-v0`` with the same task, networks
-and PPO numbers (``PPOConfig(task="swingup")``), seed 0, for ``--sb3-steps`` steps: its
-steps per second beside the JAX PPO's in the same run, and what 12 M steps would take it
-at that rate (an extrapolation, said as one).
+and PPO numbers (``PPOConfig(task="swingup")``), seed 0, for ``--sb3-steps`` steps
+(default 100 000; ``--sb3-steps 12000000`` trains it as long as a JAX seed): its wall time
+and steps per second beside the JAX PPO's, what 12 M steps take it at that rate (an
+extrapolation below 12 M, said as one), and its actor on the same protocol.
 
 Run: ``python benchmarks/bench_swingup_train.py [--lab] [--seeds 0-7] [--out DIR]``
 (about 35 minutes on this 2-core machine). Exits 1 when fewer than 6 of the seeds reach
@@ -63,10 +64,12 @@ def lab_case(policy: Policy) -> dict:
     return judge(res.t, res.z, res.status)
 
 
-def sb3_rate(hp: PPOHyper, steps: int) -> float:
-    """SB3 PPO's steps per second on the same task (module docstring)."""
+def sb3_run(hp: PPOHyper, steps: int) -> tuple[float, float, Policy]:
+    """SB3 PPO on the same task (module docstring): its wall time, steps per second and
+    deterministic actor (exactly, as a ``sincos`` policy)."""
     from pendulab.baselines.ppo import make_agent
     from pendulab.baselines.ppo_config import PPOConfig
+    from pendulab.baselines.sb3_policy import policy_from_sb3
 
     cfg = PPOConfig(task="swingup", randomize=dict(PLAUSIBLE_BOX), horizon=hp.horizon,
                     n_envs=hp.n_envs, n_steps=hp.n_steps,
@@ -79,7 +82,8 @@ def sb3_rate(hp: PPOHyper, steps: int) -> float:
     t0 = time.perf_counter()
     model, _ = make_agent(cfg, 0)
     model.learn(steps)
-    return model.num_timesteps / (time.perf_counter() - t0)
+    wall = time.perf_counter() - t0
+    return wall, model.num_timesteps / wall, policy_from_sb3(model)
 
 
 def _cell(j: dict) -> str:
@@ -116,11 +120,16 @@ def main() -> int:
               f"{np.median(up) if up.size else float('nan'):.2f} s |{lab}", flush=True)
     print(f"seeds at >= 90 % nominal: {passing} of {len(seeds)}")
     jax_rate = hp.iterations * hp.n_envs * hp.n_steps / float(np.median(walls))
-    rate = sb3_rate(hp, args.sb3_steps)
+    wall, rate, sb3 = sb3_run(hp, args.sb3_steps)
     print(f"JAX PPO: {np.median(walls):.0f} s per seed (median; {jax_rate:.0f} steps/s, "
-          f"compilation included); SB3 PPO: {rate:.0f} steps/s over {args.sb3_steps} steps "
-          f"-> JAX/SB3 {jax_rate / rate:.0f}x; 12 M steps at SB3's rate would take "
-          f"{hp.iterations * hp.n_envs * hp.n_steps / rate / 3600:.1f} h (extrapolated)")
+          f"compilation included); SB3 PPO: {wall:.0f} s for {args.sb3_steps} steps, "
+          f"{rate:.0f} steps/s -> JAX/SB3 {jax_rate / rate:.1f}x; 12 M steps at SB3's rate "
+          f"take {hp.iterations * hp.n_envs * hp.n_steps / rate / 3600:.2f} h"
+          + (" (extrapolated)" if args.sb3_steps < hp.total_steps else ""))
+    cases = protocol(sb3)
+    lab = f", lab {_cell(lab_case(sb3))}" if args.lab else ""
+    print(f"SB3 PPO seed 0 after {args.sb3_steps} steps: nominal {_cell(cases['nominal'])}, "
+          f"corners {_cell(cases['corners'])}{lab}")
     return 0 if passing >= 6 else 1
 
 
