@@ -260,3 +260,22 @@ def test_the_constraints_section_follows_its_numbers(results):
                                                          "high": 15.9, "n": 1}
     text = "\n".join(section_constraints(results))
     assert "at least 15.9 deg for the MPC" in text and "not among" not in text
+
+
+def test_the_swingup_sections_sentences_follow_their_numbers(results):
+    from pendulab.study.report.swingup import section_swingup
+
+    text = "\n".join(section_swingup(results))
+    tr = results["swingup"]["trained"]
+    assert f"here {tr['passing']} of {len(tr['rows'])} seeds reach 90 %" in text
+    assert "never up" in text or tr["rows"][0]["nominal"]["t_up_median"] is not None
+    changed = copy.deepcopy(results)
+    row = changed["swingup"]["trained"]["rows"][0]
+    row["nominal"].update(succeeded=20, rate=1.0, t_up_median=3.25)
+    changed["swingup"]["trained"]["passing"] = 1
+    text = "\n".join(section_swingup(changed))
+    assert "here 1 of 1 seeds reach 90 %" in text and "| 3.25 s |" in text
+    changed["swingup"]["trained"] = {"seeds": 0, "steps": 0, "pass_rate": 0.9, "rows": []}
+    assert "Not trained in this configuration" in "\n".join(section_swingup(changed))
+    changed["swingup"]["nominal"].update(rate=0.5)
+    assert "the energy law falls short of it" in "\n".join(section_swingup(changed))

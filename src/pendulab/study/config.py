@@ -67,6 +67,8 @@ class StudyConfig:
     swingup_runs: int = 200             # swing-up from hanging, exact state, nominal
     swingup_corners: int = 40           # ... on corners of the plausible box (x 5 starts)
     swingup_lab_runs: int = 20          # ... through the virtual lab's loop
+    swingup_train_seeds: int = 2        # trained swing-up (compiled PPO): seeds 0..N-1
+    swingup_train_steps: int = 12_000_000  # ... environment steps per seed
     params: dict[str, float] = field(default_factory=dict)  # the plant: paper's table + these
     params_source: str = ""             # the parameter file of `params` ("" : none)
 
@@ -85,7 +87,8 @@ class StudyConfig:
         for name, lo in (("max_episodes", 100), ("eval_episodes", 1), ("dgsm_samples", 2),
                          ("roa_samples", 1), ("lab_runs", 1), ("sobol_samples", 0),
                          ("roa_adaptive_samples", 0), ("swingup_runs", 1),
-                         ("swingup_corners", 1), ("swingup_lab_runs", 1)):
+                         ("swingup_corners", 1), ("swingup_lab_runs", 1),
+                         ("swingup_train_seeds", 0), ("swingup_train_steps", 1)):
             check_integer(where, name, getattr(self, name), low=lo)
         check_integer(where, "atlas_runs", self.atlas_runs, low=1, high=4096)
         check_integer(where, "atlas_iterations", self.atlas_iterations, low=1, high=30)
@@ -178,9 +181,10 @@ PRESETS: dict[str, StudyConfig] = {
                         atlas_runs=64, atlas_iterations=8,
                         transfer_recipes="paper,robust,symmetric,ppo,lqr,lqr-taps,mpc,"
                                          "paper+filter",
-                        transfer_quick=False, transfer_seeds=0),
+                        transfer_quick=False, transfer_seeds=0, swingup_train_seeds=8),
     "smoke": StudyConfig(seeds=(0, 1), eval_episodes=40, dgsm_samples=64, sobol_samples=16,
                          timing_horizon=10.0, roa_samples=2048, roa_adaptive_samples=2048,
                          lab_runs=3, gif=True, atlas_runs=16, atlas_iterations=4,
-                         swingup_runs=20, swingup_corners=4, swingup_lab_runs=3),
+                         swingup_runs=20, swingup_corners=4, swingup_lab_runs=3,
+                         swingup_train_seeds=1, swingup_train_steps=32_768),
 }

@@ -1,5 +1,6 @@
 """The report's *Swing-up* section: the energy swing-up from hanging on issue 29's
-protocol (the ``swingup`` stage), each sentence computed from its numbers."""
+protocol (the ``swingup`` stage) and the trained swing-up's seeds, each sentence computed
+from its numbers."""
 
 from __future__ import annotations
 
@@ -63,6 +64,32 @@ def section_swingup(results: Results) -> list[str]:
         cap = (f"From hanging in the virtual lab, a {knock['tap']} tap at 12 s and the "
                "re-swing (angle wrapped to (-180, 180] deg).")
         md.append(f"![{cap}]({knock['figure']})\n\n*{cap}*\n")
-    md.append("The trained swing-up (one policy for swing-up and balance) is not in this "
-              "report yet (issue 29).\n")
+    return md + _trained(su.get("trained"))
+
+
+def _seconds(t: float | None) -> str:
+    return "never up" if t is None else f"{num(t, '.2f')} s"
+
+
+def _trained(tr: Mapping[str, Any] | None) -> list[str]:
+    """The trained swing-up's seeds, each on the same cases."""
+    md = ["### Trained swing-up\n"]
+    if not tr or not tr.get("seeds"):
+        return [*md, "Not trained in this configuration (`swingup_train_seeds = 0`).\n"]
+    rows = [[f"seed {r['seed']}", count(r["nominal"]["succeeded"], r["nominal"]["runs"]),
+             count(r["corners"]["succeeded"], r["corners"]["runs"]),
+             count(r["lab"]["succeeded"], r["lab"]["runs"]),
+             _seconds(r["nominal"]["t_up_median"]), f"{r['wall_time_s']:.0f} s"]
+            for r in tr["rows"]]
+    md.append(
+        f"One policy per seed for swing-up and balance, trained by the compiled PPO "
+        f"(`pendulab train-swingup`, {tr['steps']:,} steps of 10 ms per seed) on the "
+        "paper's table with a plant of the plausible box drawn per episode, exact state; "
+        "judged on the cases above.\n")
+    md.append(table(["seed", "nominal plant", "corners", "virtual lab", "time to upright "
+                     "(median)", "training time"], rows))
+    md.append(
+        f"Issue 29's bar for the trained swing-up is at least {100 * tr['pass_rate']:g} % "
+        f"on the nominal plant for 6 of 8 seeds: here {tr['passing']} of {len(rows)} "
+        f"seeds reach {100 * tr['pass_rate']:g} %.\n")
     return md

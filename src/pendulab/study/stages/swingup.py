@@ -5,7 +5,10 @@ and on random corners of the plausible box (``robustness/uncertainty.toml``), th
 through the virtual lab's loop from hanging (``[protocol] start = "hanging"``: the
 encoders, the velocity filter, the delay, the cart's watchdog), and a knock-over tap in
 the lab that the same law swings up again. Seeds fixed here (2, 3, 4), as in
-``benchmarks/bench_swingup.py``. The trained swing-up is not in it yet."""
+``benchmarks/bench_swingup.py``. Then the trained swing-up: ``swingup_train_seeds``
+seeds of the compiled PPO (:mod:`pendulab.swingup.trained`, into ``trained/``, which a
+rerun of an interrupted stage resumes), trained on the paper's table with the plausible
+box randomized, each judged on the same cases."""
 
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pendulab import lqr
+from pendulab.controllers import Policy
 from pendulab.robustness.uncertainty import load_uncertainty
 from pendulab.study.stage import Stage, StageContext
 from pendulab.study.stages.common import plant, plant_changes, plant_inputs
@@ -25,6 +29,8 @@ from pendulab.swingup.protocol import (
     run_exact,
     summary,
 )
+from pendulab.swingup.trained import train_run
+from pendulab.train.ppo import PPOHyper
 from pendulab.virtual_lab import config as VC
 from pendulab.virtual_lab.lab import run_lab
 from pendulab.virtual_lab.report import write_report
@@ -32,18 +38,59 @@ from pendulab.virtual_lab.report import write_report
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["KNOCK", "STAGE", "run_swingup"]
+__all__ = ["KNOCK", "PER_CORNER", "STAGE", "TRAINED_PASS", "run_swingup"]
 
 #: The lab's knock-over: a +60 deg (energy-sized) tap at 12 s of a 30 s run.
 KNOCK = "12:+60deg"
 #: Starts per corner of the plausible box.
 PER_CORNER = 5
+#: Issue 29's bar for a trained seed: this share of the nominal starts.
+TRAINED_PASS = 0.9
 
 
 def _inputs(c: StudyConfig) -> dict[str, Any]:
     return {"runs": c.swingup_runs, "corners": c.swingup_corners,
             "lab_runs": c.swingup_lab_runs, "preset": c.lab_preset,
+            "train_seeds": c.swingup_train_seeds, "train_steps": c.swingup_train_steps,
             "uncertainty": load_uncertainty().parameters} | plant_inputs(c)
+
+
+def _exact_cases(c: StudyConfig, controller: Any, p: Any) -> dict[str, Any]:
+    """The nominal starts (seed 2) and the corners (seed 3), exact state."""
+    out = {"nominal": summary(judge(*run_exact(controller, hanging_starts(
+        c.swingup_runs, np.random.default_rng(2)), p)))}
+    rng = np.random.default_rng(3)
+    P = box_corners(load_uncertainty().box(), c.swingup_corners, PER_CORNER, rng, p)
+    corners = judge(*run_exact(controller, hanging_starts(c.swingup_corners * PER_CORNER,
+                                                          rng), P))
+    out["corners"] = summary(corners) | {"corners": c.swingup_corners, "per": PER_CORNER,
+                                         "corners_failing": len(set(
+                                             (np.nonzero(~corners["ok"])[0]
+                                              // PER_CORNER).tolist()))}
+    return out
+
+
+def _trained(ctx: StageContext, cfg: Any, p: Any) -> dict[str, Any]:
+    """The trained swing-up's seeds, each on the stage's cases (the module docstring)."""
+    c = ctx.config
+    hp = PPOHyper(total_steps=c.swingup_train_steps).validated()
+    # the steps run: a whole number of compiled calls (PPOHyper.iterations)
+    out: dict[str, Any] = {"seeds": c.swingup_train_seeds,
+                           "steps": hp.iterations * hp.n_envs * hp.n_steps,
+                           "pass_rate": TRAINED_PASS, "rows": []}
+    if not c.swingup_train_seeds:
+        return out
+    body = train_run(hp, range(c.swingup_train_seeds), ctx.dir / "trained", judge_runs=0)
+    for res in body["seeds"]:
+        policy = Policy.load(ctx.dir / "trained" / f"policy-seed{res['seed']}.json")
+        lab = run_lab(policy, cfg, p, name=f"ppo-seed{res['seed']}")
+        out["rows"].append({"seed": res["seed"], "wall_time_s": res["wall_time_s"],
+                            **_exact_cases(c, policy, p),
+                            "lab": summary(judge(lab.t, lab.z, lab.status))})
+    out["passing"] = sum(r["nominal"]["rate"] >= TRAINED_PASS for r in out["rows"])
+    ctx.log(f"    trained: {out['passing']} of {len(out['rows'])} seeds at >= "
+            f"{100 * TRAINED_PASS:g} % from hanging")
+    return out
 
 
 def run_swingup(ctx: StageContext) -> dict[str, Any]:
@@ -53,15 +100,7 @@ def run_swingup(ctx: StageContext) -> dict[str, Any]:
     law = energy_swingup(p, balance=K)
     out: dict[str, Any] = {"params": plant_changes(c), "settings": {
         k: law.metadata[k] for k in ("alpha_c", "phi_w", "x_stage", "k_p", "k_d", "k_E")}}
-    out["nominal"] = summary(judge(*run_exact(law, hanging_starts(
-        c.swingup_runs, np.random.default_rng(2)), p)))
-    rng = np.random.default_rng(3)
-    P = box_corners(load_uncertainty().box(), c.swingup_corners, PER_CORNER, rng, p)
-    corners = judge(*run_exact(law, hanging_starts(c.swingup_corners * PER_CORNER, rng), P))
-    out["corners"] = summary(corners) | {"corners": c.swingup_corners, "per": PER_CORNER,
-                                         "corners_failing": len(set(
-                                             (np.nonzero(~corners["ok"])[0]
-                                              // PER_CORNER).tolist()))}
+    out |= _exact_cases(c, law, p)
     base = VC.load_config(c.lab_preset, field="lab_preset", where="StudyConfig")
     cfg = base.replace("swingup stage", protocol={
         "start": "hanging", "runs": c.swingup_lab_runs, "duration": 45.0, "seed": 4,
@@ -80,6 +119,7 @@ def run_swingup(ctx: StageContext) -> dict[str, Any]:
                     "falls": sum(m.falls for m in res.metrics),
                     "recoveries": sum(m.recoveries for m in res.metrics),
                     "figure": ctx.rel(ctx.dir / "knock" / "swingup" / "overlay.png")}
+    out["trained"] = _trained(ctx, cfg, p)
     ctx.log(f"    nominal {out['nominal']['succeeded']}/{out['nominal']['runs']}, corners "
             f"{out['corners']['succeeded']}/{out['corners']['runs']}, lab "
             f"{out['lab']['succeeded']}/{out['lab']['runs']}, knock-over recovered "
