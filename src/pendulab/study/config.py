@@ -67,7 +67,8 @@ class StudyConfig:
     swingup_runs: int = 200             # swing-up from hanging, exact state, nominal
     swingup_corners: int = 40           # ... on corners of the plausible box (x 5 starts)
     swingup_lab_runs: int = 20          # ... through the virtual lab's loop
-    swingup_train_seeds: int = 2        # trained swing-up (compiled PPO): seeds 0..N-1
+    swingup_train_seeds: int = 0        # trained swing-up (compiled PPO): seeds 0..N-1
+                                        # (0 in quick: 2 min a seed would break its 5 min)
     swingup_train_steps: int = 12_000_000  # ... environment steps per seed
     params: dict[str, float] = field(default_factory=dict)  # the plant: paper's table + these
     params_source: str = ""             # the parameter file of `params` ("" : none)
