@@ -38,7 +38,7 @@ from pendulab.models import wrap_angle
 from pendulab.params import NAMES, Params
 from pendulab.robustness.uncertainty import load_uncertainty
 from pendulab.swingup import energy_swingup
-from pendulab.swingup.protocol import box_corners, hanging_starts, judge, run_exact
+from pendulab.swingup.protocol import exact_cases, judge, run_exact
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import load_note
@@ -46,17 +46,9 @@ from _common import load_note
 X_TRACK = 0.35
 
 
-def _starts(n: int, rng: np.random.Generator) -> np.ndarray:
-    return hanging_starts(n, rng)
-
-
 def _run(c, z0, params=None, seconds=45.0):
     t, z = run_exact(c, z0, params, seconds)
     return t, z, wrap_angle(z[..., 2])
-
-
-def corners(n_corners: int, per: int, rng: np.random.Generator) -> Params:
-    return box_corners(load_uncertainty().box(), n_corners, per, rng)
 
 
 def draw_gif(c, path: str) -> None:
@@ -128,10 +120,8 @@ def main() -> int:
     print(load_note(), flush=True)
     c = energy_swingup()
     t0 = time.perf_counter()
-    nom = judge(*_run(c, _starts(200, np.random.default_rng(2)))[:2])
-    rng = np.random.default_rng(3)
-    P = corners(40, 5, rng)
-    cor = judge(*_run(c, _starts(200, rng), P)[:2])
+    j = exact_cases(c, load_uncertainty().box())
+    nom, cor, P = j["nominal"], j["corners"], j["corner_params"]
     bad_corners = len(set((np.nonzero(~cor["ok"])[0] // 5).tolist()))
     cases = [("200 starts, nominal", nom), ("40 corners x 5 starts", cor)]
     if args.lab:

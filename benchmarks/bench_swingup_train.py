@@ -36,7 +36,7 @@ import pendulab  # noqa: F401  (float64)
 from pendulab.controllers import Policy
 from pendulab.robustness.uncertainty import load_uncertainty
 from pendulab.stats import clopper_pearson
-from pendulab.swingup.protocol import box_corners, hanging_starts, judge, run_exact
+from pendulab.swingup.protocol import exact_cases, judge
 from pendulab.swingup.trained import train_run
 from pendulab.train.config import PLAUSIBLE_BOX, parse_seeds
 from pendulab.train.ppo import PPOHyper
@@ -47,11 +47,7 @@ from _common import load_note
 
 def protocol(policy: Policy) -> dict[str, dict]:
     """The energy swing-up's cases for one policy (module docstring)."""
-    nom = judge(*run_exact(policy, hanging_starts(200, np.random.default_rng(2))))
-    rng = np.random.default_rng(3)
-    P = box_corners(load_uncertainty().box(), 40, 5, rng)
-    cor = judge(*run_exact(policy, hanging_starts(200, rng), P))
-    return {"nominal": nom, "corners": cor}
+    return exact_cases(policy, load_uncertainty().box())
 
 
 def lab_case(policy: Policy) -> dict:

@@ -43,6 +43,7 @@ import numpy as np
 from gymnasium import spaces
 
 from pendulab._internal.validate import check_number
+from pendulab.controllers import feature_map
 from pendulab.envs.cartpole import PendulabCartPoleEnv
 from pendulab.envs.config import make_config
 from pendulab.envs.functional import CartPoleFunctional, EnvParams
@@ -83,9 +84,9 @@ def check_box(where: str, box: Any) -> dict[str, float]:
 
 
 def swingup_features(z: Any, xp=jnp) -> Any:
-    """``(x, x_dot, sin alpha, cos alpha, alpha_dot)`` of states ``(..., 4)``."""
-    return xp.stack([z[..., 0], z[..., 1], xp.sin(z[..., 2]), xp.cos(z[..., 2]),
-                     z[..., 3]], axis=-1)
+    """``(x, x_dot, sin alpha, cos alpha, alpha_dot)`` of states ``(..., 4)``: the
+    ``sincos`` features the exported policy computes (one function for both)."""
+    return feature_map("sincos", z, xp)
 
 
 def swingup_reward(z_next: Any, V: Any, x_threshold: Any, voltage_limit: Any,

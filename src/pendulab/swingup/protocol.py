@@ -22,11 +22,17 @@ from pendulab.params import NAMES, Params
 from pendulab.simulation import simulate
 from pendulab.stats import clopper_pearson
 
-__all__ = ["BY_S", "HOLD_DEG", "HOLD_S", "UP_DEG", "X_TRACK", "box_corners",
-           "hanging_starts", "judge", "run_exact", "summary"]
+__all__ = ["BY_S", "CORNERS_SEED", "HOLD_DEG", "HOLD_S", "NOMINAL_SEED", "PER_CORNER",
+           "UP_DEG", "X_TRACK", "box_corners", "exact_cases", "hanging_starts", "judge",
+           "run_exact", "summary"]
 
 #: The protocol's numbers (module docstring): m, deg, deg, s, s.
 X_TRACK, UP_DEG, HOLD_DEG, BY_S, HOLD_S = 0.35, 10.0, 20.0, 15.0, 30.0
+#: The generators of the exact-state cases (:func:`exact_cases`): the nominal starts; the
+#: corners and their starts. Fixed before any result was seen.
+NOMINAL_SEED, CORNERS_SEED = 2, 3
+#: Starts per corner of the plausible box.
+PER_CORNER = 5
 
 
 def hanging_starts(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -57,6 +63,21 @@ def run_exact(controller: Any, z0: np.ndarray, params: Params | None = None,
     tr = simulate("lab", controller, z0, seconds, params, control_period=0.002, h=0.002,
                   integrator="rk4", check_finite=False)
     return np.asarray(tr.t), np.asarray(tr.z)
+
+
+def exact_cases(controller: Any, box: Mapping[str, tuple[float, float]], runs: int = 200,
+                n_corners: int = 40, params: Params | None = None) -> dict[str, Any]:
+    """The protocol's exact-state cases, as every benchmark and the reproduce stage run
+    them: ``runs`` starts hanging on ``params`` (generator :data:`NOMINAL_SEED`), and
+    ``n_corners`` corners of ``box`` around ``params`` x :data:`PER_CORNER` starts
+    (generator :data:`CORNERS_SEED`). Returns the :func:`judge` of each (``nominal``,
+    ``corners``) and the corners' parameters (``corner_params``)."""
+    nominal = judge(*run_exact(controller, hanging_starts(
+        runs, np.random.default_rng(NOMINAL_SEED)), params))
+    rng = np.random.default_rng(CORNERS_SEED)
+    P = box_corners(box, n_corners, PER_CORNER, rng, params)
+    corners = judge(*run_exact(controller, hanging_starts(n_corners * PER_CORNER, rng), P))
+    return {"nominal": nominal, "corners": corners, "corner_params": P}
 
 
 def judge(t: np.ndarray, z: np.ndarray, status: np.ndarray | None = None

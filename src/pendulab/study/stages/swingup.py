@@ -22,13 +22,7 @@ from pendulab.robustness.uncertainty import load_uncertainty
 from pendulab.study.stage import Stage, StageContext
 from pendulab.study.stages.common import plant, plant_changes, plant_inputs
 from pendulab.swingup import energy_swingup
-from pendulab.swingup.protocol import (
-    box_corners,
-    hanging_starts,
-    judge,
-    run_exact,
-    summary,
-)
+from pendulab.swingup.protocol import PER_CORNER, exact_cases, judge, summary
 from pendulab.swingup.trained import train_run
 from pendulab.train.ppo import PPOHyper
 from pendulab.virtual_lab import config as VC
@@ -38,12 +32,10 @@ from pendulab.virtual_lab.report import write_report
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["KNOCK", "PER_CORNER", "STAGE", "TRAINED_PASS", "run_swingup"]
+__all__ = ["KNOCK", "STAGE", "TRAINED_PASS", "run_swingup"]
 
 #: The lab's knock-over: a +60 deg (energy-sized) tap at 12 s of a 30 s run.
 KNOCK = "12:+60deg"
-#: Starts per corner of the plausible box.
-PER_CORNER = 5
 #: Issue 29's bar for a trained seed: this share of the nominal starts.
 TRAINED_PASS = 0.9
 
@@ -56,18 +48,15 @@ def _inputs(c: StudyConfig) -> dict[str, Any]:
 
 
 def _exact_cases(c: StudyConfig, controller: Any, p: Any) -> dict[str, Any]:
-    """The nominal starts (seed 2) and the corners (seed 3), exact state."""
-    out = {"nominal": summary(judge(*run_exact(controller, hanging_starts(
-        c.swingup_runs, np.random.default_rng(2)), p)))}
-    rng = np.random.default_rng(3)
-    P = box_corners(load_uncertainty().box(), c.swingup_corners, PER_CORNER, rng, p)
-    corners = judge(*run_exact(controller, hanging_starts(c.swingup_corners * PER_CORNER,
-                                                          rng), P))
-    out["corners"] = summary(corners) | {"corners": c.swingup_corners, "per": PER_CORNER,
-                                         "corners_failing": len(set(
-                                             (np.nonzero(~corners["ok"])[0]
-                                              // PER_CORNER).tolist()))}
-    return out
+    """The protocol's exact-state cases (:func:`pendulab.swingup.protocol.exact_cases`)."""
+    j = exact_cases(controller, load_uncertainty().box(), c.swingup_runs,
+                    c.swingup_corners, p)
+    corners = j["corners"]
+    return {"nominal": summary(j["nominal"]),
+            "corners": summary(corners) | {
+                "corners": c.swingup_corners, "per": PER_CORNER,
+                "corners_failing": len(set((np.nonzero(~corners["ok"])[0]
+                                            // PER_CORNER).tolist()))}}
 
 
 def _trained(ctx: StageContext, cfg: Any, p: Any) -> dict[str, Any]:
