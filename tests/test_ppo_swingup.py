@@ -294,3 +294,30 @@ def test_the_cli_says_a_bad_option_in_one_line(tmp_path, capsys):
     assert main(["train-swingup", "--steps", "0", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.endswith("--steps = 0 is out of range: allowed an integer in [1, 10000000000]")
+
+
+def test_a_truncated_checkpoint_is_said_and_the_seed_trains_again_to_the_same_policy(
+        tmp_path, monkeypatch):
+    import pendulab.swingup.trained as trained
+    from pendulab.errors import PendulabWarning
+
+    train_run(TINY, [0], tmp_path / "a", judge_runs=0)
+    real = ppo.train_swingup
+
+    def interrupted(hp, seed, progress=None, *, state=None, checkpoint=None):
+        def stop(s, rows):
+            checkpoint(s, rows)
+            if int(s.iteration) == 2:
+                raise KeyboardInterrupt
+        return real(hp, seed, progress, state=state, checkpoint=stop)
+
+    monkeypatch.setattr(trained, "train_swingup", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_run(TINY, [0], tmp_path / "b", judge_runs=0, checkpoint_every=1)
+    monkeypatch.setattr(trained, "train_swingup", real)
+    ckpt = tmp_path / "b" / "checkpoint-seed0.npz"
+    ckpt.write_bytes(ckpt.read_bytes()[:100])                  # truncated
+    with pytest.warns(PendulabWarning, match="checkpoint-seed0.npz is damaged"):
+        train_run(TINY, [0], tmp_path / "b", judge_runs=0)
+    a, b = (json.loads((tmp_path / d / "policy-seed0.json").read_text()) for d in "ab")
+    assert a["layers"] == b["layers"]

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -99,7 +101,7 @@ def _resume_state(hp: PPOHyper, path: Path):
         return None
     try:
         return state_from_arrays(hp, read_npz(path), f"{_WHERE}: {path}")
-    except (OSError, ValueError, EOFError, KeyError) as err:
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
         warn(f"{_WHERE}: {path} is damaged ({type(err).__name__}); the seed starts again")
     except PendulabError as err:
         warn(f"{err}; the seed starts again")
