@@ -8,6 +8,7 @@ check the parts on runs of a few iterations.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import importlib.util
 import json
 import math
@@ -257,6 +258,28 @@ def test_bad_hyper_parameters_are_one_line():
         ppo.PPOHyper(gamma=1.5).validated()
     with pytest.raises(PendulabError, match="checkpoint of another configuration"):
         ppo.state_from_arrays(TINY, {"leaf_0": np.zeros(1)}, "ckpt")
+    with pytest.raises(PendulabError, match=r"ppo: p_corner = 2 is out of range"):
+        ppo.PPOHyper(p_corner=2).validated()
+
+
+@pytest.mark.parametrize("p_corner", [0.0, 1.0])
+def test_p_corner_draws_plants_at_the_box_corners(p_corner):
+    """p_corner = 1: every lane's plant a corner of the box, each parameter at p (1 +/- w);
+    0 (the default): strictly inside."""
+    from pendulab.params import NAMES, Params
+
+    hp = dataclasses.replace(TINY, p_corner=p_corner)
+    phys = ppo.init_state(hp, 3).lanes.physics
+    p0 = Params()
+    for name in NAMES:
+        w = hp.randomize.get(name, 0.0)
+        if not w:
+            continue
+        u = (np.asarray(getattr(phys, name)) / float(getattr(p0, name)) - 1.0) / w
+        if p_corner:
+            np.testing.assert_allclose(np.abs(u), 1.0, rtol=1e-12)
+        else:
+            assert np.all(np.abs(u) < 1.0)
 
 
 # -- the run folder -------------------------------------------------------------------------

@@ -90,6 +90,7 @@ class PPOHyper:
     x_threshold: float = TRAINING_TASK["x_threshold"]
     p_anywhere: float = TRAINING_TASK["p_anywhere"]
     randomize: dict[str, float] = field(default_factory=lambda: dict(PLAUSIBLE_BOX))
+    p_corner: float = 0.0       # share of plants at a box corner (docs/swingup.md)
     iterations_per_call: int = 4
 
     def validated(self) -> PPOHyper:
@@ -99,7 +100,7 @@ class PPOHyper:
             check_integer(_WHERE, name, getattr(self, name), low=1)
         for name in ("learning_rate", "clip", "max_grad_norm", "x_threshold"):
             check_positive(_WHERE, name, getattr(self, name))
-        for name in ("gamma", "gae_lambda", "p_anywhere"):
+        for name in ("gamma", "gae_lambda", "p_anywhere", "p_corner"):
             check_number(_WHERE, name, getattr(self, name), low=0.0, high=1.0)
         for name in ("vf_coef", "ent_coef"):
             check_number(_WHERE, name, getattr(self, name), low=0.0)
@@ -169,13 +170,18 @@ def _net(layers: tuple, o: jax.Array) -> jax.Array:
 
 
 def _draw_physics(key: jax.Array, hp: PPOHyper, n: int) -> Params:
-    """``n`` plants, each parameter ``p (1 + U(-w, w))`` for its box width ``w``."""
+    """``n`` plants, each parameter ``p (1 + w u)`` for its box width ``w``: ``u ~ U(-1,
+    1)``, or, for a share ``p_corner`` of the plants, ``u = +/-1`` (a random corner of
+    the box: uniform draws in a dozen dimensions almost never meet one)."""
     p0 = Params()
+    k_pick, key = jax.random.split(key)
+    corner = jax.random.uniform(k_pick, (n,), jnp.float64) < hp.p_corner
     keys = jax.random.split(key, len(NAMES))
     leaves = []
     for k, name in zip(keys, NAMES, strict=True):
         w = hp.randomize.get(name, 0.0)
         u = jax.random.uniform(k, (n,), jnp.float64, -1.0, 1.0)
+        u = jnp.where(corner, jnp.sign(u), u)
         leaves.append(float(getattr(p0, name)) * (1.0 + w * u))
     return Params.tree_unflatten(None, leaves)
 
