@@ -77,6 +77,33 @@ def test_the_energy_and_the_regions_of_the_law():
     assert abs(float(c(np.array([0, 0, math.pi, 0.0])))) == pytest.approx(10.0)
 
 
+def test_the_catch_takes_a_pendulum_that_would_rise_within_e_short_only():
+    """The catch's energy window is -E_short < E < E_catch: at 28 deg from upright, one
+    moving up with the energy to rise to about 20 deg is caught, one that would stop at
+    about 27.5 deg (E just under -E_short) is left to fall back and be pumped again; past
+    E_catch (thrown over the top) neither."""
+    from pendulab.params import Params
+    from pendulab.swingup import energy_swingup
+
+    p = Params()
+    c = energy_swingup(p)
+    mgl, a = p.m_p * p.g * p.l_p, math.radians(28.0)
+
+    def moving_up_with(E):                 # alpha > 0 and alpha_dot < 0: toward upright
+        ad = -math.sqrt(2 * (E - mgl * (math.cos(a) - 1)) / p.J_p)
+        return np.array([0.0, 0.0, a, ad])
+
+    E_short = float(c.metadata["E_short"])
+    assert E_short == pytest.approx(0.0825)
+    E_rises_to_20 = mgl * (math.cos(math.radians(20.0)) - 1)
+    modes = c.mode(np.stack([moving_up_with(E_rises_to_20), moving_up_with(-E_short - 1e-3),
+                             moving_up_with(0.2)]))
+    assert modes.tolist()[0] == 0 and modes.tolist()[1] != 0 and modes.tolist()[2] != 0
+    assert energy_swingup(p, E_short=0.2).mode(moving_up_with(-E_short - 1e-3)) == 0
+    with pytest.raises(PendulabError, match="swing-up: E_short"):
+        energy_swingup(E_short=0.0)
+
+
 def test_bad_gains_are_one_line_errors():
     from pendulab.swingup import energy_swingup
 

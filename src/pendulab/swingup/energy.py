@@ -11,7 +11,7 @@ pendulum's energy relative to upright
 
 the voltage is, by region:
 
-* **catch** (``cos alpha > cos alpha_c`` and ``|E| < E_catch``; or, given a certified
+* **catch** (``cos alpha > cos alpha_c`` and ``-E_short < E < E_catch``; or, given a certified
   catch region (:mod:`pendulab.swingup.catch`), ``z^T P z <= c*``): the balance
   controller's, ``-K z`` (the energy test keeps a pendulum thrown over the top with
   energy to spare out of it; the region also the cart racing toward the track's end);
@@ -126,13 +126,15 @@ class EnergySwingUp:
         g = self.gains
         if "P" in g:
             return jnp.einsum("...i,ij,...j->...", z, g["P"], z) <= g["level"]
-        return (jnp.cos(alpha) > jnp.cos(g["alpha_c"])) & (jnp.abs(E) < g["E_catch"])
+        return ((jnp.cos(alpha) > jnp.cos(g["alpha_c"])) & (E < g["E_catch"])
+                & (E > -g["E_short"]))
 
 
 def energy_swingup(params: Params | None = None, *, balance: Any = None,
                    catch_deg: float = 30.0, pump_deg: float = 20.0, x_stage: float = 0.18,
                    k_p: float = 40.0, k_d: float = 4.0, k_E: float = 60.0,
                    E_target: float = 0.0, E_off: float = 0.05, E_catch: float = 0.15,
+                   E_short: float = 0.0825,
                    voltage_limit: float = 10.0, velocity_lag: float = 0.0,
                    catch: Any = None) -> EnergySwingUp:
     """The swing-up for ``params`` (the nominal plant; default the paper's table).
@@ -160,7 +162,13 @@ def energy_swingup(params: Params | None = None, *, balance: Any = None,
         The energy short of ``E_target`` (J) at which pumping stops and the cart is
         centred.
     E_catch
-        The catch needs ``|E| < E_catch`` (J) as well as the angle.
+        The catch needs ``E < E_catch`` (J) as well as the angle.
+    E_short
+        ... and ``E > -E_short`` (J): a pendulum that would stop more than about 27 deg
+        from upright is not caught but falls back and is pumped again (the LQR, taking it
+        at the catch's edge with the cart running outward, drove the cart off the track:
+        the corners' failures with ``|E| < 0.15 J``). Chosen on development cases only
+        (docs/swingup.md, "The catch's energy window").
     voltage_limit
         The pump's and the servo's saturation (V).
     catch
@@ -185,6 +193,7 @@ def energy_swingup(params: Params | None = None, *, balance: Any = None,
         "E_target": check_number(where, "E_target", E_target, low=0.0, high=10.0, unit="J"),
         "E_off": check_number(where, "E_off", E_off, low=0.0, high=10.0, unit="J"),
         "E_catch": check_positive(where, "E_catch", E_catch, "J"),
+        "E_short": check_positive(where, "E_short", E_short, "J"),
         "voltage_limit": check_positive(where, "voltage_limit", voltage_limit, "V"),
         "tau": check_number(where, "velocity_lag", velocity_lag, low=0.0, high=1.0,
                             unit="s"),

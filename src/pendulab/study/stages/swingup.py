@@ -88,7 +88,8 @@ def run_swingup(ctx: StageContext) -> dict[str, Any]:
     K = lqr.design("lab", p)
     law = energy_swingup(p, balance=K)
     out: dict[str, Any] = {"params": plant_changes(c), "settings": {
-        k: law.metadata[k] for k in ("alpha_c", "phi_w", "x_stage", "k_p", "k_d", "k_E")}}
+        k: law.metadata[k] for k in ("alpha_c", "phi_w", "x_stage", "k_p", "k_d", "k_E",
+                                     "E_catch", "E_short")}}
     out |= _exact_cases(c, law, p)
     base = VC.load_config(c.lab_preset, field="lab_preset", where="StudyConfig")
     cfg = base.replace("swingup stage", protocol={
