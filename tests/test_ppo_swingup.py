@@ -262,6 +262,62 @@ def test_bad_hyper_parameters_are_one_line():
         ppo.PPOHyper(p_corner=2).validated()
 
 
+RIG_SENSORS = {"x_resolution": 2.27485e-05, "alpha_resolution": 2 * math.pi / 4096,
+               "filter_cutoff_hz": 10.0, "filter_damping": 0.9, "delay": 1}
+
+
+def test_with_the_rigs_sensors_the_plant_steps_as_without_and_the_filter_starts_warm():
+    """sensors: the plant part of the state steps exactly as the exact task's (delay 0),
+    or with the previous voltage for the first plant step (delay 1); the policy sees the
+    encoders' positions and the filter's velocities, which start at the start's."""
+    from pendulab.models import get_model
+    from pendulab.simulation import integrate_held
+
+    exact = SwingUpFunctional(p_anywhere=1.0)
+    z0 = exact.initial(jax.random.key(4))
+    for delay in (0, 1):
+        env = SwingUpFunctional(p_anywhere=1.0, sensors={**RIG_SENSORS, "delay": delay})
+        s0 = env.initial(jax.random.key(4))
+        assert s0.shape == (9,)
+        np.testing.assert_array_equal(np.asarray(s0[:4]), np.asarray(z0))
+        m = np.asarray(env.measured(s0))
+        np.testing.assert_allclose(m[[1, 3]], np.asarray(z0)[[1, 3]], rtol=0, atol=1e-9)
+        assert abs(m[0] - float(z0[0])) <= RIG_SENSORS["x_resolution"] / 2
+        assert abs(m[2] - float(z0[2])) <= RIG_SENSORS["alpha_resolution"] / 2
+        s1 = env.transition(s0, jnp.asarray(4.0))
+        assert float(s1[8]) == pytest.approx(4.0)              # V held for the next step
+        p = exact.default_params
+        z = tuple(z0[i] for i in range(4))
+        if delay:
+            z = integrate_held(get_model("lab"), p.physics, z, 0.0, h=0.002, substeps=1,
+                               integrator="rk4", xp=jnp)[0]
+        z = integrate_held(get_model("lab"), p.physics, z, jnp.asarray(4.0), h=0.002,
+                           substeps=5 - delay, integrator="rk4", xp=jnp)[0]
+        np.testing.assert_array_equal(np.asarray(s1[:4]), np.asarray(jnp.stack(z)))
+        if not delay:
+            np.testing.assert_array_equal(np.asarray(s1[:4]),
+                                          np.asarray(exact.transition(z0, jnp.asarray(4.0))))
+        assert env.observation(s1).shape == (5,)
+    with pytest.raises(PendulabError, match=r"sensors.delay = 5 is out of range"):
+        SwingUpFunctional(sensors={**RIG_SENSORS, "delay": 5})
+    with pytest.raises(PendulabError, match=r"sensors = .* is out of range: allowed a dict"):
+        SwingUpFunctional(sensors={"x_resolution": 1e-5})
+    with pytest.raises(PendulabError, match=r"sensors.filter_cutoff_hz = 0"):
+        SwingUpFunctional(sensors={**RIG_SENSORS, "filter_cutoff_hz": 0})
+
+
+def test_ppo_trains_with_the_rigs_sensors_in_the_loop():
+    hp = dataclasses.replace(TINY, sensors="rig")
+    assert ppo.env_sensors("rig") == RIG_SENSORS
+    assert ppo.env_sensors("none") is None
+    state, metrics = ppo.train_swingup(hp, 0)
+    assert state.lanes.z.shape == (TINY.n_envs, 9) and len(metrics) == 3
+    policy = ppo.ppo_policy(hp, state)
+    assert np.isfinite(float(policy(np.array([0.0, 0.0, math.pi, 0.0]))))
+    with pytest.raises(PendulabError, match=r"ppo: sensors = 'lab' is out of range"):
+        ppo.PPOHyper(sensors="lab").validated()
+
+
 @pytest.mark.parametrize("p_corner", [0.0, 1.0])
 def test_p_corner_draws_plants_at_the_box_corners(p_corner):
     """p_corner = 1: every lane's plant a corner of the box, each parameter at p (1 +/- w);
@@ -317,6 +373,10 @@ def test_the_cli_says_a_bad_option_in_one_line(tmp_path, capsys):
     assert main(["train-swingup", "--steps", "0", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.endswith("--steps = 0 is out of range: allowed an integer in [1, 10000000000]")
+    assert main(["train-swingup", "--sensors", "lab", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.endswith("--sensors = 'lab' is out of range: allowed one "
+                                            "of none, rig")
 
 
 def test_a_truncated_checkpoint_is_said_and_the_seed_trains_again_to_the_same_policy(

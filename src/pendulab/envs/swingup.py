@@ -14,6 +14,13 @@ same call of the core integrator. What changes:
   FEATURES`), :math:`o = (x, \dot x, \sin\alpha, \cos\alpha, \dot\alpha)`: the angle
   counts turns on a rig, and a network of the raw angle would see hanging at
   :math:`\pm\pi` as two states;
+* **sensing** (``sensors``, off by default): the rig's chain between the plant and the
+  policy (:mod:`pendulab.sensing`, run at the plant's 2 ms step, the rig's 500 Hz): the
+  encoders' quantization of ``x`` and ``alpha``, the velocity filter (its state carried
+  in the environment's state, warmed to the start's motion), and ``delay`` samples of the
+  loop's delay (the voltage decided at one control instant applies ``delay`` plant steps
+  later); the state is then ``(x, x_dot, alpha, alpha_dot, w_x (2), w_alpha (2),
+  V_prev)``, the observation the features of the *measured* state;
 * **terminal**: the track only, :math:`|x| > x_{thr}` (0.35 m, the protocol's track), or a
   non-finite state; the angle is free;
 * **reward**: the product of smooth factors of dm_control's cart-pole swing-up
@@ -49,9 +56,12 @@ from pendulab.envs.config import make_config
 from pendulab.envs.functional import CartPoleFunctional, EnvParams
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
+from pendulab.sensing import filter_step, quantize, velocity_filter
+from pendulab.simulation import integrate_held
 
-__all__ = ["HANGING_SD", "SWINGUP_DEFAULTS", "TRAINING_TASK", "PendulabSwingUpEnv",
-           "SwingUpFunctional", "check_box", "swingup_features", "swingup_reward"]
+__all__ = ["HANGING_SD", "SENSOR_KEYS", "SWINGUP_DEFAULTS", "TRAINING_TASK",
+           "PendulabSwingUpEnv", "SwingUpFunctional", "check_box", "check_sensors",
+           "swingup_features", "swingup_reward"]
 
 #: The swing-up's options that differ from the balance task's: the protocol's track,
 #: an angle bound that never ends an episode (the angle is free), the control period
@@ -83,6 +93,37 @@ def check_box(where: str, box: Any) -> dict[str, float]:
     return {n: float(w) for n, w in box.items()}
 
 
+#: The keys of a ``sensors`` mapping (:class:`SwingUpFunctional`): the encoders'
+#: resolutions (m, rad per count), the velocity filter (Hz, damping) and the loop's delay
+#: (plant steps, fewer than a control period's).
+SENSOR_KEYS = ("x_resolution", "alpha_resolution", "filter_cutoff_hz", "filter_damping",
+               "delay")
+
+
+def check_sensors(where: str, sensors: Any, substeps: int) -> dict[str, float] | None:
+    """``sensors`` checked: None or {} (exact state), else every key of
+    :data:`SENSOR_KEYS` in its range."""
+    if not sensors:
+        return None
+    if not isinstance(sensors, dict) or set(sensors) != set(SENSOR_KEYS):
+        raise PendulabError(f"{where}: sensors = {sensors!r} is out of range: allowed a "
+                            f"dict of exactly {', '.join(SENSOR_KEYS)}")
+    out = {k: check_number(where, f"sensors.{k}", sensors[k], low=0.0, high=1.0)
+           for k in ("x_resolution", "alpha_resolution")}
+    out["filter_cutoff_hz"] = check_number(where, "sensors.filter_cutoff_hz",
+                                           sensors["filter_cutoff_hz"], low=0.0,
+                                           high=1e4, low_open=True, unit="Hz")
+    out["filter_damping"] = check_number(where, "sensors.filter_damping",
+                                         sensors["filter_damping"], low=0.0, high=10.0,
+                                         low_open=True)
+    d = sensors["delay"]
+    if not isinstance(d, int | np.integer) or isinstance(d, bool) or not 0 <= d < substeps:
+        raise PendulabError(f"{where}: sensors.delay = {d!r} is out of range: allowed an "
+                            f"integer in [0, {substeps - 1}] (plant steps)")
+    out["delay"] = int(d)
+    return out
+
+
 def swingup_features(z: Any, xp=jnp) -> Any:
     """``(x, x_dot, sin alpha, cos alpha, alpha_dot)`` of states ``(..., 4)``: the
     ``sincos`` features the exported policy computes (one function for both)."""
@@ -110,11 +151,25 @@ class SwingUpFunctional(CartPoleFunctional):
     (True, (5,))
     """
 
-    def __init__(self, *, p_anywhere: float = 0.0, **options: Any) -> None:
+    def __init__(self, *, p_anywhere: float = 0.0, sensors: dict[str, float] | None = None,
+                 **options: Any) -> None:
         super().__init__(make_config(**{**SWINGUP_DEFAULTS, **options}))
         self.p_anywhere = check_number("swing-up environment", "p_anywhere", p_anywhere,
                                        low=0.0, high=1.0)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(5,), dtype=np.float64)
+        self.sensors = check_sensors("swing-up environment", sensors, self.config.substeps)
+        if self.sensors:
+            T = self.config.h                      # the rig samples at the plant's step
+            f = velocity_filter(2 * math.pi * self.sensors["filter_cutoff_hz"],
+                                self.sensors["filter_damping"], T)
+            self._filter = tuple(jnp.asarray(a) for a in f.arrays())
+            # the filter's state after a ramp y = p + v t held forever, w = r p + s v:
+            # w_{k+1} = A w_k + B y_k with w_k affine in k gives r = (I - A)^-1 B and
+            # s = -(I - A)^-1 r T (its output is then v exactly)
+            r = np.linalg.solve(np.eye(2) - f.A, f.B)
+            self._ramp = (jnp.asarray(r), jnp.asarray(-np.linalg.solve(np.eye(2) - f.A, r) * T))
+            self._q = jnp.asarray([self.sensors["x_resolution"],
+                                   self.sensors["alpha_resolution"]])
 
     def initial(self, rng: jax.Array, params: EnvParams | None = None) -> jax.Array:
         """Hanging with the protocol's perturbations, or anywhere (``p_anywhere``)."""
@@ -124,12 +179,46 @@ class SwingUpFunctional(CartPoleFunctional):
         u = jax.random.uniform(k_any, (4,), jnp.float64, -1.0, 1.0)
         anywhere = jnp.array([0.1, 0.1, jnp.pi, 2.0]) * u
         pick = jax.random.uniform(k_pick, (), jnp.float64) < self.p_anywhere
-        return jnp.where(pick, anywhere, hang)
+        z = jnp.where(pick, anywhere, hang)
+        if not self.sensors:
+            return z
+        # the filter as if the start's motion had lasted (the hand before engagement)
+        pos, vel = quantize(z[jnp.array([0, 2])], self._q), z[jnp.array([1, 3])]
+        r, s = self._ramp
+        w = pos[:, None] * r[None, :] + vel[:, None] * s[None, :]
+        return jnp.concatenate([z, w.reshape(4), jnp.zeros(1)])
+
+    def measured(self, state: jax.Array) -> jax.Array:
+        """What the policy sees, ``(y_x, v_x, y_alpha, v_alpha)``: the state itself
+        without ``sensors``; else the encoders' positions and the filter's velocities."""
+        if not self.sensors:
+            return state
+        y = quantize(state[jnp.array([0, 2])], self._q)
+        _, v = filter_step(state[4:8].reshape(2, 2), y, *self._filter)
+        return jnp.stack([y[0], v[0], y[1], v[1]])
+
+    def transition(self, state: jax.Array, action: jax.Array, rng: Any = None,
+                   params: EnvParams | None = None) -> jax.Array:
+        """The core integrator's held steps; with ``sensors``, one plant step at a time
+        with the filter advanced on each sample and the previous voltage held for the
+        first ``delay`` steps."""
+        if not self.sensors:
+            return super().transition(state, action, rng, params)
+        p, c = self._p(params), self.config
+        V = self.voltage(action, p)
+        z = (state[0], state[1], state[2], state[3])
+        w = state[4:8].reshape(2, 2)
+        for i in range(c.substeps):
+            w, _ = filter_step(w, quantize(jnp.stack([z[0], z[2]]), self._q), *self._filter)
+            u = state[8] if i < self.sensors["delay"] else V
+            z = integrate_held(c.model, p.physics, z, u, h=c.h, substeps=1,
+                               integrator=c.integrator, xp=jnp)[0]
+        return jnp.concatenate([jnp.stack(z), w.reshape(4), V[None]])
 
     def observation(self, state: jax.Array, rng: Any = None,
                     params: EnvParams | None = None) -> jax.Array:
-        """:func:`swingup_features` of the state."""
-        return swingup_features(state)
+        """:func:`swingup_features` of the measured state (:meth:`measured`)."""
+        return swingup_features(self.measured(state))
 
     def terminal(self, state: jax.Array, rng: Any = None,
                  params: EnvParams | None = None) -> jax.Array:

@@ -50,16 +50,27 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from pendulab._internal.validate import check_integer, check_number, check_positive
+from pendulab._internal.validate import check_choice, check_integer, check_number, check_positive
 from pendulab.controllers import Policy
 from pendulab.envs.functional import EnvParams
 from pendulab.envs.swingup import TRAINING_TASK, SwingUpFunctional, check_box
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
-from pendulab.train.config import PLAUSIBLE_BOX
+from pendulab.train.config import PLAUSIBLE_BOX, SENSORS
 
-__all__ = ["OBS_SCALE", "PPOHyper", "PPOState", "init_state", "iteration", "ppo_policy",
-           "state_arrays", "state_from_arrays", "train_swingup"]
+__all__ = [
+    "OBS_SCALE",
+    "RIG_DELAY",
+    "PPOHyper",
+    "PPOState",
+    "env_sensors",
+    "init_state",
+    "iteration",
+    "ppo_policy",
+    "state_arrays",
+    "state_from_arrays",
+    "train_swingup",
+]
 
 #: The observation's scale before the networks: (x, x_dot, sin, cos, alpha_dot) of
 #: the order of 1 over a swing-up (0.35 m of track, 2 m/s, 10 rad/s).
@@ -91,6 +102,7 @@ class PPOHyper:
     p_anywhere: float = TRAINING_TASK["p_anywhere"]
     randomize: dict[str, float] = field(default_factory=lambda: dict(PLAUSIBLE_BOX))
     p_corner: float = 0.0       # share of plants at a box corner (docs/swingup.md)
+    sensors: str = "none"       # the rig's sensing in the loop: "rig" (docs/swingup.md)
     iterations_per_call: int = 4
 
     def validated(self) -> PPOHyper:
@@ -113,6 +125,7 @@ class PPOHyper:
                                 f"range: allowed a divisor of n_envs * n_steps = "
                                 f"{self.n_envs * self.n_steps}")
         check_box(_WHERE, self.randomize)
+        check_choice(_WHERE, "sensors", self.sensors, tuple(SENSORS))
         return self
 
     @property
@@ -174,20 +187,39 @@ def _draw_physics(key: jax.Array, hp: PPOHyper, n: int) -> Params:
     1)``, or, for a share ``p_corner`` of the plants, ``u = +/-1`` (a random corner of
     the box: uniform draws in a dozen dimensions almost never meet one)."""
     p0 = Params()
-    k_pick, key = jax.random.split(key)
-    corner = jax.random.uniform(k_pick, (n,), jnp.float64) < hp.p_corner
+    corner = None
+    if hp.p_corner > 0:       # else the draws of the runs before p_corner existed
+        k_pick, key = jax.random.split(key)
+        corner = jax.random.uniform(k_pick, (n,), jnp.float64) < hp.p_corner
     keys = jax.random.split(key, len(NAMES))
     leaves = []
     for k, name in zip(keys, NAMES, strict=True):
         w = hp.randomize.get(name, 0.0)
         u = jax.random.uniform(k, (n,), jnp.float64, -1.0, 1.0)
-        u = jnp.where(corner, jnp.sign(u), u)
+        if corner is not None:
+            u = jnp.where(corner, jnp.sign(u), u)
         leaves.append(float(getattr(p0, name)) * (1.0 + w * u))
     return Params.tree_unflatten(None, leaves)
 
 
+#: The rig's loop delay in plant steps of the swing-up task (2 ms): one sample at 500 Hz,
+#: as the virtual lab's ``quanser-ip02``.
+RIG_DELAY = 1
+
+
+def env_sensors(name: str) -> dict[str, float] | None:
+    """The swing-up task's ``sensors`` for a :data:`pendulab.train.config.SENSORS` name:
+    None for ``none`` (exact state), else its encoders and filter and :data:`RIG_DELAY`."""
+    s = SENSORS[name]
+    if s["velocity"] == "exact":
+        return None
+    return {**{k: s[k] for k in ("x_resolution", "alpha_resolution", "filter_cutoff_hz",
+                                 "filter_damping")}, "delay": RIG_DELAY}
+
+
 def _env(hp: PPOHyper) -> SwingUpFunctional:
-    return SwingUpFunctional(p_anywhere=hp.p_anywhere, x_threshold=hp.x_threshold)
+    return SwingUpFunctional(p_anywhere=hp.p_anywhere, x_threshold=hp.x_threshold,
+                             sensors=env_sensors(hp.sensors))
 
 
 def init_state(hp: PPOHyper, seed: int) -> PPOState:
