@@ -32,22 +32,15 @@ import time
 
 import pendulab  # noqa: F401  (float64)
 from pendulab import lqr
+from pendulab.commission.steps import tap_bound_on
 from pendulab.params import Params
-from pendulab.robustness.tap_bound import (
-    BoundSettings,
-    energy_angle,
-    largest_survivable_kick,
-    min_peak_travel,
-)
-from pendulab.sensing import tap_velocity
+from pendulab.robustness.tap_bound import BoundSettings, energy_angle, largest_survivable_kick
 from pendulab.train.config import parse_seeds
 from pendulab.virtual_lab.unknown import unknown_sections
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import load_note
 from bench_commission import SEEDS, judge
-
-TAP_DEG = 14.0
 
 
 def truth(seed: int) -> tuple[Params, float]:
@@ -63,9 +56,9 @@ def row(seed: int) -> dict:
     p, gain = truth(seed)
     s = BoundSettings(params=p, voltage_limit=10.0 * gain)
     t0 = time.perf_counter()
-    travel = min_peak_travel(float(tap_velocity(math.radians(TAP_DEG), p)), s)
+    travel = tap_bound_on(p, 10.0 * gain)["travel_m"]     # what certification reports
     kick = largest_survivable_kick(s)
-    return {"seed": seed, "travel": travel.value if travel.recovered else math.inf,
+    return {"seed": seed, "travel": math.inf if travel is None else travel,
             "max_tap_deg": math.degrees(energy_angle(kick.value, p))
             if kick.recovered else math.nan,
             "lqr_truth": judge(lqr.design("lab", p), seed),

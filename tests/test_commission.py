@@ -286,6 +286,8 @@ def _results(deployed: bool) -> dict:
             "reasons": [] if deployed else ["below the threshold 0.90"],
             "margins": {"loop": "discrete+delay1+filter", "stable": True, "k_low": 0.2,
                         "k_high": 2.7, "pm_deg": 33.0, "delay_s": 0.017, "disk_alpha": 0.5},
+            "tap_bound": {"travel_m": 0.231, "x_limit": 0.3, "tap_deg": 14.0,
+                          "lqr_reach_m": [0.218, 0.227]},
             "per_scenario": per, "folder": "4-certify"}
     dep = ({"deployed": True, "survived": 5, "runs": 5, "first_time_right": True,
             "failures": [], "folder": "5-deploy"} if deployed else
@@ -316,6 +318,7 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
     assert path.name == "commission.html" and (tmp_path / "6-report" / "scenarios.png").is_file()
     assert "P(5/5) = 0.75" in page and "&lt;b&gt;" in page and "<script" not in page
     assert "robust recipe trained on the fit" in page and "300 episodes" in page
+    assert "at least 0.231 m" in page and "beyond the LQR family's reach" in page
     assert ("survived 5/5" in page and "first time right" in page) if deployed else \
         "Not deployed" in page
 
@@ -333,6 +336,7 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
     res = run_mod.commission("virtual:unknown:77", out, cfg, progress=False,
                              log=lambda _l: None)
     assert res["certify"]["runs"] == 100 and 0.0 <= res["certify"]["p_hat"] <= 1.0
+    assert 0.1 < res["certify"]["tap_bound"]["travel_m"] < 0.3
     assert res["deploy"]["deployed"] and res["deploy"]["runs"] == 5
     trained = res["design"]["candidates"][-1]
     assert not trained["feasible"] and "did not reach its threshold" in trained["how"]

@@ -154,6 +154,7 @@ def _certify_section(out: Path, results: Mapping[str, Any]) -> str:
     reasons = "".join(f"<li>{_e(r)}</li>" for r in c["reasons"])
     return ("<h2>4. Certification</h2>"
             f"<p>Loop: {_e(m['loop'])} on the fitted plant.</p>" + _table(["margin", "value"], rows)
+            + _tap_bound(c.get("tap_bound"))
             + f"<p>Protocol on {c['scenarios']} fresh scenarios ({c['runs']} runs): "
             f"{c['passed']} survived 5/5, P(5/5) = {c['p_hat']:.2f} "
             f"[{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}] (95 % Clopper-Pearson); runs survived "
@@ -161,6 +162,25 @@ def _certify_section(out: Path, results: Mapping[str, Any]) -> str:
             f"Threshold {c['threshold']:.2f}.</p>"
             + (f"<ul>{reasons}</ul>" if reasons else "<p>Deployable.</p>")
             + _img(out, "6-report/scenarios.png", "certification scenarios"))
+
+
+def _tap_bound(b: Mapping[str, Any] | None) -> str:
+    """The tap bound on the fitted plant beside the LQR family's measured reach (absent
+    from the results of a version before it: nothing)."""
+    if not b:
+        return ""
+    lo, hi = b["lqr_reach_m"]
+    if b["travel_m"] is None:
+        return (f"<p>Tap bound on the fitted plant: no voltage sequence recovers the "
+                f"protocol's {b['tap_deg']:g} deg tap inside {b['x_limit']:g} m.</p>")
+    t = b["travel_m"]
+    verdict = ("within the LQR family's reach" if t <= lo else "beyond the LQR family's "
+               "reach" if t >= hi else "at the edge of the LQR family's reach")
+    return (f"<p>Tap bound on the fitted plant: any controller needs at least {t:.3f} m of "
+            f"cart travel to recover the protocol's {b['tap_deg']:g} deg tap (the watchdog "
+            f"at {b['x_limit']:g} m): {verdict} (the LQR on a rig's true parameters "
+            f"survived every rig measured up to {lo:g} m and failed from {hi:g} m; "
+            f"docs/commission.md).</p>")
 
 
 def _deploy_section(out: Path, results: Mapping[str, Any]) -> str:

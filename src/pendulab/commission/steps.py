@@ -47,7 +47,9 @@ from pendulab.telemetry import sink_for
 
 __all__ = [
     "EXPERIMENTS",
+    "LQR_REACH",
     "MIN_DISK_MARGIN",
+    "PROTOCOL_TAP_DEG",
     "StepContext",
     "certify",
     "chosen_controller",
@@ -58,6 +60,7 @@ __all__ = [
     "identify",
     "judge_scenarios",
     "loop_margins",
+    "tap_bound_on",
 ]
 
 #: The least disk margin (symmetric, Seiler et al. 2020) of a deployable controller in the
@@ -68,6 +71,14 @@ __all__ = [
 #: held in a limit cycle by the saturation and the friction: that is not a controller to
 #: deploy.
 MIN_DISK_MARGIN = 0.2
+
+#: The protocol's tap (:data:`pendulab.commission.config.PROTOCOL_TAPS`: +/-14 deg).
+PROTOCOL_TAP_DEG = 14.0
+#: The tap bound's least travel (m) up to which the LQR designed on a hidden rig's true
+#: parameters survived the protocol 5/5 on every rig measured, and from which it failed on
+#: every one (64 rigs, docs/commission.md: the LQR in the rig's loop needs about 1.35 times
+#: the time-optimal reply's travel). A rig between is a coin toss for the LQR family.
+LQR_REACH = (0.218, 0.227)
 
 #: The identification experiments: (file stem, signal, role).
 EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
@@ -386,7 +397,26 @@ def certify(ctx: StepContext) -> dict[str, Any]:
             "runs_survived": runs, "runs": len(judged) * cfg.runs,
             "run_rate": runs / (len(judged) * cfg.runs), "run_ci95": [run_lo, run_hi],
             "threshold": cfg.threshold, "deploy": not reasons, "reasons": reasons,
-            "margins": margins, "per_scenario": judged}
+            "margins": margins, "tap_bound": tap_bound_on(fit.params),
+            "per_scenario": judged}
+
+
+def tap_bound_on(params: Params, voltage_limit: float = 10.0) -> dict[str, Any]:
+    """The tap bound on ``params`` (:func:`pendulab.robustness.tap_bound.min_peak_travel`):
+    the least peak cart travel with which any voltage sequence within ``voltage_limit``
+    recovers the protocol's energy tap (exact state, no delay: a bound for every
+    controller), beside the watchdog and :data:`LQR_REACH`."""
+    import math
+
+    from pendulab._internal.stagefiles import finite_or_none
+    from pendulab.robustness.tap_bound import BoundSettings, min_peak_travel
+    from pendulab.sensing import tap_velocity
+
+    s = BoundSettings(params=params, voltage_limit=voltage_limit)
+    tr = min_peak_travel(float(tap_velocity(math.radians(PROTOCOL_TAP_DEG), params)), s)
+    return {"travel_m": finite_or_none(tr.value) if tr.recovered else None,
+            "x_limit": s.x_limit, "tap_deg": PROTOCOL_TAP_DEG,
+            "lqr_reach_m": list(LQR_REACH)}
 
 
 def loop_margins(policy: Policy, params: Params) -> dict[str, Any]:
