@@ -306,6 +306,7 @@ def test_with_the_rigs_sensors_the_plant_steps_as_without_and_the_filter_starts_
         SwingUpFunctional(sensors={**RIG_SENSORS, "filter_cutoff_hz": 0})
 
 
+@pytest.mark.slow
 def test_ppo_trains_with_the_rigs_sensors_in_the_loop():
     hp = dataclasses.replace(TINY, sensors="rig")
     assert ppo.env_sensors("rig") == RIG_SENSORS
