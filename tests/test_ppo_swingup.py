@@ -340,22 +340,30 @@ def test_p_corner_draws_plants_at_the_box_corners(p_corner):
 
 
 # -- the run folder -------------------------------------------------------------------------
+def interrupted_at(iteration: int):
+    """``ppo.train_swingup`` as a run that is interrupted (Ctrl-C) right after its
+    checkpoint of ``iteration``."""
+    real = ppo.train_swingup
+
+    def interrupted(hp, seed, progress=None, *, state=None, checkpoint=None):
+        def stop(s, rows):
+            checkpoint(s, rows)
+            if int(s.iteration) == iteration:
+                raise KeyboardInterrupt
+        return real(hp, seed, progress, state=state, checkpoint=stop)
+    return interrupted
+
+
 def test_the_run_folder_resumes_an_interrupted_seed_to_the_same_policy(tmp_path,
                                                                         monkeypatch):
     straight = train_run(TINY, [0], tmp_path / "a", judge_runs=2)
     assert straight["seeds"][0]["judged"]["runs"] == 2
     real = ppo.train_swingup
 
-    def interrupted(hp, seed, progress=None, *, state=None, checkpoint=None):
-        def stop(s, rows):
-            checkpoint(s, rows)
-            if int(s.iteration) == 2:
-                raise KeyboardInterrupt
-        return real(hp, seed, progress, state=state, checkpoint=stop)
 
     import pendulab.swingup.trained as trained
 
-    monkeypatch.setattr(trained, "train_swingup", interrupted)
+    monkeypatch.setattr(trained, "train_swingup", interrupted_at(2))
     with pytest.raises(KeyboardInterrupt):
         train_run(TINY, [0], tmp_path / "b", judge_runs=2, checkpoint_every=1)
     assert (tmp_path / "b" / "checkpoint-seed0.npz").exists()
@@ -388,14 +396,8 @@ def test_a_truncated_checkpoint_is_said_and_the_seed_trains_again_to_the_same_po
     train_run(TINY, [0], tmp_path / "a", judge_runs=0)
     real = ppo.train_swingup
 
-    def interrupted(hp, seed, progress=None, *, state=None, checkpoint=None):
-        def stop(s, rows):
-            checkpoint(s, rows)
-            if int(s.iteration) == 2:
-                raise KeyboardInterrupt
-        return real(hp, seed, progress, state=state, checkpoint=stop)
 
-    monkeypatch.setattr(trained, "train_swingup", interrupted)
+    monkeypatch.setattr(trained, "train_swingup", interrupted_at(2))
     with pytest.raises(KeyboardInterrupt):
         train_run(TINY, [0], tmp_path / "b", judge_runs=0, checkpoint_every=1)
     monkeypatch.setattr(trained, "train_swingup", real)

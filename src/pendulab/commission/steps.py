@@ -21,6 +21,7 @@ in a fraction of the time. On a real board they run through :func:`pendulab.rig.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -406,8 +407,6 @@ def tap_bound_on(params: Params, voltage_limit: float = 10.0) -> dict[str, Any]:
     the least peak cart travel with which any voltage sequence within ``voltage_limit``
     recovers the protocol's energy tap (exact state, no delay: a bound for every
     controller), beside the watchdog and :data:`LQR_REACH`."""
-    import math
-
     from pendulab._internal.stagefiles import finite_or_none
     from pendulab.robustness.tap_bound import BoundSettings, min_peak_travel
     from pendulab.sensing import tap_velocity

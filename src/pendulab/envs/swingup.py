@@ -56,7 +56,7 @@ from pendulab.envs.config import make_config
 from pendulab.envs.functional import CartPoleFunctional, EnvParams
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
-from pendulab.sensing import filter_step, quantize, velocity_filter
+from pendulab.sensing import filter_rest_state, filter_step, quantize, velocity_filter
 from pendulab.simulation import integrate_held
 
 __all__ = ["HANGING_SD", "SENSOR_KEYS", "SWINGUP_DEFAULTS", "TRAINING_TASK",
@@ -164,9 +164,9 @@ class SwingUpFunctional(CartPoleFunctional):
                                 self.sensors["filter_damping"], T)
             self._filter = tuple(jnp.asarray(a) for a in f.arrays())
             # the filter's state after a ramp y = p + v t held forever, w = r p + s v:
-            # w_{k+1} = A w_k + B y_k with w_k affine in k gives r = (I - A)^-1 B and
-            # s = -(I - A)^-1 r T (its output is then v exactly)
-            r = np.linalg.solve(np.eye(2) - f.A, f.B)
+            # w_{k+1} = A w_k + B y_k with w_k affine in k gives r = (I - A)^-1 B (the
+            # rest state) and s = -(I - A)^-1 r T (its output is then v exactly)
+            r = filter_rest_state(f, 1.0)
             self._ramp = (jnp.asarray(r), jnp.asarray(-np.linalg.solve(np.eye(2) - f.A, r) * T))
             self._q = jnp.asarray([self.sensors["x_resolution"],
                                    self.sensors["alpha_resolution"]])
