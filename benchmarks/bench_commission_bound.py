@@ -9,7 +9,10 @@ results were recorded: this reads what a user cannot) and two numbers are comput
   energy tap on the lab model with the rig's true parameters
   (:func:`pendulab.robustness.tap_bound.min_peak_travel`, exact state, no delay, no
   Coulomb friction, stiction, cable or backlash: a lower bound for the real loop's
-  controllers only in the model's terms), and the largest tap any controller survives;
+  controllers only in the model's terms), and the largest tap any controller survives.
+  The tap is the protocol's: the alpha_dot jump of 14 deg calibrated on the paper's table
+  (1.15 rad/s on every rig, as the lab applies it), and the largest tap is given in the
+  same calibration (protocol degrees: the table's pendulum);
 * the **LQR on the truth**: pendulab's default LQR designed on the rig's true parameters,
   judged on the commissioning benchmark's protocol (5 runs of 40 s, taps +14 deg at 10 s
   and -14 deg at 25 s, energy calibration, the rig's loop: quantized encoders, the 10 Hz
@@ -56,10 +59,10 @@ def row(seed: int) -> dict:
     p, gain = truth(seed)
     s = BoundSettings(params=p, voltage_limit=10.0 * gain)
     t0 = time.perf_counter()
-    travel = tap_bound_on(p, 10.0 * gain)["travel_m"]     # what certification reports
+    travel = tap_bound_on(p, voltage_limit=10.0 * gain)["travel_m"]  # as certification
     kick = largest_survivable_kick(s)
     return {"seed": seed, "travel": math.inf if travel is None else travel,
-            "max_tap_deg": math.degrees(energy_angle(kick.value, p))
+            "max_tap_deg": math.degrees(energy_angle(kick.value, Params()))
             if kick.recovered else math.nan,
             "lqr_truth": judge(lqr.design("lab", p), seed),
             "l_p": p.l_p, "m_c": p.m_c, "gain": gain, "s": time.perf_counter() - t0}
@@ -76,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         r = rows[-1]
         print(f"  unknown:{seed}: bound {r['travel']:.3f} m, LQR on the truth "
               f"{r['lqr_truth']}/5 ({r['s']:.0f} s)", flush=True)
-    print("\n| rig | bound: least travel after a 14 deg tap | bound: largest tap | l_p | "
-          "m_c | amplifier gain | LQR on the truth, runs of 5 |")
+    print("\n| rig | bound: least travel after a 14 deg tap | bound: largest tap (protocol "
+          "deg) | l_p | m_c | amplifier gain | LQR on the truth, runs of 5 |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for r in sorted(rows, key=lambda r: -r["travel"]):
         print(f"| unknown:{r['seed']} | {r['travel']:.3f} m | {r['max_tap_deg']:.2f} deg | "

@@ -85,15 +85,16 @@ def test_scenarios_are_drawn_from_the_fit_the_box_and_the_effect_ranges():
     for s in scen:
         for name in NAMES:
             value = getattr(nominal, name) * (1 + s.offsets[name])
-            if name in FIT.intervals:
-                lo, hi = FIT.intervals[name]
-                assert lo * (1 - 1e-12) <= value <= hi * (1 + 1e-12), name
+            if name in FIT.intervals:      # a normal draw in log p: within 5 sd
+                lo, hi = np.log(FIT.intervals[name])
+                sd = (hi - lo) / (2 * 1.959964)
+                assert lo - 3 * sd < math.log(value) < hi + 3 * sd, name
             elif name in absorbed:
                 assert s.offsets[name] == 0.0, name
             else:
                 lo, hi = BOX[name]
                 assert lo - 1e-12 <= s.offsets[name] <= hi + 1e-12, name
-        assert 0.8 <= s.coulomb <= 1.2
+        assert 0.6 <= s.coulomb <= 1.6
         ranges = {r.key: r for r in EFFECTS}
         assert ranges["stiction"].low * s.coulomb <= s.effects["stiction"] \
             <= ranges["stiction"].high * s.coulomb
@@ -103,9 +104,37 @@ def test_scenarios_are_drawn_from_the_fit_the_box_and_the_effect_ranges():
     assert draw_scenarios(FIT, Params(), BOX, 40, seed=3, stream=CERTIFY) == scen
     design = draw_scenarios(FIT, Params(), BOX, 40, seed=3, stream=DESIGN)
     assert all(a != b for a, b in zip(design, scen, strict=True))
-    # the fitted parameters spread over their intervals (log-uniform)
-    bc = np.log([6.0 * 0 + Params().B_c * (1 + s.offsets["B_c"]) for s in scen])
+    # the fitted parameters spread over their intervals
+    bc = np.log([Params().B_c * (1 + s.offsets["B_c"]) for s in scen])
     assert bc.min() < math.log(5.4) < bc.max()
+
+
+def test_the_fitted_parameters_are_drawn_jointly_with_the_fits_correlation():
+    """log p ~ N(centre, Sigma): the interval's centre and half-width / 1.96 per name, the
+    fit's cluster-robust correlation between them (K_t and B_c tied as a chirp ties
+    them); a name the fit did not correlate is drawn independently."""
+    fit = FitSummary(FIT.params, FIT.intervals, 1.0,
+                     {("B_c", "K_t"): 0.7, ("K_t", "B_c"): 0.7, ("K_t", "F_c"): -0.4})
+    scen = draw_scenarios(fit, Params(), BOX, 1500, seed=1, stream=CERTIFY)
+    logs = {n: np.log([getattr(Params(), n) * (1 + s.offsets[n]) for s in scen])
+            for n in ("B_c", "K_t", "B_p")}
+    logs["F_c"] = np.log([s.coulomb for s in scen])
+    for name, (lo, hi) in FIT.intervals.items():
+        centre, sd = 0.5 * math.log(lo * hi), math.log(hi / lo) / (2 * 1.959964)
+        assert np.mean(logs[name]) == pytest.approx(centre, abs=0.1 * sd), name
+        assert np.std(logs[name]) == pytest.approx(sd, rel=0.05), name
+        # about 95 % inside the interval, as the fit's interval says
+        inside = np.mean((logs[name] >= math.log(lo)) & (logs[name] <= math.log(hi)))
+        assert 0.93 < inside < 0.97, name
+    r = np.corrcoef(np.stack([logs["B_c"], logs["K_t"], logs["F_c"], logs["B_p"]]))
+    assert r[0, 1] == pytest.approx(0.7, abs=0.03)
+    assert r[1, 2] == pytest.approx(-0.4, abs=0.04)
+    assert abs(r[0, 3]) < 0.05 and abs(r[1, 3]) < 0.05
+    # without a correlation the draws are independent
+    free = draw_scenarios(FIT, Params(), BOX, 1500, seed=1, stream=CERTIFY)
+    bc, kt = (np.log([getattr(Params(), n) * (1 + s.offsets[n]) for s in free])
+              for n in ("B_c", "K_t"))
+    assert abs(np.corrcoef(bc, kt)[0, 1]) < 0.05
 
 
 def test_a_widened_interval_past_the_labs_range_is_clipped():
@@ -155,6 +184,10 @@ def test_the_fit_summary_reads_fit_json():
     fit = FitSummary.from_fit_json(doc, Params())
     assert fit.params.B_c == 6.0 and fit.coulomb == 1.0
     assert fit.intervals == {"B_c": (5.0, 7.0), "F_c": (0.99, 1.01)}
+    assert fit.correlation == {}          # a fit.json before correlation_robust
+    doc["correlation_robust"] = {"names": ["B_c", "F_c"], "matrix": [[1, 0.5], [0.5, 1]]}
+    assert FitSummary.from_fit_json(doc, Params()).correlation == {
+        ("B_c", "F_c"): 0.5, ("F_c", "B_c"): 0.5}
 
 
 # -- the steps, resumable (cheap stand-ins for the real steps) -------------------------
@@ -286,8 +319,8 @@ def _results(deployed: bool) -> dict:
             "reasons": [] if deployed else ["below the threshold 0.90"],
             "margins": {"loop": "discrete+delay1+filter", "stable": True, "k_low": 0.2,
                         "k_high": 2.7, "pm_deg": 33.0, "delay_s": 0.017, "disk_alpha": 0.5},
-            "tap_bound": {"travel_m": 0.231, "x_limit": 0.3, "tap_deg": 14.0,
-                          "lqr_reach_m": [0.218, 0.227]},
+            "tap_bound": {"travel_m": 0.245, "x_limit": 0.3, "tap_deg": 14.0,
+                          "lqr_reach_m": [0.212, 0.242]},
             "per_scenario": per, "folder": "4-certify"}
     dep = ({"deployed": True, "survived": 5, "runs": 5, "first_time_right": True,
             "failures": [], "folder": "5-deploy"} if deployed else
@@ -318,7 +351,7 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
     assert path.name == "commission.html" and (tmp_path / "6-report" / "scenarios.png").is_file()
     assert "P(5/5) = 0.75" in page and "&lt;b&gt;" in page and "<script" not in page
     assert "robust recipe trained on the fit" in page and "300 episodes" in page
-    assert "at least 0.231 m" in page and "beyond the LQR family's reach" in page
+    assert "at least 0.245 m" in page and "beyond the LQR family's reach" in page
     assert ("survived 5/5" in page and "first time right" in page) if deployed else \
         "Not deployed" in page
 

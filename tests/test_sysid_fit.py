@@ -249,6 +249,14 @@ def test_coulomb_friction_is_fitted_beside_the_table(tmp_path, capsys):
         assert res.get(name) == pytest.approx(value, rel=1e-3), name
     doc = fit_document(res)
     assert doc["effects"]["F_c"]["fitted"] and doc["fitted"]["F_c"]["unit"] == "N"
+    # the cluster-robust correlation, for the commissioning's joint draws: the robust
+    # standard errors' matrix, symmetric with a unit diagonal
+    corr = doc["correlation_robust"]
+    assert corr["names"] == list(res.names)
+    C = np.array(corr["matrix"])
+    assert np.allclose(C, C.T) and np.allclose(np.diag(C), 1.0)
+    s = res.sigma_robust
+    assert np.allclose(C * np.outer(s, s), res.cov_robust)
     assert "F_c" not in params_toml(res).split("[params]")[1]
     # a fit without friction on these logs explains them worse
     plain = identify(logs, ["B_c", "K_t"])

@@ -5,11 +5,18 @@ A scenario is one rig, as a lab configuration (:class:`~pendulab.virtual_lab.con
 of the ``quanser-ip02`` preset with its own ``[plant]`` and ``[effects]``), drawn from what
 the commissioning knows:
 
-* a **fitted** parameter (or extra, ``F_c``) log-uniformly in its cluster-robust 95 %
-  interval (:attr:`pendulab.sysid.run.FitResult.interval_robust`, the sandwich with the
-  segments as clusters): :math:`\log p \sim U(\log p_{lo}, \log p_{hi})`. Not the
-  adequacy check's widened interval: at its cap of 50 x on every hidden development rig,
-  it made the certification refuse rigs the controller survives (docs/commission.md);
+* the **fitted** parameters (and extra, ``F_c``) jointly from the fit's sampling
+  distribution: :math:`\log p \sim N(\log \hat p, \Sigma)`, ``Sigma`` the cluster-robust
+  covariance of :math:`\log p` (the sandwich with the segments as clusters; its standard
+  deviations are the half-widths of :attr:`pendulab.sysid.run.FitResult.interval_robust`
+  over 1.96, its correlation ``fit.json``'s ``correlation_robust``). Jointly, because the
+  data tie the fitted parameters together (a weaker motor with more damping does not
+  explain a chirp that a stronger motor with less does: ``K_t`` and ``B_c`` correlate at
+  about 0.6 in a hanging chirp's fit), and independent draws put the certification on
+  plants the data rule out. Not independently uniform over each 95 % interval (stop 40's
+  method; the benchmark's first results were judged with it, docs/commission.md), and not
+  the adequacy check's widened interval: at its cap of 50 x on every hidden development
+  rig, it made the certification refuse rigs the controller survives;
 * every **other** parameter uniformly in the plausible-uncertainty table's box around the
   nominal value (``robustness/uncertainty.toml``), except those a fitted one stands for
   (:data:`ABSORBED`): the fitted ``K_t`` is the motor's force per volt
@@ -35,14 +42,14 @@ candidate (paired), independent between the design's and the certification's str
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from pendulab.params import NAMES, Params
+from pendulab.sysid.fit import Z95
 from pendulab.virtual_lab.config import LabConfig, load_config
 from pendulab.virtual_lab.sections import PENDULUM_COUNT
 from pendulab.virtual_lab.unknown import EFFECTS
@@ -84,11 +91,14 @@ SMOOTHING = 0.005
 @dataclass(frozen=True)
 class FitSummary:
     """What the design and the certification use of a fit: the nominal parameters with the
-    fitted ones in place, and each fitted name's 95 % interval (cluster-robust)."""
+    fitted ones in place, each fitted name's 95 % interval (cluster-robust, symmetric in
+    ``log p`` about the estimate) and their correlation (of ``log p``, cluster-robust; a
+    mapping of name pairs, absent pairs uncorrelated)."""
 
     params: Params
     intervals: Mapping[str, tuple[float, float]]
     coulomb: float = 0.0
+    correlation: Mapping[tuple[str, str], float] = field(default_factory=dict)
 
     @classmethod
     def from_fit_json(cls, doc: Mapping[str, Any], nominal: Params) -> FitSummary:
@@ -98,7 +108,28 @@ class FitSummary:
         intervals = {n: tuple(float(v) for v in (r.get("ci95_robust") or r["ci95"]))
                      for n, r in fitted.items()}
         coulomb = float(doc.get("effects", {}).get("F_c", {}).get("value", 0.0))
-        return cls(nominal.replace(**values), intervals, coulomb)
+        corr = doc.get("correlation_robust") or {"names": [], "matrix": []}
+        names = list(corr["names"])
+        correlation = {(a, b): float(corr["matrix"][i][j]) for i, a in enumerate(names)
+                       for j, b in enumerate(names) if i != j}
+        return cls(nominal.replace(**values), intervals, coulomb, correlation)
+
+    def joint(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+        """The fitted names with a positive interval, the centre of ``log p`` and the
+        Cholesky factor of its covariance (a half-width is
+        :data:`pendulab.sysid.fit.Z95` standard deviations; a correlation matrix that
+        rounding left indefinite is moved to the nearest positive definite one)."""
+        names = tuple(n for n, (lo, hi) in self.intervals.items() if 0 < lo <= hi)
+        lo, hi = (np.log([self.intervals[n][k] for n in names]) for k in (0, 1))
+        sd = (hi - lo) / (2.0 * Z95)
+        C = np.eye(len(names))
+        for i, a in enumerate(names):
+            for j, b in enumerate(names):
+                if i != j:
+                    C[i, j] = self.correlation.get((a, b), self.correlation.get((b, a), 0.0))
+        w, U = np.linalg.eigh(0.5 * (C + C.T))
+        C = (U * np.maximum(w, 1e-9)) @ U.T
+        return names, 0.5 * (lo + hi), np.linalg.cholesky(C * np.outer(sd, sd))
 
 
 @dataclass(frozen=True)
@@ -111,26 +142,25 @@ class Scenario:
     effects: Mapping[str, float]
 
 
-def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
-    return float(math.exp(rng.uniform(math.log(lo), math.log(hi)))) if lo > 0 else \
-        float(rng.uniform(lo, hi))
-
-
 def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
           box: Mapping[str, tuple[float, float]]) -> Scenario:
+    names, centre, L = fit.joint()
+    drawn = dict(zip(names, np.exp(centre + L @ rng.standard_normal(len(names))),
+                     strict=True))
+    for name, (lo, hi) in fit.intervals.items():     # an interval from 0: no log scale
+        if name not in drawn:
+            drawn[name] = float(rng.uniform(lo, hi))
     offsets = {}
     fixed = {a for name in fit.intervals for a in ABSORBED.get(name, ())}
     for name in NAMES:
         base = float(getattr(nominal, name))
         if name in fit.intervals:
-            lo, hi = fit.intervals[name]
-            value = _log_uniform(rng, min(lo, MAX_FACTOR * base), min(hi, MAX_FACTOR * base))
+            value = min(float(drawn[name]), MAX_FACTOR * base)
         else:
             lo, hi = (0.0, 0.0) if name in fixed else box.get(name, (0.0, 0.0))
             value = float(getattr(fit.params, name)) * (1.0 + float(rng.uniform(lo, hi)))
         offsets[name] = value / base - 1.0
-    coulomb = (_log_uniform(rng, *fit.intervals["F_c"]) if "F_c" in fit.intervals
-               else fit.coulomb)
+    coulomb = float(drawn["F_c"]) if "F_c" in fit.intervals else fit.coulomb
     effects: dict[str, float] = {}
     off = {k: v for name in fit.intervals for k, v in ABSORBED_EFFECTS.get(name, {}).items()}
     for r in EFFECTS:

@@ -77,9 +77,9 @@ MIN_DISK_MARGIN = 0.2
 PROTOCOL_TAP_DEG = 14.0
 #: The tap bound's least travel (m) up to which the LQR designed on a hidden rig's true
 #: parameters survived the protocol 5/5 on every rig measured, and from which it failed on
-#: every one (64 rigs, docs/commission.md: the LQR in the rig's loop needs about 1.35 times
-#: the time-optimal reply's travel). A rig between is a coin toss for the LQR family.
-LQR_REACH = (0.218, 0.227)
+#: every one (64 rigs, docs/commission.md: the LQR in the rig's loop needs 1.24 to 1.42
+#: times the time-optimal reply's travel). A rig between is a coin toss for the LQR family.
+LQR_REACH = (0.212, 0.242)
 
 #: The identification experiments: (file stem, signal, role).
 EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
@@ -398,23 +398,29 @@ def certify(ctx: StepContext) -> dict[str, Any]:
             "runs_survived": runs, "runs": len(judged) * cfg.runs,
             "run_rate": runs / (len(judged) * cfg.runs), "run_ci95": [run_lo, run_hi],
             "threshold": cfg.threshold, "deploy": not reasons, "reasons": reasons,
-            "margins": margins, "tap_bound": tap_bound_on(fit.params),
+            "margins": margins, "tap_bound": tap_bound_on(fit.params, ctx.nominal),
             "per_scenario": judged}
 
 
-def tap_bound_on(params: Params, voltage_limit: float = 10.0) -> dict[str, Any]:
+def tap_bound_on(params: Params, nominal: Params | None = None, voltage_limit: float = 10.0
+                 ) -> dict[str, Any]:
     """The tap bound on ``params`` (:func:`pendulab.robustness.tap_bound.min_peak_travel`):
     the least peak cart travel with which any voltage sequence within ``voltage_limit``
     recovers the protocol's energy tap (exact state, no delay: a bound for every
-    controller), beside the watchdog and :data:`LQR_REACH`."""
+    controller), beside the watchdog and :data:`LQR_REACH`. The tap's alpha_dot jump is
+    calibrated on ``nominal`` (default: the table), as the protocol's
+    (:func:`pendulab.virtual_lab.taps.tap_velocities`): the same on every rig, so a longer
+    pendulum meets a larger tap in its own energy (14.7 deg at 10 % longer)."""
     from pendulab._internal.stagefiles import finite_or_none
     from pendulab.robustness.tap_bound import BoundSettings, min_peak_travel
     from pendulab.sensing import tap_velocity
 
+    kick = float(tap_velocity(math.radians(PROTOCOL_TAP_DEG),
+                              Params() if nominal is None else nominal))
     s = BoundSettings(params=params, voltage_limit=voltage_limit)
-    tr = min_peak_travel(float(tap_velocity(math.radians(PROTOCOL_TAP_DEG), params)), s)
+    tr = min_peak_travel(kick, s)
     return {"travel_m": finite_or_none(tr.value) if tr.recovered else None,
-            "x_limit": s.x_limit, "tap_deg": PROTOCOL_TAP_DEG,
+            "x_limit": s.x_limit, "tap_deg": PROTOCOL_TAP_DEG, "kick_rad_s": kick,
             "lqr_reach_m": list(LQR_REACH)}
 
 

@@ -86,6 +86,10 @@ def fit_document(res: FitResult) -> dict[str, Any]:
                     for n, v in res.extras.items()},
         "correlation": {"names": list(res.names),
                         "matrix": [[float(v) for v in row] for row in res.correlation]},
+        # the scenarios of commissioning draw the fitted parameters jointly from it
+        "correlation_robust": {
+            "names": list(res.names),
+            "matrix": [[float(v) for v in row] for row in res.correlation_robust]},
         "identifiability": {
             "candidates": list(an.names), "singular_values": list(an.singular_values),
             "rank": an.rank, "null_space": [list(v) for v in an.null_space],

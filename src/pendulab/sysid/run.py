@@ -152,6 +152,12 @@ class FitResult:
         s = self.sigma
         return self.cov / np.outer(s, s)
 
+    @property
+    def correlation_robust(self) -> np.ndarray:
+        """The cluster-robust correlation of ``log p`` (:attr:`cov_robust` normalized)."""
+        s = self.sigma_robust
+        return self.cov_robust / np.outer(s, s)
+
     def combinations(self) -> list[tuple[str, str, bool]]:
         """Per fitted parameter: (name, what it estimates, exact)."""
         return [(n, *combination(n, self.selection)[::2]) for n in self.names]
