@@ -68,6 +68,20 @@ def test_a_process_that_dies_is_named_in_one_line(tmp_path):
         bg.join()
 
 
+def test_why_a_process_ended_says_what_its_exit_code_says():
+    """Out of memory only where a signal killed it; an exit of its own points to its
+    error on standard error (a study script without the __main__ guard, for one)."""
+    from pendulab.study.background import ended_without_result
+
+    killed = ended_without_result("transfer", -9)
+    assert "killed by SIGKILL: out of memory, or killed" in killed and "\n" not in killed
+    assert "killed by SIGTERM)" in ended_without_result("transfer", -15)
+    own = ended_without_result("transfer", 1)
+    assert "exit code 1" in own and "out of memory" not in own
+    assert "standard error" in own and "__main__" in own and "\n" not in own
+    assert own.startswith("reproduce: the transfer stage's process ended without a result")
+
+
 def test_stop_terminates_a_running_stage(tmp_path):
     bg = Background(_stage(_sleeps), tmp_path, tmp_path, PRESETS["smoke"])
     t0 = time.perf_counter()

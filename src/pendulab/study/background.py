@@ -36,7 +36,7 @@ from pendulab.study.stage import Stage, StageContext, json_default
 if TYPE_CHECKING:  # annotations only: the study's settings are not the stage's code
     from pendulab.study.config import StudyConfig
 
-__all__ = ["Background", "enabled"]
+__all__ = ["Background", "enabled", "ended_without_result"]
 
 
 def enabled(executor: Any) -> bool:
@@ -82,6 +82,26 @@ def _child(stage: Stage, d: Path, run: Path, cfg: StudyConfig, conn: Any) -> Non
         conn.close()
 
 
+def ended_without_result(stage: str, exitcode: int | None) -> str:
+    """Why a stage's process ended before it reported, in one line, from its exit code: a
+    signal (negative: the system's out-of-memory killer sends SIGKILL) or an exit of its
+    own before the stage ran (a spawned process first imports the script that started the
+    study: its traceback, if any, is on standard error above)."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        why = f"killed by {name}" + (": out of memory, or killed" if name == "SIGKILL"
+                                     else "")
+    else:
+        why = (f"exit code {exitcode}: it stopped before the stage reported; its error, "
+               "if any, is on standard error above (a script that runs a study needs "
+               "`if __name__ == \"__main__\":`, since the stage's process imports it again)")
+    return (f"reproduce: the {stage} stage's process ended without a result ({why}); "
+            "rerun to resume it")
+
+
 class Background:
     """Stage ``stage`` running in a spawned process into ``d`` (already created); the
     stage travels by reference (its functions are a module's), its result as JSON."""
@@ -102,10 +122,8 @@ class Background:
             status, payload, lines, wall = self._conn.recv()
         except EOFError:
             self._proc.join()
-            raise PendulabError(
-                f"reproduce: the {self.stage.name} stage's process ended without a result "
-                f"(exit code {self._proc.exitcode}: out of memory, or killed); rerun to "
-                "resume it") from None
+            raise PendulabError(ended_without_result(self.stage.name,
+                                                     self._proc.exitcode)) from None
         finally:
             self._conn.close()
         self._proc.join()
