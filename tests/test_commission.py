@@ -111,8 +111,8 @@ def test_scenarios_are_drawn_from_the_fit_the_box_and_the_effect_ranges():
 
 def test_the_fitted_parameters_are_drawn_jointly_with_the_fits_correlation():
     """log p ~ N(centre, Sigma): the interval's centre and half-width / 1.96 per name, the
-    fit's cluster-robust correlation between them (K_t and B_c tied as a chirp ties
-    them); a name the fit did not correlate is drawn independently."""
+    fit's cluster-robust correlation between them; a name the fit did not correlate is
+    drawn independently."""
     fit = FitSummary(FIT.params, FIT.intervals, 1.0,
                      {("B_c", "K_t"): 0.7, ("K_t", "B_c"): 0.7, ("K_t", "F_c"): -0.4})
     scen = draw_scenarios(fit, Params(), BOX, 1500, seed=1, stream=CERTIFY)

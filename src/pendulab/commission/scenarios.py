@@ -10,13 +10,14 @@ the commissioning knows:
   covariance of :math:`\log p` (the sandwich with the segments as clusters; its standard
   deviations are the half-widths of :attr:`pendulab.sysid.run.FitResult.interval_robust`
   over 1.96, its correlation ``fit.json``'s ``correlation_robust``). Jointly, because the
-  data tie the fitted parameters together (a weaker motor with more damping does not
-  explain a chirp that a stronger motor with less does: ``K_t`` and ``B_c`` correlate at
-  about 0.6 in a hanging chirp's fit), and independent draws put the certification on
-  plants the data rule out. Not independently uniform over each 95 % interval (stop 40's
-  method; the benchmark's first results were judged with it, docs/commission.md), and not
-  the adequacy check's widened interval: at its cap of 50 x on every hidden development
-  rig, it made the certification refuse rigs the controller survives;
+  data tie the fitted parameters together (a weaker motor with more friction does not
+  explain a chirp that a stronger motor with more friction, or a weaker one with less,
+  does: ``K_t`` and ``F_c`` correlate at about 0.5 in a hanging chirp's fit), and
+  independent draws put the certification on plants the data rule out. Not
+  independently uniform over each 95 % interval (stop 40's method, with which the
+  benchmark's first results were judged: docs/commission.md), and not the adequacy
+  check's widened interval: at its cap of 50 x on every hidden development rig, it made
+  the certification refuse rigs the controller survives;
 * every **other** parameter uniformly in the plausible-uncertainty table's box around the
   nominal value (``robustness/uncertainty.toml``), except those a fitted one stands for
   (:data:`ABSORBED`): the fitted ``K_t`` is the motor's force per volt

@@ -323,14 +323,16 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
     validation
         Logs not fitted, whose prediction error is reported.
     max_iterations
-        Per least-squares solve; a fit that needs more has not converged.
+        Per least-squares solve; a fit whose final solve needs more has not converged.
     callback
         ``callback(stage, iteration, cost)`` once per solver iteration (progress).
 
     Returns
     -------
     FitResult
-        ``converged`` False when a solve stopped at ``max_iterations``.
+        ``converged`` False when the final solve (the refit) stopped at
+        ``max_iterations``. The first solve only sets the weights: where it stopped at its
+        limit, the refit goes on from there and decides.
     """
     nominal = as_params(nominal, "identify")
     for role, given in (("logs", logs), ("validation", validation)):
@@ -383,7 +385,7 @@ def identify(logs: Sequence[RunLog], fit: str | Sequence[str] = "all",
         warn(f"identify: {text}")
     return FitResult(
         model, sel.fitted, nominal, estimate, sol.phi, cov, robust, s2, analysis, sel,
-        first.converged and sol.converged, sol.message, first.iterations + sol.iterations,
+        sol.converged, sol.message, first.iterations + sol.iterations,
         first.evaluations + sol.evaluations, sol.cost, stats, prob, sol.z0, boot,
         bootstrap if boot is not None else 0, checked, extras, dict(prob_c.extras),
         adequacy, flags)
