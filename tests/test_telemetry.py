@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,3 +181,63 @@ def test_replay_writes_a_gif_and_mp4_of_a_lab_run(tmp_path, capsys):
     os.mkfifo(tmp_path / "p.gif")
     assert main(["replay", str(tmp_path / "run.csv"), "--gif", str(tmp_path / "p.gif")]) == 2
     assert "not a regular file" in capsys.readouterr().err
+
+
+# -- the MP4 on a disk that fills up (fault injection: imageio-ffmpeg's writer faked) ------
+
+
+def _frames(n: int = 3):
+    from PIL import Image
+
+    return [Image.new("RGB", (8, 8), (i * 40, 0, 0)) for i in range(n)]
+
+
+def _fake_writer(fail_at: int | None, frames_on_disk: int | None):
+    """A stand-in for ``imageio_ffmpeg.write_frames``: raises as imageio-ffmpeg does when
+    ffmpeg's pipe breaks (a multi-line IOError without errno) at frame ``fail_at``, or
+    "succeeds" leaving a file whose frame count is ``frames_on_disk``."""
+    def write_frames(path, size, **kwargs):
+        Path(path).write_bytes(b"\x00" * 64)
+        k = 0
+        while True:
+            yield
+            k += 1
+            if fail_at is not None and k > fail_at:
+                raise OSError("[Errno 28] No space left on device\n\nFFMPEG COMMAND:\n"
+                              "ffmpeg -y -f rawvideo ...\n\nFFMPEG STDERR OUTPUT:\n")
+    return write_frames, (lambda path: (frames_on_disk, 1.0))
+
+
+@pytest.mark.parametrize("fail_at, on_disk, text", [
+    (2, None, "writing the MP4 failed ([Errno 28] No space left on device)"),
+    (None, 1, "came back with 1 of 13 frames"),
+])
+def test_an_mp4_that_cannot_be_written_is_one_line_and_leaves_the_old_file(
+        tmp_path, monkeypatch, fail_at, on_disk, text):
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio_ffmpeg
+
+    from pendulab.study.report.animation import write_video
+
+    write, count = _fake_writer(fail_at, on_disk)
+    monkeypatch.setattr(imageio_ffmpeg, "write_frames", write)
+    monkeypatch.setattr(imageio_ffmpeg, "count_frames_and_secs", count)
+    out = tmp_path / "run.mp4"
+    out.write_bytes(b"the video of yesterday")
+    with pytest.raises(PendulabError) as err:
+        write_video(_frames(), out, fps=10)
+    assert text in str(err.value) and str(out) in str(err.value)
+    assert "\n" not in str(err.value)
+    assert out.read_bytes() == b"the video of yesterday"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mp4"]   # no part file left
+
+
+def test_an_mp4_is_read_back_before_it_is_kept(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    from pendulab.study.report.animation import write_video
+
+    out = write_video(_frames(), tmp_path / "ok.mp4", fps=10)
+    import imageio_ffmpeg
+
+    assert imageio_ffmpeg.count_frames_and_secs(str(out))[0] == 13     # 3 + 1 s held
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ok.mp4"]

@@ -16,6 +16,7 @@ import numpy as np
 
 from pendulab._internal.io import atomic_write_bytes
 from pendulab.envs.render import CartPoleRenderer
+from pendulab.errors import PendulabError
 
 __all__ = ["gif_bytes", "lab_animation", "log_frames", "write_video"]
 
@@ -120,7 +121,12 @@ def log_frames(log: Any, *, fps: int = 25, seconds: float | None = None,
 
 def write_video(frames: list[Any], path: str | Path, fps: int) -> Path:
     """``frames`` as a GIF (``.gif``) or an H.264 MP4 (``.mp4``, imageio-ffmpeg: the
-    ``live`` extra), written atomically (the last frame held for a second)."""
+    ``live`` extra), written atomically (the last frame held for a second).
+
+    The MP4 is read back (its frame count, by ffmpeg) before it replaces ``path``:
+    imageio-ffmpeg does not report an ffmpeg that dies after the last frame (a full disk
+    while it writes the index), and a truncated video must not pass for a written one. A
+    failure is one line naming ``path``; a file already there is left as it was."""
     path = Path(path)
     frames = [*frames, *[frames[-1]] * fps]
     if path.suffix.lower() == ".gif":
@@ -138,7 +144,18 @@ def write_video(frames: list[Any], path: str | Path, fps: int) -> Path:
         for f in frames:
             writer.send(np.ascontiguousarray(np.asarray(f.convert("RGB"))))
         writer.close()
+        written = imageio_ffmpeg.count_frames_and_secs(str(tmp))[0]
+        if written != len(frames):
+            raise PendulabError(f"{path}: the MP4 came back with {written} of "
+                                f"{len(frames)} frames (a full disk?); nothing written")
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:
+        if isinstance(err, OSError) and err.errno is not None:
+            raise OSError(err.errno, err.strerror, str(path)) from None
+        # imageio-ffmpeg's message runs on with ffmpeg's command line: its first line
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise PendulabError(f"{path}: writing the MP4 failed ({first}); nothing "
+                            "written") from None
     finally:
         tmp.unlink(missing_ok=True)
     return path
