@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
+from pendulab._internal.optional import require_package
 from pendulab._internal.validate import check_bool, check_positive, out_of_range
 from pendulab.controllers import Policy
-from pendulab.errors import PendulabError
 
 __all__ = ["INSTALL_SB3", "fold_normalization", "policy_from_sb3", "require_sb3"]
 
@@ -59,12 +59,11 @@ def require_sb3(needed_by: str) -> ModuleType:
     needed_by : str
         What asked, the start of the error (``"train_ppo"``).
     """
-    try:
-        importlib.import_module("torch")
-        return importlib.import_module("stable_baselines3")
-    except ImportError:
-        raise PendulabError(f"{needed_by} needs Stable-Baselines3 and PyTorch, which are not "
-                            f"installed: {INSTALL_SB3}") from None
+    # torch first: SB3 without it fails inside its own import with torch's name
+    for module in ("torch", "stable_baselines3"):
+        sb3 = require_package(module, needed_by, "Stable-Baselines3 and PyTorch",
+                              INSTALL_SB3)
+    return sb3
 
 
 def _layers(policy: Any) -> list[tuple[np.ndarray, np.ndarray, str]]:
