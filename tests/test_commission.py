@@ -130,6 +130,12 @@ def test_the_fitted_parameters_are_drawn_jointly_with_the_fits_correlation():
     assert r[0, 1] == pytest.approx(0.7, abs=0.03)
     assert r[1, 2] == pytest.approx(-0.4, abs=0.04)
     assert abs(r[0, 3]) < 0.05 and abs(r[1, 3]) < 0.05
+    # a point interval is that value; no interval at all is no draw
+    point = FitSummary(Params(), {"B_c": (6.0, 6.0), "K_t": (0.007, 0.008)})
+    assert {round(Params().B_c * (1 + s.offsets["B_c"]), 9)
+            for s in draw_scenarios(point, Params(), BOX, 5, seed=0, stream=CERTIFY)} == {6.0}
+    assert len(draw_scenarios(FitSummary(Params(), {}), Params(), BOX, 2, seed=0,
+                              stream=CERTIFY)) == 2
     # without a correlation the draws are independent
     free = draw_scenarios(FIT, Params(), BOX, 1500, seed=1, stream=CERTIFY)
     bc, kt = (np.log([getattr(Params(), n) * (1 + s.offsets[n]) for s in free])

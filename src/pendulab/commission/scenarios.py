@@ -116,11 +116,12 @@ class FitSummary:
         return cls(nominal.replace(**values), intervals, coulomb, correlation)
 
     def joint(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
-        """The fitted names with a positive interval, the centre of ``log p`` and the
-        Cholesky factor of its covariance (a half-width is
+        """The fitted names whose interval is above 0 and has a width (the others are
+        drawn as :func:`draw_scenarios` says), the centre of ``log p`` and the Cholesky
+        factor of its covariance (a half-width is
         :data:`pendulab.sysid.fit.Z95` standard deviations; a correlation matrix that
         rounding left indefinite is moved to the nearest positive definite one)."""
-        names = tuple(n for n, (lo, hi) in self.intervals.items() if 0 < lo <= hi)
+        names = tuple(n for n, (lo, hi) in self.intervals.items() if 0 < lo < hi)
         lo, hi = (np.log([self.intervals[n][k] for n in names]) for k in (0, 1))
         sd = (hi - lo) / (2.0 * Z95)
         C = np.eye(len(names))
@@ -148,7 +149,7 @@ def _draw(rng: np.random.Generator, fit: FitSummary, nominal: Params,
     names, centre, L = fit.joint()
     drawn = dict(zip(names, np.exp(centre + L @ rng.standard_normal(len(names))),
                      strict=True))
-    for name, (lo, hi) in fit.intervals.items():     # an interval from 0: no log scale
+    for name, (lo, hi) in fit.intervals.items():     # from 0 (no log scale), or a point
         if name not in drawn:
             drawn[name] = float(rng.uniform(lo, hi))
     offsets = {}
