@@ -359,8 +359,6 @@ def test_the_run_folder_resumes_an_interrupted_seed_to_the_same_policy(tmp_path,
     straight = train_run(TINY, [0], tmp_path / "a", judge_runs=2)
     assert straight["seeds"][0]["judged"]["runs"] == 2
     real = ppo.train_swingup
-
-
     import pendulab.swingup.trained as trained
 
     monkeypatch.setattr(trained, "train_swingup", interrupted_at(2))
@@ -395,8 +393,6 @@ def test_a_truncated_checkpoint_is_said_and_the_seed_trains_again_to_the_same_po
 
     train_run(TINY, [0], tmp_path / "a", judge_runs=0)
     real = ppo.train_swingup
-
-
     monkeypatch.setattr(trained, "train_swingup", interrupted_at(2))
     with pytest.raises(KeyboardInterrupt):
         train_run(TINY, [0], tmp_path / "b", judge_runs=0, checkpoint_every=1)

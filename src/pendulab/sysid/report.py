@@ -70,6 +70,10 @@ def _fitted_rows(res: FitResult) -> dict[str, dict[str, Any]]:
     return rows
 
 
+def _named_matrix(names: tuple[str, ...], m: np.ndarray) -> dict[str, Any]:
+    return {"names": list(names), "matrix": [[float(v) for v in row] for row in m]}
+
+
 def fit_document(res: FitResult) -> dict[str, Any]:
     """The content of ``fit.json``."""
     an = res.analysis
@@ -84,12 +88,9 @@ def fit_document(res: FitResult) -> dict[str, Any]:
         "effects": {n: {"value": float(v), "unit": EXTRAS[n].unit,
                         "description": EXTRAS[n].description, "fitted": n in res.names}
                     for n, v in res.extras.items()},
-        "correlation": {"names": list(res.names),
-                        "matrix": [[float(v) for v in row] for row in res.correlation]},
+        "correlation": _named_matrix(res.names, res.correlation),
         # the scenarios of commissioning draw the fitted parameters jointly from it
-        "correlation_robust": {
-            "names": list(res.names),
-            "matrix": [[float(v) for v in row] for row in res.correlation_robust]},
+        "correlation_robust": _named_matrix(res.names, res.correlation_robust),
         "identifiability": {
             "candidates": list(an.names), "singular_values": list(an.singular_values),
             "rank": an.rank, "null_space": [list(v) for v in an.null_space],

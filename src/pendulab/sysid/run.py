@@ -66,6 +66,11 @@ class ChannelStats:
     lag1: float
 
 
+def _correlation(cov: np.ndarray) -> np.ndarray:
+    s = np.sqrt(np.diag(cov))
+    return cov / np.outer(s, s)
+
+
 @dataclass(frozen=True)
 class FitResult:
     """The identification: estimates with 95 % intervals, what is identifiable, the
@@ -149,14 +154,12 @@ class FitResult:
 
     @property
     def correlation(self) -> np.ndarray:
-        s = self.sigma
-        return self.cov / np.outer(s, s)
+        return _correlation(self.cov)
 
     @property
     def correlation_robust(self) -> np.ndarray:
         """The cluster-robust correlation of ``log p`` (:attr:`cov_robust` normalized)."""
-        s = self.sigma_robust
-        return self.cov_robust / np.outer(s, s)
+        return _correlation(self.cov_robust)
 
     def combinations(self) -> list[tuple[str, str, bool]]:
         """Per fitted parameter: (name, what it estimates, exact)."""
