@@ -65,12 +65,15 @@ TAPS = "10:+14deg,25:-14deg"
 BASELINES = ("lqr-table", "lqr-fit", "paper-table", "robust-table")
 
 
-def judge(controller: Policy, seed: int) -> int:
-    """Runs (of 5) ``controller`` survives on ``unknown:seed``: the benchmark's protocol."""
+def judge(controller: Policy, seed: int, cutoff_hz: float = 10.0) -> int:
+    """Runs (of 5) ``controller`` survives on ``unknown:seed``: the benchmark's protocol,
+    with the velocity filter ``controller`` is deployed with (the rig's default 10 Hz for
+    every baseline; commissioning's ``cutoff_hz``)."""
     cfg = load_config(f"unknown:{seed}").replace(
         "bench_commission", protocol={"runs": 5, "duration": 40.0, "seed": JUDGE_SEED,
                                       "taps": parse_taps(TAPS), "tap_calibration": "energy",
-                                      "start": "hand-raise"})
+                                      "start": "hand-raise"},
+        sensors={"filter_cutoff_hz": float(cutoff_hz)})
     return int(run_lab(controller, cfg).survived)
 
 
@@ -97,13 +100,13 @@ def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
     return policy, float(seed.wall_time_s or 0.0)
 
 
-def commission_rig(seed: int, out: Path, safety_filter: bool = False) -> dict:
-    """Commission ``unknown:seed`` from scratch into ``out``; its record."""
+def commission_rig(seed: int, out: Path, config: CommissionConfig | None = None) -> dict:
+    """Commission ``unknown:seed`` from scratch into ``out`` (default settings where
+    ``config`` is None); its record."""
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    res = commission(f"virtual:unknown:{seed}", out,
-                     CommissionConfig(safety_filter=safety_filter), progress=False,
-                     log=lambda _line: None)
+    res = commission(f"virtual:unknown:{seed}", out, config or CommissionConfig(),
+                     progress=False, log=lambda _line: None)
     wall = time.perf_counter() - t0
     path = out / res["design"]["folder"] / "controller.json"
     policy = Policy.load(path) if path.is_file() else None      # None: nothing certified
@@ -131,6 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--safety-filter", action="store_true",
                         help="each LQR candidate also behind the safety filter")
+    parser.add_argument("--cutoff-hz", type=float, default=CommissionConfig.cutoff_hz,
+                        help="commissioning's velocity filter (Hz)")
+    parser.add_argument("--tune", type=int, default=CommissionConfig.tune,
+                        help="commissioning's gain-tuning evaluations (0: off)")
     args = parser.parse_args(argv)
     seeds = SEEDS[:args.rigs]
     print(f"bench_commission ({load_note()}); rigs {seeds[0]}-{seeds[-1]}")
@@ -155,9 +162,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"{rec['truth']['lqr-truth']}/5, any candidate "
                       f"{rec['truth']['truth-any']}/5", flush=True)
                 continue
-            rec = commission_rig(seed, work / f"rig-{seed}", args.safety_filter)
+            config = CommissionConfig(safety_filter=args.safety_filter,
+                                      cutoff_hz=args.cutoff_hz, tune=args.tune)
+            rec = commission_rig(seed, work / f"rig-{seed}", config)
             certified, lqr_fit = rec.pop("controller"), rec.pop("lqr_fit")
-            survived = judge(certified, seed) if certified is not None else 0
+            survived = judge(certified, seed, args.cutoff_hz) if certified is not None else 0
             base = {"lqr-fit": judge(lqr_fit, seed) if lqr_fit is not None else 0}
             for name, policy in table.items():
                 base[name] = judge(policy, seed) if policy is not None else 0

@@ -50,6 +50,12 @@ FIT = FitSummary(Params().replace(B_c=6.0, K_t=0.007),
     ({"taps": "10:+5deg"}, "taps = '10:+5deg' is out of range"),
     ({"recipes": ("fast",)}, "recipes = 'fast' is out of range"),
     ({"train_episodes": 10}, "train_episodes = 10 is out of range"),
+    ({"cutoff_hz": 0.0}, "cutoff_hz = 0 is out of range: allowed [1, 100]"),
+    ({"cutoff_hz": float("nan")}, "cutoff_hz = nan is out of range"),
+    ({"cutoff_hz": 300.0}, "cutoff_hz = 300 is out of range"),
+    ({"tune": 5}, "tune = 5 is out of range: allowed 0 (off) or 10 to 10000"),
+    ({"tune": -1}, "tune = -1 is out of range"),
+    ({"tune_scenarios": 13}, "tune_scenarios = 13 is out of range: allowed an integer in [1, 12]"),
 ])
 def test_settings_are_checked_in_one_line(change, text):
     with pytest.raises(PendulabError, match=None) as err:
@@ -65,6 +71,7 @@ def test_a_setting_redoes_its_step_and_those_after_it_only():
                                                             "experiments"),
                           ({"candidates": DEFAULT_CANDIDATES[:2]}, "design"),
                           ({"recipes": ("robust",)}, "design"), ({"train_episodes": 500}, "design"),
+                          ({"cutoff_hz": 60.0}, "design"), ({"tune": 50}, "design"),
                           ({"deploy": False}, "deploy")]:
         keys = run_mod.step_keys("virtual:unknown:7", CommissionConfig(**change), Params(),
                                  BOX)
@@ -305,6 +312,8 @@ def test_the_command_checks_its_options_in_one_line(tmp_path, capsys):
         (["--redo", "fit"], "redo = 'fit' is out of range"),
         (["--board", "virtual:unknown:x"], "unknown:SEED"),
         (["--train", "robust,fast"], "recipes = 'fast' is out of range"),
+        (["--cutoff-hz", "0.5"], "cutoff_hz = 0.5 is out of range"),
+        (["--tune", "3"], "tune = 3 is out of range"),
     ]:
         argv = ["commission", "--board", "virtual:unknown:7", "--out", str(tmp_path / "o"),
                 "--no-progress", *args]
@@ -323,7 +332,8 @@ def _results(deployed: bool) -> dict:
             "runs_survived": 108, "runs": 120, "run_rate": 0.9, "run_ci95": [0.83, 0.95],
             "threshold": 0.9, "deploy": deployed,
             "reasons": [] if deployed else ["below the threshold 0.90"],
-            "margins": {"loop": "discrete+delay1+filter", "stable": True, "k_low": 0.2,
+            "margins": {"loop": "discrete+delay1+filter", "stable": True, "cutoff_hz": 60.0,
+                        "k_low": 0.2,
                         "k_high": 2.7, "pm_deg": 33.0, "delay_s": 0.017, "disk_alpha": 0.5},
             "tap_bound": {"travel_m": 0.245, "x_limit": 0.3, "tap_deg": 14.0,
                           "lqr_reach_m": [0.212, 0.242]},
@@ -358,6 +368,7 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
     assert "P(5/5) = 0.75" in page and "&lt;b&gt;" in page and "<script" not in page
     assert "robust recipe trained on the fit" in page and "300 episodes" in page
     assert "at least 0.245 m" in page and "beyond the LQR family's reach" in page
+    assert "velocity filter 60 Hz (deployed with it)" in page
     assert ("survived 5/5" in page and "first time right" in page) if deployed else \
         "Not deployed" in page
 

@@ -57,6 +57,14 @@ def commission_cmd(
         "--deploy/--no-deploy", help="Run the certified controller on the board.")] = True,
     safety_filter: Annotated[bool, typer.Option(
         "--safety-filter/--no-safety-filter", help=_FILTER_HELP)] = False,
+    cutoff_hz: Annotated[float, typer.Option(
+        "--cutoff-hz", help="The velocity filter's cut-off (Hz) the controller is designed, "
+                            "certified and deployed with, 1 to 100 (it replaces the rig "
+                            "file's [filter] cutoff_hz).")] = 10.0,
+    tune: Annotated[int, typer.Option(
+        "--tune", help="Evaluations of a search of the LQR's gains in the rig's loop on "
+                       "design scenarios, whose result joins the candidates: 0 (off) or "
+                       "10 to 10000.")] = 0,
     yes: Annotated[bool, typer.Option(
         "--yes", help="A real board: answer yes to every go-ahead (the operator stands by "
                       "the rig).")] = False,
@@ -78,12 +86,17 @@ def commission_cmd(
         tuple(r.strip() for r in train.split(","))
     cfg = CommissionConfig(threshold=parse_threshold(threshold), scenarios=scenarios,
                            seed=seed, deploy=deploy, recipes=recipes,
-                           safety_filter=safety_filter)
+                           safety_filter=safety_filter, cutoff_hz=cutoff_hz, tune=tune)
     results = commission(board, out, cfg, nominal=load_params(params), rig=load_rig(rig),
                          redo=tuple(redo or ()), progress=progress,
                          ask=(lambda _q: True) if yes else _ask,
                          log=lambda line: typer.echo(line, err=True),
                          live=live_sink(live, live_to))
+    _summary(results, board, out)
+
+
+def _summary(results: dict, board: str, out: Path) -> None:
+    """The prediction, the outcome and the report's path; the refusal's exit code."""
     cert, dep = results["certify"], results["deploy"]
     if cert["p_hat"] is not None:
         typer.echo(f"predicted P(5/5) = {cert['p_hat']:.2f} [{cert['ci95'][0]:.2f}, "

@@ -22,7 +22,7 @@ from pendulab._internal.validate import (
 from pendulab.errors import PendulabError
 from pendulab.train.config import PRESETS
 
-__all__ = ["DEFAULT_CANDIDATES", "PROTOCOL_TAPS", "STEPS", "CommissionConfig",
+__all__ = ["DEFAULT_CANDIDATES", "MAX_CUTOFF_HZ", "PROTOCOL_TAPS", "STEPS", "CommissionConfig",
            "parse_threshold"]
 
 #: The steps, in order (each a folder ``N-name`` of the output).
@@ -49,6 +49,11 @@ DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float, float], ...] = (
 
 _WHERE = "commission"
 
+#: The fastest velocity filter (Hz) a commissioning designs for: a fifth of the 500 Hz
+#: loop, where the filter still averages the encoder's steps over a few samples (the
+#: rig file's own check is half its rate, Nyquist).
+MAX_CUTOFF_HZ = 100.0
+
 
 def parse_threshold(value: Any, field: str = "--threshold") -> float:
     """The least predicted probability of 5/5 that deploys, in (0, 1]."""
@@ -68,6 +73,12 @@ class CommissionConfig:
     ``5 scenarios`` protocol runs, at least 100); ``safety_filter``: each LQR candidate
     also behind the safety filter designed on the fit (:mod:`pendulab.safety`, docs/mpc.md;
     off by default: on the benchmark it changed no outcome and doubles the design step);
+    ``cutoff_hz``: the velocity filter's cut-off (Hz) the controller is designed,
+    certified and deployed with (the rig file's ``[filter] cutoff_hz`` and a virtual
+    board's are replaced by it: the estimate is the controller's, :mod:`.loop`);
+    ``tune``: evaluations of a search of the first LQR candidate's gains in the rig's
+    loop (:func:`.loop.tune_gains`) on the first ``tune_scenarios`` design scenarios,
+    whose result joins the candidates (0: no tuned candidate);
     ``threshold``: the least predicted
     probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
 
@@ -82,6 +93,9 @@ class CommissionConfig:
     recipes: tuple[str, ...] = ()     # off: see DEFAULT_CANDIDATES
     safety_filter: bool = False     # off: it changed no benchmark outcome (commission.md)
     train_episodes: int = 10_000
+    cutoff_hz: float = 10.0
+    tune: int = 0
+    tune_scenarios: int = 2
     runs: int = 5
     duration: float = 40.0
     taps: str = PROTOCOL_TAPS
@@ -114,6 +128,12 @@ class CommissionConfig:
         for r in self.recipes:
             check_choice(_WHERE, "recipes", r, PRESETS)
         check_integer(_WHERE, "train_episodes", self.train_episodes, low=100, high=1_000_000)
+        check_number(_WHERE, "cutoff_hz", self.cutoff_hz, low=1.0, high=MAX_CUTOFF_HZ)
+        check_integer(_WHERE, "tune", self.tune, low=0, high=10_000)
+        if 0 < self.tune < 10:
+            raise out_of_range(_WHERE, "tune", self.tune, "0 (off) or 10 to 10000 evaluations")
+        check_integer(_WHERE, "tune_scenarios", self.tune_scenarios, low=1,
+                      high=self.design_scenarios)
         if self.scenarios * self.runs < 100:
             raise PendulabError(f"{_WHERE}: scenarios x runs = {self.scenarios * self.runs} "
                                 "is out of range: allowed at least 100 protocol runs")
@@ -128,8 +148,10 @@ class CommissionConfig:
         keys = {"experiments": ("chirp_amplitude", "swing_angle"),
                 "identify": ("fit",),
                 "design": ("candidates", "recipes", "train_episodes", "design_scenarios",
-                           "seed", "runs", "duration", "taps", "safety_filter"),
-                "certify": ("scenarios", "seed", "runs", "duration", "taps", "threshold"),
-                "deploy": ("seed", "runs", "duration", "taps", "deploy"),
+                           "seed", "runs", "duration", "taps", "safety_filter", "cutoff_hz",
+                           "tune", "tune_scenarios"),
+                "certify": ("scenarios", "seed", "runs", "duration", "taps", "threshold",
+                            "cutoff_hz"),
+                "deploy": ("seed", "runs", "duration", "taps", "deploy", "cutoff_hz"),
                 "report": ()}[step]
         return {k: d[k] for k in keys}

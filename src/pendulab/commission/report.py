@@ -130,7 +130,8 @@ def _design_section(results: Mapping[str, Any], runs: int) -> str:
                      "yes" if k == des.get("chosen") else "", _num(m.get("disk_alpha"), ".3g"),
                      judged, _num(c.get("median_max_abs_x"), ".3f")])
     note = f"<p>{_e(des['skipped'])}.</p>" if "skipped" in des else ""
-    return (head + "<p>Candidates: LQR weights designed on the fitted plant, and the "
+    return (head + "<p>Candidates: LQR weights designed on the fitted plant, the first "
+            "one's gains tuned in the rig's loop where asked (--tune), and the "
             "training recipes' controllers trained on it with the fit's uncertainty "
             "randomized; those with a disk margin of at least 0.2 in the rig's loop run "
             f"through the protocol ({runs} runs) on the same design scenarios drawn from the "
@@ -153,7 +154,10 @@ def _certify_section(out: Path, results: Mapping[str, Any]) -> str:
             ["disk margin alpha", _num(m["disk_alpha"], ".3g")]]
     reasons = "".join(f"<li>{_e(r)}</li>" for r in c["reasons"])
     return ("<h2>4. Certification</h2>"
-            f"<p>Loop: {_e(m['loop'])} on the fitted plant.</p>" + _table(["margin", "value"], rows)
+            f"<p>Loop: {_e(m['loop'])} on the fitted plant"
+            + (f", velocity filter {m['cutoff_hz']:g} Hz (deployed with it)"
+               if m.get("cutoff_hz") is not None else "") + ".</p>"
+            + _table(["margin", "value"], rows)
             + _tap_bound(c.get("tap_bound"))
             + f"<p>Protocol on {c['scenarios']} fresh scenarios ({c['runs']} runs): "
             f"{c['passed']} survived 5/5, P(5/5) = {c['p_hat']:.2f} "

@@ -21,9 +21,8 @@ in a fraction of the time. On a real board they run through :func:`pendulab.rig.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,13 +30,21 @@ import numpy as np
 
 from pendulab._internal.jsonfile import read_json
 from pendulab.commission.config import CommissionConfig
+from pendulab.commission.loop import (
+    LQR_REACH,
+    MIN_DISK_MARGIN,
+    PROTOCOL_TAP_DEG,
+    loop_margins,
+    scenario_lab,
+    tap_bound_on,
+    tune_gains,
+)
 from pendulab.commission.scenarios import (
     CERTIFY,
     DESIGN,
     FitSummary,
     Scenario,
     draw_scenarios,
-    protocol_config,
     training_randomization,
 )
 from pendulab.controllers import Policy
@@ -63,23 +70,6 @@ __all__ = [
     "loop_margins",
     "tap_bound_on",
 ]
-
-#: The least disk margin (symmetric, Seiler et al. 2020) of a deployable controller in the
-#: rig's sampled loop (one sample of delay, the velocity filter) on the fitted plant: the
-#: loop stays stable for simultaneous gain changes within [0.82, 1.22] and phase changes
-#: within +/-11 deg (the amplifier's and the fit's gain error, the timing jitter's lag).
-#: A controller the linear loop calls unstable can still pass the protocol in the lab,
-#: held in a limit cycle by the saturation and the friction: that is not a controller to
-#: deploy.
-MIN_DISK_MARGIN = 0.2
-
-#: The protocol's tap (:data:`pendulab.commission.config.PROTOCOL_TAPS`: +/-14 deg).
-PROTOCOL_TAP_DEG = 14.0
-#: The tap bound's least travel (m) up to which the LQR designed on a hidden rig's true
-#: parameters survived the protocol 5/5 on every rig measured, and from which it failed on
-#: every one (64 rigs, docs/commission.md: the LQR in the rig's loop needs 1.24 to 1.42
-#: times the time-optimal reply's travel). A rig between is a coin toss for the LQR family.
-LQR_REACH = (0.212, 0.242)
 
 #: The identification experiments: (file stem, signal, role).
 EXPERIMENTS: tuple[tuple[str, str, str], ...] = (
@@ -241,8 +231,8 @@ def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepCont
     task = ctx.progress.add(label, total=len(scenarios))
     out = []
     for i, sc in enumerate(scenarios):
-        lab = protocol_config(sc, runs=cfg.runs, duration=cfg.duration,
-                              taps=cfg.taps.split(","), seed=cfg.seed * 7919 + i)
+        lab = scenario_lab(sc, runs=cfg.runs, duration=cfg.duration, taps=cfg.taps.split(","),
+                           seed=cfg.seed * 7919 + i, cutoff_hz=cfg.cutoff_hz)
         res = run_lab(controller, lab, ctx.nominal)
         out.append({"survived": int(res.survived),
                     "max_abs_x": max(m.max_abs_x for m in res.metrics),
@@ -289,14 +279,41 @@ def _trained(fit: FitSummary, recipe: str, ctx: StepContext) -> tuple[Policy | N
     return Policy.load(seed.policy), f"converged in {seed.converged_at} episodes"
 
 
-def _candidates(fit: FitSummary, ctx: StepContext
+def _tuned(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
+           ) -> tuple[Policy | None, str]:
+    """The first LQR candidate's gains tuned in the rig's loop on the first
+    ``tune_scenarios`` design scenarios (:func:`.loop.tune_gains`)."""
+    from pendulab.commission.loop import TUNE_X_LIMIT
+
+    cfg = ctx.config
+    start = _lqr(fit, cfg.candidates[0])
+    if start is None:
+        return None, "the first LQR candidate has no solution on the fitted plant"
+    labs = [scenario_lab(sc, runs=cfg.runs, duration=cfg.duration, taps=cfg.taps.split(","),
+                         seed=cfg.seed * 7919 + i, cutoff_hz=cfg.cutoff_hz,
+                         x_limit=TUNE_X_LIMIT)
+            for i, sc in enumerate(scenarios[:cfg.tune_scenarios])]
+    task = ctx.progress.add("tune gains", total=cfg.tune)
+    policy, rec = tune_gains(start, labs, ctx.nominal, cfg.tune, lambda k, j: ctx.progress.update(
+        task, min(k, cfg.tune), f"travel cost {j:.3f}"))
+    return policy, (f"tuned in {rec['evaluations']} evaluations: cost {rec['cost_from']:.3f}"
+                    f" -> {rec['cost']:.3f}")
+
+
+def _candidates(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
                 ) -> list[tuple[dict[str, Any], Callable[[], tuple[Policy | None, str]]]]:
-    """Each candidate's description and how to make it (trained ones only when judged)."""
+    """Each candidate's description and how to make it (trained or tuned ones only when
+    judged)."""
     out = []
     for q in ctx.config.candidates:
         out.append(({"kind": "lqr", "name": f"LQR Q={list(q[:4])}, R={q[4]}",
                      "Q": list(q[:4]), "R": q[4]},
                     lambda q=q: (_lqr(fit, q), "designed")))
+    if ctx.config.tune:
+        q = ctx.config.candidates[0]
+        out.append(({"kind": "tuned", "name": f"LQR Q={list(q[:4])}, R={q[4]}, gains tuned "
+                     f"in the loop", "Q": list(q[:4]), "R": q[4]},
+                    lambda: _tuned(fit, ctx, scenarios)))
     for q in ctx.config.candidates if ctx.config.safety_filter else ():
         out.append(({"kind": "lqr+filter", "name": f"LQR Q={list(q[:4])}, R={q[4]} + "
                      "safety filter", "Q": list(q[:4]), "R": q[4], "safety_filter": True},
@@ -320,11 +337,12 @@ def design(ctx: StepContext) -> dict[str, Any]:
     scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.design_scenarios, cfg.seed,
                                DESIGN)
     rows, best, best_score = [], None, None
-    made = _candidates(fit, ctx)
+    made = _candidates(fit, ctx, scenarios)
     for k, (row, make) in enumerate(made):
         policy, how = make()
         # behind the filter: the policy's margins (the filter is the identity upright)
-        margins = None if policy is None else loop_margins(policy, fit.params)
+        margins = None if policy is None else loop_margins(policy, fit.params,
+                                                            cfg.cutoff_hz)
         row = {**row, "how": how, "margins": margins}
         if policy is None or not margins["stable"] or \
                 (margins["disk_alpha"] or 0.0) < MIN_DISK_MARGIN:
@@ -378,7 +396,7 @@ def certify(ctx: StepContext) -> dict[str, Any]:
                 "per_scenario": []}
     fit = fit_summary(ctx)
     policy = Policy.load(ctx.path("design") / "controller.json")
-    margins = loop_margins(policy, fit.params)
+    margins = loop_margins(policy, fit.params, cfg.cutoff_hz)
     scenarios = draw_scenarios(fit, ctx.nominal, ctx.box, cfg.scenarios, cfg.seed, CERTIFY)
     judged = judge_scenarios(chosen_controller(ctx), scenarios, ctx, "certify")
     passed = sum(r["survived"] == cfg.runs for r in judged)
@@ -402,47 +420,6 @@ def certify(ctx: StepContext) -> dict[str, Any]:
             "per_scenario": judged}
 
 
-def tap_bound_on(params: Params, nominal: Params | None = None, voltage_limit: float = 10.0
-                 ) -> dict[str, Any]:
-    """The tap bound on ``params`` (:func:`pendulab.robustness.tap_bound.min_peak_travel`):
-    the least peak cart travel with which any voltage sequence within ``voltage_limit``
-    recovers the protocol's energy tap (exact state, no delay: a bound for every
-    controller), beside the watchdog and :data:`LQR_REACH`. The tap's alpha_dot jump is
-    calibrated on ``nominal`` (default: the table), as the protocol's
-    (:func:`pendulab.virtual_lab.taps.tap_velocities`): the same on every rig, so a longer
-    pendulum meets a larger tap in its own energy (14.7 deg at 10 % longer)."""
-    from pendulab._internal.stagefiles import finite_or_none
-    from pendulab.robustness.tap_bound import BoundSettings, min_peak_travel
-    from pendulab.sensing import tap_velocity
-
-    kick = float(tap_velocity(math.radians(PROTOCOL_TAP_DEG),
-                              Params() if nominal is None else nominal))
-    s = BoundSettings(params=params, voltage_limit=voltage_limit)
-    tr = min_peak_travel(kick, s)
-    return {"travel_m": finite_or_none(tr.value) if tr.recovered else None,
-            "x_limit": s.x_limit, "tap_deg": PROTOCOL_TAP_DEG, "kick_rad_s": kick,
-            "lqr_reach_m": list(LQR_REACH)}
-
-
-def loop_margins(policy: Policy, params: Params) -> dict[str, Any]:
-    """Gain, phase, delay and disk margins of the rig's loop on the fitted plant: sampled
-    at 500 Hz with one sample of delay and the velocity filter
-    (:func:`pendulab.robustness.margins_study.loop_variants`)."""
-    from pendulab._internal.stagefiles import finite_or_none
-    from pendulab.robustness.loop import linearize_policy
-    from pendulab.robustness.margins import is_stable, margins
-    from pendulab.robustness.margins_study import loop_variants
-
-    K = linearize_policy(policy, name="controller").K
-    loop = loop_variants(K, "lab", params, "quanser-ip02", delay=1, velocity_filter=True)[-1]
-    stable = is_stable(loop)
-    g = margins(loop)
-    return {"loop": loop.variant, "stable": bool(stable),
-            "k_low": finite_or_none(g.k_low), "k_high": finite_or_none(g.k_high),
-            "pm_deg": finite_or_none(g.pm_deg), "delay_s": finite_or_none(g.delay_s),
-            "disk_alpha": finite_or_none(g.disk_alpha)}
-
-
 def deploy(ctx: StepContext) -> dict[str, Any]:
     """The protocol on the board (5 runs of 40 s, the taps), after the operator's
     go-ahead; nothing where the certification refused or ``deploy`` is off."""
@@ -462,8 +439,8 @@ def _deploy_virtual(ctx: StepContext, policy: Any) -> dict[str, Any]:
     from pendulab.virtual_lab.report import write_report
 
     cfg = ctx.config
-    lab = protocol_config(None, runs=cfg.runs, duration=cfg.duration,
-                          taps=cfg.taps.split(","), seed=cfg.seed, base=ctx.board_config)
+    lab = scenario_lab(None, runs=cfg.runs, duration=cfg.duration, taps=cfg.taps.split(","),
+                       seed=cfg.seed, cutoff_hz=cfg.cutoff_hz, base=ctx.board_config)
     task = ctx.progress.add("deploy", total=1)
     res = run_lab(policy, lab, ctx.nominal, name="commissioned")
     write_report({"commissioned": res}, ctx.dir)
@@ -479,15 +456,16 @@ def _deploy_real(ctx: StepContext, policy: Any) -> dict[str, Any]:
     from pendulab.virtual_lab.config import parse_taps
 
     cfg = ctx.config
+    rig = replace(ctx.rig, cutoff_hz=cfg.cutoff_hz).validated()    # the designed filter
     times = [t.time for t in parse_taps(cfg.taps)]
     task = ctx.progress.add("deploy", total=cfg.runs)
     survived, failures = 0, []
     for i in range(cfg.runs):
         _go_ahead(ctx, f"deployment run {i + 1}/{cfg.runs} (raise the pendulum by hand; "
                        f"tap it at {cfg.taps})")
-        backend = open_backend(ctx.board, ctx.rig, duration=cfg.duration, seed=cfg.seed,
+        backend = open_backend(ctx.board, rig, duration=cfg.duration, seed=cfg.seed,
                                params=ctx.nominal)
-        res = run_rig(policy, backend, ctx.rig, ctx.dir / f"run-{i + 1}",
+        res = run_rig(policy, backend, rig, ctx.dir / f"run-{i + 1}",
                       duration=cfg.duration, taps=times, notes="commissioned controller",
                       live=ctx.live(f"run-{i + 1}"))
         ok = res.reason in ("completed", "duration")
