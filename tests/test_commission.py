@@ -402,6 +402,14 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
                                log=lines.append)
     assert [ln.endswith("reused") for ln in lines] == [True] * 5 + [False]
     assert again["certify"]["p_hat"] == res["certify"]["p_hat"]
+    # a faster filter and a tuned candidate: the fit is reused, the design on is redone
+    lines.clear()
+    tuned = run_mod.commission("virtual:unknown:77", out, cfg.replace(cutoff_hz=60.0, tune=10),
+                               progress=False, log=lines.append)
+    assert [ln.endswith("reused") for ln in lines] == [True] * 2 + [False] * 4
+    row = next(c for c in tuned["design"]["candidates"] if c["kind"] == "tuned")
+    assert "tuned in 1" in row["how"] and row["margins"]["cutoff_hz"] == 60.0
+    assert tuned["certify"]["margins"]["cutoff_hz"] == 60.0
 
 
 # -- identification that runs off ------------------------------------------------------

@@ -39,7 +39,8 @@ from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.virtual_lab.config import LabConfig
 
-__all__ = ["LQR_REACH", "MIN_DISK_MARGIN", "PROTOCOL_TAP_DEG", "TUNE_STEP", "TUNE_X_LIMIT",
+__all__ = ["LQR_REACH", "MIN_DISK_MARGIN", "PROTOCOL_TAP_DEG", "TUNE_AFTER_TAP", "TUNE_STEP",
+           "TUNE_X_LIMIT",
            "linear_gains", "loop_margins", "scenario_lab", "tap_bound_on", "travel_cost",
            "tune_gains", "with_filter"]
 
@@ -65,6 +66,9 @@ TUNE_X_LIMIT = 0.39
 #: The tuning's first step in each log gain (a 35 % change: the LQR's gains on the
 #: development rigs moved 10-30 %).
 TUNE_STEP = 0.3
+#: The tuning's runs end this long (s) after the protocol's last tap: a tap is caught or
+#: lost within about a second, so the rest of the 40 s would only cost time.
+TUNE_AFTER_TAP = 2.0
 
 
 def with_filter(cfg: LabConfig, cutoff_hz: float) -> LabConfig:

@@ -282,14 +282,17 @@ def _trained(fit: FitSummary, recipe: str, ctx: StepContext) -> tuple[Policy | N
 def _tuned(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
            ) -> tuple[Policy | None, str]:
     """The first LQR candidate's gains tuned in the rig's loop on the first
-    ``tune_scenarios`` design scenarios (:func:`.loop.tune_gains`)."""
-    from pendulab.commission.loop import TUNE_X_LIMIT
+    ``tune_scenarios`` design scenarios (:func:`.loop.tune_gains`), their runs cut
+    :data:`.loop.TUNE_AFTER_TAP` after the last tap."""
+    from pendulab.commission.loop import TUNE_AFTER_TAP, TUNE_X_LIMIT
+    from pendulab.virtual_lab.config import parse_taps
 
     cfg = ctx.config
     start = _lqr(fit, cfg.candidates[0])
     if start is None:
         return None, "the first LQR candidate has no solution on the fitted plant"
-    labs = [scenario_lab(sc, runs=cfg.runs, duration=cfg.duration, taps=cfg.taps.split(","),
+    duration = min(cfg.duration, max(t.time for t in parse_taps(cfg.taps)) + TUNE_AFTER_TAP)
+    labs = [scenario_lab(sc, runs=cfg.runs, duration=duration, taps=cfg.taps.split(","),
                          seed=cfg.seed * 7919 + i, cutoff_hz=cfg.cutoff_hz,
                          x_limit=TUNE_X_LIMIT)
             for i, sc in enumerate(scenarios[:cfg.tune_scenarios])]
