@@ -12,7 +12,10 @@ the controller commissioning certified, deployed or not.
 
 Baselines, judged the same way: the LQR designed on the paper's table; the LQR (default
 weights) designed on commissioning's fitted plant; the paper recipe and the robust recipe
-trained once on the table (REINFORCE, seed 0, the lab model) without identification.
+trained once on the table (REINFORCE, seed 0, the lab model) without identification; all
+with the rig's default velocity filter (10 Hz). Where commissioning runs another filter
+(``--cutoff-hz``), the LQR on the table with that filter is a fifth baseline
+(``lqr-table-60hz``), so that a faster filter alone is not counted as commissioning's.
 
 Two diagnostics read the rig's truth after its commissioning has finished (never an
 input to it): the LQR candidates of commissioning (``DEFAULT_CANDIDATES``) designed on the
@@ -122,6 +125,11 @@ def commission_rig(seed: int, out: Path, config: CommissionConfig | None = None)
                         for k, v in res.items()}}
 
 
+def _faster(cutoff_hz: float) -> str:
+    """The name of the baseline "the LQR on the table with commissioning's filter"."""
+    return f"lqr-table-{cutoff_hz:g}hz"
+
+
 def _rate(k: int, n: int) -> str:
     lo, hi = clopper_pearson(k, n)
     return f"{k}/{n} = {k / n:.0%} [{lo:.0%}, {hi:.0%}]"
@@ -157,6 +165,10 @@ def main(argv: list[str] | None = None) -> int:
                 if "truth" not in rec:          # kept by an earlier version of this script
                     rec["truth"] = truth_judged(seed)
                     write_atomic(kept, json.dumps(rec, indent=1, default=float))
+                faster = _faster(args.cutoff_hz)
+                if args.cutoff_hz != 10.0 and faster not in rec["baselines"]:
+                    rec["baselines"][faster] = judge(table["lqr-table"], seed, args.cutoff_hz)
+                    write_atomic(kept, json.dumps(rec, indent=1, default=float))
                 rows.append(rec)
                 print(f"  unknown:{seed}: kept from {kept}; LQR on the truth "
                       f"{rec['truth']['lqr-truth']}/5, any candidate "
@@ -170,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
             base = {"lqr-fit": judge(lqr_fit, seed) if lqr_fit is not None else 0}
             for name, policy in table.items():
                 base[name] = judge(policy, seed) if policy is not None else 0
+            if args.cutoff_hz != 10.0:      # the table's LQR with commissioning's filter too
+                base[_faster(args.cutoff_hz)] = judge(table["lqr-table"], seed,
+                                                      args.cutoff_hz)
             rec.update(survived=survived, right=rec["deployed"] and survived == 5,
                        baselines=base, truth=truth_judged(seed))
             rows.append(rec)
@@ -193,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
           f"median {statistics.median(r['wall_s'] for r in rows):.0f} s, max "
           f"{max(r['wall_s'] for r in rows):.0f} s")
     best_baseline = 0
-    for name in BASELINES:
+    for name in BASELINES + ((_faster(args.cutoff_hz),) if args.cutoff_hz != 10.0 else ()):
         k = sum(r["baselines"][name] == 5 for r in rows)
         best_baseline = max(best_baseline, k)
         print(f"  baseline {name:13s} first time right {_rate(k, n)}")

@@ -71,7 +71,7 @@ def test_a_setting_redoes_its_step_and_those_after_it_only():
                                                             "experiments"),
                           ({"candidates": DEFAULT_CANDIDATES[:2]}, "design"),
                           ({"recipes": ("robust",)}, "design"), ({"train_episodes": 500}, "design"),
-                          ({"cutoff_hz": 60.0}, "design"), ({"tune": 50}, "design"),
+                          ({"cutoff_hz": 30.0}, "design"), ({"tune": 50}, "design"),
                           ({"deploy": False}, "deploy")]:
         keys = run_mod.step_keys("virtual:unknown:7", CommissionConfig(**change), Params(),
                                  BOX)
@@ -305,6 +305,18 @@ def test_bad_folders_and_boards_are_one_line(tmp_path, steps):
         run_mod.commission("nonsense", tmp_path / "b", progress=False)
 
 
+def test_the_commands_defaults_are_the_apis():
+    import inspect
+
+    from pendulab.cli.commission import commission_cmd
+
+    params = inspect.signature(commission_cmd).parameters
+    cfg = CommissionConfig()
+    for name in ("threshold", "scenarios", "seed", "deploy", "safety_filter", "cutoff_hz",
+                 "tune"):
+        assert params[name].default == getattr(cfg, name), name
+
+
 def test_the_command_checks_its_options_in_one_line(tmp_path, capsys):
     for args, text in [
         (["--threshold", "1.5"], "--threshold = 1.5 is out of range: allowed (0, 1]"),
@@ -402,14 +414,15 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
                                log=lines.append)
     assert [ln.endswith("reused") for ln in lines] == [True] * 5 + [False]
     assert again["certify"]["p_hat"] == res["certify"]["p_hat"]
-    # a faster filter and a tuned candidate: the fit is reused, the design on is redone
+    # another filter and a tuned candidate: the fit is reused, the design on is redone
     lines.clear()
-    tuned = run_mod.commission("virtual:unknown:77", out, cfg.replace(cutoff_hz=60.0, tune=10),
+    tuned = run_mod.commission("virtual:unknown:77", out, cfg.replace(cutoff_hz=30.0, tune=10),
                                progress=False, log=lines.append)
     assert [ln.endswith("reused") for ln in lines] == [True] * 2 + [False] * 4
     row = next(c for c in tuned["design"]["candidates"] if c["kind"] == "tuned")
-    assert "tuned in 1" in row["how"] and row["margins"]["cutoff_hz"] == 60.0
-    assert tuned["certify"]["margins"]["cutoff_hz"] == 60.0
+    assert "tuned in 1" in row["how"] and row["margins"]["cutoff_hz"] == 30.0
+    assert tuned["certify"]["margins"]["cutoff_hz"] == 30.0
+    assert res["certify"]["margins"]["cutoff_hz"] == CommissionConfig().cutoff_hz == 60.0
 
 
 # -- identification that runs off ------------------------------------------------------

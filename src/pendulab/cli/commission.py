@@ -60,7 +60,7 @@ def commission_cmd(
     cutoff_hz: Annotated[float, typer.Option(
         "--cutoff-hz", help="The velocity filter's cut-off (Hz) the controller is designed, "
                             "certified and deployed with, 1 to 100 (it replaces the rig "
-                            "file's [filter] cutoff_hz).")] = 10.0,
+                            "file's [filter] cutoff_hz).")] = 60.0,
     tune: Annotated[int, typer.Option(
         "--tune", help="Evaluations of a search of the LQR's gains in the rig's loop on "
                        "design scenarios, whose result joins the candidates: 0 (off) or "

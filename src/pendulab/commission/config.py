@@ -22,8 +22,8 @@ from pendulab._internal.validate import (
 from pendulab.errors import PendulabError
 from pendulab.train.config import PRESETS
 
-__all__ = ["DEFAULT_CANDIDATES", "MAX_CUTOFF_HZ", "PROTOCOL_TAPS", "STEPS", "CommissionConfig",
-           "parse_threshold"]
+__all__ = ["DEFAULT_CANDIDATES", "DEFAULT_CUTOFF_HZ", "MAX_CUTOFF_HZ", "PROTOCOL_TAPS", "STEPS",
+           "CommissionConfig", "parse_threshold"]
 
 #: The steps, in order (each a folder ``N-name`` of the output).
 STEPS: tuple[str, ...] = ("experiments", "identify", "design", "certify", "deploy",
@@ -49,6 +49,12 @@ DEFAULT_CANDIDATES: tuple[tuple[float, float, float, float, float], ...] = (
 
 _WHERE = "commission"
 
+#: The velocity filter (Hz) a commissioning designs, certifies and deploys with by
+#: default: on 17 development rigs (docs/commission.md) it turned two refusals into
+#: deployments that survive and made the certified controller survive the rig on three
+#: more, against the rig file's 10 Hz; it also leaves the LQR with cheaper voltage a
+#: disk margin of about 1 in the rig's loop, where 10 Hz left R = 0.002 none.
+DEFAULT_CUTOFF_HZ = 60.0
 #: The fastest velocity filter (Hz) a commissioning designs for: a fifth of the 500 Hz
 #: loop, where the filter still averages the encoder's steps over a few samples (the
 #: rig file's own check is half its rate, Nyquist).
@@ -93,7 +99,7 @@ class CommissionConfig:
     recipes: tuple[str, ...] = ()     # off: see DEFAULT_CANDIDATES
     safety_filter: bool = False     # off: it changed no benchmark outcome (commission.md)
     train_episodes: int = 10_000
-    cutoff_hz: float = 10.0
+    cutoff_hz: float = DEFAULT_CUTOFF_HZ
     tune: int = 0
     tune_scenarios: int = 2
     runs: int = 5
