@@ -82,11 +82,9 @@ def judge(controller: Policy, seed: int, cutoff_hz: float = 10.0) -> int:
 
 def truth_judged(seed: int) -> dict[str, int]:
     """The diagnostics: every LQR candidate designed on the rig's true parameters, judged."""
-    from pendulab.virtual_lab.unknown import unknown_sections
+    from pendulab.virtual_lab.unknown import true_parameters
 
-    nominal = Params()
-    offsets = unknown_sections(seed)["plant"]["param_offset"]
-    truth = nominal.replace(**{k: getattr(nominal, k) * (1.0 + v) for k, v in offsets.items()})
+    truth = true_parameters(seed)
     runs = [judge(lqr.design("lab", truth, Q=q[:4], R=q[4]), seed) for q in DEFAULT_CANDIDATES]
     return {"lqr-truth": runs[0], "truth-any": 5 if max(runs) == 5 else max(runs)}
 

@@ -39,7 +39,7 @@ from pendulab.commission.steps import tap_bound_on
 from pendulab.params import Params
 from pendulab.robustness.tap_bound import BoundSettings, energy_angle, largest_survivable_kick
 from pendulab.train.config import parse_seeds
-from pendulab.virtual_lab.unknown import unknown_sections
+from pendulab.virtual_lab.unknown import true_parameters, unknown_sections
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import load_note
@@ -48,11 +48,8 @@ from bench_commission import SEEDS, judge
 
 def truth(seed: int) -> tuple[Params, float]:
     """The rig's true parameters and its amplifier's gain (revealed)."""
-    sec = unknown_sections(seed)
-    p0 = Params()
-    p = p0.replace(**{k: float(getattr(p0, k)) * (1.0 + v)
-                      for k, v in sec["plant"]["param_offset"].items()})
-    return p, float(sec.get("effects", {}).get("amplifier_gain", 1.0))
+    gain = unknown_sections(seed).get("effects", {}).get("amplifier_gain", 1.0)
+    return true_parameters(seed), float(gain)
 
 
 def row(seed: int) -> dict:

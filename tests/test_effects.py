@@ -33,7 +33,13 @@ from pendulab.virtual_lab.effects import (
 )
 from pendulab.virtual_lab.kernel import plant_period
 from pendulab.virtual_lab.lab import loop_static
-from pendulab.virtual_lab.unknown import EFFECTS, PARAMETERS, WITHOUT_WEIGHT, unknown_sections
+from pendulab.virtual_lab.unknown import (
+    EFFECTS,
+    PARAMETERS,
+    WITHOUT_WEIGHT,
+    true_parameters,
+    unknown_sections,
+)
 
 # not the commissioning benchmark's seeds (docs/commission.md): nothing here looks at those
 SEEDS = (3, 11, 12)
@@ -253,6 +259,20 @@ def test_unknown_rigs_are_valid_configs_with_every_effect(seed):
     cfg = load_config(f"unknown:{seed}")
     assert cfg.hidden and cfg.name == f"unknown:{seed}" and not cfg.plant.param_spread
     assert loop_static(cfg).effects
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_a_hidden_rigs_revealed_parameters_are_those_its_runs_take(seed):
+    from pendulab.params import NAMES, Params
+    from pendulab.virtual_lab.draws import true_params
+
+    cfg = load_config(f"unknown:{seed}")
+    runs, revealed = true_params(cfg), true_parameters(seed)
+    for name in NAMES:
+        assert np.allclose(np.asarray(getattr(runs, name)), getattr(revealed, name),
+                           rtol=1e-12, atol=0), name
+    heavier = Params().replace(m_c=2.0 * Params().m_c)
+    assert true_parameters(seed, heavier).m_c == pytest.approx(2.0 * revealed.m_c)
 
 
 @pytest.mark.parametrize("name", ["unknown:", "unknown:-1", "unknown:x", "unknown:1e3",

@@ -24,10 +24,11 @@ from typing import Any
 import numpy as np
 
 from pendulab._internal.validate import out_of_range
+from pendulab.params import Params
 from pendulab.virtual_lab.sections import PENDULUM_COUNT
 
 __all__ = ["EFFECTS", "PARAMETERS", "PREFIX", "STREAM", "VERSION", "WITHOUT_WEIGHT", "Range",
-           "is_unknown", "parse_unknown", "unknown_sections"]
+           "is_unknown", "parse_unknown", "true_parameters", "unknown_sections"]
 
 PREFIX = "unknown:"
 #: The distribution's version: part of every draw's seed and of the rig's description.
@@ -153,3 +154,14 @@ def unknown_sections(seed: int) -> dict[str, Any]:
                            f"v{VERSION}; its values stay hidden without --reveal",
             "plant": plant, "effects": effects}
 
+
+def true_parameters(seed: int, nominal: Params | None = None) -> Params:
+    """The hidden rig ``unknown:SEED``'s true parameters, ``p = p_nominal (1 + offset)``
+    (those the lab's runs take: no spread), around ``nominal`` (default: the paper's table).
+
+    What ``--reveal`` shows, for a benchmark's diagnostics once its judgement is recorded;
+    nothing that commissions or judges a rig may call it."""
+    base = Params() if nominal is None else nominal
+    offsets = unknown_sections(seed)["plant"]["param_offset"]
+    return base.replace(**{k: float(getattr(base, k)) * (1.0 + float(v))
+                           for k, v in offsets.items()})
