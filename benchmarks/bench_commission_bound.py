@@ -15,8 +15,10 @@ results were recorded: this reads what a user cannot) and two numbers are comput
   same calibration (protocol degrees: the table's pendulum);
 * the **LQR on the truth**: pendulab's default LQR designed on the rig's true parameters,
   judged on the commissioning benchmark's protocol (5 runs of 40 s, taps +14 deg at 10 s
-  and -14 deg at 25 s, energy calibration, the rig's loop: quantized encoders, the 10 Hz
-  velocity filter, one sample of delay, every unmodelled effect; judging seed 2026).
+  and -14 deg at 25 s, energy calibration, the rig's loop: quantized encoders, the
+  velocity filter commissioning deploys with (``--cutoff-hz``, default commissioning's
+  60 Hz; the rig's 10 Hz before stop 42), one sample of delay, every unmodelled effect;
+  judging seed 2026).
 
 Rigs: the benchmark's (``unknown:1001`` to ``unknown:1024``, default) or any list
 (``--seeds 4000-4039``: the development rigs of this diagnostic). The rows are sorted by
@@ -35,6 +37,7 @@ import time
 
 import pendulab  # noqa: F401  (float64)
 from pendulab import lqr
+from pendulab.commission import CommissionConfig
 from pendulab.commission.steps import tap_bound_on
 from pendulab.params import Params
 from pendulab.robustness.tap_bound import BoundSettings, energy_angle, largest_survivable_kick
@@ -52,7 +55,7 @@ def truth(seed: int) -> tuple[Params, float]:
     return true_parameters(seed), float(gain)
 
 
-def row(seed: int) -> dict:
+def row(seed: int, cutoff_hz: float) -> dict:
     p, gain = truth(seed)
     s = BoundSettings(params=p, voltage_limit=10.0 * gain)
     t0 = time.perf_counter()
@@ -61,18 +64,20 @@ def row(seed: int) -> dict:
     return {"seed": seed, "travel": math.inf if travel is None else travel,
             "max_tap_deg": math.degrees(energy_angle(kick.value, Params()))
             if kick.recovered else math.nan,
-            "lqr_truth": judge(lqr.design("lab", p), seed),
+            "lqr_truth": judge(lqr.design("lab", p), seed, cutoff_hz),
             "l_p": p.l_p, "m_c": p.m_c, "gain": gain, "s": time.perf_counter() - t0}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default=f"{SEEDS[0]}-{SEEDS[-1]}")
+    ap.add_argument("--cutoff-hz", type=float, default=CommissionConfig.cutoff_hz,
+                    help="the LQR's velocity filter (Hz)")
     args = ap.parse_args(argv)
-    print(load_note(), flush=True)
+    print(f"{load_note()}; the LQR's velocity filter {args.cutoff_hz:g} Hz", flush=True)
     rows = []
     for seed in parse_seeds(args.seeds):
-        rows.append(row(seed))
+        rows.append(row(seed, args.cutoff_hz))
         r = rows[-1]
         print(f"  unknown:{seed}: bound {r['travel']:.3f} m, LQR on the truth "
               f"{r['lqr_truth']}/5 ({r['s']:.0f} s)", flush=True)
