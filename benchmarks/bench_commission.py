@@ -21,7 +21,9 @@ Two diagnostics read the rig's truth after its commissioning has finished (never
 input to it): the LQR candidates of commissioning (``DEFAULT_CANDIDATES``) designed on the
 rig's true parameters, judged the same way: ``lqr-truth`` the default weights, ``truth-any``
 whether any candidate passes 5/5 (what the LQR family could do with the parameters known
-exactly; the unmodelled effects stay unknown to it).
+exactly; the unmodelled effects stay unknown to it), at the rig's 10 Hz velocity filter
+as when they were defined (``bench_commission_bound.py --cutoff-hz`` judges the LQR on
+the truth at another).
 
 The rigs and the judging seed are fixed here and in docs/commission.md; never change them
 to make a number pass. Prints a line per rig and the totals with 95 % Clopper-Pearson
