@@ -498,3 +498,38 @@ def test_a_design_chosen_behind_the_filter_runs_behind_it():
     assert filtered(pol, Params(), {}, load_rig()) is pol
     assert CommissionConfig().safety_filter is False
     assert "safety_filter" in CommissionConfig().inputs("design")
+
+
+def test_a_real_board_is_deployed_with_the_designed_velocity_filter(tmp_path, monkeypatch):
+    """``deploy`` on a real board runs the rig file with commissioning's ``cutoff_hz`` in
+    place of its own (the filter is the controller's); one at or past the rig's Nyquist
+    rate is a one-line error before any motion (board and loop faked)."""
+    from dataclasses import replace
+
+    import pendulab.rig.backend
+    import pendulab.rig.loop
+    from pendulab import lqr
+    from pendulab._internal.progress import ProgressRows
+    from pendulab.commission.steps import StepContext
+    from pendulab.commission.steps import _deploy_real as deploy_real  # the real board's
+    from pendulab.rig.config import load_rig
+
+    seen = []
+    monkeypatch.setattr(pendulab.rig.backend, "open_backend",
+                        lambda board, rig, **_kw: seen.append(("open", rig.cutoff_hz)))
+    monkeypatch.setattr(pendulab.rig.loop, "run_rig", lambda policy, backend, rig, *_a, **_k:
+                        seen.append(("run", rig.cutoff_hz)) or
+                        type("Res", (), {"reason": "completed"})())
+
+    def ctx(cfg, rig):
+        return StepContext(tmp_path, tmp_path, "q2_usb:0", cfg, Params(), BOX, rig, {},
+                           lambda _q: True, ProgressRows(False))
+
+    rig = load_rig()
+    assert rig.cutoff_hz == 10.0
+    res = deploy_real(ctx(CommissionConfig(cutoff_hz=60.0), rig), lqr.design("lab"))
+    assert res["survived"] == 5 and seen == [("open", 60.0), ("run", 60.0)] * 5
+    slow = replace(rig, rate=100.0)
+    with pytest.raises(PendulabError, match="cutoff_hz = 60 is out of range") as err:
+        deploy_real(ctx(CommissionConfig(cutoff_hz=60.0), slow), lqr.design("lab"))
+    assert "\n" not in str(err.value) and len(seen) == 10
