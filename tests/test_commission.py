@@ -348,7 +348,7 @@ def _results(deployed: bool) -> dict:
                         "k_low": 0.2,
                         "k_high": 2.7, "pm_deg": 33.0, "delay_s": 0.017, "disk_alpha": 0.5},
             "tap_bound": {"travel_m": 0.245, "x_limit": 0.3, "tap_deg": 14.0,
-                          "lqr_reach_m": [0.212, 0.242]},
+                          "lqr_reach_m": [0.212, 0.242], "lqr_reach_cutoff_hz": 60.0},
             "per_scenario": per, "folder": "4-certify"}
     dep = ({"deployed": True, "survived": 5, "runs": 5, "first_time_right": True,
             "failures": [], "folder": "5-deploy"} if deployed else
@@ -380,6 +380,7 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
     assert "P(5/5) = 0.75" in page and "&lt;b&gt;" in page and "<script" not in page
     assert "robust recipe trained on the fit" in page and "300 episodes" in page
     assert "at least 0.245 m" in page and "beyond the LQR family's reach" in page
+    assert "none from 0.242 m, with a 60 Hz velocity filter" in page
     assert "velocity filter 60 Hz (deployed with it)" in page
     assert ("survived 5/5" in page and "first time right" in page) if deployed else \
         "Not deployed" in page

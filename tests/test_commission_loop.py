@@ -94,3 +94,12 @@ def test_tuning_never_returns_worse_gains_and_keeps_their_signs():
     assert np.all(np.sign(w) == np.sign(w0)) and np.allclose(w, rec["gains"])
     assert travel_cost(run_lab(tuned, lab).metrics, 27.0) == pytest.approx(rec["cost"])
     assert tuned.metadata["tuned"] == rec and tuned.voltage_limit == start.voltage_limit
+
+
+def test_the_lqr_reach_was_measured_with_the_default_filter():
+    """The reach the certification reports is measured at commissioning's default filter:
+    a new default needs the reach measured again (docs/commission.md)."""
+    from pendulab.commission.config import DEFAULT_CUTOFF_HZ
+    from pendulab.commission.loop import LQR_REACH, LQR_REACH_CUTOFF_HZ
+
+    assert LQR_REACH_CUTOFF_HZ == DEFAULT_CUTOFF_HZ and LQR_REACH[0] < LQR_REACH[1]

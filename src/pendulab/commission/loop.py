@@ -39,10 +39,9 @@ from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.virtual_lab.config import LabConfig
 
-__all__ = ["LQR_REACH", "MIN_DISK_MARGIN", "PROTOCOL_TAP_DEG", "TUNE_AFTER_TAP", "TUNE_STEP",
-           "TUNE_X_LIMIT",
-           "linear_gains", "loop_margins", "scenario_lab", "tap_bound_on", "travel_cost",
-           "tune_gains", "with_filter"]
+__all__ = ["LQR_REACH", "LQR_REACH_CUTOFF_HZ", "MIN_DISK_MARGIN", "PROTOCOL_TAP_DEG",
+           "TUNE_AFTER_TAP", "TUNE_STEP", "TUNE_X_LIMIT", "linear_gains", "loop_margins",
+           "scenario_lab", "tap_bound_on", "travel_cost", "tune_gains", "with_filter"]
 
 #: The least disk margin (symmetric, Seiler et al. 2020) of a deployable controller in the
 #: rig's sampled loop (one sample of delay, the velocity filter) on the fitted plant: the
@@ -55,11 +54,15 @@ MIN_DISK_MARGIN = 0.2
 
 #: The protocol's tap (:data:`pendulab.commission.config.PROTOCOL_TAPS`: +/-14 deg).
 PROTOCOL_TAP_DEG = 14.0
-#: The tap bound's least travel (m) up to which the LQR designed on a hidden rig's true
-#: parameters survived the protocol 5/5 on every rig measured, and from which it failed on
-#: every one (64 rigs, docs/commission.md: the LQR in the rig's loop needs 1.24 to 1.42
-#: times the time-optimal reply's travel). A rig between is a coin toss for the LQR family.
-LQR_REACH = (0.212, 0.242)
+#: The tap bound's least travel (m) up to which one of the design's LQR candidates
+#: (:data:`~pendulab.commission.config.DEFAULT_CANDIDATES`) designed on a hidden rig's true
+#: parameters survived the protocol 5/5 on every rig measured, and from which none did,
+#: with the velocity filter at :data:`LQR_REACH_CUTOFF_HZ` (64 rigs, docs/commission.md;
+#: at the rig's 10 Hz the default LQR alone reached (0.212, 0.242)). A rig between is a
+#: coin toss for the LQR family.
+LQR_REACH = (0.242, 0.251)
+#: The velocity filter (Hz) :data:`LQR_REACH` was measured with (commissioning's default).
+LQR_REACH_CUTOFF_HZ = 60.0
 
 #: The tuning's watchdog (m): inside the track's end (0.4 m), past the real one (0.3 m).
 TUNE_X_LIMIT = 0.39
@@ -189,4 +192,4 @@ def tap_bound_on(params: Params, nominal: Params | None = None, voltage_limit: f
     tr = min_peak_travel(kick, s)
     return {"travel_m": finite_or_none(tr.value) if tr.recovered else None,
             "x_limit": s.x_limit, "tap_deg": PROTOCOL_TAP_DEG, "kick_rad_s": kick,
-            "lqr_reach_m": list(LQR_REACH)}
+            "lqr_reach_m": list(LQR_REACH), "lqr_reach_cutoff_hz": LQR_REACH_CUTOFF_HZ}

@@ -182,9 +182,15 @@ def _tap_bound(b: Mapping[str, Any] | None) -> str:
                "reach" if t >= hi else "at the edge of the LQR family's reach")
     return (f"<p>Tap bound on the fitted plant: any controller needs at least {t:.3f} m of "
             f"cart travel to recover the protocol's {b['tap_deg']:g} deg tap (the watchdog "
-            f"at {b['x_limit']:g} m): {verdict} (the LQR on a rig's true parameters "
-            f"survived every rig measured up to {lo:g} m and failed from {hi:g} m; "
-            f"docs/commission.md).</p>")
+            f"at {b['x_limit']:g} m): {verdict} (an LQR candidate on a rig's true "
+            f"parameters survived every rig measured up to {lo:g} m and none from "
+            f"{hi:g} m{_at(b.get('lqr_reach_cutoff_hz'))}; docs/commission.md).</p>")
+
+
+def _at(cutoff_hz: float | None) -> str:
+    """The filter the reach was measured with (none in results before stop 42: the
+    10 Hz of then)."""
+    return f", with a {10.0 if cutoff_hz is None else cutoff_hz:g} Hz velocity filter"
 
 
 def _deploy_section(out: Path, results: Mapping[str, Any]) -> str:
