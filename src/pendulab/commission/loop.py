@@ -22,7 +22,9 @@ The worst run leads (the protocol is 5/5 or nothing), the mean breaks its ties; 
 run costs more than any surviving one and less the later it fails. Why a search and not
 another LQR weight: on the development rigs the friction and the filter's lag cost the LQR
 about 2 and 2.5 cm of its travel after a tap, and the gains that win them back are not an
-LQR's of any weights within 7-10 % (docs/commission.md).
+LQR's of any weights within 7-10 % (docs/commission.md). Off by default
+(``CommissionConfig.tune``): tuned on two design scenarios the gains did not carry over to
+the development rigs (they fit those two), where the 60 Hz filter alone did.
 """
 
 from __future__ import annotations
