@@ -221,6 +221,15 @@ def fit_summary(ctx: StepContext) -> FitSummary:
     return FitSummary.from_fit_json(doc, ctx.nominal)
 
 
+def _scenario_protocol(cfg: CommissionConfig, scenario: Scenario, i: int,
+                       **changes: Any) -> Any:
+    """The protocol on scenario ``i`` of a stream with the controller's filter: the one
+    seed per scenario that judging and tuning share (``changes``: duration, x_limit)."""
+    kw = {"runs": cfg.runs, "duration": cfg.duration, "taps": cfg.taps.split(","),
+          "seed": cfg.seed * 7919 + i, "cutoff_hz": cfg.cutoff_hz, **changes}
+    return scenario_lab(scenario, **kw)
+
+
 def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepContext,
                     label: str) -> list[dict[str, Any]]:
     """The protocol on every scenario: per scenario the runs survived and the largest
@@ -231,8 +240,7 @@ def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepCont
     task = ctx.progress.add(label, total=len(scenarios))
     out = []
     for i, sc in enumerate(scenarios):
-        lab = scenario_lab(sc, runs=cfg.runs, duration=cfg.duration, taps=cfg.taps.split(","),
-                           seed=cfg.seed * 7919 + i, cutoff_hz=cfg.cutoff_hz)
+        lab = _scenario_protocol(cfg, sc, i)
         res = run_lab(controller, lab, ctx.nominal)
         out.append({"survived": int(res.survived),
                     "max_abs_x": max(m.max_abs_x for m in res.metrics),
@@ -292,9 +300,7 @@ def _tuned(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
     if start is None:
         return None, "the first LQR candidate has no solution on the fitted plant"
     duration = min(cfg.duration, max(t.time for t in parse_taps(cfg.taps)) + TUNE_AFTER_TAP)
-    labs = [scenario_lab(sc, runs=cfg.runs, duration=duration, taps=cfg.taps.split(","),
-                         seed=cfg.seed * 7919 + i, cutoff_hz=cfg.cutoff_hz,
-                         x_limit=TUNE_X_LIMIT)
+    labs = [_scenario_protocol(cfg, sc, i, duration=duration, x_limit=TUNE_X_LIMIT)
             for i, sc in enumerate(scenarios[:cfg.tune_scenarios])]
     task = ctx.progress.add("tune gains", total=cfg.tune)
     policy, rec = tune_gains(start, labs, ctx.nominal, cfg.tune, lambda k, j: ctx.progress.update(
