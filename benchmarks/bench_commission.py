@@ -26,7 +26,20 @@ as when they were defined (``bench_commission_bound.py --cutoff-hz`` judges the 
 the truth at another).
 
 The rigs and the judging seed are fixed here and in docs/commission.md; never change them
-to make a number pass. Prints a line per rig and the totals with 95 % Clopper-Pearson
+to make a number pass.
+
+A third diagnostic (added 2026-12-25, declared before it was computed): the judgement is one
+draw of a 5-run protocol, so a controller whose runs each survive with probability 0.75
+passes 5/5 one time in four. ``p_true`` repeats the judging protocol on the rig's truth
+with :data:`TRUTH_RUNS` fresh protocol seeds (``JUDGE_SEED + 1000 j``, ``j = 1 ...``; the
+judge's own excluded) and counts the 5/5: for the controller commissioning certified, and
+for the table's LQR at commissioning's filter. From it: the *expected* first-time-right
+rate (the mean over rigs of ``p_true`` where deployed, 0 where refused; for the blind
+baseline the mean of its ``p_true``), and the prediction's calibration against the
+truth's rate (the mean of ``(p_hat - p_true)^2``). Never an input to commissioning or to
+the judgement.
+
+Prints a line per rig and the totals with 95 % Clopper-Pearson
 intervals; ``--json FILE`` writes everything.
 
     python benchmarks/bench_commission.py              # about 24 x 4 min + training
@@ -68,14 +81,19 @@ SEEDS: tuple[int, ...] = tuple(range(1001, 1025))
 JUDGE_SEED = 2026
 TAPS = "10:+14deg,25:-14deg"
 BASELINES = ("lqr-table", "lqr-fit", "paper-table", "robust-table")
+#: The truth's rate: repetitions of the judging protocol on the rig's truth (module
+#: docstring), fixed before it was computed.
+TRUTH_RUNS = 24
 
 
-def judge(controller: Policy, seed: int, cutoff_hz: float = 10.0) -> int:
+def judge(controller: Policy, seed: int, cutoff_hz: float = 10.0,
+          protocol_seed: int = JUDGE_SEED) -> int:
     """Runs (of 5) ``controller`` survives on ``unknown:seed``: the benchmark's protocol,
     with the velocity filter ``controller`` is deployed with (the rig's default 10 Hz for
-    every baseline; commissioning's ``cutoff_hz``)."""
+    every baseline; commissioning's ``cutoff_hz``); ``protocol_seed`` the judge's own
+    unless the truth's rate repeats it (:func:`truth_rate`)."""
     cfg = load_config(f"unknown:{seed}").replace(
-        "bench_commission", protocol={"runs": 5, "duration": 40.0, "seed": JUDGE_SEED,
+        "bench_commission", protocol={"runs": 5, "duration": 40.0, "seed": protocol_seed,
                                       "taps": parse_taps(TAPS), "tap_calibration": "energy",
                                       "start": "hand-raise"},
         sensors={"filter_cutoff_hz": float(cutoff_hz)})
@@ -89,6 +107,27 @@ def truth_judged(seed: int) -> dict[str, int]:
     truth = true_parameters(seed)
     runs = [judge(lqr.design("lab", truth, Q=q[:4], R=q[4]), seed) for q in DEFAULT_CANDIDATES]
     return {"lqr-truth": runs[0], "truth-any": 5 if max(runs) == 5 else max(runs)}
+
+
+def truth_rate(controller: Policy | None, seed: int, cutoff_hz: float) -> float:
+    """``p_true``: the fraction of :data:`TRUTH_RUNS` repetitions of the judging protocol
+    (fresh protocol seeds, the judge's own excluded) that ``controller`` survives 5/5 on
+    ``unknown:seed`` (0 where there is no controller)."""
+    if controller is None:
+        return 0.0
+    return sum(judge(controller, seed, cutoff_hz, JUDGE_SEED + 1000 * j) == 5
+               for j in range(1, TRUTH_RUNS + 1)) / TRUTH_RUNS
+
+
+def certified_in(folder: Path) -> Policy | None:
+    """The controller a finished commissioning in ``folder`` certified (behind the safety
+    filter where its design chose it), or None."""
+    path = folder / "3-design" / "controller.json"
+    if not path.is_file():
+        return None
+    design = json.loads((folder / "3-design" / "step.json").read_text())["result"]
+    return filtered(Policy.load(path), Params.from_toml(folder / "2-identify" / "params.toml"),
+                    design, load_rig())
 
 
 def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
@@ -169,6 +208,13 @@ def main(argv: list[str] | None = None) -> int:
                 if args.cutoff_hz != 10.0 and faster not in rec["baselines"]:
                     rec["baselines"][faster] = judge(table["lqr-table"], seed, args.cutoff_hz)
                     write_atomic(kept, json.dumps(rec, indent=1, default=float))
+                if "p_true" not in rec:         # the truth's rate, added 2026-12-25
+                    rec["p_true"] = {
+                        "commission": truth_rate(certified_in(kept.parent), seed,
+                                                 args.cutoff_hz),
+                        _faster(args.cutoff_hz): truth_rate(table["lqr-table"], seed,
+                                                            args.cutoff_hz)}
+                    write_atomic(kept, json.dumps(rec, indent=1, default=float))
                 rows.append(rec)
                 print(f"  unknown:{seed}: kept from {kept}; LQR on the truth "
                       f"{rec['truth']['lqr-truth']}/5, any candidate "
@@ -186,7 +232,10 @@ def main(argv: list[str] | None = None) -> int:
                 base[_faster(args.cutoff_hz)] = judge(table["lqr-table"], seed,
                                                       args.cutoff_hz)
             rec.update(survived=survived, right=rec["deployed"] and survived == 5,
-                       baselines=base, truth=truth_judged(seed))
+                       baselines=base, truth=truth_judged(seed),
+                       p_true={"commission": truth_rate(certified, seed, args.cutoff_hz),
+                               _faster(args.cutoff_hz): truth_rate(table["lqr-table"], seed,
+                                                                   args.cutoff_hz)})
             rows.append(rec)
             write_atomic(kept, json.dumps(rec, indent=1, default=float))
             print(f"  unknown:{seed}: {rec['wall_s']:.0f} s, P(5/5) {rec['p_hat']:.2f}, "
@@ -215,6 +264,14 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("lqr-truth", "truth-any"):
         print(f"  diagnostic {name:11s} 5/5 on "
               f"{_rate(sum(r['truth'][name] == 5 for r in rows), n)}")
+    p_true = [r["p_true"]["commission"] for r in rows]
+    expected = statistics.fmean(p * r["deployed"] for p, r in zip(p_true, rows, strict=True))
+    blind = statistics.fmean(r["p_true"][_faster(args.cutoff_hz)] for r in rows)
+    calibration = statistics.fmean((r["p_hat"] - p) ** 2
+                                   for p, r in zip(p_true, rows, strict=True))
+    print(f"  diagnostic p_true ({TRUTH_RUNS} repetitions on the truth): expected first "
+          f"time right {expected:.1%}, the table's LQR at {args.cutoff_hz:g} Hz {blind:.1%}; "
+          f"calibration mean (p_hat - p_true)^2 {calibration:.3f}")
     if args.json:
         write_atomic(args.json, json.dumps(rows, indent=1, default=float))
     # issue 24's targets: 95 % first time right, more often than every baseline, and one
