@@ -45,6 +45,12 @@ intervals; ``--json FILE`` writes everything.
     python benchmarks/bench_commission.py              # about 24 x 4 min + training
     python benchmarks/bench_commission.py --rigs 4     # the first 4 rigs only
     python benchmarks/bench_commission.py --out DIR    # keep everything; rerun resumes
+    python benchmarks/bench_commission.py --seeds 4000-4039 --out DIR   # development rigs
+    python benchmarks/bench_commission.py --out DIR --plot calibration.png
+
+``--seeds`` runs the same on other hidden rigs (the development rigs 4000-4039, where
+commissioning's settings are chosen; the targets are judged on the benchmark's rigs only).
+``--plot PNG`` draws the prediction against the truth's rate, one point per rig.
 
 With ``--out`` each judged rig's record is kept (``DIR/rig-SEED/bench.json``) and a rerun
 takes it as it is, so an interrupted benchmark resumes where it stopped (its wall times
@@ -73,6 +79,7 @@ from pendulab.controllers import Policy
 from pendulab.params import Params
 from pendulab.rig.config import load_rig
 from pendulab.stats import clopper_pearson
+from pendulab.train.config import parse_seeds
 from pendulab.virtual_lab import load_config, parse_taps, run_lab
 
 #: The hidden rigs of the benchmark (docs/commission.md): fixed before any result.
@@ -164,6 +171,45 @@ def commission_rig(seed: int, out: Path, config: CommissionConfig | None = None)
                         for k, v in res.items()}}
 
 
+def plot_calibration(rows: list[dict], path: Path, title: str) -> None:
+    """Each rig's predicted P(5/5) against its certified controller's truth's rate
+    ``p_true``, deployed and refused apart, with the threshold and the diagonal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=150)
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, zorder=1, label="prediction = truth")
+    threshold = CommissionConfig.threshold
+    ax.axvline(threshold, color="0.3", ls=":", lw=1, label=f"threshold {threshold:g}")
+    jitter = np.random.default_rng(0)   # points on one spot drawn apart, a little
+    for deployed, colour, label in ((True, "tab:green", "deployed"),
+                                    (False, "tab:red", "refused")):
+        pts = [(r["p_hat"], r["p_true"]["commission"]) for r in rows
+               if bool(r["deployed"]) is deployed]
+        if not pts:
+            continue
+        x, y = np.asarray(pts).T + jitter.uniform(-0.008, 0.008, (2, len(pts)))
+        ax.scatter(x, y, s=28, color=colour, alpha=0.75, edgecolor="k", lw=0.4, zorder=3,
+                   label=f"{label} ({len(pts)})")
+    for r in rows:
+        p, t = r["p_hat"], r["p_true"]["commission"]
+        if not r["deployed"] or abs(p - t) > 0.2 or 0.05 < p < 0.95:
+            ax.annotate(str(r["seed"]), (p, t), textcoords="offset points", xytext=(5, -9),
+                        fontsize=7)
+    ax.set(xlim=(-0.04, 1.04), ylim=(-0.04, 1.04), xlabel="certification's P(5/5)",
+           ylabel=f"truth's rate: 5/5 in {TRUTH_RUNS} repetitions of the protocol",
+           title=f"Commissioning's prediction against the truth\n({title})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def _faster(cutoff_hz: float) -> str:
     """The name of the baseline "the LQR on the table with commissioning's filter"."""
     return f"lqr-table-{cutoff_hz:g}hz"
@@ -185,8 +231,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="commissioning's velocity filter (Hz)")
     parser.add_argument("--tune", type=int, default=CommissionConfig.tune,
                         help="commissioning's gain-tuning evaluations (0: off)")
+    parser.add_argument("--seeds", default=None,
+                        help="other hidden rigs, e.g. 4000-4039 (default: the benchmark's)")
+    parser.add_argument("--plot", type=Path, default=None,
+                        help="draw the prediction against the truth's rate (PNG)")
     args = parser.parse_args(argv)
-    seeds = SEEDS[:args.rigs]
+    seeds = SEEDS[:args.rigs] if args.seeds is None else tuple(parse_seeds(args.seeds))
     print(f"bench_commission ({load_note()}); rigs {seeds[0]}-{seeds[-1]}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -274,10 +324,13 @@ def main(argv: list[str] | None = None) -> int:
           f"calibration mean (p_hat - p_true)^2 {calibration:.3f}")
     if args.json:
         write_atomic(args.json, json.dumps(rows, indent=1, default=float))
+    if args.plot:
+        plot_calibration(rows, args.plot, "benchmark rigs" if args.seeds is None
+                         else f"hidden rigs {args.seeds}")
     # issue 24's targets: 95 % first time right, more often than every baseline, and one
     # rig in at most 5 minutes
     met = right >= 0.95 * n and right > best_baseline \
-        and max(r["wall_s"] for r in rows) <= 300.0
+        and max(r["wall_s"] for r in rows) <= 300.0 and seeds == SEEDS
     print("targets " + ("met" if met else "missed"))
     return 0 if met else 1
 
