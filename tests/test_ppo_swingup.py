@@ -403,3 +403,40 @@ def test_a_truncated_checkpoint_is_said_and_the_seed_trains_again_to_the_same_po
         train_run(TINY, [0], tmp_path / "b", judge_runs=0)
     a, b = (json.loads((tmp_path / d / "policy-seed0.json").read_text()) for d in "ab")
     assert a["layers"] == b["layers"]
+
+
+@pytest.mark.slow
+def test_a_full_disk_mid_run_is_said_and_the_rerun_ends_where_a_straight_one_does(
+        tmp_path, monkeypatch, capsys):
+    import errno
+
+    import pendulab._internal.io as pio
+
+    train_run(TINY, [0], tmp_path / "a", judge_runs=0)
+    real, calls = pio.os.fsync, []
+
+    def full_after_three(fd):               # the configuration and two checkpoints land
+        calls.append(fd)
+        if len(calls) > 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd)
+
+    monkeypatch.setattr(pio.os, "fsync", full_after_three)
+    with pytest.raises(OSError) as info:
+        train_run(TINY, [0], tmp_path / "b", judge_runs=0, checkpoint_every=1)
+    assert info.value.errno == errno.ENOSPC
+    assert str(info.value.filename).startswith(str(tmp_path / "b"))
+    assert not (tmp_path / "b" / "policy-seed0.json").exists()
+    assert not [p for p in (tmp_path / "b").iterdir() if ".tmp" in p.name]   # no debris
+    monkeypatch.setattr(pio.os, "fsync", real)       # the disk has room again
+    train_run(TINY, [0], tmp_path / "b", judge_runs=0, checkpoint_every=1)
+    a, b = (json.loads((tmp_path / d / "policy-seed0.json").read_text()) for d in "ab")
+    assert a["layers"] == b["layers"]
+    monkeypatch.setattr(pio.os, "fsync", lambda fd: (_ for _ in ()).throw(
+        OSError(errno.ENOSPC, "No space left on device")))
+    out = tmp_path / "c"
+    assert main(["train-swingup", "--steps", "768", "--envs", "8", "--judge-runs", "0",
+                 "--no-progress", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith(": No space left on device\n"), err
+    assert str(out) in err

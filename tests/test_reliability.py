@@ -157,6 +157,9 @@ def test_the_lock_is_reentrant_in_one_process(tmp_path):
     ["train", "--resume", "{run}"],
     ["roa", "--controller", "lqr", "--model", "lab", "--samples", "64", "--out", "{run}"],
     ["reproduce", "--preset", "smoke", "--no-progress", "--out", "{run}"],
+    ["train-swingup", "--steps", "768", "--envs", "8", "--judge-runs", "0", "--no-progress",
+     "--out", "{run}"],
+    ["commission", "--board", "virtual:unknown:7", "--no-progress", "--out", "{run}"],
 ])
 def test_commands_refuse_a_folder_in_use(tmp_path, capsys, command):
     run = tmp_path / "run"
