@@ -180,7 +180,7 @@ def plot_calibration(rows: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=150)
+    fig, ax = plt.subplots(figsize=(5.2, 5.6), dpi=150)
     ax.plot([0, 1], [0, 1], color="0.6", lw=1, zorder=1, label="prediction = truth")
     threshold = CommissionConfig.threshold
     ax.axvline(threshold, color="0.3", ls=":", lw=1, label=f"threshold {threshold:g}")
@@ -196,14 +196,15 @@ def plot_calibration(rows: list[dict], path: Path, title: str) -> None:
                    label=f"{label} ({len(pts)})")
     for r in rows:
         p, t = r["p_hat"], r["p_true"]["commission"]
-        if not r["deployed"] or abs(p - t) > 0.2 or 0.05 < p < 0.95:
+        if abs(p - t) > 0.2 or 0.3 < p < 0.9:      # the misses and the middling
             ax.annotate(str(r["seed"]), (p, t), textcoords="offset points", xytext=(5, -9),
                         fontsize=7)
     ax.set(xlim=(-0.04, 1.04), ylim=(-0.04, 1.04), xlabel="certification's P(5/5)",
            ylabel=f"truth's rate: 5/5 in {TRUTH_RUNS} repetitions of the protocol",
            title=f"Commissioning's prediction against the truth\n({title})")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8,
+              frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
