@@ -355,7 +355,9 @@ def _results(deployed: bool) -> dict:
            {"deployed": False, "why": "below the threshold 0.90", "folder": "5-deploy"})
     return {"experiments": {"logs": [{"file": "chirp-hanging.csv", "signal": "chirp",
                                       "role": "fit"}], "folder": "1-experiments"},
-            "identify": {"folder": "2-identify"},
+            "identify": {"folder": "2-identify", "pendulum_zero": {
+                "measured": True, "rad": 0.0023, "counts": 1.5, "se_counts": 0.01,
+                "windows": 8, "warning": "the pendulum encoder's zero is +1.50 counts off"}},
             "design": {"candidates": [
                 {"name": "LQR Q=[35, 0.1, 350, 0.1], R=0.02", "feasible": True,
                  "passed": 10, "scenarios": 12, "median_max_abs_x": 0.25,
@@ -382,6 +384,8 @@ def test_the_report_shows_the_prediction_beside_the_outcome(tmp_path, deployed):
     assert "at least 0.245 m" in page and "beyond the LQR family's reach" in page
     assert "none from 0.242 m, with a 60 Hz velocity filter" in page
     assert "velocity filter 60 Hz (deployed with it)" in page
+    assert "zero error (the free swing's centre): +1.50 counts" in page
+    assert '<p class="warn">the pendulum encoder&#x27;s zero is +1.50 counts off</p>' in page
     assert ("survived 5/5" in page and "first time right" in page) if deployed else \
         "Not deployed" in page
 
@@ -403,6 +407,10 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
     assert res["deploy"]["deployed"] and res["deploy"]["runs"] == 5
     trained = res["design"]["candidates"][-1]
     assert not trained["feasible"] and "did not reach its threshold" in trained["how"]
+    # the encoder's zero error, measured from the free swing (the truth read only here)
+    from pendulab.virtual_lab.unknown import unknown_sections
+    zero, truth = res["identify"]["pendulum_zero"], unknown_sections(77)["effects"]
+    assert zero["measured"] and abs(zero["rad"] - truth["alpha_offset"]) < 1e-4
     page = (out / "commission.html").read_text()
     assert "unknown:77" in page
     # the hidden rig stays hidden: no file holds its truth

@@ -48,7 +48,7 @@ from pendulab.commission.scenarios import (
     training_randomization,
 )
 from pendulab.controllers import Policy
-from pendulab.errors import PendulabError
+from pendulab.errors import PendulabError, warn
 from pendulab.params import Params
 from pendulab.stats import clopper_pearson
 from pendulab.telemetry import sink_for
@@ -175,6 +175,7 @@ def identify(ctx: StepContext) -> dict[str, Any]:
     from pendulab.sysid.report import write_fit
     from pendulab.sysid.run import RunOffError
     from pendulab.sysid.run import identify as fit
+    from pendulab.sysid.zero import zero_record
 
     folder = ctx.path("experiments")
     logs = ctx.results["experiments"]["logs"]
@@ -203,7 +204,12 @@ def identify(ctx: StepContext) -> dict[str, Any]:
                         "nrmse_validation": None}
     write_fit(res, ctx.dir)
     ad = res.adequacy
+    swing = [folder / e["file"] for e in logs if e.get("signal") == "free-swing"]
+    zero = zero_record(read_log(swing[0])) if swing else None  # reported, not corrected
     warnings = [f"{d['name']} is not fitted: {d['why']}" for d in dropped]
+    if zero and zero["warning"]:
+        warn(f"identify: {zero['warning']}")
+        warnings.append(zero["warning"])
     return {"converged": bool(res.converged), "dropped": dropped,
             "why": None if res.converged else
             "the identification did not converge (a solve stopped at its iteration "
@@ -212,7 +218,8 @@ def identify(ctx: StepContext) -> dict[str, Any]:
             "adequate": None if ad is None else bool(ad.adequate),
             "warnings": warnings + ([] if ad is None else list(ad.warnings)),
             "inflation": None if ad is None else float(ad.inflation),
-            "nrmse_validation": None if ad is None else ad.nrmse_validation}
+            "nrmse_validation": None if ad is None else ad.nrmse_validation,
+            "pendulum_zero": zero}
 
 
 def fit_summary(ctx: StepContext) -> FitSummary:
