@@ -16,7 +16,7 @@ counts.
 
 Why it matters: the LQR balances where its voltage is zero, so a zero error parks the cart
 at :math:`x = -K_\alpha \delta / K_x` (about 4 m/rad times ``delta`` for commissioning's
-LQR: 6 mm a count), travel a tap's excursion then lacks. Commissioning reports it and warns
+LQR: 6-7 mm a count), travel a tap's excursion then lacks. Commissioning reports it and warns
 above :data:`WARN_COUNTS`; it does not correct for it (a real board zeroes its encoders at
 every run, so the experiments' error is not the deployment's).
 """
@@ -105,7 +105,7 @@ def zero_record(log: RunLog) -> dict:
     warning = None if abs(counts) <= WARN_COUNTS else (
         f"the pendulum encoder's zero is {counts:+.2f} counts off (the centre of "
         f"{log.source or 'the free swing'}): it was zeroed with the pendulum not at rest; "
-        f"a balancing LQR parks the cart about 6 mm off centre a count; every run zeroes "
+        f"a balancing LQR parks the cart 6-7 mm off centre a count; every run zeroes "
         f"the encoders again, so let the pendulum hang still before each")
     return {"measured": True, "rad": z.value, "counts": counts, "se_counts": z.se / count,
             "windows": z.windows, "warning": warning}
