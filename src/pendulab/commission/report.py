@@ -102,10 +102,9 @@ def _fit_section(out: Path, results: Mapping[str, Any]) -> str:
     dropped = [f"{d['name']} is not fitted (fixed at its nominal value, drawn from the "
                f"plausible box): {d['why']}" for d in ident.get("dropped", [])]
     zero = ident.get("pendulum_zero") or {}
-    if zero.get("warning"):
-        dropped.append(zero["warning"])
-    warn = "".join(f'<p class="warn">{_e(w)}</p>'
-                   for w in dropped + (doc.get("adequacy") or {}).get("warnings", []))
+    said = dropped + ([zero["warning"]] if zero.get("warning") else []) + \
+        (doc.get("adequacy") or {}).get("warnings", [])
+    warn = "".join(f'<p class="warn">{_e(w)}</p>' for w in said)
     if zero.get("measured"):
         warn += (f"<p>The pendulum encoder's zero error (the free swing's centre): "
                  f"{zero['counts']:+.2f} counts (standard error {zero['se_counts']:.3f}); "

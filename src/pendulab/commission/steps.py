@@ -179,8 +179,9 @@ def identify(ctx: StepContext) -> dict[str, Any]:
 
     folder = ctx.path("experiments")
     logs = ctx.results["experiments"]["logs"]
-    train = [read_log(folder / e["file"]) for e in logs if e["role"] == "fit"]
-    check = [read_log(folder / e["file"]) for e in logs if e["role"] == "validation"]
+    read = {e["file"]: read_log(folder / e["file"]) for e in logs}
+    train = [read[e["file"]] for e in logs if e["role"] == "fit"]
+    check = [read[e["file"]] for e in logs if e["role"] == "validation"]
     task = ctx.progress.add("identify", total=100)
 
     def show(stage: str, k: int, cost: float) -> None:
@@ -204,8 +205,8 @@ def identify(ctx: StepContext) -> dict[str, Any]:
                         "nrmse_validation": None}
     write_fit(res, ctx.dir)
     ad = res.adequacy
-    swing = [folder / e["file"] for e in logs if e.get("signal") == "free-swing"]
-    zero = zero_record(read_log(swing[0])) if swing else None  # reported, not corrected
+    swing = [read[e["file"]] for e in logs if e.get("signal") == "free-swing"]
+    zero = zero_record(swing[0]) if swing else None     # reported, not corrected for
     warnings = [f"{d['name']} is not fitted: {d['why']}" for d in dropped]
     if zero and zero["warning"]:
         warn(f"identify: {zero['warning']}")
