@@ -73,7 +73,7 @@ from _common import load_note
 from pendulab import lqr
 from pendulab._internal.io import atomic_write_text as write_atomic
 from pendulab.commission import CommissionConfig, commission
-from pendulab.commission.config import DEFAULT_CANDIDATES
+from pendulab.commission.config import DEFAULT_CANDIDATES, STEPS
 from pendulab.commission.steps import filtered
 from pendulab.controllers import Policy
 from pendulab.params import Params
@@ -126,15 +126,23 @@ def truth_rate(controller: Policy | None, seed: int, cutoff_hz: float) -> float:
                for j in range(1, TRUTH_RUNS + 1)) / TRUTH_RUNS
 
 
+def truth_rates(certified: Policy | None, lqr_table: Policy, seed: int,
+                cutoff_hz: float) -> dict[str, float]:
+    """The record's ``p_true``: of the certified controller, and of the table's LQR at
+    commissioning's filter."""
+    return {"commission": truth_rate(certified, seed, cutoff_hz),
+            _faster(cutoff_hz): truth_rate(lqr_table, seed, cutoff_hz)}
+
+
 def certified_in(folder: Path) -> Policy | None:
     """The controller a finished commissioning in ``folder`` certified (behind the safety
     filter where its design chose it), or None."""
-    path = folder / "3-design" / "controller.json"
-    if not path.is_file():
+    design, identify = (folder / f"{STEPS.index(s) + 1}-{s}" for s in ("design", "identify"))
+    if not (design / "controller.json").is_file():      # nothing certified
         return None
-    design = json.loads((folder / "3-design" / "step.json").read_text())["result"]
-    return filtered(Policy.load(path), Params.from_toml(folder / "2-identify" / "params.toml"),
-                    design, load_rig())
+    result = json.loads((design / "step.json").read_text())["result"]
+    return filtered(Policy.load(design / "controller.json"),
+                    Params.from_toml(identify / "params.toml"), result, load_rig())
 
 
 def trained(recipe: str, folder: Path) -> tuple[Policy | None, float]:
@@ -157,14 +165,10 @@ def commission_rig(seed: int, out: Path, config: CommissionConfig | None = None)
     res = commission(f"virtual:unknown:{seed}", out, config or CommissionConfig(),
                      progress=False, log=lambda _line: None)
     wall = time.perf_counter() - t0
-    path = out / res["design"]["folder"] / "controller.json"
-    policy = Policy.load(path) if path.is_file() else None      # None: nothing certified
     fitted = out / res["identify"]["folder"] / "params.toml"    # absent: no converged fit
-    if policy is not None:          # behind the safety filter where the design chose it
-        policy = filtered(policy, Params.from_toml(fitted), res["design"], load_rig())
     p_hat = res["certify"]["p_hat"]
     return {"seed": seed, "wall_s": wall, "p_hat": 0.0 if p_hat is None else p_hat,
-            "deployed": bool(res["deploy"]["deployed"]), "controller": policy,
+            "deployed": bool(res["deploy"]["deployed"]), "controller": certified_in(out),
             "lqr_fit": lqr.design("lab", Params.from_toml(fitted)) if fitted.is_file()
             else None,
             "steps_s": {k: json.loads((out / v["folder"] / "step.json").read_text())["seconds"]
@@ -260,11 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                     rec["baselines"][faster] = judge(table["lqr-table"], seed, args.cutoff_hz)
                     write_atomic(kept, json.dumps(rec, indent=1, default=float))
                 if "p_true" not in rec:         # the truth's rate, added 2026-12-25
-                    rec["p_true"] = {
-                        "commission": truth_rate(certified_in(kept.parent), seed,
-                                                 args.cutoff_hz),
-                        _faster(args.cutoff_hz): truth_rate(table["lqr-table"], seed,
-                                                            args.cutoff_hz)}
+                    rec["p_true"] = truth_rates(certified_in(kept.parent),
+                                                table["lqr-table"], seed, args.cutoff_hz)
                     write_atomic(kept, json.dumps(rec, indent=1, default=float))
                 rows.append(rec)
                 print(f"  unknown:{seed}: kept from {kept}; LQR on the truth "
@@ -284,9 +285,8 @@ def main(argv: list[str] | None = None) -> int:
                                                       args.cutoff_hz)
             rec.update(survived=survived, right=rec["deployed"] and survived == 5,
                        baselines=base, truth=truth_judged(seed),
-                       p_true={"commission": truth_rate(certified, seed, args.cutoff_hz),
-                               _faster(args.cutoff_hz): truth_rate(table["lqr-table"], seed,
-                                                                   args.cutoff_hz)})
+                       p_true=truth_rates(certified, table["lqr-table"], seed,
+                                          args.cutoff_hz))
             rows.append(rec)
             write_atomic(kept, json.dumps(rec, indent=1, default=float))
             print(f"  unknown:{seed}: {rec['wall_s']:.0f} s, P(5/5) {rec['p_hat']:.2f}, "
