@@ -236,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="commissioning's velocity filter (Hz)")
     parser.add_argument("--tune", type=int, default=CommissionConfig.tune,
                         help="commissioning's gain-tuning evaluations (0: off)")
+    parser.add_argument("--compensation", type=float, default=CommissionConfig.compensation,
+                        help="commissioning's Coulomb compensation (fraction of the fit's)")
     parser.add_argument("--seeds", default=None,
                         help="other hidden rigs, e.g. 4000-4039 (default: the benchmark's)")
     parser.add_argument("--plot", type=Path, default=None,
@@ -273,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{rec['truth']['truth-any']}/5", flush=True)
                 continue
             config = CommissionConfig(safety_filter=args.safety_filter,
-                                      cutoff_hz=args.cutoff_hz, tune=args.tune)
+                                      cutoff_hz=args.cutoff_hz, tune=args.tune,
+                                      compensation=args.compensation)
             rec = commission_rig(seed, work / f"rig-{seed}", config)
             certified, lqr_fit = rec.pop("controller"), rec.pop("lqr_fit")
             survived = judge(certified, seed, args.cutoff_hz) if certified is not None else 0

@@ -65,6 +65,9 @@ def commission_cmd(
         "--tune", help="Evaluations of a search of the LQR's gains in the rig's loop on "
                        "design scenarios, whose result joins the candidates: 0 (off) or "
                        "10 to 10000.")] = 0,
+    compensation: Annotated[float, typer.Option(
+        "--compensation", help="The fraction of the fitted Coulomb friction each LQR "
+                               "candidate compensates in its voltage, 0 (off) to 2.")] = 1.0,
     yes: Annotated[bool, typer.Option(
         "--yes", help="A real board: answer yes to every go-ahead (the operator stands by "
                       "the rig).")] = False,
@@ -86,7 +89,8 @@ def commission_cmd(
         tuple(r.strip() for r in train.split(","))
     cfg = CommissionConfig(threshold=parse_threshold(threshold), scenarios=scenarios,
                            seed=seed, deploy=deploy, recipes=recipes,
-                           safety_filter=safety_filter, cutoff_hz=cutoff_hz, tune=tune)
+                           safety_filter=safety_filter, cutoff_hz=cutoff_hz, tune=tune,
+                           compensation=compensation)
     results = commission(board, out, cfg, nominal=load_params(params), rig=load_rig(rig),
                          redo=tuple(redo or ()), progress=progress,
                          ask=(lambda _q: True) if yes else _ask,

@@ -85,6 +85,11 @@ class CommissionConfig:
     ``tune``: evaluations of a search of the first LQR candidate's gains in the rig's
     loop (:func:`.loop.tune_gains`) on the first ``tune_scenarios`` design scenarios,
     whose result joins the candidates (0: no tuned candidate);
+    ``compensation``: the fraction (0 to 2; 0 off) of the fitted Coulomb friction each LQR
+    candidate compensates in its voltage, in full from ``compensation_velocity`` (m/s) of
+    the cart (:func:`pendulab.controllers.coulomb_compensated`; on the development rigs it
+    raised the truth's rate of the certified LQR on three edge rigs and lowered it on one,
+    docs/commission.md);
     ``threshold``: the least predicted
     probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
 
@@ -102,6 +107,8 @@ class CommissionConfig:
     cutoff_hz: float = DEFAULT_CUTOFF_HZ
     tune: int = 0
     tune_scenarios: int = 2
+    compensation: float = 1.0
+    compensation_velocity: float = 0.05
     runs: int = 5
     duration: float = 40.0
     taps: str = PROTOCOL_TAPS
@@ -140,6 +147,9 @@ class CommissionConfig:
             raise out_of_range(_WHERE, "tune", self.tune, "0 (off) or 10 to 10000 evaluations")
         check_integer(_WHERE, "tune_scenarios", self.tune_scenarios, low=1,
                       high=self.design_scenarios)
+        check_number(_WHERE, "compensation", self.compensation, low=0.0, high=2.0)
+        check_number(_WHERE, "compensation_velocity", self.compensation_velocity, low=0.0,
+                     high=1.0, low_open=True, unit="m/s")
         if self.scenarios * self.runs < 100:
             raise PendulabError(f"{_WHERE}: scenarios x runs = {self.scenarios * self.runs} "
                                 "is out of range: allowed at least 100 protocol runs")
@@ -155,7 +165,8 @@ class CommissionConfig:
                 "identify": ("fit",),
                 "design": ("candidates", "recipes", "train_episodes", "design_scenarios",
                            "seed", "runs", "duration", "taps", "safety_filter", "cutoff_hz",
-                           "tune", "tune_scenarios"),
+                           "tune", "tune_scenarios", "compensation",
+                           "compensation_velocity"),
                 "certify": ("scenarios", "seed", "runs", "duration", "taps", "threshold",
                             "cutoff_hz"),
                 "deploy": ("seed", "runs", "duration", "taps", "deploy", "cutoff_hz"),

@@ -36,13 +36,14 @@ from typing import Any
 import numpy as np
 
 from pendulab.commission.scenarios import Scenario, protocol_config
-from pendulab.controllers import Policy
+from pendulab.controllers import Policy, linear_part
 from pendulab.errors import PendulabError
 from pendulab.params import Params
 from pendulab.virtual_lab.config import LabConfig
 
 __all__ = ["LQR_REACH", "LQR_REACH_CUTOFF_HZ", "MIN_DISK_MARGIN", "PROTOCOL_TAP_DEG",
-           "TUNE_AFTER_TAP", "TUNE_STEP", "TUNE_X_LIMIT", "linear_gains", "loop_margins",
+           "TUNE_AFTER_TAP", "TUNE_STEP", "TUNE_X_LIMIT", "compensation_volts",
+           "linear_gains", "loop_margins", "lqr_candidate",
            "scenario_lab", "tap_bound_on", "travel_cost", "tune_gains", "with_filter"]
 
 #: The least disk margin (symmetric, Seiler et al. 2020) of a deployable controller in the
@@ -95,14 +96,17 @@ def scenario_lab(scenario: Scenario | None, *, runs: int, duration: float,
 def loop_margins(policy: Policy, params: Params, cutoff_hz: float) -> dict[str, Any]:
     """Gain, phase, delay and disk margins of the rig's loop on the fitted plant: sampled
     at 500 Hz with one sample of delay and the velocity filter at ``cutoff_hz``
-    (:func:`pendulab.robustness.margins_study.loop_variants`)."""
+    (:func:`pendulab.robustness.margins_study.loop_variants`). Of a Coulomb-compensated
+    policy, its linear part's (:func:`pendulab.controllers.linear_part`): the linear plant
+    has neither the friction nor its compensation, and the compensation's slope at rest
+    (``V_c / v_0``) is outweighed by the friction's own there."""
     from pendulab._internal.stagefiles import finite_or_none
     from pendulab.robustness.loop import linearize_policy
     from pendulab.robustness.margins import is_stable, margins
     from pendulab.robustness.margins_study import loop_variants
     from pendulab.virtual_lab.config import load_config
 
-    K = linearize_policy(policy, name="controller").K
+    K = linearize_policy(linear_part(policy), name="controller").K
     lab = with_filter(load_config("quanser-ip02"), cutoff_hz)
     loop = loop_variants(K, "lab", params, lab, delay=1, velocity_filter=True)[-1]
     stable = is_stable(loop)
@@ -111,6 +115,34 @@ def loop_margins(policy: Policy, params: Params, cutoff_hz: float) -> dict[str, 
             "k_low": finite_or_none(g.k_low), "k_high": finite_or_none(g.k_high),
             "pm_deg": finite_or_none(g.pm_deg), "delay_s": finite_or_none(g.delay_s),
             "disk_alpha": finite_or_none(g.disk_alpha)}
+
+
+def compensation_volts(coulomb: float, params: Params, fraction: float) -> float:
+    """The voltage whose motor force is ``fraction`` of the Coulomb friction ``coulomb``
+    (N) on ``params`` (:func:`pendulab.models.force_voltage`): what the LQR candidates
+    compensate (0 where the fit has no friction)."""
+    from pendulab.models import force_voltage
+
+    return max(0.0, float(fraction) * float(force_voltage(coulomb, params)))
+
+
+def lqr_candidate(params: Params, q: Sequence[float], volts: float, velocity: float
+                  ) -> Policy | None:
+    """The LQR of weights ``q = (q_x, q_x_dot, q_alpha, q_alpha_dot, R)`` on ``params``
+    with ``volts`` of Coulomb friction compensated from the cart speed ``velocity`` (m/s)
+    on (:func:`pendulab.controllers.coulomb_compensated`; plain where ``volts`` is 0), or
+    None where the LQR has no solution."""
+    from pendulab import lqr
+    from pendulab.controllers import coulomb_compensated
+
+    try:
+        policy = lqr.design("lab", params, Q=list(q[:4]), R=q[4])
+    except PendulabError:
+        return None
+    if volts <= 0.0:
+        return policy
+    return coulomb_compensated(policy.metadata["K"], volts, velocity,
+                               voltage_limit=policy.voltage_limit, metadata=policy.metadata)
 
 
 def linear_gains(policy: Policy) -> np.ndarray:

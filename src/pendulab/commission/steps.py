@@ -34,7 +34,9 @@ from pendulab.commission.loop import (
     LQR_REACH,
     MIN_DISK_MARGIN,
     PROTOCOL_TAP_DEG,
+    compensation_volts,
     loop_margins,
+    lqr_candidate,
     scenario_lab,
     tap_bound_on,
     tune_gains,
@@ -259,15 +261,6 @@ def judge_scenarios(controller: Policy, scenarios: list[Scenario], ctx: StepCont
     return out
 
 
-def _lqr(fit: FitSummary, q: tuple[float, ...]) -> Policy | None:
-    from pendulab import lqr
-
-    try:
-        return lqr.design("lab", fit.params, Q=q[:4], R=q[4])
-    except PendulabError:
-        return None
-
-
 def _trained(fit: FitSummary, recipe: str, ctx: StepContext) -> tuple[Policy | None, str]:
     """``recipe`` trained on the fitted plant with the fit's uncertainty randomized
     (:func:`.scenarios.training_randomization`), seed ``config.seed``, in
@@ -304,7 +297,7 @@ def _tuned(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
     from pendulab.virtual_lab.config import parse_taps
 
     cfg = ctx.config
-    start = _lqr(fit, cfg.candidates[0])
+    start = lqr_candidate(fit.params, cfg.candidates[0], 0.0, 1.0)   # plain: tuned as V = w z
     if start is None:
         return None, "the first LQR candidate has no solution on the fitted plant"
     duration = min(cfg.duration, max(t.time for t in parse_taps(cfg.taps)) + TUNE_AFTER_TAP)
@@ -321,20 +314,25 @@ def _candidates(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
                 ) -> list[tuple[dict[str, Any], Callable[[], tuple[Policy | None, str]]]]:
     """Each candidate's description and how to make it (trained or tuned ones only when
     judged)."""
-    out = []
-    for q in ctx.config.candidates:
-        out.append(({"kind": "lqr", "name": f"LQR Q={list(q[:4])}, R={q[4]}",
-                     "Q": list(q[:4]), "R": q[4]},
-                    lambda q=q: (_lqr(fit, q), "designed")))
+    out, cfg = [], ctx.config
+    volts = compensation_volts(fit.coulomb, fit.params, cfg.compensation)
+    comp = f" + Coulomb compensation {volts:.2f} V" if volts > 0 else ""
+    for q in cfg.candidates:
+        out.append(({"kind": "lqr", "name": f"LQR Q={list(q[:4])}, R={q[4]}{comp}",
+                     "Q": list(q[:4]), "R": q[4], "compensation_volts": volts},
+                    lambda q=q: (lqr_candidate(fit.params, q, volts, cfg.compensation_velocity),
+                                  "designed")))
     if ctx.config.tune:
         q = ctx.config.candidates[0]
         out.append(({"kind": "tuned", "name": f"LQR Q={list(q[:4])}, R={q[4]}, gains tuned "
                      f"in the loop", "Q": list(q[:4]), "R": q[4]},
                     lambda: _tuned(fit, ctx, scenarios)))
     for q in ctx.config.candidates if ctx.config.safety_filter else ():
-        out.append(({"kind": "lqr+filter", "name": f"LQR Q={list(q[:4])}, R={q[4]} + "
-                     "safety filter", "Q": list(q[:4]), "R": q[4], "safety_filter": True},
-                    lambda q=q: (_lqr(fit, q), "designed, behind the safety filter")))
+        out.append(({"kind": "lqr+filter", "name": f"LQR Q={list(q[:4])}, R={q[4]}{comp} + "
+                     "safety filter", "Q": list(q[:4]), "R": q[4], "safety_filter": True,
+                     "compensation_volts": volts},
+                    lambda q=q: (lqr_candidate(fit.params, q, volts, cfg.compensation_velocity),
+                                 "designed, behind the safety filter")))
     for recipe in ctx.config.recipes:
         out.append(({"kind": "trained", "name": f"{recipe} recipe trained on the fit",
                      "recipe": recipe},
