@@ -24,6 +24,7 @@ from pendulab.commission.scenarios import (
     protocol_config,
     training_randomization,
 )
+from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
 from pendulab.params import NAMES, Params
 from pendulab.robustness.uncertainty import default_uncertainty
@@ -56,6 +57,9 @@ FIT = FitSummary(Params().replace(B_c=6.0, K_t=0.007),
     ({"tune": 5}, "tune = 5 is out of range: allowed 0 (off) or 10 to 10000"),
     ({"tune": -1}, "tune = -1 is out of range"),
     ({"tune_scenarios": 13}, "tune_scenarios = 13 is out of range: allowed an integer in [1, 12]"),
+    ({"compensation": -0.5}, "compensation = -0.5 is out of range: allowed [0, 2]"),
+    ({"compensation_velocity": 0.0}, "compensation_velocity = 0 is out of range: allowed "
+                                     "(0, 1] m/s"),
 ])
 def test_settings_are_checked_in_one_line(change, text):
     with pytest.raises(PendulabError, match=None) as err:
@@ -72,6 +76,8 @@ def test_a_setting_redoes_its_step_and_those_after_it_only():
                           ({"candidates": DEFAULT_CANDIDATES[:2]}, "design"),
                           ({"recipes": ("robust",)}, "design"), ({"train_episodes": 500}, "design"),
                           ({"cutoff_hz": 30.0}, "design"), ({"tune": 50}, "design"),
+                          ({"compensation": 0.0}, "design"),
+                          ({"compensation_velocity": 0.1}, "design"),
                           ({"deploy": False}, "deploy")]:
         keys = run_mod.step_keys("virtual:unknown:7", CommissionConfig(**change), Params(),
                                  BOX)
@@ -326,6 +332,7 @@ def test_the_command_checks_its_options_in_one_line(tmp_path, capsys):
         (["--train", "robust,fast"], "recipes = 'fast' is out of range"),
         (["--cutoff-hz", "0.5"], "cutoff_hz = 0.5 is out of range"),
         (["--tune", "3"], "tune = 3 is out of range"),
+        (["--compensation", "2.5"], "compensation = 2.5 is out of range: allowed [0, 2]"),
     ]:
         argv = ["commission", "--board", "virtual:unknown:7", "--out", str(tmp_path / "o"),
                 "--no-progress", *args]
@@ -405,6 +412,12 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
     assert res["certify"]["runs"] == 100 and 0.0 <= res["certify"]["p_hat"] <= 1.0
     assert 0.1 < res["certify"]["tap_bound"]["travel_m"] < 0.3
     assert res["deploy"]["deployed"] and res["deploy"]["runs"] == 5
+    # every LQR candidate compensates the fitted Coulomb friction; the kept one says so
+    lqrs = [c for c in res["design"]["candidates"] if c["kind"] == "lqr"]
+    volts = lqrs[0]["compensation_volts"]
+    assert 0.1 < volts < 3.0 and all("Coulomb compensation" in c["name"] for c in lqrs)
+    kept = Policy.load(out / "3-design" / "controller.json")
+    assert kept.metadata["compensation"] == {"volts": volts, "velocity": 0.05}
     trained = res["design"]["candidates"][-1]
     assert not trained["feasible"] and "did not reach its threshold" in trained["how"]
     # the encoder's zero error, measured from the free swing (the truth read only here)

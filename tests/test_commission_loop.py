@@ -13,8 +13,10 @@ import pytest
 from pendulab import lqr
 from pendulab.commission.loop import (
     TUNE_X_LIMIT,
+    compensation_volts,
     linear_gains,
     loop_margins,
+    lqr_candidate,
     scenario_lab,
     travel_cost,
     tune_gains,
@@ -103,3 +105,31 @@ def test_the_lqr_reach_was_measured_with_the_default_filter():
     from pendulab.commission.loop import LQR_REACH, LQR_REACH_CUTOFF_HZ
 
     assert LQR_REACH_CUTOFF_HZ == DEFAULT_CUTOFF_HZ and LQR_REACH[0] < LQR_REACH[1]
+
+
+def test_the_compensation_pushes_as_hard_as_the_friction_it_cancels():
+    """The compensated voltage's motor force (models.motor_force at any speed) is the
+    fraction of the fitted Coulomb force."""
+    from pendulab.models import motor_force
+
+    p = Params().replace(K_t=0.0065, B_c=5.0)
+    V = compensation_volts(1.3, p, 1.0)
+    assert float(motor_force(0.4, V, p) - motor_force(0.4, 0.0, p)) == pytest.approx(1.3)
+    assert compensation_volts(1.3, p, 0.5) == pytest.approx(V / 2)
+    assert compensation_volts(0.0, p, 1.0) == 0.0
+
+
+def test_a_compensated_candidate_has_its_lqrs_margins():
+    """The margins see the LQR (the compensation cancels a friction the linear plant
+    lacks); the candidate itself pushes with the cart beyond v0, and no volts is the
+    plain LQR."""
+    q = (35.0, 0.1, 350.0, 0.1, 0.01)
+    plain = lqr_candidate(Params(), q, 0.0, 0.05)
+    comp = lqr_candidate(Params(), q, 0.9, 0.05)
+    assert len(plain.weights) == 1 and comp.metadata["compensation"]["volts"] == 0.9
+    assert loop_margins(comp, Params(), 60.0) == loop_margins(plain, Params(), 60.0)
+    z = np.array([0.0, 0.06, 0.0, 0.0])      # past v0, short of saturation
+    assert comp.scalar(z) - plain.scalar(z) == pytest.approx(0.9)
+    assert comp.scalar(-z) - plain.scalar(-z) == pytest.approx(-0.9)
+    with pytest.raises(PendulabError, match="only a linear controller"):
+        linear_gains(comp)

@@ -174,3 +174,57 @@ def test_metadata_does_not_split_the_compilation_cache():
     assert len(calls) == 1
     out = jax.tree.map(lambda x: x, b)  # metadata survives transformations
     assert out.metadata["name"] == "other"
+
+
+def test_coulomb_compensation_is_its_formula_at_every_state(tmp_path):
+    """-K z + V_c clip(x_dot / v0, -1, 1), saturated: near the origin, across the
+    compensation's kinks and far beyond the hidden units' span (|K z| > 100 V); the same
+    after a round trip through the file."""
+    from pendulab.controllers import SPAN, coulomb_compensated
+
+    K = np.array([-41.8, -47.9, 190.4, 28.5])
+    pol = coulomb_compensated(K, 1.2, 0.05, metadata={"Q": [1, 2, 3, 4]})
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(4000, 4)) * [0.05, 0.1, 0.02, 0.3]
+    z[:500] *= 300.0                                  # |K z| past SPAN
+    z[500:600, 1] = rng.choice([-0.05, 0.05], 100)    # on the kinks
+    assert np.abs(z[:500] @ K).max() > SPAN
+    want = np.clip(-z @ K + 1.2 * np.clip(z[:, 1] / 0.05, -1, 1), -10, 10)
+    assert np.abs(np.asarray(pol(z)) - want).max() < 1e-11
+    assert np.abs(np.asarray(pol(z, np)) - want).max() < 1e-11
+    pol.save(tmp_path / "c.json")
+    back = pl.Policy.load(tmp_path / "c.json")
+    assert np.abs(np.asarray(back(z)) - want).max() < 1e-11
+    assert back.metadata["compensation"] == {"volts": 1.2, "velocity": 0.05}
+    assert back.metadata["Q"] == [1, 2, 3, 4]
+
+
+def test_the_linear_part_of_a_compensated_policy_is_its_lqr():
+    from pendulab.controllers import coulomb_compensated, linear_part
+
+    K = np.array([-41.8, -47.9, 190.4, 28.5])
+    pol = coulomb_compensated(K, 0.8, 0.05)
+    plain = linear_part(pol)
+    assert len(plain.weights) == 1 and "compensation" not in plain.metadata
+    z = np.array([0.01, 0.2, -0.01, 0.1])
+    assert plain.scalar(z) == pytest.approx(float(-K @ z))
+    # at rest the compensation is a velocity gain V_c / v0 beside the LQR's
+    e = 1e-6
+    slope = (pol.scalar([0, e, 0, 0]) - pol.scalar([0, -e, 0, 0])) / (2 * e)
+    assert slope == pytest.approx(-K[1] + 0.8 / 0.05, rel=1e-9)
+    lin = pl.linear(K)
+    assert linear_part(lin) is lin
+
+
+@pytest.mark.parametrize(("args", "text"), [
+    ((np.zeros(3), 1.0, 0.05), "K shape = (3,) is out of range"),
+    ((np.zeros(4), -0.1, 0.05), "volts = -0.1 is out of range: allowed [0, 10] V"),
+    ((np.zeros(4), 1.0, 0.0), "velocity = 0 is out of range: allowed (0, 10] m/s"),
+    ((np.array([0, np.nan, 0, 0]), 1.0, 0.05), "K[1] = nan is out of range"),
+])
+def test_a_bad_compensation_is_one_line(args, text):
+    from pendulab.controllers import coulomb_compensated
+
+    with pytest.raises(pl.PendulabError) as err:
+        coulomb_compensated(*args)
+    assert text in str(err.value) and "\n" not in str(err.value)
