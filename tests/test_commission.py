@@ -412,12 +412,8 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
     assert res["certify"]["runs"] == 100 and 0.0 <= res["certify"]["p_hat"] <= 1.0
     assert 0.1 < res["certify"]["tap_bound"]["travel_m"] < 0.3
     assert res["deploy"]["deployed"] and res["deploy"]["runs"] == 5
-    # every LQR candidate compensates the fitted Coulomb friction; the kept one says so
-    lqrs = [c for c in res["design"]["candidates"] if c["kind"] == "lqr"]
-    volts = lqrs[0]["compensation_volts"]
-    assert 0.1 < volts < 3.0 and all("Coulomb compensation" in c["name"] for c in lqrs)
     kept = Policy.load(out / "3-design" / "controller.json")
-    assert kept.metadata["compensation"] == {"volts": volts, "velocity": 0.05}
+    assert len(kept.weights) == 1 and "compensation" not in kept.metadata   # off by default
     trained = res["design"]["candidates"][-1]
     assert not trained["feasible"] and "did not reach its threshold" in trained["how"]
     # the encoder's zero error, measured from the free swing (the truth read only here)
@@ -438,11 +434,19 @@ def test_commissioning_a_hidden_rig_end_to_end_and_resuming(tmp_path):
     assert again["certify"]["p_hat"] == res["certify"]["p_hat"]
     # another filter and a tuned candidate: the fit is reused, the design on is redone
     lines.clear()
-    tuned = run_mod.commission("virtual:unknown:77", out, cfg.replace(cutoff_hz=30.0, tune=10),
+    tuned = run_mod.commission("virtual:unknown:77", out,
+                               cfg.replace(cutoff_hz=30.0, tune=10, compensation=1.0),
                                progress=False, log=lines.append)
     assert [ln.endswith("reused") for ln in lines] == [True] * 2 + [False] * 4
     row = next(c for c in tuned["design"]["candidates"] if c["kind"] == "tuned")
     assert "tuned in 1" in row["how"] and row["margins"]["cutoff_hz"] == 30.0
+    # the LQR candidates compensate the fitted Coulomb friction; the tuned one starts plain
+    lqrs = [c for c in tuned["design"]["candidates"] if c["kind"] == "lqr"]
+    volts = lqrs[0]["compensation_volts"]
+    assert 0.1 < volts < 3.0 and all("Coulomb compensation" in c["name"] for c in lqrs)
+    kept = Policy.load(out / "3-design" / "controller.json")
+    if tuned["design"]["candidates"][tuned["design"]["chosen"]]["kind"] == "lqr":
+        assert kept.metadata["compensation"] == {"volts": volts, "velocity": 0.05}
     assert tuned["certify"]["margins"]["cutoff_hz"] == 30.0
     assert res["certify"]["margins"]["cutoff_hz"] == CommissionConfig().cutoff_hz == 60.0
 

@@ -67,7 +67,8 @@ def commission_cmd(
                        "10 to 10000.")] = 0,
     compensation: Annotated[float, typer.Option(
         "--compensation", help="The fraction of the fitted Coulomb friction each LQR "
-                               "candidate compensates in its voltage, 0 (off) to 2.")] = 1.0,
+                               "candidate compensates in its voltage, 0 (off) to 2 "
+                               "(docs/commission.md).")] = 0.0,
     yes: Annotated[bool, typer.Option(
         "--yes", help="A real board: answer yes to every go-ahead (the operator stands by "
                       "the rig).")] = False,

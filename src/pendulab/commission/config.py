@@ -87,9 +87,9 @@ class CommissionConfig:
     whose result joins the candidates (0: no tuned candidate);
     ``compensation``: the fraction (0 to 2; 0 off) of the fitted Coulomb friction each LQR
     candidate compensates in its voltage, in full from ``compensation_velocity`` (m/s) of
-    the cart (:func:`pendulab.controllers.coulomb_compensated`; on the development rigs it
-    raised the truth's rate of the certified LQR on three edge rigs and lowered it on one,
-    docs/commission.md);
+    the cart (:func:`pendulab.controllers.coulomb_compensated`; off by default: on the 40
+    development rigs it raised the kept controller's truth's rate on three edge rigs, each
+    refused or deployed as without it, docs/commission.md);
     ``threshold``: the least predicted
     probability of surviving the protocol 5/5 that deploys; ``seed``: every draw's."""
 
@@ -107,7 +107,7 @@ class CommissionConfig:
     cutoff_hz: float = DEFAULT_CUTOFF_HZ
     tune: int = 0
     tune_scenarios: int = 2
-    compensation: float = 1.0
+    compensation: float = 0.0       # off: it changed no decision on the development rigs
     compensation_velocity: float = 0.05
     runs: int = 5
     duration: float = 40.0
