@@ -180,7 +180,7 @@ def test_coulomb_compensation_is_its_formula_at_every_state(tmp_path):
     """-K z + V_c clip(x_dot / v0, -1, 1), saturated: near the origin, across the
     compensation's kinks and far beyond the hidden units' span (|K z| > 100 V); the same
     after a round trip through the file."""
-    from pendulab.controllers import SPAN, coulomb_compensated
+    from pendulab.lqr import SPAN, coulomb_compensated
 
     K = np.array([-41.8, -47.9, 190.4, 28.5])
     pol = coulomb_compensated(K, 1.2, 0.05, metadata={"Q": [1, 2, 3, 4]})
@@ -200,7 +200,7 @@ def test_coulomb_compensation_is_its_formula_at_every_state(tmp_path):
 
 
 def test_the_linear_part_of_a_compensated_policy_is_its_lqr():
-    from pendulab.controllers import coulomb_compensated, linear_part
+    from pendulab.lqr import coulomb_compensated, linear_part
 
     K = np.array([-41.8, -47.9, 190.4, 28.5])
     pol = coulomb_compensated(K, 0.8, 0.05)
@@ -223,7 +223,7 @@ def test_the_linear_part_of_a_compensated_policy_is_its_lqr():
     ((np.array([0, np.nan, 0, 0]), 1.0, 0.05), "K[1] = nan is out of range"),
 ])
 def test_a_bad_compensation_is_one_line(args, text):
-    from pendulab.controllers import coulomb_compensated
+    from pendulab.lqr import coulomb_compensated
 
     with pytest.raises(pl.PendulabError) as err:
         coulomb_compensated(*args)

@@ -87,7 +87,7 @@ class CommissionConfig:
     whose result joins the candidates (0: no tuned candidate);
     ``compensation``: the fraction (0 to 2; 0 off) of the fitted Coulomb friction each LQR
     candidate compensates in its voltage, in full from ``compensation_velocity`` (m/s) of
-    the cart (:func:`pendulab.controllers.coulomb_compensated`; off by default: on the 40
+    the cart (:func:`pendulab.lqr.coulomb_compensated`; off by default: on the 40
     development rigs it raised the kept controller's truth's rate on three edge rigs, each
     refused or deployed as without it, docs/commission.md);
     ``threshold``: the least predicted

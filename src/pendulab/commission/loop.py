@@ -36,8 +36,9 @@ from typing import Any
 import numpy as np
 
 from pendulab.commission.scenarios import Scenario, protocol_config
-from pendulab.controllers import Policy, linear_part
+from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
+from pendulab.lqr import linear_part
 from pendulab.params import Params
 from pendulab.virtual_lab.config import LabConfig
 
@@ -97,7 +98,7 @@ def loop_margins(policy: Policy, params: Params, cutoff_hz: float) -> dict[str, 
     """Gain, phase, delay and disk margins of the rig's loop on the fitted plant: sampled
     at 500 Hz with one sample of delay and the velocity filter at ``cutoff_hz``
     (:func:`pendulab.robustness.margins_study.loop_variants`). Of a Coulomb-compensated
-    policy, its linear part's (:func:`pendulab.controllers.linear_part`): the linear plant
+    policy, its linear part's (:func:`pendulab.lqr.linear_part`): the linear plant
     has neither the friction nor its compensation, and the compensation's slope at rest
     (``V_c / v_0``) is outweighed by the friction's own there."""
     from pendulab._internal.stagefiles import finite_or_none
@@ -130,10 +131,10 @@ def lqr_candidate(params: Params, q: Sequence[float], volts: float, velocity: fl
                   ) -> Policy | None:
     """The LQR of weights ``q = (q_x, q_x_dot, q_alpha, q_alpha_dot, R)`` on ``params``
     with ``volts`` of Coulomb friction compensated from the cart speed ``velocity`` (m/s)
-    on (:func:`pendulab.controllers.coulomb_compensated`; plain where ``volts`` is 0), or
+    on (:func:`pendulab.lqr.coulomb_compensated`; plain where ``volts`` is 0), or
     None where the LQR has no solution."""
     from pendulab import lqr
-    from pendulab.controllers import coulomb_compensated
+    from pendulab.lqr import coulomb_compensated
 
     try:
         policy = lqr.design("lab", params, Q=list(q[:4]), R=q[4])
