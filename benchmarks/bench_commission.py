@@ -39,6 +39,13 @@ baseline the mean of its ``p_true``), and the prediction's calibration against t
 truth's rate (the mean of ``(p_hat - p_true)^2``). Never an input to commissioning or to
 the judgement.
 
+A fourth, for the target restated in docs/commission.md (proposed in stops 42-44, before
+this was computed): each rig's tap bound on its truth (``bound_m``, the true parameters and
+10 V times the true amplifier gain, as ``bench_commission_bound.py``), which sorts the rigs
+into those within the LQR family's measured reach (below ``LQR_REACH[0]``), beyond it (from
+``LQR_REACH[1]``) and the band between; per group the expected first time right, and the
+deployments whose ``p_true`` is below the threshold. Never an input to commissioning.
+
 Prints a line per rig and the totals with 95 % Clopper-Pearson
 intervals; ``--json FILE`` writes everything.
 
@@ -132,6 +139,46 @@ def truth_rates(certified: Policy | None, lqr_table: Policy, seed: int,
     commissioning's filter."""
     return {"commission": truth_rate(certified, seed, cutoff_hz),
             _faster(cutoff_hz): truth_rate(lqr_table, seed, cutoff_hz)}
+
+
+def truth(seed: int) -> tuple[Params, float]:
+    """``unknown:seed``'s true parameters and its amplifier's gain (revealed)."""
+    from pendulab.virtual_lab.unknown import true_parameters, unknown_sections
+
+    gain = unknown_sections(seed).get("effects", {}).get("amplifier_gain", 1.0)
+    return true_parameters(seed), float(gain)
+
+
+def truth_bound(seed: int) -> float | None:
+    """The tap bound on ``unknown:seed``'s truth (m; None where no voltage sequence
+    recovers the tap): its true parameters, 10 V times its true amplifier gain."""
+    from pendulab.commission.loop import tap_bound_on
+
+    p, gain = truth(seed)
+    return tap_bound_on(p, voltage_limit=10.0 * gain)["travel_m"]
+
+
+def reach_summary(rows: list[dict], threshold: float) -> str:
+    """The restated target's figures (module docstring): per reach group the rigs, the
+    expected first time right, and the deployments below ``threshold`` by ``p_true``."""
+    from pendulab.commission.loop import LQR_REACH
+
+    def bound(r: dict) -> float:
+        return float("inf") if r["bound_m"] is None else r["bound_m"]
+
+    groups = {"within": [r for r in rows if bound(r) < LQR_REACH[0]],
+              "band": [r for r in rows if LQR_REACH[0] <= bound(r) < LQR_REACH[1]],
+              "beyond": [r for r in rows if bound(r) >= LQR_REACH[1]]}
+    out = []
+    for name, group in groups.items():
+        expected = sum(r["p_true"]["commission"] * r["deployed"] for r in group)
+        low = sum(r["deployed"] and r["p_true"]["commission"] < threshold for r in group)
+        refused = sum(not r["deployed"] for r in group)
+        out.append(f"{name} {len(group)} rigs: expected first time right {expected:.2f}"
+                   f"/{len(group)}, refused {refused}, deployed below {threshold:g} by "
+                   f"p_true {low}")
+    return (f"by the truth's tap bound (reach {LQR_REACH[0]:g}-{LQR_REACH[1]:g} m): "
+            + "; ".join(out))
 
 
 def certified_in(folder: Path) -> Policy | None:
@@ -269,6 +316,9 @@ def main(argv: list[str] | None = None) -> int:
                     rec["p_true"] = truth_rates(certified_in(kept.parent),
                                                 table["lqr-table"], seed, args.cutoff_hz)
                     write_atomic(kept, json.dumps(rec, indent=1, default=float))
+                if "bound_m" not in rec:        # the truth's tap bound, added in stop 44
+                    rec["bound_m"] = truth_bound(seed)
+                    write_atomic(kept, json.dumps(rec, indent=1, default=float))
                 rows.append(rec)
                 print(f"  unknown:{seed}: kept from {kept}; LQR on the truth "
                       f"{rec['truth']['lqr-truth']}/5, any candidate "
@@ -289,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             rec.update(survived=survived, right=rec["deployed"] and survived == 5,
                        baselines=base, truth=truth_judged(seed),
                        p_true=truth_rates(certified, table["lqr-table"], seed,
-                                          args.cutoff_hz))
+                                          args.cutoff_hz), bound_m=truth_bound(seed))
             rows.append(rec)
             write_atomic(kept, json.dumps(rec, indent=1, default=float))
             print(f"  unknown:{seed}: {rec['wall_s']:.0f} s, P(5/5) {rec['p_hat']:.2f}, "
@@ -326,6 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  diagnostic p_true ({TRUTH_RUNS} repetitions on the truth): expected first "
           f"time right {expected:.1%}, the table's LQR at {args.cutoff_hz:g} Hz {blind:.1%}; "
           f"calibration mean (p_hat - p_true)^2 {calibration:.3f}")
+    print("  diagnostic " + reach_summary(rows, CommissionConfig().threshold))
     if args.json:
         write_atomic(args.json, json.dumps(rows, indent=1, default=float))
     if args.plot:

@@ -42,17 +42,10 @@ from pendulab.commission.steps import tap_bound_on
 from pendulab.params import Params
 from pendulab.robustness.tap_bound import BoundSettings, energy_angle, largest_survivable_kick
 from pendulab.train.config import parse_seeds
-from pendulab.virtual_lab.unknown import true_parameters, unknown_sections
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from _common import load_note
-from bench_commission import SEEDS, judge
-
-
-def truth(seed: int) -> tuple[Params, float]:
-    """The rig's true parameters and its amplifier's gain (revealed)."""
-    gain = unknown_sections(seed).get("effects", {}).get("amplifier_gain", 1.0)
-    return true_parameters(seed), float(gain)
+from bench_commission import SEEDS, judge, truth
 
 
 def row(seed: int, cutoff_hz: float) -> dict:

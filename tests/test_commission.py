@@ -76,7 +76,7 @@ def test_a_setting_redoes_its_step_and_those_after_it_only():
                           ({"candidates": DEFAULT_CANDIDATES[:2]}, "design"),
                           ({"recipes": ("robust",)}, "design"), ({"train_episodes": 500}, "design"),
                           ({"cutoff_hz": 30.0}, "design"), ({"tune": 50}, "design"),
-                          ({"compensation": 0.0}, "design"),
+                          ({"compensation": 1.0}, "design"),
                           ({"compensation_velocity": 0.1}, "design"),
                           ({"deploy": False}, "deploy")]:
         keys = run_mod.step_keys("virtual:unknown:7", CommissionConfig(**change), Params(),
