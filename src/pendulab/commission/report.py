@@ -136,7 +136,9 @@ def _design_section(results: Mapping[str, Any], runs: int) -> str:
                      "yes" if k == des.get("chosen") else "", _num(m.get("disk_alpha"), ".3g"),
                      judged, _num(c.get("median_max_abs_x"), ".3f")])
     note = f"<p>{_e(des['skipped'])}.</p>" if "skipped" in des else ""
-    return (head + "<p>Candidates: LQR weights designed on the fitted plant, the first "
+    return (head + "<p>Candidates: LQR weights designed on the fitted plant (compensating "
+            "the fitted Coulomb friction in the voltage where asked, --compensation; its "
+            "margins are the LQR's), the first "
             "one's gains tuned in the rig's loop where asked (--tune), and the "
             "training recipes' controllers trained on it with the fit's uncertainty "
             "randomized; those with a disk margin of at least 0.2 in the rig's loop run "
