@@ -126,8 +126,9 @@ def coulomb_compensated(K: Any, volts: float, velocity: float, *,
     motor pushes with the cart's motion as the friction pushes against it. Hidden units
     ``relu(-K z + S)``, ``relu(K z + S)`` (``S`` = :data:`SPAN`), ``relu(x_dot / v_0 + 1)``
     and ``relu(x_dot / v_0 - 1)``; the output is half the first pair's difference plus
-    :math:`V_c` times the second's, less :math:`V_c`. A Policy, so every loop, file and
-    export runs it; ``metadata`` keeps ``K`` and the compensation (:func:`linear_part`)."""
+    :math:`V_c` times the second pair's difference, less :math:`V_c`. A Policy, so every
+    loop, file and export runs it; ``metadata`` keeps ``K`` and the compensation
+    (:func:`linear_part`)."""
     K = real_array("coulomb_compensated", "K", K).reshape(-1)
     if K.shape != (4,):
         raise out_of_range("coulomb_compensated", "K shape", K.shape, "(4,) or (1, 4)")

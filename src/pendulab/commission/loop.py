@@ -35,10 +35,10 @@ from typing import Any
 
 import numpy as np
 
+from pendulab import lqr
 from pendulab.commission.scenarios import Scenario, protocol_config
 from pendulab.controllers import Policy
 from pendulab.errors import PendulabError
-from pendulab.lqr import linear_part
 from pendulab.params import Params
 from pendulab.virtual_lab.config import LabConfig
 
@@ -107,7 +107,7 @@ def loop_margins(policy: Policy, params: Params, cutoff_hz: float) -> dict[str, 
     from pendulab.robustness.margins_study import loop_variants
     from pendulab.virtual_lab.config import load_config
 
-    K = linearize_policy(linear_part(policy), name="controller").K
+    K = linearize_policy(lqr.linear_part(policy), name="controller").K
     lab = with_filter(load_config("quanser-ip02"), cutoff_hz)
     loop = loop_variants(K, "lab", params, lab, delay=1, velocity_filter=True)[-1]
     stable = is_stable(loop)
@@ -133,16 +133,13 @@ def lqr_candidate(params: Params, q: Sequence[float], volts: float, velocity: fl
     with ``volts`` of Coulomb friction compensated from the cart speed ``velocity`` (m/s)
     on (:func:`pendulab.lqr.coulomb_compensated`; plain where ``volts`` is 0), or
     None where the LQR has no solution."""
-    from pendulab import lqr
-    from pendulab.lqr import coulomb_compensated
-
     try:
         policy = lqr.design("lab", params, Q=list(q[:4]), R=q[4])
     except PendulabError:
         return None
     if volts <= 0.0:
         return policy
-    return coulomb_compensated(policy.metadata["K"], volts, velocity,
+    return lqr.coulomb_compensated(policy.metadata["K"], volts, velocity,
                                voltage_limit=policy.voltage_limit, metadata=policy.metadata)
 
 

@@ -317,11 +317,14 @@ def _candidates(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
     out, cfg = [], ctx.config
     volts = compensation_volts(fit.coulomb, fit.params, cfg.compensation)
     comp = f" + Coulomb compensation {volts:.2f} V" if volts > 0 else ""
+
+    def lqr_of(q: tuple[float, ...]) -> Policy | None:
+        return lqr_candidate(fit.params, q, volts, cfg.compensation_velocity)
+
     for q in cfg.candidates:
         out.append(({"kind": "lqr", "name": f"LQR Q={list(q[:4])}, R={q[4]}{comp}",
                      "Q": list(q[:4]), "R": q[4], "compensation_volts": volts},
-                    lambda q=q: (lqr_candidate(fit.params, q, volts, cfg.compensation_velocity),
-                                  "designed")))
+                    lambda q=q: (lqr_of(q), "designed")))
     if ctx.config.tune:
         q = ctx.config.candidates[0]
         out.append(({"kind": "tuned", "name": f"LQR Q={list(q[:4])}, R={q[4]}, gains tuned "
@@ -331,8 +334,7 @@ def _candidates(fit: FitSummary, ctx: StepContext, scenarios: list[Scenario]
         out.append(({"kind": "lqr+filter", "name": f"LQR Q={list(q[:4])}, R={q[4]}{comp} + "
                      "safety filter", "Q": list(q[:4]), "R": q[4], "safety_filter": True,
                      "compensation_volts": volts},
-                    lambda q=q: (lqr_candidate(fit.params, q, volts, cfg.compensation_velocity),
-                                 "designed, behind the safety filter")))
+                    lambda q=q: (lqr_of(q), "designed, behind the safety filter")))
     for recipe in ctx.config.recipes:
         out.append(({"kind": "trained", "name": f"{recipe} recipe trained on the fit",
                      "recipe": recipe},
